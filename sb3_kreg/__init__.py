@@ -1,0 +1,11 @@
+"""sb3-kreg: the knowledge regularizer of "Learning to Walk with Prior Knowledge" for Stable-Baselines3."""
+
+from pathlib import Path
+
+from sb3_kreg.common.prior import Prior, load_prior, shipped_priors
+from sb3_kreg.common.regularizer import KnowledgeRegularizer
+from sb3_kreg.kreg_ddpg import KRegDDPG
+
+__version__ = (Path(__file__).parent / "version.txt").read_text().strip()
+
+__all__ = ["KRegDDPG", "KnowledgeRegularizer", "Prior", "__version__", "load_prior", "shipped_priors"]

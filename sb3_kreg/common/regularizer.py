@@ -1,0 +1,187 @@
+"""The knowledge regularizer of Gottwald et al., "Learning to Walk with Prior Knowledge" (Eq. 5).
+
+``J^K(θ) = J(θ) + λ · Σᵢ (θᵢ − θᵢᴷ)²``
+
+One module, reused unchanged by every algorithm of this package: it holds the frozen prior
+weights θᴷ of a network and computes the penalty for that network's current parameters.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Callable, Mapping
+
+import numpy as np
+import torch as th
+from torch import nn
+
+#: ``kreg_coef`` as the user gives it: a constant λ or a schedule ``f(progress_remaining) -> λ``
+#: (``progress_remaining`` goes from 1 to 0 over ``learn()``, as in SB3's learning-rate schedules).
+KRegCoef = float | Callable[[float], float]
+
+
+def check_kreg_coef_value(value: object, where: str = "kreg_coef") -> float:
+    """
+    Validate one value of λ.
+
+    :param value: the value to check
+    :param where: how to name the value in the error message
+    :return: the value as a float
+    :raises TypeError: if the value is not a real number
+    :raises ValueError: if the value is negative, NaN or infinite
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{where} must be a float >= 0 or a schedule callable, got {value!r} ({type(value).__name__})")
+    value = float(value)
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"{where} must be a finite float >= 0, got {value!r}")
+    return value
+
+
+def make_kreg_coef_schedule(kreg_coef: KRegCoef) -> Callable[[float], float]:
+    """
+    Turn ``kreg_coef`` into a schedule, checking it.
+
+    A constant becomes a constant function; a callable is checked at ``progress_remaining=1``
+    (and again at every use, see :func:`evaluate_kreg_coef`).
+
+    :param kreg_coef: λ or a schedule
+    :return: a function of ``progress_remaining``
+    """
+    if callable(kreg_coef):
+        evaluate_kreg_coef(kreg_coef, 1.0)
+        return kreg_coef
+    value = check_kreg_coef_value(kreg_coef)
+    return ConstantCoef(value)
+
+
+def evaluate_kreg_coef(schedule: Callable[[float], float], progress_remaining: float) -> float:
+    """
+    Evaluate a λ schedule and check what it returns.
+
+    :param schedule: the schedule
+    :param progress_remaining: from 1 (start of ``learn()``) to 0 (its end)
+    :return: λ at this point of training
+    """
+    return check_kreg_coef_value(
+        schedule(progress_remaining), where=f"kreg_coef schedule at progress_remaining={progress_remaining:.4g}"
+    )
+
+
+class ConstantCoef:
+    """A constant λ that pickles without cloudpickle-ing a lambda."""
+
+    def __init__(self, value: float) -> None:
+        self.value = value
+
+    def __call__(self, _progress_remaining: float) -> float:
+        return self.value
+
+    def __repr__(self) -> str:
+        return f"ConstantCoef({self.value!r})"
+
+
+def huber_loss(delta: th.Tensor, bound: float) -> th.Tensor:
+    """
+    The bounded-gradient critic loss of the paper (Sec. III.A), averaged over the batch.
+
+    ``f(δ) = ½δ²`` for ``|δ| ≤ σ`` and ``σ(|δ| − ½σ)`` outside, i.e. the standard Huber loss.
+    The paper prints constants ``±σ`` outside the interval, which is discontinuous at ``±σ``
+    and has zero gradient there; its text ("extended linearly", gradient "upper bounded")
+    describes the continuous Huber loss used here, whose gradient magnitude is at most σ.
+
+    :param delta: TD errors
+    :param bound: σ > 0
+    :return: the mean loss
+    """
+    abs_delta = delta.abs()
+    quadratic = 0.5 * delta.square()
+    linear = bound * (abs_delta - 0.5 * bound)
+    return th.where(abs_delta <= bound, quadratic, linear).mean()
+
+
+def tensor_hash(tensors: Mapping[str, th.Tensor]) -> str:
+    """
+    A SHA-256 of named tensors (names, shapes, dtypes and values), to identify a prior.
+
+    :param tensors: the tensors, hashed in key order
+    :return: hex digest
+    """
+    digest = hashlib.sha256()
+    for name in sorted(tensors):
+        tensor = tensors[name].detach().cpu().contiguous()
+        digest.update(name.encode())
+        digest.update(str(tuple(tensor.shape)).encode())
+        digest.update(str(tensor.dtype).encode())
+        digest.update(tensor.numpy().tobytes())
+    return digest.hexdigest()
+
+
+class KnowledgeRegularizer(nn.Module):
+    """
+    Frozen prior weights θᴷ for one network and the penalty ``λ · Σᵢ (θᵢ − θᵢᴷ)²``.
+
+    θᴷ lives in buffers (saved in the module's ``state_dict``, moved by ``.to(device)``, never
+    trained). The penalty is summed over all parameters of the network it was built for, in the
+    order of ``named_parameters()``.
+
+    :param prior: θᴷ by parameter name; must hold every name in ``param_names``
+    :param param_names: the names of the regularized parameters, in the network's order
+    """
+
+    def __init__(self, prior: Mapping[str, th.Tensor], param_names: list[str]) -> None:
+        super().__init__()
+        missing = [name for name in param_names if name not in prior]
+        if missing:
+            raise ValueError(f"The prior has no weights for parameter {missing[0]!r}")
+        self.param_names = list(param_names)
+        for index, name in enumerate(self.param_names):
+            self.register_buffer(f"theta_k_{index}", prior[name].detach().clone())
+
+    @classmethod
+    def like(cls, network: nn.Module) -> KnowledgeRegularizer:
+        """
+        A regularizer whose θᴷ is a copy of ``network``'s current parameters.
+
+        Used when a saved model is loaded: the real θᴷ is copied in afterwards from its state dict.
+
+        :param network: the network to regularize
+        """
+        params = dict(network.named_parameters())
+        return cls(params, list(params))
+
+    @property
+    def prior_tensors(self) -> list[th.Tensor]:
+        """θᴷ, one tensor per regularized parameter."""
+        return [getattr(self, f"theta_k_{index}") for index in range(len(self.param_names))]
+
+    def prior_state_dict(self) -> dict[str, th.Tensor]:
+        """θᴷ by parameter name."""
+        return dict(zip(self.param_names, self.prior_tensors, strict=True))
+
+    def squared_distance(self, params: list[th.Tensor]) -> th.Tensor:
+        """
+        ``Σᵢ (θᵢ − θᵢᴷ)²``, differentiable in ``params``.
+
+        :param params: the network's current parameters, in ``param_names`` order
+        """
+        if len(params) != len(self.param_names):
+            raise ValueError(f"Expected {len(self.param_names)} parameters, got {len(params)}")
+        diffs = th._foreach_sub(params, self.prior_tensors)
+        return th.stack([diff.square().sum() for diff in diffs]).sum()
+
+    def forward(self, params: list[th.Tensor], coef: float) -> tuple[th.Tensor, th.Tensor]:
+        """
+        The penalty and the distance.
+
+        :param params: the network's current parameters, in ``param_names`` order
+        :param coef: λ
+        :return: ``(λ · Σ(θ − θᴷ)², ‖θ − θᴷ‖₂)``; the distance is detached
+        """
+        squared = self.squared_distance(params)
+        return coef * squared, squared.detach().sqrt()
+
+    def hash(self) -> str:
+        """SHA-256 of θᴷ, stored with saved models to identify the prior."""
+        return tensor_hash(self.prior_state_dict())

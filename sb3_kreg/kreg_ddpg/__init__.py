@@ -1,0 +1,5 @@
+from stable_baselines3.td3.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
+
+from sb3_kreg.kreg_ddpg.kreg_ddpg import KRegDDPG
+
+__all__ = ["CnnPolicy", "KRegDDPG", "MlpPolicy", "MultiInputPolicy"]
