@@ -4,7 +4,10 @@ from pathlib import Path
 
 from sb3_kreg.common.prior import Prior, load_prior, shipped_priors
 from sb3_kreg.common.regularizer import KnowledgeRegularizer
+from sb3_kreg.envs import register_envs
 from sb3_kreg.kreg_ddpg import KRegDDPG
+
+register_envs()
 
 __version__ = (Path(__file__).parent / "version.txt").read_text().strip()
 

@@ -1,0 +1,252 @@
+"""SB3 callbacks.
+
+- :class:`ScoreCallback`: the paper's per-epoch score (section IV.A), to TensorBoard and to ``scores.csv``.
+
+Example:
+
+>>> from stable_baselines3 import DDPG
+>>> from sb3_kreg.callbacks import ScoreCallback
+>>> callback = ScoreCallback("sb3_kreg/BipedalWalkerHalfMass-v0", run_dir="runs/half_mass/seed0")
+>>> # DDPG("MlpPolicy", "sb3_kreg/BipedalWalkerHalfMass-v0").learn(1_000_000, callback=callback)
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import warnings
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_kreg.evaluation import evaluate_score, make_score
+
+__all__ = ["DEFAULT_EPOCH_STEPS", "DEFAULT_EVAL_SEED", "ScoreCallback"]
+
+#: Training steps per epoch unless told otherwise; see :class:`ScoreCallback`.
+DEFAULT_EPOCH_STEPS = 10_000
+#: Seed of the first evaluation episode; far from the small seeds training runs use.
+DEFAULT_EVAL_SEED = 1_000_000
+
+
+def _positive_int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+    return int(value)
+
+
+class ScoreCallback(BaseCallback):
+    """Every epoch, score the policy on a separate env and record it (the paper's evaluation protocol).
+
+    Each epoch runs ``n_eval_episodes`` deterministic episodes on its own env, episode ``i`` seeded with
+    ``eval_seed + i``: every epoch sees the same start states, so changes in the score come from the policy,
+    not from the draw of terrains. It records ``eval/score_mean``, ``eval/score_min``, ``eval/score_max``,
+    ``eval/<subscore>_mean`` (``distance_score``, ``reward_score`` for the walker), ``eval/return_mean``,
+    ``eval/length_mean`` and ``eval/epoch`` to the model's logger (TensorBoard when ``tensorboard_log`` is set),
+    and appends one row per epoch to ``<run_dir>/scores.csv``.
+
+    **Epoch.** The paper's epoch is "several training episodes" followed by the score. The default is
+    :data:`DEFAULT_EPOCH_STEPS` (10 000) training steps, not a number of episodes: an episode lasts from
+    about 50 steps (an early fall) to 1600 (the time limit), so an epoch counted in episodes would grow
+    30-fold as the policy improves, and arms would not share an x-axis. 10 000 steps are about six
+    full-length walker episodes, i.e. several episodes of a policy that walks. Steps are counted from
+    timestep 0: epochs end at multiples of ``epoch_steps`` (the first one after the callback starts).
+    Pass ``epoch_episodes`` to count training episodes instead.
+
+    **Resuming.** When ``scores.csv`` already exists, numbering goes on after its last epoch, and rows
+    already there are kept. Each row is written by replacing the file atomically, so after a crash a row
+    is either fully present or absent. To continue a run's timeline, resume with
+    ``learn(..., reset_num_timesteps=False)``.
+
+    All arguments are plain values, so a YAML config can name this callback.
+
+    :param eval_env_id: Gymnasium id of the evaluation env, e.g. ``"sb3_kreg/BipedalWalkerHalfMass-v0"``.
+    :param eval_env_kwargs: kwargs for ``gym.make`` (e.g. ``{"mass_scale": 0.5}``).
+    :param epoch_steps: training steps per epoch (default :data:`DEFAULT_EPOCH_STEPS` when
+        ``epoch_episodes`` is not given).
+    :param epoch_episodes: training episodes per epoch, instead of ``epoch_steps``.
+    :param n_eval_episodes: evaluation episodes per epoch (the paper: 10).
+    :param eval_seed: seed of the first evaluation episode.
+    :param score: score name or ``"module:attribute"`` path, see :func:`sb3_kreg.evaluation.make_score`
+        (``"bipedal"`` or ``"normalized_return"``).
+    :param score_kwargs: keyword arguments of the score, e.g. ``{"low": -1600, "high": -150}``.
+    :param run_dir: folder of ``scores.csv``; defaults to the model logger's folder, which changes on every
+        ``learn()`` with ``reset_num_timesteps=True``: give it explicitly to resume.
+    :param csv_name: name of the CSV file.
+    :param deterministic: whether the policy acts deterministically during evaluation.
+    :param verbose: 1 prints a line per epoch.
+    """
+
+    def __init__(
+        self,
+        eval_env_id: str,
+        eval_env_kwargs: dict[str, Any] | None = None,
+        epoch_steps: int | None = None,
+        epoch_episodes: int | None = None,
+        n_eval_episodes: int = 10,
+        eval_seed: int = DEFAULT_EVAL_SEED,
+        score: str = "bipedal",
+        score_kwargs: dict[str, Any] | None = None,
+        run_dir: str | None = None,
+        csv_name: str = "scores.csv",
+        deterministic: bool = True,
+        verbose: int = 0,
+    ):
+        super().__init__(verbose=verbose)
+        if not isinstance(eval_env_id, str) or not eval_env_id:
+            raise TypeError(f"eval_env_id must be a Gymnasium id (str), got {eval_env_id!r}")
+        if eval_env_kwargs is not None and not isinstance(eval_env_kwargs, dict):
+            raise TypeError(f"eval_env_kwargs must be a dict or None, got {eval_env_kwargs!r}")
+        if epoch_steps is not None and epoch_episodes is not None:
+            raise ValueError(
+                f"give epoch_steps or epoch_episodes, not both (got {epoch_steps!r} and {epoch_episodes!r})"
+            )
+        if epoch_episodes is None and epoch_steps is None:
+            epoch_steps = DEFAULT_EPOCH_STEPS
+        if not isinstance(score, str):
+            raise TypeError(f"score must be a name or 'module:attribute' path (str), got {score!r}")
+        if isinstance(eval_seed, bool) or not isinstance(eval_seed, (int, np.integer)):
+            raise TypeError(f"eval_seed must be an int, got {eval_seed!r}")
+        if not isinstance(csv_name, str) or not csv_name or os.sep in csv_name:
+            raise ValueError(f"csv_name must be a file name, got {csv_name!r}")
+        self.eval_env_id = eval_env_id
+        self.eval_env_kwargs = dict(eval_env_kwargs or {})
+        self.epoch_steps = None if epoch_steps is None else _positive_int("epoch_steps", epoch_steps)
+        self.epoch_episodes = None if epoch_episodes is None else _positive_int("epoch_episodes", epoch_episodes)
+        self.n_eval_episodes = _positive_int("n_eval_episodes", n_eval_episodes)
+        self.eval_seed = int(eval_seed)
+        self.score_name = score
+        self.score_kwargs = dict(score_kwargs or {})
+        self.score_fn = make_score(score, self.score_kwargs)  # fail at construction on a bad name
+        self.run_dir = run_dir
+        self.csv_name = csv_name
+        self.deterministic = deterministic
+
+        self.csv_path: Path | None = None
+        self.epoch = 0
+        self._eval_env: gym.Env | None = None
+        self._header: list[str] | None = None
+        self._rows: list[list[str]] = []
+        self._next_epoch_at = 0
+        self._episodes_in_epoch = 0
+
+    # --- setup -----------------------------------------------------------------------------------------
+
+    def _init_callback(self) -> None:
+        import sb3_kreg.envs  # noqa: F401  (registers the sb3_kreg/ ids)
+
+        run_dir = self.run_dir if self.run_dir is not None else self.logger.get_dir()
+        if run_dir is None:
+            raise ValueError("ScoreCallback needs run_dir: the model's logger has no folder")
+        self.csv_path = Path(run_dir) / self.csv_name
+        self._header, self._rows = self._read_csv(self.csv_path)
+        self.epoch = int(self._rows[-1][0]) if self._rows else 0
+        if self._eval_env is None:
+            self._eval_env = gym.make(self.eval_env_id, **self.eval_env_kwargs)
+
+    @staticmethod
+    def _read_csv(path: Path) -> tuple[list[str] | None, list[list[str]]]:
+        if not path.exists():
+            return None, []
+        rows = list(csv.reader(io.StringIO(path.read_text())))
+        if not rows:
+            return None, []
+        header, body = rows[0], rows[1:]
+        if not header or header[0] != "epoch":
+            raise ValueError(f"{path} is not a scores CSV: its header is {header!r}")
+        for row in body:
+            if len(row) != len(header):
+                raise ValueError(f"{path}: row {row!r} has {len(row)} fields, the header {len(header)}")
+        return header, body
+
+    def _on_training_start(self) -> None:
+        timesteps = self.model.num_timesteps
+        if self.epoch_steps is not None:
+            self._next_epoch_at = (timesteps // self.epoch_steps + 1) * self.epoch_steps
+        self._episodes_in_epoch = 0
+        if self._rows and self._header is not None and "timesteps" in self._header:
+            last = int(self._rows[-1][self._header.index("timesteps")])
+            if timesteps < last:
+                warnings.warn(
+                    f"{self.csv_path} ends at timestep {last} but training starts at {timesteps}: epoch numbers "
+                    "go on, timesteps restart (use learn(..., reset_num_timesteps=False) to continue a run)",
+                    stacklevel=2,
+                )
+
+    def _on_training_end(self) -> None:
+        if self._eval_env is not None:
+            self._eval_env.close()
+            self._eval_env = None
+
+    # --- per step ----------------------------------------------------------------------------------------
+
+    def _on_step(self) -> bool:
+        if self.epoch_episodes is not None:
+            self._episodes_in_epoch += int(np.sum(self.locals.get("dones", 0)))
+            due = self._episodes_in_epoch >= self.epoch_episodes
+            if due:
+                self._episodes_in_epoch = 0
+        else:
+            assert self.epoch_steps is not None  # set in __init__ whenever epoch_episodes is None
+            due = self.num_timesteps >= self._next_epoch_at
+            if due:
+                self._next_epoch_at = (self.num_timesteps // self.epoch_steps + 1) * self.epoch_steps
+        if due:
+            self.evaluate_epoch()
+        return True
+
+    def evaluate_epoch(self) -> dict[str, float]:
+        """Score the current policy, record it and append the next epoch's row.
+
+        :return: the recorded values (``epoch``, ``timesteps``, ``score_mean``, ...).
+        """
+        if self._eval_env is None or self.csv_path is None:
+            raise RuntimeError("ScoreCallback is not initialized: pass it to model.learn()")
+        result = evaluate_score(
+            self.model,
+            self._eval_env,
+            n_episodes=self.n_eval_episodes,
+            seed=self.eval_seed,
+            score_fn=self.score_fn,
+            deterministic=self.deterministic,
+        )
+        self.epoch += 1
+        values: dict[str, float] = {"epoch": self.epoch, "timesteps": self.num_timesteps, **result.summary()}
+        for key, value in values.items():
+            if key != "timesteps":
+                self.logger.record(f"eval/{key}", value)
+        self.logger.dump(self.num_timesteps)
+        self._append_row(values)
+        if self.verbose >= 1:
+            print(
+                f"epoch {self.epoch} (timestep {self.num_timesteps}): score "
+                f"{values['score_mean']:.3f} [{values['score_min']:.3f}, {values['score_max']:.3f}]"
+            )
+        return values
+
+    def _append_row(self, values: dict[str, float]) -> None:
+        assert self.csv_path is not None  # set by _init_callback
+        columns = list(values)
+        if self._header is None:
+            self._header = columns
+        elif self._header != columns:
+            raise ValueError(
+                f"{self.csv_path} has columns {self._header}, this score writes {columns}: use another run_dir"
+            )
+        self._rows.append([repr(v) if isinstance(v, float) else str(v) for v in values.values()])
+        buffer = io.StringIO()
+        writer = csv.writer(buffer, lineterminator="\n")
+        writer.writerow(self._header)
+        writer.writerows(self._rows)
+        # Write a full copy next to the file, then rename over it: a reader or a crash never sees half a row.
+        self.csv_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp_path = self.csv_path.with_name(self.csv_path.name + ".tmp")
+        with open(tmp_path, "w", newline="") as file:
+            file.write(buffer.getvalue())
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp_path, self.csv_path)

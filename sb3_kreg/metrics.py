@@ -1,0 +1,323 @@
+"""Transfer-learning metrics on score curves (the paper's section IV.B, after Taylor and Stone), in numpy.
+
+A *score curve* is one value per epoch. A *run* (one repetition of an experiment) has three curves, the
+mean, minimum and maximum score over the evaluation episodes of each epoch (:class:`ScoreCurves`).
+
+- :func:`time_to_threshold`: the first epoch whose score reaches a threshold, ``None`` if none does.
+- :func:`asymptotic_performance`: the mean score of the last quarter of the epochs; on the min curve it is
+  the *minimum asymptotic performance* (:func:`minimum_asymptotic_performance`).
+- :func:`aggregate_runs`: the paper's aggregation, the epoch-wise average of each curve over repetitions.
+- :func:`bootstrap_ci` and :func:`interquartile_mean`: uncertainty and a robust average over repetitions.
+- :func:`transfer_metrics`: all of the above for a set of runs (:class:`TransferMetrics`).
+- :func:`read_score_csv`: a run's curves from the ``scores.csv`` of :class:`~sb3_kreg.callbacks.ScoreCallback`.
+
+Epochs are numbered from 1, as in ``scores.csv``: epoch ``k`` is the score after ``k`` training epochs.
+
+Example:
+
+>>> from sb3_kreg.metrics import asymptotic_performance, time_to_threshold
+>>> time_to_threshold([0.2, 0.5, 0.9, 0.7], threshold=0.9)
+3
+>>> print(time_to_threshold([0.2, 0.5], threshold=0.9))
+None
+>>> asymptotic_performance([0.0, 0.0, 0.0, 1.0])
+1.0
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeAlias
+
+import numpy as np
+
+__all__ = [
+    "RunLike",
+    "ScoreCurves",
+    "TransferMetrics",
+    "aggregate_runs",
+    "as_score_curves",
+    "asymptotic_performance",
+    "bootstrap_ci",
+    "interquartile_mean",
+    "minimum_asymptotic_performance",
+    "read_score_csv",
+    "time_to_threshold",
+    "transfer_metrics",
+]
+
+
+def _curve(values: Any, name: str = "curve") -> np.ndarray:
+    array = np.asarray(values, dtype=np.float64)
+    if array.ndim != 1:
+        raise ValueError(f"{name} must be one-dimensional (one value per epoch), got shape {array.shape}")
+    if array.size == 0:
+        raise ValueError(f"{name} is empty: it needs at least one epoch")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} contains NaN or inf: {array!r}")
+    return array
+
+
+@dataclass(frozen=True)
+class ScoreCurves:
+    """The three score curves of a run (or of an aggregate), one value per epoch each.
+
+    :param mean: mean score over the evaluation episodes of each epoch.
+    :param min: minimum score.
+    :param max: maximum score.
+    """
+
+    mean: np.ndarray
+    min: np.ndarray
+    max: np.ndarray
+
+    def __post_init__(self) -> None:
+        lengths = set()
+        for name in ("mean", "min", "max"):
+            curve = _curve(getattr(self, name), name)
+            object.__setattr__(self, name, curve)
+            lengths.add(curve.size)
+        if len(lengths) != 1:
+            raise ValueError(
+                f"mean, min and max curves differ in length: {self.mean.size}, {self.min.size}, {self.max.size}"
+            )
+
+    @property
+    def n_epochs(self) -> int:
+        """Number of epochs."""
+        return int(self.mean.size)
+
+    def as_array(self) -> np.ndarray:
+        """:return: array of shape ``(epochs, 3)``, columns mean, min, max."""
+        return np.stack([self.mean, self.min, self.max], axis=1)
+
+
+#: A run as the functions here accept it: :class:`ScoreCurves`, an array of shape ``(epochs, 3)``
+#: (columns mean, min, max), or a mapping with keys ``mean``/``min``/``max`` or
+#: ``score_mean``/``score_min``/``score_max``.
+RunLike: TypeAlias = ScoreCurves | np.ndarray | Sequence[Sequence[float]] | Mapping[str, Any]
+
+
+def as_score_curves(run: RunLike) -> ScoreCurves:
+    """Convert a run to :class:`ScoreCurves`.
+
+    :param run: see :data:`RunLike`.
+    """
+    if isinstance(run, ScoreCurves):
+        return run
+    if isinstance(run, Mapping):
+        for keys in (("mean", "min", "max"), ("score_mean", "score_min", "score_max")):
+            if all(key in run for key in keys):
+                return ScoreCurves(*(run[key] for key in keys))
+        raise ValueError(f"a run mapping needs keys mean/min/max or score_mean/score_min/score_max, got {list(run)}")
+    array = np.asarray(run, dtype=np.float64)
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise ValueError(f"a run array must have shape (epochs, 3) with columns mean, min, max, got {array.shape}")
+    return ScoreCurves(array[:, 0], array[:, 1], array[:, 2])
+
+
+def read_score_csv(path: str | Path) -> ScoreCurves:
+    """Read a run's curves from a ``scores.csv`` written by :class:`~sb3_kreg.callbacks.ScoreCallback`.
+
+    :param path: the CSV file.
+    """
+    with open(path, newline="") as file:
+        rows = list(csv.DictReader(file))
+    if not rows:
+        raise ValueError(f"{path} has no epochs")
+    columns = (np.array([float(row[key]) for row in rows]) for key in ("score_mean", "score_min", "score_max"))
+    return ScoreCurves(*columns)
+
+
+def time_to_threshold(curve: Sequence[float] | np.ndarray, threshold: float) -> int | None:
+    """The first epoch whose score is at least ``threshold``.
+
+    :param curve: one score per epoch (epoch 1 first).
+    :param threshold: the score to reach.
+    :return: that epoch's number (1-based, i.e. the number of epochs it took), or ``None`` when no epoch
+        reaches the threshold ("never": a result, not an error).
+    """
+    values = _curve(curve)
+    if not math.isfinite(threshold):
+        raise ValueError(f"threshold must be finite, got {threshold!r}")
+    reached = np.flatnonzero(values >= threshold)
+    return int(reached[0]) + 1 if reached.size else None
+
+
+def asymptotic_performance(curve: Sequence[float] | np.ndarray, fraction: float = 0.25) -> float:
+    """The mean score of the last ``fraction`` of the epochs (the paper: the last quarter).
+
+    The number of epochs averaged is ``ceil(fraction * epochs)``, at least one: 10 epochs average the last 3.
+
+    :param curve: one score per epoch.
+    :param fraction: share of the epochs, in (0, 1].
+    """
+    values = _curve(curve)
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
+    # round() first so that e.g. 0.1 * 30 = 3.0000000000000004 averages 3 epochs, not 4.
+    count = max(1, math.ceil(round(fraction * values.size, 9)))
+    return float(np.mean(values[-count:]))
+
+
+def minimum_asymptotic_performance(run: RunLike, fraction: float = 0.25) -> float:
+    """The asymptotic performance of a run's minimum curve.
+
+    :param run: see :data:`RunLike`.
+    :param fraction: share of the epochs averaged.
+    """
+    return asymptotic_performance(as_score_curves(run).min, fraction)
+
+
+def aggregate_runs(runs: Sequence[RunLike]) -> ScoreCurves:
+    """Average the mean, min and max curves over repetitions, epoch by epoch, as the paper does.
+
+    :param runs: the repetitions, all with the same number of epochs.
+    :return: the averaged curves.
+    """
+    curves = _runs(runs)
+    return ScoreCurves(*(np.mean([getattr(c, name) for c in curves], axis=0) for name in ("mean", "min", "max")))
+
+
+def _runs(runs: Sequence[RunLike]) -> list[ScoreCurves]:
+    if isinstance(runs, (ScoreCurves, Mapping)) or (isinstance(runs, np.ndarray) and runs.ndim != 3):
+        raise TypeError(
+            "runs must be a sequence of runs (or an array of shape (runs, epochs, 3)); wrap a single run in a list"
+        )
+    curves = [as_score_curves(run) for run in runs]
+    if not curves:
+        raise ValueError("runs is empty: at least one run is needed")
+    lengths = sorted({c.n_epochs for c in curves})
+    if len(lengths) != 1:
+        raise ValueError(f"runs differ in their number of epochs: {lengths}; truncate them to a common length")
+    return curves
+
+
+def _values(values: Sequence[float] | np.ndarray) -> np.ndarray:
+    return _curve(values, "values")
+
+
+def interquartile_mean(values: Sequence[float] | np.ndarray) -> float:
+    """Mean of the middle 50 % of the values (IQM): ``floor(n / 4)`` values dropped at each end, as
+    ``scipy.stats.trim_mean(values, 0.25)``; with fewer than 4 values it is the plain mean.
+
+    :param values: one value per repetition.
+    """
+    ordered = np.sort(_values(values))
+    cut = int(0.25 * ordered.size)
+    return float(np.mean(ordered[cut : ordered.size - cut]))
+
+
+def bootstrap_ci(
+    values: Sequence[float] | np.ndarray,
+    stat: Callable[[np.ndarray], float] = np.mean,
+    n_resamples: int = 10_000,
+    confidence: float = 0.95,
+    seed: int | None = 0,
+) -> tuple[float, float]:
+    """Percentile bootstrap confidence interval of ``stat`` over repetitions.
+
+    :param values: one value per repetition.
+    :param stat: statistic of a 1-D array, e.g. ``np.mean`` or :func:`interquartile_mean`.
+    :param n_resamples: bootstrap resamples.
+    :param confidence: coverage of the interval, in (0, 1).
+    :param seed: seed of the resampling, for reproducible intervals.
+    :return: ``(low, high)``; a single value gives ``(value, value)``.
+    """
+    data = _values(values)
+    if isinstance(n_resamples, bool) or not isinstance(n_resamples, (int, np.integer)) or n_resamples < 1:
+        raise ValueError(f"n_resamples must be an int >= 1, got {n_resamples!r}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    rng = np.random.default_rng(seed)
+    samples = data[rng.integers(0, data.size, size=(int(n_resamples), data.size))]
+    if stat is np.mean:
+        stats = samples.mean(axis=1)
+    else:
+        stats = np.array([stat(sample) for sample in samples], dtype=np.float64)
+    alpha = 100.0 * (1.0 - confidence) / 2.0
+    low, high = np.percentile(stats, [alpha, 100.0 - alpha])
+    return float(low), float(high)
+
+
+@dataclass(frozen=True)
+class TransferMetrics:
+    """Transfer metrics of a set of repetitions (see :func:`transfer_metrics`).
+
+    :param threshold: the time-to-threshold threshold.
+    :param n_runs: number of repetitions.
+    :param n_epochs: epochs per repetition.
+    :param curves: the aggregated (averaged) curves, as in the paper's figures.
+    :param time_to_threshold: first epoch of the aggregated mean curve at or above the threshold (``None``: never).
+    :param asymptotic: asymptotic performance of the aggregated mean curve (= mean of the per-run values).
+    :param min_asymptotic: asymptotic performance of the aggregated min curve.
+    :param per_run_time_to_threshold: time-to-threshold of each run's mean curve (``None``: never).
+    :param per_run_asymptotic: asymptotic performance of each run.
+    :param per_run_min_asymptotic: minimum asymptotic performance of each run.
+    :param asymptotic_ci: bootstrap CI of the mean of ``per_run_asymptotic``.
+    :param min_asymptotic_ci: bootstrap CI of the mean of ``per_run_min_asymptotic``.
+    :param asymptotic_iqm: interquartile mean of ``per_run_asymptotic``.
+    :param min_asymptotic_iqm: interquartile mean of ``per_run_min_asymptotic``.
+    :param fraction_reached: share of runs whose mean curve reaches the threshold.
+    """
+
+    threshold: float
+    n_runs: int
+    n_epochs: int
+    curves: ScoreCurves
+    time_to_threshold: int | None
+    asymptotic: float
+    min_asymptotic: float
+    per_run_time_to_threshold: tuple[int | None, ...]
+    per_run_asymptotic: np.ndarray
+    per_run_min_asymptotic: np.ndarray
+    asymptotic_ci: tuple[float, float]
+    min_asymptotic_ci: tuple[float, float]
+    asymptotic_iqm: float
+    min_asymptotic_iqm: float
+    fraction_reached: float
+
+
+def transfer_metrics(
+    runs: Sequence[RunLike],
+    threshold: float,
+    fraction: float = 0.25,
+    n_resamples: int = 10_000,
+    confidence: float = 0.95,
+    seed: int | None = 0,
+) -> TransferMetrics:
+    """Time-to-threshold, asymptotic and minimum asymptotic performance, per run and aggregated.
+
+    :param runs: the repetitions (see :data:`RunLike`), all with the same number of epochs.
+    :param threshold: score threshold (the paper: 0.9 for the half-mass walker, 0.8 for the original mass).
+    :param fraction: share of the last epochs for the asymptotic performance.
+    :param n_resamples: bootstrap resamples for the confidence intervals.
+    :param confidence: coverage of the confidence intervals.
+    :param seed: seed of the bootstrap.
+    """
+    curves = _runs(runs)
+    aggregate = aggregate_runs(curves)
+    asymptotic = np.array([asymptotic_performance(c.mean, fraction) for c in curves])
+    min_asymptotic = np.array([asymptotic_performance(c.min, fraction) for c in curves])
+    per_run_ttt = tuple(time_to_threshold(c.mean, threshold) for c in curves)
+    return TransferMetrics(
+        threshold=float(threshold),
+        n_runs=len(curves),
+        n_epochs=aggregate.n_epochs,
+        curves=aggregate,
+        time_to_threshold=time_to_threshold(aggregate.mean, threshold),
+        asymptotic=asymptotic_performance(aggregate.mean, fraction),
+        min_asymptotic=asymptotic_performance(aggregate.min, fraction),
+        per_run_time_to_threshold=per_run_ttt,
+        per_run_asymptotic=asymptotic,
+        per_run_min_asymptotic=min_asymptotic,
+        asymptotic_ci=bootstrap_ci(asymptotic, n_resamples=n_resamples, confidence=confidence, seed=seed),
+        min_asymptotic_ci=bootstrap_ci(min_asymptotic, n_resamples=n_resamples, confidence=confidence, seed=seed),
+        asymptotic_iqm=interquartile_mean(asymptotic),
+        min_asymptotic_iqm=interquartile_mean(min_asymptotic),
+        fraction_reached=sum(t is not None for t in per_run_ttt) / len(curves),
+    )

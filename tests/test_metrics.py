@@ -1,0 +1,119 @@
+import math
+
+import numpy as np
+import pytest
+
+from sb3_kreg.metrics import (
+    ScoreCurves,
+    aggregate_runs,
+    as_score_curves,
+    asymptotic_performance,
+    bootstrap_ci,
+    interquartile_mean,
+    minimum_asymptotic_performance,
+    read_score_csv,
+    time_to_threshold,
+    transfer_metrics,
+)
+
+
+def test_time_to_threshold():
+    assert time_to_threshold([0.1, 0.5, 0.95, 0.8, 0.99], 0.9) == 3
+    assert time_to_threshold([0.9, 0.1], 0.9) == 1  # reaching the threshold exactly counts
+    assert time_to_threshold([0.1, 0.89], 0.9) is None  # never
+
+
+@pytest.mark.parametrize(
+    ("curve", "expected"),
+    [
+        ([0.0, 0.0, 0.0, 1.0], 1.0),  # 4 epochs: the last one
+        ([0.0] * 6 + [0.2, 0.4, 0.6, 0.8], 0.6),  # 10 epochs: ceil(2.5) = the last 3
+        ([0.3], 0.3),  # at least one epoch
+        ([0.0] * 300 + [1.0] * 100, 1.0),  # 400 epochs: the last 100
+    ],
+)
+def test_asymptotic_performance(curve, expected):
+    assert asymptotic_performance(curve) == pytest.approx(expected)
+
+
+def test_asymptotic_fraction_without_float_noise():
+    # 0.1 * 30 is 3.0000000000000004 in floating point; still the last 3 epochs.
+    assert asymptotic_performance([0.0] * 27 + [3.0, 3.0, 3.0], fraction=0.1) == 3.0
+
+
+def test_minimum_asymptotic_uses_the_min_curve():
+    run = np.array([[0.5, 0.0, 1.0], [0.6, 0.2, 1.0], [0.7, 0.4, 1.0], [0.8, 0.6, 1.0]])
+    assert minimum_asymptotic_performance(run) == pytest.approx(0.6)
+
+
+def test_aggregate_runs_averages_each_curve():
+    a = {"mean": [0.2, 0.4], "min": [0.0, 0.2], "max": [0.4, 0.6]}
+    b = np.array([[0.4, 0.2, 0.6], [0.8, 0.6, 1.0]])
+    aggregate = aggregate_runs([a, b])
+    np.testing.assert_allclose(aggregate.mean, [0.3, 0.6])
+    np.testing.assert_allclose(aggregate.min, [0.1, 0.4])
+    np.testing.assert_allclose(aggregate.max, [0.5, 0.8])
+    np.testing.assert_allclose(aggregate_runs(np.stack([b, b])).as_array(), b)
+
+
+def test_edge_cases_raise_naming_the_problem():
+    with pytest.raises(ValueError, match="runs is empty"):
+        aggregate_runs([])
+    with pytest.raises(ValueError, match="differ in their number of epochs: \\[1, 2\\]"):
+        aggregate_runs([np.zeros((1, 3)), np.zeros((2, 3))])
+    with pytest.raises(ValueError, match="curve is empty"):
+        time_to_threshold([], 0.5)
+    with pytest.raises(ValueError, match="NaN"):
+        asymptotic_performance([0.1, math.nan])
+    with pytest.raises(ValueError, match="shape \\(epochs, 3\\)"):
+        as_score_curves(np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="differ in length"):
+        ScoreCurves(np.zeros(2), np.zeros(3), np.zeros(2))
+    with pytest.raises(ValueError, match="values is empty"):
+        interquartile_mean([])
+    with pytest.raises(TypeError, match="wrap a single run"):
+        aggregate_runs(np.zeros((4, 3)))
+
+
+def test_interquartile_mean():
+    assert interquartile_mean([1.0, 2.0, 3.0, 4.0]) == pytest.approx(2.5)  # middle two of four
+    assert interquartile_mean([-100.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 100.0]) == pytest.approx(3.5)
+    assert interquartile_mean([2.0, 4.0]) == 3.0  # fewer than 4: plain mean
+
+
+def test_bootstrap_ci():
+    assert bootstrap_ci([0.7, 0.7, 0.7]) == (pytest.approx(0.7), pytest.approx(0.7))
+    values = np.random.default_rng(0).normal(0.5, 0.1, size=200)
+    low, high = bootstrap_ci(values, seed=1)
+    # Normal theory: mean ± 1.96 σ/√n ≈ ± 0.014.
+    assert low < values.mean() < high
+    assert high - low == pytest.approx(2 * 1.96 * values.std(ddof=1) / np.sqrt(200), rel=0.15)
+    assert bootstrap_ci(values, seed=1) == (low, high)  # reproducible
+    iqm_low, iqm_high = bootstrap_ci(values, stat=interquartile_mean, n_resamples=500)
+    assert iqm_low < interquartile_mean(values) < iqm_high
+    with pytest.raises(ValueError, match="confidence"):
+        bootstrap_ci(values, confidence=1.0)
+
+
+def test_transfer_metrics():
+    fast = np.array([[0.5, 0.3, 0.7], [0.95, 0.9, 1.0], [0.95, 0.9, 1.0], [1.0, 0.9, 1.0]])
+    slow = np.array([[0.1, 0.0, 0.2], [0.3, 0.1, 0.5], [0.5, 0.3, 0.7], [0.6, 0.4, 0.8]])
+    metrics = transfer_metrics([fast, slow], threshold=0.9, n_resamples=200)
+    assert metrics.n_runs == 2 and metrics.n_epochs == 4
+    assert metrics.per_run_time_to_threshold == (2, None)
+    assert metrics.fraction_reached == 0.5
+    assert metrics.time_to_threshold is None  # the average curve peaks at 0.8
+    np.testing.assert_allclose(metrics.per_run_asymptotic, [1.0, 0.6])
+    np.testing.assert_allclose(metrics.per_run_min_asymptotic, [0.9, 0.4])
+    assert metrics.asymptotic == pytest.approx(0.8)
+    assert metrics.min_asymptotic == pytest.approx(0.65)
+    assert metrics.asymptotic_ci[0] >= 0.6 - 1e-12 and metrics.asymptotic_ci[1] <= 1.0 + 1e-12
+    assert metrics.asymptotic_iqm == pytest.approx(0.8)
+    assert transfer_metrics([fast, fast], threshold=0.9).time_to_threshold == 2
+
+
+def test_read_score_csv(tmp_path):
+    path = tmp_path / "scores.csv"
+    path.write_text("epoch,timesteps,score_mean,score_min,score_max\n1,10,0.5,0.1,0.9\n2,20,0.6,0.2,1.0\n")
+    curves = read_score_csv(path)
+    np.testing.assert_allclose(curves.as_array(), [[0.5, 0.1, 0.9], [0.6, 0.2, 1.0]])
