@@ -1,0 +1,538 @@
+"""The ``sb3-kreg`` command (also ``python -m sb3_kreg``).
+
+Commands:
+
+- ``train``: one run into a run folder (see :mod:`sb3_kreg.runner`); resumes a started one. With no
+  arguments: the main job, the paper's Fig. 2 transfer (half-mass walker, shipped prior
+  ``walker-original-mass``, λ = 0.1) with the CPU preset's budget.
+- ``evaluate``: the score of a saved model.
+- ``robustness``: Fig. 4's curve (score by mass scale) for one or more saved models.
+- ``sweep``: an experiment file's runs (arms × seeds), in parallel here or on a Ray cluster; resumable.
+- ``plot``: a sweep's figures; ``report``: its Markdown table of transfer metrics.
+
+Exit status: 0 success, 1 a sweep with failed runs, 2 a bad command line or config (nothing written),
+3 training stopped on a non-finite value, 75 the run is busy in another process, 130 interrupted.
+
+Option names are the config keys (``--kreg_coef``, ``--prior``, ``--mass_scale``, ``--n_timesteps``); the
+dashed spellings (``--kreg-coef``) work too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from sb3_kreg.config import (
+    ALGOS,
+    ConfigError,
+    RunSpec,
+    check_env_id,
+    load_experiment,
+    load_hyperparams,
+    make_spec,
+    parse_assignment,
+    resolve_hyperparams_path,
+)
+
+__all__ = ["MAIN_JOB", "main"]
+
+#: ``sb3-kreg train`` with no arguments: experiment, arm, preset and seed of the paper's main transfer.
+MAIN_JOB = {"experiment": "fig2", "arm": "kreg-0.1", "preset": "cpu", "seed": 0}
+DEFAULT_ROOT = Path("runs")
+EXIT_CONFIG, EXIT_BUSY = 2, 75
+
+
+def _flag(name: str) -> list[str]:
+    dashed = name.replace("_", "-")
+    return [f"--{name}"] if dashed == name else [f"--{name}", f"--{dashed}"]
+
+
+def _add_config_args(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("what to train (default: the main job, see the description)")
+    group.add_argument(*_flag("algo"), choices=sorted(ALGOS), help="algorithm (default kreg_ddpg)")
+    group.add_argument("--env", help="Gymnasium env id, e.g. sb3_kreg/BipedalWalkerHalfMass-v0")
+    group.add_argument(*_flag("env_kwargs"), nargs="+", metavar="KEY=VALUE", help="env kwargs, e.g. mass_scale=0.5")
+    group.add_argument(*_flag("mass_scale"), type=float, help="shorthand for --env_kwargs mass_scale=X")
+    group.add_argument("--prior", help="θᴷ: a .zip/.pth file or a shipped prior name ('null': none)")
+    group.add_argument(*_flag("kreg_coef"), type=float, help="λ, the knowledge regularizer's strength")
+    group.add_argument("--seed", type=int, help="seed (default 0)")
+    group.add_argument(*_flag("n_timesteps"), type=int, help="training budget in env steps")
+    group.add_argument("--hyperparams", metavar="FILE", help="hyperparameter file (default: shipped <algo>.yml)")
+    group.add_argument("--set", nargs="+", metavar="KEY=VALUE", default=[], help="override hyperparameters")
+    group.add_argument("--experiment", help="take the config from an experiment's arm (name or file)")
+    group.add_argument("--arm", help="the experiment's arm")
+    group.add_argument("--preset", help="the experiment's preset (default: its default_preset)")
+    group.add_argument("--config", metavar="FILE", help="a resolved config.yml of another run")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="sb3-kreg",
+        description="Knowledge-regularized DDPG (Gottwald et al., 'Learning to Walk with Prior Knowledge').",
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    train = commands.add_parser(
+        "train",
+        help="train one run (resumes a started one)",
+        description=(
+            "Train one run into a run folder, or resume it from its last checkpoint. With no arguments it runs "
+            "the main job: the paper's Fig. 2 transfer (target: half-mass walker; prior: the shipped "
+            "'walker-original-mass'; kreg_coef 0.1) with fig2's CPU-preset budget, into runs/fig2-cpu/kreg-0.1/"
+            "seed-0. Config sources, lowest priority first: the hyperparameter file's entry for the env id, "
+            "the experiment (if given), then the options."
+        ),
+    )
+    _add_config_args(train)
+    where = train.add_argument_group("where and how")
+    where.add_argument(*_flag("run_dir"), help="the run folder (default: derived from the config under --root)")
+    where.add_argument("--root", default=str(DEFAULT_ROOT), help="base folder of derived run folders (runs)")
+    where.add_argument("--resume", action="store_true", help="require a checkpoint to resume from")
+    where.add_argument(*_flag("dry_run"), action="store_true", help="validate and print the config; write nothing")
+    where.add_argument("--threads", type=int, default=1, help="torch threads (default 1: reproducible)")
+    where.add_argument("--name", help="prefix of the progress lines (default: the run folder)")
+    where.add_argument("--quiet", action="store_true", help="no progress lines")
+
+    evaluate = commands.add_parser("evaluate", help="score a saved model")
+    evaluate.add_argument("model", help="a model zip (e.g. <run>/final_model.zip)")
+    _add_eval_args(evaluate)
+    evaluate.add_argument(*_flag("mass_scale"), type=float, help="shorthand for --env_kwargs mass_scale=X")
+    evaluate.add_argument("--json", action="store_true", help="print the result as JSON")
+
+    robustness = commands.add_parser("robustness", help="Fig. 4: score saved models across mass scales")
+    robustness.add_argument("models", nargs="+", help="model zips")
+    robustness.add_argument("--labels", nargs="+", help="one label per model (default: run folder names)")
+    _add_eval_args(robustness)
+    robustness.add_argument(
+        *_flag("mass_scales"),
+        nargs="+",
+        type=float,
+        default=[round(0.5 + 0.05 * i, 2) for i in range(11)],
+        help="mass scales (default 0.5, 0.55, ..., 1.0)",
+    )
+    robustness.add_argument("--output", default="robustness", help="folder of robustness.csv/.png")
+
+    sweep = commands.add_parser("sweep", help="run an experiment file's runs (arms × seeds), resumable")
+    sweep.add_argument("experiment", help="a shipped experiment (fig2, fig3, fig4) or an experiment file")
+    sweep.add_argument("--preset", help="the preset (default: the experiment's default_preset, cpu)")
+    sweep.add_argument("--root", help="the sweep folder (default runs/<experiment>-<preset>)")
+    sweep.add_argument("--jobs", type=int, default=None, help="runs at a time (default: CPUs, at most the runs)")
+    sweep.add_argument("--backend", choices=("local", "ray"), default="local", help="local processes or Ray")
+    sweep.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
+    sweep.add_argument("--arms", nargs="+", help="run only these arms (any arm of the experiment)")
+    sweep.add_argument("--seeds", nargs="+", type=int, help="run these seeds instead of the preset's")
+    sweep.add_argument("--list", action="store_true", help="list the runs and their state; run nothing")
+
+    plot = commands.add_parser("plot", help="figures of a sweep folder (or a run folder)")
+    plot.add_argument("root", help="the sweep folder")
+    plot.add_argument("--output", help="folder of the figures (default <root>/figures)")
+    plot.add_argument("--format", default="png", choices=("png", "pdf", "svg"), help="image format")
+
+    report = commands.add_parser("report", help="Markdown table of a sweep's transfer metrics")
+    report.add_argument("root", help="the sweep folder")
+    report.add_argument("--output", help="the Markdown file (default <root>/report.md)")
+    return parser
+
+
+def _add_eval_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(*_flag("algo"), choices=sorted(ALGOS), help="the models' algorithm (default: detected)")
+    parser.add_argument("--env", help="env id (default: the run's, from its config.yml)")
+    parser.add_argument(*_flag("env_kwargs"), nargs="+", metavar="KEY=VALUE", help="env kwargs")
+    parser.add_argument(*_flag("n_eval_episodes"), type=int, default=10, help="episodes (default 10)")
+    parser.add_argument(*_flag("eval_seed"), type=int, help="seed of the first episode (default: the run's)")
+    parser.add_argument("--score", help="score name (default: the run's; bipedal for walkers)")
+    parser.add_argument(*_flag("score_kwargs"), nargs="+", metavar="KEY=VALUE", help="score kwargs")
+
+
+# --- train --------------------------------------------------------------------------------------------
+
+
+def _assignments(values: Sequence[str] | None, option: str) -> dict[str, Any]:
+    return dict(parse_assignment(text, option) for text in values or [])
+
+
+def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    overrides = _assignments(args.set, "--set")
+    env_kwargs = _assignments(args.env_kwargs, "--env_kwargs")
+    if args.mass_scale is not None:
+        env_kwargs["mass_scale"] = args.mass_scale
+    if env_kwargs:
+        overrides["env_kwargs"] = {**overrides.get("env_kwargs", {}), **env_kwargs}
+    if args.prior is not None:
+        overrides["prior"] = None if args.prior.lower() in ("null", "none") else args.prior
+    if args.kreg_coef is not None:
+        overrides["kreg_coef"] = args.kreg_coef
+    if args.n_timesteps is not None:
+        overrides["n_timesteps"] = args.n_timesteps
+    return overrides
+
+
+def _short_hash(spec: RunSpec) -> str:
+    identity = {key: value for key, value in spec.identity().items() if key != "seed"}
+    return hashlib.sha256(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
+def _from_experiment(
+    args: argparse.Namespace,
+    name: str,
+    arm: str | None,
+    preset: str | None,
+    cli: tuple[str, dict[str, Any]],
+    root: Path,
+    run_dir: Path | None,
+) -> tuple[RunSpec, Path]:
+    experiment = load_experiment(name)
+    if arm is None:
+        raise ConfigError(f"--experiment {experiment.name} needs --arm (arms: {list(experiment.arms)})")
+    if args.algo or args.env or args.hyperparams:
+        raise ConfigError("--algo, --env and --hyperparams come from the experiment; set them there")
+    spec = experiment.spec(arm, 0 if args.seed is None else args.seed, preset, [cli])
+    if run_dir is None:
+        run_dir = root / f"{experiment.name}-{spec.origin['preset']}" / arm / f"seed-{spec.seed}"
+    return spec, run_dir
+
+
+def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]:
+    """The spec and run folder of ``train``; the third value names the main job when it is the default."""
+    overrides = _overrides(args)
+    cli = ("command line", overrides)
+    root = Path(args.root)
+    run_dir = Path(args.run_dir) if args.run_dir else None
+    main_job = None
+    if args.config:
+        stored = RunSpec.from_file(Path(args.config))
+        spec = make_spec(
+            args.algo or stored.algo,
+            args.env or stored.env,
+            stored.seed if args.seed is None else args.seed,
+            [(args.config, stored.hyperparams), cli],
+            {**stored.origin, "config": args.config},
+        )
+    elif args.experiment or args.arm or args.preset:
+        if not args.experiment:
+            raise ConfigError("--arm and --preset need --experiment")
+        spec, run_dir = _from_experiment(args, args.experiment, args.arm, args.preset, cli, root, run_dir)
+    elif args.env or args.algo:
+        algo = args.algo or "kreg_ddpg"
+        if not args.env:
+            raise ConfigError("--algo needs --env (the env id to train on)")
+        check_env_id(args.env, "--env")
+        file = resolve_hyperparams_path(algo, args.hyperparams)
+        entry = load_hyperparams(file, args.env)
+        seed = 0 if args.seed is None else args.seed
+        spec = make_spec(algo, args.env, seed, [(f"{file} ({args.env})", entry), cli], {"hyperparams_file": str(file)})
+        if run_dir is None:
+            run_dir = root / args.env.replace("/", "_") / f"{algo}-{_short_hash(spec)}" / f"seed-{seed}"
+    elif run_dir is not None and (run_dir / "config.yml").is_file():
+        config = run_dir / "config.yml"
+        stored = RunSpec.from_file(config)
+        spec = stored
+        if overrides or args.seed is not None:
+            spec = make_spec(
+                stored.algo,
+                stored.env,
+                stored.seed if args.seed is None else args.seed,
+                [(str(config), stored.hyperparams), cli],
+                stored.origin,
+            )
+    else:
+        main_job = (
+            f"the main job (sb3-kreg train with no arguments: experiment {MAIN_JOB['experiment']}, arm "
+            f"{MAIN_JOB['arm']}, preset {MAIN_JOB['preset']})"
+        )
+        try:
+            spec, run_dir = _from_experiment(
+                args, str(MAIN_JOB["experiment"]), str(MAIN_JOB["arm"]), str(MAIN_JOB["preset"]), cli, root, run_dir
+            )
+        except ConfigError as error:
+            raise ConfigError(f"{main_job} cannot start: {error}") from None
+    assert run_dir is not None
+    return spec, run_dir, main_job
+
+
+def _train(args: argparse.Namespace) -> int:
+    import torch as th
+
+    from sb3_kreg.runner import RunBusyError, check_same_spec, is_finished, latest_checkpoint, prepare_run, train_run
+
+    if args.threads < 1:
+        raise ConfigError(f"--threads: expected an int >= 1, got {args.threads}")
+    spec, run_dir, main_job = _resolve_train(args)
+    check_same_spec(spec, run_dir)
+    if args.resume and latest_checkpoint(run_dir) is None:
+        raise ConfigError(f"--resume: run folder {str(run_dir)!r} has no checkpoint to resume from")
+    if is_finished(run_dir):
+        if args.dry_run:
+            print(spec.to_yaml(), end="")
+        print(f"{run_dir} is already finished (it has a 'done' marker); nothing to do")
+        return 0
+    th.set_num_threads(args.threads)
+    prepared = prepare_run(spec, run_dir)
+    if args.dry_run:
+        prepared.env.close()
+        print(spec.to_yaml(), end="")
+        state = f"resumes after epoch {prepared.checkpoint.epoch}" if prepared.checkpoint else "starts afresh"
+        print(f"# valid; would train into {run_dir} ({state}); nothing written")
+        return 0
+    echo = None if args.quiet else (lambda line: print(line, flush=True))
+    name = args.name or str(run_dir)
+    if echo is not None:
+        what = f"{spec.algo} on {spec.env}, seed {spec.seed}, {spec.hyperparams['n_timesteps']} steps"
+        echo(f"[{name}] {main_job + ': ' if main_job else ''}{what} -> {run_dir}")
+    try:
+        result = train_run(prepared, name=name, echo=echo)
+    except RunBusyError as error:
+        print(f"sb3-kreg train: error: {error}", file=sys.stderr)
+        return EXIT_BUSY
+    if result.status in ("interrupted", "non_finite"):
+        print(result.message, file=sys.stderr)
+        return result.exit_code
+    if result.status == "already_finished":
+        print(f"{run_dir} is already finished; nothing to do")
+        return 0
+    if not args.quiet:
+        print(result.message)
+        print(f"  scores:      {run_dir / 'scores.csv'}")
+        print(f"  model:       {run_dir / 'final_model.zip'}")
+        print(f"  TensorBoard: tensorboard --logdir {run_dir / 'tb'}")
+        print(f"  figure:      sb3-kreg plot {run_dir}")
+    return 0
+
+
+# --- evaluate / robustness ------------------------------------------------------------------------------
+
+
+def _eval_settings(args: argparse.Namespace, model: Path) -> dict[str, Any]:
+    from sb3_kreg.runner import read_run_config
+
+    config = read_run_config(model)
+    hp: dict[str, Any] = config["hyperparams"] if config is not None else {}
+    env = args.env or (config["env"] if config is not None else None)
+    if env is None:
+        raise ConfigError(f"--env is needed: {str(model)!r} is not in a run folder with a config.yml")
+    check_env_id(env, "--env")
+    env_kwargs = dict(hp.get("env_kwargs", {})) if args.env is None else {}
+    env_kwargs.update(_assignments(args.env_kwargs, "--env_kwargs"))
+    score = args.score or hp.get("score")
+    if score is None:
+        if "BipedalWalker" not in env:
+            raise ConfigError(f"--score is needed for {env!r} (e.g. normalized_return with --score_kwargs)")
+        score = "bipedal"
+    score_kwargs = dict(hp.get("score_kwargs", {})) if args.score is None else {}
+    score_kwargs.update(_assignments(args.score_kwargs, "--score_kwargs"))
+    eval_seed = args.eval_seed if args.eval_seed is not None else hp.get("eval_seed", 1_000_000)
+    if args.n_eval_episodes < 1:
+        raise ConfigError(f"--n_eval_episodes: expected an int >= 1, got {args.n_eval_episodes}")
+    from sb3_kreg.evaluation import make_score
+
+    try:
+        make_score(score, score_kwargs)
+    except (ValueError, TypeError, ImportError, AttributeError) as error:
+        raise ConfigError(f"--score: {error}") from None
+    return {
+        "algo": args.algo or (config.get("algo") if config is not None else None),
+        "env": env,
+        "env_kwargs": env_kwargs,
+        "score": score,
+        "score_kwargs": score_kwargs,
+        "eval_seed": eval_seed,
+    }
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+
+    from sb3_kreg.evaluation import evaluate_score
+    from sb3_kreg.runner import _make_env, load_model
+
+    model_path = Path(args.model)
+    if not model_path.is_file():
+        raise ConfigError(f"model {args.model!r} does not exist")
+    settings = _eval_settings(args, model_path)
+    if args.mass_scale is not None:
+        settings["env_kwargs"]["mass_scale"] = args.mass_scale
+    model = load_model(model_path, settings["algo"])
+    env: gym.Env = _make_env(settings["env"], settings["env_kwargs"], "--env")
+    try:
+        result = evaluate_score(
+            model,
+            env,
+            n_episodes=args.n_eval_episodes,
+            seed=settings["eval_seed"],
+            score_fn=settings["score"],
+            score_kwargs=settings["score_kwargs"],
+        )
+    finally:
+        env.close()
+    summary = result.summary()
+    if args.json:
+        out = {"model": str(model_path), "env": settings["env"], "env_kwargs": settings["env_kwargs"], **summary}
+        print(json.dumps(out, indent=1))
+    else:
+        print(
+            f"{model_path}: score {summary['score_mean']:.3f} (min {summary['score_min']:.3f}, max "
+            f"{summary['score_max']:.3f}) over {args.n_eval_episodes} episodes on {settings['env']} "
+            f"{settings['env_kwargs'] or ''}; return {summary['return_mean']:.1f}, length {summary['length_mean']:.0f}"
+        )
+    return 0
+
+
+def _model_label(path: Path) -> str:
+    """``<arm>/seed-<k>`` for a run's final model, ``<run>/epoch-<k>`` for a checkpoint, else the file's stem."""
+    if path.name == "final_model.zip":
+        return f"{path.parent.parent.name}/{path.parent.name}"
+    if path.name == "model.zip" and path.parent.parent.name == "checkpoints":
+        return f"{path.parent.parent.parent.name}/{path.parent.name}"
+    return path.stem
+
+
+def _robustness(args: argparse.Namespace) -> int:
+    from sb3_kreg.plotting import plot_robustness
+    from sb3_kreg.sweep import robustness_rows, write_robustness_csv
+
+    paths = [Path(model) for model in args.models]
+    for path in paths:
+        if not path.is_file():
+            raise ConfigError(f"model {str(path)!r} does not exist")
+    if args.labels is not None and len(args.labels) != len(paths):
+        raise ConfigError(f"--labels: {len(args.labels)} labels for {len(paths)} models")
+    if any(scale <= 0 for scale in args.mass_scales):
+        raise ConfigError(f"--mass_scales: expected numbers > 0, got {args.mass_scales}")
+    settings = [_eval_settings(args, path) for path in paths]
+    labels = args.labels or [_model_label(path) for path in paths]
+    first = settings[0]
+    env_kwargs = dict(first["env_kwargs"])
+    env_kwargs.pop("mass_scale", None)
+    models = list(zip(labels, paths, strict=True))
+    rows = robustness_rows(
+        models,
+        args.mass_scales,
+        args.n_eval_episodes,
+        first["eval_seed"],
+        first["env"],
+        env_kwargs,
+        first["score"],
+        first["score_kwargs"],
+        algo=args.algo,
+        echo=print,
+    )
+    output = Path(args.output)
+    output.mkdir(parents=True, exist_ok=True)
+    write_robustness_csv(output / "robustness.csv", rows)
+    figure = plot_robustness(output / "robustness.csv", output / "robustness.png", "score by mass scale")
+    print(f"wrote {output / 'robustness.csv'} and {figure}")
+    return 0
+
+
+# --- sweep / plot / report ------------------------------------------------------------------------------
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    import os
+
+    from sb3_kreg.sweep import plan_sweep, run_sweep
+
+    experiment = load_experiment(args.experiment)
+    preset = experiment.preset(args.preset).name
+    root = Path(args.root) if args.root else DEFAULT_ROOT / f"{experiment.name}-{preset}"
+    if args.list:
+        runs = plan_sweep(experiment, preset, root, args.arms, args.seeds)
+        print(f"{experiment.name} (preset {preset}) in {root}: {len(runs)} runs")
+        for run in runs:
+            hp = run.spec.hyperparams
+            print(f"  {run.name:<28} {run.status():<8} {hp['n_timesteps']} steps, kreg_coef {hp.get('kreg_coef')}")
+        return 0
+    jobs = args.jobs
+    if jobs is None:
+        n_runs = len(args.arms or experiment.preset(preset).arms) * len(args.seeds or experiment.preset(preset).seeds)
+        jobs = max(1, min(os.cpu_count() or 1, n_runs))
+    return run_sweep(
+        experiment,
+        preset,
+        root,
+        jobs=jobs,
+        backend=args.backend,
+        address=args.address,
+        arms=args.arms,
+        seeds=args.seeds,
+        echo=lambda line: print(line, flush=True),
+    )
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from sb3_kreg.plotting import load_results, plot_robustness, plot_scores
+
+    try:
+        results = load_results(args.root)
+    except FileNotFoundError as error:
+        raise ConfigError(str(error)) from None
+    output = Path(args.output) if args.output else results.root / "figures"
+    written = [plot_scores(results, output / f"scores.{args.format}")]
+    if results.robustness_csv is not None:
+        written.append(
+            plot_robustness(
+                results.robustness_csv, output / f"robustness.{args.format}", f"{results.title}: score by mass scale"
+            )
+        )
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from sb3_kreg.plotting import load_results, report_markdown
+
+    try:
+        results = load_results(args.root)
+    except FileNotFoundError as error:
+        raise ConfigError(str(error)) from None
+    figures = sorted((results.root / "figures").glob("*.png")) if (results.root / "figures").is_dir() else []
+    text = report_markdown(results, figures)
+    output = Path(args.output) if args.output else results.root / "report.md"
+    from sb3_kreg.common.atomic import atomic_write_text
+
+    output.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(output, text)
+    print(text, end="")
+    print(f"\nwrote {output}")
+    return 0
+
+
+COMMANDS = {
+    "train": _train,
+    "evaluate": _evaluate,
+    "robustness": _robustness,
+    "sweep": _sweep,
+    "plot": _plot,
+    "report": _report,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``sb3-kreg`` command.
+
+    :param argv: the arguments (default: ``sys.argv[1:]``).
+    :return: the exit status.
+    """
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return EXIT_CONFIG
+    try:
+        return COMMANDS[args.command](args)
+    except ConfigError as error:
+        print(f"sb3-kreg {args.command}: error: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    except KeyboardInterrupt:
+        print(f"sb3-kreg {args.command}: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

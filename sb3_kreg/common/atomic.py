@@ -1,0 +1,86 @@
+"""Crash-safe file writes: a reader, or a process killed mid-write, never sees half a file.
+
+- :func:`atomic_write`: write a file through a callback into a temporary file next to it, ``fsync`` it,
+  then ``os.replace`` it over the target.
+- :func:`atomic_write_text`: the same for a string.
+- :func:`fsync_dir`: make a rename in a folder durable.
+
+The temporary file lives in the target's folder (a rename is atomic only within one file system) and is
+named ``.<name>.tmp-<pid>``; one left behind by a killed process is harmless and ignored by readers.
+
+Example:
+
+>>> import tempfile, pathlib
+>>> folder = pathlib.Path(tempfile.mkdtemp())
+>>> atomic_write_text(folder / "done", "finished\\n")
+>>> (folder / "done").read_text()
+'finished\\n'
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+__all__ = ["atomic_write", "atomic_write_text", "fsync_dir", "temporary_name"]
+
+
+def temporary_name(path: Path) -> Path:
+    """The temporary file :func:`atomic_write` uses for ``path`` in this process.
+
+    :param path: the target file.
+    """
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def fsync_dir(folder: Path) -> None:
+    """Flush a folder's entries (renames, new files) to disk; a no-op where folders cannot be opened.
+
+    :param folder: the folder.
+    """
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[Any], object]) -> None:
+    """Write ``path`` atomically: ``write(file)`` fills a temporary file, which then replaces ``path``.
+
+    If ``write`` raises (or the process dies), ``path`` keeps its previous content.
+
+    :param path: the target file; its folder must exist.
+    :param write: called with the temporary file opened for binary writing.
+    """
+    target = Path(path)
+    tmp = temporary_name(target)
+    try:
+        with open(tmp, "wb") as file:
+            write(file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    fsync_dir(target.parent)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write a text file atomically (UTF-8).
+
+    :param path: the target file; its folder must exist.
+    :param text: the content.
+    """
+    data = text.encode("utf-8")
+    atomic_write(path, lambda file: file.write(data))

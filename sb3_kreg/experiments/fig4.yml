@@ -1,0 +1,44 @@
+# Fig. 4 of "Learning to Walk with Prior Knowledge": preserving knowledge.
+# Two policies trained on the half-mass walker, one from scratch and one with the knowledge regularizer
+# (λ = 0.1, prior from the original mass), are scored on walkers of stepwise increased mass.
+# The paper hand-picks one good policy per arm; the sweep picks the run with the highest asymptotic
+# performance (select), scores its final model at each mass scale (10 episodes), and writes
+# robustness.csv; `sb3-kreg plot <root>` draws it.
+#
+#   sb3-kreg sweep fig4                  # CPU preset (default)
+#   sb3-kreg sweep fig4 --preset paper
+name: fig4
+description: >
+  Robustness across walker masses of a policy learned from scratch and one learned with the knowledge
+  regularizer, both on the half-mass walker (paper Fig. 4).
+algo: kreg_ddpg
+env: sb3_kreg/BipedalWalkerHalfMass-v0
+threshold: 0.9
+reference: reference
+robustness:
+  arms: [reference, kreg-0.1]
+  env: sb3_kreg/BipedalWalkerMass-v0
+  mass_scales: [0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0]
+  n_eval_episodes: 10
+  select: asymptotic
+presets:
+  paper:
+    description: the paper's scale, the Fig. 2 runs of both arms (1M steps, 10 repetitions)
+    seeds: 10
+  cpu:
+    description: >
+      about 40 minutes on 2 cores: Fig. 2's CPU budget (50k steps, 5 evaluation episodes per epoch)
+      with 2 repetitions per arm; the robustness curve keeps 10 episodes per mass
+    seeds: 2
+    hyperparams:
+      n_timesteps: 50000
+      buffer_size: 50000
+      n_eval_episodes: 5
+arms:
+  reference:
+    label: reference
+    prior: null
+    kreg_coef: 0.0
+  kreg-0.1:
+    label: λ = 0.1
+    kreg_coef: 0.1

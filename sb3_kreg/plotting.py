@@ -1,0 +1,340 @@
+"""The paper's figures and a Markdown report from a sweep folder (or a single run folder).
+
+- :func:`load_results`: every arm's score curves from a sweep folder (``<arm>/seed-<k>/scores.csv``).
+- :func:`plot_scores`: one panel per arm (as Fig. 2 and 3): the average score with the band between the
+  average minimum and average maximum score over epochs, and the guide lines: time-to-threshold (black
+  dash-dotted), asymptotic performance (red solid), minimum asymptotic performance (green dashed).
+- :func:`plot_robustness`: Fig. 4, the average score over mass scales with min/max error bars per policy.
+- :func:`report_markdown`: a table of the transfer metrics with bootstrap confidence intervals.
+
+Figures are drawn with matplotlib's Agg backend (no display needed).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from sb3_kreg.metrics import ScoreCurves, TransferMetrics, read_score_csv, transfer_metrics
+
+__all__ = ["ArmResults", "SweepResults", "load_results", "plot_robustness", "plot_scores", "report_markdown"]
+
+
+@dataclass
+class ArmResults:
+    """The runs of one arm.
+
+    :param name: the arm's name (its folder).
+    :param label: its display name.
+    :param runs: score curves by run name (``seed-<k>``), runs with at least one epoch.
+    :param finished: names of the finished runs.
+    """
+
+    name: str
+    label: str
+    runs: dict[str, ScoreCurves] = field(default_factory=dict)
+    finished: list[str] = field(default_factory=list)
+
+    @property
+    def n_epochs(self) -> int:
+        """Epochs common to all runs (the shortest run)."""
+        return min((curves.n_epochs for curves in self.runs.values()), default=0)
+
+    def truncated(self) -> list[ScoreCurves]:
+        """The runs cut to :attr:`n_epochs`, for aggregation."""
+        n = self.n_epochs
+        return [ScoreCurves(c.mean[:n], c.min[:n], c.max[:n]) for c in self.runs.values()]
+
+    def metrics(self, threshold: float) -> TransferMetrics | None:
+        """The arm's transfer metrics, ``None`` without epochs.
+
+        :param threshold: the time-to-threshold threshold.
+        """
+        return transfer_metrics(self.truncated(), threshold) if self.n_epochs else None
+
+
+@dataclass
+class SweepResults:
+    """What a sweep folder holds.
+
+    :param root: the folder.
+    :param title: experiment name and preset.
+    :param threshold: the time-to-threshold threshold.
+    :param reference: the reference arm, if any.
+    :param arms: the arms, in the experiment's order.
+    :param epoch_steps: training steps per epoch.
+    :param robustness_csv: ``robustness.csv``, if present.
+    """
+
+    root: Path
+    title: str
+    threshold: float
+    reference: str | None
+    arms: list[ArmResults]
+    epoch_steps: int | None = None
+    robustness_csv: Path | None = None
+
+
+def _read_run(run_dir: Path) -> ScoreCurves | None:
+    path = run_dir / "scores.csv"
+    if not path.is_file():
+        return None
+    try:
+        return read_score_csv(path)
+    except ValueError:
+        return None  # no epoch yet
+
+
+def load_results(root: str | Path) -> SweepResults:
+    """Read a sweep folder (with its ``sweep.yml``), a folder of ``<arm>/seed-<k>`` runs, or one run folder.
+
+    :param root: the folder.
+    :raises FileNotFoundError: when it holds no runs.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{str(root)!r} is not a folder")
+    record: dict[str, Any] = {}
+    if (root / "sweep.yml").is_file():
+        record = yaml.safe_load((root / "sweep.yml").read_text()) or {}
+    arms: list[ArmResults] = []
+    if (root / "scores.csv").is_file():  # a single run folder
+        arm = ArmResults(root.name, f"{root.parent.name}/{root.name}")
+        curves = _read_run(root)
+        if curves is not None:
+            arm.runs[root.name] = curves
+        if (root / "done").is_file():
+            arm.finished.append(root.name)
+        arms.append(arm)
+    else:
+        names = list(record.get("arms") or {}) or sorted(
+            p.name for p in root.iterdir() if p.is_dir() and any(p.glob("seed-*/scores.csv"))
+        )
+        for name in names:
+            label = str(((record.get("arms") or {}).get(name) or {}).get("label", name))
+            arm = ArmResults(name, label)
+            for run_dir in sorted((root / name).glob("seed-*"), key=lambda p: int(p.name.split("-")[-1])):
+                curves = _read_run(run_dir)
+                if curves is not None:
+                    arm.runs[run_dir.name] = curves
+                if (run_dir / "done").is_file():
+                    arm.finished.append(run_dir.name)
+            arms.append(arm)
+    if not any(arm.runs for arm in arms):
+        raise FileNotFoundError(f"{str(root)!r} holds no scored runs (no <arm>/seed-<k>/scores.csv with an epoch)")
+    title = str(record.get("experiment", arms[0].label if len(arms) == 1 else root.name))
+    if record.get("preset"):
+        title += f" ({record['preset']} preset)"
+    robustness = root / "robustness.csv"
+    return SweepResults(
+        root=root,
+        title=title,
+        threshold=float(record.get("threshold", 0.9)),
+        reference=record.get("reference"),
+        arms=arms,
+        epoch_steps=record.get("epoch_steps"),
+        robustness_csv=robustness if robustness.is_file() else None,
+    )
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_scores(results: SweepResults, path: str | Path) -> Path:
+    """Draw one panel per arm: average score, min/max band and the guide lines; save it.
+
+    :param results: from :func:`load_results`.
+    :param path: the image file (its suffix picks the format: ``.png``, ``.pdf``, ``.svg``).
+    :return: the path.
+    """
+    plt = _pyplot()
+    from matplotlib.ticker import MaxNLocator
+
+    arms = [arm for arm in results.arms if arm.n_epochs]
+    columns = min(3, len(arms))
+    rows = math.ceil(len(arms) / columns)
+    figure, axes = plt.subplots(
+        rows, columns, figsize=(max(6.5, 4.2 * columns), 3.2 * rows + 0.6), squeeze=False, sharey=True
+    )
+    for index, arm in enumerate(arms):
+        ax = axes[index // columns][index % columns]
+        metrics = arm.metrics(results.threshold)
+        assert metrics is not None
+        curves = metrics.curves
+        epochs = np.arange(1, curves.n_epochs + 1)
+        ax.fill_between(epochs, curves.min, curves.max, color="tab:blue", alpha=0.25, linewidth=0, label="min-max")
+        ax.plot(epochs, curves.mean, color="tab:blue", linewidth=1.4, label="average score")
+        ax.axhline(metrics.asymptotic, color="red", linestyle="-", linewidth=1.0, label="asymptotic")
+        ax.axhline(metrics.min_asymptotic, color="green", linestyle="--", linewidth=1.0, label="min. asymptotic")
+        if metrics.time_to_threshold is not None:
+            ax.axvline(
+                metrics.time_to_threshold, color="black", linestyle="-.", linewidth=1.0, label="time to threshold"
+            )
+        letter = chr(ord("a") + index)
+        done = f"{len(arm.finished)}/{len(arm.runs)} done" if len(arm.finished) < len(arm.runs) else ""
+        ax.set_title(f"({letter}) {arm.label}  [{len(arm.runs)} runs{', ' + done if done else ''}]", fontsize=10)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_xlim(1, max(2, curves.n_epochs))
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(alpha=0.3)
+        if index % columns == 0:
+            ax.set_ylabel("score")
+        if index // columns == rows - 1:
+            ax.set_xlabel("epoch" + (f" ({results.epoch_steps} steps)" if results.epoch_steps else ""))
+    for index in range(len(arms), rows * columns):
+        axes[index // columns][index % columns].axis("off")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    figure.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5 if columns > 1 else 3), fontsize=8)
+    figure.suptitle(f"{results.title}: score per epoch (threshold {results.threshold:g})", fontsize=11)
+    figure.tight_layout(rect=(0, 0.08 if columns > 1 else 0.12, 1, 0.95))
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(out, dpi=130)
+    plt.close(figure)
+    return out
+
+
+def read_robustness_csv(path: str | Path) -> dict[str, list[tuple[float, float, float, float]]]:
+    """Robustness rows by label: ``(mass_scale, score_mean, score_min, score_max)``, sorted by mass.
+
+    :param path: a ``robustness.csv``.
+    """
+    series: dict[str, list[tuple[float, float, float, float]]] = {}
+    with open(path, newline="") as file:
+        for row in csv.DictReader(file):
+            series.setdefault(row["label"], []).append(
+                (float(row["mass_scale"]), float(row["score_mean"]), float(row["score_min"]), float(row["score_max"]))
+            )
+    return {label: sorted(points) for label, points in series.items()}
+
+
+def plot_robustness(csv_path: str | Path, path: str | Path, title: str = "robustness") -> Path:
+    """Fig. 4: the average score over mass scales, error bars from the minimum to the maximum score.
+
+    :param csv_path: a ``robustness.csv``.
+    :param path: the image file.
+    :param title: the figure's title.
+    :return: the path.
+    """
+    plt = _pyplot()
+    series = read_robustness_csv(csv_path)
+    figure, ax = plt.subplots(figsize=(6, 3.8))
+    colors = ["tab:blue", "tab:red", "tab:green", "tab:orange", "tab:purple", "tab:brown"]
+    for index, (label, points) in enumerate(series.items()):
+        masses, means, lows, highs = (np.array(column) for column in zip(*points, strict=True))
+        ax.errorbar(
+            masses,
+            means,
+            yerr=[means - lows, highs - means],
+            color=colors[index % len(colors)],
+            marker="o",
+            markersize=3,
+            capsize=3,
+            linewidth=1.2,
+            label=label,
+        )
+    ax.set_xlabel("mass scale")
+    ax.set_ylabel("score")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=11)
+    figure.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(out, dpi=130)
+    plt.close(figure)
+    return out
+
+
+def _ci(value: float, ci: tuple[float, float]) -> str:
+    return f"{value:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
+
+
+def _delta(value: float, reference: float | None) -> str:
+    return "" if reference is None else f"{value - reference:+.3f}"
+
+
+def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
+    """A Markdown report: one row of transfer metrics per arm, and the robustness table if there is one.
+
+    Metrics are over the runs of each arm cut to their common number of epochs: time-to-threshold of the
+    averaged mean curve (and how many runs reach the threshold), asymptotic and minimum asymptotic
+    performance (last quarter of the epochs) with 95 % bootstrap confidence intervals over runs, their
+    interquartile mean, and the difference to the reference arm.
+
+    :param results: from :func:`load_results`.
+    :param figures: figure files to link (relative to the report's folder when possible).
+    :return: the Markdown text.
+    """
+    threshold = results.threshold
+    metrics = {arm.name: arm.metrics(threshold) for arm in results.arms}
+    ref = metrics.get(results.reference) if results.reference else None
+    ref_asym = ref.asymptotic if ref is not None else None
+    ref_min = ref.min_asymptotic if ref is not None else None
+    lines = [
+        f"# {results.title}",
+        "",
+        f"Threshold {threshold:g}. Asymptotic: mean score of the last quarter of the epochs; "
+        "[95 % bootstrap CI over runs]. Δ: difference to the reference arm"
+        + (f" ({results.reference})." if results.reference else " (none set)."),
+        "",
+        "| arm | runs (done) | epochs | time to threshold | runs reaching it | asymptotic | IQM | Δ | "
+        "min. asymptotic | IQM | Δ |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for arm in results.arms:
+        m = metrics[arm.name]
+        if m is None:
+            lines.append(f"| {arm.label} | 0 | 0 | | | | | | | | |")
+            continue
+        ttt = "never" if m.time_to_threshold is None else str(m.time_to_threshold)
+        reached = sum(t is not None for t in m.per_run_time_to_threshold)
+        lines.append(
+            f"| {arm.label} | {m.n_runs} ({len(arm.finished)}) | {m.n_epochs} | {ttt} | {reached}/{m.n_runs} | "
+            f"{_ci(m.asymptotic, m.asymptotic_ci)} | {m.asymptotic_iqm:.3f} | {_delta(m.asymptotic, ref_asym)} | "
+            f"{_ci(m.min_asymptotic, m.min_asymptotic_ci)} | {m.min_asymptotic_iqm:.3f} | "
+            f"{_delta(m.min_asymptotic, ref_min)} |"
+        )
+    unfinished = [arm.label for arm in results.arms if len(arm.finished) < len(arm.runs)]
+    if unfinished:
+        lines += ["", f"Not finished yet (partial curves): {', '.join(unfinished)}."]
+    if results.robustness_csv is not None:
+        series = read_robustness_csv(results.robustness_csv)
+        labels = list(series)
+        masses = sorted({point[0] for points in series.values() for point in points})
+        lines += [
+            "",
+            "## Robustness (score by mass scale: mean [min, max])",
+            "",
+            "| mass scale | " + " | ".join(labels) + " |",
+            "| --- |" + " --- |" * len(labels),
+        ]
+        for mass in masses:
+            cells = []
+            for label in labels:
+                point = next((p for p in series[label] if p[0] == mass), None)
+                cells.append("" if point is None else f"{point[1]:.2f} [{point[2]:.2f}, {point[3]:.2f}]")
+            lines.append(f"| {mass:g} | " + " | ".join(cells) + " |")
+    if figures:
+        lines += ["", "## Figures", ""]
+        for figure in figures:
+            try:
+                link = figure.relative_to(results.root)
+            except ValueError:
+                link = figure
+            lines.append(f"![{figure.stem}]({link.as_posix()})")
+    return "\n".join(lines) + "\n"

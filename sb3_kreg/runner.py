@@ -1,0 +1,660 @@
+"""One training run in its own folder: build, validate, train, checkpoint every epoch, resume.
+
+Run folder layout (``<run_dir>/``):
+
+- ``config.yml``: the resolved :class:`~sb3_kreg.config.RunSpec`, written after validation, before anything else.
+- ``scores.csv``: one row per epoch, the paper's score (:class:`~sb3_kreg.callbacks.ScoreCallback`).
+- ``tb/<algo>_1/``: TensorBoard events: SB3's ``train/*`` and ``rollout/*``, and ``eval/score_*``.
+- ``checkpoints/epoch-<k>/``: ``model.zip``, ``replay_buffer.pkl`` and ``state.json`` after epoch ``k``; only
+  the latest complete one is kept. The replay buffer is deleted once the run is done.
+- ``final_model.zip``: the model after the last epoch.
+- ``done``: written last (JSON: epochs, timesteps, final score, wall time); a folder with it is finished.
+- ``.lock``: held (``flock``) by the process training the run; a second process refuses to start.
+- ``train.log``: the run's console output, when a sweep runs it.
+
+**Checkpoints.** After every epoch, once its row is in ``scores.csv`` and the step's transition and gradient
+steps are done (see :class:`EpochEnd`), the model and replay buffer are written into
+``checkpoints/.epoch-<k>.tmp-<pid>/`` (each file fsynced), which is then renamed to ``checkpoints/epoch-<k>/``,
+an atomic step; only then is the previous checkpoint deleted. A kill at any moment leaves the previous
+checkpoint or the new one, complete.
+
+**Resume.** A folder with a checkpoint and no ``done`` is resumed: the model and its replay buffer are
+loaded, rows of ``scores.csv`` after the checkpoint's epoch are dropped (a kill between a row and its
+checkpoint), the random generators are reseeded from ``(seed, epoch)``, and training goes on with
+``learn(remaining, reset_num_timesteps=False)``: no epoch is missing or repeated. The episode that was
+running at the checkpoint is not continued (the env restarts), and TensorBoard keeps the events written
+after the checkpoint, so its curves may show that stretch twice.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, TextIO
+
+import gymnasium as gym
+import numpy as np
+import yaml
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_kreg.callbacks import ScoreCallback
+from sb3_kreg.common.atomic import atomic_write, atomic_write_text, fsync_dir
+from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, _import, algo_class, model_kwargs
+
+__all__ = [
+    "CHECKPOINTS",
+    "Checkpoint",
+    "RunBusyError",
+    "RunLock",
+    "RunResult",
+    "detect_algo",
+    "is_finished",
+    "latest_checkpoint",
+    "load_model",
+    "prepare_run",
+    "read_run_config",
+    "train_run",
+    "write_checkpoint",
+]
+
+CHECKPOINTS = "checkpoints"
+CONFIG = "config.yml"
+SCORES = "scores.csv"
+DONE = "done"
+FINAL_MODEL = "final_model.zip"
+
+
+class RunBusyError(RuntimeError):
+    """Another process holds the run folder's lock."""
+
+
+# --- checkpoints --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A complete checkpoint.
+
+    :param path: its folder, ``checkpoints/epoch-<k>``.
+    :param epoch: the last epoch scored before it.
+    :param num_timesteps: the model's step count.
+    :param replay_buffer_size: transitions in its replay buffer.
+    """
+
+    path: Path
+    epoch: int
+    num_timesteps: int
+    replay_buffer_size: int
+
+    @property
+    def model(self) -> Path:
+        """The model zip."""
+        return self.path / "model.zip"
+
+    @property
+    def replay_buffer(self) -> Path:
+        """The pickled replay buffer."""
+        return self.path / "replay_buffer.pkl"
+
+
+def _checkpoint_name(epoch: int) -> str:
+    return f"epoch-{epoch:06d}"
+
+
+def latest_checkpoint(run_dir: Path) -> Checkpoint | None:
+    """The newest complete checkpoint of a run folder, ``None`` if there is none.
+
+    Temporary folders of a checkpoint being written (``.epoch-*``) are ignored.
+
+    :param run_dir: the run folder.
+    """
+    folder = run_dir / CHECKPOINTS
+    if not folder.is_dir():
+        return None
+    for path in sorted(folder.glob("epoch-*"), reverse=True):
+        try:
+            state = json.loads((path / "state.json").read_text())
+            return Checkpoint(path, int(state["epoch"]), int(state["num_timesteps"]), int(state["replay_buffer_size"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # not a checkpoint this code wrote
+    return None
+
+
+def _write_synced(path: Path, write: Callable[[Any], object]) -> None:
+    with open(path, "wb") as file:
+        write(file)
+        file.flush()
+        os.fsync(file.fileno())
+
+
+def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int) -> Checkpoint:
+    """Write a checkpoint atomically (see the module docstring) and delete the older ones.
+
+    :param model: the model, whose replay buffer is saved too.
+    :param run_dir: the run folder.
+    :param epoch: the last epoch scored.
+    :return: the new checkpoint.
+    """
+    folder = run_dir / CHECKPOINTS
+    folder.mkdir(parents=True, exist_ok=True)
+    final = folder / _checkpoint_name(epoch)
+    tmp = folder / f".{final.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    buffer = getattr(model, "replay_buffer", None)
+    size = int(buffer.size()) if buffer is not None else 0
+    try:
+        _write_synced(tmp / "model.zip", model.save)
+        if buffer is not None:
+            _write_synced(tmp / "replay_buffer.pkl", model.save_replay_buffer)  # type: ignore[attr-defined]
+        state = {
+            "epoch": epoch,
+            "num_timesteps": int(model.num_timesteps),
+            "replay_buffer_size": size,
+            "saved_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        }
+        _write_synced(tmp / "state.json", lambda file: file.write(json.dumps(state, indent=1).encode()))
+        fsync_dir(tmp)
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        fsync_dir(folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    # Only now that the new checkpoint is complete do the older ones go.
+    for old in folder.glob("epoch-*"):
+        if old.name < final.name:
+            shutil.rmtree(old, ignore_errors=True)
+    return Checkpoint(final, epoch, int(model.num_timesteps), size)
+
+
+def _clean_checkpoints(run_dir: Path, keep: Checkpoint | None) -> None:
+    """Remove temporary checkpoint folders, and every checkpoint other than ``keep``."""
+    folder = run_dir / CHECKPOINTS
+    if not folder.is_dir():
+        return
+    for path in folder.iterdir():
+        if keep is None or path != keep.path:
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
+
+
+def is_finished(run_dir: Path) -> bool:
+    """Whether a run folder holds a finished run (its ``done`` marker).
+
+    :param run_dir: the run folder.
+    """
+    return (run_dir / DONE).is_file()
+
+
+# --- the lock -----------------------------------------------------------------------------------------
+
+
+class RunLock:
+    """An exclusive ``flock`` on ``<run_dir>/.lock``, released when the process ends, even by SIGKILL.
+
+    :param run_dir: the run folder (must exist).
+    """
+
+    def __init__(self, run_dir: Path):
+        self.path = run_dir / ".lock"
+        self._file: TextIO | None = None
+
+    def acquire(self) -> None:
+        """Take the lock, or raise :class:`RunBusyError` naming the holder's pid."""
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not on Unix: no lock
+            return
+        file = open(self.path, "a+")  # noqa: SIM115 - held open: the lock lives as long as the file
+        try:
+            fcntl.flock(file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            file.seek(0)
+            holder = file.read().strip() or "?"
+            file.close()
+            raise RunBusyError(
+                f"run {str(self.path.parent)!r} is being trained by another process (pid {holder})"
+            ) from None
+        file.seek(0)
+        file.truncate()
+        file.write(str(os.getpid()))
+        file.flush()
+        self._file = file
+
+    def release(self) -> None:
+        """Release the lock."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+# --- building the pieces ------------------------------------------------------------------------------
+
+
+def _make_env(env_id: str, kwargs: dict[str, Any], what: str) -> gym.Env:
+    import sb3_kreg.envs  # noqa: F401  (registers the sb3_kreg/ ids)
+
+    try:
+        return gym.make(env_id, **kwargs)
+    except (TypeError, ValueError, gym.error.Error) as error:
+        raise ConfigError(f"{what}: cannot make {env_id!r} with env_kwargs {kwargs}: {error}") from None
+
+
+def _eval_env_kwargs(spec: RunSpec) -> dict[str, Any]:
+    kwargs = spec.hyperparams.get("eval_env_kwargs")
+    return dict(spec.hyperparams["env_kwargs"] if kwargs is None else kwargs)
+
+
+def _make_model(spec: RunSpec, env: gym.Env, tensorboard_log: str) -> BaseAlgorithm:
+    cls = algo_class(spec.algo)
+    assert env.action_space.shape is not None
+    kwargs = model_kwargs(spec, int(np.prod(env.action_space.shape)))
+    try:
+        return cls(
+            spec.hyperparams["policy"], env, seed=spec.seed, tensorboard_log=tensorboard_log, verbose=0, **kwargs
+        )
+    except (ValueError, TypeError, KeyError, FileNotFoundError, AssertionError) as error:
+        raise ConfigError(f"{cls.__name__} rejects the config: {error}") from None
+
+
+def _make_demonstrator(name: str) -> Any:
+    target = DEMONSTRATORS.get(name, name)
+    try:
+        factory = _import(target)
+    except (ImportError, AttributeError, ValueError) as error:
+        raise ConfigError(f"demonstrator {name!r} cannot be imported: {error}") from None
+    controller = factory() if isinstance(factory, type) else factory
+    if not callable(controller):
+        raise ConfigError(f"demonstrator {name!r} is not a controller (callable)")
+    return controller
+
+
+def _make_score_callback(spec: RunSpec, run_dir: Path) -> ScoreCallback:
+    hp = spec.hyperparams
+    try:
+        return ScoreCallback(
+            spec.env,
+            eval_env_kwargs=_eval_env_kwargs(spec),
+            epoch_steps=hp["epoch_steps"],
+            n_eval_episodes=hp["n_eval_episodes"],
+            eval_seed=hp["eval_seed"],
+            score=hp["score"],
+            score_kwargs=hp["score_kwargs"],
+            run_dir=str(run_dir),
+        )
+    except (ValueError, TypeError) as error:
+        raise ConfigError(f"evaluation settings: {error}") from None
+
+
+def detect_algo(path: Path) -> str:
+    """The algorithm of a saved model: from the ``config.yml`` of its run folder, else from the readable
+    JSON of the zip (a KRegDDPG model stores ``kreg_coef``); nothing is unpickled.
+
+    :param path: a model zip (``final_model.zip``, ``checkpoints/epoch-*/model.zip`` or any SB3 zip).
+    """
+    import zipfile
+
+    config = read_run_config(path)
+    if config is not None and isinstance(config.get("algo"), str):
+        return config["algo"]
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as error:
+        raise ConfigError(f"{str(path)!r} is not an SB3 model zip ({error})") from None
+    return "kreg_ddpg" if "kreg_coef" in data else "ddpg"
+
+
+def read_run_config(model_or_run: Path) -> dict[str, Any] | None:
+    """The ``config.yml`` of a run folder as plain data, without validating it again (its prior file may
+    have moved since); for a model zip, that of the run folder it is in.
+
+    :param model_or_run: a run folder, its ``final_model.zip`` or a checkpoint's ``model.zip``.
+    :return: the parsed file, ``None`` if there is none or it is not a run config.
+    """
+    folders = [model_or_run] if model_or_run.is_dir() else [model_or_run.parent, model_or_run.parent.parent.parent]
+    for folder in folders:
+        config = folder / CONFIG
+        if config.is_file():
+            with contextlib.suppress(OSError, yaml.YAMLError):
+                data = yaml.safe_load(config.read_text())
+                if isinstance(data, dict) and isinstance(data.get("hyperparams"), dict) and "env" in data:
+                    return data
+    return None
+
+
+def load_model(path: str | os.PathLike, algo: str | None = None, env: Any = None) -> BaseAlgorithm:
+    """Load a saved model (our own files: SB3's loader unpickles them).
+
+    :param path: the model zip.
+    :param algo: its algorithm (default: :func:`detect_algo`).
+    :param env: an env to attach (for training), or ``None`` for prediction.
+    """
+    model_path = Path(path)
+    if not model_path.is_file():
+        raise ConfigError(f"model {str(path)!r} does not exist")
+    cls = algo_class(algo or detect_algo(model_path))
+    return cls.load(model_path, env=env, device="cpu")
+
+
+# --- training -----------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunResult:
+    """How :func:`train_run` ended.
+
+    :param status: ``finished``, ``already_finished``, ``interrupted`` or ``non_finite``.
+    :param run_dir: the run folder.
+    :param epochs: epochs in ``scores.csv``.
+    :param num_timesteps: the model's step count at the end.
+    :param message: what to tell the user.
+    """
+
+    status: str
+    run_dir: Path
+    epochs: int
+    num_timesteps: int
+    message: str = ""
+
+    @property
+    def exit_code(self) -> int:
+        """The CLI's exit status for this result."""
+        return {"finished": 0, "already_finished": 0, "interrupted": 130, "non_finite": 3}[self.status]
+
+
+@dataclass
+class PreparedRun:
+    """A validated run, ready to write its folder and train (see :func:`prepare_run`)."""
+
+    spec: RunSpec
+    run_dir: Path
+    env: gym.Env
+    model: BaseAlgorithm
+    checkpoint: Checkpoint | None
+    score_callback: ScoreCallback
+    demonstrator: Any
+
+
+def _stored_spec(run_dir: Path) -> RunSpec | None:
+    config = run_dir / CONFIG
+    return RunSpec.from_file(config) if config.is_file() else None
+
+
+def check_same_spec(spec: RunSpec, run_dir: Path) -> None:
+    """Refuse a run folder that holds another config.
+
+    :param spec: the config to run.
+    :param run_dir: the run folder.
+    :raises ConfigError: listing the differences.
+    """
+    stored = _stored_spec(run_dir)
+    if stored is not None and stored.identity() != spec.identity():
+        raise ConfigError(
+            f"run folder {str(run_dir)!r} holds a different config ({'; '.join(spec.differences(stored))}, "
+            "given != stored): choose another run folder, or delete this one to start again"
+        )
+
+
+def prepare_run(spec: RunSpec, run_dir: Path) -> PreparedRun:
+    """Validate everything a run needs without writing anything: envs, model (fresh, or loaded from the
+    latest checkpoint), demonstrator, score.
+
+    :param spec: the run's config.
+    :param run_dir: the run folder (may not exist yet).
+    :raises ConfigError: on the first problem.
+    """
+    check_same_spec(spec, run_dir)
+    env = _make_env(spec.env, spec.hyperparams["env_kwargs"], "env")
+    _make_env(spec.env, _eval_env_kwargs(spec), "evaluation env").close()
+    checkpoint = latest_checkpoint(run_dir) if not is_finished(run_dir) else None
+    tensorboard_log = str(run_dir / "tb")
+    model = _make_model(spec, env, tensorboard_log)
+    if checkpoint is not None:
+        # Built fresh first (the config is validated the same way); then replaced by the checkpoint.
+        if not checkpoint.replay_buffer.is_file():
+            raise ConfigError(f"checkpoint {checkpoint.path} has no replay buffer: the run cannot be resumed")
+        try:
+            model = algo_class(spec.algo).load(
+                checkpoint.model, env=env, device=model.device, tensorboard_log=tensorboard_log, verbose=0
+            )
+        except Exception as error:  # a checkpoint this code did not write, or a damaged disk
+            raise ConfigError(
+                f"checkpoint {checkpoint.path} cannot be loaded ({type(error).__name__}: {error}); delete the run "
+                "folder to start again"
+            ) from None
+    demonstrator = None
+    if spec.hyperparams["demonstrations"] > 0 and checkpoint is None:
+        demonstrator = _make_demonstrator(spec.hyperparams["demonstrator"])
+    return PreparedRun(spec, run_dir, env, model, checkpoint, _make_score_callback(spec, run_dir), demonstrator)
+
+
+def _read_scores(path: Path) -> tuple[list[str], list[list[str]]]:
+    if not path.is_file():
+        return [], []
+    rows = list(csv.reader(io.StringIO(path.read_text())))
+    return (rows[0], rows[1:]) if rows else ([], [])
+
+
+def _truncate_scores(run_dir: Path, epoch: int) -> None:
+    """Drop the rows of ``scores.csv`` after ``epoch``: they were scored after the checkpoint."""
+    path = run_dir / SCORES
+    header, rows = _read_scores(path)
+    if not header:
+        return
+    kept = [row for row in rows if int(row[0]) <= epoch]
+    if len(kept) < epoch:
+        raise RuntimeError(f"{path} has {len(kept)} epochs, but the checkpoint was written after epoch {epoch}")
+    if len(kept) != len(rows):
+        buffer = io.StringIO()
+        writer = csv.writer(buffer, lineterminator="\n")
+        writer.writerow(header)
+        writer.writerows(kept)
+        atomic_write_text(path, buffer.getvalue())
+
+
+def _duration(seconds: float) -> str:
+    seconds = max(0, int(seconds))
+    hours, rest = divmod(seconds, 3600)
+    minutes, secs = divmod(rest, 60)
+    return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{secs:02d}s"
+
+
+class EpochEnd(BaseCallback):
+    """After each epoch's score: write a checkpoint and print one progress line.
+
+    SB3 calls ``on_step`` before it stores the step's transition, and trains after the rollout, so the
+    checkpoint waits for the start of the next rollout: then the replay buffer holds every transition up
+    to ``num_timesteps``, the gradient steps that follow them are done, and the next step is not taken yet.
+    Resuming from there continues the run as if it had not stopped (up to random draws and the episode in
+    progress). ``scores.csv`` already has the epoch's row.
+
+    :param score_callback: the run's score callback.
+    :param run_dir: the run folder.
+    :param n_timesteps: the run's budget, for the progress line.
+    :param name: prefix of the progress line.
+    :param echo: where progress lines go (``print``; ``None``: nowhere).
+    """
+
+    def __init__(
+        self,
+        score_callback: ScoreCallback,
+        run_dir: Path,
+        n_timesteps: int,
+        name: str,
+        echo: Callable[[str], None] | None,
+    ):
+        super().__init__()
+        self.score_callback = score_callback
+        self.run_dir = run_dir
+        self.n_timesteps = n_timesteps
+        self.name = name
+        self.echo = echo
+        self.checkpointed_epoch = -1
+        self.last_checkpoint: Checkpoint | None = None
+        self._start_time = 0.0
+        self._start_steps = 0
+
+    def _on_training_start(self) -> None:
+        self.checkpointed_epoch = self.score_callback.epoch
+        self._start_time = time.perf_counter()
+        self._start_steps = self.num_timesteps
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_start(self) -> None:
+        epoch = self.score_callback.epoch
+        if epoch != self.checkpointed_epoch:
+            self.checkpointed_epoch = epoch
+            self.last_checkpoint = write_checkpoint(self.model, self.run_dir, epoch)
+            self._progress(epoch)
+
+    def _on_training_end(self) -> None:
+        self._on_rollout_start()  # the last epoch: no rollout follows, the last gradient steps are done
+
+    def _progress(self, epoch: int) -> None:
+        if self.echo is None:
+            return
+        header, rows = _read_scores(self.run_dir / SCORES)
+        score = {key: float(value) for key, value in zip(header, rows[-1], strict=True)} if rows else {}
+        elapsed = time.perf_counter() - self._start_time
+        speed = (self.num_timesteps - self._start_steps) / max(elapsed, 1e-9)
+        eta = (self.n_timesteps - self.num_timesteps) / max(speed, 1e-9)
+        epochs = self.n_timesteps // self.score_callback.epoch_steps if self.score_callback.epoch_steps else "?"
+        nan = float("nan")
+        self.echo(
+            f"[{self.name}] epoch {epoch}/{epochs} | {self.num_timesteps}/{self.n_timesteps} steps | "
+            f"{speed:.1f} steps/s | score {score.get('score_mean', nan):.3f} "
+            f"[{score.get('score_min', nan):.3f}, {score.get('score_max', nan):.3f}] | ETA {_duration(eta)}"
+        )
+
+
+def _resume_seed(seed: int, epoch: int) -> int:
+    return int(np.random.SeedSequence([seed, epoch]).generate_state(1)[0])
+
+
+def train_run(prepared: PreparedRun, name: str | None = None, echo: Callable[[str], None] | None = print) -> RunResult:
+    """Write the run folder and train (or resume) to the end of the budget.
+
+    Ctrl-C stops the run (status ``interrupted``); a ``FloatingPointError`` from training (e.g.
+    :class:`~sb3_kreg.common.errors.NonFiniteError`) stops it with status ``non_finite``. Either way the
+    last checkpoint stays, and the run resumes from it when started again.
+
+    :param prepared: from :func:`prepare_run`.
+    :param name: the run's name in progress lines (default: the folder's name).
+    :param echo: where progress lines go (``None``: nowhere).
+    """
+    spec, run_dir, model = prepared.spec, prepared.run_dir, prepared.model
+    name = name or run_dir.name
+    say = echo or (lambda _line: None)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(run_dir)
+    lock.acquire()
+    try:
+        if is_finished(run_dir):
+            return RunResult("already_finished", run_dir, _epochs(run_dir), spec.hyperparams["n_timesteps"])
+        checkpoint = latest_checkpoint(run_dir)
+        if (checkpoint and checkpoint.path) != (prepared.checkpoint and prepared.checkpoint.path):
+            raise RunBusyError(f"run {str(run_dir)!r} changed while it was being prepared; start it again")
+        _clean_checkpoints(run_dir, checkpoint)
+        if checkpoint is None:
+            for stale in (SCORES, FINAL_MODEL):
+                (run_dir / stale).unlink(missing_ok=True)
+            shutil.rmtree(run_dir / "tb", ignore_errors=True)
+            if not (run_dir / CONFIG).is_file():
+                atomic_write_text(run_dir / CONFIG, spec.to_yaml())
+            if prepared.demonstrator is not None:
+                from sb3_kreg.demonstrations import fill_model_replay_buffer
+
+                demo_env = _make_env(spec.env, spec.hyperparams["env_kwargs"], "demonstration env")
+                try:
+                    fill_model_replay_buffer(
+                        model, demo_env, prepared.demonstrator, spec.hyperparams["demonstrations"], seed=spec.seed
+                    )
+                finally:
+                    demo_env.close()
+                say(f"[{name}] replay buffer filled with {spec.hyperparams['demonstrations']} demonstration steps")
+        else:
+            _truncate_scores(run_dir, checkpoint.epoch)
+            model.load_replay_buffer(checkpoint.replay_buffer)  # type: ignore[attr-defined]
+            model.set_random_seed(_resume_seed(spec.seed, checkpoint.epoch))
+            say(
+                f"[{name}] resuming after epoch {checkpoint.epoch} (step {checkpoint.num_timesteps}, "
+                f"replay buffer {checkpoint.replay_buffer_size} transitions)"
+            )
+        return _learn(prepared, checkpoint, name, echo)
+    finally:
+        lock.release()
+        prepared.env.close()
+
+
+def _epochs(run_dir: Path) -> int:
+    return len(_read_scores(run_dir / SCORES)[1])
+
+
+def _learn(prepared: PreparedRun, checkpoint: Checkpoint | None, name: str, echo: Any) -> RunResult:
+    spec, run_dir, model = prepared.spec, prepared.run_dir, prepared.model
+    n_timesteps = spec.hyperparams["n_timesteps"]
+    epoch_end = EpochEnd(prepared.score_callback, run_dir, n_timesteps, name, echo)
+    start = time.perf_counter()
+    remaining = n_timesteps - model.num_timesteps
+    try:
+        if remaining > 0:
+            model.learn(
+                remaining,
+                callback=[prepared.score_callback, epoch_end],
+                reset_num_timesteps=checkpoint is None,
+                tb_log_name=spec.algo,
+            )
+    except KeyboardInterrupt:
+        last = epoch_end.last_checkpoint or checkpoint
+        where = f"epoch {last.epoch}, step {last.num_timesteps}" if last else "none yet: it starts afresh"
+        message = (
+            f"[{name}] interrupted at step {model.num_timesteps}; last checkpoint: {where}. "
+            f"Resume with: sb3-kreg train --run_dir {run_dir}"
+        )
+        return RunResult("interrupted", run_dir, _epochs(run_dir), int(model.num_timesteps), message)
+    except FloatingPointError as error:
+        last = epoch_end.last_checkpoint or checkpoint
+        where = f"{last.path} (epoch {last.epoch}, step {last.num_timesteps})" if last else "none (no epoch finished)"
+        message = (
+            f"[{name}] training stopped: {type(error).__name__}: {error}. The last good checkpoint is {where}; "
+            "it is kept. Change the settings (e.g. a smaller learning_rate) in a new run folder, or resume this "
+            f"one with: sb3-kreg train --run_dir {run_dir}"
+        )
+        return RunResult("non_finite", run_dir, _epochs(run_dir), int(model.num_timesteps), message)
+
+    atomic_write(run_dir / FINAL_MODEL, model.save)
+    buffer = getattr(model, "replay_buffer", None)
+    header, rows = _read_scores(run_dir / SCORES)
+    last_row = dict(zip(header, rows[-1], strict=True)) if rows else {}
+    done = {
+        "epochs": len(rows),
+        "num_timesteps": int(model.num_timesteps),
+        "replay_buffer_size": int(buffer.size()) if buffer is not None else 0,
+        "score_mean": float(last_row["score_mean"]) if "score_mean" in last_row else None,
+        "wall_time_s": round(time.perf_counter() - start, 1),
+        "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    atomic_write_text(run_dir / DONE, json.dumps(done, indent=1) + "\n")
+    # The run is finished: its replay buffer is no longer needed (the checkpoint's model stays).
+    for buffer in (run_dir / CHECKPOINTS).glob("epoch-*/replay_buffer.pkl"):
+        buffer.unlink(missing_ok=True)
+    message = f"[{name}] finished: {len(rows)} epochs, {model.num_timesteps} steps, results in {run_dir}"
+    return RunResult("finished", run_dir, len(rows), int(model.num_timesteps), message)

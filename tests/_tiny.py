@@ -1,0 +1,92 @@
+"""Tiny configs for the CLI and sweep tests: Pendulum with a 16-unit network, epochs of 200 steps."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Any
+
+import torch as th
+import yaml
+
+PENDULUM = "sb3_kreg/PendulumMass-v0"
+
+TINY: dict[str, Any] = {
+    "n_timesteps": 600,
+    "policy": "MlpPolicy",
+    "policy_kwargs": "dict(net_arch=[16])",
+    "learning_starts": 100,
+    "buffer_size": 5000,
+    "batch_size": 32,
+    "noise_type": "normal",
+    "noise_std": 0.1,
+    "epoch_steps": 200,
+    "n_eval_episodes": 2,
+    "score": "normalized_return",
+    "score_kwargs": {"low": -1600, "high": -150},
+    "critic_loss": "huber",
+    "kreg_coef": 0.0,
+}
+
+
+def write_tiny_hyperparams(folder: Path, **overrides: Any) -> Path:
+    """A kreg_ddpg hyperparameter file with the tiny Pendulum entry."""
+    path = folder / "tiny.yml"
+    path.write_text(yaml.safe_dump({PENDULUM: {**TINY, **overrides}}))
+    return path
+
+
+def write_pendulum_prior(folder: Path) -> Path:
+    """θᴷ for the tiny Pendulum actor: a fresh actor's state dict as a ``.pth`` file."""
+    from sb3_kreg import KRegDDPG
+
+    model = KRegDDPG("MlpPolicy", PENDULUM, policy_kwargs={"net_arch": [16]}, kreg_coef=0.0, seed=123)
+    path = folder / "pendulum-prior.pth"
+    th.save(model.actor.state_dict(), path)
+    return path
+
+
+def write_walker_priors(folder: Path) -> Path:
+    """Stand-ins for the shipped walker priors (same architecture as kreg_ddpg.yml's walker entries)."""
+    from sb3_kreg import KRegDDPG
+
+    model = KRegDDPG(
+        "MlpPolicy", "sb3_kreg/BipedalWalkerMass-v0", policy_kwargs={"net_arch": [400, 300]}, kreg_coef=0.0, seed=0
+    )
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in ("walker-original-mass", "walker-half-mass"):
+        th.save(model.actor.state_dict(), folder / f"{name}.pth")
+    return folder
+
+
+def write_tiny_experiment(folder: Path, prior: Path | str, seeds: int = 1, **extra: Any) -> Path:
+    """An experiment with a reference arm and a knowledge-regularized arm on the tiny Pendulum."""
+    hyperparams = write_tiny_hyperparams(folder)
+    data: dict[str, Any] = {
+        "name": "tiny",
+        "env": PENDULUM,
+        "hyperparams_file": str(hyperparams),
+        "threshold": 0.3,
+        "reference": "reference",
+        "hyperparams": {"env_kwargs": {"mass_scale": 0.5}},
+        "presets": {"cpu": {"seeds": seeds}, "paper": {"seeds": 2, "hyperparams": {"n_timesteps": 800}}},
+        "arms": {
+            "reference": {"label": "reference", "kreg_coef": 0.0},
+            "kreg": {"label": "λ = 0.1", "prior": str(prior), "kreg_coef": 0.1},
+        },
+        **extra,
+    }
+    path = folder / "tiny-experiment.yml"
+    path.write_text(yaml.safe_dump(data, allow_unicode=True, sort_keys=False))
+    return path
+
+
+def score_rows(run_dir: Path) -> list[dict[str, str]]:
+    """The rows of a run's ``scores.csv``."""
+    with open(run_dir / "scores.csv", newline="") as file:
+        return list(csv.DictReader(file))
+
+
+def files_under(folder: Path) -> list[Path]:
+    """Every file below a folder (empty if it does not exist)."""
+    return sorted(p for p in folder.rglob("*") if p.is_file()) if folder.exists() else []

@@ -1,0 +1,348 @@
+"""The sb3-kreg command end to end on tiny budgets: train, resume after SIGKILL, evaluate, robustness,
+plot, report, bad configs, the main job's default."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from _tiny import PENDULUM, files_under, score_rows, write_pendulum_prior, write_tiny_hyperparams, write_walker_priors
+
+import sb3_kreg.common.prior as prior_module
+from sb3_kreg.cli import main
+from sb3_kreg.runner import latest_checkpoint, load_model, write_checkpoint
+
+
+def _train(tmp_path: Path, run_dir: Path, *extra: str) -> int:
+    hyperparams = str(write_tiny_hyperparams(tmp_path))
+    return main(["train", "--env", PENDULUM, "--hyperparams", hyperparams, "--run_dir", str(run_dir), *extra])
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One finished tiny run, shared by the read-only tests."""
+    tmp_path = tmp_path_factory.mktemp("trained")
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--mass_scale", "0.5", "--quiet") == 0
+    return run_dir
+
+
+def test_train_writes_the_run_folder(trained):
+    for name in ("config.yml", "scores.csv", "final_model.zip", "done"):
+        assert (trained / name).is_file(), name
+    assert list((trained / "tb").glob("kreg_ddpg_1/events.out.tfevents.*"))
+    checkpoint = latest_checkpoint(trained)
+    assert checkpoint is not None and checkpoint.epoch == 3 and checkpoint.num_timesteps == 600
+    assert not checkpoint.replay_buffer.exists()  # dropped once the run is done
+    assert [row["epoch"] for row in score_rows(trained)] == ["1", "2", "3"]
+    assert [row["timesteps"] for row in score_rows(trained)] == ["200", "400", "600"]
+    config = yaml.safe_load((trained / "config.yml").read_text())
+    assert config["hyperparams"]["env_kwargs"] == {"mass_scale": 0.5}
+    assert config["hyperparams"]["policy_kwargs"] == {"net_arch": [16]}
+    done = json.loads((trained / "done").read_text())
+    assert done["epochs"] == 3 and done["num_timesteps"] == 600 and done["replay_buffer_size"] == 600
+
+
+def test_train_progress_and_rerun(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--n_timesteps", "400") == 0
+    out = capsys.readouterr().out
+    assert "epoch 1/2 | 200/400 steps" in out and "steps/s" in out and "ETA" in out and "score" in out
+    assert f"tensorboard --logdir {run_dir / 'tb'}" in out
+    before = {path: path.stat().st_mtime_ns for path in files_under(run_dir)}
+    assert main(["train", "--run_dir", str(run_dir)]) == 0  # the stored config; already finished
+    assert "already finished" in capsys.readouterr().out
+    assert {path: path.stat().st_mtime_ns for path in files_under(run_dir)} == before
+    assert main(["train", "--run_dir", str(run_dir), "--set", "gamma=0.5"]) == 2  # not the stored config
+    assert "holds a different config (gamma: 0.5 != (unset), given != stored)" in capsys.readouterr().err
+    assert {path: path.stat().st_mtime_ns for path in files_under(run_dir)} == before
+
+
+def test_same_seed_same_curve(tmp_path):
+    for name in ("a", "b"):
+        assert _train(tmp_path, tmp_path / name, "--seed", "7", "--quiet") == 0
+    curves = [[(r["score_mean"], r["score_min"], r["score_max"]) for r in score_rows(tmp_path / n)] for n in "ab"]
+    assert curves[0] == curves[1]
+
+
+def test_train_with_prior(tmp_path):
+    prior = write_pendulum_prior(tmp_path)
+    run_dir = tmp_path / "kreg"
+    assert _train(tmp_path, run_dir, "--prior", str(prior), "--kreg_coef", "0.1", "--quiet") == 0
+    model = load_model(run_dir / "final_model.zip")
+    assert type(model).__name__ == "KRegDDPG" and model.kreg_coef == 0.1 and model.kreg is not None
+    config = yaml.safe_load((run_dir / "config.yml").read_text())
+    assert config["prior_sha256"] == model.prior_info["sha256"]
+
+
+def test_train_demonstrations_on_a_short_walker(tmp_path, capsys):
+    """The paper's learning-from-demonstration arm: the heuristic walker fills the buffer before learning."""
+    run_dir = tmp_path / "demo"
+    code = main(
+        [
+            "train",
+            "--algo",
+            "ddpg",
+            "--env",
+            "sb3_kreg/BipedalWalkerHalfMass-v0",
+            "--run_dir",
+            str(run_dir),
+            "--env_kwargs",
+            "max_episode_steps=100",
+            "--set",
+            "n_timesteps=200",
+            "epoch_steps=100",
+            "policy_kwargs=dict(net_arch=[16])",
+            "learning_starts=0",
+            "buffer_size=1000",
+            "batch_size=32",
+            "demonstrations=300",
+            "n_eval_episodes=1",
+        ]
+    )
+    assert code == 0
+    assert "replay buffer filled with 300 demonstration steps" in capsys.readouterr().out
+    assert json.loads((run_dir / "done").read_text())["replay_buffer_size"] == 500
+
+
+def test_dry_run_writes_nothing(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--dry_run", "--kreg_coef", "0") == 0
+    out = capsys.readouterr().out
+    assert "algo: kreg_ddpg" in out and "nothing written" in out
+    assert not run_dir.exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--set", "kreg_cof=0.1"], "unknown key 'kreg_cof'; did you mean 'kreg_coef'?"),
+        (["--set", "gamma=high"], "gamma: expected float, got str 'high'"),
+        (["--prior", "missing/prior.zip", "--kreg_coef", "0.1"], "prior file 'missing/prior.zip' does not exist"),
+        (["--kreg_coef", "0.1"], "needs a prior"),
+        (["--set", "critic_loss=l1"], "critic_loss must be one of"),
+        (["--mass_scale", "-1"], "mass_scale must be a finite number > 0"),
+    ],
+)
+def test_bad_config_one_error_nothing_written(tmp_path, capsys, args, message):
+    root = tmp_path / "runs"
+    code = main(
+        ["train", "--env", PENDULUM, "--hyperparams", str(write_tiny_hyperparams(tmp_path)), "--root", str(root), *args]
+    )
+    err = capsys.readouterr().err
+    assert code == 2
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not root.exists()
+
+
+def test_bad_hyperparams_files(tmp_path, capsys):
+    root = tmp_path / "runs"
+    bad_yaml = tmp_path / "bad.yml"
+    bad_yaml.write_text(f"{PENDULUM}:\n  gamma: [0.9\n")
+    unknown = write_tiny_hyperparams(tmp_path, tau_=0.1)
+    cases = [
+        (["--env", PENDULUM, "--hyperparams", str(bad_yaml)], "invalid YAML at line"),
+        (["--env", PENDULUM, "--hyperparams", str(unknown)], "unknown key 'tau_'; did you mean 'tau'?"),
+        (["--env", "sb3_kreg/PendulumMas-v0"], "unknown env id 'sb3_kreg/PendulumMas-v0'; did you mean"),
+        (["--env", PENDULUM, "--hyperparams", str(tmp_path / "nope.yml")], "does not exist"),
+        (["--env", "CartPole-v1"], "no entry for env id 'CartPole-v1'"),
+    ]
+    for args, message in cases:
+        assert main(["train", "--root", str(root), *args]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, (args, err)
+    assert not root.exists()
+
+
+def test_main_job_without_shipped_prior(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["train"]) == 2
+    err = capsys.readouterr().err
+    assert "the main job" in err and "'walker-original-mass' is not installed" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_main_job_runs_on_shipped_defaults(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(prior_module, "SHIPPED_PRIORS_DIR", write_walker_priors(tmp_path / "priors"))
+    monkeypatch.chdir(tmp_path)
+    assert main(["train", "--dry_run"]) == 0
+    config = yaml.safe_load(capsys.readouterr().out)
+    assert config["env"] == "sb3_kreg/BipedalWalkerHalfMass-v0" and config["algo"] == "kreg_ddpg"
+    hp = config["hyperparams"]
+    assert hp["kreg_coef"] == 0.1 and hp["prior"] == "walker-original-mass" and hp["n_timesteps"] == 50_000
+    assert config["origin"]["experiment"] == "fig2" and config["origin"]["arm"] == "kreg-0.1"
+    assert not (tmp_path / "runs").exists()
+    # the same job on a budget of one short epoch (no learning: learning_starts is 10k)
+    code = main(
+        [
+            "train",
+            "--n_timesteps",
+            "100",
+            "--set",
+            "epoch_steps=100",
+            "n_eval_episodes=1",
+            "eval_env_kwargs={mass_scale: 0.5, max_episode_steps: 50}",
+        ]
+    )
+    assert code == 0
+    run_dir = tmp_path / "runs" / "fig2-cpu" / "kreg-0.1" / "seed-0"
+    assert (run_dir / "done").is_file() and len(score_rows(run_dir)) == 1
+
+
+def test_non_finite_stops_and_keeps_the_checkpoint(tmp_path, capsys, monkeypatch):
+    from sb3_kreg import KRegDDPG
+    from sb3_kreg.common.errors import NonFiniteError
+
+    original = KRegDDPG.train
+
+    def diverging(self, gradient_steps, batch_size=100):
+        if self.num_timesteps > 450:
+            raise NonFiniteError("critic loss", float("nan"), self._n_updates, self.num_timesteps)
+        return original(self, gradient_steps, batch_size)
+
+    monkeypatch.setattr(KRegDDPG, "train", diverging)
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--quiet") == 3
+    err = capsys.readouterr().err
+    assert "NonFiniteError" in err and "critic loss is nan" in err and "epoch-000002" in err
+    assert not (run_dir / "done").exists()
+    checkpoint = latest_checkpoint(run_dir)
+    assert checkpoint is not None and checkpoint.epoch == 2
+    load_model(checkpoint.model)
+    monkeypatch.setattr(KRegDDPG, "train", original)
+    assert main(["train", "--resume", "--run_dir", str(run_dir), "--quiet"]) == 0  # the fixed run resumes
+    assert [row["epoch"] for row in score_rows(run_dir)] == ["1", "2", "3"]
+
+
+def test_interrupted_run_resumes(tmp_path, capsys, monkeypatch):
+    from sb3_kreg import KRegDDPG
+
+    original = KRegDDPG.train
+
+    def interrupted(self, gradient_steps, batch_size=100):
+        if self.num_timesteps == 250:
+            raise KeyboardInterrupt
+        return original(self, gradient_steps, batch_size)
+
+    monkeypatch.setattr(KRegDDPG, "train", interrupted)
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--quiet") == 130
+    assert "Resume with: sb3-kreg train --run_dir" in capsys.readouterr().err
+    monkeypatch.setattr(KRegDDPG, "train", original)
+    assert main(["train", "--run_dir", str(run_dir)]) == 0
+    assert "resuming after epoch 1 (step 200, replay buffer 200 transitions)" in capsys.readouterr().out
+    assert [row["timesteps"] for row in score_rows(run_dir)] == ["200", "400", "600"]
+
+
+def test_sigkill_mid_run_resumes_without_duplicate_or_missing_epochs(tmp_path):
+    run_dir = tmp_path / "run"
+    hyperparams = write_tiny_hyperparams(tmp_path, n_timesteps=3000)
+    argv = ["train", "--env", PENDULUM, "--hyperparams", str(hyperparams), "--run_dir", str(run_dir)]
+    log = open(tmp_path / "log.txt", "wb")  # noqa: SIM115
+    proc = subprocess.Popen([sys.executable, "-m", "sb3_kreg", *argv], stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            checkpoint = latest_checkpoint(run_dir)
+            if checkpoint is not None and checkpoint.epoch >= 3:
+                break
+            assert proc.poll() is None, (tmp_path / "log.txt").read_text()
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        log.close()
+    assert not (run_dir / "done").exists()
+    checkpoint = latest_checkpoint(run_dir)
+    assert checkpoint is not None
+    rows = score_rows(run_dir)
+    if len(rows) == checkpoint.epoch:  # simulate a kill between an epoch's row and its checkpoint
+        extra = rows[-1] | {"epoch": str(checkpoint.epoch + 1), "timesteps": "999999"}
+        with open(run_dir / "scores.csv", "a") as file:
+            file.write(",".join(extra.values()) + "\n")
+    result = subprocess.run(
+        [sys.executable, "-m", "sb3_kreg", "train", "--run_dir", str(run_dir)], capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert f"resuming after epoch {checkpoint.epoch}" in result.stdout
+    assert f"replay buffer {checkpoint.num_timesteps} transitions" in result.stdout
+    rows = score_rows(run_dir)
+    assert [int(row["epoch"]) for row in rows] == list(range(1, 16))
+    assert [int(row["timesteps"]) for row in rows] == list(range(200, 3001, 200))
+    done = json.loads((run_dir / "done").read_text())
+    assert done["num_timesteps"] == 3000 and done["replay_buffer_size"] == 3000  # the buffer was restored
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--quiet", "--n_timesteps", "200") == 0
+    model = load_model(run_dir / "final_model.zip", env=None)
+    model.replay_buffer = None  # type: ignore[assignment]
+    good = latest_checkpoint(run_dir)
+    assert good is not None
+
+    def failing_save(path, *args, **kwargs):
+        path.write(b"half a zip")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(model, "save", failing_save)
+    with pytest.raises(OSError, match="disk full"):
+        write_checkpoint(model, run_dir, epoch=2)
+    (run_dir / "checkpoints" / ".epoch-000009.tmp-12345").mkdir()  # a killed writer's leftovers
+    assert latest_checkpoint(run_dir) == good
+    load_model(good.model)
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == [".epoch-000009.tmp-12345", "epoch-000001"]
+
+
+def test_evaluate_robustness_plot_report(trained, tmp_path, capsys):
+    assert main(["evaluate", str(trained / "final_model.zip"), "--n_eval_episodes", "2", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert 0 <= result["score_mean"] <= 1 and result["env_kwargs"] == {"mass_scale": 0.5}
+    assert main(["evaluate", str(trained / "final_model.zip"), "--n_eval_episodes", "1", "--mass_scale", "1"]) == 0
+    assert "score" in capsys.readouterr().out
+
+    out = tmp_path / "fig4"
+    model = str(trained / "final_model.zip")
+    code = main(
+        [
+            "robustness",
+            model,
+            "--mass_scales",
+            "0.5",
+            "1.0",
+            "--n_eval_episodes",
+            "1",
+            "--output",
+            str(out),
+            "--labels",
+            "tiny",
+        ]
+    )
+    assert code == 0
+    rows = (out / "robustness.csv").read_text().splitlines()
+    assert rows[0] == "label,model,mass_scale,score_mean,score_min,score_max" and len(rows) == 3
+    assert (out / "robustness.png").stat().st_size > 0
+
+    assert main(["plot", str(trained), "--output", str(tmp_path / "figures")]) == 0
+    assert (tmp_path / "figures" / "scores.png").stat().st_size > 0
+    assert main(["report", str(trained), "--output", str(tmp_path / "report.md")]) == 0
+    assert "| arm | runs (done) |" in (tmp_path / "report.md").read_text()
+    capsys.readouterr()
+    assert main(["evaluate", str(tmp_path / "nope.zip")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_python_dash_m_help():
+    result = subprocess.run([sys.executable, "-m", "sb3_kreg", "--help"], capture_output=True, text=True)
+    assert result.returncode == 0
+    for command in ("train", "evaluate", "robustness", "sweep", "plot", "report"):
+        assert command in result.stdout

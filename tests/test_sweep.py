@@ -1,0 +1,166 @@
+"""Sweeps end to end on tiny budgets: local processes, a kill mid-way and its resume, Ray, figures, report."""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from _tiny import files_under, score_rows, write_pendulum_prior, write_tiny_experiment
+
+from sb3_kreg.cli import main
+from sb3_kreg.runner import is_finished, latest_checkpoint
+
+ROBUSTNESS = {
+    "arms": ["reference", "kreg"],
+    "env": "sb3_kreg/PendulumMass-v0",
+    "mass_scales": [0.5, 1.0],
+    "n_eval_episodes": 1,
+}
+
+
+def _digest(folder: Path) -> dict[str, tuple[str, int]]:
+    return {
+        str(path.relative_to(folder)): (hashlib.sha256(path.read_bytes()).hexdigest(), path.stat().st_mtime_ns)
+        for path in files_under(folder)
+    }
+
+
+def test_sweep_local_then_plot_and_report(tmp_path, capsys):
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path), robustness=ROBUSTNESS)
+    root = tmp_path / "sweep"
+    assert main(["sweep", str(experiment), "--root", str(root), "--jobs", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "2 runs, 0 already done, 2 to run" in out and "[reference/seed-0] epoch 3/3" in out
+    for arm in ("reference", "kreg"):
+        run_dir = root / arm / "seed-0"
+        assert is_finished(run_dir) and len(score_rows(run_dir)) == 3
+        assert (run_dir / "train.log").is_file() and (run_dir / "final_model.zip").is_file()
+        config = yaml.safe_load((run_dir / "config.yml").read_text())
+        assert config["origin"]["arm"] == arm and config["origin"]["preset"] == "cpu"
+    assert yaml.safe_load((root / "kreg" / "seed-0" / "config.yml").read_text())["hyperparams"]["kreg_coef"] == 0.1
+    record = yaml.safe_load((root / "sweep.yml").read_text())
+    assert record["experiment"] == "tiny" and list(record["arms"]) == ["reference", "kreg"] and record["seeds"] == [0]
+    robustness = (root / "robustness.csv").read_text().splitlines()
+    assert len(robustness) == 1 + 2 * 2 and robustness[1].startswith("reference (seed-0),")
+
+    before = _digest(root)
+    assert main(["sweep", str(experiment), "--root", str(root)]) == 0  # finished runs are skipped
+    assert "2 already done, 0 to run" in capsys.readouterr().out
+    after = _digest(root)
+    assert {k: v for k, v in after.items() if not k.endswith(("sweep.yml", "experiment.yml", "robustness.csv"))} == {
+        k: v for k, v in before.items() if not k.endswith(("sweep.yml", "experiment.yml", "robustness.csv"))
+    }
+
+    assert main(["sweep", str(experiment), "--root", str(root), "--list"]) == 0
+    listing = capsys.readouterr().out
+    assert "reference/seed-0" in listing and "done" in listing
+
+    assert main(["plot", str(root)]) == 0
+    assert (root / "figures" / "scores.png").stat().st_size > 0
+    assert (root / "figures" / "robustness.png").stat().st_size > 0
+    assert main(["report", str(root)]) == 0
+    report = (root / "report.md").read_text()
+    assert "| reference | 1 (1) | 3 |" in report and "| λ = 0.1 | 1 (1) | 3 |" in report
+    assert "## Robustness" in report and "![scores](figures/scores.png)" in report
+
+
+def test_sweep_killed_mid_way_resumes(tmp_path):
+    # 6 epochs a run, so that the run in progress is still running when the sweep is killed
+    hyperparams = {"env_kwargs": {"mass_scale": 0.5}, "n_timesteps": 1200}
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path), seeds=3, hyperparams=hyperparams)
+    root = tmp_path / "sweep"
+    argv = [sys.executable, "-m", "sb3_kreg", "sweep", str(experiment), "--root", str(root), "--jobs", "1"]
+    argv += ["--arms", "reference"]
+    log = open(tmp_path / "sweep.log", "wb")  # noqa: SIM115
+    proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
+    first, second = root / "reference" / "seed-0", root / "reference" / "seed-1"
+    try:
+        deadline = time.monotonic() + 120
+        while not (is_finished(first) and latest_checkpoint(second) is not None):
+            assert time.monotonic() < deadline and proc.poll() is None, (tmp_path / "sweep.log").read_text()
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        log.close()
+    # The run in progress dies with the sweep: its lock is released.
+    deadline = time.monotonic() + 30
+    while True:
+        with open(second / ".lock", "a+") as lock:
+            try:
+                fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except OSError:
+                assert time.monotonic() < deadline, "the killed sweep left its run behind"
+                time.sleep(0.1)
+    assert not is_finished(second) and not is_finished(root / "reference" / "seed-2")
+    finished = _digest(first)
+
+    assert main(["sweep", str(experiment), "--root", str(root), "--jobs", "2", "--arms", "reference"]) == 0
+    assert _digest(first) == finished  # untouched
+    for seed in range(3):
+        run_dir = root / "reference" / f"seed-{seed}"
+        assert is_finished(run_dir)
+        assert [int(row["epoch"]) for row in score_rows(run_dir)] == list(range(1, 7))
+    assert "resuming after epoch" in (second / "train.log").read_text()
+
+
+def test_sweep_bad_inputs_write_nothing(tmp_path, capsys):
+    root = tmp_path / "sweep"
+    missing = write_tiny_experiment(tmp_path, tmp_path / "no-such-prior.zip")
+    assert main(["sweep", str(missing), "--root", str(root)]) == 2
+    err = capsys.readouterr().err
+    assert "no-such-prior.zip' does not exist" in err and "arms: kreg" in err and err.count("\n") == 1
+    bad = tmp_path / "bad.yml"
+    bad.write_text(yaml.safe_dump({**yaml.safe_load(missing.read_text()), "seeds": 3}))
+    assert main(["sweep", str(bad), "--root", str(root)]) == 2
+    assert "unknown key 'seeds'" in capsys.readouterr().err
+    assert main(["sweep", str(missing), "--root", str(root), "--preset", "gpu"]) == 2
+    assert "unknown preset 'gpu'" in capsys.readouterr().err
+    assert main(["sweep", "fig9", "--root", str(root)]) == 2
+    assert "experiment 'fig9' not found" in capsys.readouterr().err
+    assert main(["sweep", "fig2", "--root", str(root)]) == 2  # the shipped prior is not installed yet
+    assert "walker-original-mass' is not installed" in capsys.readouterr().err
+    assert not root.exists()
+
+
+def test_sweep_refuses_a_changed_config(tmp_path, capsys):
+    prior = write_pendulum_prior(tmp_path)
+    experiment = write_tiny_experiment(tmp_path, prior)
+    root = tmp_path / "sweep"
+    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference"]) == 0
+    before = _digest(root)
+    data = yaml.safe_load(experiment.read_text())
+    data["arms"]["reference"]["gamma"] = 0.9
+    experiment.write_text(yaml.safe_dump(data, allow_unicode=True, sort_keys=False))
+    capsys.readouterr()
+    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference"]) == 2
+    err = capsys.readouterr().err
+    assert "holds a different config" in err and "gamma" in err
+    assert _digest(root) == before
+
+
+def test_sweep_on_ray(tmp_path, capsys):
+    ray = pytest.importorskip("ray")
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path))
+    root = tmp_path / "sweep"
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        assert main(["sweep", str(experiment), "--root", str(root), "--backend", "ray"]) == 0
+    finally:
+        ray.shutdown()
+    assert "submitted reference/seed-0 to Ray" in capsys.readouterr().out
+    for arm in ("reference", "kreg"):
+        run_dir = root / arm / "seed-0"
+        assert is_finished(run_dir) and len(score_rows(run_dir)) == 3
+        assert (run_dir / "config.yml").is_file() and list((run_dir / "tb").glob("kreg_ddpg_1/events.*"))
