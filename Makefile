@@ -5,13 +5,13 @@ BIN := $(VENV)/bin
 # The CPU wheel of torch, installed before anything else: an unpinned torch pulls a multi-GB CUDA build.
 TORCH_PIN ?= torch==2.13.0
 
-.PHONY: setup run test lint format typecheck pytest slow clean
+.PHONY: setup run test lint format typecheck pytest docs slow clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q $(TORCH_PIN)
-	$(BIN)/python -m pip install -q -e ".[tests]"
+	$(BIN)/python -m pip install -q -e ".[tests,docs]"
 	touch $@
 
 setup: $(BIN)/.installed
@@ -33,7 +33,11 @@ typecheck: setup
 pytest: setup
 	$(BIN)/python -m pytest -q
 
-test: lint typecheck pytest
+# Sphinx with warnings as errors, so a broken page or docstring fails CI.
+docs: setup
+	$(BIN)/sphinx-build -W --keep-going -q -b html docs docs/_build/html
+
+test: lint typecheck docs pytest
 
 slow: setup
 	$(BIN)/python -m pytest -q -m slow

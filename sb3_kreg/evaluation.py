@@ -189,8 +189,10 @@ class EvaluationResult:
     final_x: np.ndarray
 
     def summary(self) -> dict[str, float]:
-        """:return: ``score_mean``, ``score_min``, ``score_max``, ``<subscore>_mean`` for each sub-score,
-        ``return_mean`` and ``length_mean``.
+        """Mean, min and max score, and the means of the sub-scores, returns and lengths.
+
+        :return: ``score_mean``, ``score_min``, ``score_max``, ``<subscore>_mean`` for each sub-score,
+            ``return_mean`` and ``length_mean``.
         """
         out = {
             "score_mean": float(np.mean(self.scores)),

@@ -8,6 +8,8 @@ Run folder layout (``<run_dir>/``):
 - ``checkpoints/epoch-<k>/``: ``model.zip``, ``replay_buffer.pkl`` and ``state.json`` after epoch ``k``; only
   the latest complete one is kept. The replay buffer is deleted once the run is done.
 - ``final_model.zip``: the model after the last epoch.
+- ``best_model.zip`` and ``best.json``: the model after the epoch with the highest ``score_mean`` so far
+  (ties: the higher ``score_min``), as SB3's ``EvalCallback`` keeps one; ``best.json`` says which epoch.
 - ``done``: written last (JSON: epochs, timesteps, final score, wall time); a folder with it is finished.
 - ``.lock``: held (``flock``) by the process training the run; a second process refuses to start.
 - ``train.log``: the run's console output, when a sweep runs it.
@@ -72,6 +74,8 @@ CONFIG = "config.yml"
 SCORES = "scores.csv"
 DONE = "done"
 FINAL_MODEL = "final_model.zip"
+BEST_MODEL = "best_model.zip"
+BEST = "best.json"
 
 
 class RunBusyError(RuntimeError):
@@ -523,10 +527,28 @@ class EpochEnd(BaseCallback):
         if epoch != self.checkpointed_epoch:
             self.checkpointed_epoch = epoch
             self.last_checkpoint = write_checkpoint(self.model, self.run_dir, epoch)
+            self._keep_best(epoch)
             self._progress(epoch)
 
     def _on_training_end(self) -> None:
         self._on_rollout_start()  # the last epoch: no rollout follows, the last gradient steps are done
+
+    def _keep_best(self, epoch: int) -> None:
+        """Save ``best_model.zip`` when this epoch's score beats every earlier one of the run."""
+        header, rows = _read_scores(self.run_dir / SCORES)
+        if not rows:
+            return
+        row = {key: float(value) for key, value in zip(header, rows[-1], strict=True)}
+        rank = (row["score_mean"], row["score_min"])
+        best_path = self.run_dir / BEST
+        if best_path.is_file():
+            best = json.loads(best_path.read_text())
+            if rank <= (best["score_mean"], best["score_min"]):
+                return
+        atomic_write(self.run_dir / BEST_MODEL, self.model.save)
+        best = {"epoch": epoch, "num_timesteps": int(self.num_timesteps)}
+        best.update({key: row[key] for key in ("score_mean", "score_min", "score_max")})
+        atomic_write_text(best_path, json.dumps(best, indent=1) + "\n")
 
     def _progress(self, epoch: int) -> None:
         if self.echo is None:
@@ -574,7 +596,7 @@ def train_run(prepared: PreparedRun, name: str | None = None, echo: Callable[[st
             raise RunBusyError(f"run {str(run_dir)!r} changed while it was being prepared; start it again")
         _clean_checkpoints(run_dir, checkpoint)
         if checkpoint is None:
-            for stale in (SCORES, FINAL_MODEL):
+            for stale in (SCORES, FINAL_MODEL, BEST_MODEL, BEST):
                 (run_dir / stale).unlink(missing_ok=True)
             shutil.rmtree(run_dir / "tb", ignore_errors=True)
             if not (run_dir / CONFIG).is_file():

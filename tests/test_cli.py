@@ -50,6 +50,15 @@ def test_train_writes_the_run_folder(trained):
     assert done["epochs"] == 3 and done["num_timesteps"] == 600 and done["replay_buffer_size"] == 600
 
 
+def test_train_keeps_the_best_model(trained):
+    rows = score_rows(trained)
+    best_row = max(rows, key=lambda row: (float(row["score_mean"]), float(row["score_min"])))
+    best = json.loads((trained / "best.json").read_text())
+    assert best["epoch"] == int(best_row["epoch"]) and best["score_mean"] == float(best_row["score_mean"])
+    model = load_model(trained / "best_model.zip")
+    assert model.num_timesteps == best["num_timesteps"] == int(best_row["timesteps"])
+
+
 def test_train_progress_and_rerun(tmp_path, capsys):
     run_dir = tmp_path / "run"
     assert _train(tmp_path, run_dir, "--n_timesteps", "400") == 0
