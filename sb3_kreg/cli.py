@@ -117,6 +117,18 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     robustness.add_argument("--output", default="robustness", help="folder of robustness.csv/.png")
 
+    export = commands.add_parser(
+        "export-prior", help="write a model's actor weights and provenance as a prior file (<name>.pth/.json)"
+    )
+    export.add_argument("model", help="a model zip (e.g. <run>/best_model.zip)")
+    export.add_argument("--name", required=True, help="the prior's name (file stem)")
+    export.add_argument("--output", default=".", help="folder to write into (ship: sb3_kreg/priors)")
+    _add_eval_args(export)
+    export.add_argument(
+        *_flag("mass_scales"), nargs="+", type=float, default=[1.0, 0.5], help="masses to score it on (1.0 0.5)"
+    )
+    export.add_argument(*_flag("train_command"), help="the command that trained it, for the record")
+
     sweep = commands.add_parser("sweep", help="run an experiment file's runs (arms × seeds), resumable")
     sweep.add_argument("experiment", help="a shipped experiment (fig2, fig3, fig4) or an experiment file")
     sweep.add_argument("--preset", help="the preset (default: the experiment's default_preset, cpu)")
@@ -503,9 +515,57 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_prior(args: argparse.Namespace) -> int:
+    from sb3_kreg.export import export_prior
+    from sb3_kreg.runner import BEST, load_model, read_run_config
+
+    model_path = Path(args.model)
+    if not model_path.is_file():
+        raise ConfigError(f"model {args.model!r} does not exist")
+    settings = _eval_settings(args, model_path)
+    env_id = settings["env"] if "BipedalWalker" not in settings["env"] else "sb3_kreg/BipedalWalkerMass-v0"
+    provenance: dict[str, object] = {"source_model": str(model_path)}
+    if args.train_command:
+        provenance["train_command"] = args.train_command
+    config = read_run_config(model_path)
+    if config is not None:
+        provenance["run_config"] = config
+    best = model_path.parent / BEST
+    if model_path.name == "best_model.zip" and best.is_file():
+        provenance["selection"] = {
+            "rule": "epoch with the highest score_mean (ties: score_min)",
+            **json.loads(best.read_text()),
+        }
+    model = load_model(model_path, settings["algo"])
+    try:
+        weights, meta = export_prior(
+            model,
+            args.name,
+            args.output,
+            env_id,
+            mass_scales=args.mass_scales,
+            n_episodes=args.n_eval_episodes,
+            eval_seed=settings["eval_seed"],
+            score=settings["score"],
+            score_kwargs=settings["score_kwargs"],
+            provenance=provenance,
+        )
+    except (ValueError, TypeError) as error:
+        raise ConfigError(str(error)) from None
+    scores = json.loads(meta.read_text())["scores_by_mass_scale"]
+    for mass_scale, summary in scores.items():
+        print(
+            f"mass_scale {mass_scale}: score {summary['score_mean']:.3f} "
+            f"[{summary['score_min']:.3f}, {summary['score_max']:.3f}] over {args.n_eval_episodes} episodes"
+        )
+    print(f"wrote {weights} and {meta}")
+    return 0
+
+
 COMMANDS = {
     "train": _train,
     "evaluate": _evaluate,
+    "export-prior": _export_prior,
     "robustness": _robustness,
     "sweep": _sweep,
     "plot": _plot,

@@ -1,0 +1,88 @@
+"""Export a trained policy as a small prior file: its actor's weights plus a provenance record.
+
+A prior file pair ``<name>.pth`` (the actor's ``state_dict``, tensors only, loadable with
+``torch.load(weights_only=True)``) and ``<name>.json`` (where it came from and how well it scores) is what
+this package ships in ``sb3_kreg/priors/`` and what ``prior=<name>`` or ``prior=<path>.pth`` loads.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from sb3_kreg.common.atomic import atomic_write, atomic_write_text
+from sb3_kreg.common.regularizer import tensor_hash
+from sb3_kreg.evaluation import evaluate_score
+
+__all__ = ["export_prior"]
+
+
+def export_prior(
+    model: BaseAlgorithm,
+    name: str,
+    output: str | Path,
+    env_id: str,
+    mass_scales: Sequence[float] = (1.0, 0.5),
+    n_episodes: int = 10,
+    eval_seed: int = 1_000_000,
+    score: str = "bipedal",
+    score_kwargs: dict[str, Any] | None = None,
+    provenance: dict[str, Any] | None = None,
+) -> tuple[Path, Path]:
+    """
+    Write ``<output>/<name>.pth`` and ``<output>/<name>.json``, scoring the policy on each mass scale.
+
+    :param model: a trained DDPG/TD3/KRegDDPG model
+    :param name: the prior's name (file stem; ``prior=<name>`` once it is in ``sb3_kreg/priors/``)
+    :param output: the folder to write into
+    :param env_id: the env to score it on, with a ``mass_scale`` kwarg
+    :param mass_scales: the masses to score it on
+    :param n_episodes: evaluation episodes per mass (episode ``i`` seeded ``eval_seed + i``)
+    :param eval_seed: seed of the first evaluation episode
+    :param score: the score function's name
+    :param score_kwargs: its arguments
+    :param provenance: anything else to record (command, run config, selection)
+    :return: the two paths
+    """
+    if not name or "/" in name or name.startswith("."):
+        raise ValueError(f"name must be a plain file stem, got {name!r}")
+    actor = getattr(model.policy, "actor", None)
+    if not isinstance(actor, th.nn.Module):
+        raise TypeError(f"{type(model).__name__} has no deterministic actor to export")
+    state = {key: value.detach().cpu().clone() for key, value in actor.state_dict().items()}
+    scores: dict[str, dict[str, float]] = {}
+    for mass_scale in mass_scales:
+        env = gym.make(env_id, mass_scale=mass_scale)
+        try:
+            summary = evaluate_score(
+                model, env, n_episodes=n_episodes, seed=eval_seed, score_fn=score, score_kwargs=score_kwargs
+            ).summary()
+        finally:
+            env.close()
+        scores[str(mass_scale)] = {key: round(value, 4) for key, value in summary.items()}
+    record = {
+        "name": name,
+        "sha256": tensor_hash(state),
+        "algo": type(model).__name__,
+        "net_arch": [int(state[key].shape[0]) for key in state if key.endswith("weight")][:-1],
+        "observation_shape": list(model.observation_space.shape or ()),
+        "action_shape": list(model.action_space.shape or ()),
+        "num_timesteps": int(model.num_timesteps),
+        "evaluation": {"env": env_id, "n_episodes": n_episodes, "eval_seed": eval_seed, "score": score},
+        "scores_by_mass_scale": scores,
+        "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        **(provenance or {}),
+    }
+    folder = Path(output)
+    folder.mkdir(parents=True, exist_ok=True)
+    weights, meta = folder / f"{name}.pth", folder / f"{name}.json"
+    atomic_write(weights, lambda file: th.save(state, file))
+    atomic_write_text(meta, json.dumps(record, indent=1, ensure_ascii=False) + "\n")
+    return weights, meta
