@@ -254,7 +254,7 @@ def test_top_level_hyperparams_folder_is_the_shipped_one():
     assert (top / "kreg_ddpg.yml").read_text() == (HYPERPARAMS_DIR / "kreg_ddpg.yml").read_text()
 
 
-@pytest.mark.parametrize(("name", "runs_cpu", "runs_paper"), [("fig2", 18, 60), ("fig3", 9, 30), ("fig4", 4, 20)])
+@pytest.mark.parametrize(("name", "runs_cpu", "runs_paper"), [("fig2", 35, 60), ("fig3", 15, 30), ("fig4", 10, 20)])
 def test_shipped_experiments_expand(name, runs_cpu, runs_paper, shipped_walker_priors):
     experiment = load_experiment(name)
     assert experiment.default_preset == "cpu"

@@ -20,15 +20,17 @@ presets:
     arms: [reference, kreg-1, kreg-0.1, kreg-0.01, kreg-0.001, kreg-0.0001]
   cpu:
     description: >
-      about 2-3 hours on 2 cores (sweep --jobs 2): 3 repetitions, 50k steps = 25 epochs of 2000 steps,
-      5 evaluation episodes per epoch; buffer_size 50k (it never fills within the budget, so training is
-      unchanged, and checkpoints stay small)
-    seeds: 3
-    arms: [reference, kreg-1, kreg-0.1, kreg-0.01, kreg-0.001, kreg-0.0001]
+      the CPU study of docs/results.md: 5 repetitions × 150k steps = 30 epochs of 5000 steps, 10 evaluation
+      episodes per epoch, all 7 arms (fine-tune included). The reference starts to walk on the half-mass
+      walker after ~60k steps here (results/probe), so 150k is about the least budget at which an effect can
+      show. 35 runs × 150k steps: several hours on 2 cores (sweep --jobs 2); runs resume across sessions.
+    seeds: 5
+    arms: [reference, kreg-1, kreg-0.1, kreg-0.01, kreg-0.001, kreg-0.0001, fine-tune]
     hyperparams:
-      n_timesteps: 50000
-      buffer_size: 50000
-      n_eval_episodes: 5
+      n_timesteps: 150000
+      buffer_size: 150000
+      epoch_steps: 5000
+      n_eval_episodes: 10
 arms:
   reference:            # Fig. 2a: from scratch, same Huber critic, no prior
     label: reference

@@ -20,14 +20,15 @@ presets:
       buffer_size: 210000  # 200k, as the other arms, plus room for the 10k demonstrations
   cpu:
     description: >
-      about 2-3 hours on 2 cores (sweep --jobs 2): 3 repetitions, 100k steps = 50 epochs of 2000 steps
-      (the heavier walker learns more slowly), 5 evaluation episodes per epoch; buffer_size 110k (never
-      fills: training is unchanged, checkpoints stay small)
-    seeds: 3
+      the CPU study of docs/results.md: 5 repetitions × 200k steps = 40 epochs of 5000 steps (the heavier
+      walker learns more slowly), 10 evaluation episodes per epoch; buffer_size 210k (200k plus room for the
+      10k demonstrations). 15 runs: several hours on 2 cores (sweep --jobs 2); runs resume across sessions.
+    seeds: 5
     hyperparams:
-      n_timesteps: 100000
-      buffer_size: 110000
-      n_eval_episodes: 5
+      n_timesteps: 200000
+      buffer_size: 210000
+      epoch_steps: 5000
+      n_eval_episodes: 10
 arms:
   reference:            # Fig. 3a: from scratch, same Huber critic, no prior
     label: reference

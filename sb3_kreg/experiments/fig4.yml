@@ -27,13 +27,14 @@ presets:
     seeds: 10
   cpu:
     description: >
-      about 40 minutes on 2 cores: Fig. 2's CPU budget (50k steps, 5 evaluation episodes per epoch)
-      with 2 repetitions per arm; the robustness curve keeps 10 episodes per mass
-    seeds: 2
+      Fig. 2's CPU budget for its two arms (5 repetitions × 150k steps, 5000-step epochs, 10 evaluation
+      episodes); the robustness curve scores the selected run of each arm with 10 episodes per mass
+    seeds: 5
     hyperparams:
-      n_timesteps: 50000
-      buffer_size: 50000
-      n_eval_episodes: 5
+      n_timesteps: 150000
+      buffer_size: 150000
+      epoch_steps: 5000
+      n_eval_episodes: 10
 arms:
   reference:
     label: reference
