@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 # The CPU wheel of torch, installed before anything else: an unpinned torch pulls a multi-GB CUDA build.
 TORCH_PIN ?= torch==2.13.0
 
-.PHONY: setup run test lint format typecheck pytest docs slow clean
+.PHONY: setup run test lint format typecheck pytest docs slow results fig2 fig3 fig4 clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,19 @@ docs: setup
 	$(BIN)/sphinx-build -W --keep-going -q -b html docs docs/_build/html
 
 test: lint typecheck docs pytest
+
+# The paper's experiments at the CPU budget (resumable: rerun to continue), then their small result files
+# into results/ for committing.
+fig2 fig3 fig4: setup
+	$(BIN)/sb3-kreg sweep $@ --jobs 2
+	$(BIN)/python scripts/collect_results.py runs/$@-cpu results/$@-cpu
+
+# Every figure and table of docs/results.md, from the committed result files alone.
+results: setup
+	for root in results/fig2-cpu results/fig3-cpu results/fig4-cpu; do \
+		if [ -d $$root ]; then $(BIN)/sb3-kreg plot $$root && $(BIN)/sb3-kreg report $$root; fi; \
+	done
+	$(BIN)/python scripts/plot_probe.py
 
 slow: setup
 	$(BIN)/python -m pytest -q -m slow
