@@ -27,12 +27,12 @@ def prior_model():
     return DDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, seed=11)
 
 
-def test_kreg_coef_zero_mse_matches_stock_ddpg_exactly():
+def test_exact_kreg_coef_zero_mse_matches_stock_ddpg_exactly():
     kwargs = {**TINY, "seed": 7, "action_noise": NormalActionNoise(np.zeros(1), 0.1 * np.ones(1))}
     stock = DDPG("MlpPolicy", "Pendulum-v1", **kwargs)
     stock.learn(400)
     kwargs["action_noise"] = NormalActionNoise(np.zeros(1), 0.1 * np.ones(1))
-    ours = KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, critic_loss="mse", **kwargs)
+    ours = KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, critic_loss="mse", exact=True, **kwargs)
     ours.learn(400)
     for (name, a), (_, b) in zip(stock.policy.state_dict().items(), ours.policy.state_dict().items(), strict=True):
         assert th.equal(a, b), name
@@ -164,7 +164,7 @@ def test_learns_pendulum():
     )
     eval_env = Monitor(gym.make("Pendulum-v1"))
     before, _ = evaluate_policy(model, eval_env, n_eval_episodes=5)
-    model.learn(3000)
+    model.learn(5000)
     after, _ = evaluate_policy(model, eval_env, n_eval_episodes=5)
-    assert after > before + 400, (before, after)
-    assert after > -700
+    assert after > before + 500, (before, after)
+    assert after > -500

@@ -154,7 +154,9 @@ class KnowledgeRegularizer(nn.Module):
     @property
     def prior_tensors(self) -> list[th.Tensor]:
         """θᴷ, one tensor per regularized parameter."""
-        return [getattr(self, f"theta_k_{index}") for index in range(len(self.param_names))]
+        # Straight from the buffer dict (read every training step; nn.Module.__getattr__ is slower).
+        buffers = self._buffers
+        return [buffers[f"theta_k_{index}"] for index in range(len(self.param_names))]  # type: ignore[misc]
 
     def prior_state_dict(self) -> dict[str, th.Tensor]:
         """θᴷ by parameter name."""
@@ -170,6 +172,33 @@ class KnowledgeRegularizer(nn.Module):
             raise ValueError(f"Expected {len(self.param_names)} parameters, got {len(params)}")
         diffs = th._foreach_sub(params, self.prior_tensors)
         return th.stack([diff.square().sum() for diff in diffs]).sum()
+
+    @th.no_grad()
+    def add_penalty_grad_(self, params: list[th.Tensor], coef: float) -> th.Tensor:
+        """
+        Add the penalty's gradient ``2λ · (θ − θᴷ)`` to each parameter's ``.grad``, in place.
+
+        The same gradient as ``forward(params, coef)[0].backward()`` (up to rounding), in three
+        multi-tensor ops instead of an autograd graph of about twenty nodes: the fast training step
+        of issue 4 calls it right after the actor's backward pass. With ``coef == 0`` only the
+        distance is computed (for logging).
+
+        :param params: the network's current parameters, in ``param_names`` order
+        :param coef: λ
+        :return: ``‖θ − θᴷ‖₂`` (so the penalty is ``λ · distance²``)
+        """
+        if len(params) != len(self.param_names):
+            raise ValueError(f"Expected {len(self.param_names)} parameters, got {len(params)}")
+        diffs = th._foreach_sub(params, self.prior_tensors)
+        distance = th.linalg.vector_norm(th.stack(th._foreach_norm(diffs)))
+        if coef != 0:
+            grads = []
+            for param in params:
+                if param.grad is None:  # a parameter the loss did not reach: its gradient is the penalty's alone
+                    param.grad = th.zeros_like(param)
+                grads.append(param.grad)
+            th._foreach_add_(grads, diffs, alpha=2.0 * coef)
+        return distance
 
     def forward(self, params: list[th.Tensor], coef: float) -> tuple[th.Tensor, th.Tensor]:
         """

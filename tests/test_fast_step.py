@@ -1,0 +1,304 @@
+"""The fast training step of KRegDDPG (issue 4): same update as the stock step, exact mode, bf16, NaN checks.
+
+No timings here: benchmarks/bench_train_step.py measures speed; these tests check correctness only.
+"""
+
+import copy
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import DDPG
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.noise import NormalActionNoise
+from torch import nn
+from torch.nn import functional as F
+
+from sb3_kreg import KRegDDPG
+from sb3_kreg.common.errors import NonFiniteError
+from sb3_kreg.common.fast import FusedAdamStepper, MLPKernel, sample_plain_replay, soft_update_
+
+NET = {"net_arch": [16, 16]}
+TINY = {"learning_starts": 100, "batch_size": 32, "seed": 3}
+
+
+@pytest.fixture(scope="module")
+def prior_model():
+    return DDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, seed=11)
+
+
+def _noise():
+    return NormalActionNoise(np.zeros(1), 0.1 * np.ones(1))
+
+
+def _copy_state(source, target):
+    """Give ``target`` the networks, optimizer states, buffer and counters of ``source`` (deep copies)."""
+    target.policy.load_state_dict(source.policy.state_dict())
+    for name in ("actor", "critic"):
+        getattr(target, name).optimizer.load_state_dict(copy.deepcopy(getattr(source, name).optimizer.state_dict()))
+    target._set_optimizer_kernels()  # load_state_dict restores the source's kernel choice
+    target.replay_buffer = copy.deepcopy(source.replay_buffer)
+    target._n_updates, target.num_timesteps = source._n_updates, source.num_timesteps
+    target._current_progress_remaining = source._current_progress_remaining
+    target.set_logger(configure(None, [""]))
+
+
+def _assert_same_state(reference, model, rtol=1e-5, atol=1e-6):
+    for (name, a), (_, b) in zip(reference.policy.state_dict().items(), model.policy.state_dict().items(), strict=True):
+        th.testing.assert_close(b, a, rtol=rtol, atol=atol, msg=lambda m, name=name: f"{name}: {m}")
+    for net in ("actor", "critic"):
+        ref_opt, opt = getattr(reference, net).optimizer, getattr(model, net).optimizer
+        for p_ref, p in zip(ref_opt.param_groups[0]["params"], opt.param_groups[0]["params"], strict=True):
+            for key in ("exp_avg", "exp_avg_sq"):
+                th.testing.assert_close(opt.state[p][key], ref_opt.state[p_ref][key], rtol=rtol, atol=atol)
+            assert opt.state[p]["step"].item() == ref_opt.state[p_ref]["step"].item()
+
+
+@pytest.mark.parametrize(
+    ("policy_kwargs", "kernels"),
+    [(NET, True), ({**NET, "activation_fn": nn.Tanh}, True), ({**NET, "activation_fn": nn.ELU}, False)],
+    ids=["relu-kernels", "tanh-kernels", "elu-autograd"],
+)
+@pytest.mark.parametrize(("critic_loss", "kreg_coef"), [("mse", 0.0), ("huber", 0.0), ("huber", 0.5)])
+def test_fast_update_matches_stock_update(prior_model, policy_kwargs, kernels, critic_loss, kreg_coef):
+    """From identical state and batch, one fast update equals the stock-style (exact) one up to rounding."""
+    prior = prior_model if policy_kwargs is NET else None
+    if prior is None and kreg_coef > 0:
+        prior = DDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=policy_kwargs, seed=11)
+    kwargs = {"policy_kwargs": policy_kwargs, "critic_loss": critic_loss, "kreg_coef": kreg_coef, "prior": prior}
+    reference = KRegDDPG("MlpPolicy", "Pendulum-v1", exact=True, action_noise=_noise(), **kwargs, **TINY)
+    fast = KRegDDPG("MlpPolicy", "Pendulum-v1", **kwargs, **TINY)
+    assert (fast._kernels is not None) == kernels
+    assert fast.actor.optimizer.param_groups[0]["fused"] and not reference.actor.optimizer.param_groups[0]["fused"]
+    reference.learn(150)  # some updates, so the Adam moments are not zero
+    _copy_state(reference, fast)
+    for _ in range(3):
+        state = np.random.get_state()
+        reference.train(1, TINY["batch_size"])
+        np.random.set_state(state)  # the same batch
+        fast.train(1, TINY["batch_size"])
+        _assert_same_state(reference, fast)
+    for key in ("train/critic_loss", "train/actor_loss", *(("train/kreg_loss",) if kreg_coef else ())):
+        assert fast.logger.name_to_value[key] == pytest.approx(reference.logger.name_to_value[key], rel=1e-4)
+
+
+def test_fast_training_tracks_stock_training_for_a_while():
+    """Whole learn() calls: same batches and noise, so the runs agree until rounding differences grow."""
+    models = []
+    for exact in (True, False):
+        model = KRegDDPG(
+            "MlpPolicy", "Pendulum-v1", policy_kwargs=NET, kreg_coef=0.0, exact=exact, action_noise=_noise(), **TINY
+        )
+        models.append(model.learn(130))
+    _assert_same_state(*models, rtol=1e-4, atol=1e-5)
+
+
+def test_exact_with_kreg_coef_zero_and_mse_is_stock_ddpg_bitwise():
+    kwargs = {"policy_kwargs": NET, **TINY, "seed": 7}
+    stock = DDPG("MlpPolicy", "Pendulum-v1", action_noise=_noise(), **kwargs).learn(400)
+    ours = KRegDDPG(
+        "MlpPolicy", "Pendulum-v1", kreg_coef=0.0, critic_loss="mse", exact=True, action_noise=_noise(), **kwargs
+    ).learn(400)
+    for (name, a), (_, b) in zip(stock.policy.state_dict().items(), ours.policy.state_dict().items(), strict=True):
+        assert th.equal(a, b), name
+    for net in ("actor", "critic"):
+        ref, opt = getattr(stock, net).optimizer, getattr(ours, net).optimizer
+        for p_ref, p in zip(ref.param_groups[0]["params"], opt.param_groups[0]["params"], strict=True):
+            assert th.equal(ref.state[p_ref]["exp_avg_sq"], opt.state[p]["exp_avg_sq"])
+
+
+def test_fast_actions_match_stock_action_selection():
+    model = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, kreg_coef=0.0, **TINY)
+    model.learn(120)
+    noise = NormalActionNoise(np.zeros(1), 0.1 * np.ones(1))
+    state = np.random.get_state()
+    action, buffer_action = model._sample_action(0, noise)
+    np.random.set_state(state)
+    stock_action, stock_buffer_action = DDPG._sample_action(model, 0, noise)
+    np.testing.assert_allclose(action, stock_action, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(buffer_action, stock_buffer_action, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_lean_replay_sample_is_sb3_sample(n_envs):
+    env = make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0)
+    model = KRegDDPG("MlpPolicy", env, policy_kwargs=NET, kreg_coef=0.0, learning_starts=200, seed=0)
+    model.learn(200)
+    model.replay_buffer.timeouts[:5] = 1.0
+    state = np.random.get_state()
+    ours = sample_plain_replay(model.replay_buffer, 64)
+    np.random.set_state(state)
+    theirs = model.replay_buffer.sample(64)
+    for name, a, b in zip(theirs._fields, ours, theirs, strict=True):
+        if b is not None:
+            assert th.equal(a, b), name
+
+
+@pytest.mark.parametrize("activation", [nn.ReLU, nn.Tanh])
+@pytest.mark.parametrize("squash", [False, True])
+def test_mlp_kernel_matches_autograd(activation, squash):
+    th.manual_seed(0)
+    layers = [nn.Linear(5, 8), activation(), nn.Linear(8, 6), activation(), nn.Linear(6, 3)]
+    net = nn.Sequential(*layers, *([nn.Tanh()] if squash else []))
+    kernel = MLPKernel.of(net)
+    assert kernel is not None and kernel.squash == squash
+    x = th.randn(10, 5, requires_grad=True)
+    out = net(x)
+    upstream = th.randn_like(out)
+    reference = th.autograd.grad(out, [x, *net.parameters()], upstream)
+    inputs: list[th.Tensor] = []
+    weights = kernel.weights()
+    ours = kernel.forward(x.detach(), weights, inputs)
+    th.testing.assert_close(ours, out.detach())
+    grads, grad_input = kernel.backward(upstream, ours, inputs, weights, input_columns=slice(2, None))
+    th.testing.assert_close(grad_input, reference[0][:, 2:])
+    for a, b in zip(grads, reference[1:], strict=True):
+        th.testing.assert_close(a, b)
+    assert MLPKernel.of(nn.Sequential(nn.Linear(2, 2), nn.ELU(), nn.Linear(2, 1))) is None
+    assert MLPKernel.of(nn.Sequential(nn.Linear(2, 2), nn.Dropout(), nn.Linear(2, 1))) is None
+
+
+def test_fused_adam_stepper_matches_optimizer_step():
+    th.manual_seed(0)
+    params = [nn.Parameter(th.randn(4, 3)), nn.Parameter(th.randn(3))]
+    twins = [nn.Parameter(p.detach().clone()) for p in params]
+    reference = th.optim.Adam(twins, lr=1e-2, fused=True)
+    optimizer = th.optim.Adam(params, lr=1e-2, fused=True)
+    stepper = FusedAdamStepper(optimizer)
+    for step in range(5):
+        grads = [th.randn_like(p) for p in params]
+        for p, t, g in zip(params, twins, grads, strict=True):
+            p.grad, t.grad = g.clone(), g.clone()
+        if step == 3:  # a reload replaces the state: the stepper must notice
+            optimizer.load_state_dict(copy.deepcopy(optimizer.state_dict()))
+        stepper.step()
+        reference.step()
+        for p, t in zip(params, twins, strict=True):
+            th.testing.assert_close(p, t, rtol=0, atol=0)
+
+
+def test_soft_update_matches_polyak():
+    from stable_baselines3.common.utils import polyak_update
+
+    sources = [th.randn(5, 4), th.randn(4)]
+    targets, stock = [th.randn(5, 4), th.randn(4)], None
+    stock = [t.clone() for t in targets]
+    soft_update_(targets, sources, 0.05)
+    polyak_update(sources, stock, 0.05)
+    for a, b in zip(targets, stock, strict=True):
+        th.testing.assert_close(a, b)
+
+
+def test_save_load_keeps_exact_and_precision(prior_model, tmp_path):
+    model = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, prior=prior_model, precision="bf16", **TINY)
+    model.learn(150)
+    model.save(tmp_path / "fast.zip")
+    loaded = KRegDDPG.load(tmp_path / "fast.zip", env=gym.make("Pendulum-v1"))
+    assert (loaded.exact, loaded.precision) == (False, "bf16")
+    assert loaded.actor.optimizer.param_groups[0]["fused"] and loaded._kernels is not None
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(8, 3)).astype(np.float32)
+    assert np.array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    before = [p.detach().clone() for p in loaded.actor.parameters()]
+    loaded.learn(50, reset_num_timesteps=False)
+    assert any(not th.equal(a, b) for a, b in zip(before, loaded.actor.parameters(), strict=True))
+
+    # A fast model loaded as exact runs the stock optimizer again, and the other way round.
+    as_exact = KRegDDPG.load(tmp_path / "fast.zip", custom_objects={"exact": True, "precision": "float32"})
+    assert as_exact.exact and not as_exact.actor.optimizer.param_groups[0]["fused"] and as_exact._kernels is None
+    as_exact.save(tmp_path / "exact.zip")
+    assert KRegDDPG.load(tmp_path / "exact.zip", custom_objects={"exact": False}).actor.optimizer.param_groups[0][
+        "fused"
+    ]
+
+
+def test_bf16_runs_and_follows_the_float32_update(prior_model):
+    kwargs = {"policy_kwargs": NET, "prior": prior_model, "action_noise": _noise(), **TINY}
+    reference = KRegDDPG("MlpPolicy", "Pendulum-v1", **kwargs)
+    bf16 = KRegDDPG("MlpPolicy", "Pendulum-v1", precision="bf16", **kwargs)
+    reference.learn(200)
+    _copy_state(reference, bf16)
+    start = [p.detach().clone() for p in reference.policy.parameters()]
+    state = np.random.get_state()
+    reference.train(5, TINY["batch_size"])
+    np.random.set_state(state)
+    bf16.train(5, TINY["batch_size"])
+    for s, a, b in zip(start, reference.policy.parameters(), bf16.policy.parameters(), strict=True):
+        assert th.isfinite(b).all()
+        step_ref, step_bf16 = (a - s).flatten(), (b - s).flatten()
+        if step_ref.norm() > 1e-6:
+            assert F.cosine_similarity(step_ref, step_bf16, dim=0) > 0.9
+    bf16.learn(100, reset_num_timesteps=False)
+    assert np.isfinite(bf16.logger.name_to_value["train/critic_loss"])
+
+
+def _poison_reward(model):
+    model.replay_buffer.rewards[:] = np.nan
+
+
+def _poison_actor(model):
+    with th.no_grad():
+        next(model.actor.parameters()).fill_(float("inf"))
+
+
+def _poison_prior(model):
+    model.kreg.prior_tensors[0].fill_(float("inf"))
+
+
+@pytest.mark.parametrize("exact", [False, True])
+@pytest.mark.parametrize(
+    ("poison", "quantity", "unchanged"),
+    [
+        (_poison_reward, "critic loss", ("critic", "actor", "actor_target", "critic_target")),
+        (_poison_actor, "actor loss", ("actor", "actor_target", "critic_target")),
+        (_poison_prior, "kreg loss", ("actor", "actor_target", "critic_target")),
+    ],
+)
+def test_non_finite_loss_raises_before_the_step(prior_model, exact, poison, quantity, unchanged):
+    model = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, prior=prior_model, exact=exact, **TINY)
+    model.learn(150)
+    poison(model)
+    before = {name: copy.deepcopy(getattr(model, name).state_dict()) for name in unchanged}
+    with pytest.raises(NonFiniteError, match=quantity) as info:
+        model.train(1, TINY["batch_size"])
+    error = info.value
+    assert isinstance(error, FloatingPointError)
+    assert f"gradient update {error.n_updates}" in str(error) and f"num_timesteps={model.num_timesteps}" in str(error)
+    assert error.n_updates == model._n_updates and error.num_timesteps == model.num_timesteps
+    for name, state in before.items():
+        for key, value in getattr(model, name).state_dict().items():
+            assert th.equal(value, state[key]), f"{name}.{key} changed"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        ({"exact": 1}, TypeError, "exact"),
+        ({"precision": "fp16"}, ValueError, "'fp16'"),
+        ({"exact": True, "precision": "bf16"}, ValueError, "bf16"),
+    ],
+)
+def test_bad_fast_step_arguments_are_named(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, **kwargs)
+
+
+def test_denormals_are_flushed_only_inside_the_fast_step():
+    from sb3_kreg.common.fast import _denormals_flushed, flush_denormals
+
+    seen = []
+    model = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, kreg_coef=0.0, **TINY)
+    original = model._kernel_update
+    model._kernel_update = lambda *args: (seen.append(_denormals_flushed()), original(*args))[1]
+    model.learn(110)
+    assert seen and all(seen) and not _denormals_flushed()
+    with flush_denormals(), flush_denormals():  # nested: the outer state is kept
+        assert _denormals_flushed()
+    assert not _denormals_flushed()
+    exact = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, kreg_coef=0.0, exact=True, **TINY)
+    original_exact = exact._exact_update
+    exact._exact_update = lambda *args: (seen.append(_denormals_flushed()), original_exact(*args))[1]
+    seen.clear()
+    exact.learn(110)
+    assert seen and not any(seen)
