@@ -510,16 +510,24 @@ class EpochEnd(BaseCallback):
         self.name = name
         self.echo = echo
         self.checkpointed_epoch = -1
+        self.best_checked_epoch = -1
         self.last_checkpoint: Checkpoint | None = None
         self._start_time = 0.0
         self._start_steps = 0
 
     def _on_training_start(self) -> None:
         self.checkpointed_epoch = self.score_callback.epoch
+        self.best_checked_epoch = self.score_callback.epoch
         self._start_time = time.perf_counter()
         self._start_steps = self.num_timesteps
 
     def _on_step(self) -> bool:
+        # Runs right after the score callback in the same step, before the step's gradient update: the
+        # model now is exactly the policy that was just scored, so that is the one kept as the best.
+        epoch = self.score_callback.epoch
+        if epoch != self.best_checked_epoch:
+            self.best_checked_epoch = epoch
+            self._keep_best(epoch)
         return True
 
     def _on_rollout_start(self) -> None:
@@ -527,7 +535,6 @@ class EpochEnd(BaseCallback):
         if epoch != self.checkpointed_epoch:
             self.checkpointed_epoch = epoch
             self.last_checkpoint = write_checkpoint(self.model, self.run_dir, epoch)
-            self._keep_best(epoch)
             self._progress(epoch)
 
     def _on_training_end(self) -> None:

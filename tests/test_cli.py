@@ -50,13 +50,16 @@ def test_train_writes_the_run_folder(trained):
     assert done["epochs"] == 3 and done["num_timesteps"] == 600 and done["replay_buffer_size"] == 600
 
 
-def test_train_keeps_the_best_model(trained):
+def test_train_keeps_the_best_model(trained, capsys):
     rows = score_rows(trained)
     best_row = max(rows, key=lambda row: (float(row["score_mean"]), float(row["score_min"])))
     best = json.loads((trained / "best.json").read_text())
     assert best["epoch"] == int(best_row["epoch"]) and best["score_mean"] == float(best_row["score_mean"])
     model = load_model(trained / "best_model.zip")
     assert model.num_timesteps == best["num_timesteps"] == int(best_row["timesteps"])
+    # the kept model is the very policy that was scored (not one gradient step later)
+    assert main(["evaluate", str(trained / "best_model.zip"), "--n_eval_episodes", "2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["score_mean"] == pytest.approx(best["score_mean"], abs=1e-9)
 
 
 def test_train_progress_and_rerun(tmp_path, capsys):
