@@ -4,13 +4,16 @@ PYTHON ?= python3
 BIN := $(VENV)/bin
 # The CPU wheel of torch, installed before anything else: an unpinned torch pulls a multi-GB CUDA build.
 TORCH_PIN ?= torch==2.13.0
+# Where that wheel comes from: empty = pip's configuration (on this project's machines, a local CPU wheel).
+# Elsewhere on Linux use TORCH_INDEX=https://download.pytorch.org/whl/cpu, or PyPI's default build is CUDA.
+TORCH_INDEX ?=
 
 .PHONY: setup run test lint format typecheck pytest docs slow results fig2 fig3 fig4 clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q $(TORCH_PIN)
+	$(BIN)/python -m pip install -q $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX)) $(TORCH_PIN)
 	$(BIN)/python -m pip install -q -e ".[tests,docs]"
 	touch $@
 

@@ -8,8 +8,9 @@ Run folder layout (``<run_dir>/``):
 - ``checkpoints/epoch-<k>/``: ``model.zip``, ``replay_buffer.pkl`` and ``state.json`` after epoch ``k``; only
   the latest complete one is kept. The replay buffer is deleted once the run is done.
 - ``final_model.zip``: the model after the last epoch.
-- ``best_model.zip`` and ``best.json``: the model after the epoch with the highest ``score_mean`` so far
-  (ties: the higher ``score_min``), as SB3's ``EvalCallback`` keeps one; ``best.json`` says which epoch.
+- ``best_model.zip`` and ``best.json``: the policy scored best so far (highest ``score_mean``, ties: the
+  higher ``score_min``), as SB3's ``EvalCallback`` keeps one; ``best.json`` says which epoch. It is saved
+  the moment it is scored, and becomes ``best_model.zip`` once that epoch's checkpoint exists.
 - ``done``: written last (JSON: epochs, timesteps, final score, wall time); a folder with it is finished.
 - ``.lock``: held (``flock``) by the process training the run; a second process refuses to start.
 - ``train.log``: the run's console output, when a sweep runs it.
@@ -76,6 +77,9 @@ DONE = "done"
 FINAL_MODEL = "final_model.zip"
 BEST_MODEL = "best_model.zip"
 BEST = "best.json"
+# The best model of an epoch waits here until that epoch's checkpoint exists (see promote_best).
+BEST_PENDING_MODEL = ".best_model.pending.zip"
+BEST_PENDING = ".best.pending.json"
 
 
 class RunBusyError(RuntimeError):
@@ -535,27 +539,34 @@ class EpochEnd(BaseCallback):
         if epoch != self.checkpointed_epoch:
             self.checkpointed_epoch = epoch
             self.last_checkpoint = write_checkpoint(self.model, self.run_dir, epoch)
+            promote_best(self.run_dir, epoch)
             self._progress(epoch)
 
     def _on_training_end(self) -> None:
         self._on_rollout_start()  # the last epoch: no rollout follows, the last gradient steps are done
 
     def _keep_best(self, epoch: int) -> None:
-        """Save ``best_model.zip`` when this epoch's score beats every earlier one of the run."""
+        """Keep this epoch's model as the best candidate when its score beats every earlier epoch's.
+
+        The candidate is promoted to ``best_model.zip`` only once the epoch's checkpoint is written
+        (:func:`promote_best`): a kill before that drops the epoch on resume, and its candidate with it.
+        """
         header, rows = _read_scores(self.run_dir / SCORES)
         if not rows:
             return
         row = {key: float(value) for key, value in zip(header, rows[-1], strict=True)}
         rank = (row["score_mean"], row["score_min"])
-        best_path = self.run_dir / BEST
-        if best_path.is_file():
-            best = json.loads(best_path.read_text())
-            if rank <= (best["score_mean"], best["score_min"]):
-                return
-        atomic_write(self.run_dir / BEST_MODEL, self.model.save)
+        if not all(np.isfinite(rank)):
+            return
+        for path in (self.run_dir / BEST, self.run_dir / BEST_PENDING):
+            if path.is_file():
+                best = json.loads(path.read_text())
+                if rank <= (best["score_mean"], best["score_min"]):
+                    return
+        atomic_write(self.run_dir / BEST_PENDING_MODEL, self.model.save)
         best = {"epoch": epoch, "num_timesteps": int(self.num_timesteps)}
         best.update({key: row[key] for key in ("score_mean", "score_min", "score_max")})
-        atomic_write_text(best_path, json.dumps(best, indent=1) + "\n")
+        atomic_write_text(self.run_dir / BEST_PENDING, json.dumps(best, indent=1) + "\n")
 
     def _progress(self, epoch: int) -> None:
         if self.echo is None:
@@ -572,6 +583,30 @@ class EpochEnd(BaseCallback):
             f"{speed:.1f} steps/s | score {score.get('score_mean', nan):.3f} "
             f"[{score.get('score_min', nan):.3f}, {score.get('score_max', nan):.3f}] | ETA {_duration(eta)}"
         )
+
+
+def promote_best(run_dir: Path, checkpoint_epoch: int) -> None:
+    """Make the pending best model (if any) ``best_model.zip``, once its epoch is checkpointed.
+
+    A candidate from an epoch after ``checkpoint_epoch`` belongs to a stretch that a resume trains again:
+    it is dropped. The model is moved before its record, so a kill between the two renames is finished
+    by the next call (on resume).
+
+    :param run_dir: the run folder.
+    :param checkpoint_epoch: the epoch of the latest complete checkpoint.
+    """
+    pending, pending_model = run_dir / BEST_PENDING, run_dir / BEST_PENDING_MODEL
+    if not pending.is_file():
+        pending_model.unlink(missing_ok=True)
+        return
+    if json.loads(pending.read_text())["epoch"] > checkpoint_epoch:
+        pending_model.unlink(missing_ok=True)
+        pending.unlink()
+        return
+    if pending_model.is_file():
+        os.replace(pending_model, run_dir / BEST_MODEL)
+    os.replace(pending, run_dir / BEST)
+    fsync_dir(run_dir)
 
 
 def _resume_seed(seed: int, epoch: int) -> int:
@@ -603,7 +638,7 @@ def train_run(prepared: PreparedRun, name: str | None = None, echo: Callable[[st
             raise RunBusyError(f"run {str(run_dir)!r} changed while it was being prepared; start it again")
         _clean_checkpoints(run_dir, checkpoint)
         if checkpoint is None:
-            for stale in (SCORES, FINAL_MODEL, BEST_MODEL, BEST):
+            for stale in (SCORES, FINAL_MODEL, BEST_MODEL, BEST, BEST_PENDING_MODEL, BEST_PENDING):
                 (run_dir / stale).unlink(missing_ok=True)
             shutil.rmtree(run_dir / "tb", ignore_errors=True)
             if not (run_dir / CONFIG).is_file():
@@ -621,6 +656,7 @@ def train_run(prepared: PreparedRun, name: str | None = None, echo: Callable[[st
                 say(f"[{name}] replay buffer filled with {spec.hyperparams['demonstrations']} demonstration steps")
         else:
             _truncate_scores(run_dir, checkpoint.epoch)
+            promote_best(run_dir, checkpoint.epoch)
             model.load_replay_buffer(checkpoint.replay_buffer)  # type: ignore[attr-defined]
             model.set_random_seed(_resume_seed(spec.seed, checkpoint.epoch))
             say(

@@ -174,6 +174,7 @@ def test_bad_hyperparams_files(tmp_path, capsys):
 
 
 def test_main_job_without_shipped_prior(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(prior_module, "SHIPPED_PRIORS_DIR", tmp_path / "no-priors")
     monkeypatch.chdir(tmp_path)
     assert main(["train"]) == 2
     err = capsys.readouterr().err
@@ -378,3 +379,21 @@ def test_export_prior_writes_weights_and_provenance(trained, tmp_path, capsys, m
     model = KRegDDPG("MlpPolicy", PENDULUM, prior="tiny-prior", policy_kwargs={"net_arch": [16]})
     assert model.prior_info["sha256"] == record["sha256"]
     assert main([*args[:2], "--name", "../bad", "--output", str(out)]) == 2
+
+
+def test_best_candidate_after_the_checkpoint_is_dropped_on_resume(tmp_path):
+    from sb3_kreg.runner import BEST, BEST_MODEL, BEST_PENDING, BEST_PENDING_MODEL, promote_best
+
+    (tmp_path / BEST).write_text(json.dumps({"epoch": 2, "score_mean": 0.5, "score_min": 0.1}))
+    (tmp_path / BEST_MODEL).write_text("epoch 2 model")
+    (tmp_path / BEST_PENDING).write_text(json.dumps({"epoch": 4, "score_mean": 0.9, "score_min": 0.2}))
+    (tmp_path / BEST_PENDING_MODEL).write_text("epoch 4 model")
+    promote_best(tmp_path, checkpoint_epoch=3)  # epoch 4 is trained again after the resume
+    assert json.loads((tmp_path / BEST).read_text())["epoch"] == 2
+    assert (tmp_path / BEST_MODEL).read_text() == "epoch 2 model"
+    assert not (tmp_path / BEST_PENDING).exists() and not (tmp_path / BEST_PENDING_MODEL).exists()
+    (tmp_path / BEST_PENDING).write_text(json.dumps({"epoch": 3, "score_mean": 0.9, "score_min": 0.2}))
+    (tmp_path / BEST_PENDING_MODEL).write_text("epoch 3 model")
+    promote_best(tmp_path, checkpoint_epoch=3)
+    assert json.loads((tmp_path / BEST).read_text())["epoch"] == 3
+    assert (tmp_path / BEST_MODEL).read_text() == "epoch 3 model"

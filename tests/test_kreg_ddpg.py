@@ -168,3 +168,17 @@ def test_learns_pendulum():
     after, _ = evaluate_policy(model, eval_env, n_eval_episodes=5)
     assert after > before + 500, (before, after)
     assert after > -500
+
+
+def test_load_with_new_kreg_coef_takes_effect(prior_model, tmp_path):
+    model = KRegDDPG("MlpPolicy", "Pendulum-v1", prior=prior_model, kreg_coef=0.1, **TINY)
+    model.save(tmp_path / "m.zip")
+    loaded = KRegDDPG.load(tmp_path / "m.zip", env=gym.make("Pendulum-v1"), kreg_coef=0.0)
+    assert loaded.kreg_coef_schedule(1.0) == 0.0
+    loaded.learn(150)
+    assert loaded.logger.name_to_value["train/kreg_coef"] == 0.0
+
+
+def test_schedule_that_turns_on_later_needs_a_prior():
+    with pytest.raises(ValueError, match="needs a prior"):
+        KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=lambda p: 0.1 * (1 - p), **TINY)

@@ -190,6 +190,9 @@ class KRegDDPG(DDPG):
 
     def _setup_model(self) -> None:
         super()._setup_model()
+        # Rebuilt here, not only in __init__, so that ``KRegDDPG.load(path, kreg_coef=...)`` takes effect
+        # (SB3 rebuilds its learning-rate schedule the same way).
+        self.kreg_coef_schedule = make_kreg_coef_schedule(self.kreg_coef)
         if self._prior_source is not None:
             theta_k = check_prior_fits(self._prior_source, self.actor, self.observation_space, self.action_space)
             self.kreg = KnowledgeRegularizer(theta_k, list(theta_k)).to(self.device)
@@ -202,7 +205,9 @@ class KRegDDPG(DDPG):
         elif self.prior_info is not None:
             # Loading a saved model: θᴷ is copied in from its state dict right after this.
             self.kreg = KnowledgeRegularizer.like(self.actor).to(self.device)
-        if self.kreg is None and evaluate_kreg_coef(self.kreg_coef_schedule, 1.0) > 0:
+        if self.kreg is None and any(
+            evaluate_kreg_coef(self.kreg_coef_schedule, progress) > 0 for progress in (1.0, 0.75, 0.5, 0.25, 0.0)
+        ):
             raise ValueError(
                 f"kreg_coef={self.kreg_coef!r} needs a prior: pass prior=... or kreg_coef=0 to train without one"
             )
