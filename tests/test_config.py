@@ -163,7 +163,8 @@ def test_cross_key_checks():
         check_hyperparams("kreg_ddpg", {**TINY, "score": "nope"}, PENDULUM)
 
 
-def test_missing_prior_file_and_shipped_name(tmp_path):
+def test_missing_prior_file_and_shipped_name(tmp_path, monkeypatch):
+    monkeypatch.setattr(prior_module, "SHIPPED_PRIORS_DIR", tmp_path / "no-priors")
     with pytest.raises(ConfigError, match=r"prior file '.*missing.zip' does not exist"):
         check_hyperparams("kreg_ddpg", {**TINY, "prior": str(tmp_path / "missing.zip")}, PENDULUM)
     with pytest.raises(ConfigError, match=r"shipped prior 'walker-original-mass' is not installed"):
@@ -290,7 +291,8 @@ def test_fig2_arms_are_the_paper_lambdas(shipped_walker_priors):
     assert fig3.spec("kreg-0.1", 0).hyperparams["prior"] == "walker-half-mass"
 
 
-def test_shipped_experiments_need_the_shipped_priors():
+def test_shipped_experiments_need_the_shipped_priors(tmp_path, monkeypatch):
+    monkeypatch.setattr(prior_module, "SHIPPED_PRIORS_DIR", tmp_path / "no-priors")
     with pytest.raises(ConfigError, match="walker-original-mass' is not installed"):
         load_experiment("fig2").runs("cpu")
 

@@ -184,3 +184,23 @@ def test_check_prior_fits_casts_dtype(source_model):
         prior, source_model.policy.actor, source_model.observation_space, source_model.action_space
     )
     assert all(t.dtype == th.float32 for t in fitted.values())
+
+
+def test_shipped_priors_load_by_name_and_fit_the_walker():
+    from sb3_kreg import shipped_priors
+
+    assert {"walker-original-mass", "walker-half-mass"} <= set(shipped_priors())
+    for name in ("walker-original-mass", "walker-half-mass"):
+        prior = load_prior(name)
+        record = json.loads((prior_module_dir() / f"{name}.json").read_text())
+        assert prior.sha256 == record["sha256"]
+        model = KRegDDPG(
+            "MlpPolicy", "sb3_kreg/BipedalWalkerHalfMass-v0", prior=name, policy_kwargs={"net_arch": [400, 300]}
+        )
+        assert model.prior_info["sha256"] == record["sha256"]
+
+
+def prior_module_dir():
+    from sb3_kreg.common.prior import SHIPPED_PRIORS_DIR
+
+    return SHIPPED_PRIORS_DIR

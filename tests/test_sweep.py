@@ -15,6 +15,7 @@ import pytest
 import yaml
 from _tiny import files_under, score_rows, write_pendulum_prior, write_tiny_experiment
 
+import sb3_kreg.common.prior as prior_module
 from sb3_kreg.cli import main
 from sb3_kreg.runner import is_finished, latest_checkpoint
 
@@ -115,7 +116,7 @@ def test_sweep_killed_mid_way_resumes(tmp_path):
     assert "resuming after epoch" in (second / "train.log").read_text()
 
 
-def test_sweep_bad_inputs_write_nothing(tmp_path, capsys):
+def test_sweep_bad_inputs_write_nothing(tmp_path, capsys, monkeypatch):
     root = tmp_path / "sweep"
     missing = write_tiny_experiment(tmp_path, tmp_path / "no-such-prior.zip")
     assert main(["sweep", str(missing), "--root", str(root)]) == 2
@@ -129,7 +130,8 @@ def test_sweep_bad_inputs_write_nothing(tmp_path, capsys):
     assert "unknown preset 'gpu'" in capsys.readouterr().err
     assert main(["sweep", "fig9", "--root", str(root)]) == 2
     assert "experiment 'fig9' not found" in capsys.readouterr().err
-    assert main(["sweep", "fig2", "--root", str(root)]) == 2  # the shipped prior is not installed yet
+    monkeypatch.setattr(prior_module, "SHIPPED_PRIORS_DIR", tmp_path / "no-priors")  # as if not installed
+    assert main(["sweep", "fig2", "--root", str(root)]) == 2
     assert "walker-original-mass' is not installed" in capsys.readouterr().err
     assert not root.exists()
 
