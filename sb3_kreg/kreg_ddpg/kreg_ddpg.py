@@ -402,6 +402,17 @@ class KRegDDPG(DDPG):
         # Gradients for the actor's parameters only. Stock DDPG also computes the critic's weight gradients
         # here (a third of this backward's matrix work) and discards them at the next critic zero_grad.
         actor_loss.backward(inputs=self._actor_params)
+        kreg_loss_value, distance_value = self._finish_actor_update(kreg_coef)
+        soft_update_(self.critic_batch_norm_stats_target, self.critic_batch_norm_stats, 1.0)
+        soft_update_(self.actor_batch_norm_stats_target, self.actor_batch_norm_stats, 1.0)
+        return critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
+
+    def _finish_actor_update(self, kreg_coef: float) -> tuple[float | None, float | None]:
+        """Add the regularizer's gradient to the actor's, step the actor, Polyak-update both targets.
+
+        :param kreg_coef: λ
+        :return: the regularizer's loss and ‖θ − θᴷ‖₂ (``None`` without a prior)
+        """
         kreg_loss_value = distance_value = None
         if self.kreg is not None:
             # Eq. (5): J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², in the same gradient step: its gradient 2λ(θ − θᴷ) is
@@ -410,12 +421,9 @@ class KRegDDPG(DDPG):
             kreg_loss_value = kreg_coef * distance_value**2
             self._check_finite("kreg loss", kreg_loss_value)
         self._actor_stepper.step()
-
         soft_update_(self._critic_target_params, self._critic_params, self.tau)
         soft_update_(self._actor_target_params, self._actor_params, self.tau)
-        soft_update_(self.critic_batch_norm_stats_target, self.critic_batch_norm_stats, 1.0)
-        soft_update_(self.actor_batch_norm_stats_target, self.actor_batch_norm_stats, 1.0)
-        return critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
+        return kreg_loss_value, distance_value
 
     def _features(self, obs: th.Tensor) -> th.Tensor:
         """What the actor's and critic's ``FlattenExtractor`` make of an observation batch."""
@@ -503,17 +511,7 @@ class KRegDDPG(DDPG):
         assert grad_pi is not None
         grads, _ = actor.backward(grad_pi, pi, actor_inputs, actor_weights)
         _set_grads(actor.parameters, grads)
-        kreg_loss_value = distance_value = None
-        if self.kreg is not None:
-            # Eq. (5): J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², in the same gradient step: 2λ(θ − θᴷ) is added to the
-            # actor's gradient.
-            distance_value = self.kreg.add_penalty_grad_(self._actor_params, kreg_coef).item()
-            kreg_loss_value = kreg_coef * distance_value**2
-            self._check_finite("kreg loss", kreg_loss_value)
-        self._actor_stepper.step()
-
-        soft_update_(self._critic_target_params, self._critic_params, self.tau)
-        soft_update_(self._actor_target_params, self._actor_params, self.tau)
+        kreg_loss_value, distance_value = self._finish_actor_update(kreg_coef)
         return critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
 
     def _sample_action(
