@@ -90,3 +90,24 @@ def score_rows(run_dir: Path) -> list[dict[str, str]]:
 def files_under(folder: Path) -> list[Path]:
     """Every file below a folder (empty if it does not exist)."""
     return sorted(p for p in folder.rglob("*") if p.is_file()) if folder.exists() else []
+
+
+def sigkill_when(argv: list[str], log_path: Path, ready: Any, timeout: float = 120.0) -> None:
+    """Start ``argv``, wait until ``ready()`` holds (it must still be running then), and SIGKILL it."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
+        try:
+            deadline = time.monotonic() + timeout
+            while not ready():
+                assert time.monotonic() < deadline and proc.poll() is None, log_path.read_text()
+                time.sleep(0.05)
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()

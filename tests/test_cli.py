@@ -4,16 +4,21 @@ plot, report, bad configs, the main job's default."""
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import yaml
-from _tiny import PENDULUM, files_under, score_rows, write_pendulum_prior, write_tiny_hyperparams, write_walker_priors
+from _tiny import (
+    PENDULUM,
+    files_under,
+    score_rows,
+    sigkill_when,
+    write_pendulum_prior,
+    write_tiny_hyperparams,
+    write_walker_priors,
+)
 
 import sb3_kreg.common.prior as prior_module
 from sb3_kreg.cli import main
@@ -258,22 +263,12 @@ def test_sigkill_mid_run_resumes_without_duplicate_or_missing_epochs(tmp_path):
     run_dir = tmp_path / "run"
     hyperparams = write_tiny_hyperparams(tmp_path, n_timesteps=3000)
     argv = ["train", "--env", PENDULUM, "--hyperparams", str(hyperparams), "--run_dir", str(run_dir)]
-    log = open(tmp_path / "log.txt", "wb")  # noqa: SIM115
-    proc = subprocess.Popen([sys.executable, "-m", "sb3_kreg", *argv], stdout=log, stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            checkpoint = latest_checkpoint(run_dir)
-            if checkpoint is not None and checkpoint.epoch >= 3:
-                break
-            assert proc.poll() is None, (tmp_path / "log.txt").read_text()
-            time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        log.close()
+
+    def ready() -> bool:
+        checkpoint = latest_checkpoint(run_dir)
+        return checkpoint is not None and checkpoint.epoch >= 3
+
+    sigkill_when([sys.executable, "-m", "sb3_kreg", *argv], tmp_path / "log.txt", ready)
     assert not (run_dir / "done").exists()
     checkpoint = latest_checkpoint(run_dir)
     assert checkpoint is not None

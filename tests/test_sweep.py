@@ -4,16 +4,13 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
-import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
 import yaml
-from _tiny import files_under, score_rows, write_pendulum_prior, write_tiny_experiment
+from _tiny import files_under, score_rows, sigkill_when, write_pendulum_prior, write_tiny_experiment
 
 import sb3_kreg.common.prior as prior_module
 from sb3_kreg.cli import main
@@ -80,20 +77,8 @@ def test_sweep_killed_mid_way_resumes(tmp_path):
     root = tmp_path / "sweep"
     argv = [sys.executable, "-m", "sb3_kreg", "sweep", str(experiment), "--root", str(root), "--jobs", "1"]
     argv += ["--arms", "reference"]
-    log = open(tmp_path / "sweep.log", "wb")  # noqa: SIM115
-    proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT)
     first, second = root / "reference" / "seed-0", root / "reference" / "seed-1"
-    try:
-        deadline = time.monotonic() + 120
-        while not (is_finished(first) and latest_checkpoint(second) is not None):
-            assert time.monotonic() < deadline and proc.poll() is None, (tmp_path / "sweep.log").read_text()
-            time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        log.close()
+    sigkill_when(argv, tmp_path / "sweep.log", lambda: is_finished(first) and latest_checkpoint(second) is not None)
     # The run in progress dies with the sweep: its lock is released.
     deadline = time.monotonic() + 30
     while True:
