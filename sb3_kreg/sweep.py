@@ -112,9 +112,10 @@ def plan_sweep(
     seed_list = list(seeds) if seeds else list(chosen.seeds)
     if any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seed_list):
         raise ConfigError(f"seeds: expected ints >= 0, got {seed_list}")
+    # Seed-major order: a sweep stopped part-way has compared its arms at (nearly) equal repetitions.
     runs = []
-    for arm in arm_names:
-        for seed in seed_list:
+    for seed in seed_list:
+        for arm in arm_names:
             spec = experiment.spec(arm, seed, chosen.name)
             run = SweepRun(arm, seed, spec, root / arm / f"seed-{seed}")
             check_same_spec(spec, run.run_dir)

@@ -151,3 +151,12 @@ def test_sweep_on_ray(tmp_path, capsys):
         run_dir = root / arm / "seed-0"
         assert is_finished(run_dir) and len(score_rows(run_dir)) == 3
         assert (run_dir / "config.yml").is_file() and list((run_dir / "tb").glob("kreg_ddpg_1/events.*"))
+
+
+def test_sweep_runs_seed_major(tmp_path, capsys):
+    """Runs are ordered seed by seed, so a sweep stopped part-way has compared its arms at equal repetitions."""
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path))
+    root = tmp_path / "sweep"
+    assert main(["sweep", str(experiment), "--root", str(root), "--seeds", "0", "1", "--list"]) == 0
+    listed = [line.split()[0] for line in capsys.readouterr().out.splitlines() if "/seed-" in line]
+    assert listed == ["reference/seed-0", "kreg/seed-0", "reference/seed-1", "kreg/seed-1"]

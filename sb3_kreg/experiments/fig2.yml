@@ -11,6 +11,14 @@ algo: kreg_ddpg
 env: sb3_kreg/BipedalWalkerHalfMass-v0
 threshold: 0.9
 reference: reference
+# Fig. 4 from this sweep's runs: the best finished run of each arm (by asymptotic score, as the paper
+# hand-picks one policy per arm), its final model scored on walkers from half to 1.5× the original mass.
+robustness:
+  arms: [reference, kreg-0.1]
+  env: sb3_kreg/BipedalWalkerMass-v0
+  mass_scales: [0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5]
+  n_eval_episodes: 10
+  select: asymptotic
 # Every arm: the walker entry of hyperparams/kreg_ddpg.yml (prior walker-original-mass, λ 0.1, γ 0.99,
 # Huber critic, 10 evaluation episodes per epoch), then the preset's keys, then the arm's keys.
 presets:
@@ -20,15 +28,16 @@ presets:
     arms: [reference, kreg-1, kreg-0.1, kreg-0.01, kreg-0.001, kreg-0.0001]
   cpu:
     description: >
-      the CPU study of docs/results.md: 5 repetitions × 150k steps = 30 epochs of 5000 steps, 10 evaluation
-      episodes per epoch, all 7 arms (fine-tune included). The reference starts to walk on the half-mass
-      walker after ~60k steps here (results/probe), so 150k is about the least budget at which an effect can
-      show. 35 runs × 150k steps: several hours on 2 cores (sweep --jobs 2); runs resume across sessions.
+      the CPU study of docs/results.md: 5 repetitions × 120k steps = 24 epochs of 5000 steps, 10 evaluation
+      episodes per epoch, all 7 arms (fine-tune included), the paper's [400, 300] networks. The reference
+      starts to walk on the half-mass walker after ~60k steps here (results/probe; [64, 64] networks had not
+      started by 90k), so 120k is about the least budget at which an effect can show. One run takes about
+      25 minutes on one core; 35 runs: about 7 hours with sweep --jobs 2, resumable across sessions.
     seeds: 5
     arms: [reference, kreg-1, kreg-0.1, kreg-0.01, kreg-0.001, kreg-0.0001, fine-tune]
     hyperparams:
-      n_timesteps: 150000
-      buffer_size: 150000
+      n_timesteps: 120000
+      buffer_size: 120000
       epoch_steps: 5000
       n_eval_episodes: 10
 arms:

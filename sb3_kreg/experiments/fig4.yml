@@ -18,7 +18,7 @@ reference: reference
 robustness:
   arms: [reference, kreg-0.1]
   env: sb3_kreg/BipedalWalkerMass-v0
-  mass_scales: [0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0]
+  mass_scales: [0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5]
   n_eval_episodes: 10
   select: asymptotic
 presets:
@@ -27,12 +27,14 @@ presets:
     seeds: 10
   cpu:
     description: >
-      Fig. 2's CPU budget for its two arms (5 repetitions × 150k steps, 5000-step epochs, 10 evaluation
-      episodes); the robustness curve scores the selected run of each arm with 10 episodes per mass
+      Fig. 2's CPU budget for its two arms (5 repetitions × 120k steps, 5000-step epochs, 10 evaluation
+      episodes); the robustness curve scores the selected run of each arm with 10 episodes per mass. These
+      runs are the same as Fig. 2's reference and λ = 0.1 runs (same config, same seeds), so the CPU study
+      takes Fig. 4 from the Fig. 2 sweep, whose robustness section is this one (make fig4).
     seeds: 5
     hyperparams:
-      n_timesteps: 150000
-      buffer_size: 150000
+      n_timesteps: 120000
+      buffer_size: 120000
       epoch_steps: 5000
       n_eval_episodes: 10
 arms:
