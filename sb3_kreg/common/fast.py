@@ -407,8 +407,9 @@ class MLPKernel:
                     return grads[::-1], None
                 return grads[::-1], grad.mm(weight[:, input_columns])
             grad = grad.mm(weight)
+            # In place on the fresh product: one pass over memory, no new tensor.
             if self.activation == "relu":
-                grad = th.ops.aten.threshold_backward(grad, inputs[index], 0)
+                th.ops.aten.threshold_backward.grad_input(grad, inputs[index], 0, grad_input=grad)
             else:
-                grad = th.ops.aten.tanh_backward(grad, inputs[index])
+                th.ops.aten.tanh_backward.grad_input(grad, inputs[index], grad_input=grad)
         raise AssertionError("unreachable")  # pragma: no cover

@@ -223,6 +223,9 @@ class KRegDDPG(DDPG):
         self._critic_params: list[th.Tensor] = list(self.critic.parameters())
         self._actor_target_params: list[th.Tensor] = list(self.actor_target.parameters())
         self._critic_target_params: list[th.Tensor] = list(self.critic_target.parameters())
+        # Both Polyak updates in one multi-tensor pass (targets, then their sources, in the same order).
+        self._target_params = self._critic_target_params + self._actor_target_params
+        self._source_params = self._critic_params + self._actor_params
         # The policy's output cannot depend on train/eval mode (no batch norm, dropout, ...): the fast step
         # then skips the mode switch SB3 does before every update and every action (each walks all submodules).
         self._mode_free = not self.exact and is_mode_free(
@@ -421,8 +424,7 @@ class KRegDDPG(DDPG):
             kreg_loss_value = kreg_coef * distance_value**2
             self._check_finite("kreg loss", kreg_loss_value)
         self._actor_stepper.step()
-        soft_update_(self._critic_target_params, self._critic_params, self.tau)
-        soft_update_(self._actor_target_params, self._actor_params, self.tau)
+        soft_update_(self._target_params, self._source_params, self.tau)
         return kreg_loss_value, distance_value
 
     def _features(self, obs: th.Tensor) -> th.Tensor:
@@ -563,6 +565,8 @@ class KRegDDPG(DDPG):
             "_critic_params",
             "_actor_target_params",
             "_critic_target_params",
+            "_target_params",
+            "_source_params",
             "_mode_free",
             "_kernels",
             "_actor_stepper",
