@@ -20,12 +20,13 @@ dashed spellings (``--kreg-coef``) work too.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sb3_kreg.config import (
     ALGOS,
@@ -38,6 +39,9 @@ from sb3_kreg.config import (
     parse_assignment,
     resolve_hyperparams_path,
 )
+
+if TYPE_CHECKING:
+    from sb3_kreg.plotting import SweepResults
 
 __all__ = ["MAIN_JOB", "main"]
 
@@ -148,6 +152,8 @@ def _build_parser() -> argparse.ArgumentParser:
     report = commands.add_parser("report", help="Markdown table of a sweep's transfer metrics")
     report.add_argument("root", help="the sweep folder")
     report.add_argument("--output", help="the Markdown file (default <root>/report.md)")
+    for command in (plot, report):
+        command.add_argument("--threshold", type=float, help="time-to-threshold threshold (default: the sweep's)")
     return parser
 
 
@@ -476,13 +482,25 @@ def _sweep(args: argparse.Namespace) -> int:
     )
 
 
-def _plot(args: argparse.Namespace) -> int:
-    from sb3_kreg.plotting import load_results, plot_robustness, plot_scores
+def _load_results(args: argparse.Namespace) -> SweepResults:
+    """The sweep folder's results for ``plot`` and ``report``, with ``--threshold`` applied."""
+    from sb3_kreg.plotting import load_results
 
     try:
         results = load_results(args.root)
     except FileNotFoundError as error:
         raise ConfigError(str(error)) from None
+    if args.threshold is not None:
+        if not 0.0 <= args.threshold <= 1.0:
+            raise ConfigError(f"--threshold: expected a score in [0, 1], got {args.threshold}")
+        results = dataclasses.replace(results, threshold=args.threshold)
+    return results
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from sb3_kreg.plotting import plot_robustness, plot_scores
+
+    results = _load_results(args)
     output = Path(args.output) if args.output else results.root / "figures"
     written = [plot_scores(results, output / f"scores.{args.format}")]
     if results.robustness_csv is not None:
@@ -497,12 +515,9 @@ def _plot(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from sb3_kreg.plotting import load_results, report_markdown
+    from sb3_kreg.plotting import report_markdown
 
-    try:
-        results = load_results(args.root)
-    except FileNotFoundError as error:
-        raise ConfigError(str(error)) from None
+    results = _load_results(args)
     figures = sorted((results.root / "figures").glob("*.png")) if (results.root / "figures").is_dir() else []
     text = report_markdown(results, figures)
     output = Path(args.output) if args.output else results.root / "report.md"

@@ -43,6 +43,7 @@ __all__ = [
     "as_score_curves",
     "asymptotic_performance",
     "bootstrap_ci",
+    "bootstrap_diff_ci",
     "interquartile_mean",
     "minimum_asymptotic_performance",
     "read_score_csv",
@@ -244,6 +245,37 @@ def bootstrap_ci(
     return float(low), float(high)
 
 
+def bootstrap_diff_ci(
+    values: Sequence[float] | np.ndarray,
+    reference: Sequence[float] | np.ndarray,
+    n_resamples: int = 10_000,
+    confidence: float = 0.95,
+    seed: int | None = 0,
+) -> tuple[float, float]:
+    """Percentile bootstrap confidence interval of ``mean(values) − mean(reference)``, two independent groups
+    of repetitions resampled separately (an interval that excludes 0 is a difference at that confidence).
+
+    :param values: one value per repetition of the arm.
+    :param reference: one value per repetition of the reference arm.
+    :param n_resamples: bootstrap resamples.
+    :param confidence: coverage of the interval, in (0, 1).
+    :param seed: seed of the resampling, for reproducible intervals.
+    :return: ``(low, high)``.
+    """
+    a, b = _values(values), _values(reference)
+    if isinstance(n_resamples, bool) or not isinstance(n_resamples, (int, np.integer)) or n_resamples < 1:
+        raise ValueError(f"n_resamples must be an int >= 1, got {n_resamples!r}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    rng = np.random.default_rng(seed)
+    means_a = a[rng.integers(0, a.size, size=(int(n_resamples), a.size))].mean(axis=1)
+    means_b = b[rng.integers(0, b.size, size=(int(n_resamples), b.size))].mean(axis=1)
+    diffs = means_a - means_b
+    alpha = 100.0 * (1.0 - confidence) / 2.0
+    low, high = np.percentile(diffs, [alpha, 100.0 - alpha])
+    return float(low), float(high)
+
+
 @dataclass(frozen=True)
 class TransferMetrics:
     """Transfer metrics of a set of repetitions (see :func:`transfer_metrics`).
@@ -263,6 +295,10 @@ class TransferMetrics:
     :param asymptotic_iqm: interquartile mean of ``per_run_asymptotic``.
     :param min_asymptotic_iqm: interquartile mean of ``per_run_min_asymptotic``.
     :param fraction_reached: share of runs whose mean curve reaches the threshold.
+    :param mean_score: mean of the aggregated mean curve over all epochs (the area under the curve per epoch:
+        how early and how much the arm learned within the budget).
+    :param per_run_mean_score: the same for each run.
+    :param mean_score_ci: bootstrap CI of the mean of ``per_run_mean_score``.
     """
 
     threshold: float
@@ -280,6 +316,9 @@ class TransferMetrics:
     asymptotic_iqm: float
     min_asymptotic_iqm: float
     fraction_reached: float
+    mean_score: float
+    per_run_mean_score: np.ndarray
+    mean_score_ci: tuple[float, float]
 
 
 def transfer_metrics(
@@ -304,6 +343,7 @@ def transfer_metrics(
     asymptotic = np.array([asymptotic_performance(c.mean, fraction) for c in curves])
     min_asymptotic = np.array([asymptotic_performance(c.min, fraction) for c in curves])
     per_run_ttt = tuple(time_to_threshold(c.mean, threshold) for c in curves)
+    per_run_mean = np.array([float(np.mean(c.mean)) for c in curves])
     return TransferMetrics(
         threshold=float(threshold),
         n_runs=len(curves),
@@ -320,4 +360,7 @@ def transfer_metrics(
         asymptotic_iqm=interquartile_mean(asymptotic),
         min_asymptotic_iqm=interquartile_mean(min_asymptotic),
         fraction_reached=sum(t is not None for t in per_run_ttt) / len(curves),
+        mean_score=float(np.mean(aggregate.mean)),
+        per_run_mean_score=per_run_mean,
+        mean_score_ci=bootstrap_ci(per_run_mean, n_resamples=n_resamples, confidence=confidence, seed=seed),
     )

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sb3_kreg.metrics import ScoreCurves, TransferMetrics, read_score_csv, transfer_metrics
+from sb3_kreg.metrics import ScoreCurves, TransferMetrics, bootstrap_diff_ci, read_score_csv, transfer_metrics
 
 __all__ = ["ArmResults", "SweepResults", "load_results", "plot_robustness", "plot_scores", "report_markdown"]
 
@@ -264,17 +264,22 @@ def _ci(value: float, ci: tuple[float, float]) -> str:
     return f"{value:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
 
 
-def _delta(value: float, reference: float | None) -> str:
-    return "" if reference is None else f"{value - reference:+.3f}"
+def _delta(values: np.ndarray, reference: np.ndarray | None) -> str:
+    """Difference of the means to the reference arm with its 95 % bootstrap CI (blank without a reference)."""
+    if reference is None:
+        return ""
+    low, high = bootstrap_diff_ci(values, reference)
+    return f"{float(np.mean(values) - np.mean(reference)):+.3f} [{low:+.3f}, {high:+.3f}]"
 
 
 def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     """A Markdown report: one row of transfer metrics per arm, and the robustness table if there is one.
 
     Metrics are over the runs of each arm cut to their common number of epochs: time-to-threshold of the
-    averaged mean curve (and how many runs reach the threshold), asymptotic and minimum asymptotic
-    performance (last quarter of the epochs) with 95 % bootstrap confidence intervals over runs, their
-    interquartile mean, and the difference to the reference arm.
+    averaged mean curve (and how many runs reach the threshold), the mean score over all epochs (how early
+    and how much an arm learned within the budget), asymptotic and minimum asymptotic performance (last
+    quarter of the epochs), each with a 95 % bootstrap confidence interval over runs and its difference Δ
+    to the reference arm with the bootstrap interval of that difference.
 
     :param results: from :func:`load_results`.
     :param figures: figure files to link (relative to the report's folder when possible).
@@ -283,17 +288,18 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     threshold = results.threshold
     metrics = {arm.name: arm.metrics(threshold) for arm in results.arms}
     ref = metrics.get(results.reference) if results.reference else None
-    ref_asym = ref.asymptotic if ref is not None else None
-    ref_min = ref.min_asymptotic if ref is not None else None
     lines = [
         f"# {results.title}",
         "",
-        f"Threshold {threshold:g}. Asymptotic: mean score of the last quarter of the epochs; "
-        "[95 % bootstrap CI over runs]. Δ: difference to the reference arm"
-        + (f" ({results.reference})." if results.reference else " (none set)."),
+        f"Threshold {threshold:g}. Time to threshold: first epoch at which the runs' average score reaches "
+        "it. Mean score: over all epochs. Asymptotic: mean score of the last quarter of the epochs; min. "
+        "asymptotic: the same for the per-epoch minimum over the evaluation episodes. [95 % bootstrap CI over "
+        "runs.] Δ: difference to the reference arm"
+        + (f" ({results.reference})" if results.reference else " (none set)")
+        + ", with the bootstrap CI of the difference (an interval excluding 0 is a difference at 95 %).",
         "",
-        "| arm | runs (done) | epochs | time to threshold | runs reaching it | asymptotic | IQM | Δ | "
-        "min. asymptotic | IQM | Δ |",
+        "| arm | runs (done) | epochs | time to threshold | runs reaching it | mean score | Δ | asymptotic | Δ | "
+        "min. asymptotic | Δ |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for arm in results.arms:
@@ -303,11 +309,15 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
             continue
         ttt = "never" if m.time_to_threshold is None else str(m.time_to_threshold)
         reached = sum(t is not None for t in m.per_run_time_to_threshold)
+        is_ref = ref is None or arm.name == results.reference
         lines.append(
             f"| {arm.label} | {m.n_runs} ({len(arm.finished)}) | {m.n_epochs} | {ttt} | {reached}/{m.n_runs} | "
-            f"{_ci(m.asymptotic, m.asymptotic_ci)} | {m.asymptotic_iqm:.3f} | {_delta(m.asymptotic, ref_asym)} | "
-            f"{_ci(m.min_asymptotic, m.min_asymptotic_ci)} | {m.min_asymptotic_iqm:.3f} | "
-            f"{_delta(m.min_asymptotic, ref_min)} |"
+            f"{_ci(m.mean_score, m.mean_score_ci)} | "
+            f"{'' if is_ref else _delta(m.per_run_mean_score, ref.per_run_mean_score if ref else None)} | "
+            f"{_ci(m.asymptotic, m.asymptotic_ci)} | "
+            f"{'' if is_ref else _delta(m.per_run_asymptotic, ref.per_run_asymptotic if ref else None)} | "
+            f"{_ci(m.min_asymptotic, m.min_asymptotic_ci)} | "
+            f"{'' if is_ref else _delta(m.per_run_min_asymptotic, ref.per_run_min_asymptotic if ref else None)} |"
         )
     unfinished = [arm.label for arm in results.arms if len(arm.finished) < len(arm.runs)]
     if unfinished:

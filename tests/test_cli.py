@@ -392,3 +392,37 @@ def test_best_candidate_after_the_checkpoint_is_dropped_on_resume(tmp_path):
     promote_best(tmp_path, checkpoint_epoch=3)
     assert json.loads((tmp_path / BEST).read_text())["epoch"] == 3
     assert (tmp_path / BEST_MODEL).read_text() == "epoch 3 model"
+
+
+def _fake_sweep(root, arms):
+    """A sweep folder with hand-written score curves: ``arms`` maps arm -> list of per-run mean curves."""
+    root.mkdir()
+    record = {"experiment": "fake", "threshold": 0.9, "reference": "reference", "arms": {a: {"label": a} for a in arms}}
+    (root / "sweep.yml").write_text(yaml.safe_dump(record))
+    for arm, runs in arms.items():
+        for seed, curve in enumerate(runs):
+            run = root / arm / f"seed-{seed}"
+            run.mkdir(parents=True)
+            rows = [f"{i + 1},{(i + 1) * 10},{v},{max(v - 0.1, 0)},{min(v + 0.1, 1)}" for i, v in enumerate(curve)]
+            (run / "scores.csv").write_text("epoch,timesteps,score_mean,score_min,score_max\n" + "\n".join(rows) + "\n")
+            (run / "done").write_text("")
+
+
+def test_report_differences_and_threshold(tmp_path, capsys):
+    root = tmp_path / "sweep"
+    flat = [[0.1, 0.1, 0.1, 0.1], [0.2, 0.1, 0.2, 0.1], [0.1, 0.2, 0.1, 0.2]]
+    rising = [[0.3, 0.6, 0.7, 0.7], [0.4, 0.6, 0.8, 0.7], [0.3, 0.7, 0.7, 0.8]]
+    _fake_sweep(root, {"reference": flat, "kreg": rising, "same": flat})
+    assert main(["report", str(root), "--threshold", "0.5"]) == 0
+    rows = {line.split("|")[1].strip(): line for line in (root / "report.md").read_text().splitlines() if "|" in line}
+    kreg = [cell.strip() for cell in rows["kreg"].split("|")[1:-1]]
+    assert kreg[3] == "2" and kreg[4] == "3/3"  # time to the 0.5 threshold, from --threshold
+    low, high = (float(x) for x in kreg[6].split("[")[1].rstrip("]").split(","))
+    assert 0 < low < high  # mean score: better than the reference at 95 %
+    same = [cell.strip() for cell in rows["same"].split("|")[1:-1]]
+    assert same[3] == "never" and same[6].startswith("+0.000 [")
+    low, high = (float(x) for x in same[6].split("[")[1].rstrip("]").split(","))
+    assert low <= 0 <= high
+    assert main(["report", str(root)]) == 0 and "| kreg | 3 (3) | 4 | never |" in capsys.readouterr().out
+    assert main(["report", str(root), "--threshold", "2"]) == 2
+    assert "--threshold: expected a score in [0, 1], got 2.0" in capsys.readouterr().err

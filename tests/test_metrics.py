@@ -9,6 +9,7 @@ from sb3_kreg.metrics import (
     as_score_curves,
     asymptotic_performance,
     bootstrap_ci,
+    bootstrap_diff_ci,
     interquartile_mean,
     minimum_asymptotic_performance,
     read_score_csv,
@@ -109,7 +110,20 @@ def test_transfer_metrics():
     assert metrics.min_asymptotic == pytest.approx(0.65)
     assert metrics.asymptotic_ci[0] >= 0.6 - 1e-12 and metrics.asymptotic_ci[1] <= 1.0 + 1e-12
     assert metrics.asymptotic_iqm == pytest.approx(0.8)
+    np.testing.assert_allclose(metrics.per_run_mean_score, [0.85, 0.375])  # the mean curve over all epochs
+    assert metrics.mean_score == pytest.approx(0.6125)
     assert transfer_metrics([fast, fast], threshold=0.9).time_to_threshold == 2
+
+
+def test_bootstrap_diff_ci():
+    better, worse = [0.8, 0.9, 0.85, 0.95, 0.9], [0.1, 0.2, 0.15, 0.05, 0.1]
+    low, high = bootstrap_diff_ci(better, worse, n_resamples=2000)
+    assert 0.65 < low < 0.76 < high < 0.86  # the difference of the means is 0.76; 0 is far outside
+    low, high = bootstrap_diff_ci([0.1, 0.9, 0.5], [0.2, 0.8, 0.4], n_resamples=2000)
+    assert low < 0 < high  # overlapping groups: no difference at 95 %
+    assert bootstrap_diff_ci(better, worse) == bootstrap_diff_ci(better, worse)  # seeded
+    with pytest.raises(ValueError, match="n_resamples"):
+        bootstrap_diff_ci(better, worse, n_resamples=0)
 
 
 def test_read_score_csv(tmp_path):
