@@ -116,8 +116,8 @@ def _build_parser() -> argparse.ArgumentParser:
         *_flag("mass_scales"),
         nargs="+",
         type=float,
-        default=[round(0.5 + 0.05 * i, 2) for i in range(11)],
-        help="mass scales (default 0.5, 0.55, ..., 1.0)",
+        default=[round(0.5 + 0.1 * i, 2) for i in range(11)],
+        help="mass scales (default 0.5, 0.6, ..., 1.5)",
     )
     robustness.add_argument("--output", default="robustness", help="folder of robustness.csv/.png")
 
