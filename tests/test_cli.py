@@ -194,7 +194,7 @@ def test_main_job_runs_on_shipped_defaults(tmp_path, capsys, monkeypatch):
     config = yaml.safe_load(capsys.readouterr().out)
     assert config["env"] == "sb3_kreg/BipedalWalkerHalfMass-v0" and config["algo"] == "kreg_ddpg"
     hp = config["hyperparams"]
-    assert hp["kreg_coef"] == 0.1 and hp["prior"] == "walker-original-mass" and hp["n_timesteps"] == 150_000
+    assert hp["kreg_coef"] == 0.1 and hp["prior"] == "walker-original-mass" and hp["n_timesteps"] == 120_000
     assert config["origin"]["experiment"] == "fig2" and config["origin"]["arm"] == "kreg-0.1"
     assert not (tmp_path / "runs").exists()
     # the same job on a budget of one short epoch (no learning: learning_starts is 10k)
