@@ -44,9 +44,15 @@ test: lint typecheck docs pytest
 
 # The paper's experiments at the CPU budget (resumable: rerun to continue), then their small result files
 # into results/ for committing.
-fig2 fig3 fig4: setup
+fig2 fig3: setup
 	$(BIN)/sb3-kreg sweep $@ --jobs 2
 	$(BIN)/python scripts/collect_results.py runs/$@-cpu results/$@-cpu
+
+# Fig. 4 at the CPU budget scores Fig. 2's reference and λ = 0.1 runs (the fig4 experiment's cpu preset would
+# train the very same runs), so it trains only those two arms of the Fig. 2 sweep, then its robustness curve.
+fig4: setup
+	$(BIN)/sb3-kreg sweep fig2 --arms reference kreg-0.1 --jobs 2
+	$(BIN)/python scripts/collect_results.py runs/fig2-cpu results/fig2-cpu
 
 # Every figure and table of docs/results.md, from the committed result files alone.
 results: setup

@@ -154,6 +154,7 @@ def _build_parser() -> argparse.ArgumentParser:
     report.add_argument("--output", help="the Markdown file (default <root>/report.md)")
     for command in (plot, report):
         command.add_argument("--threshold", type=float, help="time-to-threshold threshold (default: the sweep's)")
+        command.add_argument("--finished", action="store_true", help="only finished runs (default: all, cut)")
     return parser
 
 
@@ -487,7 +488,7 @@ def _load_results(args: argparse.Namespace) -> SweepResults:
     from sb3_kreg.plotting import load_results
 
     try:
-        results = load_results(args.root)
+        results = load_results(args.root, finished_only=args.finished)
     except FileNotFoundError as error:
         raise ConfigError(str(error)) from None
     if args.threshold is not None:

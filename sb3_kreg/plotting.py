@@ -92,10 +92,12 @@ def _read_run(run_dir: Path) -> ScoreCurves | None:
         return None  # no epoch yet
 
 
-def load_results(root: str | Path) -> SweepResults:
+def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
     """Read a sweep folder (with its ``sweep.yml``), a folder of ``<arm>/seed-<k>`` runs, or one run folder.
 
     :param root: the folder.
+    :param finished_only: leave out runs that are not finished (by default they count, cut to the epochs
+        every run of their arm has).
     :raises FileNotFoundError: when it holds no runs.
     """
     root = Path(root)
@@ -121,6 +123,8 @@ def load_results(root: str | Path) -> SweepResults:
             label = str(((record.get("arms") or {}).get(name) or {}).get("label", name))
             arm = ArmResults(name, label)
             for run_dir in sorted((root / name).glob("seed-*"), key=lambda p: int(p.name.split("-")[-1])):
+                if finished_only and not (run_dir / "done").is_file():
+                    continue
                 curves = _read_run(run_dir)
                 if curves is not None:
                     arm.runs[run_dir.name] = curves

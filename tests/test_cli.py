@@ -426,3 +426,6 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     assert main(["report", str(root)]) == 0 and "| kreg | 3 (3) | 4 | never |" in capsys.readouterr().out
     assert main(["report", str(root), "--threshold", "2"]) == 2
     assert "--threshold: expected a score in [0, 1], got 2.0" in capsys.readouterr().err
+    (root / "kreg" / "seed-2" / "done").unlink()  # a run still training
+    assert main(["report", str(root)]) == 0 and "| kreg | 3 (2) | 4 |" in capsys.readouterr().out
+    assert main(["report", str(root), "--finished"]) == 0 and "| kreg | 2 (2) | 4 |" in capsys.readouterr().out
