@@ -56,7 +56,7 @@ fig4: setup
 
 # Every figure and table of docs/results.md, from the committed result files alone.
 results: setup
-	for root in results/fig2-cpu results/fig3-cpu results/fig4-cpu; do \
+	for root in results/fig2-cpu results/fig3-cpu; do \
 		if [ -d $$root ]; then $(BIN)/sb3-kreg plot $$root && $(BIN)/sb3-kreg report $$root; fi; \
 	done
 	$(BIN)/python scripts/plot_probe.py

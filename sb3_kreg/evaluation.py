@@ -320,7 +320,7 @@ def robustness_curve(
     For a saved policy, load it first (``KRegDDPG.load(path)`` or ``DDPG.load(path)``).
 
     :param model_or_policy: what :func:`evaluate_score` accepts.
-    :param mass_scales: the scales to test, e.g. ``np.linspace(0.5, 1.0, 11)``.
+    :param mass_scales: the scales to test, e.g. ``np.linspace(0.5, 1.5, 11)``.
     :param n_episodes: episodes per scale, the same start states (seeds) at every scale.
     :param seed: seed of the first episode.
     :param env_id: an id with a ``mass_scale`` kwarg.

@@ -47,17 +47,19 @@ class ArmResults:
         """Epochs common to all runs (the shortest run)."""
         return min((curves.n_epochs for curves in self.runs.values()), default=0)
 
-    def truncated(self) -> list[ScoreCurves]:
-        """The runs cut to :attr:`n_epochs`, for aggregation."""
-        n = self.n_epochs
+    def truncated(self, n_epochs: int | None = None) -> list[ScoreCurves]:
+        """The runs cut to ``n_epochs`` (default :attr:`n_epochs`), for aggregation."""
+        n = self.n_epochs if n_epochs is None else min(n_epochs, self.n_epochs)
         return [ScoreCurves(c.mean[:n], c.min[:n], c.max[:n]) for c in self.runs.values()]
 
-    def metrics(self, threshold: float) -> TransferMetrics | None:
+    def metrics(self, threshold: float, n_epochs: int | None = None) -> TransferMetrics | None:
         """The arm's transfer metrics, ``None`` without epochs.
 
         :param threshold: the time-to-threshold threshold.
+        :param n_epochs: cut the runs to this many epochs (default: all the epochs every run has).
         """
-        return transfer_metrics(self.truncated(), threshold) if self.n_epochs else None
+        n = self.n_epochs if n_epochs is None else min(n_epochs, self.n_epochs)
+        return transfer_metrics(self.truncated(n), threshold) if n else None
 
 
 @dataclass
@@ -109,7 +111,7 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
     arms: list[ArmResults] = []
     if (root / "scores.csv").is_file():  # a single run folder
         arm = ArmResults(root.name, f"{root.parent.name}/{root.name}")
-        curves = _read_run(root)
+        curves = _read_run(root) if not finished_only or (root / "done").is_file() else None
         if curves is not None:
             arm.runs[root.name] = curves
         if (root / "done").is_file():
@@ -131,6 +133,8 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
                 if (run_dir / "done").is_file():
                     arm.finished.append(run_dir.name)
             arms.append(arm)
+    if finished_only and not any(arm.runs for arm in arms):
+        raise FileNotFoundError(f"{str(root)!r} holds no finished run yet (leave out --finished to see partial runs)")
     if not any(arm.runs for arm in arms):
         raise FileNotFoundError(f"{str(root)!r} holds no scored runs (no <arm>/seed-<k>/scores.csv with an epoch)")
     title = str(record.get("experiment", arms[0].label if len(arms) == 1 else root.name))
@@ -264,16 +268,33 @@ def plot_robustness(csv_path: str | Path, path: str | Path, title: str = "robust
     return out
 
 
-def _ci(value: float, ci: tuple[float, float]) -> str:
-    return f"{value:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
+def _ci(value: float, ci: tuple[float, float], n_runs: int) -> str:
+    """A value with its CI; a single run has no interval."""
+    return f"{value:.3f}" if n_runs < 2 else f"{value:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
 
 
-def _delta(values: np.ndarray, reference: np.ndarray | None) -> str:
-    """Difference of the means to the reference arm with its 95 % bootstrap CI (blank without a reference)."""
-    if reference is None:
-        return ""
+def _delta(values: np.ndarray, reference: np.ndarray) -> str:
+    """Difference of the means to the reference arm with its 95 % bootstrap CI (none with a single run)."""
+    diff = f"{float(np.mean(values) - np.mean(reference)):+.3f}"
+    if min(values.size, reference.size) < 2:
+        return diff
     low, high = bootstrap_diff_ci(values, reference)
-    return f"{float(np.mean(values) - np.mean(reference)):+.3f} [{low:+.3f}, {high:+.3f}]"
+    return f"{diff} [{low:+.3f}, {high:+.3f}]"
+
+
+def _deltas(arm: ArmResults, reference: ArmResults | None, threshold: float) -> list[str]:
+    """The Δ cells (mean score, asymptotic, min. asymptotic) of an arm, both arms cut to their common epochs."""
+    if reference is None or arm is reference:
+        return ["", "", ""]
+    n = min(arm.n_epochs, reference.n_epochs)
+    ours, theirs = arm.metrics(threshold, n), reference.metrics(threshold, n)
+    if ours is None or theirs is None:
+        return ["", "", ""]
+    return [
+        _delta(ours.per_run_mean_score, theirs.per_run_mean_score),
+        _delta(ours.per_run_asymptotic, theirs.per_run_asymptotic),
+        _delta(ours.per_run_min_asymptotic, theirs.per_run_min_asymptotic),
+    ]
 
 
 def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
@@ -291,7 +312,7 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     """
     threshold = results.threshold
     metrics = {arm.name: arm.metrics(threshold) for arm in results.arms}
-    ref = metrics.get(results.reference) if results.reference else None
+    ref_arm = next((arm for arm in results.arms if arm.name == results.reference and arm.n_epochs), None)
     lines = [
         f"# {results.title}",
         "",
@@ -300,7 +321,9 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
         "asymptotic: the same for the per-epoch minimum over the evaluation episodes. [95 % bootstrap CI over "
         "runs.] Δ: difference to the reference arm"
         + (f" ({results.reference})" if results.reference else " (none set)")
-        + ", with the bootstrap CI of the difference (an interval excluding 0 is a difference at 95 %).",
+        + ", both arms cut to the epochs they have in common, with the bootstrap CI of the difference (an "
+        "interval excluding 0 suggests a difference; with 5 runs or fewer a percentile bootstrap interval is "
+        "too narrow, so read it as a lower bound on the uncertainty). A single run has no interval.",
         "",
         "| arm | runs (done) | epochs | time to threshold | runs reaching it | mean score | Δ | asymptotic | Δ | "
         "min. asymptotic | Δ |",
@@ -313,15 +336,12 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
             continue
         ttt = "never" if m.time_to_threshold is None else str(m.time_to_threshold)
         reached = sum(t is not None for t in m.per_run_time_to_threshold)
-        is_ref = ref is None or arm.name == results.reference
+        d_mean, d_asym, d_min = _deltas(arm, ref_arm, threshold)
         lines.append(
             f"| {arm.label} | {m.n_runs} ({len(arm.finished)}) | {m.n_epochs} | {ttt} | {reached}/{m.n_runs} | "
-            f"{_ci(m.mean_score, m.mean_score_ci)} | "
-            f"{'' if is_ref else _delta(m.per_run_mean_score, ref.per_run_mean_score if ref else None)} | "
-            f"{_ci(m.asymptotic, m.asymptotic_ci)} | "
-            f"{'' if is_ref else _delta(m.per_run_asymptotic, ref.per_run_asymptotic if ref else None)} | "
-            f"{_ci(m.min_asymptotic, m.min_asymptotic_ci)} | "
-            f"{'' if is_ref else _delta(m.per_run_min_asymptotic, ref.per_run_min_asymptotic if ref else None)} |"
+            f"{_ci(m.mean_score, m.mean_score_ci, m.n_runs)} | {d_mean} | "
+            f"{_ci(m.asymptotic, m.asymptotic_ci, m.n_runs)} | {d_asym} | "
+            f"{_ci(m.min_asymptotic, m.min_asymptotic_ci, m.n_runs)} | {d_min} |"
         )
     unfinished = [arm.label for arm in results.arms if len(arm.finished) < len(arm.runs)]
     if unfinished:

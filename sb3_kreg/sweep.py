@@ -511,7 +511,7 @@ def sweep_robustness(root: Path, echo: Echo | None = print) -> Path | None:
     env_kwargs.pop("mass_scale", None)
     rows = robustness_rows(
         chosen,
-        settings.get("mass_scales", [0.5, 0.6, 0.7, 0.8, 0.9, 1.0]),
+        settings.get("mass_scales", [round(0.5 + 0.1 * i, 2) for i in range(11)]),
         settings.get("n_eval_episodes", 10),
         settings.get("eval_seed", hp.get("eval_seed", 1_000_000)),
         settings.get("env", first["env"]),

@@ -419,13 +419,24 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     assert kreg[3] == "2" and kreg[4] == "3/3"  # time to the 0.5 threshold, from --threshold
     low, high = (float(x) for x in kreg[6].split("[")[1].rstrip("]").split(","))
     assert 0 < low < high  # mean score: better than the reference at 95 %
+    low, high = (float(x) for x in kreg[8].split("[")[1].rstrip("]").split(","))
+    assert 0 < low < high  # asymptotic: better too
     same = [cell.strip() for cell in rows["same"].split("|")[1:-1]]
-    assert same[3] == "never" and same[6].startswith("+0.000 [")
+    assert same[3] == "never" and same[6].startswith("+0.000 [") and same[8].startswith("+0.000 [")
     low, high = (float(x) for x in same[6].split("[")[1].rstrip("]").split(","))
     assert low <= 0 <= high
+    reference = [cell.strip() for cell in rows["reference"].split("|")[1:-1]]
+    assert reference[6] == reference[8] == reference[10] == ""  # no difference to itself
     assert main(["report", str(root)]) == 0 and "| kreg | 3 (3) | 4 | never |" in capsys.readouterr().out
     assert main(["report", str(root), "--threshold", "2"]) == 2
     assert "--threshold: expected a score in [0, 1], got 2.0" in capsys.readouterr().err
     (root / "kreg" / "seed-2" / "done").unlink()  # a run still training
     assert main(["report", str(root)]) == 0 and "| kreg | 3 (2) | 4 |" in capsys.readouterr().out
     assert main(["report", str(root), "--finished"]) == 0 and "| kreg | 2 (2) | 4 |" in capsys.readouterr().out
+    # One run per arm: values without intervals; the arm cut to the epochs the reference has.
+    single = tmp_path / "single"
+    _fake_sweep(single, {"reference": [[0.1, 0.1, 0.1, 0.1]], "kreg": [[0.5, 0.5, 0.5, 0.5, 0.9, 0.9]]})
+    assert main(["report", str(single)]) == 0
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| kreg |"))
+    cells = [cell.strip() for cell in row.split("|")[1:-1]]
+    assert cells[5] == "0.633" and cells[6] == "+0.400" and "[" not in row  # Δ over the 4 common epochs

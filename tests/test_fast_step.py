@@ -149,10 +149,10 @@ def test_mlp_kernel_matches_autograd(activation, squash):
     upstream = th.randn_like(out)
     reference = th.autograd.grad(out, [x, *net.parameters()], upstream)
     inputs: list[th.Tensor] = []
-    with th.no_grad():  # as the training step runs it (the kernel works in place, outside autograd)
-        weights = kernel.weights()
-        ours = kernel.forward(x.detach(), weights, inputs)
-        grads, grad_input = kernel.backward(upstream, ours, inputs, weights, input_columns=slice(2, None))
+    weights = kernel.weights()
+    ours = kernel.forward(x.detach(), weights, inputs)  # on parameters that require grad: no graph is recorded
+    grads, grad_input = kernel.backward(upstream, ours, inputs, weights, input_columns=slice(2, None))
+    assert not ours.requires_grad and not any(g.requires_grad for g in grads)
     th.testing.assert_close(ours, out.detach())
     th.testing.assert_close(grad_input, reference[0][:, 2:])
     for a, b in zip(grads, reference[1:], strict=True):

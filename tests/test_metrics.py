@@ -124,6 +124,8 @@ def test_bootstrap_diff_ci():
     assert bootstrap_diff_ci(better, worse) == bootstrap_diff_ci(better, worse)  # seeded
     with pytest.raises(ValueError, match="n_resamples"):
         bootstrap_diff_ci(better, worse, n_resamples=0)
+    with pytest.raises(ValueError, match="confidence must be in"):
+        bootstrap_diff_ci(better, worse, confidence=1.5)
 
 
 def test_read_score_csv(tmp_path):

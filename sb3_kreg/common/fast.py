@@ -308,7 +308,8 @@ class MLPKernel:
     to floating-point reassociation.
 
     Build it with :meth:`of`, which returns None for any other network (the step then uses autograd).
-    Run it under ``th.no_grad()``: it reads the parameters directly and must not record a graph.
+    Both passes run without autograd (they read the parameters directly, work in place, and record no
+    graph); the outputs and gradients they return do not require grad.
 
     :param layers: the network's ``Linear`` layers, in order (each with a bias)
     :param activation: ``"relu"`` or ``"tanh"``, between the layers
@@ -352,6 +353,7 @@ class MLPKernel:
             return self._pairs
         return [(weight.to(dtype), bias.to(dtype)) for weight, bias in self._pairs]
 
+    @th.no_grad()
     def forward(
         self, x: th.Tensor, weights: list[tuple[th.Tensor, th.Tensor]], inputs: list[th.Tensor] | None = None
     ) -> th.Tensor:
@@ -371,6 +373,7 @@ class MLPKernel:
                 x = self._activation_(x)  # in place: the backward needs the activation's output only
         return th.tanh_(x) if self.squash else x
 
+    @th.no_grad()
     def backward(
         self,
         grad: th.Tensor,
