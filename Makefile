@@ -54,10 +54,14 @@ fig4: setup
 	$(BIN)/sb3-kreg sweep fig2 --arms reference kreg-0.1 --jobs 2
 	$(BIN)/python scripts/collect_results.py runs/fig2-cpu results/fig2-cpu
 
-# Every figure and table of docs/results.md, from the committed result files alone.
+# Every figure and table of docs/results.md, from the committed result files alone (finished runs only; the
+# second report uses a 0.5 threshold, which a CPU budget can reach, beside the paper's).
 results: setup
 	for root in results/fig2-cpu results/fig3-cpu; do \
-		if [ -d $$root ]; then $(BIN)/sb3-kreg plot $$root && $(BIN)/sb3-kreg report $$root; fi; \
+		if [ -d $$root ]; then \
+			$(BIN)/sb3-kreg plot $$root --finished && $(BIN)/sb3-kreg report $$root --finished && \
+			$(BIN)/sb3-kreg report $$root --finished --threshold 0.5 --output $$root/report-threshold-0.5.md; \
+		fi; \
 	done
 	$(BIN)/python scripts/plot_probe.py
 

@@ -346,6 +346,24 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     unfinished = [arm.label for arm in results.arms if len(arm.finished) < len(arm.runs)]
     if unfinished:
         lines += ["", f"Not finished yet (partial curves): {', '.join(unfinished)}."]
+    lines += [
+        "",
+        "## Per run",
+        "",
+        "| arm | run | epochs | mean score | asymptotic | min. asymptotic | best epoch (mean score) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for arm in results.arms:
+        m = metrics[arm.name]
+        if m is None:
+            continue
+        for index, (run, curves) in enumerate(arm.runs.items()):
+            best = int(np.argmax(curves.mean))
+            lines.append(
+                f"| {arm.label} | {run}{'' if run in arm.finished else ' (partial)'} | {m.n_epochs} | "
+                f"{m.per_run_mean_score[index]:.3f} | {m.per_run_asymptotic[index]:.3f} | "
+                f"{m.per_run_min_asymptotic[index]:.3f} | {best + 1} ({curves.mean[best]:.3f}) |"
+            )
     if results.robustness_csv is not None:
         series = read_robustness_csv(results.robustness_csv)
         labels = list(series)

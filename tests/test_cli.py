@@ -414,7 +414,8 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     rising = [[0.3, 0.6, 0.7, 0.7], [0.4, 0.6, 0.8, 0.7], [0.3, 0.7, 0.7, 0.8]]
     _fake_sweep(root, {"reference": flat, "kreg": rising, "same": flat})
     assert main(["report", str(root), "--threshold", "0.5"]) == 0
-    rows = {line.split("|")[1].strip(): line for line in (root / "report.md").read_text().splitlines() if "|" in line}
+    table = (root / "report.md").read_text().split("## Per run")[0]
+    rows = {line.split("|")[1].strip(): line for line in table.splitlines() if "|" in line}
     kreg = [cell.strip() for cell in rows["kreg"].split("|")[1:-1]]
     assert kreg[3] == "2" and kreg[4] == "3/3"  # time to the 0.5 threshold, from --threshold
     low, high = (float(x) for x in kreg[6].split("[")[1].rstrip("]").split(","))
@@ -427,6 +428,8 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     assert low <= 0 <= high
     reference = [cell.strip() for cell in rows["reference"].split("|")[1:-1]]
     assert reference[6] == reference[8] == reference[10] == ""  # no difference to itself
+    per_run = (root / "report.md").read_text().split("## Per run")[1]
+    assert "| kreg | seed-1 | 4 | 0.625 | 0.700 | 0.600 | 3 (0.800) |" in per_run  # rising[1]
     assert main(["report", str(root)]) == 0 and "| kreg | 3 (3) | 4 | never |" in capsys.readouterr().out
     assert main(["report", str(root), "--threshold", "2"]) == 2
     assert "--threshold: expected a score in [0, 1], got 2.0" in capsys.readouterr().err
