@@ -972,7 +972,7 @@ EXPERIMENT_KEYS = (
 PRESET_KEYS = ("description", "seeds", "hyperparams", "arms", "robustness")
 ARM_RESERVED_KEYS = ("algo", "env", "label")
 ROBUSTNESS_KEYS = ("arms", "mass_scales", "n_eval_episodes", "env", "env_kwargs", "select", "eval_seed")
-SELECT_RULES = ("asymptotic", "min_asymptotic")
+SELECT_RULES = ("asymptotic", "min_asymptotic", "all")
 
 
 @dataclass(frozen=True)

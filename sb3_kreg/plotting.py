@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +25,15 @@ import yaml
 
 from sb3_kreg.metrics import ScoreCurves, TransferMetrics, bootstrap_diff_ci, read_score_csv, transfer_metrics
 
-__all__ = ["ArmResults", "SweepResults", "load_results", "plot_robustness", "plot_scores", "report_markdown"]
+__all__ = [
+    "ArmResults",
+    "SweepResults",
+    "group_robustness",
+    "load_results",
+    "plot_robustness",
+    "plot_scores",
+    "report_markdown",
+]
 
 
 @dataclass
@@ -229,6 +238,33 @@ def read_robustness_csv(path: str | Path) -> dict[str, list[tuple[float, float, 
     return {label: sorted(points) for label, points in series.items()}
 
 
+def group_robustness(
+    series: dict[str, list[tuple[float, float, float, float]]],
+) -> dict[str, list[tuple[float, float, float, float, int]]]:
+    """Group robustness series of several runs of one arm (labels ``"<arm> (seed-<k>)"``) by arm.
+
+    :param series: from :func:`read_robustness_csv`.
+    :return: per group ``(mass_scale, mean, low, high, n_policies)`` by mass: for one policy its mean score
+        and its episodes' minimum and maximum; for several the mean of their mean scores and the lowest and
+        highest of those means.
+    """
+    groups: dict[str, list[str]] = {}
+    for label in series:
+        groups.setdefault(re.sub(r" \(seed-\d+\)$", "", label), []).append(label)
+    grouped: dict[str, list[tuple[float, float, float, float, int]]] = {}
+    for group, labels in groups.items():
+        if len(labels) == 1:  # one policy: keep its own label (which run was picked)
+            grouped[labels[0]] = [(*point, 1) for point in series[labels[0]]]
+            continue
+        masses = sorted({point[0] for label in labels for point in series[label]})
+        points = []
+        for mass in masses:
+            means = [point[1] for label in labels for point in series[label] if point[0] == mass]
+            points.append((mass, float(np.mean(means)), min(means), max(means), len(means)))
+        grouped[group] = points
+    return grouped
+
+
 def plot_robustness(csv_path: str | Path, path: str | Path, title: str = "robustness") -> Path:
     """Fig. 4: the average score over mass scales, error bars from the minimum to the maximum score.
 
@@ -238,11 +274,12 @@ def plot_robustness(csv_path: str | Path, path: str | Path, title: str = "robust
     :return: the path.
     """
     plt = _pyplot()
-    series = read_robustness_csv(csv_path)
+    series = group_robustness(read_robustness_csv(csv_path))
     figure, ax = plt.subplots(figsize=(6, 3.8))
     colors = ["tab:blue", "tab:red", "tab:green", "tab:orange", "tab:purple", "tab:brown"]
-    for index, (label, points) in enumerate(series.items()):
-        masses, means, lows, highs = (np.array(column) for column in zip(*points, strict=True))
+    for index, (group, points) in enumerate(series.items()):
+        masses, means, lows, highs, counts = (np.array(column) for column in zip(*points, strict=True))
+        label = group if counts.max() == 1 else f"{group} (mean of {counts.max()} policies, lowest-highest)"
         ax.errorbar(
             masses,
             means,
@@ -365,14 +402,21 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
                 f"{m.per_run_min_asymptotic[index]:.3f} | {best + 1} ({curves.mean[best]:.3f}) |"
             )
     if results.robustness_csv is not None:
-        series = read_robustness_csv(results.robustness_csv)
+        series = group_robustness(read_robustness_csv(results.robustness_csv))
         labels = list(series)
         masses = sorted({point[0] for points in series.values() for point in points})
+        headers = [
+            label if max(p[4] for p in series[label]) == 1 else f"{label} ({max(p[4] for p in series[label])})"
+            for label in labels
+        ]
         lines += [
             "",
             "## Robustness (score by mass scale: mean [min, max])",
             "",
-            "| mass scale | " + " | ".join(labels) + " |",
+            "A column of one policy: its mean score [min, max] over the episodes; of several policies (their "
+            "number in brackets): the mean of their mean scores [lowest, highest].",
+            "",
+            "| mass scale | " + " | ".join(headers) + " |",
             "| --- |" + " --- |" * len(labels),
         ]
         for mass in masses:

@@ -479,8 +479,9 @@ def robustness_rows(
 
 
 def sweep_robustness(root: Path, echo: Echo | None = print) -> Path | None:
-    """Fig. 4 for a sweep: pick the best finished run of each robustness arm and score its final model
-    across mass scales; writes ``<root>/robustness.csv``.
+    """Fig. 4 for a sweep: pick the best finished run of each robustness arm (``select: asymptotic`` or
+    ``min_asymptotic``, as the paper hand-picks one good policy), or every finished run (``select: all``),
+    and score its final model across mass scales; writes ``<root>/robustness.csv``.
 
     :param root: the sweep folder (with a ``robustness`` section in its ``sweep.yml``).
     :param echo: where progress lines go.
@@ -498,8 +499,11 @@ def sweep_robustness(root: Path, echo: Echo | None = print) -> Path | None:
             if echo is not None:
                 echo(f"[robustness] arm {arm!r} has no finished run yet: skipped")
             continue
-        best = max(finished, key=lambda path: _asymptotic_of(path, rule))
         label = (record.get("arms") or {}).get(arm, {}).get("label", arm)
+        if rule == "all":  # every finished run: the curve of the arm, not of one hand-picked policy
+            chosen += [(f"{label} ({path.name})", path / FINAL_MODEL) for path in finished]
+            continue
+        best = max(finished, key=lambda path: _asymptotic_of(path, rule))
         chosen.append((f"{label} ({best.name})", best / FINAL_MODEL))
     if not chosen:
         return None

@@ -443,3 +443,21 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| kreg |"))
     cells = [cell.strip() for cell in row.split("|")[1:-1]]
     assert cells[5] == "0.633" and cells[6] == "+0.400" and "[" not in row  # Δ over the 4 common epochs
+
+
+def test_robustness_of_several_runs_is_grouped_by_arm(tmp_path, capsys):
+    """``select: all`` writes one series per run; report and plot average them per arm (lowest-highest)."""
+    root = tmp_path / "sweep"
+    _fake_sweep(root, {"reference": [[0.1, 0.1]], "kreg": [[0.5, 0.5]]})
+    rows = ["label,model,mass_scale,score_mean,score_min,score_max"]
+    for seed, (low_mass, high_mass) in enumerate([(0.8, 0.4), (0.6, 0.2)]):
+        label = f"λ = 0.1 (seed-{seed})"
+        rows += [f"{label},m.zip,0.5,{low_mass},0.1,0.9", f"{label},m.zip,1.5,{high_mass},0,1"]
+    rows += ["reference (seed-3),m.zip,0.5,0.7,0.5,0.9", "reference (seed-3),m.zip,1.5,0.1,0.0,0.2"]
+    (root / "robustness.csv").write_text("\n".join(rows) + "\n")
+    assert main(["report", str(root)]) == 0
+    table = capsys.readouterr().out.split("## Robustness")[1]
+    assert "| mass scale | λ = 0.1 (2) | reference (seed-3) |" in table
+    assert "| 0.5 | 0.70 [0.60, 0.80] | 0.70 [0.50, 0.90] |" in table  # mean of 2 policies; 1 policy's episodes
+    assert "| 1.5 | 0.30 [0.20, 0.40] | 0.10 [0.00, 0.20] |" in table
+    assert main(["plot", str(root)]) == 0 and (root / "figures" / "robustness.png").stat().st_size > 0
