@@ -387,8 +387,9 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
         "",
         "## Per run",
         "",
-        "| arm | run | epochs | mean score | asymptotic | min. asymptotic | best epoch (mean score) |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| arm | run | epochs | time to threshold | mean score | asymptotic | min. asymptotic "
+        "| best epoch (mean score) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for arm in results.arms:
         m = metrics[arm.name]
@@ -396,9 +397,11 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
             continue
         for index, (run, curves) in enumerate(arm.runs.items()):
             best = int(np.argmax(curves.mean))
+            run_ttt = m.per_run_time_to_threshold[index]
             lines.append(
                 f"| {arm.label} | {run}{'' if run in arm.finished else ' (partial)'} | {m.n_epochs} | "
-                f"{m.per_run_mean_score[index]:.3f} | {m.per_run_asymptotic[index]:.3f} | "
+                f"{'never' if run_ttt is None else run_ttt} | {m.per_run_mean_score[index]:.3f} | "
+                f"{m.per_run_asymptotic[index]:.3f} | "
                 f"{m.per_run_min_asymptotic[index]:.3f} | {best + 1} ({curves.mean[best]:.3f}) |"
             )
     if results.robustness_csv is not None:

@@ -429,7 +429,7 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     reference = [cell.strip() for cell in rows["reference"].split("|")[1:-1]]
     assert reference[6] == reference[8] == reference[10] == ""  # no difference to itself
     per_run = (root / "report.md").read_text().split("## Per run")[1]
-    assert "| kreg | seed-1 | 4 | 0.625 | 0.700 | 0.600 | 3 (0.800) |" in per_run  # rising[1]
+    assert "| kreg | seed-1 | 4 | 2 | 0.625 | 0.700 | 0.600 | 3 (0.800) |" in per_run  # rising[1]
     assert main(["report", str(root)]) == 0 and "| kreg | 3 (3) | 4 | never |" in capsys.readouterr().out
     assert main(["report", str(root), "--threshold", "2"]) == 2
     assert "--threshold: expected a score in [0, 1], got 2.0" in capsys.readouterr().err
