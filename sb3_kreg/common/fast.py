@@ -353,7 +353,6 @@ class MLPKernel:
             return self._pairs
         return [(weight.to(dtype), bias.to(dtype)) for weight, bias in self._pairs]
 
-    @th.no_grad()
     def forward(
         self, x: th.Tensor, weights: list[tuple[th.Tensor, th.Tensor]], inputs: list[th.Tensor] | None = None
     ) -> th.Tensor:
@@ -364,6 +363,9 @@ class MLPKernel:
         :param weights: from :meth:`weights`
         :param inputs: if given, each layer's input is appended to it, for :meth:`backward`
         """
+        if th.is_grad_enabled():  # a caller outside no_grad (the training step is inside: no decorator cost)
+            with th.no_grad():
+                return self.forward(x, weights, inputs)
         last = len(weights) - 1
         for index, (weight, bias) in enumerate(weights):
             if inputs is not None:
@@ -373,7 +375,6 @@ class MLPKernel:
                 x = self._activation_(x)  # in place: the backward needs the activation's output only
         return th.tanh_(x) if self.squash else x
 
-    @th.no_grad()
     def backward(
         self,
         grad: th.Tensor,
@@ -397,6 +398,9 @@ class MLPKernel:
         :return: ``(parameter gradients in weight, bias order of each layer (empty if not param_grads),
             input gradient or None)``
         """
+        if th.is_grad_enabled():
+            with th.no_grad():
+                return self.backward(grad, output, inputs, weights, param_grads, input_columns)
         if self.squash:
             grad = th.ops.aten.tanh_backward(grad, output)
         grads: list[th.Tensor] = []
