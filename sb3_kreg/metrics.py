@@ -213,6 +213,20 @@ def interquartile_mean(values: Sequence[float] | np.ndarray) -> float:
     return float(np.mean(ordered[cut : ordered.size - cut]))
 
 
+def _check_bootstrap(n_resamples: int, confidence: float) -> None:
+    if isinstance(n_resamples, bool) or not isinstance(n_resamples, (int, np.integer)) or n_resamples < 1:
+        raise ValueError(f"n_resamples must be an int >= 1, got {n_resamples!r}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+
+
+def _percentile_interval(stats: np.ndarray, confidence: float) -> tuple[float, float]:
+    """The central ``confidence`` interval of bootstrap statistics."""
+    alpha = 100.0 * (1.0 - confidence) / 2.0
+    low, high = np.percentile(stats, [alpha, 100.0 - alpha])
+    return float(low), float(high)
+
+
 def bootstrap_ci(
     values: Sequence[float] | np.ndarray,
     stat: Callable[[np.ndarray], float] = np.mean,
@@ -230,19 +244,14 @@ def bootstrap_ci(
     :return: ``(low, high)``; a single value gives ``(value, value)``.
     """
     data = _values(values)
-    if isinstance(n_resamples, bool) or not isinstance(n_resamples, (int, np.integer)) or n_resamples < 1:
-        raise ValueError(f"n_resamples must be an int >= 1, got {n_resamples!r}")
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    _check_bootstrap(n_resamples, confidence)
     rng = np.random.default_rng(seed)
     samples = data[rng.integers(0, data.size, size=(int(n_resamples), data.size))]
     if stat is np.mean:
         stats = samples.mean(axis=1)
     else:
         stats = np.array([stat(sample) for sample in samples], dtype=np.float64)
-    alpha = 100.0 * (1.0 - confidence) / 2.0
-    low, high = np.percentile(stats, [alpha, 100.0 - alpha])
-    return float(low), float(high)
+    return _percentile_interval(stats, confidence)
 
 
 def bootstrap_diff_ci(
@@ -263,17 +272,12 @@ def bootstrap_diff_ci(
     :return: ``(low, high)``.
     """
     a, b = _values(values), _values(reference)
-    if isinstance(n_resamples, bool) or not isinstance(n_resamples, (int, np.integer)) or n_resamples < 1:
-        raise ValueError(f"n_resamples must be an int >= 1, got {n_resamples!r}")
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    _check_bootstrap(n_resamples, confidence)
     rng = np.random.default_rng(seed)
     means_a = a[rng.integers(0, a.size, size=(int(n_resamples), a.size))].mean(axis=1)
     means_b = b[rng.integers(0, b.size, size=(int(n_resamples), b.size))].mean(axis=1)
     diffs = means_a - means_b
-    alpha = 100.0 * (1.0 - confidence) / 2.0
-    low, high = np.percentile(diffs, [alpha, 100.0 - alpha])
-    return float(low), float(high)
+    return _percentile_interval(diffs, confidence)
 
 
 @dataclass(frozen=True)
