@@ -8,7 +8,7 @@ TORCH_PIN ?= torch==2.13.0
 # Elsewhere on Linux use TORCH_INDEX=https://download.pytorch.org/whl/cpu, or PyPI's default build is CUDA.
 TORCH_INDEX ?=
 
-.PHONY: setup run test lint format typecheck pytest docs slow results fig2 fig3 fig4 clean
+.PHONY: setup run test lint format typecheck pytest docs slow results fig2 fig3 fig4 fig4-all clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -54,6 +54,14 @@ fig4: setup
 	$(BIN)/sb3-kreg sweep fig2 --arms reference kreg-0.1 --jobs 2
 	$(BIN)/python scripts/collect_results.py runs/fig2-cpu results/fig2-cpu
 
+# Fig. 4 for every finished run of Fig. 2's reference and λ = 0.1 arms (not one picked policy per arm), averaged
+# per arm (runs/fig4-all/robustness.{csv,png,md}), then its CSV into results/fig4-cpu.
+FIG4_RUNS = $(sort $(wildcard runs/fig2-cpu/reference/seed-*/done runs/fig2-cpu/kreg-0.1/seed-*/done))
+fig4-all: setup
+	$(BIN)/sb3-kreg robustness $(FIG4_RUNS:done=final_model.zip) --jobs 2 --output runs/fig4-all \
+		--labels $(foreach run,$(FIG4_RUNS),"$(if $(findstring kreg-0.1,$(run)),λ = 0.1,reference) ($(notdir $(patsubst %/,%,$(dir $(run)))))")
+	$(BIN)/python scripts/collect_results.py runs/fig4-all results/fig4-cpu
+
 # Every figure and table of docs/results.md, from the committed result files alone (finished runs only; the
 # second report uses a 0.5 threshold, which a CPU budget can reach, beside the paper's).
 results: setup
@@ -63,6 +71,7 @@ results: setup
 			$(BIN)/sb3-kreg report $$root --finished --threshold 0.5 --output $$root/report-threshold-0.5.md; \
 		fi; \
 	done
+	if [ -d results/fig4-cpu ]; then $(BIN)/sb3-kreg plot results/fig4-cpu && $(BIN)/sb3-kreg report results/fig4-cpu; fi
 	$(BIN)/python scripts/plot_probe.py
 
 slow: setup

@@ -119,7 +119,10 @@ def _build_parser() -> argparse.ArgumentParser:
         default=[round(0.5 + 0.1 * i, 2) for i in range(11)],
         help="mass scales (default 0.5, 0.6, ..., 1.5)",
     )
-    robustness.add_argument("--output", default="robustness", help="folder of robustness.csv/.png")
+    robustness.add_argument("--output", default="robustness", help="folder of robustness.csv/.png/.md")
+    robustness.add_argument(
+        "--jobs", type=int, default=1, help="models scored at once, one process and torch thread each (default 1)"
+    )
 
     export = commands.add_parser(
         "export-prior", help="write a model's actor weights and provenance as a prior file (<name>.pth/.json)"
@@ -365,6 +368,7 @@ def _eval_settings(args: argparse.Namespace, model: Path) -> dict[str, Any]:
 
 def _evaluate(args: argparse.Namespace) -> int:
     import gymnasium as gym
+    import torch as th
 
     from sb3_kreg.evaluation import evaluate_score
     from sb3_kreg.runner import _make_env, load_model
@@ -375,6 +379,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     settings = _eval_settings(args, model_path)
     if args.mass_scale is not None:
         settings["env_kwargs"]["mass_scale"] = args.mass_scale
+    # One torch thread, as `train` evaluates by default: a walker episode is chaotic, and the rounding of
+    # another thread count changes a 10-episode score by up to 0.3 (then it would not reproduce best.json).
+    th.set_num_threads(1)
     model = load_model(model_path, settings["algo"])
     env: gym.Env = _make_env(settings["env"], settings["env_kwargs"], "--env")
     try:
@@ -402,16 +409,18 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _model_label(path: Path) -> str:
-    """``<arm>/seed-<k>`` for a run's final model, ``<run>/epoch-<k>`` for a checkpoint, else the file's stem."""
+    """``<arm> (seed-<k>)`` for a run's final model (the sweep's label, so the runs of an arm are averaged),
+    ``<run>/epoch-<k>`` for a checkpoint, else the file's stem."""
     if path.name == "final_model.zip":
-        return f"{path.parent.parent.name}/{path.parent.name}"
+        return f"{path.parent.parent.name} ({path.parent.name})"
     if path.name == "model.zip" and path.parent.parent.name == "checkpoints":
         return f"{path.parent.parent.parent.name}/{path.parent.name}"
     return path.stem
 
 
 def _robustness(args: argparse.Namespace) -> int:
-    from sb3_kreg.plotting import plot_robustness
+    from sb3_kreg.common.atomic import atomic_write_text
+    from sb3_kreg.plotting import plot_robustness, robustness_markdown
     from sb3_kreg.sweep import robustness_rows, write_robustness_csv
 
     paths = [Path(model) for model in args.models]
@@ -420,6 +429,8 @@ def _robustness(args: argparse.Namespace) -> int:
             raise ConfigError(f"model {str(path)!r} does not exist")
     if args.labels is not None and len(args.labels) != len(paths):
         raise ConfigError(f"--labels: {len(args.labels)} labels for {len(paths)} models")
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs: expected an integer >= 1, got {args.jobs}")
     if any(scale <= 0 for scale in args.mass_scales):
         raise ConfigError(f"--mass_scales: expected numbers > 0, got {args.mass_scales}")
     settings = [_eval_settings(args, path) for path in paths]
@@ -439,12 +450,15 @@ def _robustness(args: argparse.Namespace) -> int:
         first["score_kwargs"],
         algo=args.algo,
         echo=print,
+        jobs=args.jobs,
     )
     output = Path(args.output)
     output.mkdir(parents=True, exist_ok=True)
     write_robustness_csv(output / "robustness.csv", rows)
     figure = plot_robustness(output / "robustness.csv", output / "robustness.png", "score by mass scale")
-    print(f"wrote {output / 'robustness.csv'} and {figure}")
+    table = output / "robustness.md"
+    atomic_write_text(table, "\n".join(robustness_markdown(output / "robustness.csv")) + "\n")
+    print(f"wrote {output / 'robustness.csv'}, {figure} and {table}")
     return 0
 
 
@@ -503,7 +517,7 @@ def _plot(args: argparse.Namespace) -> int:
 
     results = _load_results(args)
     output = Path(args.output) if args.output else results.root / "figures"
-    written = [plot_scores(results, output / f"scores.{args.format}")]
+    written = [plot_scores(results, output / f"scores.{args.format}")] if results.arms else []
     if results.robustness_csv is not None:
         written.append(
             plot_robustness(

@@ -23,7 +23,14 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sb3_kreg.metrics import ScoreCurves, TransferMetrics, bootstrap_diff_ci, read_score_csv, transfer_metrics
+from sb3_kreg.metrics import (
+    ScoreCurves,
+    TransferMetrics,
+    bootstrap_ci,
+    bootstrap_diff_ci,
+    read_score_csv,
+    transfer_metrics,
+)
 
 __all__ = [
     "ArmResults",
@@ -33,6 +40,7 @@ __all__ = [
     "plot_robustness",
     "plot_scores",
     "report_markdown",
+    "robustness_markdown",
 ]
 
 
@@ -142,14 +150,20 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
                 if (run_dir / "done").is_file():
                     arm.finished.append(run_dir.name)
             arms.append(arm)
-    if finished_only and not any(arm.runs for arm in arms):
-        raise FileNotFoundError(f"{str(root)!r} holds no finished run yet (leave out --finished to see partial runs)")
+    robustness = root / "robustness.csv"
+    if not any(arm.runs for arm in arms) and not robustness.is_file():  # a robustness.csv alone is a result too
+        if finished_only:
+            raise FileNotFoundError(
+                f"{str(root)!r} holds no finished run yet (leave out --finished to see partial runs)"
+            )
+        raise FileNotFoundError(
+            f"{str(root)!r} holds no scored runs (no <arm>/seed-<k>/scores.csv with an epoch) and no robustness.csv"
+        )
     if not any(arm.runs for arm in arms):
-        raise FileNotFoundError(f"{str(root)!r} holds no scored runs (no <arm>/seed-<k>/scores.csv with an epoch)")
+        arms = []
     title = str(record.get("experiment", arms[0].label if len(arms) == 1 else root.name))
     if record.get("preset"):
         title += f" ({record['preset']} preset)"
-    robustness = root / "robustness.csv"
     return SweepResults(
         root=root,
         title=title,
@@ -250,7 +264,7 @@ def group_robustness(
     """
     groups: dict[str, list[str]] = {}
     for label in series:
-        groups.setdefault(re.sub(r" \(seed-\d+\)$", "", label), []).append(label)
+        groups.setdefault(_arm_of(label), []).append(label)
     grouped: dict[str, list[tuple[float, float, float, float, int]]] = {}
     for group, labels in groups.items():
         if len(labels) == 1:  # one policy: keep its own label (which run was picked)
@@ -334,6 +348,69 @@ def _deltas(arm: ArmResults, reference: ArmResults | None, threshold: float) -> 
     ]
 
 
+ROBUSTNESS_HEADING = "## Robustness (score by mass scale: mean [min, max])"
+
+
+def _arm_of(label: str) -> str:
+    """The arm of a robustness label ``"<arm> (seed-<k>)"`` (the label itself otherwise)."""
+    return re.sub(r" \(seed-\d+\)$", "", label)
+
+
+def robustness_markdown(csv_path: str | Path, reference: str = "reference") -> list[str]:
+    """Fig. 4 as Markdown lines: the score by mass scale per policy or arm (:func:`group_robustness`) and, for
+    arms of several policies, each policy's mean score over all mass scales averaged per arm, with 95 %
+    bootstrap CIs over the policies and the difference to the reference arm.
+
+    :param csv_path: a ``robustness.csv``.
+    :param reference: the arm the differences are taken to (default ``"reference"``; without it the first
+        arm of several policies).
+    :return: the lines, starting with the section heading.
+    """
+    raw = read_robustness_csv(csv_path)
+    series = group_robustness(raw)
+    labels = list(series)
+    masses = sorted({point[0] for points in series.values() for point in points})
+    headers = [
+        label if max(p[4] for p in series[label]) == 1 else f"{label} ({max(p[4] for p in series[label])})"
+        for label in labels
+    ]
+    lines = [
+        ROBUSTNESS_HEADING,
+        "",
+        "A column of one policy: its mean score [min, max] over the episodes; of several policies (their "
+        "number in brackets): the mean of their mean scores [lowest, highest].",
+        "",
+        "| mass scale | " + " | ".join(headers) + " |",
+        "| --- |" + " --- |" * len(labels),
+    ]
+    for mass in masses:
+        cells = []
+        for label in labels:
+            point = next((p for p in series[label] if p[0] == mass), None)
+            cells.append("" if point is None else f"{point[1]:.2f} [{point[2]:.2f}, {point[3]:.2f}]")
+        lines.append(f"| {mass:g} | " + " | ".join(cells) + " |")
+    over_masses: dict[str, list[float]] = {}
+    for label, points in raw.items():
+        over_masses.setdefault(_arm_of(label), []).append(float(np.mean([point[1] for point in points])))
+    arms = {arm: np.array(values) for arm, values in over_masses.items() if len(values) > 1}
+    if not arms:
+        return lines
+    base = reference if reference in arms else next(iter(arms))
+    lines += [
+        "",
+        f"Mean score over all {len(masses)} mass scales, per policy, averaged per arm [95 % bootstrap CI over "
+        f"its policies]; Δ: to the {base} arm [95 % bootstrap CI of the difference].",
+        "",
+        "| arm | policies | mean over mass scales | Δ |",
+        "| --- | --- | --- | --- |",
+    ]
+    for arm, values in arms.items():
+        low, high = bootstrap_ci(values)
+        delta = "" if arm == base else _delta(values, arms[base])
+        lines.append(f"| {arm} | {values.size} | {values.mean():.3f} [{low:.3f}, {high:.3f}] | {delta} |")
+    return lines
+
+
 def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     """A Markdown report: one row of transfer metrics per arm, and the robustness table if there is one.
 
@@ -347,6 +424,11 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     :param figures: figure files to link (relative to the report's folder when possible).
     :return: the Markdown text.
     """
+    if not results.arms:  # a folder of robustness.csv alone (e.g. Fig. 4 over every run of two arms)
+        lines = [f"# {results.title}", ""]
+        if results.robustness_csv is not None:
+            lines += robustness_markdown(results.robustness_csv)
+        return "\n".join(lines + _figure_lines(results, figures)) + "\n"
     threshold = results.threshold
     metrics = {arm.name: arm.metrics(threshold) for arm in results.arms}
     ref_arm = next((arm for arm in results.arms if arm.name == results.reference and arm.n_epochs), None)
@@ -405,35 +487,19 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
                 f"{m.per_run_min_asymptotic[index]:.3f} | {best + 1} ({curves.mean[best]:.3f}) |"
             )
     if results.robustness_csv is not None:
-        series = group_robustness(read_robustness_csv(results.robustness_csv))
-        labels = list(series)
-        masses = sorted({point[0] for points in series.values() for point in points})
-        headers = [
-            label if max(p[4] for p in series[label]) == 1 else f"{label} ({max(p[4] for p in series[label])})"
-            for label in labels
-        ]
-        lines += [
-            "",
-            "## Robustness (score by mass scale: mean [min, max])",
-            "",
-            "A column of one policy: its mean score [min, max] over the episodes; of several policies (their "
-            "number in brackets): the mean of their mean scores [lowest, highest].",
-            "",
-            "| mass scale | " + " | ".join(headers) + " |",
-            "| --- |" + " --- |" * len(labels),
-        ]
-        for mass in masses:
-            cells = []
-            for label in labels:
-                point = next((p for p in series[label] if p[0] == mass), None)
-                cells.append("" if point is None else f"{point[1]:.2f} [{point[2]:.2f}, {point[3]:.2f}]")
-            lines.append(f"| {mass:g} | " + " | ".join(cells) + " |")
-    if figures:
-        lines += ["", "## Figures", ""]
-        for figure in figures:
-            try:
-                link = figure.relative_to(results.root)
-            except ValueError:
-                link = figure
-            lines.append(f"![{figure.stem}]({link.as_posix()})")
-    return "\n".join(lines) + "\n"
+        lines += ["", *robustness_markdown(results.robustness_csv)]
+    return "\n".join(lines + _figure_lines(results, figures)) + "\n"
+
+
+def _figure_lines(results: SweepResults, figures: Sequence[Path]) -> list[str]:
+    """The report's figure section (links relative to the results folder when possible)."""
+    if not figures:
+        return []
+    lines = ["", "## Figures", ""]
+    for figure in figures:
+        try:
+            link = figure.relative_to(results.root)
+        except ValueError:
+            link = figure
+        lines.append(f"![{figure.stem}]({link.as_posix()})")
+    return lines

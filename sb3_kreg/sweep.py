@@ -395,7 +395,7 @@ def run_sweep(
             echo(f"  {outcome.run.name}: exit {outcome.exit_code}, log {outcome.run.run_dir / 'train.log'}")
         return 1
     if experiment.robustness_settings(preset_name) is not None:
-        sweep_robustness(root, echo=echo)
+        sweep_robustness(root, echo=echo, jobs=jobs)
     echo(f"[sweep] all {len(runs)} runs done. Next:")
     echo(f"  sb3-kreg plot {root}      # figures in {root / 'figures'}")
     echo(f"  sb3-kreg report {root}    # {root / 'report.md'}")
@@ -429,6 +429,46 @@ def write_robustness_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
     atomic_write_text(path, buffer.getvalue())
 
 
+def _robustness_points(
+    path: Path,
+    algo: str | None,
+    mass_scales: Sequence[float],
+    n_eval_episodes: int,
+    eval_seed: int,
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    score: str,
+    score_kwargs: dict[str, Any],
+) -> list[dict[str, Any]]:
+    """One model's robustness curve as CSV fields (a worker of :func:`robustness_rows`), with one torch thread.
+
+    A walker episode is chaotic: the rounding differences between one and two BLAS threads change a policy's
+    10-episode score at one mass by up to 0.3, so the thread count is fixed (one, as sweeps train and
+    evaluate) and the previous one restored.
+    """
+    import torch as th
+
+    from sb3_kreg.evaluation import robustness_curve
+    from sb3_kreg.runner import load_model
+
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    try:
+        points = robustness_curve(
+            load_model(path, algo),
+            mass_scales,
+            n_episodes=n_eval_episodes,
+            seed=eval_seed,
+            env_id=env_id,
+            env_kwargs=env_kwargs,
+            score_fn=score,
+            score_kwargs=score_kwargs,
+        )
+    finally:
+        th.set_num_threads(threads)
+    return [point._asdict() for point in points]
+
+
 def robustness_rows(
     models: Sequence[tuple[str, Path]],
     mass_scales: Sequence[float],
@@ -440,6 +480,7 @@ def robustness_rows(
     score_kwargs: dict[str, Any],
     algo: str | None = None,
     echo: Echo | None = None,
+    jobs: int = 1,
 ) -> list[dict[str, Any]]:
     """Score models across mass scales (:func:`sb3_kreg.evaluation.robustness_curve`), every model on the
     same episodes (seeds) at every scale.
@@ -454,37 +495,50 @@ def robustness_rows(
     :param score_kwargs: the score's kwargs.
     :param algo: the models' algorithm (default: detected per model).
     :param echo: where progress lines go.
-    :return: the CSV rows.
+    :param jobs: models scored at once, each in its own process (1: in this process). Every model is scored
+        with one torch thread, so the rows are the same, in the same order, whatever the number.
+    :return: the CSV rows, model by model in the order given.
     """
-    from sb3_kreg.evaluation import robustness_curve
-    from sb3_kreg.runner import load_model
+    if jobs < 1:
+        raise ConfigError(f"jobs: expected an integer >= 1, got {jobs}")
+    settings = (mass_scales, n_eval_episodes, eval_seed, env_id, env_kwargs, score, score_kwargs)
+    results: dict[int, list[dict[str, Any]]] = {}
 
-    rows = []
-    for label, path in models:
-        points = robustness_curve(
-            load_model(path, algo),
-            mass_scales,
-            n_episodes=n_eval_episodes,
-            seed=eval_seed,
-            env_id=env_id,
-            env_kwargs=env_kwargs,
-            score_fn=score,
-            score_kwargs=score_kwargs,
-        )
-        for point in points:
-            rows.append({"label": label, "model": str(path), **point._asdict()})
+    def done(index: int, points: list[dict[str, Any]]) -> None:
+        results[index] = points
         if echo is not None:
-            echo(f"[robustness] {label}: " + ", ".join(f"{p.mass_scale:g}: {p.score_mean:.2f}" for p in points))
-    return rows
+            summary = ", ".join(f"{p['mass_scale']:g}: {p['score_mean']:.2f}" for p in points)
+            echo(f"[robustness] {models[index][0]}: {summary}")
+
+    if jobs == 1 or len(models) == 1:
+        for index, (_, path) in enumerate(models):
+            done(index, _robustness_points(path, algo, *settings))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        context = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked torch thread pools
+        with ProcessPoolExecutor(max_workers=min(jobs, len(models)), mp_context=context) as pool:
+            futures = {
+                pool.submit(_robustness_points, path, algo, *settings): index for index, (_, path) in enumerate(models)
+            }
+            for future in as_completed(futures):
+                done(futures[future], future.result())
+    return [
+        {"label": label, "model": str(path), **point}
+        for index, (label, path) in enumerate(models)
+        for point in results[index]
+    ]
 
 
-def sweep_robustness(root: Path, echo: Echo | None = print) -> Path | None:
+def sweep_robustness(root: Path, echo: Echo | None = print, jobs: int = 1) -> Path | None:
     """Fig. 4 for a sweep: pick the best finished run of each robustness arm (``select: asymptotic`` or
     ``min_asymptotic``, as the paper hand-picks one good policy), or every finished run (``select: all``),
     and score its final model across mass scales; writes ``<root>/robustness.csv``.
 
     :param root: the sweep folder (with a ``robustness`` section in its ``sweep.yml``).
     :param echo: where progress lines go.
+    :param jobs: models scored at once (see :func:`robustness_rows`).
     :return: the CSV, or ``None`` when the sweep has no robustness section or no finished run.
     """
     record = yaml.safe_load((root / SWEEP_FILE).read_text()) or {}
@@ -523,6 +577,7 @@ def sweep_robustness(root: Path, echo: Echo | None = print) -> Path | None:
         hp.get("score", "bipedal"),
         hp.get("score_kwargs", {}),
         echo=echo,
+        jobs=jobs,
     )
     path = root / ROBUSTNESS_CSV
     write_robustness_csv(path, rows)

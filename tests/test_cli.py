@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch as th
 import yaml
 from _tiny import (
     PENDULUM,
@@ -22,6 +23,7 @@ from _tiny import (
 
 import sb3_kreg.common.prior as prior_module
 from sb3_kreg.cli import main
+from sb3_kreg.plotting import robustness_markdown
 from sb3_kreg.runner import latest_checkpoint, load_model, write_checkpoint
 
 
@@ -443,6 +445,54 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| kreg |"))
     cells = [cell.strip() for cell in row.split("|")[1:-1]]
     assert cells[5] == "0.633" and cells[6] == "+0.400" and "[" not in row  # Δ over the 4 common epochs
+
+
+def test_robustness_jobs_give_the_same_rows_and_a_table(trained, tmp_path, capsys):
+    """``--jobs 2`` scores the models in two processes: the same rows in the same order as one process (both
+    evaluate with one torch thread, and the caller's thread count is restored)."""
+    model = str(trained / "final_model.zip")
+    args = ["robustness", model, model, "--mass_scales", "0.5", "1.0", "--n_eval_episodes", "1"]
+    threads = th.get_num_threads()
+    th.set_num_threads(2)
+    try:
+        assert main([*args, "--output", str(tmp_path / "one")]) == 0
+        assert th.get_num_threads() == 2
+    finally:
+        th.set_num_threads(threads)
+    assert main([*args, "--output", str(tmp_path / "two"), "--jobs", "2"]) == 0
+    one = (tmp_path / "one" / "robustness.csv").read_text()
+    assert (tmp_path / "two" / "robustness.csv").read_text() == one
+    run_label = f"{trained.parent.name} ({trained.name})"  # the sweep's label: runs of an arm are grouped
+    assert one.splitlines()[1].startswith(f"{run_label},")
+    table = (tmp_path / "two" / "robustness.md").read_text()
+    assert table.startswith("## Robustness") and "| 0.5 |" in table and "| 1 |" in table
+    capsys.readouterr()
+    assert main([*args, "--output", str(tmp_path / "none"), "--jobs", "0"]) == 2
+    assert "--jobs: expected an integer >= 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "none").exists()
+
+
+def test_robustness_table_compares_arms_over_mass_scales(tmp_path):
+    """Each policy's mean over the mass scales, averaged per arm with a CI, and Δ to the reference."""
+    rows = ["label,model,mass_scale,score_mean,score_min,score_max"]
+    for label, (low_mass, high_mass) in {
+        "λ = 0.1 (seed-0)": (0.8, 0.4),
+        "λ = 0.1 (seed-1)": (0.6, 0.2),
+        "reference (seed-0)": (0.7, 0.1),
+        "reference (seed-1)": (0.3, 0.1),
+    }.items():
+        rows += [f"{label},m.zip,0.5,{low_mass},0,1", f"{label},m.zip,1.5,{high_mass},0,1"]
+    path = tmp_path / "robustness.csv"
+    path.write_text("\n".join(rows) + "\n")
+    lines = robustness_markdown(path)
+    assert lines[0] == "## Robustness (score by mass scale: mean [min, max])"
+    assert "| λ = 0.1 | 2 | 0.500 [0.400, 0.600] | +0.200 [+0.000, +0.400] |" in lines
+    assert "| reference | 2 | 0.300 [0.200, 0.400] |  |" in lines
+    # A folder of that CSV alone (as results/fig4-cpu): report and plot regenerate its table and figure.
+    assert main(["report", str(tmp_path)]) == 0
+    assert "| λ = 0.1 | 2 | 0.500 [0.400, 0.600] |" in (tmp_path / "report.md").read_text()
+    assert main(["plot", str(tmp_path)]) == 0
+    assert [figure.name for figure in (tmp_path / "figures").iterdir()] == ["robustness.png"]
 
 
 def test_robustness_of_several_runs_is_grouped_by_arm(tmp_path, capsys):

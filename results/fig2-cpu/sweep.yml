@@ -8,8 +8,18 @@ reference: reference
 arms:
   reference:
     label: reference
+  kreg-1:
+    label: λ = 1
   kreg-0.1:
     label: λ = 0.1
+  kreg-0.01:
+    label: λ = 0.01
+  kreg-0.001:
+    label: λ = 1e-3
+  kreg-0.0001:
+    label: λ = 1e-4
+  fine-tune:
+    label: fine-tune
 seeds:
 - 0
 - 1
