@@ -58,8 +58,8 @@ fig4: setup
 # per arm (runs/fig4-all/robustness.{csv,png,md}), then its CSV into results/fig4-cpu.
 FIG4_RUNS = $(sort $(wildcard runs/fig2-cpu/reference/seed-*/done runs/fig2-cpu/kreg-0.1/seed-*/done))
 fig4-all: setup
-	$(BIN)/sb3-kreg robustness $(FIG4_RUNS:done=final_model.zip) --jobs 2 --output runs/fig4-all \
-		--labels $(foreach run,$(FIG4_RUNS),"$(if $(findstring kreg-0.1,$(run)),λ = 0.1,reference) ($(notdir $(patsubst %/,%,$(dir $(run)))))")
+	$(if $(FIG4_RUNS),,$(error no finished reference or kreg-0.1 run in runs/fig2-cpu: run make fig4 first))
+	$(BIN)/sb3-kreg robustness $(FIG4_RUNS:done=final_model.zip) --jobs 2 --output runs/fig4-all
 	$(BIN)/python scripts/collect_results.py runs/fig4-all results/fig4-cpu
 
 # Every figure and table of docs/results.md, from the committed result files alone (finished runs only; the

@@ -379,11 +379,12 @@ def _evaluate(args: argparse.Namespace) -> int:
     settings = _eval_settings(args, model_path)
     if args.mass_scale is not None:
         settings["env_kwargs"]["mass_scale"] = args.mass_scale
-    # One torch thread, as `train` evaluates by default: a walker episode is chaotic, and the rounding of
-    # another thread count changes a 10-episode score by up to 0.3 (then it would not reproduce best.json).
-    th.set_num_threads(1)
     model = load_model(model_path, settings["algo"])
     env: gym.Env = _make_env(settings["env"], settings["env_kwargs"], "--env")
+    # One torch thread, as `train` evaluates by default: a walker episode is chaotic, and the rounding of
+    # another thread count changes a 10-episode score by up to 0.3 (then it would not reproduce best.json).
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
     try:
         result = evaluate_score(
             model,
@@ -395,6 +396,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         )
     finally:
         env.close()
+        th.set_num_threads(threads)
     summary = result.summary()
     if args.json:
         out = {"model": str(model_path), "env": settings["env"], "env_kwargs": settings["env_kwargs"], **summary}
@@ -409,10 +411,19 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _model_label(path: Path) -> str:
-    """``<arm> (seed-<k>)`` for a run's final model (the sweep's label, so the runs of an arm are averaged),
-    ``<run>/epoch-<k>`` for a checkpoint, else the file's stem."""
-    if path.name == "final_model.zip":
-        return f"{path.parent.parent.name} ({path.parent.name})"
+    """``<arm label> (seed-<k>)`` for the final model of a sweep's run (the label the sweep's own robustness
+    curve uses, so the runs of an arm are averaged; the arm's folder name outside a sweep), ``<run>/epoch-<k>``
+    for a checkpoint, else the file's stem."""
+    run_dir = path.resolve().parent
+    if path.name == "final_model.zip" and run_dir.name.startswith("seed-"):
+        arm = run_dir.parent.name
+        sweep_file = run_dir.parent.parent / "sweep.yml"
+        if sweep_file.is_file():
+            import yaml
+
+            record = yaml.safe_load(sweep_file.read_text()) or {}
+            arm = str(((record.get("arms") or {}).get(arm) or {}).get("label", arm))
+        return f"{arm} ({run_dir.name})"
     if path.name == "model.zip" and path.parent.parent.name == "checkpoints":
         return f"{path.parent.parent.parent.name}/{path.parent.name}"
     return path.stem

@@ -362,8 +362,8 @@ def robustness_markdown(csv_path: str | Path, reference: str = "reference") -> l
     bootstrap CIs over the policies and the difference to the reference arm.
 
     :param csv_path: a ``robustness.csv``.
-    :param reference: the arm the differences are taken to (default ``"reference"``; without it the first
-        arm of several policies).
+    :param reference: the label of the arm the differences are taken to (default ``"reference"``; when no arm
+        of several policies has it, the first such arm).
     :return: the lines, starting with the section heading.
     """
     raw = read_robustness_csv(csv_path)
@@ -487,7 +487,8 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
                 f"{m.per_run_min_asymptotic[index]:.3f} | {best + 1} ({curves.mean[best]:.3f}) |"
             )
     if results.robustness_csv is not None:
-        lines += ["", *robustness_markdown(results.robustness_csv)]
+        reference_label = ref_arm.label if ref_arm is not None else "reference"
+        lines += ["", *robustness_markdown(results.robustness_csv, reference_label)]
     return "\n".join(lines + _figure_lines(results, figures)) + "\n"
 
 

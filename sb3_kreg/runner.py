@@ -356,8 +356,13 @@ def load_model(path: str | os.PathLike, algo: str | None = None, env: Any = None
     model_path = Path(path)
     if not model_path.is_file():
         raise ConfigError(f"model {str(path)!r} does not exist")
+    import zipfile
+
     cls = algo_class(algo or detect_algo(model_path))
-    return cls.load(model_path, env=env, device="cpu")
+    try:
+        return cls.load(model_path, env=env, device="cpu")
+    except (zipfile.BadZipFile, KeyError, ValueError) as error:  # not a zip, a zip without SB3's members, …
+        raise ConfigError(f"{str(path)!r} could not be loaded as a {cls.__name__} model ({error})") from None
 
 
 # --- training -----------------------------------------------------------------------------------------

@@ -501,6 +501,13 @@ def robustness_rows(
     """
     if jobs < 1:
         raise ConfigError(f"jobs: expected an integer >= 1, got {jobs}")
+    labels = [label for label, _ in models]
+    repeated = sorted({label for label in labels if labels.count(label) > 1})
+    if repeated:  # the CSV groups rows by label: two models under one label would be merged into one policy
+        clashes = "; ".join(
+            f"{label!r}: " + ", ".join(str(p) for name, p in models if name == label) for label in repeated
+        )
+        raise ConfigError(f"robustness: every model needs its own label; repeated: {clashes}")
     settings = (mass_scales, n_eval_episodes, eval_seed, env_id, env_kwargs, score, score_kwargs)
     results: dict[int, list[dict[str, Any]]] = {}
 
@@ -523,7 +530,15 @@ def robustness_rows(
                 pool.submit(_robustness_points, path, algo, *settings): index for index, (_, path) in enumerate(models)
             }
             for future in as_completed(futures):
-                done(futures[future], future.result())
+                index = futures[future]
+                try:
+                    points = future.result()
+                except Exception as error:  # stop at once: the queued models are cancelled, nothing is written
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    label, path = models[index]
+                    kind = ConfigError if isinstance(error, ConfigError) else RuntimeError
+                    raise kind(f"robustness of {label!r} ({path}) failed: {error}") from error
+                done(index, points)
     return [
         {"label": label, "model": str(path), **point}
         for index, (label, path) in enumerate(models)

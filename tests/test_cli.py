@@ -447,29 +447,66 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     assert cells[5] == "0.633" and cells[6] == "+0.400" and "[" not in row  # Δ over the 4 common epochs
 
 
-def test_robustness_jobs_give_the_same_rows_and_a_table(trained, tmp_path, capsys):
-    """``--jobs 2`` scores the models in two processes: the same rows in the same order as one process (both
-    evaluate with one torch thread, and the caller's thread count is restored)."""
-    model = str(trained / "final_model.zip")
-    args = ["robustness", model, model, "--mass_scales", "0.5", "1.0", "--n_eval_episodes", "1"]
+def _sweep_of_copies(root: Path, trained: Path, arm: str, label: str, seeds: int) -> list[str]:
+    """A sweep folder whose ``arm`` holds copies of the trained run as ``seed-0 … seed-<seeds-1>``."""
+    (root / "sweep.yml").parent.mkdir(parents=True, exist_ok=True)
+    (root / "sweep.yml").write_text(yaml.safe_dump({"arms": {arm: {"label": label}}}))
+    models = []
+    for seed in range(seeds):
+        run = root / arm / f"seed-{seed}"
+        run.mkdir(parents=True)
+        for name in ("config.yml", "final_model.zip"):
+            (run / name).write_bytes((trained / name).read_bytes())
+        models.append(str(run / "final_model.zip"))
+    return models
+
+
+def test_robustness_jobs_give_the_same_rows_and_a_table(trained, tmp_path, capsys, monkeypatch):
+    """``--jobs 2`` scores the models in two processes: the same rows in the same order as in one process,
+    which evaluates with one torch thread and restores the caller's count. Runs are labelled as the sweep
+    labels them, so the runs of an arm are averaged."""
+    import sb3_kreg.evaluation as evaluation
+
+    models = _sweep_of_copies(tmp_path / "sweep", trained, "kreg-0.1", "λ = 0.1", 2)
+    args = ["robustness", *models, "--mass_scales", "0.5", "1.0", "--n_eval_episodes", "1"]
+    seen_threads = []
+    curve = evaluation.robustness_curve
+
+    def counting_curve(*curve_args, **kwargs):
+        seen_threads.append(th.get_num_threads())
+        return curve(*curve_args, **kwargs)
+
+    monkeypatch.setattr(evaluation, "robustness_curve", counting_curve)
     threads = th.get_num_threads()
     th.set_num_threads(2)
     try:
         assert main([*args, "--output", str(tmp_path / "one")]) == 0
-        assert th.get_num_threads() == 2
+        assert th.get_num_threads() == 2 and seen_threads == [1, 1]
     finally:
         th.set_num_threads(threads)
     assert main([*args, "--output", str(tmp_path / "two"), "--jobs", "2"]) == 0
     one = (tmp_path / "one" / "robustness.csv").read_text()
     assert (tmp_path / "two" / "robustness.csv").read_text() == one
-    run_label = f"{trained.parent.name} ({trained.name})"  # the sweep's label: runs of an arm are grouped
-    assert one.splitlines()[1].startswith(f"{run_label},")
+    assert [line.split(",")[0] for line in one.splitlines()[1:]] == ["λ = 0.1 (seed-0)"] * 2 + ["λ = 0.1 (seed-1)"] * 2
     table = (tmp_path / "two" / "robustness.md").read_text()
-    assert table.startswith("## Robustness") and "| 0.5 |" in table and "| 1 |" in table
+    assert table.startswith("## Robustness") and "| mass scale | λ = 0.1 (2) |" in table and "| 1 |" in table
+
     capsys.readouterr()
     assert main([*args, "--output", str(tmp_path / "none"), "--jobs", "0"]) == 2
     assert "--jobs: expected an integer >= 1, got 0" in capsys.readouterr().err
+    assert main(["robustness", models[0], models[0], "--output", str(tmp_path / "none")]) == 2
+    assert "every model needs its own label; repeated: 'λ = 0.1 (seed-0)'" in capsys.readouterr().err
     assert not (tmp_path / "none").exists()
+
+
+def test_robustness_worker_failure_names_the_model_and_writes_nothing(trained, tmp_path, capsys):
+    models = _sweep_of_copies(tmp_path / "sweep", trained, "reference", "reference", 2)
+    Path(models[1]).write_bytes(b"not a zip")
+    args = ["robustness", *models, "--mass_scales", "0.5", "--n_eval_episodes", "1", "--jobs", "2"]
+    assert main([*args, "--output", str(tmp_path / "out")]) == 2
+    error = capsys.readouterr().err
+    assert "robustness of 'reference (seed-1)'" in error and "could not be loaded as a KRegDDPG model" in error
+    assert not (tmp_path / "out").exists()
 
 
 def test_robustness_table_compares_arms_over_mass_scales(tmp_path):
