@@ -382,7 +382,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     model = load_model(model_path, settings["algo"])
     env: gym.Env = _make_env(settings["env"], settings["env_kwargs"], "--env")
     # One torch thread, as `train` evaluates by default: a walker episode is chaotic, and the rounding of
-    # another thread count changes a 10-episode score by up to 0.3 (then it would not reproduce best.json).
+    # another thread count changes a 10-episode score by up to 0.2 (then it would not reproduce best.json).
     threads = th.get_num_threads()
     th.set_num_threads(1)
     try:

@@ -443,7 +443,7 @@ def _robustness_points(
     """One model's robustness curve as CSV fields (a worker of :func:`robustness_rows`), with one torch thread.
 
     A walker episode is chaotic: the rounding differences between one and two BLAS threads change a policy's
-    10-episode score at one mass by up to 0.3, so the thread count is fixed (one, as sweeps train and
+    10-episode score at one mass by up to 0.2, so the thread count is fixed (one, as sweeps train and
     evaluate) and the previous one restored.
     """
     import torch as th
