@@ -216,7 +216,8 @@ def plot_scores(results: SweepResults, path: str | Path) -> Path:
             )
         letter = chr(ord("a") + index)
         done = f"{len(arm.finished)}/{len(arm.runs)} done" if len(arm.finished) < len(arm.runs) else ""
-        ax.set_title(f"({letter}) {arm.label}  [{len(arm.runs)} runs{', ' + done if done else ''}]", fontsize=10)
+        runs = f"{len(arm.runs)} run{'' if len(arm.runs) == 1 else 's'}"
+        ax.set_title(f"({letter}) {arm.label}  [{runs}{', ' + done if done else ''}]", fontsize=10)
         ax.set_ylim(-0.02, 1.02)
         ax.set_xlim(1, max(2, curves.n_epochs))
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
