@@ -368,9 +368,8 @@ def _eval_settings(args: argparse.Namespace, model: Path) -> dict[str, Any]:
 
 def _evaluate(args: argparse.Namespace) -> int:
     import gymnasium as gym
-    import torch as th
 
-    from sb3_kreg.evaluation import evaluate_score
+    from sb3_kreg.evaluation import evaluate_score, one_torch_thread
     from sb3_kreg.runner import _make_env, load_model
 
     model_path = Path(args.model)
@@ -381,22 +380,18 @@ def _evaluate(args: argparse.Namespace) -> int:
         settings["env_kwargs"]["mass_scale"] = args.mass_scale
     model = load_model(model_path, settings["algo"])
     env: gym.Env = _make_env(settings["env"], settings["env_kwargs"], "--env")
-    # One torch thread, as `train` evaluates by default: a walker episode is chaotic, and the rounding of
-    # another thread count changes a 10-episode score by up to 0.2 (then it would not reproduce best.json).
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
     try:
-        result = evaluate_score(
-            model,
-            env,
-            n_episodes=args.n_eval_episodes,
-            seed=settings["eval_seed"],
-            score_fn=settings["score"],
-            score_kwargs=settings["score_kwargs"],
-        )
+        with one_torch_thread():  # as `train` evaluates by default, so best.json's scores reproduce
+            result = evaluate_score(
+                model,
+                env,
+                n_episodes=args.n_eval_episodes,
+                seed=settings["eval_seed"],
+                score_fn=settings["score"],
+                score_kwargs=settings["score_kwargs"],
+            )
     finally:
         env.close()
-        th.set_num_threads(threads)
     summary = result.summary()
     if args.json:
         out = {"model": str(model_path), "env": settings["env"], "env_kwargs": settings["env_kwargs"], **summary}

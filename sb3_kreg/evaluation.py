@@ -20,9 +20,10 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import math
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -41,8 +42,27 @@ __all__ = [
     "ScoreFn",
     "evaluate_score",
     "make_score",
+    "one_torch_thread",
     "robustness_curve",
 ]
+
+
+@contextlib.contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run the block with one torch thread, then restore the previous count.
+
+    For evaluations that must reproduce: a walker episode is chaotic, and the rounding differences between
+    one and two BLAS threads change a policy's 10-episode score at one mass by up to 0.2. ``train`` runs with
+    one thread by default, so its ``best.json`` scores reproduce under this.
+    """
+    import torch as th
+
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    try:
+        yield
+    finally:
+        th.set_num_threads(threads)
 
 
 @dataclass(frozen=True)

@@ -440,21 +440,13 @@ def _robustness_points(
     score: str,
     score_kwargs: dict[str, Any],
 ) -> list[dict[str, Any]]:
-    """One model's robustness curve as CSV fields (a worker of :func:`robustness_rows`), with one torch thread.
-
-    A walker episode is chaotic: the rounding differences between one and two BLAS threads change a policy's
-    10-episode score at one mass by up to 0.2, so the thread count is fixed (one, as sweeps train and
-    evaluate) and the previous one restored.
-    """
-    import torch as th
-
-    from sb3_kreg.evaluation import robustness_curve
+    """One model's robustness curve as CSV fields (a worker of :func:`robustness_rows`), with one torch thread
+    (:func:`~sb3_kreg.evaluation.one_torch_thread`, as sweeps train and evaluate)."""
+    from sb3_kreg import evaluation
     from sb3_kreg.runner import load_model
 
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    try:
-        points = robustness_curve(
+    with evaluation.one_torch_thread():
+        points = evaluation.robustness_curve(
             load_model(path, algo),
             mass_scales,
             n_episodes=n_eval_episodes,
@@ -464,8 +456,6 @@ def _robustness_points(
             score_fn=score,
             score_kwargs=score_kwargs,
         )
-    finally:
-        th.set_num_threads(threads)
     return [point._asdict() for point in points]
 
 
