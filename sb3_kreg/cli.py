@@ -135,6 +135,10 @@ def _build_parser() -> argparse.ArgumentParser:
         *_flag("mass_scales"), nargs="+", type=float, default=[1.0, 0.5], help="masses to score it on (1.0 0.5)"
     )
     export.add_argument(*_flag("train_command"), help="the command that trained it, for the record")
+    export.add_argument(
+        "--selection",
+        help="how this model was picked, for the record (default for a run's best_model.zip: its best epoch)",
+    )
 
     sweep = commands.add_parser("sweep", help="run an experiment file's runs (arms × seeds), resumable")
     sweep.add_argument("experiment", help="a shipped experiment (fig2, fig3, fig4) or an experiment file")
@@ -567,7 +571,9 @@ def _export_prior(args: argparse.Namespace) -> int:
     if config is not None:
         provenance["run_config"] = config
     best = model_path.parent / BEST
-    if model_path.name == "best_model.zip" and best.is_file():
+    if args.selection:
+        provenance["selection"] = {"rule": args.selection}
+    elif model_path.name == "best_model.zip" and best.is_file():
         provenance["selection"] = {
             "rule": "epoch with the highest score_mean (ties: score_min)",
             **json.loads(best.read_text()),

@@ -409,13 +409,26 @@ def _stored_spec(run_dir: Path) -> RunSpec | None:
     return RunSpec.from_file(config) if config.is_file() else None
 
 
+def run_started(run_dir: Path) -> bool:
+    """Whether a run folder has training to lose: it is finished or has a checkpoint.
+
+    A folder with only the ``config.yml`` a sweep planned (or a first epoch cut short, which restarts from
+    scratch) has not started, so its config may still be replaced.
+
+    :param run_dir: the run folder.
+    """
+    return is_finished(run_dir) or latest_checkpoint(run_dir) is not None
+
+
 def check_same_spec(spec: RunSpec, run_dir: Path) -> None:
-    """Refuse a run folder that holds another config.
+    """Refuse a started run folder (see :func:`run_started`) that holds another config.
 
     :param spec: the config to run.
     :param run_dir: the run folder.
     :raises ConfigError: listing the differences.
     """
+    if not run_started(run_dir):
+        return
     stored = _stored_spec(run_dir)
     if stored is not None and stored.identity() != spec.identity():
         raise ConfigError(
@@ -646,8 +659,7 @@ def train_run(prepared: PreparedRun, name: str | None = None, echo: Callable[[st
             for stale in (SCORES, FINAL_MODEL, BEST_MODEL, BEST, BEST_PENDING_MODEL, BEST_PENDING):
                 (run_dir / stale).unlink(missing_ok=True)
             shutil.rmtree(run_dir / "tb", ignore_errors=True)
-            if not (run_dir / CONFIG).is_file():
-                atomic_write_text(run_dir / CONFIG, spec.to_yaml())
+            atomic_write_text(run_dir / CONFIG, spec.to_yaml())  # the config it is trained with, replacing a plan
             if prepared.demonstrator is not None:
                 from sb3_kreg.demonstrations import fill_model_replay_buffer
 

@@ -43,11 +43,14 @@ from sb3_kreg.runner import (
     CONFIG,
     FINAL_MODEL,
     SCORES,
+    RunBusyError,
+    RunLock,
     check_same_spec,
     is_finished,
     latest_checkpoint,
     prepare_run,
     read_run_config,
+    run_started,
 )
 
 __all__ = ["SWEEP_FILE", "SweepRun", "plan_sweep", "run_sweep", "sweep_robustness", "write_sweep_files"]
@@ -159,6 +162,10 @@ def _sweep_record(experiment: Experiment, preset: str, runs: Sequence[SweepRun],
 def write_sweep_files(experiment: Experiment, preset: str, root: Path, runs: Sequence[SweepRun]) -> None:
     """Write ``sweep.yml``, ``experiment.yml`` and the ``config.yml`` of each run not started yet.
 
+    A run that has not started (:func:`~sb3_kreg.runner.run_started`) gets the current config even if an
+    earlier sweep planned another one (a changed experiment file or prior file), unless another process is
+    training it right now.
+
     :param experiment: the experiment.
     :param preset: the preset's name.
     :param root: the sweep folder.
@@ -170,8 +177,23 @@ def write_sweep_files(experiment: Experiment, preset: str, root: Path, runs: Seq
     atomic_write_text(root / SWEEP_FILE, yaml.safe_dump(record, sort_keys=False, allow_unicode=True))
     for run in runs:
         run.run_dir.mkdir(parents=True, exist_ok=True)
-        if not (run.run_dir / CONFIG).is_file():
-            atomic_write_text(run.run_dir / CONFIG, run.spec.to_yaml())
+        config = run.run_dir / CONFIG
+        text = run.spec.to_yaml()
+        if not config.is_file() or (
+            not run_started(run.run_dir) and config.read_text() != text and not _being_trained(run.run_dir)
+        ):
+            atomic_write_text(config, text)
+
+
+def _being_trained(run_dir: Path) -> bool:
+    """Whether another process holds the run's lock (it may be in its first epoch, before any checkpoint)."""
+    lock = RunLock(run_dir)
+    try:
+        lock.acquire()
+    except RunBusyError:
+        return True
+    lock.release()
+    return False
 
 
 # --- backends -----------------------------------------------------------------------------------------

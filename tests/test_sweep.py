@@ -9,8 +9,9 @@ import time
 from pathlib import Path
 
 import pytest
+import torch as th
 import yaml
-from _tiny import files_under, score_rows, sigkill_when, write_pendulum_prior, write_tiny_experiment
+from _tiny import PENDULUM, files_under, score_rows, sigkill_when, write_pendulum_prior, write_tiny_experiment
 
 import sb3_kreg.common.prior as prior_module
 from sb3_kreg.cli import main
@@ -134,6 +135,42 @@ def test_sweep_refuses_a_changed_config(tmp_path, capsys):
     assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference"]) == 2
     err = capsys.readouterr().err
     assert "holds a different config" in err and "gamma" in err
+    assert _digest(root) == before
+
+
+def _pendulum_actor(seed: int) -> dict[str, th.Tensor]:
+    from sb3_kreg import KRegDDPG
+
+    model = KRegDDPG("MlpPolicy", PENDULUM, policy_kwargs={"net_arch": [16]}, kreg_coef=0.0, seed=seed)
+    return model.actor.state_dict()
+
+
+def test_sweep_replans_runs_not_started_and_keeps_started_ones(tmp_path, capsys):
+    from sb3_kreg import load_prior
+    from sb3_kreg.config import load_experiment
+    from sb3_kreg.sweep import plan_sweep, write_sweep_files
+
+    prior = write_pendulum_prior(tmp_path)
+    experiment = write_tiny_experiment(tmp_path, prior, seeds=2)
+    root = tmp_path / "sweep"
+    loaded = load_experiment(experiment)
+    write_sweep_files(loaded, "cpu", root, plan_sweep(loaded, None, root, ["kreg"]))  # planned, never started
+    configs = [root / "kreg" / f"seed-{seed}" / "config.yml" for seed in (0, 1)]
+    planned = {yaml.safe_load(config.read_text())["prior_sha256"] for config in configs}
+    # A new θᴷ in the same file, as when a shipped prior is replaced before its arm runs.
+    th.save(_pendulum_actor(seed=9), prior)
+    new_hash = load_prior(prior).sha256
+    assert planned != {new_hash}
+    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "kreg", "--seeds", "0"]) == 0
+    assert is_finished(configs[0].parent)
+    hashes = [yaml.safe_load(config.read_text())["prior_sha256"] for config in configs]
+    assert hashes[0] == new_hash and hashes[1] in planned  # seed 1 is not in this sweep: left as planned
+    # A finished run still refuses another prior, and nothing is written.
+    th.save(_pendulum_actor(seed=3), prior)
+    before = _digest(root)
+    capsys.readouterr()
+    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "kreg", "--seeds", "0"]) == 2
+    assert "prior has changed since this run started" in capsys.readouterr().err
     assert _digest(root) == before
 
 

@@ -1,6 +1,7 @@
 # Fig. 3 of "Learning to Walk with Prior Knowledge": the reverse transfer.
-# Target task: the walker with the original mass. Prior θᴷ: a policy learned on half the mass
-# (the shipped prior walker-half-mass; the paper picks one of its Fig. 2a reference runs). Threshold 0.8.
+# Target task: the walker with the original mass. Prior θᴷ: a policy learned on half the mass (the
+# shipped prior walker-half-mass; like the paper, one of our Fig. 2 reference runs, picked over 30
+# evaluation episodes: results/priors/half-mass-candidates.csv). Threshold 0.8.
 #
 #   sb3-kreg sweep fig3                  # CPU preset (default)
 #   sb3-kreg sweep fig3 --preset paper

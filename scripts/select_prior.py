@@ -1,0 +1,79 @@
+"""Pick a prior the way the paper does: the candidate policy that scores best over many evaluation episodes.
+
+Scores every candidate model on the same episodes (fresh start states: an evaluation seed none of the
+training-time evaluations used), one torch thread, and writes one CSV row per candidate, best first. The
+training-time "best epoch" of a run is the maximum over its epochs of a 10-episode mean, so it is biased
+upward; rescoring on many other episodes removes that bias before the pick.
+
+    python scripts/select_prior.py runs/fig2-cpu/reference/seed-*/{best,final}_model.zip \\
+        --env sb3_kreg/BipedalWalkerHalfMass-v0 --episodes 30 --out results/priors/half-mass-candidates.csv
+    python scripts/select_prior.py runs/priors/walker-half-mass/best_model.zip --append \\
+        --env sb3_kreg/BipedalWalkerHalfMass-v0 --episodes 30 --out results/priors/half-mass-candidates.csv
+
+Then ship the first row with ``sb3-kreg export-prior <model> --name <name> --output sb3_kreg/priors``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+from sb3_kreg.evaluation import evaluate_score, one_torch_thread
+from sb3_kreg.runner import _make_env, load_model
+
+FIELDS = ["model", "env", "episodes", "eval_seed", "score_mean", "score_min", "score_max", "return_mean", "length_mean"]
+
+
+def score_candidates(models: list[Path], env_id: str, episodes: int, eval_seed: int) -> list[dict[str, object]]:
+    """One row per model (see ``FIELDS``), sorted by mean score, best first."""
+    rows = []
+    for path in models:
+        model = load_model(path)
+        env = _make_env(env_id, {}, "--env")
+        try:
+            with one_torch_thread():
+                summary = evaluate_score(model, env, n_episodes=episodes, seed=eval_seed).summary()
+        finally:
+            env.close()
+        row = {"model": str(path), "env": env_id, "episodes": episodes, "eval_seed": eval_seed}
+        row.update({key: round(summary[key], 4) for key in FIELDS[4:]})
+        print(f"{path}: {row['score_mean']:.3f} [{row['score_min']:.3f}, {row['score_max']:.3f}]", flush=True)
+        rows.append(row)
+    return sorted(rows, key=lambda row: -float(row["score_mean"]))  # type: ignore[arg-type]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("models", nargs="+", type=Path, help="candidate model zips")
+    parser.add_argument("--env", required=True, help="the task the prior must solve")
+    parser.add_argument("--episodes", type=int, default=30)
+    parser.add_argument("--eval-seed", type=int, default=2_000_000, help="seed of the first episode")
+    parser.add_argument("--out", type=Path, required=True, help="CSV to write")
+    parser.add_argument(
+        "--append", action="store_true", help="keep --out's other rows (a rescored model's row is replaced)"
+    )
+    args = parser.parse_args()
+    missing = [str(path) for path in args.models if not path.is_file()]
+    if missing:
+        parser.error(f"no such model file(s): {', '.join(missing)}")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be at least 1, got {args.episodes}")
+    rows = score_candidates(args.models, args.env, args.episodes, args.eval_seed)
+    if args.append and args.out.is_file():
+        with args.out.open(newline="") as handle:
+            scored = {str(row["model"]) for row in rows}
+            rows += [row for row in csv.DictReader(handle) if row["model"] not in scored]
+        rows.sort(key=lambda row: -float(row["score_mean"]))  # type: ignore[arg-type]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_suffix(".tmp")
+    with tmp.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(args.out)
+    print(f"best: {rows[0]['model']} ({rows[0]['score_mean']}); wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
