@@ -225,6 +225,8 @@ def _from_experiment(
 
 def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]:
     """The spec and run folder of ``train``; the third value names the main job when it is the default."""
+    from sb3_kreg.runner import run_started
+
     overrides = _overrides(args)
     cli = ("command line", overrides)
     root = Path(args.root)
@@ -256,7 +258,14 @@ def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]
             run_dir = root / args.env.replace("/", "_") / f"{algo}-{_short_hash(spec)}" / f"seed-{seed}"
     elif run_dir is not None and (run_dir / "config.yml").is_file():
         config = run_dir / "config.yml"
-        stored = RunSpec.from_file(config)
+        try:
+            stored = RunSpec.from_file(config)
+        except ConfigError as error:
+            if run_started(run_dir):
+                raise
+            raise ConfigError(
+                f"{error}. This run has not started: its config.yml is a sweep's plan; rerun the sweep to replace it"
+            ) from None
         spec = stored
         if overrides or args.seed is not None:
             spec = make_spec(

@@ -410,24 +410,26 @@ def _stored_spec(run_dir: Path) -> RunSpec | None:
 
 
 def run_started(run_dir: Path) -> bool:
-    """Whether a run folder has training to lose: it is finished or has a checkpoint.
+    """Whether a run folder has training to lose: it is finished, has a checkpoint or has scores.
 
     A folder with only the ``config.yml`` a sweep planned (or a first epoch cut short, which restarts from
-    scratch) has not started, so its config may still be replaced.
+    scratch) has not started.
 
     :param run_dir: the run folder.
     """
-    return is_finished(run_dir) or latest_checkpoint(run_dir) is not None
+    return is_finished(run_dir) or latest_checkpoint(run_dir) is not None or (run_dir / SCORES).is_file()
 
 
-def check_same_spec(spec: RunSpec, run_dir: Path) -> None:
-    """Refuse a started run folder (see :func:`run_started`) that holds another config.
+def check_same_spec(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> None:
+    """Refuse a run folder that holds another config.
 
     :param spec: the config to run.
     :param run_dir: the run folder.
+    :param replace_plan: accept another config in a folder that has not started (:func:`run_started`),
+        whose ``config.yml`` is only a plan (a sweep replaces it; ``train`` refuses it)
     :raises ConfigError: listing the differences.
     """
-    if not run_started(run_dir):
+    if replace_plan and not run_started(run_dir):
         return
     stored = _stored_spec(run_dir)
     if stored is not None and stored.identity() != spec.identity():
@@ -437,15 +439,16 @@ def check_same_spec(spec: RunSpec, run_dir: Path) -> None:
         )
 
 
-def prepare_run(spec: RunSpec, run_dir: Path) -> PreparedRun:
+def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> PreparedRun:
     """Validate everything a run needs without writing anything: envs, model (fresh, or loaded from the
     latest checkpoint), demonstrator, score.
 
     :param spec: the run's config.
     :param run_dir: the run folder (may not exist yet).
+    :param replace_plan: see :func:`check_same_spec`
     :raises ConfigError: on the first problem.
     """
-    check_same_spec(spec, run_dir)
+    check_same_spec(spec, run_dir, replace_plan)
     env = _make_env(spec.env, spec.hyperparams["env_kwargs"], "env")
     _make_env(spec.env, _eval_env_kwargs(spec), "evaluation env").close()
     checkpoint = latest_checkpoint(run_dir) if not is_finished(run_dir) else None
@@ -659,7 +662,8 @@ def train_run(prepared: PreparedRun, name: str | None = None, echo: Callable[[st
             for stale in (SCORES, FINAL_MODEL, BEST_MODEL, BEST, BEST_PENDING_MODEL, BEST_PENDING):
                 (run_dir / stale).unlink(missing_ok=True)
             shutil.rmtree(run_dir / "tb", ignore_errors=True)
-            atomic_write_text(run_dir / CONFIG, spec.to_yaml())  # the config it is trained with, replacing a plan
+            if not (run_dir / CONFIG).is_file():
+                atomic_write_text(run_dir / CONFIG, spec.to_yaml())
             if prepared.demonstrator is not None:
                 from sb3_kreg.demonstrations import fill_model_replay_buffer
 

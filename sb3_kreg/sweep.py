@@ -121,12 +121,12 @@ def plan_sweep(
         for arm in arm_names:
             spec = experiment.spec(arm, seed, chosen.name)
             run = SweepRun(arm, seed, spec, root / arm / f"seed-{seed}")
-            check_same_spec(spec, run.run_dir)
+            check_same_spec(spec, run.run_dir, replace_plan=True)
             runs.append(run)
     for arm in arm_names:
         pending = [run for run in runs if run.arm == arm and not is_finished(run.run_dir)]
         if pending:
-            prepared = prepare_run(pending[0].spec, pending[0].run_dir)
+            prepared = prepare_run(pending[0].spec, pending[0].run_dir, replace_plan=True)
             prepared.env.close()
     return runs
 
@@ -177,23 +177,31 @@ def write_sweep_files(experiment: Experiment, preset: str, root: Path, runs: Seq
     atomic_write_text(root / SWEEP_FILE, yaml.safe_dump(record, sort_keys=False, allow_unicode=True))
     for run in runs:
         run.run_dir.mkdir(parents=True, exist_ok=True)
-        config = run.run_dir / CONFIG
-        text = run.spec.to_yaml()
-        if not config.is_file() or (
-            not run_started(run.run_dir) and config.read_text() != text and not _being_trained(run.run_dir)
-        ):
-            atomic_write_text(config, text)
+        _write_plan(run.run_dir, run.spec.to_yaml())
 
 
-def _being_trained(run_dir: Path) -> bool:
-    """Whether another process holds the run's lock (it may be in its first epoch, before any checkpoint)."""
+def _write_plan(run_dir: Path, text: str) -> None:
+    """Write a run's planned ``config.yml`` if it has none, or replace it if the run has not started.
+
+    Under the run's lock, as ``train`` writes it: a run another process is training (perhaps in its first
+    epoch, before any checkpoint) keeps its config.
+
+    :param run_dir: the run folder (exists).
+    :param text: the config as YAML.
+    """
+    config = run_dir / CONFIG
+    if config.is_file() and (run_started(run_dir) or config.read_text() == text):
+        return
     lock = RunLock(run_dir)
     try:
         lock.acquire()
     except RunBusyError:
-        return True
-    lock.release()
-    return False
+        return
+    try:
+        if not config.is_file() or not run_started(run_dir):
+            atomic_write_text(config, text)
+    finally:
+        lock.release()
 
 
 # --- backends -----------------------------------------------------------------------------------------

@@ -19,18 +19,28 @@ import argparse
 import csv
 from pathlib import Path
 
+import gymnasium as gym
+
+import sb3_kreg.envs  # noqa: F401  (registers the sb3_kreg/ env ids)
 from sb3_kreg.evaluation import evaluate_score, one_torch_thread
-from sb3_kreg.runner import _make_env, load_model
+from sb3_kreg.runner import load_model
 
 FIELDS = ["model", "env", "episodes", "eval_seed", "score_mean", "score_min", "score_max", "return_mean", "length_mean"]
 
 
 def score_candidates(models: list[Path], env_id: str, episodes: int, eval_seed: int) -> list[dict[str, object]]:
-    """One row per model (see ``FIELDS``), sorted by mean score, best first."""
+    """Score each model on the same episodes, with the walker's score.
+
+    :param models: the candidate model zips
+    :param env_id: the task the prior must solve
+    :param episodes: evaluation episodes per model
+    :param eval_seed: seed of the first episode
+    :return: one row per model (see ``FIELDS``), sorted by mean score, best first
+    """
     rows = []
     for path in models:
         model = load_model(path)
-        env = _make_env(env_id, {}, "--env")
+        env = gym.make(env_id)
         try:
             with one_torch_thread():
                 summary = evaluate_score(model, env, n_episodes=episodes, seed=eval_seed).summary()
@@ -44,6 +54,7 @@ def score_candidates(models: list[Path], env_id: str, episodes: int, eval_seed: 
 
 
 def main() -> None:
+    """Score the candidates and write the CSV."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("models", nargs="+", type=Path, help="candidate model zips")
     parser.add_argument("--env", required=True, help="the task the prior must solve")
@@ -59,11 +70,21 @@ def main() -> None:
         parser.error(f"no such model file(s): {', '.join(missing)}")
     if args.episodes < 1:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")
-    rows = score_candidates(args.models, args.env, args.episodes, args.eval_seed)
+    old: list[dict[str, str]] = []
     if args.append and args.out.is_file():
         with args.out.open(newline="") as handle:
-            scored = {str(row["model"]) for row in rows}
-            rows += [row for row in csv.DictReader(handle) if row["model"] not in scored]
+            old = list(csv.DictReader(handle))
+        settings = (args.env, str(args.episodes), str(args.eval_seed))
+        other = [row for row in old if (row["env"], row["episodes"], row["eval_seed"]) != settings]
+        if other:  # one ranking needs the same episodes for every row
+            parser.error(
+                f"--append: {args.out} was scored with env, episodes, eval seed {other[0]['env']}, "
+                f"{other[0]['episodes']}, {other[0]['eval_seed']}, not {', '.join(settings)}"
+            )
+    rows = score_candidates(args.models, args.env, args.episodes, args.eval_seed)
+    if old:
+        scored = {str(row["model"]) for row in rows}
+        rows += [row for row in old if row["model"] not in scored]
         rows.sort(key=lambda row: -float(row["score_mean"]))  # type: ignore[arg-type]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".tmp")

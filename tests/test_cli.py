@@ -377,9 +377,9 @@ def test_export_prior_writes_weights_and_provenance(trained, tmp_path, capsys, m
     assert model.prior_info["sha256"] == record["sha256"]
     assert main([*args[:2], "--name", "../bad", "--output", str(out)]) == 2
     # A model picked some other way records that rule instead of the run's best epoch.
-    final = ["export-prior", str(trained / "final_model.zip"), "--name", "tiny-final", "--output", str(out)]
-    assert main([*final, "--n_eval_episodes", "1", "--selection", "best of 3 over 30 episodes"]) == 0
-    assert json.loads((out / "tiny-final.json").read_text())["selection"] == {"rule": "best of 3 over 30 episodes"}
+    picked = ["export-prior", str(trained / "best_model.zip"), "--name", "tiny-picked", "--output", str(out)]
+    assert main([*picked, "--n_eval_episodes", "1", "--selection", "best of 3 over 30 episodes"]) == 0
+    assert json.loads((out / "tiny-picked.json").read_text())["selection"] == {"rule": "best of 3 over 30 episodes"}
 
 
 def test_best_candidate_after_the_checkpoint_is_dropped_on_resume(tmp_path):

@@ -15,7 +15,7 @@ from _tiny import PENDULUM, files_under, score_rows, sigkill_when, write_pendulu
 
 import sb3_kreg.common.prior as prior_module
 from sb3_kreg.cli import main
-from sb3_kreg.runner import is_finished, latest_checkpoint
+from sb3_kreg.runner import RunLock, is_finished, latest_checkpoint
 
 ROBUSTNESS = {
     "arms": ["reference", "kreg"],
@@ -92,6 +92,15 @@ def test_sweep_killed_mid_way_resumes(tmp_path):
                 time.sleep(0.1)
     assert not is_finished(second) and not is_finished(root / "reference" / "seed-2")
     finished = _digest(first)
+    # A partial run (a checkpoint, not done) refuses another config; nothing is written.
+    original = experiment.read_text()
+    data = yaml.safe_load(original)
+    data["arms"]["reference"]["gamma"] = 0.9
+    experiment.write_text(yaml.safe_dump(data, allow_unicode=True, sort_keys=False))
+    before = _digest(root)
+    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference", "--seeds", "1", "2"]) == 2
+    assert _digest(root) == before
+    experiment.write_text(original)
 
     assert main(["sweep", str(experiment), "--root", str(root), "--jobs", "2", "--arms", "reference"]) == 0
     assert _digest(first) == finished  # untouched
@@ -165,6 +174,21 @@ def test_sweep_replans_runs_not_started_and_keeps_started_ones(tmp_path, capsys)
     assert is_finished(configs[0].parent)
     hashes = [yaml.safe_load(config.read_text())["prior_sha256"] for config in configs]
     assert hashes[0] == new_hash and hashes[1] in planned  # seed 1 is not in this sweep: left as planned
+    # `train` on that stale plan refuses it, and says what to do.
+    capsys.readouterr()
+    assert main(["train", "--run_dir", str(configs[1].parent)]) == 2
+    assert "has not started: its config.yml is a sweep's plan; rerun the sweep" in capsys.readouterr().err
+    # A plan is not replaced while another process holds the run's lock (a first epoch in progress).
+    seed_1 = plan_sweep(loaded, None, root, ["kreg"], [1])
+    lock = RunLock(configs[1].parent)
+    lock.acquire()
+    try:
+        write_sweep_files(loaded, "cpu", root, seed_1)
+        assert yaml.safe_load(configs[1].read_text())["prior_sha256"] in planned
+    finally:
+        lock.release()
+    write_sweep_files(loaded, "cpu", root, seed_1)
+    assert yaml.safe_load(configs[1].read_text())["prior_sha256"] == new_hash
     # A finished run still refuses another prior, and nothing is written.
     th.save(_pendulum_actor(seed=3), prior)
     before = _digest(root)
