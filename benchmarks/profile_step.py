@@ -35,12 +35,7 @@ from sb3_kreg.common.fast import flush_denormals
 
 
 def profile(steps: int) -> None:
-    env = gym.make("BipedalWalker-v3")
-    kwargs = {"policy_kwargs": {"net_arch": [400, 300]}, "gamma": 0.98, "buffer_size": 20_000}
-    prior = KRegDDPG("MlpPolicy", env, kreg_coef=0.0, **kwargs).actor.state_dict()
-    noise = NormalActionNoise(np.zeros(4), 0.1 * np.ones(4))
-    model = KRegDDPG("MlpPolicy", env, prior=prior, learning_starts=500, action_noise=noise, seed=0, **kwargs)
-    model.learn(800)
+    model = _model()
     profiler = cProfile.Profile()
     profiler.enable()
     model.learn(steps, reset_num_timesteps=False)
