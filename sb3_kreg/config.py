@@ -970,7 +970,8 @@ EXPERIMENT_KEYS = (
     "robustness",
 )
 PRESET_KEYS = ("description", "seeds", "hyperparams", "arms", "robustness")
-ARM_RESERVED_KEYS = ("algo", "env", "label")
+ARM_RESERVED_KEYS = ("algo", "env", "label", "paper")
+PAPER_KEYS = ("figure", "time_to_threshold", "asymptotic", "asymptotic_delta", "min_asymptotic_delta", "claim")
 ROBUSTNESS_KEYS = ("arms", "mass_scales", "n_eval_episodes", "env", "env_kwargs", "select", "eval_seed")
 SELECT_RULES = ("asymptotic", "min_asymptotic", "all")
 
@@ -983,8 +984,11 @@ class Experiment:
     (default: the shipped ``<algo>.yml``), ``hyperparams`` (applied to every arm), ``threshold`` (for
     time-to-threshold), ``reference`` (the arm other arms are compared with), ``default_preset``,
     ``presets`` (``{name: {seeds, hyperparams, arms, robustness, description}}``), ``arms``
-    (``{name: {hyperparameter: value, ..., algo?, env?, label?}}``) and ``robustness`` (Fig. 4: ``arms``,
-    ``mass_scales``, ``n_eval_episodes``, ``env``, ``env_kwargs``, ``select``, ``eval_seed``).
+    (``{name: {hyperparameter: value, ..., algo?, env?, label?, paper?}}``) and ``robustness`` (Fig. 4:
+    ``arms``, ``mass_scales``, ``n_eval_episodes``, ``env``, ``env_kwargs``, ``select``, ``eval_seed``).
+    An arm's ``paper`` holds what the paper reports for it (:data:`PAPER_KEYS`: ``figure``,
+    ``time_to_threshold`` in the paper's epochs or ``never``, ``asymptotic``, ``asymptotic_delta`` and
+    ``min_asymptotic_delta`` to the paper's reference, ``claim``), which ``report`` prints beside ours.
 
     Hyperparameters of a run, lowest priority first: the hyperparameter file's entry for the env id, the
     experiment's ``hyperparams``, the preset's ``hyperparams``, the arm's keys.
@@ -1024,6 +1028,13 @@ class Experiment:
         """
         return str(self.arms[arm].get("label", arm))
 
+    def arm_paper(self, arm: str) -> dict[str, Any]:
+        """What the paper reports for the arm (its ``paper`` mapping; empty when it has none).
+
+        :param arm: the arm.
+        """
+        return dict(self.arms[arm].get("paper") or {})
+
     def spec(
         self,
         arm: str,
@@ -1047,6 +1058,7 @@ class Experiment:
         algo = arm_keys.pop("algo", self.algo)
         env = check_env_id(arm_keys.pop("env", self.env), f"{self.path}: arms: {arm}: env")
         arm_keys.pop("label", None)
+        arm_keys.pop("paper", None)
         hyperparams_file = self.hyperparams_file if algo == self.algo else None
         file = resolve_hyperparams_path(algo, hyperparams_file)
         layers = [
@@ -1114,6 +1126,27 @@ def _seeds(value: Any, where: str) -> tuple[int, ...]:
     raise ConfigError(f"{where}: expected a number of seeds >= 1 or a list of distinct ints >= 0, got {value!r}")
 
 
+def _check_paper(section: Any, where: str) -> dict[str, Any]:
+    """An arm's ``paper`` mapping, checked (see :data:`PAPER_KEYS`)."""
+    section = _mapping(section, where)
+    _check_keys(section, PAPER_KEYS, where)
+    for key in ("figure", "claim"):
+        if key in section:
+            _str(section[key], f"{where}: {key}")
+    if "time_to_threshold" in section:
+        value = section["time_to_threshold"]
+        if value != "never" and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ConfigError(f"{where}: time_to_threshold: expected an epoch >= 1 or 'never', got {value!r}")
+    bounds = {"asymptotic": (0.0, 1.0), "asymptotic_delta": (-1.0, 1.0), "min_asymptotic_delta": (-1.0, 1.0)}
+    for key, (low, high) in bounds.items():
+        value = section.get(key)
+        if key in section and (
+            isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high
+        ):
+            raise ConfigError(f"{where}: {key}: expected a number in [{low:g}, {high:g}], got {value!r}")
+    return section
+
+
 def _check_robustness(section: Any, where: str, arms: Sequence[str]) -> dict[str, Any]:
     section = _mapping(section, where)
     _check_keys(section, ROBUSTNESS_KEYS, where)
@@ -1173,6 +1206,8 @@ def load_experiment(name: str | os.PathLike) -> Experiment:
     for arm in arms:
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", arm):
             raise ConfigError(f"{where}: arms: arm name {arm!r} must be a folder name (letters, digits, . _ -)")
+        if "paper" in arms[arm]:
+            arms[arm]["paper"] = _check_paper(arms[arm]["paper"], f"{where}: arms: {arm}: paper")
     presets_data = _mapping(data["presets"], f"{where}: presets")
     if not presets_data:
         raise ConfigError(f"{where}: presets is empty")

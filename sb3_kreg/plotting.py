@@ -52,12 +52,15 @@ class ArmResults:
     :param label: its display name.
     :param runs: score curves by run name (``seed-<k>``), runs with at least one epoch.
     :param finished: names of the finished runs.
+    :param paper: what the paper reports for the arm (the experiment file's ``paper`` mapping, recorded in
+        ``sweep.yml``; empty when the paper has no such arm).
     """
 
     name: str
     label: str
     runs: dict[str, ScoreCurves] = field(default_factory=dict)
     finished: list[str] = field(default_factory=list)
+    paper: dict[str, Any] = field(default_factory=dict)
 
     @property
     def n_epochs(self) -> int:
@@ -139,8 +142,8 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
             p.name for p in root.iterdir() if p.is_dir() and any(p.glob("seed-*/scores.csv"))
         )
         for name in names:
-            label = str(((record.get("arms") or {}).get(name) or {}).get("label", name))
-            arm = ArmResults(name, label)
+            entry = (record.get("arms") or {}).get(name) or {}
+            arm = ArmResults(name, str(entry.get("label", name)), paper=dict(entry.get("paper") or {}))
             for run_dir in sorted((root / name).glob("seed-*"), key=lambda p: int(p.name.split("-")[-1])):
                 if finished_only and not (run_dir / "done").is_file():
                     continue
@@ -412,6 +415,56 @@ def robustness_markdown(csv_path: str | Path, reference: str = "reference") -> l
     return lines
 
 
+PAPER_HEADING = "## Beside the paper"
+
+
+def _paper_lines(
+    results: SweepResults, metrics: dict[str, TransferMetrics | None], ref_arm: ArmResults | None
+) -> list[str]:
+    """The report's section of the paper's numbers beside ours (none when no arm has the paper's numbers)."""
+    if not any(arm.paper for arm in results.arms):
+        return []
+
+    def paper_number(arm: ArmResults, key: str, sign: bool = False) -> str:
+        value = arm.paper.get(key)
+        return "—" if value is None else f"{value:+.2f}" if sign else f"{value:.2f}"
+
+    epochs = f" of {results.epoch_steps} steps" if results.epoch_steps else ""
+    lines = [
+        "",
+        PAPER_HEADING,
+        "",
+        "Each cell: the paper / ours. The paper's numbers are those its text states (—: not stated; its plots "
+        "are not read off). Time to threshold counts each one's own epochs: the paper does not state the "
+        f"length of its epochs, ours are the epochs{epochs} above. Δ: to the reference arm.",
+        "",
+        "| arm | paper | time to threshold | asymptotic | Δ asymptotic | Δ min. asymptotic | the paper says |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for arm in results.arms:
+        m = metrics[arm.name]
+        if m is None:
+            ours_ttt = ours_asym = ""
+            d_asym = d_min = ""
+        else:
+            ours_ttt = "never" if m.time_to_threshold is None else str(m.time_to_threshold)
+            ours_asym = _ci(m.asymptotic, m.asymptotic_ci, m.n_runs)
+            _, d_asym, d_min = _deltas(arm, ref_arm, results.threshold)
+        is_reference = ref_arm is not None and arm is ref_arm
+        paper_ttt = arm.paper.get("time_to_threshold", "—")
+        cells = [
+            arm.label,
+            str(arm.paper.get("figure", "—" if arm.paper else "not in the paper")),
+            f"{paper_ttt} / {ours_ttt}",
+            f"{paper_number(arm, 'asymptotic')} / {ours_asym}",
+            "" if is_reference else f"{paper_number(arm, 'asymptotic_delta', True)} / {d_asym}",
+            "" if is_reference else f"{paper_number(arm, 'min_asymptotic_delta', True)} / {d_min}",
+            str(arm.paper.get("claim", "")),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     """A Markdown report: one row of transfer metrics per arm, and the robustness table if there is one.
 
@@ -419,7 +472,8 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     averaged mean curve (and how many runs reach the threshold), the mean score over all epochs (how early
     and how much an arm learned within the budget), asymptotic and minimum asymptotic performance (last
     quarter of the epochs), each with a 95 % bootstrap confidence interval over runs and its difference Δ
-    to the reference arm with the bootstrap interval of that difference.
+    to the reference arm with the bootstrap interval of that difference. When the sweep recorded the
+    paper's numbers (the arms' ``paper`` in the experiment file), a section puts them beside ours.
 
     :param results: from :func:`load_results`.
     :param figures: figure files to link (relative to the report's folder when possible).
@@ -466,6 +520,7 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     unfinished = [arm.label for arm in results.arms if len(arm.finished) < len(arm.runs)]
     if unfinished:
         lines += ["", f"Not finished yet (partial curves): {', '.join(unfinished)}."]
+    lines += _paper_lines(results, metrics, ref_arm)
     lines += [
         "",
         "## Per run",

@@ -2,7 +2,8 @@
 
 Sweep folder layout (``<root>/``, default ``runs/<experiment>-<preset>``):
 
-- ``sweep.yml``: experiment, preset, arms (with labels), seeds, threshold, reference arm, robustness settings.
+- ``sweep.yml``: experiment, preset, arms (with labels and the paper's numbers), seeds, threshold, reference
+  arm, robustness settings.
 - ``experiment.yml``: a copy of the experiment file.
 - ``<arm>/seed-<k>/``: one run folder each (see :mod:`sb3_kreg.runner`), with ``train.log``.
 - ``robustness.csv``: Fig. 4's scores, when the experiment has a ``robustness`` section.
@@ -131,6 +132,12 @@ def plan_sweep(
     return runs
 
 
+def _arm_record(experiment: Experiment, arm: str) -> dict[str, Any]:
+    """An arm's entry in ``sweep.yml``: its label, and the paper's numbers when the experiment has them."""
+    paper = experiment.arm_paper(arm)
+    return {"label": experiment.arm_label(arm), **({"paper": paper} if paper else {})}
+
+
 def _sweep_record(experiment: Experiment, preset: str, runs: Sequence[SweepRun], root: Path) -> dict[str, Any]:
     previous: dict[str, Any] = {}
     sweep_file = root / SWEEP_FILE
@@ -152,7 +159,7 @@ def _sweep_record(experiment: Experiment, preset: str, runs: Sequence[SweepRun],
         "preset": preset,
         "threshold": experiment.threshold,
         "reference": experiment.reference,
-        "arms": {arm: {"label": experiment.arm_label(arm)} for arm in arms},
+        "arms": {arm: _arm_record(experiment, arm) for arm in arms},
         "seeds": seeds,
         "epoch_steps": runs[0].spec.hyperparams["epoch_steps"] if runs else None,
         "robustness": experiment.robustness_settings(preset),

@@ -72,7 +72,12 @@ def write_tiny_experiment(folder: Path, prior: Path | str, seeds: int = 1, **ext
         "presets": {"cpu": {"seeds": seeds}, "paper": {"seeds": 2, "hyperparams": {"n_timesteps": 800}}},
         "arms": {
             "reference": {"label": "reference", "kreg_coef": 0.0},
-            "kreg": {"label": "λ = 0.1", "prior": str(prior), "kreg_coef": 0.1},
+            "kreg": {
+                "label": "λ = 0.1",
+                "prior": str(prior),
+                "kreg_coef": 0.1,
+                "paper": {"figure": "Fig. 2c", "time_to_threshold": 148},
+            },
         },
         **extra,
     }

@@ -400,10 +400,17 @@ def test_best_candidate_after_the_checkpoint_is_dropped_on_resume(tmp_path):
     assert (tmp_path / BEST_MODEL).read_text() == "epoch 3 model"
 
 
-def _fake_sweep(root, arms):
-    """A sweep folder with hand-written score curves: ``arms`` maps arm -> list of per-run mean curves."""
+def _fake_sweep(root, arms, paper=None):
+    """A sweep folder with hand-written score curves: ``arms`` maps arm -> list of per-run mean curves;
+    ``paper`` maps arm -> the paper's numbers recorded for it."""
     root.mkdir()
-    record = {"experiment": "fake", "threshold": 0.9, "reference": "reference", "arms": {a: {"label": a} for a in arms}}
+    record = {
+        "experiment": "fake",
+        "threshold": 0.9,
+        "reference": "reference",
+        "epoch_steps": 10,
+        "arms": {a: {"label": a, **({"paper": paper[a]} if paper and a in paper else {})} for a in arms},
+    }
     (root / "sweep.yml").write_text(yaml.safe_dump(record))
     for arm, runs in arms.items():
         for seed, curve in enumerate(runs):
@@ -449,6 +456,33 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| kreg |"))
     cells = [cell.strip() for cell in row.split("|")[1:-1]]
     assert cells[5] == "0.633" and cells[6] == "+0.400" and "[" not in row  # Δ over the 4 common epochs
+
+
+def test_report_puts_the_papers_numbers_beside_ours(tmp_path):
+    root = tmp_path / "sweep"
+    flat = [[0.1, 0.1, 0.1, 0.1], [0.2, 0.1, 0.2, 0.1]]
+    rising = [[0.3, 0.9, 0.9, 0.9], [0.4, 0.9, 1.0, 0.9]]
+    paper = {
+        "reference": {"figure": "Fig. 2a", "time_to_threshold": "never"},
+        "kreg": {"figure": "Fig. 2c", "time_to_threshold": 148, "asymptotic_delta": 0.13, "claim": "the best λ"},
+    }
+    _fake_sweep(root, {"reference": flat, "kreg": rising, "other": flat}, paper)
+    assert main(["report", str(root)]) == 0
+    text = (root / "report.md").read_text()
+    section = text.split("## Beside the paper")[1].split("## Per run")[0]
+    assert "ours are the epochs of 10 steps above" in section
+    lines = [line.split("|") for line in section.splitlines() if line.startswith("|")]
+    rows = {cells[1].strip(): [cell.strip() for cell in cells[2:-1]] for cells in lines}
+    assert rows["reference"][:2] == ["Fig. 2a", "never / never"] and rows["reference"][3:5] == ["", ""]
+    figure, ttt, asym, d_asym, d_min, claim = rows["kreg"]
+    assert (figure, ttt, claim) == ("Fig. 2c", "148 / 2", "the best λ")
+    assert asym == "— / 0.900 [0.900, 0.900]"  # the paper states no absolute asymptotic for it
+    assert (d_asym, d_min) == ("+0.13 / +0.800 [+0.800, +0.800]", "— / +0.800 [+0.800, +0.800]")
+    assert rows["other"][:3] == ["not in the paper", "— / never", "— / 0.100 [0.100, 0.100]"]
+    # Without the paper's numbers there is no such section.
+    bare = tmp_path / "bare"
+    _fake_sweep(bare, {"reference": flat, "kreg": rising})
+    assert main(["report", str(bare)]) == 0 and "Beside the paper" not in (bare / "report.md").read_text()
 
 
 def _sweep_of_copies(root: Path, trained: Path, arm: str, label: str, seeds: int) -> list[str]:

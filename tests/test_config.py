@@ -285,7 +285,17 @@ def test_fig2_arms_are_the_paper_lambdas(shipped_walker_priors):
     assert experiment.spec("kreg-0.1", 0).hyperparams["prior"] == "walker-original-mass"
     fine_tune = experiment.spec("fine-tune", 0).hyperparams
     assert fine_tune["init_from_prior"] is True and fine_tune["kreg_coef"] == 0.0
+    # The paper's numbers stay out of the runs' hyperparameters.
+    assert experiment.arm_paper("kreg-0.1") == {
+        "figure": "Fig. 2c",
+        "time_to_threshold": 148,
+        "asymptotic_delta": 0.13,
+        "min_asymptotic_delta": 0.29,
+        "claim": "the best λ; average minimum score ≈ 0.95 around epoch 370",
+    }
+    assert "paper" not in experiment.spec("kreg-0.1", 0).hyperparams and experiment.arm_paper("fine-tune") == {}
     fig3 = load_experiment("fig3")
+    assert fig3.arm_paper("demonstrations")["time_to_threshold"] == 51
     demo = fig3.spec("demonstrations", 0).hyperparams
     assert demo["demonstrations"] == 10_000 and demo["learning_starts"] == 0
     assert fig3.spec("kreg-0.1", 0).hyperparams["prior"] == "walker-half-mass"
@@ -314,6 +324,11 @@ def _experiment(tmp_path, data):
         ({"reference": "ref"}, r"reference: unknown arm 'ref'"),
         ({"env": "Pendulum-v9"}, r"unknown env id 'Pendulum-v9'"),
         ({"arms": {"a": {"prior": "/nonexistent/prior.zip", "kreg_coef": 0.1}}}, r"prior file .* does not exist"),
+        ({"arms": {"a": {"paper": {"asymptotc": 0.5}}}}, r"arms: a: paper: unknown key 'asymptotc'; did you mean"),
+        ({"arms": {"a": {"paper": {"time_to_threshold": 0}}}}, r"paper: time_to_threshold: expected an epoch >= 1"),
+        ({"arms": {"a": {"paper": {"asymptotic": 1.3}}}}, r"paper: asymptotic: expected a number in \[0, 1\], got 1.3"),
+        ({"arms": {"a": {"paper": {"claim": 3}}}}, r"paper: claim: expected a non-empty string, got int 3"),
+        ({"arms": {"a": {"paper": "Fig. 2"}}}, r"arms: a: paper: expected a mapping"),
     ],
 )
 def test_bad_experiment_files(tmp_path, change, message):

@@ -47,6 +47,8 @@ def test_sweep_local_then_plot_and_report(tmp_path, capsys):
     assert yaml.safe_load((root / "kreg" / "seed-0" / "config.yml").read_text())["hyperparams"]["kreg_coef"] == 0.1
     record = yaml.safe_load((root / "sweep.yml").read_text())
     assert record["experiment"] == "tiny" and list(record["arms"]) == ["reference", "kreg"] and record["seeds"] == [0]
+    assert record["arms"]["kreg"]["paper"] == {"figure": "Fig. 2c", "time_to_threshold": 148}
+    assert "paper" not in record["arms"]["reference"] and "paper" not in config["hyperparams"]
     robustness = (root / "robustness.csv").read_text().splitlines()
     assert len(robustness) == 1 + 2 * 2 and robustness[1].startswith("reference (seed-0),")
 
@@ -69,6 +71,7 @@ def test_sweep_local_then_plot_and_report(tmp_path, capsys):
     report = (root / "report.md").read_text()
     assert "| reference | 1 (1) | 3 |" in report and "| λ = 0.1 | 1 (1) | 3 |" in report
     assert "## Robustness" in report and "![scores](figures/scores.png)" in report
+    assert "| λ = 0.1 | Fig. 2c | 148 / " in report.split("## Beside the paper")[1]
 
 
 def test_sweep_killed_mid_way_resumes(tmp_path):
