@@ -93,6 +93,8 @@ class SweepResults:
     :param arms: the arms, in the experiment's order.
     :param epoch_steps: training steps per epoch.
     :param robustness_csv: ``robustness.csv``, if present.
+    :param paper_threshold: the experiment's threshold, which the paper's times to threshold refer to
+        (``threshold`` may have been changed since, by ``report --threshold``).
     """
 
     root: Path
@@ -102,6 +104,7 @@ class SweepResults:
     arms: list[ArmResults]
     epoch_steps: int | None = None
     robustness_csv: Path | None = None
+    paper_threshold: float | None = None
 
 
 def _read_run(run_dir: Path) -> ScoreCurves | None:
@@ -175,6 +178,7 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
         arms=arms,
         epoch_steps=record.get("epoch_steps"),
         robustness_csv=robustness if robustness.is_file() else None,
+        paper_threshold=float(record["threshold"]) if "threshold" in record else None,
     )
 
 
@@ -430,6 +434,9 @@ def _paper_lines(
         return "—" if value is None else f"{value:+.2f}" if sign else f"{value:.2f}"
 
     epochs = f" of {results.epoch_steps} steps" if results.epoch_steps else ""
+    other = results.paper_threshold is not None and results.paper_threshold != results.threshold
+    paper_at = f" (at {results.paper_threshold:g})" if other else ""
+    ours_at = f" (at {results.threshold:g})" if other else ""
     lines = [
         "",
         PAPER_HEADING,
@@ -444,14 +451,13 @@ def _paper_lines(
     for arm in results.arms:
         m = metrics[arm.name]
         if m is None:
-            ours_ttt = ours_asym = ""
-            d_asym = d_min = ""
+            ours_ttt = ours_asym = d_asym = d_min = "no runs"
         else:
-            ours_ttt = "never" if m.time_to_threshold is None else str(m.time_to_threshold)
+            ours_ttt = ("never" if m.time_to_threshold is None else str(m.time_to_threshold)) + ours_at
             ours_asym = _ci(m.asymptotic, m.asymptotic_ci, m.n_runs)
             _, d_asym, d_min = _deltas(arm, ref_arm, results.threshold)
         is_reference = ref_arm is not None and arm is ref_arm
-        paper_ttt = arm.paper.get("time_to_threshold", "—")
+        paper_ttt = f"{arm.paper['time_to_threshold']}{paper_at}" if "time_to_threshold" in arm.paper else "—"
         cells = [
             arm.label,
             str(arm.paper.get("figure", "—" if arm.paper else "not in the paper")),

@@ -479,6 +479,15 @@ def test_report_puts_the_papers_numbers_beside_ours(tmp_path):
     assert asym == "— / 0.900 [0.900, 0.900]"  # the paper states no absolute asymptotic for it
     assert (d_asym, d_min) == ("+0.13 / +0.800 [+0.800, +0.800]", "— / +0.800 [+0.800, +0.800]")
     assert rows["other"][:3] == ["not in the paper", "— / never", "— / 0.100 [0.100, 0.100]"]
+    # Another threshold than the experiment's (the paper's): both times say which threshold they are at.
+    assert main(["report", str(root), "--threshold", "0.5"]) == 0
+    section = (root / "report.md").read_text().split("## Beside the paper")[1]
+    assert "| kreg | Fig. 2c | 148 (at 0.9) / 2 (at 0.5) |" in section
+    # An arm without runs yet.
+    empty = tmp_path / "empty"
+    _fake_sweep(empty, {"reference": flat, "kreg": []}, paper)
+    assert main(["report", str(empty)]) == 0
+    assert "| kreg | Fig. 2c | 148 / no runs | — / no runs |" in (empty / "report.md").read_text()
     # Without the paper's numbers there is no such section.
     bare = tmp_path / "bare"
     _fake_sweep(bare, {"reference": flat, "kreg": rising})

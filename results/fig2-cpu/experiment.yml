@@ -19,6 +19,7 @@ robustness:
   mass_scales: [0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5]
   n_eval_episodes: 10
   select: asymptotic
+# An arm's `paper`: what the paper's text states for it; `sb3-kreg report` prints it beside ours.
 # Every arm: the walker entry of hyperparams/kreg_ddpg.yml (prior walker-original-mass, λ 0.1, γ 0.99,
 # Huber critic, 10 evaluation episodes per epoch), then the preset's keys, then the arm's keys.
 presets:
@@ -44,22 +45,42 @@ presets:
 arms:
   reference:            # Fig. 2a: from scratch, same Huber critic, no prior
     label: reference
+    paper: {figure: Fig. 2a, time_to_threshold: never, claim: never exceeds 0.9}
     prior: null
     kreg_coef: 0.0
   kreg-1:               # Fig. 2b
     label: λ = 1
+    paper:
+      figure: Fig. 2b
+      asymptotic: 0.66
+      claim: too strong, hinders learning; asymptotic below the reference, lower upper bound
     kreg_coef: 1.0
   kreg-0.1:             # Fig. 2c, the paper's best value
     label: λ = 0.1
+    paper:
+      figure: Fig. 2c
+      time_to_threshold: 148
+      asymptotic_delta: 0.13
+      min_asymptotic_delta: 0.29
+      claim: the best λ; average minimum score ≈ 0.95 around epoch 370
     kreg_coef: 0.1
   kreg-0.01:            # Fig. 2d
     label: λ = 0.01
+    paper: {figure: Fig. 2d, claim: better than the reference over time}
     kreg_coef: 0.01
   kreg-0.001:           # Fig. 2e
     label: λ = 1e-3
+    paper:
+      figure: Fig. 2e
+      asymptotic_delta: 0.01
+      claim: almost indistinguishable from the reference; single epochs exceed 0.9
     kreg_coef: 0.001
   kreg-0.0001:          # Fig. 2f
     label: λ = 1e-4
+    paper:
+      figure: Fig. 2f
+      asymptotic_delta: 0.01
+      claim: almost indistinguishable from the reference; single epochs exceed 0.9
     kreg_coef: 0.0001
   fine-tune:            # not in the paper: start at θᴷ, no regularizer (sweep fig2 --arms fine-tune)
     label: fine-tune

@@ -8,16 +8,42 @@ reference: reference
 arms:
   reference:
     label: reference
+    paper:
+      figure: Fig. 2a
+      time_to_threshold: never
+      claim: never exceeds 0.9
   kreg-1:
     label: λ = 1
+    paper:
+      figure: Fig. 2b
+      asymptotic: 0.66
+      claim: too strong, hinders learning; asymptotic below the reference, lower upper
+        bound
   kreg-0.1:
     label: λ = 0.1
+    paper:
+      figure: Fig. 2c
+      time_to_threshold: 148
+      asymptotic_delta: 0.13
+      min_asymptotic_delta: 0.29
+      claim: the best λ; average minimum score ≈ 0.95 around epoch 370
   kreg-0.01:
     label: λ = 0.01
+    paper:
+      figure: Fig. 2d
+      claim: better than the reference over time
   kreg-0.001:
     label: λ = 1e-3
+    paper:
+      figure: Fig. 2e
+      asymptotic_delta: 0.01
+      claim: almost indistinguishable from the reference; single epochs exceed 0.9
   kreg-0.0001:
     label: λ = 1e-4
+    paper:
+      figure: Fig. 2f
+      asymptotic_delta: 0.01
+      claim: almost indistinguishable from the reference; single epochs exceed 0.9
   fine-tune:
     label: fine-tune
 seeds:

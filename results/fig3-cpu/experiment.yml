@@ -1,6 +1,7 @@
 # Fig. 3 of "Learning to Walk with Prior Knowledge": the reverse transfer.
-# Target task: the walker with the original mass. Prior θᴷ: a policy learned on half the mass
-# (the shipped prior walker-half-mass; the paper picks one of its Fig. 2a reference runs). Threshold 0.8.
+# Target task: the walker with the original mass. Prior θᴷ: a policy learned on half the mass (the
+# shipped prior walker-half-mass; like the paper, one of our Fig. 2 reference runs, picked over 30
+# evaluation episodes: results/priors/half-mass-candidates.csv). Threshold 0.8.
 #
 #   sb3-kreg sweep fig3                  # CPU preset (default)
 #   sb3-kreg sweep fig3 --preset paper
@@ -32,10 +33,15 @@ presets:
 arms:
   reference:            # Fig. 3a: from scratch, same Huber critic, no prior
     label: reference
+    paper:
+      figure: Fig. 3a
+      time_to_threshold: never
+      claim: slower than on half the mass; saturates at a lower asymptotic performance
     prior: null
     kreg_coef: 0.0
   demonstrations:       # Fig. 3b: the replay buffer starts with 10k steps of gymnasium's heuristic walker
     label: demonstrations
+    paper: {figure: Fig. 3b, time_to_threshold: 51, claim: higher scores than the reference and than λ = 0.1}
     prior: null
     kreg_coef: 0.0
     demonstrations: 10000
@@ -43,4 +49,8 @@ arms:
     learning_starts: 0  # the demonstrations replace the 10k random warm-up steps
   kreg-0.1:             # Fig. 3c: knowledge regularizer, no demonstrations
     label: λ = 0.1
+    paper:
+      figure: Fig. 3c
+      time_to_threshold: 340
+      claim: above the reference (asymptotic), most of all right at the beginning; below demonstrations
     kreg_coef: 0.1

@@ -9,10 +9,23 @@ reference: reference
 arms:
   reference:
     label: reference
+    paper:
+      figure: Fig. 3a
+      time_to_threshold: never
+      claim: slower than on half the mass; saturates at a lower asymptotic performance
   demonstrations:
     label: demonstrations
+    paper:
+      figure: Fig. 3b
+      time_to_threshold: 51
+      claim: higher scores than the reference and than λ = 0.1
   kreg-0.1:
     label: λ = 0.1
+    paper:
+      figure: Fig. 3c
+      time_to_threshold: 340
+      claim: above the reference (asymptotic), most of all right at the beginning;
+        below demonstrations
 seeds:
 - 0
 - 1
