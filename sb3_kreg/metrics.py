@@ -9,6 +9,7 @@ mean, minimum and maximum score over the evaluation episodes of each epoch (:cla
 - :func:`aggregate_runs`: the paper's aggregation, the epoch-wise average of each curve over repetitions.
 - :func:`bootstrap_ci` and :func:`interquartile_mean`: uncertainty and a robust average over repetitions.
 - :func:`transfer_metrics`: all of the above for a set of runs (:class:`TransferMetrics`).
+- :func:`runs_needed`: how many runs per arm a difference of a given size needs, from the spread of runs.
 - :func:`read_score_csv`: a run's curves from the ``scores.csv`` of :class:`~sb3_kreg.callbacks.ScoreCallback`.
 
 Epochs are numbered from 1, as in ``scores.csv``: epoch ``k`` is the score after ``k`` training epochs.
@@ -31,6 +32,7 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any, TypeAlias
 
 import numpy as np
@@ -47,6 +49,7 @@ __all__ = [
     "interquartile_mean",
     "minimum_asymptotic_performance",
     "read_score_csv",
+    "runs_needed",
     "time_to_threshold",
     "transfer_metrics",
 ]
@@ -278,6 +281,42 @@ def bootstrap_diff_ci(
     means_b = b[rng.integers(0, b.size, size=(int(n_resamples), b.size))].mean(axis=1)
     diffs = means_a - means_b
     return _percentile_interval(diffs, confidence)
+
+
+def runs_needed(
+    values: Sequence[float] | np.ndarray,
+    reference: Sequence[float] | np.ndarray,
+    effect: float,
+    confidence: float = 0.95,
+    power: float = 0.8,
+) -> int:
+    """Runs per arm for a two-sided test at ``1 - confidence`` to find a difference ``effect`` between two
+    arms' means with probability ``power``, given the spread of their runs so far (the normal approximation
+    ``n = (z_(1-α/2) + z_power)² (s_a² + s_b²) / effect²``, with the sample SDs ``s``). With few runs an SD
+    is itself uncertain, so the answer is an order of magnitude.
+
+    >>> runs_needed([0.0, 2.0], [1.0, 3.0], effect=1.0)  # both SDs √2: 2 × 7.85 × 2 / 1 = 31.4
+    32
+
+    :param values: one value per run of the arm (at least 2).
+    :param reference: one value per run of the reference arm (at least 2).
+    :param effect: the difference to detect (its sign does not matter; not 0).
+    :param confidence: 1 − the test's significance level, in (0, 1).
+    :param power: the probability of detecting the difference, in (0, 1).
+    :return: the runs per arm (at least 2).
+    """
+    a, b = _values(values), _values(reference)
+    if min(a.size, b.size) < 2:
+        raise ValueError(f"runs_needed needs at least 2 runs per arm for a spread, got {a.size} and {b.size}")
+    if not math.isfinite(effect) or effect == 0:
+        raise ValueError(f"effect must be a finite difference other than 0, got {effect!r}")
+    for name, value in (("confidence", confidence), ("power", power)):
+        if not 0.0 < value < 1.0:
+            raise ValueError(f"{name} must be in (0, 1), got {value!r}")
+    normal = NormalDist()
+    z = normal.inv_cdf(1.0 - (1.0 - confidence) / 2.0) + normal.inv_cdf(power)
+    variance = float(np.var(a, ddof=1) + np.var(b, ddof=1))
+    return max(2, math.ceil(z * z * variance / (effect * effect)))
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ from sb3_kreg.metrics import (
     bootstrap_ci,
     bootstrap_diff_ci,
     read_score_csv,
+    runs_needed,
     transfer_metrics,
 )
 
@@ -341,14 +342,23 @@ def _delta(values: np.ndarray, reference: np.ndarray) -> str:
     return f"{diff} [{low:+.3f}, {high:+.3f}]"
 
 
-def _deltas(arm: ArmResults, reference: ArmResults | None, threshold: float) -> list[str]:
-    """The Δ cells (mean score, asymptotic, min. asymptotic) of an arm, both arms cut to their common epochs."""
+def _common_metrics(
+    arm: ArmResults, reference: ArmResults | None, threshold: float
+) -> tuple[TransferMetrics, TransferMetrics] | None:
+    """An arm's and the reference's metrics, both cut to their common epochs (``None``: nothing to compare)."""
     if reference is None or arm is reference:
-        return ["", "", ""]
+        return None
     n = min(arm.n_epochs, reference.n_epochs)
     ours, theirs = arm.metrics(threshold, n), reference.metrics(threshold, n)
-    if ours is None or theirs is None:
+    return None if ours is None or theirs is None else (ours, theirs)
+
+
+def _deltas(arm: ArmResults, reference: ArmResults | None, threshold: float) -> list[str]:
+    """The Δ cells (mean score, asymptotic, min. asymptotic) of an arm, both arms cut to their common epochs."""
+    both = _common_metrics(arm, reference, threshold)
+    if both is None:
         return ["", "", ""]
+    ours, theirs = both
     return [
         _delta(ours.per_run_mean_score, theirs.per_run_mean_score),
         _delta(ours.per_run_asymptotic, theirs.per_run_asymptotic),
@@ -468,7 +478,38 @@ def _paper_lines(
             str(arm.paper.get("claim", "")),
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    return lines
+    return lines + _runs_needed_lines(results, ref_arm)
+
+
+def _runs_needed_lines(results: SweepResults, ref_arm: ArmResults | None) -> list[str]:
+    """For each difference the paper states, the runs per arm it would need here (:func:`runs_needed`)."""
+    rows = []
+    for arm in results.arms:
+        both = _common_metrics(arm, ref_arm, results.threshold)
+        if both is None or min(both[0].n_runs, both[1].n_runs) < 2:
+            continue
+        ours, theirs = both
+        for key, metric, values, reference in (
+            ("asymptotic_delta", "asymptotic", ours.per_run_asymptotic, theirs.per_run_asymptotic),
+            ("min_asymptotic_delta", "min. asymptotic", ours.per_run_min_asymptotic, theirs.per_run_min_asymptotic),
+        ):
+            effect = arm.paper.get(key)
+            if effect:
+                sds = f"{np.std(values, ddof=1):.3f} / {np.std(reference, ddof=1):.3f}"
+                runs = runs_needed(values, reference, effect)
+                rows.append(f"| {arm.label} | {metric} | {effect:+.2f} | {sds} | {runs} |")
+    if not rows:
+        return []
+    return [
+        "",
+        "Runs per arm that the paper's differences would need at this budget: for a two-sided test at 5 % to "
+        "find the paper's Δ with 80 % power, given the spread (SD) of our runs (normal approximation; an SD "
+        "from a few runs is itself uncertain, so read it as an order of magnitude).",
+        "",
+        "| arm | metric | the paper's Δ | SD of our runs (arm / reference) | runs per arm |",
+        "| --- | --- | --- | --- | --- |",
+        *rows,
+    ]
 
 
 def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:

@@ -461,7 +461,7 @@ def test_report_differences_and_threshold(tmp_path, capsys):
 def test_report_puts_the_papers_numbers_beside_ours(tmp_path):
     root = tmp_path / "sweep"
     flat = [[0.1, 0.1, 0.1, 0.1], [0.2, 0.1, 0.2, 0.1]]
-    rising = [[0.3, 0.9, 0.9, 0.9], [0.4, 0.9, 1.0, 0.9]]
+    rising = [[0.3, 0.9, 0.9, 0.9], [0.4, 0.9, 1.0, 0.7]]
     paper = {
         "reference": {"figure": "Fig. 2a", "time_to_threshold": "never"},
         "kreg": {"figure": "Fig. 2c", "time_to_threshold": 148, "asymptotic_delta": 0.13, "claim": "the best λ"},
@@ -471,14 +471,21 @@ def test_report_puts_the_papers_numbers_beside_ours(tmp_path):
     text = (root / "report.md").read_text()
     section = text.split("## Beside the paper")[1].split("## Per run")[0]
     assert "ours are the epochs of 10 steps above" in section
-    lines = [line.split("|") for line in section.splitlines() if line.startswith("|")]
-    rows = {cells[1].strip(): [cell.strip() for cell in cells[2:-1]] for cells in lines}
+    section, needed = section.split("Runs per arm")
+
+    def table(text):
+        lines = [line.split("|") for line in text.splitlines() if line.startswith("|")]
+        return {cells[1].strip(): [cell.strip() for cell in cells[2:-1]] for cells in lines}
+
+    rows = table(section)
     assert rows["reference"][:2] == ["Fig. 2a", "never / never"] and rows["reference"][3:5] == ["", ""]
     figure, ttt, asym, d_asym, d_min, claim = rows["kreg"]
     assert (figure, ttt, claim) == ("Fig. 2c", "148 / 2", "the best λ")
-    assert asym == "— / 0.900 [0.900, 0.900]"  # the paper states no absolute asymptotic for it
-    assert (d_asym, d_min) == ("+0.13 / +0.800 [+0.800, +0.800]", "— / +0.800 [+0.800, +0.800]")
+    assert asym == "— / 0.800 [0.700, 0.900]"  # the paper states no absolute asymptotic for it
+    assert (d_asym, d_min) == ("+0.13 / +0.700 [+0.600, +0.800]", "— / +0.700 [+0.600, +0.800]")
     assert rows["other"][:3] == ["not in the paper", "— / never", "— / 0.100 [0.100, 0.100]"]
+    # The runs per arm the paper's Δ would need, from the spread of ours: 7.849 × (0.1414² + 0²) / 0.13² = 9.3.
+    assert table(needed)["kreg"] == ["asymptotic", "+0.13", "0.141 / 0.000", "10"]
     # Another threshold than the experiment's (the paper's): both times say which threshold they are at.
     assert main(["report", str(root), "--threshold", "0.5"]) == 0
     section = (root / "report.md").read_text().split("## Beside the paper")[1]

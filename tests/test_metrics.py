@@ -13,6 +13,7 @@ from sb3_kreg.metrics import (
     interquartile_mean,
     minimum_asymptotic_performance,
     read_score_csv,
+    runs_needed,
     time_to_threshold,
     transfer_metrics,
 )
@@ -133,3 +134,19 @@ def test_read_score_csv(tmp_path):
     path.write_text("epoch,timesteps,score_mean,score_min,score_max\n1,10,0.5,0.1,0.9\n2,20,0.6,0.2,1.0\n")
     curves = read_score_csv(path)
     np.testing.assert_allclose(curves.as_array(), [[0.5, 0.1, 0.9], [0.6, 0.2, 1.0]])
+
+
+def test_runs_needed():
+    # Both SDs √2: (z_0.975 + z_0.8)² × (2 + 2) / 1² = 7.849 × 4 = 31.4.
+    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=1.0) == 32
+    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=-1.0) == 32  # the sign does not matter
+    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=2.0) == 8  # twice the effect: a quarter of the runs
+    assert runs_needed([0.0, 4.0], [1.0, 3.0], effect=1.0) == math.ceil(7.849 * (8 + 2))  # more spread, more runs
+    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=1.0, power=0.5) == math.ceil(1.95996**2 * 4)
+    assert runs_needed([0.5, 0.5], [0.1, 0.1], effect=0.1) == 2  # no spread: the least that has an SD
+    with pytest.raises(ValueError, match="at least 2 runs per arm for a spread, got 1 and 2"):
+        runs_needed([0.5], [0.1, 0.2], effect=0.1)
+    with pytest.raises(ValueError, match="effect must be a finite difference other than 0, got 0"):
+        runs_needed([0.5, 0.6], [0.1, 0.2], effect=0)
+    with pytest.raises(ValueError, match=r"power must be in \(0, 1\), got 1.0"):
+        runs_needed([0.5, 0.6], [0.1, 0.2], effect=0.1, power=1.0)
