@@ -6,6 +6,8 @@ mean, minimum and maximum score over the evaluation episodes of each epoch (:cla
 - :func:`time_to_threshold`: the first epoch whose score reaches a threshold, ``None`` if none does.
 - :func:`asymptotic_performance`: the mean score of the last quarter of the epochs; on the min curve it is
   the *minimum asymptotic performance* (:func:`minimum_asymptotic_performance`).
+- :func:`initial_performance`: the mean score of the first quarter of the epochs (its difference between
+  two arms is Taylor and Stone's *jumpstart*, averaged over the early epochs).
 - :func:`aggregate_runs`: the paper's aggregation, the epoch-wise average of each curve over repetitions.
 - :func:`bootstrap_ci` and :func:`interquartile_mean`: uncertainty and a robust average over repetitions.
 - :func:`transfer_metrics`: all of the above for a set of runs (:class:`TransferMetrics`).
@@ -46,6 +48,7 @@ __all__ = [
     "asymptotic_performance",
     "bootstrap_ci",
     "bootstrap_diff_ci",
+    "initial_performance",
     "interquartile_mean",
     "minimum_asymptotic_performance",
     "read_score_csv",
@@ -166,6 +169,19 @@ def asymptotic_performance(curve: Sequence[float] | np.ndarray, fraction: float 
     # round() first so that e.g. 0.1 * 30 = 3.0000000000000004 averages 3 epochs, not 4.
     count = max(1, math.ceil(round(fraction * values.size, 9)))
     return float(np.mean(values[-count:]))
+
+
+def initial_performance(curve: Sequence[float] | np.ndarray, fraction: float = 0.25) -> float:
+    """The mean score of the first ``fraction`` of the epochs: how well an arm starts.
+
+    The number of epochs averaged is ``ceil(fraction * epochs)``, at least one, as in
+    :func:`asymptotic_performance`.
+
+    :param curve: one score per epoch.
+    :param fraction: share of the epochs, in (0, 1].
+    """
+    values = _curve(curve)
+    return asymptotic_performance(values[::-1], fraction)
 
 
 def minimum_asymptotic_performance(run: RunLike, fraction: float = 0.25) -> float:
@@ -342,6 +358,9 @@ class TransferMetrics:
         how early and how much the arm learned within the budget).
     :param per_run_mean_score: the same for each run.
     :param mean_score_ci: bootstrap CI of the mean of ``per_run_mean_score``.
+    :param initial: initial performance (:func:`initial_performance`) of the aggregated mean curve.
+    :param per_run_initial: the same for each run.
+    :param initial_ci: bootstrap CI of the mean of ``per_run_initial``.
     """
 
     threshold: float
@@ -362,6 +381,9 @@ class TransferMetrics:
     mean_score: float
     per_run_mean_score: np.ndarray
     mean_score_ci: tuple[float, float]
+    initial: float
+    per_run_initial: np.ndarray
+    initial_ci: tuple[float, float]
 
 
 def transfer_metrics(
@@ -372,11 +394,13 @@ def transfer_metrics(
     confidence: float = 0.95,
     seed: int | None = 0,
 ) -> TransferMetrics:
-    """Time-to-threshold, asymptotic and minimum asymptotic performance, per run and aggregated.
+    """Time-to-threshold, initial, mean, asymptotic and minimum asymptotic performance, per run and
+    aggregated.
 
     :param runs: the repetitions (see :data:`RunLike`), all with the same number of epochs.
     :param threshold: score threshold (the paper: 0.9 for the half-mass walker, 0.8 for the original mass).
-    :param fraction: share of the last epochs for the asymptotic performance.
+    :param fraction: share of the last epochs for the asymptotic performance (and of the first ones for the
+        initial performance).
     :param n_resamples: bootstrap resamples for the confidence intervals.
     :param confidence: coverage of the confidence intervals.
     :param seed: seed of the bootstrap.
@@ -387,6 +411,7 @@ def transfer_metrics(
     min_asymptotic = np.array([asymptotic_performance(c.min, fraction) for c in curves])
     per_run_ttt = tuple(time_to_threshold(c.mean, threshold) for c in curves)
     per_run_mean = np.array([float(np.mean(c.mean)) for c in curves])
+    initial = np.array([initial_performance(c.mean, fraction) for c in curves])
     return TransferMetrics(
         threshold=float(threshold),
         n_runs=len(curves),
@@ -406,4 +431,7 @@ def transfer_metrics(
         mean_score=float(np.mean(aggregate.mean)),
         per_run_mean_score=per_run_mean,
         mean_score_ci=bootstrap_ci(per_run_mean, n_resamples=n_resamples, confidence=confidence, seed=seed),
+        initial=initial_performance(aggregate.mean, fraction),
+        per_run_initial=initial,
+        initial_ci=bootstrap_ci(initial, n_resamples=n_resamples, confidence=confidence, seed=seed),
     )

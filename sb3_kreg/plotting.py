@@ -354,12 +354,14 @@ def _common_metrics(
 
 
 def _deltas(arm: ArmResults, reference: ArmResults | None, threshold: float) -> list[str]:
-    """The Δ cells (mean score, asymptotic, min. asymptotic) of an arm, both arms cut to their common epochs."""
+    """The Δ cells (initial, mean score, asymptotic, min. asymptotic) of an arm, both arms cut to their common
+    epochs."""
     both = _common_metrics(arm, reference, threshold)
     if both is None:
-        return ["", "", ""]
+        return ["", "", "", ""]
     ours, theirs = both
     return [
+        _delta(ours.per_run_initial, theirs.per_run_initial),
         _delta(ours.per_run_mean_score, theirs.per_run_mean_score),
         _delta(ours.per_run_asymptotic, theirs.per_run_asymptotic),
         _delta(ours.per_run_min_asymptotic, theirs.per_run_min_asymptotic),
@@ -465,7 +467,7 @@ def _paper_lines(
         else:
             ours_ttt = ("never" if m.time_to_threshold is None else str(m.time_to_threshold)) + ours_at
             ours_asym = _ci(m.asymptotic, m.asymptotic_ci, m.n_runs)
-            _, d_asym, d_min = _deltas(arm, ref_arm, results.threshold)
+            _, _, d_asym, d_min = _deltas(arm, ref_arm, results.threshold)
         is_reference = ref_arm is not None and arm is ref_arm
         paper_ttt = f"{arm.paper['time_to_threshold']}{paper_at}" if "time_to_threshold" in arm.paper else "—"
         cells = [
@@ -516,8 +518,9 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     """A Markdown report: one row of transfer metrics per arm, and the robustness table if there is one.
 
     Metrics are over the runs of each arm cut to their common number of epochs: time-to-threshold of the
-    averaged mean curve (and how many runs reach the threshold), the mean score over all epochs (how early
-    and how much an arm learned within the budget), asymptotic and minimum asymptotic performance (last
+    averaged mean curve (and how many runs reach the threshold), the initial performance (first quarter of
+    the epochs), the mean score over all epochs (how early and how much an arm learned within the budget),
+    asymptotic and minimum asymptotic performance (last
     quarter of the epochs), each with a 95 % bootstrap confidence interval over runs and its difference Δ
     to the reference arm with the bootstrap interval of that difference. When the sweep recorded the
     paper's numbers (the arms' ``paper`` in the experiment file), a section puts them beside ours.
@@ -538,28 +541,30 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
         f"# {results.title}",
         "",
         f"Threshold {threshold:g}. Time to threshold: first epoch at which the runs' average score reaches "
-        "it. Mean score: over all epochs. Asymptotic: mean score of the last quarter of the epochs; min. "
-        "asymptotic: the same for the per-epoch minimum over the evaluation episodes. [95 % bootstrap CI over "
-        "runs.] Δ: difference to the reference arm"
+        "it. Initial: mean score of the first quarter of the epochs (its Δ: how much an arm is ahead at the "
+        "start, Taylor and Stone's jumpstart). Mean score: over all epochs. Asymptotic: mean score of the last "
+        "quarter of the epochs; min. asymptotic: the same for the per-epoch minimum over the evaluation "
+        "episodes. [95 % bootstrap CI over runs.] Δ: difference to the reference arm"
         + (f" ({results.reference})" if results.reference else " (none set)")
         + ", both arms cut to the epochs they have in common, with the bootstrap CI of the difference (an "
         "interval excluding 0 suggests a difference; with 5 runs or fewer a percentile bootstrap interval is "
         "too narrow, so read it as a lower bound on the uncertainty). A single run has no interval.",
         "",
-        "| arm | runs (done) | epochs | time to threshold | runs reaching it | mean score | Δ | asymptotic | Δ | "
-        "min. asymptotic | Δ |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| arm | runs (done) | epochs | time to threshold | runs reaching it | initial | Δ | mean score | Δ | "
+        "asymptotic | Δ | min. asymptotic | Δ |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for arm in results.arms:
         m = metrics[arm.name]
         if m is None:
-            lines.append(f"| {arm.label} | 0 | 0 | | | | | | | | |")
+            lines.append(f"| {arm.label} | 0 | 0 | | | | | | | | | | |")
             continue
         ttt = "never" if m.time_to_threshold is None else str(m.time_to_threshold)
         reached = sum(t is not None for t in m.per_run_time_to_threshold)
-        d_mean, d_asym, d_min = _deltas(arm, ref_arm, threshold)
+        d_initial, d_mean, d_asym, d_min = _deltas(arm, ref_arm, threshold)
         lines.append(
             f"| {arm.label} | {m.n_runs} ({len(arm.finished)}) | {m.n_epochs} | {ttt} | {reached}/{m.n_runs} | "
+            f"{_ci(m.initial, m.initial_ci, m.n_runs)} | {d_initial} | "
             f"{_ci(m.mean_score, m.mean_score_ci, m.n_runs)} | {d_mean} | "
             f"{_ci(m.asymptotic, m.asymptotic_ci, m.n_runs)} | {d_asym} | "
             f"{_ci(m.min_asymptotic, m.min_asymptotic_ci, m.n_runs)} | {d_min} |"
@@ -572,9 +577,9 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
         "",
         "## Per run",
         "",
-        "| arm | run | epochs | time to threshold | mean score | asymptotic | min. asymptotic "
+        "| arm | run | epochs | time to threshold | initial | mean score | asymptotic | min. asymptotic "
         "| best epoch (mean score) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for arm in results.arms:
         m = metrics[arm.name]
@@ -585,7 +590,8 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
             run_ttt = m.per_run_time_to_threshold[index]
             lines.append(
                 f"| {arm.label} | {run}{'' if run in arm.finished else ' (partial)'} | {m.n_epochs} | "
-                f"{'never' if run_ttt is None else run_ttt} | {m.per_run_mean_score[index]:.3f} | "
+                f"{'never' if run_ttt is None else run_ttt} | {m.per_run_initial[index]:.3f} | "
+                f"{m.per_run_mean_score[index]:.3f} | "
                 f"{m.per_run_asymptotic[index]:.3f} | "
                 f"{m.per_run_min_asymptotic[index]:.3f} | {best + 1} ({curves.mean[best]:.3f}) |"
             )

@@ -431,18 +431,18 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     rows = {line.split("|")[1].strip(): line for line in table.splitlines() if "|" in line}
     kreg = [cell.strip() for cell in rows["kreg"].split("|")[1:-1]]
     assert kreg[3] == "2" and kreg[4] == "3/3"  # time to the 0.5 threshold, from --threshold
-    low, high = (float(x) for x in kreg[6].split("[")[1].rstrip("]").split(","))
-    assert 0 < low < high  # mean score: better than the reference at 95 %
-    low, high = (float(x) for x in kreg[8].split("[")[1].rstrip("]").split(","))
-    assert 0 < low < high  # asymptotic: better too
+    assert kreg[5] == "0.333 [0.300, 0.400]" and kreg[6].startswith("+0.200 [")  # initial: first epoch only
+    for column in (6, 8, 10):  # initial, mean score and asymptotic: better than the reference at 95 %
+        low, high = (float(x) for x in kreg[column].split("[")[1].rstrip("]").split(","))
+        assert 0 < low < high
     same = [cell.strip() for cell in rows["same"].split("|")[1:-1]]
-    assert same[3] == "never" and same[6].startswith("+0.000 [") and same[8].startswith("+0.000 [")
-    low, high = (float(x) for x in same[6].split("[")[1].rstrip("]").split(","))
+    assert same[3] == "never" and all(same[column].startswith("+0.000 [") for column in (6, 8, 10))
+    low, high = (float(x) for x in same[8].split("[")[1].rstrip("]").split(","))
     assert low <= 0 <= high
     reference = [cell.strip() for cell in rows["reference"].split("|")[1:-1]]
-    assert reference[6] == reference[8] == reference[10] == ""  # no difference to itself
+    assert reference[6] == reference[8] == reference[10] == reference[12] == ""  # no difference to itself
     per_run = (root / "report.md").read_text().split("## Per run")[1]
-    assert "| kreg | seed-1 | 4 | 2 | 0.625 | 0.700 | 0.600 | 3 (0.800) |" in per_run  # rising[1]
+    assert "| kreg | seed-1 | 4 | 2 | 0.400 | 0.625 | 0.700 | 0.600 | 3 (0.800) |" in per_run  # rising[1]
     assert main(["report", str(root)]) == 0 and "| kreg | 3 (3) | 4 | never |" in capsys.readouterr().out
     assert main(["report", str(root), "--threshold", "2"]) == 2
     assert "--threshold: expected a score in [0, 1], got 2.0" in capsys.readouterr().err
@@ -455,7 +455,7 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     assert main(["report", str(single)]) == 0
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| kreg |"))
     cells = [cell.strip() for cell in row.split("|")[1:-1]]
-    assert cells[5] == "0.633" and cells[6] == "+0.400" and "[" not in row  # Δ over the 4 common epochs
+    assert cells[7] == "0.633" and cells[8] == "+0.400" and "[" not in row  # Δ over the 4 common epochs
 
 
 def test_report_puts_the_papers_numbers_beside_ours(tmp_path):

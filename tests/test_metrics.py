@@ -10,6 +10,7 @@ from sb3_kreg.metrics import (
     asymptotic_performance,
     bootstrap_ci,
     bootstrap_diff_ci,
+    initial_performance,
     interquartile_mean,
     minimum_asymptotic_performance,
     read_score_csv,
@@ -150,3 +151,18 @@ def test_runs_needed():
         runs_needed([0.5, 0.6], [0.1, 0.2], effect=0)
     with pytest.raises(ValueError, match=r"power must be in \(0, 1\), got 1.0"):
         runs_needed([0.5, 0.6], [0.1, 0.2], effect=0.1, power=1.0)
+
+
+def test_initial_performance():
+    assert initial_performance([0.2, 0.4, 0.9, 0.9]) == pytest.approx(0.2)  # the first quarter: 1 of 4 epochs
+    assert initial_performance([0.2, 0.4, 0.9, 0.9, 1.0]) == pytest.approx(0.3)  # ceil(1.25) = 2 epochs
+    assert initial_performance([0.2, 0.4, 0.9, 0.9], fraction=1.0) == pytest.approx(0.6)
+    with pytest.raises(ValueError, match=r"fraction must be in \(0, 1\], got 0"):
+        initial_performance([0.2, 0.4], fraction=0)
+    runs = [
+        ScoreCurves([0.1, 0.5, 0.5, 0.5], [0.0] * 4, [1.0] * 4),
+        ScoreCurves([0.3, 0.5, 0.5, 0.5], [0.0] * 4, [1.0] * 4),
+    ]
+    metrics = transfer_metrics(runs, threshold=0.9)
+    assert metrics.initial == pytest.approx(0.2) and list(metrics.per_run_initial) == pytest.approx([0.1, 0.3])
+    assert metrics.initial_ci[0] == pytest.approx(0.1) and metrics.initial_ci[1] == pytest.approx(0.3)
