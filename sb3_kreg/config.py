@@ -971,7 +971,15 @@ EXPERIMENT_KEYS = (
 )
 PRESET_KEYS = ("description", "seeds", "hyperparams", "arms", "robustness")
 ARM_RESERVED_KEYS = ("algo", "env", "label", "paper")
-PAPER_KEYS = ("figure", "time_to_threshold", "asymptotic", "asymptotic_delta", "min_asymptotic_delta", "claim")
+PAPER_KEYS = (
+    "figure",
+    "threshold",
+    "time_to_threshold",
+    "asymptotic",
+    "asymptotic_delta",
+    "min_asymptotic_delta",
+    "claim",
+)
 ROBUSTNESS_KEYS = ("arms", "mass_scales", "n_eval_episodes", "env", "env_kwargs", "select", "eval_seed")
 SELECT_RULES = ("asymptotic", "min_asymptotic", "all")
 
@@ -987,8 +995,9 @@ class Experiment:
     (``{name: {hyperparameter: value, ..., algo?, env?, label?, paper?}}``) and ``robustness`` (Fig. 4:
     ``arms``, ``mass_scales``, ``n_eval_episodes``, ``env``, ``env_kwargs``, ``select``, ``eval_seed``).
     An arm's ``paper`` holds what the paper reports for it (:data:`PAPER_KEYS`: ``figure``,
-    ``time_to_threshold`` in the paper's epochs or ``never``, ``asymptotic``, ``asymptotic_delta`` and
-    ``min_asymptotic_delta`` to the paper's reference, ``claim``), which ``report`` prints beside ours.
+    ``time_to_threshold`` in the paper's epochs or ``never`` with the ``threshold`` it refers to,
+    ``asymptotic``, ``asymptotic_delta`` and ``min_asymptotic_delta`` to the paper's reference, ``claim``),
+    which ``report`` prints beside ours.
 
     Hyperparameters of a run, lowest priority first: the hyperparameter file's entry for the env id, the
     experiment's ``hyperparams``, the preset's ``hyperparams``, the arm's keys.
@@ -1137,7 +1146,14 @@ def _check_paper(section: Any, where: str) -> dict[str, Any]:
         value = section["time_to_threshold"]
         if value != "never" and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
             raise ConfigError(f"{where}: time_to_threshold: expected an epoch >= 1 or 'never', got {value!r}")
-    bounds = {"asymptotic": (0.0, 1.0), "asymptotic_delta": (-1.0, 1.0), "min_asymptotic_delta": (-1.0, 1.0)}
+        if "threshold" not in section:
+            raise ConfigError(f"{where}: time_to_threshold needs the threshold it refers to (threshold: 0.9, …)")
+    bounds = {
+        "threshold": (0.0, 1.0),
+        "asymptotic": (0.0, 1.0),
+        "asymptotic_delta": (-1.0, 1.0),
+        "min_asymptotic_delta": (-1.0, 1.0),
+    }
     for key, (low, high) in bounds.items():
         value = section.get(key)
         if key in section and (

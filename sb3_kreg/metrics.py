@@ -307,12 +307,12 @@ def runs_needed(
     power: float = 0.8,
 ) -> int:
     """Runs per arm for a two-sided test at ``1 - confidence`` to find a difference ``effect`` between two
-    arms' means with probability ``power``, given the spread of their runs so far (the normal approximation
-    ``n = (z_(1-α/2) + z_power)² (s_a² + s_b²) / effect²``, with the sample SDs ``s``). With few runs an SD
-    is itself uncertain, so the answer is an order of magnitude.
+    arms' means with probability ``power``, given the spread of their runs so far.
 
-    >>> runs_needed([0.0, 2.0], [1.0, 3.0], effect=1.0)  # both SDs √2: 2 × 7.85 × 2 / 1 = 31.4
-    32
+    The normal approximation with Guenther's small-sample correction,
+    ``n = (z_(1-α/2) + z_power)² (s_a² + s_b²) / effect² + z_(1-α/2)² / 4``, with the sample SDs ``s``
+    (for 80 % power at 5 %: ``7.85 (s_a² + s_b²) / effect² + 0.96``). With few runs an SD is itself uncertain,
+    so the answer is an order of magnitude.
 
     :param values: one value per run of the arm (at least 2).
     :param reference: one value per run of the reference arm (at least 2).
@@ -330,9 +330,10 @@ def runs_needed(
         if not 0.0 < value < 1.0:
             raise ValueError(f"{name} must be in (0, 1), got {value!r}")
     normal = NormalDist()
-    z = normal.inv_cdf(1.0 - (1.0 - confidence) / 2.0) + normal.inv_cdf(power)
+    z_test = normal.inv_cdf(1.0 - (1.0 - confidence) / 2.0)
+    z = z_test + normal.inv_cdf(power)
     variance = float(np.var(a, ddof=1) + np.var(b, ddof=1))
-    return max(2, math.ceil(z * z * variance / (effect * effect)))
+    return max(2, math.ceil(z * z * variance / (effect * effect) + z_test * z_test / 4.0))
 
 
 @dataclass(frozen=True)

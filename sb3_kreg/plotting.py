@@ -94,8 +94,6 @@ class SweepResults:
     :param arms: the arms, in the experiment's order.
     :param epoch_steps: training steps per epoch.
     :param robustness_csv: ``robustness.csv``, if present.
-    :param paper_threshold: the experiment's threshold, which the paper's times to threshold refer to
-        (``threshold`` may have been changed since, by ``report --threshold``).
     """
 
     root: Path
@@ -105,7 +103,6 @@ class SweepResults:
     arms: list[ArmResults]
     epoch_steps: int | None = None
     robustness_csv: Path | None = None
-    paper_threshold: float | None = None
 
 
 def _read_run(run_dir: Path) -> ScoreCurves | None:
@@ -179,7 +176,6 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
         arms=arms,
         epoch_steps=record.get("epoch_steps"),
         robustness_csv=robustness if robustness.is_file() else None,
-        paper_threshold=float(record["threshold"]) if "threshold" in record else None,
     )
 
 
@@ -342,6 +338,9 @@ def _delta(values: np.ndarray, reference: np.ndarray) -> str:
     return f"{diff} [{low:+.3f}, {high:+.3f}]"
 
 
+DELTA_METRICS = ("initial", "mean_score", "asymptotic", "min_asymptotic")
+
+
 def _common_metrics(
     arm: ArmResults, reference: ArmResults | None, threshold: float
 ) -> tuple[TransferMetrics, TransferMetrics] | None:
@@ -353,19 +352,19 @@ def _common_metrics(
     return None if ours is None or theirs is None else (ours, theirs)
 
 
-def _deltas(arm: ArmResults, reference: ArmResults | None, threshold: float) -> list[str]:
-    """The Δ cells (initial, mean score, asymptotic, min. asymptotic) of an arm, both arms cut to their common
-    epochs."""
-    both = _common_metrics(arm, reference, threshold)
+def _deltas(both: tuple[TransferMetrics, TransferMetrics] | None) -> dict[str, str]:
+    """The Δ cells of an arm by metric (:data:`DELTA_METRICS`), from :func:`_common_metrics` (empty: none)."""
     if both is None:
-        return ["", "", "", ""]
+        return dict.fromkeys(DELTA_METRICS, "")
     ours, theirs = both
-    return [
-        _delta(ours.per_run_initial, theirs.per_run_initial),
-        _delta(ours.per_run_mean_score, theirs.per_run_mean_score),
-        _delta(ours.per_run_asymptotic, theirs.per_run_asymptotic),
-        _delta(ours.per_run_min_asymptotic, theirs.per_run_min_asymptotic),
-    ]
+    return {
+        name: _delta(getattr(ours, f"per_run_{name}"), getattr(theirs, f"per_run_{name}")) for name in DELTA_METRICS
+    }
+
+
+def _time(value: int | None) -> str:
+    """A time to threshold as a cell."""
+    return "never" if value is None else str(value)
 
 
 ROBUSTNESS_HEADING = "## Robustness (score by mass scale: mean [min, max])"
@@ -435,9 +434,16 @@ PAPER_HEADING = "## Beside the paper"
 
 
 def _paper_lines(
-    results: SweepResults, metrics: dict[str, TransferMetrics | None], ref_arm: ArmResults | None
+    results: SweepResults,
+    metrics: dict[str, TransferMetrics | None],
+    common: dict[str, tuple[TransferMetrics, TransferMetrics] | None],
 ) -> list[str]:
-    """The report's section of the paper's numbers beside ours (none when no arm has the paper's numbers)."""
+    """The report's section of the paper's numbers beside ours (none when no arm has the paper's numbers).
+
+    :param results: the sweep's results.
+    :param metrics: each arm's metrics.
+    :param common: each arm's and the reference's metrics over their common epochs (:func:`_common_metrics`).
+    """
     if not any(arm.paper for arm in results.arms):
         return []
 
@@ -445,49 +451,56 @@ def _paper_lines(
         value = arm.paper.get(key)
         return "—" if value is None else f"{value:+.2f}" if sign else f"{value:.2f}"
 
+    have_reference = any(arm.name == results.reference and metrics[arm.name] for arm in results.arms)
     epochs = f" of {results.epoch_steps} steps" if results.epoch_steps else ""
-    other = results.paper_threshold is not None and results.paper_threshold != results.threshold
-    paper_at = f" (at {results.paper_threshold:g})" if other else ""
-    ours_at = f" (at {results.threshold:g})" if other else ""
     lines = [
         "",
         PAPER_HEADING,
         "",
         "Each cell: the paper / ours. The paper's numbers are those its text states (—: not stated; its plots "
         "are not read off). Time to threshold counts each one's own epochs: the paper does not state the "
-        f"length of its epochs, ours are the epochs{epochs} above. Δ: to the reference arm.",
+        f"length of its epochs, ours are the epochs{epochs} above; where the thresholds differ, each says its "
+        "own. Δ: to the reference arm.",
         "",
         "| arm | paper | time to threshold | asymptotic | Δ asymptotic | Δ min. asymptotic | the paper says |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for arm in results.arms:
         m = metrics[arm.name]
-        if m is None:
-            ours_ttt = ours_asym = d_asym = d_min = "no runs"
+        paper_ttt, ours_ttt = arm.paper.get("time_to_threshold", "—"), "no runs"
+        if m is not None:
+            ours_ttt = _time(m.time_to_threshold)
+        paper_threshold = arm.paper.get("threshold", results.threshold)
+        if "time_to_threshold" in arm.paper and paper_threshold != results.threshold:
+            paper_ttt, ours_ttt = f"{paper_ttt} (at {paper_threshold:g})", f"{ours_ttt} (at {results.threshold:g})"
+        ours_asym = "no runs" if m is None else _ci(m.asymptotic, m.asymptotic_ci, m.n_runs)
+        if arm.name == results.reference:
+            d_asym = d_min = None
+        elif m is None or not have_reference:
+            d_asym = d_min = "no runs" if m is None else "no reference runs"
         else:
-            ours_ttt = ("never" if m.time_to_threshold is None else str(m.time_to_threshold)) + ours_at
-            ours_asym = _ci(m.asymptotic, m.asymptotic_ci, m.n_runs)
-            _, _, d_asym, d_min = _deltas(arm, ref_arm, results.threshold)
-        is_reference = ref_arm is not None and arm is ref_arm
-        paper_ttt = f"{arm.paper['time_to_threshold']}{paper_at}" if "time_to_threshold" in arm.paper else "—"
+            deltas = _deltas(common[arm.name])
+            d_asym, d_min = deltas["asymptotic"], deltas["min_asymptotic"]
         cells = [
             arm.label,
             str(arm.paper.get("figure", "—" if arm.paper else "not in the paper")),
             f"{paper_ttt} / {ours_ttt}",
             f"{paper_number(arm, 'asymptotic')} / {ours_asym}",
-            "" if is_reference else f"{paper_number(arm, 'asymptotic_delta', True)} / {d_asym}",
-            "" if is_reference else f"{paper_number(arm, 'min_asymptotic_delta', True)} / {d_min}",
-            str(arm.paper.get("claim", "")),
+            "" if d_asym is None else f"{paper_number(arm, 'asymptotic_delta', True)} / {d_asym}",
+            "" if d_min is None else f"{paper_number(arm, 'min_asymptotic_delta', True)} / {d_min}",
+            str(arm.paper.get("claim", "")).replace("|", "\\|"),
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    return lines + _runs_needed_lines(results, ref_arm)
+    return lines + _runs_needed_lines(results, common)
 
 
-def _runs_needed_lines(results: SweepResults, ref_arm: ArmResults | None) -> list[str]:
+def _runs_needed_lines(
+    results: SweepResults, common: dict[str, tuple[TransferMetrics, TransferMetrics] | None]
+) -> list[str]:
     """For each difference the paper states, the runs per arm it would need here (:func:`runs_needed`)."""
     rows = []
     for arm in results.arms:
-        both = _common_metrics(arm, ref_arm, results.threshold)
+        both = common[arm.name]
         if both is None or min(both[0].n_runs, both[1].n_runs) < 2:
             continue
         ours, theirs = both
@@ -496,17 +509,19 @@ def _runs_needed_lines(results: SweepResults, ref_arm: ArmResults | None) -> lis
             ("min_asymptotic_delta", "min. asymptotic", ours.per_run_min_asymptotic, theirs.per_run_min_asymptotic),
         ):
             effect = arm.paper.get(key)
-            if effect:
-                sds = f"{np.std(values, ddof=1):.3f} / {np.std(reference, ddof=1):.3f}"
-                runs = runs_needed(values, reference, effect)
-                rows.append(f"| {arm.label} | {metric} | {effect:+.2f} | {sds} | {runs} |")
+            if not effect:
+                continue
+            spread = (float(np.std(values, ddof=1)), float(np.std(reference, ddof=1)))
+            runs = runs_needed(values, reference, effect) if any(spread) else "— (no spread yet)"
+            rows.append(f"| {arm.label} | {metric} | {effect:+.2f} | {spread[0]:.3f} / {spread[1]:.3f} | {runs} |")
     if not rows:
         return []
     return [
         "",
         "Runs per arm that the paper's differences would need at this budget: for a two-sided test at 5 % to "
-        "find the paper's Δ with 80 % power, given the spread (SD) of our runs (normal approximation; an SD "
-        "from a few runs is itself uncertain, so read it as an order of magnitude).",
+        "find the paper's Δ with 80 % power, given the spread (SD) of our runs (normal approximation with "
+        "Guenther's small-sample correction; an SD from a few runs is itself uncertain, so read it as an order "
+        "of magnitude).",
         "",
         "| arm | metric | the paper's Δ | SD of our runs (arm / reference) | runs per arm |",
         "| --- | --- | --- | --- | --- |",
@@ -537,6 +552,7 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     threshold = results.threshold
     metrics = {arm.name: arm.metrics(threshold) for arm in results.arms}
     ref_arm = next((arm for arm in results.arms if arm.name == results.reference and arm.n_epochs), None)
+    common = {arm.name: _common_metrics(arm, ref_arm, threshold) for arm in results.arms}
     lines = [
         f"# {results.title}",
         "",
@@ -559,20 +575,19 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
         if m is None:
             lines.append(f"| {arm.label} | 0 | 0 | | | | | | | | | | |")
             continue
-        ttt = "never" if m.time_to_threshold is None else str(m.time_to_threshold)
         reached = sum(t is not None for t in m.per_run_time_to_threshold)
-        d_initial, d_mean, d_asym, d_min = _deltas(arm, ref_arm, threshold)
+        deltas = _deltas(common[arm.name])
+        cells = [
+            f"{_ci(getattr(m, name), getattr(m, f'{name}_ci'), m.n_runs)} | {deltas[name]}" for name in DELTA_METRICS
+        ]
         lines.append(
-            f"| {arm.label} | {m.n_runs} ({len(arm.finished)}) | {m.n_epochs} | {ttt} | {reached}/{m.n_runs} | "
-            f"{_ci(m.initial, m.initial_ci, m.n_runs)} | {d_initial} | "
-            f"{_ci(m.mean_score, m.mean_score_ci, m.n_runs)} | {d_mean} | "
-            f"{_ci(m.asymptotic, m.asymptotic_ci, m.n_runs)} | {d_asym} | "
-            f"{_ci(m.min_asymptotic, m.min_asymptotic_ci, m.n_runs)} | {d_min} |"
+            f"| {arm.label} | {m.n_runs} ({len(arm.finished)}) | {m.n_epochs} | {_time(m.time_to_threshold)} | "
+            f"{reached}/{m.n_runs} | " + " | ".join(cells) + " |"
         )
     unfinished = [arm.label for arm in results.arms if len(arm.finished) < len(arm.runs)]
     if unfinished:
         lines += ["", f"Not finished yet (partial curves): {', '.join(unfinished)}."]
-    lines += _paper_lines(results, metrics, ref_arm)
+    lines += _paper_lines(results, metrics, common)
     lines += [
         "",
         "## Per run",
@@ -590,7 +605,7 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
             run_ttt = m.per_run_time_to_threshold[index]
             lines.append(
                 f"| {arm.label} | {run}{'' if run in arm.finished else ' (partial)'} | {m.n_epochs} | "
-                f"{'never' if run_ttt is None else run_ttt} | {m.per_run_initial[index]:.3f} | "
+                f"{_time(run_ttt)} | {m.per_run_initial[index]:.3f} | "
                 f"{m.per_run_mean_score[index]:.3f} | "
                 f"{m.per_run_asymptotic[index]:.3f} | "
                 f"{m.per_run_min_asymptotic[index]:.3f} | {best + 1} ({curves.mean[best]:.3f}) |"

@@ -76,7 +76,7 @@ def write_tiny_experiment(folder: Path, prior: Path | str, seeds: int = 1, **ext
                 "label": "λ = 0.1",
                 "prior": str(prior),
                 "kreg_coef": 0.1,
-                "paper": {"figure": "Fig. 2c", "time_to_threshold": 148},
+                "paper": {"figure": "Fig. 2c", "threshold": 0.9, "time_to_threshold": 148},
             },
         },
         **extra,

@@ -463,38 +463,59 @@ def test_report_puts_the_papers_numbers_beside_ours(tmp_path):
     flat = [[0.1, 0.1, 0.1, 0.1], [0.2, 0.1, 0.2, 0.1]]
     rising = [[0.3, 0.9, 0.9, 0.9], [0.4, 0.9, 1.0, 0.7]]
     paper = {
-        "reference": {"figure": "Fig. 2a", "time_to_threshold": "never"},
-        "kreg": {"figure": "Fig. 2c", "time_to_threshold": 148, "asymptotic_delta": 0.13, "claim": "the best λ"},
+        "reference": {"figure": "Fig. 2a", "threshold": 0.9, "time_to_threshold": "never"},
+        "kreg": {
+            "figure": "Fig. 2c",
+            "threshold": 0.9,
+            "time_to_threshold": 148,
+            "asymptotic_delta": 0.13,
+            "min_asymptotic_delta": 0.29,
+            "claim": "the best λ",
+        },
+        "still": {"figure": "Fig. 2e", "asymptotic_delta": 0.01, "claim": "like the reference | a pipe"},
     }
-    _fake_sweep(root, {"reference": flat, "kreg": rising, "other": flat}, paper)
+    _fake_sweep(root, {"reference": flat, "kreg": rising, "other": flat, "still": flat}, paper)
     assert main(["report", str(root)]) == 0
     text = (root / "report.md").read_text()
     section = text.split("## Beside the paper")[1].split("## Per run")[0]
     assert "ours are the epochs of 10 steps above" in section
+    assert "| like the reference \\| a pipe |" in section  # a | in a claim does not end the cell
     section, needed = section.split("Runs per arm")
 
     def table(text):
-        lines = [line.split("|") for line in text.splitlines() if line.startswith("|")]
-        return {cells[1].strip(): [cell.strip() for cell in cells[2:-1]] for cells in lines}
+        lines = [line.split(" | ") for line in text.splitlines() if line.startswith("| ")]
+        return {cells[0][2:]: [cell.strip(" |") for cell in cells[1:]] for cells in lines}
 
     rows = table(section)
-    assert rows["reference"][:2] == ["Fig. 2a", "never / never"] and rows["reference"][3:5] == ["", ""]
+    assert rows["reference"] == ["Fig. 2a", "never / never", "— / 0.100 [0.100, 0.100]", "", "", ""]
     figure, ttt, asym, d_asym, d_min, claim = rows["kreg"]
-    assert (figure, ttt, claim) == ("Fig. 2c", "148 / 2", "the best λ")
+    assert (figure, ttt, claim) == ("Fig. 2c", "148 / 2", "the best λ")  # same threshold: no "(at …)"
     assert asym == "— / 0.800 [0.700, 0.900]"  # the paper states no absolute asymptotic for it
-    assert (d_asym, d_min) == ("+0.13 / +0.700 [+0.600, +0.800]", "— / +0.700 [+0.600, +0.800]")
+    assert (d_asym, d_min) == ("+0.13 / +0.700 [+0.600, +0.800]", "+0.29 / +0.700 [+0.600, +0.800]")
     assert rows["other"][:3] == ["not in the paper", "— / never", "— / 0.100 [0.100, 0.100]"]
-    # The runs per arm the paper's Δ would need, from the spread of ours: 7.849 × (0.1414² + 0²) / 0.13² = 9.3.
-    assert table(needed)["kreg"] == ["asymptotic", "+0.13", "0.141 / 0.000", "10"]
-    # Another threshold than the experiment's (the paper's): both times say which threshold they are at.
+    # The runs per arm each of the paper's Δ would need, from the spread of ours:
+    # 7.849 × (0.1414² + 0²) / 0.13² + 0.960 = 10.25 and 7.849 × 0.02 / 0.29² + 0.960 = 2.83.
+    needed_rows = [line for line in needed.splitlines() if line.startswith("| kreg |") or line.startswith("| still")]
+    assert needed_rows == [
+        "| kreg | asymptotic | +0.13 | 0.141 / 0.000 | 11 |",
+        "| kreg | min. asymptotic | +0.29 | 0.141 / 0.000 | 3 |",
+        "| still | asymptotic | +0.01 | 0.000 / 0.000 | — (no spread yet) |",
+    ]
+    # Another threshold than the paper's: both times say which threshold they are at.
     assert main(["report", str(root), "--threshold", "0.5"]) == 0
     section = (root / "report.md").read_text().split("## Beside the paper")[1]
     assert "| kreg | Fig. 2c | 148 (at 0.9) / 2 (at 0.5) |" in section
-    # An arm without runs yet.
+    # An arm without runs yet, and a reference without runs yet.
     empty = tmp_path / "empty"
     _fake_sweep(empty, {"reference": flat, "kreg": []}, paper)
     assert main(["report", str(empty)]) == 0
-    assert "| kreg | Fig. 2c | 148 / no runs | — / no runs |" in (empty / "report.md").read_text()
+    assert "| kreg | Fig. 2c | 148 / no runs | — / no runs | +0.13 / no runs |" in (empty / "report.md").read_text()
+    no_reference = tmp_path / "no-reference"
+    _fake_sweep(no_reference, {"reference": [], "kreg": rising}, paper)
+    assert main(["report", str(no_reference)]) == 0
+    rows = table((no_reference / "report.md").read_text().split("## Beside the paper")[1].split("## Per run")[0])
+    assert rows["reference"][:4] == ["Fig. 2a", "never / no runs", "— / no runs", ""]
+    assert rows["kreg"][3:5] == ["+0.13 / no reference runs", "+0.29 / no reference runs"]
     # Without the paper's numbers there is no such section.
     bare = tmp_path / "bare"
     _fake_sweep(bare, {"reference": flat, "kreg": rising})

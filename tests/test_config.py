@@ -288,14 +288,26 @@ def test_fig2_arms_are_the_paper_lambdas(shipped_walker_priors):
     # The paper's numbers stay out of the runs' hyperparameters.
     assert experiment.arm_paper("kreg-0.1") == {
         "figure": "Fig. 2c",
+        "threshold": 0.9,
         "time_to_threshold": 148,
         "asymptotic_delta": 0.13,
         "min_asymptotic_delta": 0.29,
         "claim": "the best λ; average minimum score ≈ 0.95 around epoch 370",
     }
     assert "paper" not in experiment.spec("kreg-0.1", 0).hyperparams and experiment.arm_paper("fine-tune") == {}
+    numbers = {arm: {k: v for k, v in experiment.arm_paper(arm).items() if k != "claim"} for arm in experiment.arms}
+    assert numbers == {
+        "reference": {"figure": "Fig. 2a", "threshold": 0.9, "time_to_threshold": "never"},
+        "kreg-1": {"figure": "Fig. 2b", "asymptotic": 0.66},
+        "kreg-0.1": {k: v for k, v in experiment.arm_paper("kreg-0.1").items() if k != "claim"},
+        "kreg-0.01": {"figure": "Fig. 2d"},
+        "kreg-0.001": {"figure": "Fig. 2e", "asymptotic_delta": 0.01},
+        "kreg-0.0001": {"figure": "Fig. 2f", "asymptotic_delta": 0.01},
+        "fine-tune": {},
+    }
     fig3 = load_experiment("fig3")
-    assert fig3.arm_paper("demonstrations")["time_to_threshold"] == 51
+    times = {arm: (fig3.arm_paper(arm)["threshold"], fig3.arm_paper(arm)["time_to_threshold"]) for arm in fig3.arms}
+    assert times == {"reference": (0.8, "never"), "demonstrations": (0.8, 51), "kreg-0.1": (0.8, 340)}
     demo = fig3.spec("demonstrations", 0).hyperparams
     assert demo["demonstrations"] == 10_000 and demo["learning_starts"] == 0
     assert fig3.spec("kreg-0.1", 0).hyperparams["prior"] == "walker-half-mass"
@@ -326,6 +338,11 @@ def _experiment(tmp_path, data):
         ({"arms": {"a": {"prior": "/nonexistent/prior.zip", "kreg_coef": 0.1}}}, r"prior file .* does not exist"),
         ({"arms": {"a": {"paper": {"asymptotc": 0.5}}}}, r"arms: a: paper: unknown key 'asymptotc'; did you mean"),
         ({"arms": {"a": {"paper": {"time_to_threshold": 0}}}}, r"paper: time_to_threshold: expected an epoch >= 1"),
+        ({"arms": {"a": {"paper": {"time_to_threshold": True}}}}, r"time_to_threshold: expected an epoch >= 1 .*True"),
+        ({"arms": {"a": {"paper": {"time_to_threshold": 148}}}}, r"paper: time_to_threshold needs the threshold"),
+        ({"arms": {"a": {"paper": {"threshold": 9}}}}, r"paper: threshold: expected a number in \[0, 1\], got 9"),
+        ({"arms": {"a": {"paper": {"asymptotic_delta": -2}}}}, r"asymptotic_delta: expected a number in \[-1, 1\]"),
+        ({"arms": {"a": {"paper": {"figure": 2}}}}, r"paper: figure: expected a non-empty string, got int 2"),
         ({"arms": {"a": {"paper": {"asymptotic": 1.3}}}}, r"paper: asymptotic: expected a number in \[0, 1\], got 1.3"),
         ({"arms": {"a": {"paper": {"claim": 3}}}}, r"paper: claim: expected a non-empty string, got int 3"),
         ({"arms": {"a": {"paper": "Fig. 2"}}}, r"arms: a: paper: expected a mapping"),

@@ -138,12 +138,13 @@ def test_read_score_csv(tmp_path):
 
 
 def test_runs_needed():
-    # Both SDs √2: (z_0.975 + z_0.8)² × (2 + 2) / 1² = 7.849 × 4 = 31.4.
-    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=1.0) == 32
-    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=-1.0) == 32  # the sign does not matter
-    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=2.0) == 8  # twice the effect: a quarter of the runs
-    assert runs_needed([0.0, 4.0], [1.0, 3.0], effect=1.0) == math.ceil(7.849 * (8 + 2))  # more spread, more runs
-    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=1.0, power=0.5) == math.ceil(1.95996**2 * 4)
+    # Both SDs √2: (z_0.975 + z_0.8)² × (2 + 2) / 1² + z_0.975² / 4 = 7.849 × 4 + 0.960 = 32.36.
+    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=1.0) == 33
+    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=-1.0) == 33  # the sign does not matter
+    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=2.0) == 9  # twice the effect: 7.849 + 0.960
+    assert runs_needed([0.0, 4.0], [1.0, 3.0], effect=1.0) == 80  # more spread, more runs: 7.849 × (8 + 2) + 0.960
+    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=1.0, power=0.5) == 17  # 1.960² × 4 + 0.960 = 16.33
+    assert runs_needed([0.0, 2.0], [1.0, 3.0], effect=1.0, confidence=0.9) == 26  # (1.645 + 0.842)² × 4 + 0.68
     assert runs_needed([0.5, 0.5], [0.1, 0.1], effect=0.1) == 2  # no spread: the least that has an SD
     with pytest.raises(ValueError, match="at least 2 runs per arm for a spread, got 1 and 2"):
         runs_needed([0.5], [0.1, 0.2], effect=0.1)
@@ -151,6 +152,8 @@ def test_runs_needed():
         runs_needed([0.5, 0.6], [0.1, 0.2], effect=0)
     with pytest.raises(ValueError, match=r"power must be in \(0, 1\), got 1.0"):
         runs_needed([0.5, 0.6], [0.1, 0.2], effect=0.1, power=1.0)
+    with pytest.raises(ValueError, match=r"confidence must be in \(0, 1\), got 0"):
+        runs_needed([0.5, 0.6], [0.1, 0.2], effect=0.1, confidence=0)
 
 
 def test_initial_performance():

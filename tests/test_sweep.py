@@ -47,7 +47,7 @@ def test_sweep_local_then_plot_and_report(tmp_path, capsys):
     assert yaml.safe_load((root / "kreg" / "seed-0" / "config.yml").read_text())["hyperparams"]["kreg_coef"] == 0.1
     record = yaml.safe_load((root / "sweep.yml").read_text())
     assert record["experiment"] == "tiny" and list(record["arms"]) == ["reference", "kreg"] and record["seeds"] == [0]
-    assert record["arms"]["kreg"]["paper"] == {"figure": "Fig. 2c", "time_to_threshold": 148}
+    assert record["arms"]["kreg"]["paper"] == {"figure": "Fig. 2c", "threshold": 0.9, "time_to_threshold": 148}
     assert "paper" not in record["arms"]["reference"] and "paper" not in config["hyperparams"]
     robustness = (root / "robustness.csv").read_text().splitlines()
     assert len(robustness) == 1 + 2 * 2 and robustness[1].startswith("reference (seed-0),")
@@ -71,7 +71,8 @@ def test_sweep_local_then_plot_and_report(tmp_path, capsys):
     report = (root / "report.md").read_text()
     assert "| reference | 1 (1) | 3 |" in report and "| λ = 0.1 | 1 (1) | 3 |" in report
     assert "## Robustness" in report and "![scores](figures/scores.png)" in report
-    assert "| λ = 0.1 | Fig. 2c | 148 / " in report.split("## Beside the paper")[1]
+    row = next(line for line in report.split("## Beside the paper")[1].splitlines() if line.startswith("| λ = 0.1 |"))
+    assert row.startswith("| λ = 0.1 | Fig. 2c | 148 (at 0.9) / ") and row.split(" | ")[2].endswith(" (at 0.3)")
 
 
 def test_sweep_killed_mid_way_resumes(tmp_path):
