@@ -45,7 +45,7 @@ presets:
 arms:
   reference:            # Fig. 2a: from scratch, same Huber critic, no prior
     label: reference
-    paper: {figure: Fig. 2a, time_to_threshold: never, claim: never exceeds 0.9}
+    paper: {figure: Fig. 2a, threshold: 0.9, time_to_threshold: never, claim: never exceeds 0.9}
     prior: null
     kreg_coef: 0.0
   kreg-1:               # Fig. 2b
@@ -59,6 +59,7 @@ arms:
     label: λ = 0.1
     paper:
       figure: Fig. 2c
+      threshold: 0.9
       time_to_threshold: 148
       asymptotic_delta: 0.13
       min_asymptotic_delta: 0.29

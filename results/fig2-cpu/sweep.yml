@@ -10,6 +10,7 @@ arms:
     label: reference
     paper:
       figure: Fig. 2a
+      threshold: 0.9
       time_to_threshold: never
       claim: never exceeds 0.9
   kreg-1:
@@ -23,6 +24,7 @@ arms:
     label: λ = 0.1
     paper:
       figure: Fig. 2c
+      threshold: 0.9
       time_to_threshold: 148
       asymptotic_delta: 0.13
       min_asymptotic_delta: 0.29

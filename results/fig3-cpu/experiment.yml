@@ -35,13 +35,18 @@ arms:
     label: reference
     paper:
       figure: Fig. 3a
+      threshold: 0.8
       time_to_threshold: never
       claim: slower than on half the mass; saturates at a lower asymptotic performance
     prior: null
     kreg_coef: 0.0
   demonstrations:       # Fig. 3b: the replay buffer starts with 10k steps of gymnasium's heuristic walker
     label: demonstrations
-    paper: {figure: Fig. 3b, time_to_threshold: 51, claim: higher scores than the reference and than λ = 0.1}
+    paper:
+      figure: Fig. 3b
+      threshold: 0.8
+      time_to_threshold: 51
+      claim: higher scores than the reference and than λ = 0.1
     prior: null
     kreg_coef: 0.0
     demonstrations: 10000
@@ -51,6 +56,7 @@ arms:
     label: λ = 0.1
     paper:
       figure: Fig. 3c
+      threshold: 0.8
       time_to_threshold: 340
-      claim: above the reference (asymptotic), most of all right at the beginning; below demonstrations
+      claim: above the reference (higher asymptotic), in particular right at the beginning; below demonstrations
     kreg_coef: 0.1

@@ -11,20 +11,23 @@ arms:
     label: reference
     paper:
       figure: Fig. 3a
+      threshold: 0.8
       time_to_threshold: never
       claim: slower than on half the mass; saturates at a lower asymptotic performance
   demonstrations:
     label: demonstrations
     paper:
       figure: Fig. 3b
+      threshold: 0.8
       time_to_threshold: 51
       claim: higher scores than the reference and than λ = 0.1
   kreg-0.1:
     label: λ = 0.1
     paper:
       figure: Fig. 3c
+      threshold: 0.8
       time_to_threshold: 340
-      claim: above the reference (asymptotic), most of all right at the beginning;
+      claim: above the reference (higher asymptotic), in particular right at the beginning;
         below demonstrations
 seeds:
 - 0
