@@ -532,11 +532,13 @@ def _load_results(args: argparse.Namespace) -> SweepResults:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from sb3_kreg.plotting import plot_robustness, plot_scores
+    from sb3_kreg.plotting import plot_robustness, plot_scores, plot_value_estimates
 
     results = _load_results(args)
     output = Path(args.output) if args.output else results.root / "figures"
     written = [plot_scores(results, output / f"scores.{args.format}")] if results.arms else []
+    if any(arm.value_estimates for arm in results.arms):
+        written.append(plot_value_estimates(results, output / f"value_estimates.{args.format}"))
     if results.robustness_csv is not None:
         written.append(
             plot_robustness(

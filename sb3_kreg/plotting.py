@@ -5,6 +5,7 @@
   average minimum and average maximum score over epochs, and the guide lines: time-to-threshold (black
   dash-dotted), asymptotic performance (red solid), minimum asymptotic performance (green dashed).
 - :func:`plot_robustness`: Fig. 4, the average score over mass scales with min/max error bars per policy.
+- :func:`plot_value_estimates`: the critic's value estimate per epoch of every run (from ``training.csv``).
 - :func:`report_markdown`: a table of the transfer metrics with bootstrap confidence intervals.
 
 Figures are drawn with matplotlib's Agg backend (no display needed).
@@ -26,12 +27,14 @@ import yaml
 from sb3_kreg.metrics import (
     ScoreCurves,
     TransferMetrics,
+    asymptotic_performance,
     bootstrap_ci,
     bootstrap_diff_ci,
     read_score_csv,
     runs_needed,
     transfer_metrics,
 )
+from sb3_kreg.training_log import TRAINING_LOG
 
 __all__ = [
     "ArmResults",
@@ -40,6 +43,7 @@ __all__ = [
     "load_results",
     "plot_robustness",
     "plot_scores",
+    "plot_value_estimates",
     "report_markdown",
     "robustness_markdown",
 ]
@@ -55,6 +59,8 @@ class ArmResults:
     :param finished: names of the finished runs.
     :param paper: what the paper reports for the arm (the experiment file's ``paper`` mapping, recorded in
         ``sweep.yml``; empty when the paper has no such arm).
+    :param value_estimates: by run, the critic's value estimate per epoch (``q_estimate`` of the run's
+        ``training.csv``, NaN where an epoch logged none), for the runs that have one.
     """
 
     name: str
@@ -62,6 +68,7 @@ class ArmResults:
     runs: dict[str, ScoreCurves] = field(default_factory=dict)
     finished: list[str] = field(default_factory=list)
     paper: dict[str, Any] = field(default_factory=dict)
+    value_estimates: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def n_epochs(self) -> int:
@@ -103,6 +110,15 @@ class SweepResults:
     arms: list[ArmResults]
     epoch_steps: int | None = None
     robustness_csv: Path | None = None
+
+
+def _read_value_estimates(run_dir: Path) -> np.ndarray | None:
+    """The ``q_estimate`` column of a run's ``training.csv`` (NaN for empty cells), ``None`` without the file."""
+    path = run_dir / TRAINING_LOG
+    if not path.is_file():
+        return None
+    with open(path, newline="") as file:
+        return np.array([float(row["q_estimate"] or "nan") for row in csv.DictReader(file)], dtype=np.float64)
 
 
 def _read_run(run_dir: Path) -> ScoreCurves | None:
@@ -151,6 +167,9 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
                 curves = _read_run(run_dir)
                 if curves is not None:
                     arm.runs[run_dir.name] = curves
+                    estimates = _read_value_estimates(run_dir)
+                    if estimates is not None:
+                        arm.value_estimates[run_dir.name] = estimates
                 if (run_dir / "done").is_file():
                     arm.finished.append(run_dir.name)
             arms.append(arm)
@@ -241,6 +260,56 @@ def plot_scores(results: SweepResults, path: str | Path) -> Path:
     figure.savefig(out, dpi=130)
     plt.close(figure)
     return out
+
+
+def plot_value_estimates(results: SweepResults, path: str | Path) -> Path:
+    """Draw one panel per arm with the critic's value estimate per epoch of each of its runs; save it.
+
+    The value estimate (``q_estimate`` of ``training.csv``) is the critic's value of the current policy on
+    replay states. The y axis is symmetric-logarithmic, so that a critic that overestimates by orders of
+    magnitude and one near the task's returns both show.
+
+    :param results: from :func:`load_results`, with the runs' ``training.csv``.
+    :param path: the image file (its suffix picks the format).
+    :return: the path.
+    :raises ValueError: when no run has a ``training.csv``.
+    """
+    arms = [arm for arm in results.arms if arm.value_estimates]
+    if not arms:
+        raise ValueError(f"no run of {results.root} has a {TRAINING_LOG} (scripts/collect_results.py writes them)")
+    plt = _pyplot()
+    columns = min(3, len(arms))
+    rows = math.ceil(len(arms) / columns)
+    figure, axes = plt.subplots(
+        rows, columns, figsize=(max(6.5, 4.2 * columns), 3.0 * rows + 0.6), squeeze=False, sharey=True
+    )
+    for index, arm in enumerate(arms):
+        ax = axes[index // columns][index % columns]
+        for run, estimates in arm.value_estimates.items():
+            label = f"{run} ({_run_asymptotic(arm, run):.2f})" if run in arm.runs else run
+            ax.plot(np.arange(1, estimates.size + 1), estimates, linewidth=1.1, label=label)
+        ax.set_yscale("symlog", linthresh=10.0)
+        ax.set_title(f"({chr(ord('a') + index)}) {arm.label}", fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, title="run (asymptotic score)", title_fontsize=6, loc="upper left")
+        if index % columns == 0:
+            ax.set_ylabel("value estimate")
+        if index // columns == rows - 1:
+            ax.set_xlabel("epoch" + (f" ({results.epoch_steps} steps)" if results.epoch_steps else ""))
+    for index in range(len(arms), rows * columns):
+        axes[index // columns][index % columns].axis("off")
+    figure.suptitle(f"{results.title}: the critic's value estimate of the policy per epoch", fontsize=11)
+    figure.tight_layout(rect=(0, 0, 1, 0.95))
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(out, dpi=130)
+    plt.close(figure)
+    return out
+
+
+def _run_asymptotic(arm: ArmResults, run: str) -> float:
+    """One run's asymptotic score over all its epochs."""
+    return asymptotic_performance(arm.runs[run].mean)
 
 
 def read_robustness_csv(path: str | Path) -> dict[str, list[tuple[float, float, float, float]]]:
@@ -433,6 +502,17 @@ def robustness_markdown(csv_path: str | Path, reference: str = "reference") -> l
 PAPER_HEADING = "## Beside the paper"
 
 
+def _value_cell(estimates: np.ndarray | None, n_epochs: int) -> str:
+    """A run's value estimate over the last quarter of its first ``n_epochs`` epochs, and its largest epoch."""
+    if estimates is None:
+        return ""
+    cut = estimates[:n_epochs]
+    last = cut[-max(1, math.ceil(round(0.25 * cut.size, 9))) :]
+    if not np.isfinite(last).any():
+        return ""
+    return f"{np.nanmean(last):.0f} ({np.nanmax(cut):.0f})"
+
+
 def _paper_lines(
     results: SweepResults,
     metrics: dict[str, TransferMetrics | None],
@@ -588,13 +668,23 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     if unfinished:
         lines += ["", f"Not finished yet (partial curves): {', '.join(unfinished)}."]
     lines += _paper_lines(results, metrics, common)
+    with_values = any(arm.value_estimates for arm in results.arms)
     lines += [
         "",
         "## Per run",
         "",
+        *(
+            [
+                "Value estimate: the critic's value of the policy on replay states (−actor loss, "
+                "`training.csv`), averaged over the last quarter of the epochs, and its largest epoch mean.",
+                "",
+            ]
+            if with_values
+            else []
+        ),
         "| arm | run | epochs | time to threshold | initial | mean score | asymptotic | min. asymptotic "
-        "| best epoch (mean score) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| best epoch (mean score) |" + (" value estimate (max) |" if with_values else ""),
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if with_values else ""),
     ]
     for arm in results.arms:
         m = metrics[arm.name]
@@ -609,6 +699,7 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
                 f"{m.per_run_mean_score[index]:.3f} | "
                 f"{m.per_run_asymptotic[index]:.3f} | "
                 f"{m.per_run_min_asymptotic[index]:.3f} | {best + 1} ({curves.mean[best]:.3f}) |"
+                + (f" {_value_cell(arm.value_estimates.get(run), m.n_epochs)} |" if with_values else "")
             )
     if results.robustness_csv is not None:
         reference_label = ref_arm.label if ref_arm is not None else "reference"

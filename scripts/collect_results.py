@@ -2,7 +2,9 @@
 
 Copies, for every run folder below the source, ``config.yml``, ``scores.csv``, ``best.json`` and ``done``,
 and the sweep's ``sweep.yml``, ``experiment.yml`` and ``robustness.csv``; never models, replay buffers or
-TensorBoard events. Rerun it as runs finish; `make results` then redraws every figure and table from
+TensorBoard events. From each run's TensorBoard events it writes ``training.csv`` (the critic's value
+estimate, critic loss and distance to the prior per epoch; :mod:`sb3_kreg.training_log`). Rerun it as
+runs finish; `make results` then redraws every figure and table from
 results/ alone.
 
     python scripts/collect_results.py runs/fig2-cpu results/fig2-cpu
@@ -13,6 +15,10 @@ from __future__ import annotations
 import argparse
 import shutil
 from pathlib import Path
+
+import yaml
+
+from sb3_kreg.training_log import TRAINING_LOG, write_training_csv
 
 SMALL = ("config.yml", "scores.csv", "best.json", "done", "sweep.yml", "experiment.yml", "robustness.csv")
 
@@ -26,6 +32,13 @@ def collect(source: Path, target: Path) -> int:
             destination.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(path, destination)
             copied += 1
+    for scores in sorted(source.rglob("scores.csv")):
+        run_dir = scores.parent
+        if "checkpoints" in run_dir.parts or not (run_dir / "tb").is_dir() or not (run_dir / "config.yml").is_file():
+            continue
+        epoch_steps = int(yaml.safe_load((run_dir / "config.yml").read_text())["hyperparams"]["epoch_steps"])
+        write_training_csv(run_dir, target / run_dir.relative_to(source) / TRAINING_LOG, epoch_steps)
+        copied += 1
     return copied
 
 

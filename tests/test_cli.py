@@ -3,11 +3,13 @@ plot, report, bad configs, the main job's default."""
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch as th
 import yaml
@@ -25,6 +27,7 @@ import sb3_kreg.common.prior as prior_module
 from sb3_kreg.cli import main
 from sb3_kreg.plotting import robustness_markdown
 from sb3_kreg.runner import latest_checkpoint, load_model, write_checkpoint
+from sb3_kreg.training_log import TRAINING_COLUMNS, read_scalars, write_training_csv
 
 
 def _train(tmp_path: Path, run_dir: Path, *extra: str) -> int:
@@ -623,3 +626,45 @@ def test_robustness_of_several_runs_is_grouped_by_arm(tmp_path, capsys):
     assert "| 0.5 | 0.70 [0.60, 0.80] | 0.70 [0.50, 0.90] |" in table  # mean of 2 policies; 1 policy's episodes
     assert "| 1.5 | 0.30 [0.20, 0.40] | 0.10 [0.00, 0.20] |" in table
     assert main(["plot", str(root)]) == 0 and (root / "figures" / "robustness.png").stat().st_size > 0
+
+
+def test_training_log_from_the_runs_events(trained, tmp_path):
+    """training.csv: per epoch, the mean of the run's TensorBoard points within it (the value estimate
+    negated from the actor loss), one row per scores.csv row."""
+    points = read_scalars(trained, ("train/actor_loss", "train/critic_loss", "train/prior_distance"))
+    assert points["train/actor_loss"] and points["train/critic_loss"]
+    out = write_training_csv(trained, tmp_path / "training.csv", epoch_steps=200)
+    with open(out, newline="") as file:
+        rows = list(csv.DictReader(file))
+    assert [int(row["epoch"]) for row in rows] == [1, 2, 3] and rows[-1]["timesteps"] == "600"
+    for row in rows:
+        epoch = int(row["epoch"])
+        window = [v for step, v in points["train/actor_loss"].items() if (epoch - 1) * 200 < step <= epoch * 200]
+        if window:
+            assert float(row["q_estimate"]) == pytest.approx(-np.mean(window), rel=1e-5)
+        else:
+            assert row["q_estimate"] == ""
+    assert any(row["q_estimate"] for row in rows) and all(row["prior_distance"] == "" for row in rows)  # no prior
+    (tmp_path / "scores.csv").write_text((trained / "scores.csv").read_text())  # a run without its events
+    with pytest.raises(FileNotFoundError, match="holds no TensorBoard event file"):
+        write_training_csv(tmp_path, tmp_path / "x.csv", epoch_steps=200)
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_report_and_plot_value_estimates(tmp_path, capsys):
+    root = tmp_path / "sweep"
+    _fake_sweep(root, {"reference": [[0.1, 0.1, 0.1, 0.1]], "kreg": [[0.3, 0.9, 0.9, 0.9], [0.3, 0.9, 0.2, 0.1]]})
+    for arm, seed, values in (("reference", 0, ",,20,30"), ("kreg", 0, ",5,10,12"), ("kreg", 1, ",50,400,900")):
+        rows = [f"{i + 1},{(i + 1) * 10},{v},," for i, v in enumerate(values.split(","))]
+        (root / arm / f"seed-{seed}" / "training.csv").write_text("\n".join([",".join(TRAINING_COLUMNS), *rows]) + "\n")
+    assert main(["plot", str(root)]) == 0 and (root / "figures" / "value_estimates.png").stat().st_size > 0
+    assert main(["report", str(root)]) == 0
+    per_run = (root / "report.md").read_text().split("## Per run")[1]
+    assert per_run.count("value estimate (max)") == 1
+    assert "| reference | seed-0 | 4 | never | 0.100 | 0.100 | 0.100 | 0.000 | 1 (0.100) | 30 (30) |" in per_run
+    assert "| kreg | seed-1 | 4 | 2 | 0.300 | 0.375 | 0.100 | 0.000 | 2 (0.900) | 900 (900) |" in per_run
+    # Without training.csv: no column, no figure.
+    bare = tmp_path / "bare"
+    _fake_sweep(bare, {"reference": [[0.1, 0.1]]})
+    assert main(["plot", str(bare)]) == 0 and not (bare / "figures" / "value_estimates.png").exists()
+    assert main(["report", str(bare)]) == 0 and "value estimate" not in (bare / "report.md").read_text()

@@ -1,0 +1,103 @@
+"""A run's training diagnostics per epoch, read from its TensorBoard events, as a small CSV to commit.
+
+TensorBoard event files are not committed (they are large and many), but two of their series explain much
+of what a run's score does: the actor loss, whose negative is the critic's value estimate of the current
+policy on replay states (a critic that overestimates shows as a value estimate far above the returns the
+task can give), and the distance to the prior θᴷ. :func:`training_log_rows` averages them over each epoch;
+:func:`write_training_csv` writes them next to ``scores.csv``.
+
+``training.csv`` columns: ``epoch``, ``timesteps`` (at the epoch's end), ``q_estimate`` (the mean of
+``-train/actor_loss`` over the epoch's logged points), ``critic_loss``, ``prior_distance`` (empty when the
+run logged no such point in the epoch, e.g. during the warm-up or without a prior).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+
+from sb3_kreg.common.atomic import atomic_write_text
+
+__all__ = ["TRAINING_COLUMNS", "TRAINING_LOG", "read_scalars", "training_log_rows", "write_training_csv"]
+
+TRAINING_LOG = "training.csv"
+TRAINING_COLUMNS = ("epoch", "timesteps", "q_estimate", "critic_loss", "prior_distance")
+# column -> (TensorBoard tag, sign)
+_SERIES = {
+    "q_estimate": ("train/actor_loss", -1.0),
+    "critic_loss": ("train/critic_loss", 1.0),
+    "prior_distance": ("train/prior_distance", 1.0),
+}
+
+
+def read_scalars(run_dir: str | Path, tags: tuple[str, ...]) -> dict[str, dict[int, float]]:
+    """The points ``{step: value}`` of scalar tags in every TensorBoard event file below ``run_dir/tb``.
+
+    A resumed run writes one event file per process; a step logged twice keeps the later file's value.
+
+    :param run_dir: the run folder.
+    :param tags: the scalar tags to read.
+    :return: the points by tag (an absent tag has none).
+    """
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    points: dict[str, dict[int, float]] = {tag: {} for tag in tags}
+    for path in sorted(Path(run_dir, "tb").glob("**/events.out.tfevents.*")):
+        events = EventAccumulator(str(path), size_guidance={"scalars": 0})
+        events.Reload()
+        present = set(events.Tags().get("scalars", []))
+        for tag in tags:
+            if tag in present:
+                points[tag].update({int(event.step): float(event.value) for event in events.Scalars(tag)})
+    return points
+
+
+def training_log_rows(run_dir: str | Path, n_epochs: int, epoch_steps: int) -> list[dict[str, float | int | str]]:
+    """Per epoch, the mean of each series over the points logged within it (steps ``((k-1)·E, k·E]``).
+
+    :param run_dir: the run folder (with ``tb/``).
+    :param n_epochs: the epochs (rows) wanted, e.g. the rows of the run's ``scores.csv``.
+    :param epoch_steps: training steps per epoch.
+    :return: one row per epoch with :data:`TRAINING_COLUMNS` (``""`` where an epoch has no point).
+    """
+    if n_epochs < 0 or epoch_steps < 1:
+        raise ValueError(f"expected n_epochs >= 0 and epoch_steps >= 1, got {n_epochs} and {epoch_steps}")
+    points = read_scalars(run_dir, tuple(tag for tag, _ in _SERIES.values()))
+    rows: list[dict[str, float | int | str]] = []
+    for epoch in range(1, n_epochs + 1):
+        low, high = (epoch - 1) * epoch_steps, epoch * epoch_steps
+        row: dict[str, float | int | str] = {"epoch": epoch, "timesteps": high}
+        for column, (tag, sign) in _SERIES.items():
+            values = [value for step, value in points[tag].items() if low < step <= high and math.isfinite(value)]
+            row[column] = f"{sign * float(np.mean(values)):.6g}" if values else ""
+        rows.append(row)
+    return rows
+
+
+def write_training_csv(run_dir: str | Path, output: str | Path, epoch_steps: int) -> Path:
+    """Write a run's :data:`TRAINING_LOG` (one row per row of its ``scores.csv``), atomically.
+
+    :param run_dir: the run folder (with ``scores.csv`` and ``tb/``).
+    :param output: the CSV file to write.
+    :param epoch_steps: training steps per epoch.
+    :raises FileNotFoundError: when the run has no ``scores.csv`` or no TensorBoard events.
+    """
+    run_dir, output = Path(run_dir), Path(output)
+    scores = run_dir / "scores.csv"
+    if not scores.is_file():
+        raise FileNotFoundError(f"{str(scores)!r} does not exist")
+    if not any(Path(run_dir, "tb").glob("**/events.out.tfevents.*")):
+        raise FileNotFoundError(f"{str(run_dir / 'tb')!r} holds no TensorBoard event file")
+    with open(scores, newline="") as file:
+        n_epochs = sum(1 for _ in csv.DictReader(file))
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, TRAINING_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(training_log_rows(run_dir, n_epochs, epoch_steps))
+    output.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(output, buffer.getvalue())
+    return output
