@@ -84,12 +84,22 @@ def test_fast_update_matches_stock_update(prior_model, policy_kwargs, kernels, c
         assert fast.logger.name_to_value[key] == pytest.approx(reference.logger.name_to_value[key], rel=1e-4)
 
 
-def test_fast_training_tracks_stock_training_for_a_while():
-    """Whole learn() calls: same batches and noise, so the runs agree until rounding differences grow."""
+@pytest.mark.parametrize("kreg_coef", [0.0, 0.1])
+def test_fast_training_tracks_stock_training_for_a_while(prior_model, kreg_coef):
+    """Whole learn() calls: same batches and noise, so the runs agree until rounding differences grow (with
+    and without the regularizer's pull toward a prior)."""
     models = []
+    prior = prior_model if kreg_coef else None
     for exact in (True, False):
         model = KRegDDPG(
-            "MlpPolicy", "Pendulum-v1", policy_kwargs=NET, kreg_coef=0.0, exact=exact, action_noise=_noise(), **TINY
+            "MlpPolicy",
+            "Pendulum-v1",
+            policy_kwargs=NET,
+            kreg_coef=kreg_coef,
+            prior=prior,
+            exact=exact,
+            action_noise=_noise(),
+            **TINY,
         )
         models.append(model.learn(130))
     _assert_same_state(*models, rtol=1e-4, atol=1e-5)
