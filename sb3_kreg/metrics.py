@@ -12,6 +12,8 @@ mean, minimum and maximum score over the evaluation episodes of each epoch (:cla
 - :func:`bootstrap_ci` and :func:`interquartile_mean`: uncertainty and a robust average over repetitions.
 - :func:`transfer_metrics`: all of the above for a set of runs (:class:`TransferMetrics`).
 - :func:`runs_needed`: how many runs per arm a difference of a given size needs, from the spread of runs.
+- :func:`permutation_test`: the two-sided p-value of a difference of means between two arms' runs, exact
+  for small arms (valid with few runs, where a percentile bootstrap interval is too narrow).
 - :func:`read_score_csv`: a run's curves from the ``scores.csv`` of :class:`~sb3_kreg.callbacks.ScoreCallback`.
 
 Epochs are numbered from 1, as in ``scores.csv``: epoch ``k`` is the score after ``k`` training epochs.
@@ -30,6 +32,7 @@ None
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -51,6 +54,7 @@ __all__ = [
     "initial_performance",
     "interquartile_mean",
     "minimum_asymptotic_performance",
+    "permutation_test",
     "read_score_csv",
     "runs_needed",
     "time_to_threshold",
@@ -334,6 +338,48 @@ def runs_needed(
     z = z_test + normal.inv_cdf(power)
     variance = float(np.var(a, ddof=1) + np.var(b, ddof=1))
     return max(2, math.ceil(z * z * variance / (effect * effect) + z_test * z_test / 4.0))
+
+
+def permutation_test(
+    values: Sequence[float] | np.ndarray,
+    reference: Sequence[float] | np.ndarray,
+    n_resamples: int = 20_000,
+    seed: int | None = 0,
+) -> float:
+    """Two-sided permutation p-value of ``mean(values) − mean(reference)``: the share of ways to split the
+    pooled runs into two groups of the same sizes whose difference is at least as large in magnitude.
+
+    Every split is enumerated when there are at most ``n_resamples`` of them (5 + 5 runs: 252), else
+    ``n_resamples`` random ones are drawn (the p-value then counts the observed split, so it is never 0).
+
+    >>> permutation_test([1.0, 2.0, 3.0], [4.0, 5.0, 6.0])  # 2 of the 20 splits are as extreme
+    0.1
+
+    :param values: one value per run of the arm (at least 1).
+    :param reference: one value per run of the reference arm (at least 1).
+    :param n_resamples: the most splits enumerated, and the random ones drawn beyond that.
+    :param seed: seed of the random splits.
+    :return: the p-value, in (0, 1].
+    """
+    a, b = _values(values), _values(reference)
+    if isinstance(n_resamples, bool) or not isinstance(n_resamples, (int, np.integer)) or n_resamples < 1:
+        raise ValueError(f"n_resamples must be an int >= 1, got {n_resamples!r}")
+    pooled = np.concatenate([a, b])
+    observed = abs(a.mean() - b.mean())
+    tolerance = 1e-12 * max(1.0, float(np.abs(pooled).max()))
+    n, k = pooled.size, a.size
+    if math.comb(n, k) <= n_resamples:
+        splits = np.array(list(itertools.combinations(range(n), k)), dtype=np.int64)
+        extra = 0
+    else:
+        rng = np.random.default_rng(seed)
+        splits = np.argsort(rng.random((int(n_resamples), n)), axis=1)[:, :k]
+        extra = 1
+    in_a = np.zeros((splits.shape[0], n), dtype=bool)
+    np.put_along_axis(in_a, splits, True, axis=1)
+    sum_a = (in_a * pooled).sum(axis=1)
+    diffs = np.abs(sum_a / k - (pooled.sum() - sum_a) / (n - k))
+    return float((np.count_nonzero(diffs >= observed - tolerance) + extra) / (splits.shape[0] + extra))
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ from sb3_kreg.metrics import (
     asymptotic_performance,
     bootstrap_ci,
     bootstrap_diff_ci,
+    permutation_test,
     read_score_csv,
     runs_needed,
     transfer_metrics,
@@ -399,12 +400,13 @@ def _ci(value: float, ci: tuple[float, float], n_runs: int) -> str:
 
 
 def _delta(values: np.ndarray, reference: np.ndarray) -> str:
-    """Difference of the means to the reference arm with its 95 % bootstrap CI (none with a single run)."""
+    """Difference of the means to the reference arm with its 95 % bootstrap CI and permutation p-value (none
+    with a single run)."""
     diff = f"{float(np.mean(values) - np.mean(reference)):+.3f}"
     if min(values.size, reference.size) < 2:
         return diff
     low, high = bootstrap_diff_ci(values, reference)
-    return f"{diff} [{low:+.3f}, {high:+.3f}]"
+    return f"{diff} [{low:+.3f}, {high:+.3f}] p {permutation_test(values, reference):.2f}"
 
 
 DELTA_METRICS = ("initial", "mean_score", "asymptotic", "min_asymptotic")
@@ -642,9 +644,11 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
         "quarter of the epochs; min. asymptotic: the same for the per-epoch minimum over the evaluation "
         "episodes. [95 % bootstrap CI over runs.] Δ: difference to the reference arm"
         + (f" ({results.reference})" if results.reference else " (none set)")
-        + ", both arms cut to the epochs they have in common, with the bootstrap CI of the difference (an "
-        "interval excluding 0 suggests a difference; with 5 runs or fewer a percentile bootstrap interval is "
-        "too narrow, so read it as a lower bound on the uncertainty). A single run has no interval.",
+        + ", both arms cut to the epochs they have in common, with the bootstrap CI of the difference and "
+        "the two-sided p-value of an exact permutation test (p). With 5 runs or fewer a percentile bootstrap "
+        "interval is too narrow, so read it as a lower bound on the uncertainty; p is valid at any number of "
+        "runs, but it cannot be small with few (2 runs against 5: at least 0.095; 5 against 5: 0.008). A "
+        "single run has neither.",
         "",
         "| arm | runs (done) | epochs | time to threshold | runs reaching it | initial | Δ | mean score | Δ | "
         "asymptotic | Δ | min. asymptotic | Δ |",

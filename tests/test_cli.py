@@ -435,13 +435,20 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     kreg = [cell.strip() for cell in rows["kreg"].split("|")[1:-1]]
     assert kreg[3] == "2" and kreg[4] == "3/3"  # time to the 0.5 threshold, from --threshold
     assert kreg[5] == "0.333 [0.300, 0.400]" and kreg[6].startswith("+0.200 [")  # initial: first epoch only
+
+    def interval_and_p(cell):
+        interval, p_value = cell.split("[")[1].split("] p ")
+        low, high = (float(x) for x in interval.split(","))
+        return low, high, float(p_value)
+
     for column in (6, 8, 10):  # initial, mean score and asymptotic: better than the reference at 95 %
-        low, high = (float(x) for x in kreg[column].split("[")[1].rstrip("]").split(","))
-        assert 0 < low < high
+        low, high, p_value = interval_and_p(kreg[column])
+        # every kreg run above every reference run: 2 of the 20 splits of 3 + 3 runs are as extreme
+        assert 0 < low < high and p_value == 0.1
     same = [cell.strip() for cell in rows["same"].split("|")[1:-1]]
     assert same[3] == "never" and all(same[column].startswith("+0.000 [") for column in (6, 8, 10))
-    low, high = (float(x) for x in same[8].split("[")[1].rstrip("]").split(","))
-    assert low <= 0 <= high
+    low, high, p_value = interval_and_p(same[8])
+    assert low <= 0 <= high and p_value == 1.0
     reference = [cell.strip() for cell in rows["reference"].split("|")[1:-1]]
     assert reference[6] == reference[8] == reference[10] == reference[12] == ""  # no difference to itself
     per_run = (root / "report.md").read_text().split("## Per run")[1]
@@ -458,7 +465,7 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     assert main(["report", str(single)]) == 0
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| kreg |"))
     cells = [cell.strip() for cell in row.split("|")[1:-1]]
-    assert cells[7] == "0.633" and cells[8] == "+0.400" and "[" not in row  # Δ over the 4 common epochs
+    assert cells[7] == "0.633" and cells[8] == "+0.400" and "[" not in row and " p " not in row  # 4 common epochs
 
 
 def test_report_puts_the_papers_numbers_beside_ours(tmp_path):
@@ -494,7 +501,8 @@ def test_report_puts_the_papers_numbers_beside_ours(tmp_path):
     figure, ttt, asym, d_asym, d_min, claim = rows["kreg"]
     assert (figure, ttt, claim) == ("Fig. 2c", "148 / 2", "the best λ")  # same threshold: no "(at …)"
     assert asym == "— / 0.800 [0.700, 0.900]"  # the paper states no absolute asymptotic for it
-    assert (d_asym, d_min) == ("+0.13 / +0.700 [+0.600, +0.800]", "+0.29 / +0.700 [+0.600, +0.800]")
+    # p 0.33: with 2 + 2 runs the observed split and its mirror are 2 of 6
+    assert (d_asym, d_min) == ("+0.13 / +0.700 [+0.600, +0.800] p 0.33", "+0.29 / +0.700 [+0.600, +0.800] p 0.33")
     assert rows["other"][:3] == ["not in the paper", "— / never", "— / 0.100 [0.100, 0.100]"]
     # The runs per arm each of the paper's Δ would need, from the spread of ours:
     # 7.849 × (0.1414² + 0²) / 0.13² + 0.960 = 10.25 and 7.849 × 0.02 / 0.29² + 0.960 = 2.83.
@@ -601,7 +609,8 @@ def test_robustness_table_compares_arms_over_mass_scales(tmp_path):
     path.write_text("\n".join(rows) + "\n")
     lines = robustness_markdown(path)
     assert lines[0] == "## Robustness (score by mass scale: mean [min, max])"
-    assert "| λ = 0.1 | 2 | 0.500 [0.400, 0.600] | +0.200 [+0.000, +0.400] |" in lines
+    # p: 4 of the 6 splits of the 4 policies' means (0.6, 0.4 | 0.4, 0.2) differ by 0.2 or more
+    assert "| λ = 0.1 | 2 | 0.500 [0.400, 0.600] | +0.200 [+0.000, +0.400] p 0.67 |" in lines
     assert "| reference | 2 | 0.300 [0.200, 0.400] |  |" in lines
     # A folder of that CSV alone (as results/fig4-cpu): report and plot regenerate its table and figure.
     assert main(["report", str(tmp_path)]) == 0

@@ -13,6 +13,7 @@ from sb3_kreg.metrics import (
     initial_performance,
     interquartile_mean,
     minimum_asymptotic_performance,
+    permutation_test,
     read_score_csv,
     runs_needed,
     time_to_threshold,
@@ -169,3 +170,20 @@ def test_initial_performance():
     metrics = transfer_metrics(runs, threshold=0.9)
     assert metrics.initial == pytest.approx(0.2) and list(metrics.per_run_initial) == pytest.approx([0.1, 0.3])
     assert metrics.initial_ci[0] == pytest.approx(0.1) and metrics.initial_ci[1] == pytest.approx(0.3)
+
+
+def test_permutation_test():
+    # Exact: of the 20 splits of 6 runs into 3 + 3, the observed one and its mirror are the most extreme.
+    assert permutation_test([1.0, 2.0, 3.0], [4.0, 5.0, 6.0]) == pytest.approx(0.1)
+    assert permutation_test([4.0, 5.0, 6.0], [1.0, 2.0, 3.0]) == pytest.approx(0.1)  # two-sided
+    assert permutation_test([0.1, 0.2], [0.1, 0.2]) == 1.0  # no difference at all
+    assert permutation_test([1.0, 2.0], [3.0, 4.0, 5.0, 6.0, 7.0]) == pytest.approx(2 / 21)  # the least with 2 + 5
+    assert permutation_test([0.0, 1.0], [0.5, 0.5]) == 1.0  # equal means
+    # Many runs: random splits. A clear difference is significant, a null one is not, and p is never 0.
+    rng = np.random.default_rng(1)
+    shifted, null = rng.normal(1.0, 1.0, 20), rng.normal(0.0, 1.0, 20)
+    p_shifted = permutation_test(shifted, null, n_resamples=2000)
+    assert 0 < p_shifted < 0.01 and permutation_test(shifted, null, n_resamples=2000) == p_shifted  # seeded
+    assert permutation_test(rng.normal(0.0, 1.0, 20), null, n_resamples=2000) > 0.05
+    with pytest.raises(ValueError, match="n_resamples must be an int >= 1, got 0"):
+        permutation_test([1.0], [2.0], n_resamples=0)
