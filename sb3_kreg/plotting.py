@@ -489,7 +489,8 @@ def robustness_markdown(csv_path: str | Path, reference: str = "reference") -> l
     lines += [
         "",
         f"Mean score over all {len(masses)} mass scales, per policy, averaged per arm [95 % bootstrap CI over "
-        f"its policies]; Δ: to the {base} arm [95 % bootstrap CI of the difference].",
+        f"its policies]; Δ: to the {base} arm [95 % bootstrap CI of the difference] and the p-value of an exact "
+        "permutation test.",
         "",
         "| arm | policies | mean over mass scales | Δ |",
         "| --- | --- | --- | --- |",
