@@ -648,8 +648,8 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
         + ", both arms cut to the epochs they have in common, with the bootstrap CI of the difference and "
         "the two-sided p-value of an exact permutation test (p). With 5 runs or fewer a percentile bootstrap "
         "interval is too narrow, so read it as a lower bound on the uncertainty; p is valid at any number of "
-        "runs, but it cannot be small with few (2 runs against 5: at least 0.095; 5 against 5: 0.008). A "
-        "single run has neither.",
+        "runs, but it cannot be small with few (2 runs against 5: at least 0.048, 3 against 5: 0.018, 5 against "
+        "5: 0.008). A single run has neither.",
         "",
         "| arm | runs (done) | epochs | time to threshold | runs reaching it | initial | Δ | mean score | Δ | "
         "asymptotic | Δ | min. asymptotic | Δ |",

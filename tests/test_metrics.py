@@ -177,7 +177,9 @@ def test_permutation_test():
     assert permutation_test([1.0, 2.0, 3.0], [4.0, 5.0, 6.0]) == pytest.approx(0.1)
     assert permutation_test([4.0, 5.0, 6.0], [1.0, 2.0, 3.0]) == pytest.approx(0.1)  # two-sided
     assert permutation_test([0.1, 0.2], [0.1, 0.2]) == 1.0  # no difference at all
-    assert permutation_test([1.0, 2.0], [3.0, 4.0, 5.0, 6.0, 7.0]) == pytest.approx(2 / 21)  # the least with 2 + 5
+    # 2 + 5 runs: 21 splits. Evenly spaced values have a mirror split as extreme (2 of 21); others do not (1).
+    assert permutation_test([1.0, 2.0], [3.0, 4.0, 5.0, 6.0, 7.0]) == pytest.approx(2 / 21)
+    assert permutation_test([1.0, 2.0], [8.0, 8.5, 9.0, 9.5, 10.0]) == pytest.approx(1 / 21)
     assert permutation_test([0.0, 1.0], [0.5, 0.5]) == 1.0  # equal means
     # Many runs: random splits. A clear difference is significant, a null one is not, and p is never 0.
     rng = np.random.default_rng(1)
