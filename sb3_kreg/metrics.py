@@ -366,7 +366,7 @@ def permutation_test(
         raise ValueError(f"n_resamples must be an int >= 1, got {n_resamples!r}")
     pooled = np.concatenate([a, b])
     observed = abs(a.mean() - b.mean())
-    tolerance = 1e-12 * max(1.0, float(np.abs(pooled).max()))
+    tolerance = 1e-9 * float(np.abs(pooled).max())  # a split that ties the observed one up to rounding counts
     n, k = pooled.size, a.size
     if math.comb(n, k) <= n_resamples:
         splits = np.array(list(itertools.combinations(range(n), k)), dtype=np.int64)

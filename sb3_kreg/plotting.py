@@ -287,10 +287,11 @@ def plot_value_estimates(results: SweepResults, path: str | Path) -> Path:
     for index, arm in enumerate(arms):
         ax = axes[index // columns][index % columns]
         for run, estimates in arm.value_estimates.items():
-            label = f"{run} ({_run_asymptotic(arm, run):.2f})" if run in arm.runs else run
+            label = f"{run} ({_run_asymptotic(arm, run):.2f})"
             ax.plot(np.arange(1, estimates.size + 1), estimates, linewidth=1.1, label=label)
         ax.set_yscale("symlog", linthresh=10.0)
-        ax.set_title(f"({chr(ord('a') + index)}) {arm.label}", fontsize=10)
+        shown = f"{len(arm.value_estimates)} of {len(arm.runs)} runs"
+        ax.set_title(f"({chr(ord('a') + index)}) {arm.label}  [{shown}]", fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, title="run (asymptotic score)", title_fontsize=6, loc="upper left")
         if index % columns == 0:
@@ -406,7 +407,12 @@ def _delta(values: np.ndarray, reference: np.ndarray) -> str:
     if min(values.size, reference.size) < 2:
         return diff
     low, high = bootstrap_diff_ci(values, reference)
-    return f"{diff} [{low:+.3f}, {high:+.3f}] p {permutation_test(values, reference):.2f}"
+    p_value = permutation_test(values, reference)
+    return (
+        f"{diff} [{low:+.3f}, {high:+.3f}] p {p_value:.2f}"
+        if p_value >= 0.01
+        else f"{diff} [{low:+.3f}, {high:+.3f}] p {p_value:.1g}"
+    )
 
 
 DELTA_METRICS = ("initial", "mean_score", "asymptotic", "min_asymptotic")
@@ -506,9 +512,14 @@ PAPER_HEADING = "## Beside the paper"
 
 
 def _value_cell(estimates: np.ndarray | None, n_epochs: int) -> str:
-    """A run's value estimate over the last quarter of its first ``n_epochs`` epochs, and its largest epoch."""
-    if estimates is None:
-        return ""
+    """A run's value estimate over the last quarter of its first ``n_epochs`` epochs, and its largest epoch.
+
+    :param estimates: the run's value estimate per epoch (``None``: it has no ``training.csv``).
+    :param n_epochs: the epochs the report uses.
+    :return: the cell; ``—`` without a ``training.csv`` or with fewer rows than epochs (collected earlier).
+    """
+    if estimates is None or estimates.size < n_epochs:
+        return "—"
     cut = estimates[:n_epochs]
     last = cut[-max(1, math.ceil(round(0.25 * cut.size, 9))) :]
     if not np.isfinite(last).any():
@@ -646,7 +657,8 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
         "episodes. [95 % bootstrap CI over runs.] Δ: difference to the reference arm"
         + (f" ({results.reference})" if results.reference else " (none set)")
         + ", both arms cut to the epochs they have in common, with the bootstrap CI of the difference and "
-        "the two-sided p-value of an exact permutation test (p). With 5 runs or fewer a percentile bootstrap "
+        "the two-sided p-value of a permutation test (p: exact, over every split of the runs, up to 20 000 "
+        "splits, e.g. 8 + 8 runs). With 5 runs or fewer a percentile bootstrap "
         "interval is too narrow, so read it as a lower bound on the uncertainty; p is valid at any number of "
         "runs, but it cannot be small with few (2 runs against 5: at least 0.048, 3 against 5: 0.018, 5 against "
         "5: 0.008). A single run has neither.",
@@ -681,7 +693,8 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
         *(
             [
                 "Value estimate: the critic's value of the policy on replay states (−actor loss, "
-                "`training.csv`), averaged over the last quarter of the epochs, and its largest epoch mean.",
+                "`training.csv`), averaged over the last quarter of the epochs, and its largest epoch mean "
+                "(—: the run has no `training.csv` covering these epochs).",
                 "",
             ]
             if with_values

@@ -34,30 +34,52 @@ _SERIES = {
 }
 
 
-def read_scalars(run_dir: str | Path, tags: tuple[str, ...]) -> dict[str, dict[int, float]]:
-    """The points ``{step: value}`` of scalar tags in every TensorBoard event file below ``run_dir/tb``.
+def read_scalars(
+    run_dir: str | Path, tags: tuple[str, ...], epoch_steps: int | None = None
+) -> dict[str, dict[int, float]]:
+    """The points ``{step: value}`` of scalar tags in the TensorBoard event files below ``run_dir/tb``.
 
-    A resumed run writes one event file per process; a step logged twice keeps the later file's value.
+    A resumed run writes one event file per process, and the process it replaced may have logged past the
+    checkpoint it resumed from. The files are read in the order they were written (their first event's
+    wall time); with ``epoch_steps``, each file first drops the earlier files' points after the epoch
+    boundary it resumed from (the last multiple of ``epoch_steps`` below its first step), so only the
+    trajectory the run kept counts. A step logged twice keeps the later file's value.
 
     :param run_dir: the run folder.
     :param tags: the scalar tags to read.
+    :param epoch_steps: training steps per epoch (runs resume at epoch boundaries); ``None``: keep every
+        point.
     :return: the points by tag (an absent tag has none).
     """
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    points: dict[str, dict[int, float]] = {tag: {} for tag in tags}
-    for path in sorted(Path(run_dir, "tb").glob("**/events.out.tfevents.*")):
+    files = []
+    for path in Path(run_dir, "tb").glob("**/events.out.tfevents.*"):
         events = EventAccumulator(str(path), size_guidance={"scalars": 0})
         events.Reload()
         present = set(events.Tags().get("scalars", []))
-        for tag in tags:
-            if tag in present:
-                points[tag].update({int(event.step): float(event.value) for event in events.Scalars(tag)})
+        series = {tag: events.Scalars(tag) for tag in tags if tag in present}
+        if any(series.values()):
+            start = min(event.wall_time for scalars in series.values() for event in scalars)
+            files.append((start, str(path), series))
+    points: dict[str, dict[int, float]] = {tag: {} for tag in tags}
+    for _, _, series in sorted(files, key=lambda file: file[:2]):
+        if epoch_steps is not None:
+            first = min(int(event.step) for scalars in series.values() for event in scalars)
+            boundary = (first - 1) // epoch_steps * epoch_steps
+            for kept in points.values():
+                for step in [step for step in kept if step > boundary]:
+                    del kept[step]
+        for tag, scalars in series.items():
+            points[tag].update({int(event.step): float(event.value) for event in scalars})
     return points
 
 
 def training_log_rows(run_dir: str | Path, n_epochs: int, epoch_steps: int) -> list[dict[str, float | int | str]]:
     """Per epoch, the mean of each series over the points logged within it (steps ``((k-1)·E, k·E]``).
+
+    Non-finite points are left out (a run stops at the first non-finite loss, see
+    :class:`~sb3_kreg.common.errors.NonFiniteError`).
 
     :param run_dir: the run folder (with ``tb/``).
     :param n_epochs: the epochs (rows) wanted, e.g. the rows of the run's ``scores.csv``.
@@ -66,7 +88,7 @@ def training_log_rows(run_dir: str | Path, n_epochs: int, epoch_steps: int) -> l
     """
     if n_epochs < 0 or epoch_steps < 1:
         raise ValueError(f"expected n_epochs >= 0 and epoch_steps >= 1, got {n_epochs} and {epoch_steps}")
-    points = read_scalars(run_dir, tuple(tag for tag, _ in _SERIES.values()))
+    points = read_scalars(run_dir, tuple(tag for tag, _ in _SERIES.values()), epoch_steps)
     rows: list[dict[str, float | int | str]] = []
     for epoch in range(1, n_epochs + 1):
         low, high = (epoch - 1) * epoch_steps, epoch * epoch_steps
@@ -84,6 +106,7 @@ def write_training_csv(run_dir: str | Path, output: str | Path, epoch_steps: int
     :param run_dir: the run folder (with ``scores.csv`` and ``tb/``).
     :param output: the CSV file to write.
     :param epoch_steps: training steps per epoch.
+    :return: ``output``.
     :raises FileNotFoundError: when the run has no ``scores.csv`` or no TensorBoard events.
     """
     run_dir, output = Path(run_dir), Path(output)

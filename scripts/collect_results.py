@@ -34,10 +34,14 @@ def collect(source: Path, target: Path) -> int:
             copied += 1
     for scores in sorted(source.rglob("scores.csv")):
         run_dir = scores.parent
-        if "checkpoints" in run_dir.parts or not (run_dir / "tb").is_dir() or not (run_dir / "config.yml").is_file():
+        if "checkpoints" in run_dir.relative_to(source).parts or not (run_dir / "config.yml").is_file():
             continue
         epoch_steps = int(yaml.safe_load((run_dir / "config.yml").read_text())["hyperparams"]["epoch_steps"])
-        write_training_csv(run_dir, target / run_dir.relative_to(source) / TRAINING_LOG, epoch_steps)
+        try:
+            write_training_csv(run_dir, target / run_dir.relative_to(source) / TRAINING_LOG, epoch_steps)
+        except FileNotFoundError as error:  # no TensorBoard events (yet)
+            print(f"no {TRAINING_LOG} for {run_dir}: {error}")
+            continue
         copied += 1
     return copied
 

@@ -27,7 +27,7 @@ import sb3_kreg.common.prior as prior_module
 from sb3_kreg.cli import main
 from sb3_kreg.plotting import robustness_markdown
 from sb3_kreg.runner import latest_checkpoint, load_model, write_checkpoint
-from sb3_kreg.training_log import TRAINING_COLUMNS, read_scalars, write_training_csv
+from sb3_kreg.training_log import TRAINING_COLUMNS, read_scalars, training_log_rows, write_training_csv
 
 
 def _train(tmp_path: Path, run_dir: Path, *extra: str) -> int:
@@ -662,8 +662,14 @@ def test_training_log_from_the_runs_events(trained, tmp_path):
 
 def test_report_and_plot_value_estimates(tmp_path, capsys):
     root = tmp_path / "sweep"
-    _fake_sweep(root, {"reference": [[0.1, 0.1, 0.1, 0.1]], "kreg": [[0.3, 0.9, 0.9, 0.9], [0.3, 0.9, 0.2, 0.1]]})
-    for arm, seed, values in (("reference", 0, ",,20,30"), ("kreg", 0, ",5,10,12"), ("kreg", 1, ",50,400,900")):
+    curves = {"reference": [[0.1, 0.1, 0.1, 0.1]] * 3, "kreg": [[0.3, 0.9, 0.9, 0.9], [0.3, 0.9, 0.2, 0.1]]}
+    _fake_sweep(root, curves)
+    for arm, seed, values in (
+        ("reference", 0, ",,20,30"),
+        ("reference", 1, ",,20"),  # collected before its last epoch: too short for these 4 epochs
+        ("kreg", 0, ",5,30,12"),
+        ("kreg", 1, ",50,400,900"),
+    ):
         rows = [f"{i + 1},{(i + 1) * 10},{v},," for i, v in enumerate(values.split(","))]
         (root / arm / f"seed-{seed}" / "training.csv").write_text("\n".join([",".join(TRAINING_COLUMNS), *rows]) + "\n")
     assert main(["plot", str(root)]) == 0 and (root / "figures" / "value_estimates.png").stat().st_size > 0
@@ -671,9 +677,37 @@ def test_report_and_plot_value_estimates(tmp_path, capsys):
     per_run = (root / "report.md").read_text().split("## Per run")[1]
     assert per_run.count("value estimate (max)") == 1
     assert "| reference | seed-0 | 4 | never | 0.100 | 0.100 | 0.100 | 0.000 | 1 (0.100) | 30 (30) |" in per_run
+    assert "| reference | seed-1 | 4 | never | 0.100 | 0.100 | 0.100 | 0.000 | 1 (0.100) | — |" in per_run
+    assert "| reference | seed-2 | 4 | never | 0.100 | 0.100 | 0.100 | 0.000 | 1 (0.100) | — |" in per_run  # no file
+    assert "| kreg | seed-0 | 4 | 2 | 0.300 | 0.750 | 0.900 | 0.800 | 2 (0.900) | 12 (30) |" in per_run
     assert "| kreg | seed-1 | 4 | 2 | 0.300 | 0.375 | 0.100 | 0.000 | 2 (0.900) | 900 (900) |" in per_run
     # Without training.csv: no column, no figure.
     bare = tmp_path / "bare"
     _fake_sweep(bare, {"reference": [[0.1, 0.1]]})
     assert main(["plot", str(bare)]) == 0 and not (bare / "figures" / "value_estimates.png").exists()
     assert main(["report", str(bare)]) == 0 and "value estimate" not in (bare / "report.md").read_text()
+
+
+def test_training_log_drops_the_points_a_resumed_run_replaced(tmp_path):
+    """A run resumed from its epoch-1 checkpoint: the first process had logged past it (steps 140, 170);
+    those points belong to a trajectory the run did not keep, so epoch 2 holds only the second process's.
+    A point at an epoch's last step (100) belongs to that epoch."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    folder = tmp_path / "tb" / "kreg_ddpg_1"
+    for walltime, points in ((1000.0, {40: 1.0, 100: 3.0, 140: 5.0, 170: 5.0}), (2000.0, {130: 2.0, 200: 4.0})):
+        writer = SummaryWriter(str(folder), filename_suffix=f".{int(walltime)}")
+        for step, value in points.items():
+            writer.add_scalar("train/actor_loss", value, step, walltime=walltime + step)
+        writer.close()
+    assert len(list(folder.glob("events.out.tfevents.*"))) == 2
+    rows = training_log_rows(tmp_path, n_epochs=3, epoch_steps=100)
+    assert [row["q_estimate"] for row in rows] == ["-2", "-3", ""]  # means of (1, 3), then (2, 4); none in 3
+    assert read_scalars(tmp_path, ("train/actor_loss",))["train/actor_loss"] == {
+        40: 1.0,
+        100: 3.0,
+        130: 2.0,
+        140: 5.0,
+        170: 5.0,
+        200: 4.0,
+    }  # without epoch_steps every point is kept

@@ -187,5 +187,9 @@ def test_permutation_test():
     p_shifted = permutation_test(shifted, null, n_resamples=2000)
     assert 0 < p_shifted < 0.01 and permutation_test(shifted, null, n_resamples=2000) == p_shifted  # seeded
     assert permutation_test(rng.normal(0.0, 1.0, 20), null, n_resamples=2000) > 0.05
+    # Random splits, none as extreme as the observed one: p = 1 / (n_resamples + 1), never 0.
+    assert permutation_test(np.arange(10.0), np.arange(100.0, 110.0), n_resamples=500) == pytest.approx(1 / 501)
+    # The tie tolerance follows the data's scale.
+    assert permutation_test([1e-13, 2e-13, 3e-13], [4e-13, 5e-13, 6e-13]) == pytest.approx(0.1)
     with pytest.raises(ValueError, match="n_resamples must be an int >= 1, got 0"):
         permutation_test([1.0], [2.0], n_resamples=0)
