@@ -208,6 +208,40 @@ def _pyplot() -> Any:
     return plt
 
 
+def _panel_grid(
+    plt: Any, results: SweepResults, n_panels: int, panel_height: float, ylabel: str
+) -> tuple[Any, list[Any], int]:
+    """A figure of ``n_panels`` panels, three per row, with the y label on the first column and the epoch
+    label on the last row; the unused cells are hidden.
+
+    :return: ``(figure, the panels in order, columns)``.
+    """
+    columns = min(3, n_panels)
+    rows = math.ceil(n_panels / columns)
+    figure, grid = plt.subplots(
+        rows, columns, figsize=(max(6.5, 4.2 * columns), panel_height * rows + 0.6), squeeze=False, sharey=True
+    )
+    panels = [grid[index // columns][index % columns] for index in range(rows * columns)]
+    for index, ax in enumerate(panels):
+        if index >= n_panels:
+            ax.axis("off")
+            continue
+        if index % columns == 0:
+            ax.set_ylabel(ylabel)
+        if index // columns == rows - 1:
+            ax.set_xlabel("epoch" + (f" ({results.epoch_steps} steps)" if results.epoch_steps else ""))
+    return figure, panels[:n_panels], columns
+
+
+def _save_figure(plt: Any, figure: Any, path: str | Path) -> Path:
+    """Save a figure (its suffix picks the format), creating the folder, and close it."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(out, dpi=130)
+    plt.close(figure)
+    return out
+
+
 def plot_scores(results: SweepResults, path: str | Path) -> Path:
     """Draw one panel per arm: average score, min/max band and the guide lines; save it.
 
@@ -219,13 +253,8 @@ def plot_scores(results: SweepResults, path: str | Path) -> Path:
     from matplotlib.ticker import MaxNLocator
 
     arms = [arm for arm in results.arms if arm.n_epochs]
-    columns = min(3, len(arms))
-    rows = math.ceil(len(arms) / columns)
-    figure, axes = plt.subplots(
-        rows, columns, figsize=(max(6.5, 4.2 * columns), 3.2 * rows + 0.6), squeeze=False, sharey=True
-    )
-    for index, arm in enumerate(arms):
-        ax = axes[index // columns][index % columns]
+    figure, panels, columns = _panel_grid(plt, results, len(arms), 3.2, "score")
+    for index, (arm, ax) in enumerate(zip(arms, panels, strict=True)):
         metrics = arm.metrics(results.threshold)
         assert metrics is not None
         curves = metrics.curves
@@ -246,21 +275,11 @@ def plot_scores(results: SweepResults, path: str | Path) -> Path:
         ax.set_xlim(1, max(2, curves.n_epochs))
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
-        if index % columns == 0:
-            ax.set_ylabel("score")
-        if index // columns == rows - 1:
-            ax.set_xlabel("epoch" + (f" ({results.epoch_steps} steps)" if results.epoch_steps else ""))
-    for index in range(len(arms), rows * columns):
-        axes[index // columns][index % columns].axis("off")
-    handles, labels = axes[0][0].get_legend_handles_labels()
+    handles, labels = panels[0].get_legend_handles_labels()
     figure.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5 if columns > 1 else 3), fontsize=8)
     figure.suptitle(f"{results.title}: score per epoch (threshold {results.threshold:g})", fontsize=11)
     figure.tight_layout(rect=(0, 0.08 if columns > 1 else 0.12, 1, 0.95))
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(out, dpi=130)
-    plt.close(figure)
-    return out
+    return _save_figure(plt, figure, path)
 
 
 def plot_value_estimates(results: SweepResults, path: str | Path) -> Path:
@@ -279,13 +298,8 @@ def plot_value_estimates(results: SweepResults, path: str | Path) -> Path:
     if not arms:
         raise ValueError(f"no run of {results.root} has a {TRAINING_LOG} (scripts/collect_results.py writes them)")
     plt = _pyplot()
-    columns = min(3, len(arms))
-    rows = math.ceil(len(arms) / columns)
-    figure, axes = plt.subplots(
-        rows, columns, figsize=(max(6.5, 4.2 * columns), 3.0 * rows + 0.6), squeeze=False, sharey=True
-    )
-    for index, arm in enumerate(arms):
-        ax = axes[index // columns][index % columns]
+    figure, panels, _ = _panel_grid(plt, results, len(arms), 3.0, "value estimate")
+    for index, (arm, ax) in enumerate(zip(arms, panels, strict=True)):
         for run, estimates in arm.value_estimates.items():
             label = f"{run} ({_run_asymptotic(arm, run):.2f})"
             ax.plot(np.arange(1, estimates.size + 1), estimates, linewidth=1.1, label=label)
@@ -294,19 +308,9 @@ def plot_value_estimates(results: SweepResults, path: str | Path) -> Path:
         ax.set_title(f"({chr(ord('a') + index)}) {arm.label}  [{shown}]", fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, title="run (asymptotic score)", title_fontsize=6, loc="upper left")
-        if index % columns == 0:
-            ax.set_ylabel("value estimate")
-        if index // columns == rows - 1:
-            ax.set_xlabel("epoch" + (f" ({results.epoch_steps} steps)" if results.epoch_steps else ""))
-    for index in range(len(arms), rows * columns):
-        axes[index // columns][index % columns].axis("off")
     figure.suptitle(f"{results.title}: the critic's value estimate of the policy per epoch", fontsize=11)
     figure.tight_layout(rect=(0, 0, 1, 0.95))
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(out, dpi=130)
-    plt.close(figure)
-    return out
+    return _save_figure(plt, figure, path)
 
 
 def _run_asymptotic(arm: ArmResults, run: str) -> float:
@@ -388,11 +392,7 @@ def plot_robustness(csv_path: str | Path, path: str | Path, title: str = "robust
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=11)
     figure.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(out, dpi=130)
-    plt.close(figure)
-    return out
+    return _save_figure(plt, figure, path)
 
 
 def _ci(value: float, ci: tuple[float, float], n_runs: int) -> str:
