@@ -51,6 +51,7 @@ __all__ = [
     "asymptotic_performance",
     "bootstrap_ci",
     "bootstrap_diff_ci",
+    "fraction_count",
     "initial_performance",
     "interquartile_mean",
     "minimum_asymptotic_performance",
@@ -168,11 +169,19 @@ def asymptotic_performance(curve: Sequence[float] | np.ndarray, fraction: float 
     :param fraction: share of the epochs, in (0, 1].
     """
     values = _curve(curve)
+    return float(np.mean(values[-fraction_count(values.size, fraction) :]))
+
+
+def fraction_count(n_epochs: int, fraction: float = 0.25) -> int:
+    """How many epochs ``fraction`` of ``n_epochs`` averages: ``ceil(fraction * n_epochs)``, at least one.
+
+    :param n_epochs: the epochs of a curve.
+    :param fraction: share of the epochs, in (0, 1].
+    """
     if not 0.0 < fraction <= 1.0:
         raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
     # round() first so that e.g. 0.1 * 30 = 3.0000000000000004 averages 3 epochs, not 4.
-    count = max(1, math.ceil(round(fraction * values.size, 9)))
-    return float(np.mean(values[-count:]))
+    return max(1, math.ceil(round(fraction * n_epochs, 9)))
 
 
 def initial_performance(curve: Sequence[float] | np.ndarray, fraction: float = 0.25) -> float:

@@ -30,6 +30,7 @@ from sb3_kreg.metrics import (
     asymptotic_performance,
     bootstrap_ci,
     bootstrap_diff_ci,
+    fraction_count,
     permutation_test,
     read_score_csv,
     runs_needed,
@@ -301,7 +302,7 @@ def plot_value_estimates(results: SweepResults, path: str | Path) -> Path:
     figure, panels, _ = _panel_grid(plt, results, len(arms), 3.0, "value estimate")
     for index, (arm, ax) in enumerate(zip(arms, panels, strict=True)):
         for run, estimates in arm.value_estimates.items():
-            label = f"{run} ({_run_asymptotic(arm, run):.2f})"
+            label = f"{run} ({asymptotic_performance(arm.runs[run].mean):.2f})"
             ax.plot(np.arange(1, estimates.size + 1), estimates, linewidth=1.1, label=label)
         ax.set_yscale("symlog", linthresh=10.0)
         shown = f"{len(arm.value_estimates)} of {len(arm.runs)} runs"
@@ -311,11 +312,6 @@ def plot_value_estimates(results: SweepResults, path: str | Path) -> Path:
     figure.suptitle(f"{results.title}: the critic's value estimate of the policy per epoch", fontsize=11)
     figure.tight_layout(rect=(0, 0, 1, 0.95))
     return _save_figure(plt, figure, path)
-
-
-def _run_asymptotic(arm: ArmResults, run: str) -> float:
-    """One run's asymptotic score over all its epochs."""
-    return asymptotic_performance(arm.runs[run].mean)
 
 
 def read_robustness_csv(path: str | Path) -> dict[str, list[tuple[float, float, float, float]]]:
@@ -408,11 +404,8 @@ def _delta(values: np.ndarray, reference: np.ndarray) -> str:
         return diff
     low, high = bootstrap_diff_ci(values, reference)
     p_value = permutation_test(values, reference)
-    return (
-        f"{diff} [{low:+.3f}, {high:+.3f}] p {p_value:.2f}"
-        if p_value >= 0.01
-        else f"{diff} [{low:+.3f}, {high:+.3f}] p {p_value:.1g}"
-    )
+    p_text = f"{p_value:.2f}" if p_value >= 0.01 else f"{p_value:.1g}"
+    return f"{diff} [{low:+.3f}, {high:+.3f}] p {p_text}"
 
 
 DELTA_METRICS = ("initial", "mean_score", "asymptotic", "min_asymptotic")
@@ -521,7 +514,7 @@ def _value_cell(estimates: np.ndarray | None, n_epochs: int) -> str:
     if estimates is None or estimates.size < n_epochs:
         return "—"
     cut = estimates[:n_epochs]
-    last = cut[-max(1, math.ceil(round(0.25 * cut.size, 9))) :]
+    last = cut[-fraction_count(cut.size) :]
     if not np.isfinite(last).any():
         return ""
     return f"{np.nanmean(last):.0f} ({np.nanmax(cut):.0f})"
@@ -531,12 +524,14 @@ def _paper_lines(
     results: SweepResults,
     metrics: dict[str, TransferMetrics | None],
     common: dict[str, tuple[TransferMetrics, TransferMetrics] | None],
+    deltas: dict[str, dict[str, str]],
 ) -> list[str]:
     """The report's section of the paper's numbers beside ours (none when no arm has the paper's numbers).
 
     :param results: the sweep's results.
     :param metrics: each arm's metrics.
     :param common: each arm's and the reference's metrics over their common epochs (:func:`_common_metrics`).
+    :param deltas: each arm's Δ cells (:func:`_deltas`), as in the main table.
     """
     if not any(arm.paper for arm in results.arms):
         return []
@@ -573,8 +568,7 @@ def _paper_lines(
         elif m is None or not have_reference:
             d_asym = d_min = "no runs" if m is None else "no reference runs"
         else:
-            deltas = _deltas(common[arm.name])
-            d_asym, d_min = deltas["asymptotic"], deltas["min_asymptotic"]
+            d_asym, d_min = deltas[arm.name]["asymptotic"], deltas[arm.name]["min_asymptotic"]
         cells = [
             arm.label,
             str(arm.paper.get("figure", "—" if arm.paper else "not in the paper")),
@@ -647,6 +641,7 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     metrics = {arm.name: arm.metrics(threshold) for arm in results.arms}
     ref_arm = next((arm for arm in results.arms if arm.name == results.reference and arm.n_epochs), None)
     common = {arm.name: _common_metrics(arm, ref_arm, threshold) for arm in results.arms}
+    deltas = {name: _deltas(both) for name, both in common.items()}
     lines = [
         f"# {results.title}",
         "",
@@ -673,9 +668,9 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
             lines.append(f"| {arm.label} | 0 | 0 | | | | | | | | | | |")
             continue
         reached = sum(t is not None for t in m.per_run_time_to_threshold)
-        deltas = _deltas(common[arm.name])
         cells = [
-            f"{_ci(getattr(m, name), getattr(m, f'{name}_ci'), m.n_runs)} | {deltas[name]}" for name in DELTA_METRICS
+            f"{_ci(getattr(m, name), getattr(m, f'{name}_ci'), m.n_runs)} | {deltas[arm.name][name]}"
+            for name in DELTA_METRICS
         ]
         lines.append(
             f"| {arm.label} | {m.n_runs} ({len(arm.finished)}) | {m.n_epochs} | {_time(m.time_to_threshold)} | "
@@ -684,7 +679,7 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     unfinished = [arm.label for arm in results.arms if len(arm.finished) < len(arm.runs)]
     if unfinished:
         lines += ["", f"Not finished yet (partial curves): {', '.join(unfinished)}."]
-    lines += _paper_lines(results, metrics, common)
+    lines += _paper_lines(results, metrics, common, deltas)
     with_values = any(arm.value_estimates for arm in results.arms)
     lines += [
         "",
