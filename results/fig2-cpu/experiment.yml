@@ -33,8 +33,8 @@ presets:
       episodes per epoch, all 7 arms (fine-tune included), the paper's [400, 300] networks. The reference
       starts to walk on the half-mass walker after ~60k steps here (results/probe; [64, 64] networks had not
       started by 90k), so 120k is about the least budget at which an effect can show. One run takes about
-      19-22 minutes on one core with a second run beside it (wall_time_s in the done files of
-      results/fig2-cpu); 35 runs: about 6-7 hours with sweep --jobs 2, resumable across sessions.
+      19-27 minutes on one core with a second run beside it (sessions 2-5 of the study); 35 runs: about
+      6-8 hours with sweep --jobs 2, resumable across sessions.
     seeds: 5
     arms: [reference, kreg-1, kreg-0.1, kreg-0.01, kreg-0.001, kreg-0.0001, fine-tune]
     hyperparams:
