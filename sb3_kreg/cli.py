@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 from sb3_kreg.config import (
     ALGOS,
+    EXPERIMENTS_DIR,
     ConfigError,
     RunSpec,
     check_env_id,
@@ -141,7 +142,8 @@ def _build_parser() -> argparse.ArgumentParser:
     )
 
     sweep = commands.add_parser("sweep", help="run an experiment file's runs (arms × seeds), resumable")
-    sweep.add_argument("experiment", help="a shipped experiment (fig2, fig3, fig4) or an experiment file")
+    shipped = ", ".join(sorted(path.stem for path in EXPERIMENTS_DIR.glob("*.yml")))
+    sweep.add_argument("experiment", help=f"a shipped experiment ({shipped}) or an experiment file")
     sweep.add_argument("--preset", help="the preset (default: the experiment's default_preset, cpu)")
     sweep.add_argument("--root", help="the sweep folder (default runs/<experiment>-<preset>)")
     sweep.add_argument("--jobs", type=int, default=None, help="runs at a time (default: CPUs, at most the runs)")

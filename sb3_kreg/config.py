@@ -85,7 +85,9 @@ EXPERIMENTS_DIR = PACKAGE_DIR / "experiments"
 #: Algorithms by the name configs and the CLI use: ``module:class``, imported on demand.
 ALGOS: dict[str, str] = {
     "kreg_ddpg": "sb3_kreg.kreg_ddpg:KRegDDPG",
+    "kreg_td3": "sb3_kreg.kreg_td3:KRegTD3",
     "ddpg": "stable_baselines3:DDPG",
+    "td3": "stable_baselines3:TD3",
 }
 
 #: Demonstrators for ``demonstrator:`` by name (a ``"module:attribute"`` path is accepted too).
@@ -274,7 +276,7 @@ def _import(path: str) -> Any:
 def algo_class(algo: str) -> type[BaseAlgorithm]:
     """The algorithm class of a name in :data:`ALGOS`.
 
-    :param algo: ``"kreg_ddpg"`` or ``"ddpg"``.
+    :param algo: a name of :data:`ALGOS` (``"kreg_ddpg"``, ``"kreg_td3"``, ``"ddpg"``, ``"td3"``).
     :raises ConfigError: for an unknown name, suggesting the closest.
     """
     if algo not in ALGOS:

@@ -311,7 +311,8 @@ def _make_score_callback(spec: RunSpec, run_dir: Path) -> ScoreCallback:
 
 def detect_algo(path: Path) -> str:
     """The algorithm of a saved model: from the ``config.yml`` of its run folder, else from the readable
-    JSON of the zip (a KRegDDPG model stores ``kreg_coef``); nothing is unpickled.
+    JSON of the zip; nothing is unpickled. A KRegDDPG or KRegTD3 model stores ``kreg_coef``; a DDPG is a
+    TD3 with one critic, ``policy_delay`` 1 and no target policy smoothing.
 
     :param path: a model zip (``final_model.zip``, ``checkpoints/epoch-*/model.zip`` or any SB3 zip).
     """
@@ -325,7 +326,11 @@ def detect_algo(path: Path) -> str:
             data = json.loads(archive.read("data"))
     except (OSError, KeyError, ValueError, zipfile.BadZipFile) as error:
         raise ConfigError(f"{str(path)!r} is not an SB3 model zip ({error})") from None
-    return "kreg_ddpg" if "kreg_coef" in data else "ddpg"
+    policy_kwargs = data.get("policy_kwargs")
+    n_critics = policy_kwargs.get("n_critics", 2) if isinstance(policy_kwargs, dict) else None
+    is_ddpg = data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0 and n_critics in (1, None)
+    family = "ddpg" if is_ddpg else "td3"
+    return f"kreg_{family}" if "kreg_coef" in data else family
 
 
 def read_run_config(model_or_run: Path) -> dict[str, Any] | None:

@@ -255,7 +255,9 @@ def test_top_level_hyperparams_folder_is_the_shipped_one():
     assert (top / "kreg_ddpg.yml").read_text() == (HYPERPARAMS_DIR / "kreg_ddpg.yml").read_text()
 
 
-@pytest.mark.parametrize(("name", "runs_cpu", "runs_paper"), [("fig2", 35, 60), ("fig3", 15, 30), ("fig4", 10, 20)])
+@pytest.mark.parametrize(
+    ("name", "runs_cpu", "runs_paper"), [("fig2", 35, 60), ("fig3", 15, 30), ("fig4", 10, 20), ("fig2-td3", 10, 20)]
+)
 def test_shipped_experiments_expand(name, runs_cpu, runs_paper, shipped_walker_priors):
     experiment = load_experiment(name)
     assert experiment.default_preset == "cpu"
@@ -359,3 +361,11 @@ def test_bad_experiment_files(tmp_path, change, message):
     (tmp_path / "h.yml").write_text(yaml.safe_dump({PENDULUM: {"n_timesteps": 200, "epoch_steps": 200}}))
     with pytest.raises(ConfigError, match=message):
         load_experiment(_experiment(tmp_path, {**base, **change})).runs()
+
+
+def test_fig2_td3_differs_from_fig2_only_in_the_algorithm(shipped_walker_priors):
+    fig2, td3 = load_experiment("fig2"), load_experiment("fig2-td3")
+    for arm in ("reference", "kreg-0.1"):
+        ddpg_spec, td3_spec = fig2.spec(arm, 2), td3.spec(arm, 2)
+        assert (ddpg_spec.algo, td3_spec.algo) == ("kreg_ddpg", "kreg_td3")
+        assert td3_spec.hyperparams == ddpg_spec.hyperparams and td3_spec.env == ddpg_spec.env

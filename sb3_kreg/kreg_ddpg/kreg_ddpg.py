@@ -1,51 +1,24 @@
+"""KRegDDPG: SB3's DDPG with the knowledge regularizer and the paper's Huber critic loss."""
+
 from __future__ import annotations
 
-import contextlib
-import math
-from dataclasses import dataclass
-from typing import Any, ClassVar, TypeVar
+from typing import Any, TypeVar
 
-import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3 import DDPG
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
-from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
-from stable_baselines3.common.preprocessing import preprocess_obs
-from stable_baselines3.common.torch_layers import FlattenExtractor
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TensorDict
-from stable_baselines3.common.utils import polyak_update
-from stable_baselines3.td3.policies import Actor, CnnPolicy, MultiInputPolicy, TD3Policy
-from torch.nn import functional as F
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.td3.policies import TD3Policy
 
-from sb3_kreg.common.errors import NonFiniteError
-from sb3_kreg.common.fast import (
-    FusedAdamStepper,
-    MLPKernel,
-    flush_denormals,
-    is_mode_free,
-    sample_plain_replay,
-    set_adam_kernel_,
-    soft_update_,
-)
-from sb3_kreg.common.prior import PriorSource, check_prior_fits, load_prior
-from sb3_kreg.common.regularizer import (
-    KnowledgeRegularizer,
-    KRegCoef,
-    evaluate_kreg_coef,
-    huber_loss,
-    make_kreg_coef_schedule,
-)
-from sb3_kreg.kreg_ddpg.policies import MlpPolicy
+from sb3_kreg.common.kreg_base import KRegBase
+from sb3_kreg.common.prior import PriorSource
+from sb3_kreg.common.regularizer import KRegCoef
 
 SelfKRegDDPG = TypeVar("SelfKRegDDPG", bound="KRegDDPG")
 
-CRITIC_LOSSES = ("huber", "mse")
-PRECISIONS = ("float32", "bf16")
 
-
-class KRegDDPG(DDPG):
+class KRegDDPG(KRegBase, DDPG):
     """
     Knowledge-regularized DDPG.
 
@@ -74,9 +47,9 @@ class KRegDDPG(DDPG):
     :param verbose: Verbosity level: 0 for no output, 1 for info messages, 2 for debug messages
     :param seed: Seed for the pseudo random generators
     :param device: Device (cpu, cuda, ...) on which the code should be run.
-    :param prior: the prior knowledge θᴷ: a path to an SB3 ``.zip`` saved by DDPG, TD3 or KRegDDPG
-        (only its weights are read; nothing in it is unpickled), a ``.pth`` actor state dict, the name of
-        a shipped prior, a loaded SB3 model, a ``TD3Policy``, its actor, or an actor state dict.
+    :param prior: the prior knowledge θᴷ: a path to an SB3 ``.zip`` saved by DDPG, TD3, KRegDDPG or
+        KRegTD3 (only its weights are read; nothing in it is unpickled), a ``.pth`` actor state dict, the
+        name of a shipped prior, a loaded SB3 model, a ``TD3Policy``, its actor, or an actor state dict.
         It must have the same spaces and actor architecture. ``None`` trains without a prior
         (then ``kreg_coef`` must be 0).
     :param kreg_coef: λ, the strength of the knowledge regularizer: a float >= 0 or a schedule
@@ -97,12 +70,6 @@ class KRegDDPG(DDPG):
         see ``docs/performance.md`` for its effect on learning. Not available with ``exact=True``
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     """
-
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
-        "MlpPolicy": MlpPolicy,
-        "CnnPolicy": CnnPolicy,
-        "MultiInputPolicy": MultiInputPolicy,
-    }
 
     def __init__(
         self,
@@ -158,386 +125,9 @@ class KRegDDPG(DDPG):
             device=device,
             _init_setup_model=False,
         )
-        if critic_loss not in CRITIC_LOSSES:
-            raise ValueError(f"critic_loss must be one of {CRITIC_LOSSES}, got {critic_loss!r}")
-        if isinstance(huber_delta, bool) or not isinstance(huber_delta, (int, float)) or not huber_delta > 0:
-            raise ValueError(f"huber_delta must be a float > 0, got {huber_delta!r}")
-        if not isinstance(init_from_prior, bool):
-            raise TypeError(f"init_from_prior must be a bool, got {init_from_prior!r}")
-        if init_from_prior and prior is None:
-            raise ValueError("init_from_prior=True needs a prior")
-        if not isinstance(exact, bool):
-            raise TypeError(f"exact must be a bool, got {exact!r}")
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        if exact and precision != "float32":
-            raise ValueError(f"exact=True runs stock DDPG's float32 step; it cannot use precision={precision!r}")
-        self.kreg_coef = kreg_coef
-        self.kreg_coef_schedule = make_kreg_coef_schedule(kreg_coef)
-        self.critic_loss = critic_loss
-        self.huber_delta = float(huber_delta)
-        self.init_from_prior = init_from_prior
-        self.exact = exact
-        self.precision = precision
-        # The prior as given (a path, a model, ...): used once in _setup_model, never saved.
-        self._prior_source = load_prior(prior) if prior is not None else None
-        # Plain provenance saved with the model: file name and hash of θᴷ (None: no prior).
-        self.prior_info: dict[str, str] | None = self._prior_source.info if self._prior_source is not None else None
-        self.kreg: KnowledgeRegularizer | None = None
-
+        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, exact, precision)
         if _init_setup_model:
             self._setup_model()
-
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        # Rebuilt here, not only in __init__, so that ``KRegDDPG.load(path, kreg_coef=...)`` takes effect
-        # (SB3 rebuilds its learning-rate schedule the same way).
-        self.kreg_coef_schedule = make_kreg_coef_schedule(self.kreg_coef)
-        if self._prior_source is not None:
-            theta_k = check_prior_fits(self._prior_source, self.actor, self.observation_space, self.action_space)
-            self.kreg = KnowledgeRegularizer(theta_k, list(theta_k)).to(self.device)
-            self._prior_source = None
-            if self.init_from_prior:
-                with th.no_grad():
-                    for name, param in self.actor.named_parameters():
-                        param.copy_(theta_k[name])
-                self.actor_target.load_state_dict(self.actor.state_dict())
-        elif self.prior_info is not None:
-            # Loading a saved model: θᴷ is copied in from its state dict right after this.
-            self.kreg = KnowledgeRegularizer.like(self.actor).to(self.device)
-        if self.kreg is None and any(
-            evaluate_kreg_coef(self.kreg_coef_schedule, progress) > 0 for progress in (1.0, 0.75, 0.5, 0.25, 0.0)
-        ):
-            raise ValueError(
-                f"kreg_coef={self.kreg_coef!r} needs a prior: pass prior=... or kreg_coef=0 to train without one"
-            )
-        self._actor_params: list[th.Tensor] = list(self.actor.parameters())
-        self._setup_fast_step()
-
-    def _setup_fast_step(self) -> None:
-        """Prepare the fast step (``exact=False``): fused optimizers, cached tensor lists, what can be skipped."""
-        if self.precision == "bf16" and not (
-            self.device.type == "cpu" or (self.device.type == "cuda" and th.cuda.is_bf16_supported())
-        ):
-            raise ValueError(f"precision='bf16' needs a CPU or a CUDA device with bfloat16 support, got {self.device}")
-        self._critic_params: list[th.Tensor] = list(self.critic.parameters())
-        self._actor_target_params: list[th.Tensor] = list(self.actor_target.parameters())
-        self._critic_target_params: list[th.Tensor] = list(self.critic_target.parameters())
-        # Both Polyak updates in one multi-tensor pass (targets, then their sources, in the same order).
-        self._target_params = self._critic_target_params + self._actor_target_params
-        self._source_params = self._critic_params + self._actor_params
-        # The policy's output cannot depend on train/eval mode (no batch norm, dropout, ...): the fast step
-        # then skips the mode switch SB3 does before every update and every action (each walks all submodules).
-        self._mode_free = not self.exact and is_mode_free(
-            self.policy, containers=(TD3Policy, MlpPolicy, Actor, ContinuousCritic, FlattenExtractor)
-        )
-        self._kernels = None if self.exact else _Kernels.of(self)
-        self._set_optimizer_kernels()
-
-    def _set_optimizer_kernels(self) -> None:
-        """Fused Adam for the fast step, PyTorch's default for ``exact=True`` (unless optimizer_kwargs chose)."""
-        optimizer_kwargs = self.policy.optimizer_kwargs
-        if "fused" not in optimizer_kwargs and "foreach" not in optimizer_kwargs:
-            for optimizer in (self.actor.optimizer, self.critic.optimizer):
-                set_adam_kernel_(optimizer, fused=not self.exact)
-        self._actor_stepper = FusedAdamStepper(self.actor.optimizer)
-        self._critic_stepper = FusedAdamStepper(self.critic.optimizer)
-
-    def set_parameters(
-        self,
-        load_path_or_dict: str | TensorDict,
-        exact_match: bool = True,
-        device: th.device | str = "auto",
-    ) -> None:
-        super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
-        # Loading an optimizer's state also restores its saved kernel choice (e.g. from a model saved with
-        # exact=True or before issue 4): choose again for this model's mode.
-        self._set_optimizer_kernels()
-
-    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
-        """bfloat16 autocast for ``precision="bf16"``, else nothing."""
-        if self.precision == "bf16":
-            return th.autocast(device_type=self.device.type, dtype=th.bfloat16)
-        return contextlib.nullcontext()
-
-    def _critic_loss(self, current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
-        if self.critic_loss == "mse":
-            return F.mse_loss(current_q, target_q)
-        return huber_loss(current_q - target_q, self.huber_delta)
-
-    def _check_finite(self, quantity: str, value: float) -> None:
-        """Raise :class:`NonFiniteError` for a NaN or infinite loss (issue 7): called before the optimizer step."""
-        if not math.isfinite(value):
-            raise NonFiniteError(quantity, value, self._n_updates, self.num_timesteps)
-
-    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
-        if not self._mode_free:
-            self.policy.set_training_mode(True)
-        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
-        kreg_coef = evaluate_kreg_coef(self.kreg_coef_schedule, self._current_progress_remaining)
-        if self.exact:
-            update = self._exact_update
-        else:
-            update = self._fast_update if self._kernels is None else self._kernel_update
-
-        actor_losses, kreg_losses, distances, critic_losses = [], [], [], []
-        # The fast step flushes subnormal floats on CPU (Adam's decaying moments, see flush_denormals).
-        with flush_denormals(not self.exact and self.device.type == "cpu"):
-            for _ in range(gradient_steps):
-                self._n_updates += 1
-                critic_loss, actor_loss, kreg_loss, distance = update(batch_size, kreg_coef)
-                critic_losses.append(critic_loss)
-                if actor_loss is not None:
-                    actor_losses.append(actor_loss)
-                if kreg_loss is not None and distance is not None:
-                    kreg_losses.append(kreg_loss)
-                    distances.append(distance)
-
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/critic_loss", _mean(critic_losses))
-        self.logger.record("train/kreg_coef", kreg_coef)
-        if actor_losses:
-            self.logger.record("train/actor_loss", _mean(actor_losses))
-        if kreg_losses:
-            self.logger.record("train/kreg_loss", _mean(kreg_losses))
-            self.logger.record("train/prior_distance", _mean(distances))
-
-    def _exact_update(
-        self, batch_size: int, kreg_coef: float
-    ) -> tuple[float, float | None, float | None, float | None]:
-        """One gradient update, op for op as SB3's ``TD3.train`` does it for DDPG (``exact=True``)."""
-        replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-        discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-
-        with th.no_grad():
-            # DDPG has no target policy smoothing (target_noise_clip=0, so the noise is 0). The draw
-            # is kept so the torch random stream, and thus training, matches stock DDPG exactly.
-            noise = replay_data.actions.clone().normal_(0, self.target_policy_noise)
-            noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip)
-            next_actions = (self.actor_target(replay_data.next_observations) + noise).clamp(-1, 1)
-            next_q_values = th.cat(self.critic_target(replay_data.next_observations, next_actions), dim=1)
-            next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
-            target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
-
-        current_q_values = self.critic(replay_data.observations, replay_data.actions)
-        critic_loss = th.stack([self._critic_loss(q, target_q_values) for q in current_q_values]).sum()
-        critic_loss_value = critic_loss.item()
-        self._check_finite("critic loss", critic_loss_value)
-        self.critic.optimizer.zero_grad()
-        critic_loss.backward()
-        self.critic.optimizer.step()
-
-        if self._n_updates % self.policy_delay != 0:
-            return critic_loss_value, None, None, None
-        # Eq. (4): J(θ) = E[−Q(s, π_θ(s))]
-        actor_loss = -self.critic.q1_forward(replay_data.observations, self.actor(replay_data.observations)).mean()
-        actor_loss_value = actor_loss.item()
-        self._check_finite("actor loss", actor_loss_value)
-        loss = actor_loss
-        kreg_loss_value = distance_value = None
-        if self.kreg is not None:
-            if kreg_coef > 0:
-                # Eq. (5): J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², in the same gradient step
-                kreg_loss, distance = self.kreg(self._actor_params, kreg_coef)
-                loss = actor_loss + kreg_loss
-            else:
-                with th.no_grad():
-                    kreg_loss, distance = self.kreg(self._actor_params, 0.0)
-            kreg_loss_value, distance_value = kreg_loss.item(), distance.item()
-            self._check_finite("kreg loss", kreg_loss_value)
-
-        self.actor.optimizer.zero_grad()
-        loss.backward()
-        self.actor.optimizer.step()
-
-        polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-        polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
-        polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
-        polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
-        return critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
-
-    def _sample_replay(self, batch_size: int) -> ReplayBufferSamples:
-        buffer = self.replay_buffer
-        if type(buffer) is ReplayBuffer and not buffer.optimize_memory_usage and self._vec_normalize_env is None:
-            return sample_plain_replay(buffer, batch_size)
-        return buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-
-    def _fast_update(self, batch_size: int, kreg_coef: float) -> tuple[float, float | None, float | None, float | None]:
-        """
-        One gradient update of the fast step (issue 4): the same update as :meth:`_exact_update` up to
-        floating-point reassociation (``tests/test_fast_step.py`` checks it), with less work.
-        """
-        replay_data = self._sample_replay(batch_size)
-        discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-
-        with th.no_grad(), self._autocast():
-            next_actions = self.actor_target(replay_data.next_observations)
-            if self.target_noise_clip > 0:
-                # TD3's target policy smoothing. DDPG's clip is 0, so its noise is exactly 0: the fast step
-                # skips that draw and the clamp (a tanh actor's output is already in [-1, 1]).
-                noise = th.randn_like(replay_data.actions).mul_(self.target_policy_noise)
-                noise = noise.clamp_(-self.target_noise_clip, self.target_noise_clip)
-                next_actions = (next_actions + noise).clamp(-1, 1)
-            next_q = self.critic_target(replay_data.next_observations, next_actions)
-            next_q_values = next_q[0] if len(next_q) == 1 else th.min(th.cat(next_q, dim=1), dim=1, keepdim=True)[0]
-            target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values.float()
-
-        with self._autocast():
-            current_q_values = self.critic(replay_data.observations, replay_data.actions)
-        critic_losses = [self._critic_loss(q.float(), target_q_values) for q in current_q_values]
-        critic_loss = critic_losses[0] if len(critic_losses) == 1 else th.stack(critic_losses).sum()
-        critic_loss_value = critic_loss.item()
-        self._check_finite("critic loss", critic_loss_value)
-        _clear_grads(self._critic_params)
-        critic_loss.backward()
-        self._critic_stepper.step()
-
-        if self._n_updates % self.policy_delay != 0:
-            return critic_loss_value, None, None, None
-        # Eq. (4): J(θ) = E[−Q(s, π_θ(s))]. A new autocast region: the critic's bf16 weight copies cached
-        # by the first one are stale after its optimizer step.
-        with self._autocast():
-            actor_q = self.critic.q1_forward(replay_data.observations, self.actor(replay_data.observations))
-        actor_loss = -actor_q.float().mean()
-        actor_loss_value = actor_loss.item()
-        self._check_finite("actor loss", actor_loss_value)
-        _clear_grads(self._actor_params)
-        # Gradients for the actor's parameters only. Stock DDPG also computes the critic's weight gradients
-        # here (a third of this backward's matrix work) and discards them at the next critic zero_grad.
-        actor_loss.backward(inputs=self._actor_params)
-        kreg_loss_value, distance_value = self._finish_actor_update(kreg_coef)
-        soft_update_(self.critic_batch_norm_stats_target, self.critic_batch_norm_stats, 1.0)
-        soft_update_(self.actor_batch_norm_stats_target, self.actor_batch_norm_stats, 1.0)
-        return critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
-
-    def _finish_actor_update(self, kreg_coef: float) -> tuple[float | None, float | None]:
-        """Add the regularizer's gradient to the actor's, step the actor, Polyak-update both targets.
-
-        :param kreg_coef: λ
-        :return: the regularizer's loss and ‖θ − θᴷ‖₂ (``None`` without a prior)
-        """
-        kreg_loss_value = distance_value = None
-        if self.kreg is not None:
-            # Eq. (5): J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², in the same gradient step: its gradient 2λ(θ − θᴷ) is
-            # added to the actor's directly, without an autograd graph for the penalty.
-            distance_value = self.kreg.add_penalty_grad_(self._actor_params, kreg_coef).item()
-            kreg_loss_value = kreg_coef * distance_value**2
-            self._check_finite("kreg loss", kreg_loss_value)
-        self._actor_stepper.step()
-        soft_update_(self._target_params, self._source_params, self.tau)
-        return kreg_loss_value, distance_value
-
-    def _features(self, obs: th.Tensor) -> th.Tensor:
-        """What the actor's and critic's ``FlattenExtractor`` make of an observation batch."""
-        features = preprocess_obs(obs, self.observation_space, normalize_images=self.actor.normalize_images)
-        assert isinstance(features, th.Tensor)  # a Box observation space (see _Kernels.of)
-        return features.flatten(1)
-
-    @th.no_grad()
-    def _kernel_update(
-        self, batch_size: int, kreg_coef: float
-    ) -> tuple[float, float | None, float | None, float | None]:
-        """
-        :meth:`_fast_update` for SB3's plain MLP actor and critics, with the passes written out (:class:`MLPKernel`).
-
-        The autograd graph and the ``nn.Module`` calls add a fixed cost to every update, whatever the layer
-        sizes (a [16, 16] update: 3.1 ms with them, 1.35 ms without, on one CPU thread); this step runs the
-        same matrix kernels without them.
-        """
-        kernels = self._kernels
-        assert kernels is not None
-        dtype = th.bfloat16 if self.precision == "bf16" else None
-        replay_data = self._sample_replay(batch_size)
-        discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-        observations = self._features(replay_data.observations)
-        next_observations = self._features(replay_data.next_observations)
-        actions = replay_data.actions
-        if dtype is not None:
-            observations, next_observations, actions = (
-                observations.to(dtype),
-                next_observations.to(dtype),
-                actions.to(dtype),
-            )
-
-        # The TD target, from the target networks.
-        next_actions = kernels.actor_target.forward(next_observations, kernels.actor_target.weights(dtype))
-        if self.target_noise_clip > 0:
-            # TD3's target policy smoothing; DDPG's clip is 0, so its noise is exactly 0 and the draw is skipped.
-            noise = th.randn_like(next_actions).mul_(self.target_policy_noise)
-            next_actions = (next_actions + noise.clamp_(-self.target_noise_clip, self.target_noise_clip)).clamp(-1, 1)
-        target_input = th.cat([next_observations, next_actions], dim=1)
-        next_qs = [critic.forward(target_input, critic.weights(dtype)) for critic in kernels.critic_targets]
-        next_q = next_qs[0] if len(next_qs) == 1 else th.min(th.cat(next_qs, dim=1), dim=1, keepdim=True)[0]
-        target_q = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q.float()
-
-        # Critic: the mean Huber (or squared) TD error; its gradient w.r.t. Q is clamp(δ, ±σ)/B (or 2δ/B).
-        critic_input = th.cat([observations, actions], dim=1)
-        critic_weights = [critic.weights(dtype) for critic in kernels.critics]
-        critic_loss = None
-        for critic, weights in zip(kernels.critics, critic_weights, strict=True):
-            inputs: list[th.Tensor] = []
-            current_q = critic.forward(critic_input, weights, inputs)
-            td_error = current_q.float() - target_q
-            if self.critic_loss == "mse":
-                loss = td_error.square().mean()
-                grad_q = td_error.mul_(2.0 / batch_size)
-            else:
-                loss = F.huber_loss(current_q.float(), target_q, delta=self.huber_delta)
-                grad_q = td_error.clamp_(-self.huber_delta, self.huber_delta).mul_(1.0 / batch_size)
-            grads, _ = critic.backward(grad_q.to(current_q.dtype), current_q, inputs, weights)
-            _set_grads(critic.parameters, grads)
-            critic_loss = loss if critic_loss is None else critic_loss + loss
-        assert critic_loss is not None
-        critic_loss_value = critic_loss.item()
-        self._check_finite("critic loss", critic_loss_value)
-        self._critic_stepper.step()
-
-        if self._n_updates % self.policy_delay != 0:
-            return critic_loss_value, None, None, None
-        # Eq. (4): J(θ) = E[−Q(s, π_θ(s))], through the critic as just updated. Its weights are read again:
-        # in float32 they are views of the updated parameters, in bf16 fresh copies of them.
-        actor, q1 = kernels.actor, kernels.critics[0]
-        actor_weights = actor.weights(dtype)
-        q1_weights = q1.weights(dtype) if dtype is not None else critic_weights[0]
-        actor_inputs: list[th.Tensor] = []
-        pi = actor.forward(observations, actor_weights, actor_inputs)
-        q1_inputs: list[th.Tensor] = []
-        actor_q = q1.forward(th.cat([observations, pi], dim=1), q1_weights, q1_inputs)
-        actor_loss_value = -actor_q.float().mean().item()
-        self._check_finite("actor loss", actor_loss_value)
-        # dJ/dQ = −1/B; only the action's gradient through the critic, none for the critic's weights.
-        grad_q = th.full_like(actor_q, -1.0 / batch_size)
-        _, grad_pi = q1.backward(
-            grad_q, actor_q, q1_inputs, q1_weights, param_grads=False, input_columns=slice(observations.shape[1], None)
-        )
-        assert grad_pi is not None
-        grads, _ = actor.backward(grad_pi, pi, actor_inputs, actor_weights)
-        _set_grads(actor.parameters, grads)
-        kreg_loss_value, distance_value = self._finish_actor_update(kreg_coef)
-        return critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
-
-    def _sample_action(
-        self,
-        learning_starts: int,
-        action_noise: ActionNoise | None = None,
-        n_envs: int = 1,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        if self.exact or self.num_timesteps < learning_starts or not isinstance(self.observation_space, spaces.Box):
-            return super()._sample_action(learning_starts, action_noise, n_envs)
-        # SB3 goes through predict(): a mode switch, input checks, and unscaling the tanh output to the
-        # action bounds only to scale it straight back. The scaled action is the actor's output itself.
-        obs = th.as_tensor(self._last_obs, device=self.device)
-        if self._kernels is not None:
-            actor = self._kernels.actor
-            with th.no_grad():
-                scaled_action = actor.forward(self._features(obs), actor.weights()).cpu().numpy()
-        else:
-            with th.inference_mode():
-                scaled_action = self.actor(obs).cpu().numpy()
-        scaled_action = scaled_action.reshape((-1, *self.action_space.shape))  # type: ignore[arg-type, misc]
-        if action_noise is not None:
-            scaled_action = np.clip(scaled_action + action_noise(), -1, 1)
-        return self.policy.unscale_action(scaled_action), scaled_action
 
     def learn(
         self: SelfKRegDDPG,
@@ -556,71 +146,3 @@ class KRegDDPG(DDPG):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
-
-    def _excluded_save_params(self) -> list[str]:
-        return [
-            *super()._excluded_save_params(),
-            "_prior_source",
-            "_actor_params",
-            "_critic_params",
-            "_actor_target_params",
-            "_critic_target_params",
-            "_target_params",
-            "_source_params",
-            "_mode_free",
-            "_kernels",
-            "_actor_stepper",
-            "_critic_stepper",
-        ]
-
-    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        state_dicts, torch_variables = super()._get_torch_save_params()
-        if self.kreg is not None:
-            state_dicts = [*state_dicts, "kreg"]
-        return state_dicts, torch_variables
-
-
-def _mean(values: list[float]) -> float:
-    """Mean of a few floats (``np.mean`` costs more than the rest of the logging of a step)."""
-    return sum(values) / len(values)
-
-
-def _clear_grads(params: list[th.Tensor]) -> None:
-    """``optimizer.zero_grad(set_to_none=True)`` without the optimizer's per-call profiling hooks."""
-    for param in params:
-        param.grad = None
-
-
-def _set_grads(params: list[th.Tensor], grads: list[th.Tensor]) -> None:
-    """Give each parameter its gradient (as float32 master weights need: bf16 gradients are cast)."""
-    for param, grad in zip(params, grads, strict=True):
-        param.grad = grad if grad.dtype == param.dtype else grad.to(param.dtype)
-
-
-@dataclass(frozen=True)
-class _Kernels:
-    """:class:`MLPKernel` views of the actor, the critics and their targets, when all are plain MLPs."""
-
-    actor: MLPKernel
-    actor_target: MLPKernel
-    critics: list[MLPKernel]
-    critic_targets: list[MLPKernel]
-
-    @classmethod
-    def of(cls, model: KRegDDPG) -> _Kernels | None:
-        """The kernels for SB3's default actor and critic layout (Box observations, FlattenExtractor), or None."""
-        nets = (model.actor, model.actor_target, model.critic, model.critic_target)
-        if not isinstance(model.observation_space, spaces.Box) or any(
-            type(net.features_extractor) is not FlattenExtractor for net in nets
-        ):
-            return None
-        if type(model.actor) is not Actor or type(model.critic) is not ContinuousCritic:
-            return None
-        actor, actor_target = MLPKernel.of(model.actor.mu), MLPKernel.of(model.actor_target.mu)
-        critics = [MLPKernel.of(q_net) for q_net in model.critic.q_networks]
-        critic_targets = [MLPKernel.of(q_net) for q_net in model.critic_target.q_networks]
-        if actor is None or actor_target is None or not actor.squash:
-            return None
-        if any(kernel is None or kernel.squash for kernel in critics + critic_targets):
-            return None
-        return cls(actor, actor_target, critics, critic_targets)  # type: ignore[arg-type]
