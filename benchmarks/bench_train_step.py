@@ -4,7 +4,8 @@ Three measurements, each in a few minutes on a 2-core CPU:
 
 ``throughput`` (default)
     Stock ``DDPG``, ``KRegDDPG`` with its defaults (λ = 0.1, a random prior of the same architecture),
-    the same with λ = 0, with ``precision="bf16"``, and with ``exact=True``, all on BipedalWalker-v3 with
+    the same with λ = 0, with ``precision="bf16"``, and with ``exact=True``, stock ``TD3`` and ``KRegTD3``
+    with its defaults (``--only`` picks variants by substring), all on BipedalWalker-v3 with
     rl-zoo3's DDPG hyperparameters ([400, 300], batch 256, train_freq 1, gradient_steps 1) at one torch
     thread. After each model's learning-starts phase the variants take turns in chunks of env steps
     (A B C … A B C …), so a slow period of the shared machine hits all of them alike; it prints the median
@@ -39,12 +40,12 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
-from stable_baselines3 import DDPG  # noqa: E402
+from stable_baselines3 import DDPG, TD3  # noqa: E402
 from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
 from stable_baselines3.common.noise import NormalActionNoise  # noqa: E402
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm  # noqa: E402
 
-from sb3_kreg import KRegDDPG  # noqa: E402
+from sb3_kreg import KRegDDPG, KRegTD3  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -87,6 +88,10 @@ def make_variants(env_id: str, learning_starts: int, seed: int) -> dict[str, Cal
         ),
         "KRegDDPG exact=True (λ=0.1)": lambda: KRegDDPG(
             "MlpPolicy", env_id, prior=prior, exact=True, action_noise=_walker_noise(), **kwargs
+        ),
+        "stock TD3": lambda: TD3("MlpPolicy", env_id, action_noise=_walker_noise(), **kwargs),
+        "KRegTD3 default (λ=0.1)": lambda: KRegTD3(
+            "MlpPolicy", env_id, prior=prior, action_noise=_walker_noise(), **kwargs
         ),
     }
 
@@ -171,6 +176,8 @@ def throughput(args: argparse.Namespace) -> None:
     pairs = [
         ("KRegDDPG default (λ=0.1)", "KRegDDPG λ=0", "regularizer cost (λ=0.1 vs λ=0)"),
         ("KRegDDPG bf16 (λ=0.1)", "KRegDDPG default (λ=0.1)", "bf16 vs float32"),
+        ("KRegTD3 default (λ=0.1)", "stock TD3", "KRegTD3 vs stock TD3"),
+        ("KRegTD3 default (λ=0.1)", "KRegDDPG default (λ=0.1)", "KRegTD3 vs KRegDDPG"),
     ]
     for a_name, b_name, label in pairs:
         if a_name in wall and b_name in wall:

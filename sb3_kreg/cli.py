@@ -78,7 +78,7 @@ def _add_config_args(parser: argparse.ArgumentParser) -> None:
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sb3-kreg",
-        description="Knowledge-regularized DDPG (Gottwald et al., 'Learning to Walk with Prior Knowledge').",
+        description="Knowledge-regularized DDPG and TD3 (Gottwald et al., 'Learning to Walk with Prior Knowledge').",
     )
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
 

@@ -337,7 +337,7 @@ def robustness_curve(
 ) -> list[RobustnessPoint]:
     """Score one policy across mass scales (the paper's Fig. 4).
 
-    For a saved policy, load it first (``KRegDDPG.load(path)`` or ``DDPG.load(path)``).
+    For a saved policy, load it first (:func:`sb3_kreg.runner.load_model` detects its algorithm).
 
     :param model_or_policy: what :func:`evaluate_score` accepts.
     :param mass_scales: the scales to test, e.g. ``np.linspace(0.5, 1.5, 11)``.

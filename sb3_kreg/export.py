@@ -39,7 +39,7 @@ def export_prior(
     """
     Write ``<output>/<name>.pth`` and ``<output>/<name>.json``, scoring the policy on each mass scale.
 
-    :param model: a trained DDPG/TD3/KRegDDPG model
+    :param model: a trained DDPG, TD3, KRegDDPG or KRegTD3 model
     :param name: the prior's name (file stem; ``prior=<name>`` once it is in ``sb3_kreg/priors/``)
     :param output: the folder to write into
     :param env_id: the env to score it on, with a ``mass_scale`` kwarg

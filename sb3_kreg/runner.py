@@ -326,6 +326,11 @@ def detect_algo(path: Path) -> str:
             data = json.loads(archive.read("data"))
     except (OSError, KeyError, ValueError, zipfile.BadZipFile) as error:
         raise ConfigError(f"{str(path)!r} is not an SB3 model zip ({error})") from None
+    if "policy_delay" not in data or "target_noise_clip" not in data:
+        raise ConfigError(
+            f"{str(path)!r} is not a model of SB3's TD3 family (expected DDPG, TD3, KRegDDPG or KRegTD3): "
+            "its data has no policy_delay or target_noise_clip"
+        )
     policy_kwargs = data.get("policy_kwargs")
     n_critics = policy_kwargs.get("n_critics", 2) if isinstance(policy_kwargs, dict) else None
     is_ddpg = data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0 and n_critics in (1, None)

@@ -240,8 +240,8 @@ def load_prior(source: PriorSource) -> Prior:
     """
     Read θᴷ from any supported source.
 
-    :param source: a path to an SB3 ``.zip`` saved by DDPG, TD3 or KRegDDPG, or to a ``.pth`` actor
-        state dict; a shipped prior's name; a loaded SB3 model; a ``TD3Policy``; its actor; an actor
+    :param source: a path to an SB3 ``.zip`` saved by DDPG, TD3, KRegDDPG or KRegTD3, or to a ``.pth``
+        actor state dict; a shipped prior's name; a loaded SB3 model; a ``TD3Policy``; its actor; an actor
         (or policy) state dict; or a :class:`Prior`
     :return: the prior
     """

@@ -119,7 +119,9 @@ class KRegDDPG(KRegBase, DDPG):
             optimize_memory_usage=optimize_memory_usage,
             n_steps=n_steps,
             tensorboard_log=tensorboard_log,
-            policy_kwargs=policy_kwargs,
+            # A copy: SB3 writes its own keys (DDPG's n_critics) into the dict it is given, and the
+            # caller's dict may be passed to another model next.
+            policy_kwargs=None if policy_kwargs is None else dict(policy_kwargs),
             verbose=verbose,
             seed=seed,
             device=device,

@@ -21,8 +21,9 @@ class KRegTD3(KRegBase):
     """
     Knowledge-regularized TD3: the regularizer of :class:`~sb3_kreg.KRegDDPG` on Fujimoto et al.'s TD3.
 
-    The paper regularizes DDPG; TD3 adds twin critics (the actor's target uses the lower of their two
-    estimates), delayed actor updates and target policy smoothing, against DDPG's overestimation of Q.
+    The paper regularizes DDPG; TD3 adds twin critics (the TD target uses the lower of the two target
+    critics' estimates), delayed actor updates and target policy smoothing, against DDPG's overestimation
+    of Q.
     The actor minimises ``−Q₁(s, π_θ(s)) + λ · Σᵢ (θᵢ − θᵢᴷ)²`` at each (delayed) actor update, and each critic
     the Huber loss of its TD error. Everything else is SB3's :class:`~stable_baselines3.TD3`, whose
     arguments are all accepted unchanged.
@@ -132,12 +133,19 @@ class KRegTD3(KRegBase):
             target_noise_clip=target_noise_clip,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
-            policy_kwargs=policy_kwargs,
+            # A copy: SB3 writes its own keys (DDPG's n_critics) into the dict it is given, and the
+            # caller's dict may be passed to another model next.
+            policy_kwargs=None if policy_kwargs is None else dict(policy_kwargs),
             verbose=verbose,
             seed=seed,
             device=device,
             _init_setup_model=False,
         )
+        if isinstance(policy_delay, bool) or not isinstance(policy_delay, int) or policy_delay < 1:
+            raise ValueError(f"policy_delay must be an int >= 1, got {policy_delay!r}")
+        for name, value in (("target_policy_noise", target_policy_noise), ("target_noise_clip", target_noise_clip)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+                raise ValueError(f"{name} must be a float >= 0, got {value!r}")
         self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, exact, precision)
         if _init_setup_model:
             self._setup_model()
