@@ -97,12 +97,16 @@ class Checkpoint:
     :param epoch: the last epoch scored before it.
     :param num_timesteps: the model's step count.
     :param replay_buffer_size: transitions in its replay buffer.
+    :param train_time_s: seconds spent training up to it, summed over the processes that trained the run
+        (resumes included; the lost work after a kill's last checkpoint is not counted). ``None`` for a
+        checkpoint from before this was recorded.
     """
 
     path: Path
     epoch: int
     num_timesteps: int
     replay_buffer_size: int
+    train_time_s: float | None = None
 
     @property
     def model(self) -> Path:
@@ -132,7 +136,14 @@ def latest_checkpoint(run_dir: Path) -> Checkpoint | None:
     for path in sorted(folder.glob("epoch-*"), reverse=True):
         try:
             state = json.loads((path / "state.json").read_text())
-            return Checkpoint(path, int(state["epoch"]), int(state["num_timesteps"]), int(state["replay_buffer_size"]))
+            train_time = state.get("train_time_s")
+            return Checkpoint(
+                path,
+                int(state["epoch"]),
+                int(state["num_timesteps"]),
+                int(state["replay_buffer_size"]),
+                None if train_time is None else float(train_time),
+            )
         except (OSError, ValueError, KeyError, TypeError):
             continue  # not a checkpoint this code wrote
     return None
@@ -145,12 +156,13 @@ def _write_synced(path: Path, write: Callable[[Any], object]) -> None:
         os.fsync(file.fileno())
 
 
-def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int) -> Checkpoint:
+def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int, train_time_s: float | None = None) -> Checkpoint:
     """Write a checkpoint atomically (see the module docstring) and delete the older ones.
 
     :param model: the model, whose replay buffer is saved too.
     :param run_dir: the run folder.
     :param epoch: the last epoch scored.
+    :param train_time_s: seconds of training so far, all processes together (``None``: unknown).
     :return: the new checkpoint.
     """
     folder = run_dir / CHECKPOINTS
@@ -172,6 +184,8 @@ def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int) -> Checkpo
             "replay_buffer_size": size,
             "saved_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         }
+        if train_time_s is not None:
+            state["train_time_s"] = round(train_time_s, 1)
         _write_synced(tmp / "state.json", lambda file: file.write(json.dumps(state, indent=1).encode()))
         fsync_dir(tmp)
         if final.exists():
@@ -185,7 +199,7 @@ def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int) -> Checkpo
     for old in folder.glob("epoch-*"):
         if old.name < final.name:
             shutil.rmtree(old, ignore_errors=True)
-    return Checkpoint(final, epoch, int(model.num_timesteps), size)
+    return Checkpoint(final, epoch, int(model.num_timesteps), size, train_time_s)
 
 
 def _clean_checkpoints(run_dir: Path, keep: Checkpoint | None) -> None:
@@ -528,6 +542,8 @@ class EpochEnd(BaseCallback):
     :param n_timesteps: the run's budget, for the progress line.
     :param name: prefix of the progress line.
     :param echo: where progress lines go (``print``; ``None``: nowhere).
+    :param train_time_s: seconds of training before this process (from the checkpoint it resumes; 0 for a
+        fresh run, ``None`` if unknown).
     """
 
     def __init__(
@@ -537,6 +553,7 @@ class EpochEnd(BaseCallback):
         n_timesteps: int,
         name: str,
         echo: Callable[[str], None] | None,
+        train_time_s: float | None = 0.0,
     ):
         super().__init__()
         self.score_callback = score_callback
@@ -547,8 +564,9 @@ class EpochEnd(BaseCallback):
         self.checkpointed_epoch = -1
         self.best_checked_epoch = -1
         self.last_checkpoint: Checkpoint | None = None
-        self._start_time = 0.0
+        self._start_time = time.perf_counter()
         self._start_steps = 0
+        self._earlier_train_time = train_time_s
 
     def _on_training_start(self) -> None:
         self.checkpointed_epoch = self.score_callback.epoch
@@ -569,9 +587,15 @@ class EpochEnd(BaseCallback):
         epoch = self.score_callback.epoch
         if epoch != self.checkpointed_epoch:
             self.checkpointed_epoch = epoch
-            self.last_checkpoint = write_checkpoint(self.model, self.run_dir, epoch)
+            self.last_checkpoint = write_checkpoint(self.model, self.run_dir, epoch, self.train_time_s())
             promote_best(self.run_dir, epoch)
             self._progress(epoch)
+
+    def train_time_s(self) -> float | None:
+        """Seconds of training so far, this process and the earlier ones (``None`` if those are unknown)."""
+        if self._earlier_train_time is None:
+            return None
+        return self._earlier_train_time + time.perf_counter() - self._start_time
 
     def _on_training_end(self) -> None:
         self._on_rollout_start()  # the last epoch: no rollout follows, the last gradient steps are done
@@ -707,7 +731,8 @@ def _epochs(run_dir: Path) -> int:
 def _learn(prepared: PreparedRun, checkpoint: Checkpoint | None, name: str, echo: Any) -> RunResult:
     spec, run_dir, model = prepared.spec, prepared.run_dir, prepared.model
     n_timesteps = spec.hyperparams["n_timesteps"]
-    epoch_end = EpochEnd(prepared.score_callback, run_dir, n_timesteps, name, echo)
+    earlier = 0.0 if checkpoint is None else checkpoint.train_time_s
+    epoch_end = EpochEnd(prepared.score_callback, run_dir, n_timesteps, name, echo, earlier)
     start = time.perf_counter()
     remaining = n_timesteps - model.num_timesteps
     try:
@@ -745,7 +770,8 @@ def _learn(prepared: PreparedRun, checkpoint: Checkpoint | None, name: str, echo
         "num_timesteps": int(model.num_timesteps),
         "replay_buffer_size": int(buffer.size()) if buffer is not None else 0,
         "score_mean": float(last_row["score_mean"]) if "score_mean" in last_row else None,
-        "wall_time_s": round(time.perf_counter() - start, 1),
+        "wall_time_s": round(time.perf_counter() - start, 1),  # this process only
+        "train_time_s": None if (train_time := epoch_end.train_time_s()) is None else round(train_time, 1),
         "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
     atomic_write_text(run_dir / DONE, json.dumps(done, indent=1) + "\n")

@@ -58,6 +58,8 @@ def test_train_writes_the_run_folder(trained):
     assert config["hyperparams"]["policy_kwargs"] == {"net_arch": [16]}
     done = json.loads((trained / "done").read_text())
     assert done["epochs"] == 3 and done["num_timesteps"] == 600 and done["replay_buffer_size"] == 600
+    assert 0 < done["train_time_s"] <= done["wall_time_s"] + 0.1  # one process: its own time
+    assert checkpoint.train_time_s == pytest.approx(done["train_time_s"], abs=0.2)
 
 
 def test_train_keeps_the_best_model(trained, capsys):
@@ -259,9 +261,14 @@ def test_interrupted_run_resumes(tmp_path, capsys, monkeypatch):
     assert _train(tmp_path, run_dir, "--quiet") == 130
     assert "Resume with: sb3-kreg train --run_dir" in capsys.readouterr().err
     monkeypatch.setattr(KRegDDPG, "train", original)
+    resumed_from = latest_checkpoint(run_dir)
+    assert resumed_from is not None and resumed_from.train_time_s is not None and resumed_from.train_time_s > 0
     assert main(["train", "--run_dir", str(run_dir)]) == 0
     assert "resuming after epoch 1 (step 200, replay buffer 200 transitions)" in capsys.readouterr().out
     assert [row["timesteps"] for row in score_rows(run_dir)] == ["200", "400", "600"]
+    # wall_time_s: the resuming process only; train_time_s: both processes (up to the checkpoint resumed)
+    done = json.loads((run_dir / "done").read_text())
+    assert done["train_time_s"] == pytest.approx(done["wall_time_s"] + resumed_from.train_time_s, abs=0.15)
 
 
 def test_sigkill_mid_run_resumes_without_duplicate_or_missing_epochs(tmp_path):
