@@ -6,6 +6,8 @@ preset: cpu
 threshold: 0.9
 reference: reference
 arms:
+  reference:
+    label: reference (TD3)
   kreg-0.1:
     label: λ = 0.1 (TD3)
 seeds:
