@@ -8,7 +8,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import NormalActionNoise
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from sb3_kreg import KRegDDPG
+from sb3_kreg import KRegDDPG, KRegTD3
 
 NET = {"net_arch": [16, 16]}
 TINY = {"policy_kwargs": NET, "learning_starts": 100, "batch_size": 32}
@@ -150,9 +150,11 @@ def test_coef_without_prior_is_an_error():
         KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, init_from_prior=True, **TINY)
 
 
-def test_learns_pendulum():
+@pytest.mark.parametrize("algo", [KRegDDPG, KRegTD3])
+def test_learns_pendulum(algo):
+    """From a random start to a pendulum that swings up, on a small budget (DDPG and TD3 alike)."""
     env = Monitor(gym.make("Pendulum-v1"))
-    model = KRegDDPG(
+    model = algo(
         "MlpPolicy",
         env,
         kreg_coef=0.0,
@@ -163,9 +165,10 @@ def test_learns_pendulum():
         action_noise=NormalActionNoise(np.zeros(1), 0.1 * np.ones(1)),
     )
     eval_env = Monitor(gym.make("Pendulum-v1"))
-    before, _ = evaluate_policy(model, eval_env, n_eval_episodes=5)
+    eval_env.reset(seed=0)  # the same start states on every run: an unseeded one is another test each time
+    before, _ = evaluate_policy(model, eval_env, n_eval_episodes=10)
     model.learn(5000)
-    after, _ = evaluate_policy(model, eval_env, n_eval_episodes=5)
+    after, _ = evaluate_policy(model, eval_env, n_eval_episodes=10)
     assert after > before + 500, (before, after)
     assert after > -500
 

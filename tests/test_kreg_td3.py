@@ -11,9 +11,7 @@ import torch as th
 import yaml
 from _tiny import PENDULUM, write_pendulum_prior, write_tiny_hyperparams
 from stable_baselines3 import DDPG, SAC, TD3
-from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
-from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import NormalActionNoise
 from torch import nn
 
@@ -220,24 +218,3 @@ def test_bad_td3_arguments_are_named(kwargs, match):
 def test_coef_without_prior_is_an_error():
     with pytest.raises(ValueError, match="needs a prior"):
         KRegTD3("MlpPolicy", "Pendulum-v1", **TINY)
-
-
-def test_learns_pendulum():
-    """KRegTD3 learns: from a random start to a pendulum that swings up, on a small budget."""
-    env = Monitor(gym.make("Pendulum-v1"))
-    model = KRegTD3(
-        "MlpPolicy",
-        env,
-        kreg_coef=0.0,
-        policy_kwargs={"net_arch": [64, 64]},
-        learning_starts=400,
-        gamma=0.98,
-        seed=0,
-        action_noise=_noise(),
-    )
-    eval_env = Monitor(gym.make("Pendulum-v1"))
-    before, _ = evaluate_policy(model, eval_env, n_eval_episodes=5)
-    model.learn(5000)
-    after, _ = evaluate_policy(model, eval_env, n_eval_episodes=5)
-    assert after > before + 500, (before, after)
-    assert after > -500
