@@ -325,8 +325,8 @@ def _make_score_callback(spec: RunSpec, run_dir: Path) -> ScoreCallback:
 
 def detect_algo(path: Path) -> str:
     """The algorithm of a saved model: from the ``config.yml`` of its run folder, else from the readable
-    JSON of the zip; nothing is unpickled. A KRegDDPG or KRegTD3 model stores ``kreg_coef``; a DDPG is a
-    TD3 with one critic, ``policy_delay`` 1 and no target policy smoothing.
+    JSON of the zip; nothing is unpickled. A KRegDDPG or KRegTD3 model stores its name as ``kreg_algo`` (older
+    ones only ``kreg_coef``); a DDPG is a TD3 with one critic, ``policy_delay`` 1 and no target policy smoothing.
 
     :param path: a model zip (``final_model.zip``, ``checkpoints/epoch-*/model.zip`` or any SB3 zip).
     """
@@ -345,6 +345,8 @@ def detect_algo(path: Path) -> str:
             f"{str(path)!r} is not a model of SB3's TD3 family (expected DDPG, TD3, KRegDDPG or KRegTD3): "
             "its data has no policy_delay or target_noise_clip"
         )
+    if data.get("kreg_algo") in ("kreg_ddpg", "kreg_td3"):  # saved since 0.1.0 (older zips: the heuristic below)
+        return str(data["kreg_algo"])
     policy_kwargs = data.get("policy_kwargs")
     n_critics = policy_kwargs.get("n_critics", 2) if isinstance(policy_kwargs, dict) else None
     is_ddpg = data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0 and n_critics in (1, None)

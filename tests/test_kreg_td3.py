@@ -183,6 +183,11 @@ def test_priors_cross_the_family_and_save_load_keeps_everything(prior_model, tmp
     detected = {name: detect_algo(tmp_path / f"{name}.zip") for name in ("td3", "ddpg", "stock-td3", "stock-ddpg")}
     assert detected == {"td3": "kreg_td3", "ddpg": "kreg_ddpg", "stock-td3": "td3", "stock-ddpg": "ddpg"}
     assert type(load_model(tmp_path / "td3.zip")) is KRegTD3
+    # Two critics and DDPG's settings look like a TD3: the saved name tells them apart.
+    twin = KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, **{**TINY, "policy_kwargs": {**NET, "n_critics": 2}})
+    twin.save(tmp_path / "twin-ddpg.zip")
+    assert detect_algo(tmp_path / "twin-ddpg.zip") == "kreg_ddpg"
+    assert type(load_model(tmp_path / "twin-ddpg.zip")) is KRegDDPG
     SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(NET)).save(tmp_path / "sac.zip")
     with pytest.raises(ConfigError, match="not a model of SB3's TD3 family"):
         detect_algo(tmp_path / "sac.zip")

@@ -62,6 +62,9 @@ class KRegBase(TD3):
         "CnnPolicy": CnnPolicy,
         "MultiInputPolicy": MultiInputPolicy,
     }
+    #: The class's name in :data:`~sb3_kreg.ALGOS`, saved with the model as ``kreg_algo`` (what tells a KRegDDPG
+    #: with two critics from a KRegTD3 in a zip).
+    algo_name: ClassVar[str]
 
     def _init_kreg(
         self,
@@ -88,6 +91,7 @@ class KRegBase(TD3):
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if exact and precision != "float32":
             raise ValueError(f"exact=True runs SB3's float32 step; it cannot use precision={precision!r}")
+        self.kreg_algo = self.algo_name
         self.kreg_coef = kreg_coef
         self.kreg_coef_schedule = make_kreg_coef_schedule(kreg_coef)
         self.critic_loss = critic_loss

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import torch as th
 from stable_baselines3 import DDPG
@@ -70,6 +70,8 @@ class KRegDDPG(KRegBase, DDPG):
         see ``docs/performance.md`` for its effect on learning. Not available with ``exact=True``
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     """
+
+    algo_name: ClassVar[str] = "kreg_ddpg"
 
     def __init__(
         self,
