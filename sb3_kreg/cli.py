@@ -49,7 +49,7 @@ __all__ = ["MAIN_JOB", "main"]
 #: ``sb3-kreg train`` with no arguments: experiment, arm, preset and seed of the paper's main transfer.
 MAIN_JOB = {"experiment": "fig2", "arm": "kreg-0.1", "preset": "cpu", "seed": 0}
 DEFAULT_ROOT = Path("runs")
-EXIT_CONFIG, EXIT_BUSY = 2, 75
+EXIT_CONFIG = 2
 
 
 def _flag(name: str) -> list[str]:
@@ -295,7 +295,15 @@ def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]
 def _train(args: argparse.Namespace) -> int:
     import torch as th
 
-    from sb3_kreg.runner import RunBusyError, check_same_spec, is_finished, latest_checkpoint, prepare_run, train_run
+    from sb3_kreg.runner import (
+        EXIT_BUSY,
+        RunBusyError,
+        check_same_spec,
+        is_finished,
+        latest_checkpoint,
+        prepare_run,
+        train_run,
+    )
 
     if args.threads < 1:
         raise ConfigError(f"--threads: expected an int >= 1, got {args.threads}")

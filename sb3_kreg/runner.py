@@ -86,6 +86,10 @@ class RunBusyError(RuntimeError):
     """Another process holds the run folder's lock."""
 
 
+#: The exit status of ``sb3-kreg train`` when another process holds the run's lock (``EX_TEMPFAIL``).
+EXIT_BUSY = 75
+
+
 # --- checkpoints --------------------------------------------------------------------------------------
 
 

@@ -10,7 +10,8 @@ Sweep folder layout (``<root>/``, default ``runs/<experiment>-<preset>``):
 - ``figures/`` and ``report.md``: from ``sb3-kreg plot`` and ``sb3-kreg report``.
 
 Every run is validated before anything is written. A run whose folder has ``done`` is skipped, a run with a
-checkpoint resumes, so a killed sweep is resumed by running the same command again.
+checkpoint resumes, so a killed sweep is resumed by running the same command again. A run that another
+process is training (it holds the run's lock) is skipped, so two sweeps of one folder share its runs.
 
 Backends:
 
@@ -42,6 +43,7 @@ from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.config import ConfigError, Experiment, RunSpec
 from sb3_kreg.runner import (
     CONFIG,
+    EXIT_BUSY,
     FINAL_MODEL,
     SCORES,
     RunBusyError,
@@ -278,6 +280,10 @@ def _run_local(runs: Sequence[SweepRun], jobs: int, echo: Echo) -> list[_Outcome
         while pending or active:
             while pending and len(active) < jobs:
                 run = pending.pop(0)
+                if _busy(run.run_dir):  # another sweep or train has it: no process started for it
+                    outcomes.append(_Outcome(run, EXIT_BUSY))
+                    _report(run, EXIT_BUSY, len(outcomes), len(runs), echo)
+                    continue
                 log_path = relay.start(run)
                 log = open(log_path, "ab")  # noqa: SIM115 - the run's output, closed when it ends
                 proc = subprocess.Popen(
@@ -316,9 +322,22 @@ def _run_local(runs: Sequence[SweepRun], jobs: int, echo: Echo) -> list[_Outcome
     return outcomes
 
 
+def _busy(run_dir: Path) -> bool:
+    """Whether another process holds the run's lock right now (the lock is released at once if not)."""
+    lock = RunLock(run_dir)
+    try:
+        lock.acquire()
+    except RunBusyError:
+        return True
+    lock.release()
+    return False
+
+
 def _report(run: SweepRun, code: int, n_done: int, n_total: int, echo: Echo) -> None:
     if code == 0:
         echo(f"[sweep] finished {run.name} ({n_done}/{n_total})")
+    elif code == EXIT_BUSY:
+        echo(f"[sweep] skipped {run.name}: another process is training it ({n_done}/{n_total})")
     else:
         echo(f"[sweep] FAILED {run.name} (exit {code}, {n_done}/{n_total}): {_tail(run.run_dir / 'train.log')}")
 
@@ -410,7 +429,8 @@ def run_sweep(
     :param arms: the arms to run (default: the preset's).
     :param seeds: the seeds (default: the preset's).
     :param echo: where progress lines go.
-    :return: 0 when every run finished, 1 otherwise.
+    :return: 0 when every run finished or is being trained by another process (a second sweep of the same
+        folder shares the runs with the first: it skips those the first is training), 1 if a run failed.
     """
     if backend not in ("local", "ray"):
         raise ConfigError(f"--backend: expected 'local' or 'ray', got {backend!r}")
@@ -425,12 +445,19 @@ def run_sweep(
         f"done, {len(todo)} to run with the {backend} backend, {jobs} at a time; folder {root}"
     )
     outcomes = _run_ray(todo, jobs, address, echo) if backend == "ray" else _run_local(todo, jobs, echo)
-    failed = [outcome for outcome in outcomes if outcome.exit_code != 0]
+    failed = [outcome for outcome in outcomes if outcome.exit_code not in (0, EXIT_BUSY)]
+    busy = [outcome.run.name for outcome in outcomes if outcome.exit_code == EXIT_BUSY]
     if failed:
         echo(f"[sweep] {len(failed)} run(s) failed; rerun the same command to retry them:")
         for outcome in failed:
             echo(f"  {outcome.run.name}: exit {outcome.exit_code}, log {outcome.run.run_dir / 'train.log'}")
         return 1
+    if busy:
+        echo(
+            f"[sweep] {len(busy)} run(s) left to the process(es) training them: {', '.join(busy)}. Rerun the "
+            "same command once they end for the rest (robustness, summary)"
+        )
+        return 0
     if experiment.robustness_settings(preset_name) is not None:
         sweep_robustness(root, echo=echo, jobs=jobs)
     echo(f"[sweep] all {len(runs)} runs done. Next:")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -26,7 +27,7 @@ from _tiny import (
 import sb3_kreg.common.prior as prior_module
 from sb3_kreg.cli import main
 from sb3_kreg.plotting import robustness_markdown
-from sb3_kreg.runner import latest_checkpoint, load_model, write_checkpoint
+from sb3_kreg.runner import EXIT_BUSY, RunLock, latest_checkpoint, load_model, write_checkpoint
 from sb3_kreg.training_log import TRAINING_COLUMNS, read_scalars, training_log_rows, write_training_csv
 
 
@@ -87,6 +88,20 @@ def test_train_progress_and_rerun(tmp_path, capsys):
     assert main(["train", "--run_dir", str(run_dir), "--set", "gamma=0.5"]) == 2  # not the stored config
     assert "holds a different config (gamma: 0.5 != (unset), given != stored)" in capsys.readouterr().err
     assert {path: path.stat().st_mtime_ns for path in files_under(run_dir)} == before
+
+
+def test_train_refuses_a_run_another_process_trains(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    lock = RunLock(run_dir)  # as the process training it holds it
+    lock.acquire()
+    try:
+        assert _train(tmp_path, run_dir) == EXIT_BUSY
+    finally:
+        lock.release()
+    assert f"is being trained by another process (pid {os.getpid()})" in capsys.readouterr().err
+    assert not (run_dir / "scores.csv").exists() and latest_checkpoint(run_dir) is None
+    assert _train(tmp_path, run_dir, "--quiet") == 0  # once the lock is free
 
 
 def test_same_seed_same_curve(tmp_path):

@@ -115,6 +115,27 @@ def test_sweep_killed_mid_way_resumes(tmp_path):
     assert "resuming after epoch" in (second / "train.log").read_text()
 
 
+def test_second_sweep_skips_the_run_another_process_trains(tmp_path, capsys):
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path), robustness=ROBUSTNESS)
+    root = tmp_path / "sweep"
+    busy = root / "reference" / "seed-0"
+    busy.mkdir(parents=True)
+    lock = RunLock(busy)  # as the process training it would
+    lock.acquire()
+    try:
+        assert main(["sweep", str(experiment), "--root", str(root), "--jobs", "2"]) == 0
+    finally:
+        lock.release()
+    out = capsys.readouterr().out
+    assert "[sweep] skipped reference/seed-0: another process is training it" in out and "FAILED" not in out
+    assert "left to the process(es) training them: reference/seed-0" in out
+    assert is_finished(root / "kreg" / "seed-0") and not (busy / "scores.csv").exists()
+    assert not (root / "robustness.csv").exists()  # scored only once every run is done
+    assert main(["sweep", str(experiment), "--root", str(root)]) == 0
+    assert "1 already done, 1 to run" in capsys.readouterr().out
+    assert is_finished(busy) and (root / "robustness.csv").is_file()
+
+
 def test_sweep_bad_inputs_write_nothing(tmp_path, capsys, monkeypatch):
     root = tmp_path / "sweep"
     missing = write_tiny_experiment(tmp_path, tmp_path / "no-such-prior.zip")
