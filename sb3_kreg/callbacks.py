@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import os
 import warnings
 from pathlib import Path
@@ -214,8 +215,16 @@ class ScoreCallback(BaseCallback):
             score_fn=self.score_fn,
             deterministic=self.deterministic,
         )
+        summary = result.summary()
+        if not all(math.isfinite(value) for key, value in summary.items() if key.startswith("score")):
+            raise FloatingPointError(
+                f"epoch {self.epoch + 1} could not be scored: score_mean is {summary.get('score_mean')} (episode "
+                f"returns {[round(float(r), 3) for r in result.returns]}): the evaluation env "
+                f"{self.eval_env_id!r} returned a non-finite reward, or the score function a non-finite value; "
+                "the epoch was not recorded"
+            )
         self.epoch += 1
-        values: dict[str, float] = {"epoch": self.epoch, "timesteps": self.num_timesteps, **result.summary()}
+        values: dict[str, float] = {"epoch": self.epoch, "timesteps": self.num_timesteps, **summary}
         for key, value in values.items():
             if key != "timesteps":
                 self.logger.record(f"eval/{key}", value)

@@ -40,6 +40,7 @@ from sb3_kreg.config import (
     parse_assignment,
     resolve_hyperparams_path,
 )
+from sb3_kreg.registry import trust_modules
 
 if TYPE_CHECKING:
     from sb3_kreg.plotting import SweepResults
@@ -50,6 +51,24 @@ __all__ = ["MAIN_JOB", "main"]
 MAIN_JOB = {"experiment": "fig2", "arm": "kreg-0.1", "preset": "cpu", "seed": 0}
 DEFAULT_ROOT = Path("runs")
 EXIT_CONFIG = 2
+#: The exit status when a file cannot be written or read (disk full, read-only folder): ``EX_IOERR``.
+EXIT_IO = 74
+
+
+def _os_error(error: OSError) -> str:
+    """One line for an :class:`OSError`: the file, the system's reason, and what to do."""
+    import errno
+
+    where = f" {error.filename!r}" if error.filename else ""
+    reason = error.strerror or str(error)
+    advice = {
+        errno.ENOSPC: "free disk space there, then run the same command again (a run resumes from its last checkpoint)",
+        errno.EDQUOT: "free space within your disk quota, then run the same command again",
+        errno.EROFS: "the file system is read-only: choose a writable folder (--run_dir, --root or --output)",
+        errno.EACCES: "you may not write there: choose a folder you can write (--run_dir, --root or --output)",
+        errno.EPERM: "you may not write there: choose a folder you can write (--run_dir, --root or --output)",
+    }.get(error.errno or 0, "check the path and the disk, then run the same command again")
+    return f"cannot access{where}: {reason}; {advice}"
 
 
 def _flag(name: str) -> list[str]:
@@ -164,6 +183,16 @@ def _build_parser() -> argparse.ArgumentParser:
     for command in (plot, report):
         command.add_argument("--threshold", type=float, help="time-to-threshold threshold (default: the sweep's)")
         command.add_argument("--finished", action="store_true", help="only finished runs (default: all, cut)")
+    for command in (train, evaluate, robustness, export, sweep):
+        command.add_argument(
+            *_flag("trust_module"),
+            dest="trust_modules",
+            action="append",
+            default=[],
+            metavar="MODULE",
+            help="let config files name score functions and demonstrators of your own module as "
+            "'MODULE:attribute' (imported and called: trust only your own code); repeatable",
+        )
     return parser
 
 
@@ -293,22 +322,35 @@ def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]
 
 
 def _train(args: argparse.Namespace) -> int:
-    import torch as th
-
-    from sb3_kreg.runner import (
-        EXIT_BUSY,
-        RunBusyError,
-        check_same_spec,
-        is_finished,
-        latest_checkpoint,
-        prepare_run,
-        train_run,
-    )
+    from sb3_kreg.runner import EXIT_BUSY, RunBusyError, RunLock, check_run_folder, is_finished
 
     if args.threads < 1:
         raise ConfigError(f"--threads: expected an int >= 1, got {args.threads}")
     spec, run_dir, main_job = _resolve_train(args)
-    check_same_spec(spec, run_dir)
+    check_run_folder(run_dir)
+    # The lock comes before the checkpoints are read: a run another process is resuming is busy, not damaged.
+    lock = RunLock(run_dir)
+    try:
+        if run_dir.is_dir() and not is_finished(run_dir):  # a finished run never changes: nothing to lock
+            if args.dry_run:
+                if lock.held_elsewhere():
+                    raise RunBusyError(f"run {str(run_dir)!r} is being trained by another process")
+            else:
+                lock.acquire()
+        return _train_locked(args, spec, run_dir, main_job, lock)
+    except RunBusyError as error:
+        print(f"sb3-kreg train: error: {error}", file=sys.stderr)
+        return EXIT_BUSY
+    finally:
+        lock.release()
+
+
+def _train_locked(args: argparse.Namespace, spec: RunSpec, run_dir: Path, main_job: str | None, lock: Any) -> int:
+    import torch as th
+
+    from sb3_kreg.runner import check_same_spec, is_finished, latest_checkpoint, prepare_run, train_run
+
+    check_same_spec(spec, run_dir, replace_plan=True)
     if args.resume and latest_checkpoint(run_dir) is None:
         raise ConfigError(f"--resume: run folder {str(run_dir)!r} has no checkpoint to resume from")
     if is_finished(run_dir):
@@ -317,7 +359,7 @@ def _train(args: argparse.Namespace) -> int:
         print(f"{run_dir} is already finished (it has a 'done' marker); nothing to do")
         return 0
     th.set_num_threads(args.threads)
-    prepared = prepare_run(spec, run_dir)
+    prepared = prepare_run(spec, run_dir, replace_plan=True)
     if args.dry_run:
         prepared.env.close()
         print(spec.to_yaml(), end="")
@@ -329,11 +371,7 @@ def _train(args: argparse.Namespace) -> int:
     if echo is not None:
         what = f"{spec.algo} on {spec.env}, seed {spec.seed}, {spec.hyperparams['n_timesteps']} steps"
         echo(f"[{name}] {main_job + ': ' if main_job else ''}{what} -> {run_dir}")
-    try:
-        result = train_run(prepared, name=name, echo=echo)
-    except RunBusyError as error:
-        print(f"sb3-kreg train: error: {error}", file=sys.stderr)
-        return EXIT_BUSY
+    result = train_run(prepared, name=name, echo=echo, lock=lock)
     if result.status in ("interrupted", "non_finite"):
         print(result.message, file=sys.stderr)
         return result.exit_code
@@ -364,6 +402,8 @@ def _eval_settings(args: argparse.Namespace, model: Path) -> dict[str, Any]:
     env_kwargs = dict(hp.get("env_kwargs", {})) if args.env is None else {}
     env_kwargs.update(_assignments(args.env_kwargs, "--env_kwargs"))
     score = args.score or hp.get("score")
+    if args.score and ":" in args.score:  # typed on the command line: the user names their own module
+        trust_modules([args.score.partition(":")[0]])
     if score is None:
         if "BipedalWalker" not in env:
             raise ConfigError(f"--score is needed for {env!r} (e.g. normalized_return with --score_kwargs)")
@@ -437,10 +477,15 @@ def _model_label(path: Path) -> str:
         arm = run_dir.parent.name
         sweep_file = run_dir.parent.parent / "sweep.yml"
         if sweep_file.is_file():
-            import yaml
+            from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
-            record = yaml.safe_load(sweep_file.read_text()) or {}
-            arm = str(((record.get("arms") or {}).get(arm) or {}).get("label", arm))
+            try:
+                record = load_yaml_file(sweep_file) or {}
+            except YamlError as error:
+                raise ConfigError(str(error)) from None
+            arms = record.get("arms") if isinstance(record, dict) else None
+            entry = arms.get(arm) if isinstance(arms, dict) else None
+            arm = str(entry.get("label", arm)) if isinstance(entry, dict) else arm
         return f"{arm} ({run_dir.name})"
     if path.name == "model.zip" and path.parent.parent.name == "checkpoints":
         return f"{path.parent.parent.parent.name}/{path.parent.name}"
@@ -648,10 +693,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return EXIT_CONFIG
     try:
+        trust_modules(getattr(args, "trust_modules", []))
+    except ValueError as error:
+        print(f"sb3-kreg {args.command}: error: {error}", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
         return COMMANDS[args.command](args)
     except ConfigError as error:
         print(f"sb3-kreg {args.command}: error: {error}", file=sys.stderr)
         return EXIT_CONFIG
+    except OSError as error:
+        print(f"sb3-kreg {args.command}: error: {_os_error(error)}", file=sys.stderr)
+        return EXIT_IO
     except KeyboardInterrupt:
         print(f"sb3-kreg {args.command}: interrupted; run the same command again to resume", file=sys.stderr)
         return 130

@@ -48,6 +48,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import yaml
 
+from sb3_kreg.registry import check_registered
+from sb3_kreg.safe_yaml import YamlError, load_yaml_file, load_yaml_text
+
 if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
 
@@ -215,8 +218,8 @@ def parse_assignment(text: str, where: str = "--set") -> tuple[str, Any]:
         number = float(raw)
         return key, int(raw) if re.fullmatch(r"[+-]?\d+", raw) else number
     try:
-        value = yaml.safe_load(raw) if raw else ""
-    except yaml.YAMLError as error:
+        value = load_yaml_text(raw, f"{where} {key}") if raw else ""
+    except YamlError as error:
         raise ConfigError(f"{where} {key}: cannot read {raw!r} as YAML ({error})") from None
     return key, value
 
@@ -225,22 +228,15 @@ def parse_assignment(text: str, where: str = "--set") -> tuple[str, Any]:
 
 
 def load_yaml(path: Path) -> Any:
-    """Read a YAML file with the safe loader.
+    """Read a YAML file safely (bounded size, depth and aliases, no duplicate keys: :mod:`sb3_kreg.safe_yaml`).
 
     :param path: the file.
-    :raises ConfigError: if it is missing or not valid YAML (naming the line and column).
+    :raises ConfigError: if it is missing, not UTF-8 text or not valid YAML (naming the line and column).
     """
     try:
-        text = path.read_text()
-    except OSError as error:
-        raise ConfigError(f"cannot read {str(path)!r}: {error.strerror or error}") from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as error:
-        mark = getattr(error, "problem_mark", None)
-        problem = getattr(error, "problem", None) or str(error)
-        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}: invalid YAML{at}: {problem}") from None
+        return load_yaml_file(path)
+    except YamlError as error:
+        raise ConfigError(str(error)) from None
 
 
 def _suggest(key: str, valid: Sequence[str]) -> str:
@@ -529,7 +525,7 @@ RUN_KEYS: dict[str, Callable[[Any, str], Any]] = {
     "noise_std": _noise_std,
     "epoch_steps": _positive_int,
     "n_eval_episodes": _positive_int,
-    "eval_seed": _int,
+    "eval_seed": _non_negative_int,
     "score": _str,
     "score_kwargs": _dict,
     "eval_env_kwargs": _optional_dict,
@@ -688,15 +684,62 @@ def check_hyperparams(
             )
     if "demonstrator" in out:
         name = out["demonstrator"]
-        if name not in DEMONSTRATORS and ":" not in name:
-            raise ConfigError(
-                f"{where('demonstrator')}: unknown demonstrator {name!r}{_suggest(name, list(DEMONSTRATORS))} "
-                f"(expected one of {sorted(DEMONSTRATORS)} or 'module:attribute')"
-            )
+        try:
+            check_registered(name, DEMONSTRATORS, "demonstrator")
+        except ValueError as error:
+            raise ConfigError(f"{where('demonstrator')}: {error}{_suggest(name, list(DEMONSTRATORS))}") from None
     for key in ("learning_rate", "kreg_coef"):
         if isinstance(out.get(key), (int, float)) and not math.isfinite(out[key]):
             raise ConfigError(f"{where(key)}: expected a finite number, got {out[key]!r}")
+    _check_ranges(out, where)
     return dict(sorted(out.items()))
+
+
+def _in_range(value: Any, ok: Callable[[float], bool], allowed: str, where: str) -> None:
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and not (math.isfinite(value) and ok(value)):
+        raise ConfigError(f"{where}: expected {allowed}, got {value!r}")
+
+
+def _check_net_arch(value: Any, where: str) -> None:
+    layers = value if isinstance(value, list) else None
+    if isinstance(value, dict):
+        for key, sizes in value.items():
+            _check_net_arch(sizes, f"{where}.{key}")
+        return
+    if layers is None:
+        raise ConfigError(f"{where}: expected a list of layer sizes (ints >= 1) or a dict of them, got {value!r}")
+    for size in layers:
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise ConfigError(f"{where}: layer sizes must be ints >= 1, got {size!r} in {layers}")
+
+
+def _check_ranges(out: Mapping[str, Any], where: Callable[[str], str]) -> None:
+    """Refuse values of the right type that cannot train (a batch of 0, a discount above 1, ...)."""
+    limits: dict[str, tuple[Callable[[float], bool], str]] = {
+        "batch_size": (lambda v: v >= 1, "an int >= 1"),
+        "buffer_size": (lambda v: v >= 1, "an int >= 1"),
+        "learning_starts": (lambda v: v >= 0, "an int >= 0"),
+        "gamma": (lambda v: 0 <= v <= 1, "a float in [0, 1]"),
+        "tau": (lambda v: 0 < v <= 1, "a float in (0, 1]"),
+        "huber_delta": (lambda v: v > 0, "a finite float > 0"),
+        "learning_rate": (lambda v: v > 0, "a finite float > 0"),
+        "gradient_steps": (lambda v: v >= 1 or v == -1, "an int >= 1, or -1 (as many as env steps)"),
+        "policy_delay": (lambda v: v >= 1, "an int >= 1"),
+        "target_policy_noise": (lambda v: v >= 0, "a finite float >= 0"),
+        "target_noise_clip": (lambda v: v >= 0, "a finite float >= 0"),
+    }
+    for key, (ok, allowed) in limits.items():
+        if key in out:
+            _in_range(out[key], ok, allowed, where(key))
+    train_freq = out.get("train_freq")
+    if train_freq is not None:
+        frequency = train_freq[0] if isinstance(train_freq, list) else train_freq
+        _in_range(frequency, lambda v: v >= 1, "a train frequency >= 1", where("train_freq"))
+        if isinstance(train_freq, list) and train_freq[1] not in ("step", "episode"):
+            raise ConfigError(f"{where('train_freq')}: the unit must be 'step' or 'episode', got {train_freq[1]!r}")
+    policy_kwargs = out.get("policy_kwargs")
+    if isinstance(policy_kwargs, dict) and "net_arch" in policy_kwargs:
+        _check_net_arch(policy_kwargs["net_arch"], f"{where('policy_kwargs')}: net_arch")
 
 
 # --- the resolved config of one run -------------------------------------------------------------------

@@ -21,7 +21,6 @@ Example:
 from __future__ import annotations
 
 import contextlib
-import importlib
 import math
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -31,6 +30,7 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_kreg.envs.bipedal import BIPEDAL_GOAL_X
+from sb3_kreg.registry import import_registered
 
 __all__ = [
     "SCORES",
@@ -165,7 +165,8 @@ def make_score(score: str | ScoreFn = "bipedal", score_kwargs: Mapping[str, Any]
     """Build a score function.
 
     :param score: a name in :data:`SCORES`, a ``"package.module:attribute"`` path to a score function or to
-        a factory (class) of one, or a score function itself.
+        a factory (class) of one (only of a trusted module, see :mod:`sb3_kreg.registry`), or a score
+        function itself.
     :param score_kwargs: keyword arguments for the named factory (e.g. ``{"low": -1600, "high": -150}``).
         With a path, the attribute is called with them when given; a class is instantiated without them
         otherwise, and a plain function is used as it is.
@@ -180,10 +181,8 @@ def make_score(score: str | ScoreFn = "bipedal", score_kwargs: Mapping[str, Any]
         raise TypeError(f"score must be a name, a 'module:attribute' path or a callable, got {score!r}")
     if score in SCORES:
         return SCORES[score](**kwargs)
-    if ":" not in score:
-        raise ValueError(f"unknown score {score!r}: expected one of {sorted(SCORES)} or 'module:attribute'")
-    module_name, _, attribute = score.partition(":")
-    target = getattr(importlib.import_module(module_name), attribute)
+    registered = {name: f"{factory.__module__}:{factory.__qualname__}" for name, factory in SCORES.items()}
+    target = import_registered(score, registered, "score")
     if kwargs or isinstance(target, type):
         target = target(**kwargs)
     if not callable(target):

@@ -46,20 +46,25 @@ from typing import Any, TextIO
 
 import gymnasium as gym
 import numpy as np
-import yaml
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_kreg.callbacks import ScoreCallback
 from sb3_kreg.common.atomic import atomic_write, atomic_write_text, fsync_dir
-from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, _import, algo_class, model_kwargs
+from sb3_kreg.common.errors import NonFiniteError
+from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, algo_class, model_kwargs
+from sb3_kreg.registry import import_registered
+from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
 __all__ = [
     "CHECKPOINTS",
     "Checkpoint",
+    "DamagedCheckpointError",
     "RunBusyError",
     "RunLock",
     "RunResult",
+    "check_buffer_memory",
+    "check_run_folder",
     "detect_algo",
     "is_finished",
     "latest_checkpoint",
@@ -84,6 +89,10 @@ BEST_PENDING = ".best.pending.json"
 
 class RunBusyError(RuntimeError):
     """Another process holds the run folder's lock."""
+
+
+class DamagedCheckpointError(ConfigError):
+    """A checkpoint of a run folder is damaged (a file missing, truncated or garbled); nothing was changed."""
 
 
 #: The exit status of ``sb3-kreg train`` when another process holds the run's lock (``EX_TEMPFAIL``).
@@ -127,30 +136,73 @@ def _checkpoint_name(epoch: int) -> str:
     return f"epoch-{epoch:06d}"
 
 
-def latest_checkpoint(run_dir: Path) -> Checkpoint | None:
-    """The newest complete checkpoint of a run folder, ``None`` if there is none.
+def _read_checkpoint(path: Path) -> Checkpoint:
+    """The checkpoint in ``path``, checked for what a resume needs; raises ``ValueError`` saying what is wrong."""
+    import zipfile
 
-    Temporary folders of a checkpoint being written (``.epoch-*``) are ignored.
+    state_file = path / "state.json"
+    if not state_file.is_file():
+        raise ValueError("it has no state.json")
+    try:
+        state = json.loads(state_file.read_text())
+        if not isinstance(state, dict):
+            raise TypeError(f"a JSON {type(state).__name__}, not an object")
+        train_time = state.get("train_time_s")
+        checkpoint = Checkpoint(
+            path,
+            int(state["epoch"]),
+            int(state["num_timesteps"]),
+            int(state["replay_buffer_size"]),
+            None if train_time is None else float(train_time),
+        )
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as error:
+        raise ValueError(f"its state.json is unreadable ({type(error).__name__}: {error})") from None
+    if not checkpoint.model.is_file() or checkpoint.model.stat().st_size == 0:
+        raise ValueError("its model.zip is missing or empty")
+    try:
+        with zipfile.ZipFile(checkpoint.model) as archive:
+            missing = {"data", "policy.pth"} - set(archive.namelist())
+            damaged = archive.testzip()
+    except (OSError, zipfile.BadZipFile, ValueError, EOFError) as error:
+        raise ValueError(f"its model.zip is not a readable zip ({error})") from None
+    if missing or damaged is not None:
+        what = f"lacks {sorted(missing)}" if missing else f"has a damaged entry {damaged!r}"
+        raise ValueError(f"its model.zip {what}")
+    return checkpoint
+
+
+def latest_checkpoint(run_dir: Path) -> Checkpoint | None:
+    """The newest checkpoint of a run folder, ``None`` if there is none.
+
+    Temporary folders of a checkpoint being written (``.epoch-*``) are ignored. A damaged newest checkpoint
+    is never taken for "no checkpoint" (which would start the run afresh and delete its training).
 
     :param run_dir: the run folder.
+    :raises DamagedCheckpointError: if the newest checkpoint is damaged, naming it, what is wrong, and
+        whether an earlier intact one is there to resume from.
     """
     folder = run_dir / CHECKPOINTS
     if not folder.is_dir():
         return None
-    for path in sorted(folder.glob("epoch-*"), reverse=True):
-        try:
-            state = json.loads((path / "state.json").read_text())
-            train_time = state.get("train_time_s")
-            return Checkpoint(
-                path,
-                int(state["epoch"]),
-                int(state["num_timesteps"]),
-                int(state["replay_buffer_size"]),
-                None if train_time is None else float(train_time),
-            )
-        except (OSError, ValueError, KeyError, TypeError):
-            continue  # not a checkpoint this code wrote
-    return None
+    paths = sorted(path for path in folder.glob("epoch-*") if path.is_dir())
+    if not paths:
+        return None
+    try:
+        return _read_checkpoint(paths[-1])
+    except ValueError as error:
+        problem = str(error)
+    earlier = None
+    for path in reversed(paths[:-1]):
+        with contextlib.suppress(ValueError):
+            earlier = _read_checkpoint(path)
+            break
+    hint = (
+        f"the earlier checkpoint {earlier.path} (epoch {earlier.epoch}) is intact: move the damaged one out of "
+        f"{folder} to resume from it"
+        if earlier is not None
+        else "no intact checkpoint is left: restore the folder from a backup, or delete the run folder to start again"
+    )
+    raise DamagedCheckpointError(f"checkpoint {paths[-1]} is damaged: {problem}; nothing was changed; {hint}")
 
 
 def _write_synced(path: Path, write: Callable[[Any], object]) -> None:
@@ -219,6 +271,34 @@ def _clean_checkpoints(run_dir: Path, keep: Checkpoint | None) -> None:
                 path.unlink(missing_ok=True)
 
 
+#: What a run folder may hold before its ``config.yml`` exists (the lock, a sweep's log of a run it starts).
+_OWN_BEFORE_CONFIG = frozenset({".lock", "train.log"})
+
+
+def check_run_folder(run_dir: Path) -> None:
+    """Refuse a folder that exists and holds something other than a run of this package.
+
+    A run folder is new, empty, or has a ``config.yml``. Anything else (a folder of the user's own files) is
+    refused without touching it: a fresh start deletes ``tb/``, ``checkpoints/`` and the score files.
+
+    :param run_dir: the run folder.
+    :raises ConfigError: naming the folder and some of what it holds.
+    """
+    if not run_dir.exists():
+        return
+    if not run_dir.is_dir():
+        raise ConfigError(f"run folder {str(run_dir)!r} exists but is not a folder")
+    if (run_dir / CONFIG).is_file():
+        return
+    foreign = sorted(path.name for path in run_dir.iterdir() if path.name not in _OWN_BEFORE_CONFIG)
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise ConfigError(
+            f"run folder {str(run_dir)!r} is not empty and holds no sb3-kreg run (no {CONFIG}; it holds {shown}): "
+            "choose a new or empty folder; nothing in it was touched"
+        )
+
+
 def is_finished(run_dir: Path) -> bool:
     """Whether a run folder holds a finished run (its ``done`` marker).
 
@@ -268,17 +348,79 @@ class RunLock:
             self._file.close()
             self._file = None
 
+    @property
+    def held(self) -> bool:
+        """Whether this object holds the lock."""
+        return self._file is not None
+
+    def held_elsewhere(self) -> bool:
+        """Whether another process holds the lock now (checked by taking and releasing it; the folder must exist)."""
+        if self.held:
+            return False
+        try:
+            self.acquire()
+        except RunBusyError:
+            return True
+        self.release()
+        return False
+
 
 # --- building the pieces ------------------------------------------------------------------------------
 
 
-def _make_env(env_id: str, kwargs: dict[str, Any], what: str) -> gym.Env:
+def _make_env(env_id: str, kwargs: dict[str, Any], what: str, check: bool = False) -> gym.Env:
+    """Make an env; with ``check``, also reset it and take one step, so that settings the env only rejects
+    when it runs (a mass that overflows the physics engine, say) are refused before anything is written."""
     import sb3_kreg.envs  # noqa: F401  (registers the sb3_kreg/ ids)
 
     try:
-        return gym.make(env_id, **kwargs)
+        env = gym.make(env_id, **kwargs)
     except (TypeError, ValueError, gym.error.Error) as error:
         raise ConfigError(f"{what}: cannot make {env_id!r} with env_kwargs {kwargs}: {error}") from None
+    if check:
+        try:
+            env.reset(seed=0)
+            env.step(env.action_space.sample())
+            env.reset(seed=0)
+        except Exception as error:  # whatever the env raises: it cannot run with these settings
+            env.close()
+            raise ConfigError(
+                f"{what}: {env_id!r} with env_kwargs {kwargs} fails when it runs ({type(error).__name__}: {error})"
+            ) from None
+    return env
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (Linux: ``MemAvailable``), ``None`` if unknown."""
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    with contextlib.suppress(AttributeError, ValueError, OSError):
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    return None
+
+
+def check_buffer_memory(spec: RunSpec, env: gym.Env) -> None:
+    """Refuse a ``buffer_size`` whose replay buffer would not fit in the memory available.
+
+    :param spec: the run's config.
+    :param env: its env (for the sizes of an observation and an action).
+    :raises ConfigError: saying how much the buffer needs and how much is available.
+    """
+    size = spec.hyperparams.get("buffer_size", 1_000_000)
+    obs_space, action_space = env.observation_space, env.action_space
+    if not isinstance(size, int) or obs_space.shape is None or action_space.shape is None:
+        return
+    obs_bytes = int(np.prod(obs_space.shape)) * np.dtype(obs_space.dtype or np.float32).itemsize
+    action_bytes = int(np.prod(action_space.shape)) * np.dtype(action_space.dtype or np.float32).itemsize
+    needed = size * (2 * obs_bytes + action_bytes + 3 * 4)  # obs, next obs, action, reward, done, timeout
+    available = _available_memory()
+    if available is not None and needed > available:
+        raise ConfigError(
+            f"buffer_size: {size} transitions of {spec.env!r} need {needed / 2**30:.1f} GiB of memory for the "
+            f"replay buffer, but {available / 2**30:.1f} GiB is available: lower buffer_size"
+        )
 
 
 def _eval_env_kwargs(spec: RunSpec) -> dict[str, Any]:
@@ -299,9 +441,8 @@ def _make_model(spec: RunSpec, env: gym.Env, tensorboard_log: str) -> BaseAlgori
 
 
 def _make_demonstrator(name: str) -> Any:
-    target = DEMONSTRATORS.get(name, name)
     try:
-        factory = _import(target)
+        factory = import_registered(name, DEMONSTRATORS, "demonstrator")
     except (ImportError, AttributeError, ValueError) as error:
         raise ConfigError(f"demonstrator {name!r} cannot be imported: {error}") from None
     controller = factory() if isinstance(factory, type) else factory
@@ -369,8 +510,8 @@ def read_run_config(model_or_run: Path) -> dict[str, Any] | None:
     for folder in folders:
         config = folder / CONFIG
         if config.is_file():
-            with contextlib.suppress(OSError, yaml.YAMLError):
-                data = yaml.safe_load(config.read_text())
+            with contextlib.suppress(YamlError):
+                data = load_yaml_file(config)
                 if isinstance(data, dict) and isinstance(data.get("hyperparams"), dict) and "env" in data:
                     return data
     return None
@@ -447,7 +588,12 @@ def run_started(run_dir: Path) -> bool:
 
     :param run_dir: the run folder.
     """
-    return is_finished(run_dir) or latest_checkpoint(run_dir) is not None or (run_dir / SCORES).is_file()
+    if is_finished(run_dir) or (run_dir / SCORES).is_file():
+        return True
+    try:
+        return latest_checkpoint(run_dir) is not None
+    except DamagedCheckpointError:
+        return True  # a damaged checkpoint is still training to lose
 
 
 def check_same_spec(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> None:
@@ -478,10 +624,16 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
     :param replace_plan: see :func:`check_same_spec`
     :raises ConfigError: on the first problem.
     """
+    check_run_folder(run_dir)
     check_same_spec(spec, run_dir, replace_plan)
-    env = _make_env(spec.env, spec.hyperparams["env_kwargs"], "env")
-    _make_env(spec.env, _eval_env_kwargs(spec), "evaluation env").close()
-    checkpoint = latest_checkpoint(run_dir) if not is_finished(run_dir) else None
+    env = _make_env(spec.env, spec.hyperparams["env_kwargs"], "env", check=True)
+    _make_env(spec.env, _eval_env_kwargs(spec), "evaluation env", check=True).close()
+    try:
+        check_buffer_memory(spec, env)
+        checkpoint = latest_checkpoint(run_dir) if not is_finished(run_dir) else None
+    except ConfigError:
+        env.close()
+        raise
     tensorboard_log = str(run_dir / "tb")
     model = _make_model(spec, env, tensorboard_log)
     if checkpoint is not None:
@@ -493,9 +645,9 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
                 checkpoint.model, env=env, device=model.device, tensorboard_log=tensorboard_log, verbose=0
             )
         except Exception as error:  # a checkpoint this code did not write, or a damaged disk
-            raise ConfigError(
-                f"checkpoint {checkpoint.path} cannot be loaded ({type(error).__name__}: {error}); delete the run "
-                "folder to start again"
+            raise DamagedCheckpointError(
+                f"checkpoint {checkpoint.model} cannot be loaded ({type(error).__name__}: {error}); nothing was "
+                "changed; restore it from a backup, or delete the run folder to start again"
             ) from None
     demonstrator = None
     if spec.hyperparams["demonstrations"] > 0 and checkpoint is None:
@@ -674,7 +826,12 @@ def _resume_seed(seed: int, epoch: int) -> int:
     return int(np.random.SeedSequence([seed, epoch]).generate_state(1)[0])
 
 
-def train_run(prepared: PreparedRun, name: str | None = None, echo: Callable[[str], None] | None = print) -> RunResult:
+def train_run(
+    prepared: PreparedRun,
+    name: str | None = None,
+    echo: Callable[[str], None] | None = print,
+    lock: RunLock | None = None,
+) -> RunResult:
     """Write the run folder and train (or resume) to the end of the budget.
 
     Ctrl-C stops the run (status ``interrupted``); a ``FloatingPointError`` from training (e.g.
@@ -684,26 +841,41 @@ def train_run(prepared: PreparedRun, name: str | None = None, echo: Callable[[st
     :param prepared: from :func:`prepare_run`.
     :param name: the run's name in progress lines (default: the folder's name).
     :param echo: where progress lines go (``None``: nowhere).
+    :param lock: the run's lock, if the caller took it before :func:`prepare_run` read the checkpoints (it is
+        released here); ``None``: taken here.
     """
     spec, run_dir, model = prepared.spec, prepared.run_dir, prepared.model
     name = name or run_dir.name
     say = echo or (lambda _line: None)
     run_dir.mkdir(parents=True, exist_ok=True)
-    lock = RunLock(run_dir)
-    lock.acquire()
+    if lock is None or not lock.held:
+        lock = RunLock(run_dir)
+        lock.acquire()
     try:
         if is_finished(run_dir):
             return RunResult("already_finished", run_dir, _epochs(run_dir), spec.hyperparams["n_timesteps"])
         checkpoint = latest_checkpoint(run_dir)
         if (checkpoint and checkpoint.path) != (prepared.checkpoint and prepared.checkpoint.path):
             raise RunBusyError(f"run {str(run_dir)!r} changed while it was being prepared; start it again")
+        if checkpoint is not None:
+            # Read before anything changes: a damaged buffer stops the resume with the folder as it was.
+            try:
+                model.load_replay_buffer(checkpoint.replay_buffer)  # type: ignore[attr-defined]
+            except Exception as error:  # truncated, garbled or missing: pickle and numpy raise many kinds
+                raise DamagedCheckpointError(
+                    f"checkpoint {checkpoint.path} cannot be resumed: its replay buffer "
+                    f"{checkpoint.replay_buffer.name} is damaged ({type(error).__name__}: {error}); nothing was "
+                    "changed; restore it from a backup, or delete the run folder to start again"
+                ) from None
         _clean_checkpoints(run_dir, checkpoint)
         if checkpoint is None:
             for stale in (SCORES, FINAL_MODEL, BEST_MODEL, BEST, BEST_PENDING_MODEL, BEST_PENDING):
                 (run_dir / stale).unlink(missing_ok=True)
             shutil.rmtree(run_dir / "tb", ignore_errors=True)
-            if not (run_dir / CONFIG).is_file():
-                atomic_write_text(run_dir / CONFIG, spec.to_yaml())
+            config_text = spec.to_yaml()
+            config = run_dir / CONFIG
+            if not config.is_file() or config.read_text() != config_text:
+                atomic_write_text(config, config_text)
             if prepared.demonstrator is not None:
                 from sb3_kreg.demonstrations import fill_model_replay_buffer
 
@@ -718,7 +890,6 @@ def train_run(prepared: PreparedRun, name: str | None = None, echo: Callable[[st
         else:
             _truncate_scores(run_dir, checkpoint.epoch)
             promote_best(run_dir, checkpoint.epoch)
-            model.load_replay_buffer(checkpoint.replay_buffer)  # type: ignore[attr-defined]
             model.set_random_seed(_resume_seed(spec.seed, checkpoint.epoch))
             say(
                 f"[{name}] resuming after epoch {checkpoint.epoch} (step {checkpoint.num_timesteps}, "
@@ -760,10 +931,12 @@ def _learn(prepared: PreparedRun, checkpoint: Checkpoint | None, name: str, echo
     except FloatingPointError as error:
         last = epoch_end.last_checkpoint or checkpoint
         where = f"{last.path} (epoch {last.epoch}, step {last.num_timesteps})" if last else "none (no epoch finished)"
+        advice = "Change the settings (e.g. a smaller learning_rate) in a new run folder, or resume this one"
+        if not isinstance(error, NonFiniteError):  # not the training: the evaluation env or the score
+            advice = "Fix the evaluation env or score, then resume"
         message = (
             f"[{name}] training stopped: {type(error).__name__}: {error}. The last good checkpoint is {where}; "
-            "it is kept. Change the settings (e.g. a smaller learning_rate) in a new run folder, or resume this "
-            f"one with: sb3-kreg train --run_dir {run_dir}"
+            f"it is kept. {advice} with: sb3-kreg train --run_dir {run_dir}"
         )
         return RunResult("non_finite", run_dir, _epochs(run_dir), int(model.num_timesteps), message)
 

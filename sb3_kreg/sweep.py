@@ -41,6 +41,7 @@ import yaml
 
 from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.config import ConfigError, Experiment, RunSpec
+from sb3_kreg.registry import trusted_modules
 from sb3_kreg.runner import (
     CONFIG,
     EXIT_BUSY,
@@ -55,6 +56,7 @@ from sb3_kreg.runner import (
     read_run_config,
     run_started,
 )
+from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
 __all__ = ["SWEEP_FILE", "SweepRun", "plan_sweep", "run_sweep", "sweep_robustness", "write_sweep_files"]
 
@@ -144,8 +146,9 @@ def _sweep_record(experiment: Experiment, preset: str, runs: Sequence[SweepRun],
     previous: dict[str, Any] = {}
     sweep_file = root / SWEEP_FILE
     if sweep_file.is_file():
-        with contextlib.suppress(yaml.YAMLError, OSError):
-            previous = yaml.safe_load(sweep_file.read_text()) or {}
+        with contextlib.suppress(YamlError):
+            loaded = load_yaml_file(sweep_file)
+            previous = loaded if isinstance(loaded, dict) else {}
     if previous and (previous.get("experiment"), previous.get("preset")) != (experiment.name, preset):
         raise ConfigError(
             f"{root} holds the sweep {previous.get('experiment')!r} (preset {previous.get('preset')!r}), "
@@ -342,22 +345,24 @@ def _report(run: SweepRun, code: int, n_done: int, n_total: int, echo: Echo) -> 
         echo(f"[sweep] FAILED {run.name} (exit {code}, {n_done}/{n_total}): {_tail(run.run_dir / 'train.log')}")
 
 
-def ray_train(run_dir: str, name: str) -> int:
+def ray_train(run_dir: str, name: str, trust: Sequence[str] = ()) -> int:
     """The Ray task of a run: ``sb3-kreg train --run_dir <run_dir>`` in the worker, with one torch thread
     and its output appended to the run's ``train.log``, as with the local backend.
 
     :param run_dir: the run folder (its ``config.yml`` is written by the sweep).
     :param name: the run's name in progress lines.
+    :param trust: the modules the sweep's command line trusts (``--trust-module``; a worker does not inherit them).
     :return: the exit status.
     """
     from sb3_kreg.cli import main
 
+    trust_args = [f"--trust-module={module}" for module in trust]
     with (
         open(Path(run_dir) / "train.log", "a", buffering=1) as log,
         contextlib.redirect_stdout(log),
         contextlib.redirect_stderr(log),
     ):
-        return main(["train", "--run_dir", run_dir, "--threads", "1", "--name", name])
+        return main(["train", "--run_dir", run_dir, "--threads", "1", "--name", name, *trust_args])
 
 
 def _run_ray(runs: Sequence[SweepRun], jobs: int, address: str | None, echo: Echo) -> list[_Outcome]:
@@ -377,7 +382,7 @@ def _run_ray(runs: Sequence[SweepRun], jobs: int, address: str | None, echo: Ech
     refs = {}
     for run in runs:
         relay.start(run)
-        refs[task.remote(str(run.run_dir.resolve()), run.name)] = run
+        refs[task.remote(str(run.run_dir.resolve()), run.name, trusted_modules())] = run  # type: ignore[call-arg]
         echo(f"[sweep] submitted {run.name} to Ray")
     outcomes: list[_Outcome] = []
     try:
@@ -610,8 +615,11 @@ def sweep_robustness(root: Path, echo: Echo | None = print, jobs: int = 1) -> Pa
     :param jobs: models scored at once (see :func:`robustness_rows`).
     :return: the CSV, or ``None`` when the sweep has no robustness section or no finished run.
     """
-    record = yaml.safe_load((root / SWEEP_FILE).read_text()) or {}
-    settings = record.get("robustness")
+    try:
+        record = load_yaml_file(root / SWEEP_FILE) or {}
+    except YamlError as error:
+        raise ConfigError(str(error)) from None
+    settings = record.get("robustness") if isinstance(record, dict) else None
     if not settings:
         return None
     rule = settings.get("select", "asymptotic")

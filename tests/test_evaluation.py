@@ -65,10 +65,16 @@ def _own_score(episode):
     return {"score": 1.0 if episode.length > 3 else 0.0, "long": float(episode.length)}
 
 
-def test_make_score_by_name_path_and_callable():
+def test_make_score_by_name_path_and_callable(monkeypatch):
+    from sb3_kreg.registry import TRUST_ENV, trust_modules
+
+    monkeypatch.delenv(TRUST_ENV, raising=False)
     assert isinstance(make_score("bipedal"), BipedalScore)
     assert isinstance(make_score("normalized_return", PENDULUM_SCORE), NormalizedReturnScore)
     assert make_score(_own_score) is _own_score
+    with pytest.raises(ValueError, match=f"not trusted.*--trust-module {__name__}"):
+        make_score(f"{__name__}:_own_score")  # a path names code: only of a trusted module
+    trust_modules([__name__])
     assert make_score(f"{__name__}:_own_score") is _own_score
     assert isinstance(make_score("sb3_kreg.evaluation:NormalizedReturnScore", PENDULUM_SCORE), NormalizedReturnScore)
     with pytest.raises(ValueError, match="unknown score 'nope'"):

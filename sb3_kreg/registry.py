@@ -1,0 +1,87 @@
+"""What a config file may name: registered names, and modules the user trusts on the command line.
+
+A hyperparameter or experiment file (or a run's ``config.yml``) can name a score function or a demonstrator.
+Such a name is looked up in a registry of this package's own (``bipedal``, ``bipedal_heuristic``, ...). A
+``"module:attribute"`` path is imported only when its top-level module was trusted explicitly: by
+``--trust-module NAME`` on the command line, or :func:`trust_modules` in Python. Anything else is refused
+before it is imported, so a config from someone else cannot run code (``subprocess:Popen``, ``os:system``).
+
+Trusted modules are also handed to child processes (a sweep's local runs) through the environment
+variable :data:`TRUST_ENV`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+__all__ = ["TRUST_ENV", "check_registered", "import_registered", "trust_modules", "trusted_modules"]
+
+#: Environment variable holding the trusted top-level modules, comma-separated.
+TRUST_ENV = "SB3_KREG_TRUST_MODULES"
+
+
+def _valid_module(name: str) -> bool:
+    return bool(name) and all(part.isidentifier() for part in name.split("."))
+
+
+def trusted_modules() -> tuple[str, ...]:
+    """The top-level modules whose ``module:attribute`` paths a config may name."""
+    raw = os.environ.get(TRUST_ENV, "")
+    return tuple(sorted({name.strip() for name in raw.split(",") if _valid_module(name.strip())}))
+
+
+def trust_modules(names: Iterable[str]) -> None:
+    """Trust more top-level modules for this process and the processes it starts.
+
+    :param names: module names, e.g. ``["my_scores"]``; a dotted name trusts its top-level package.
+    :raises ValueError: for a name that is not a Python module name.
+    """
+    names = list(names)
+    for name in names:
+        if not isinstance(name, str) or not _valid_module(name):
+            raise ValueError(f"--trust-module: expected a Python module name, got {name!r}")
+    tops = set(trusted_modules()) | {name.split(".")[0] for name in names}
+    os.environ[TRUST_ENV] = ",".join(sorted(tops))
+
+
+def import_registered(value: str, registry: Mapping[str, str], what: str) -> Any:
+    """The object a config names: a registered name, or a ``module:attribute`` path of a trusted module.
+
+    :param value: the config's value.
+    :param registry: names to ``module:attribute`` paths of this package.
+    :param what: what it is, for errors (``"score"``, ``"demonstrator"``).
+    :raises ValueError: for an unknown name, or a path whose module is not trusted (nothing is imported).
+    :raises ImportError: if a trusted path cannot be imported (or has no such attribute).
+    """
+    check_registered(value, registry, what)
+    path = registry.get(value, value)
+    module_name, _, attribute = path.partition(":")
+    module = importlib.import_module(module_name)
+    try:
+        return getattr(module, attribute)
+    except AttributeError:
+        raise ImportError(f"{what} {value!r}: module {module_name!r} has no attribute {attribute!r}") from None
+
+
+def check_registered(value: str, registry: Mapping[str, str], what: str) -> None:
+    """Check what :func:`import_registered` would do, without importing anything.
+
+    :param value: the config's value.
+    :param registry: names to ``module:attribute`` paths of this package.
+    :param what: what it is, for errors.
+    :raises ValueError: for an unknown name, or a path whose module is not trusted.
+    """
+    if value in registry or value in registry.values():
+        return
+    if ":" not in value:
+        raise ValueError(f"unknown {what} {value!r}: expected one of {sorted(registry)} or 'module:attribute'")
+    top = value.partition(":")[0].split(".")[0]
+    if top not in trusted_modules():
+        raise ValueError(
+            f"{what} {value!r} names module {value.partition(':')[0]!r}, which is not trusted: a config may name "
+            f"the registered {what}s {sorted(registry)}, or a 'module:attribute' of your own module if you trust "
+            f"it on the command line (--trust-module {top})"
+        )

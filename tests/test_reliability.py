@@ -1,0 +1,405 @@
+"""Run folders are never destroyed by a command that did not say so; configs cannot run code or exhaust
+memory; values that cannot train are refused before anything is written (exit 2, one line)."""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import pytest
+import yaml
+from _tiny import PENDULUM, TINY, files_under, score_rows, write_tiny_experiment, write_tiny_hyperparams
+
+import sb3_kreg.runner as runner_module
+from sb3_kreg.cli import main
+from sb3_kreg.config import ConfigError, load_yaml, parse_assignment
+from sb3_kreg.registry import TRUST_ENV
+from sb3_kreg.runner import EXIT_BUSY, RunLock, latest_checkpoint, load_model, write_checkpoint
+from sb3_kreg.safe_yaml import MAX_DEPTH, YamlError, load_yaml_text
+
+
+def _train(tmp_path: Path, run_dir: Path, *extra: str, **overrides: Any) -> int:
+    hyperparams = str(write_tiny_hyperparams(tmp_path, **overrides))
+    return main(["train", "--env", PENDULUM, "--hyperparams", hyperparams, "--run_dir", str(run_dir), *extra])
+
+
+def _snapshot(folder: Path) -> dict[str, str]:
+    """Every file below ``folder`` (but the lock) with a hash of its content."""
+    return {
+        str(path.relative_to(folder)): hashlib.sha256(path.read_bytes()).hexdigest()
+        for path in files_under(folder)
+        if path.name != ".lock"
+    }
+
+
+def _one_error_line(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+@pytest.fixture(autouse=True)
+def _no_trusted_modules(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(TRUST_ENV, raising=False)
+
+
+# --- data loss ----------------------------------------------------------------------------------------
+
+
+def test_train_refuses_a_folder_of_user_files_and_touches_nothing(tmp_path, capsys):
+    run_dir = tmp_path / "mine"
+    for name, text in {
+        "notes.txt": "my notes",
+        "scores.csv": "epoch,score_mean\n1,0.9\n",
+        "tb/events.out.tfevents.1": "events",
+        "checkpoints/epoch-000001/state.json": "{}",
+        "final_model.zip": "not ours",
+        "best.json": "{}",
+    }.items():
+        (run_dir / name).parent.mkdir(parents=True, exist_ok=True)
+        (run_dir / name).write_text(text)
+    before = _snapshot(run_dir)
+    assert _train(tmp_path, run_dir, "--quiet") == 2
+    line = _one_error_line(capsys)
+    assert str(run_dir) in line and "holds no sb3-kreg run" in line and "notes.txt" in line
+    assert _snapshot(run_dir) == before
+    assert not (run_dir / ".lock").exists()
+
+
+def test_train_accepts_an_empty_existing_folder(tmp_path):
+    run_dir = tmp_path / "empty"
+    run_dir.mkdir()
+    assert _train(tmp_path, run_dir, "--quiet", n_timesteps=200) == 0
+    assert (run_dir / "done").is_file()
+
+
+@pytest.fixture(scope="module")
+def resumable(tmp_path_factory):
+    """A run folder with scores and a complete checkpoint after its last epoch, and no ``done``: resumable."""
+    tmp_path = tmp_path_factory.mktemp("resumable")
+    run_dir = tmp_path / "run"
+    hyperparams = str(write_tiny_hyperparams(tmp_path))
+    assert main(["train", "--env", PENDULUM, "--hyperparams", hyperparams, "--run_dir", str(run_dir), "--quiet"]) == 0
+    env = gym.make(PENDULUM)
+    model = load_model(run_dir / "final_model.zip", env=env)
+    model.replay_buffer.add(  # type: ignore[union-attr]
+        *[env.observation_space.sample()[None]] * 2, env.action_space.sample()[None], [0.0], [False], [{}]
+    )
+    write_checkpoint(model, run_dir, epoch=3)
+    (run_dir / "done").unlink()
+    return run_dir
+
+
+@pytest.fixture
+def run_copy(resumable, tmp_path):
+    import shutil
+
+    copy = tmp_path / "run"
+    shutil.copytree(resumable, copy)
+    (copy / ".lock").unlink(missing_ok=True)
+    return copy
+
+
+def _checkpoint_dir(run_dir: Path) -> Path:
+    return next((run_dir / "checkpoints").glob("epoch-*"))
+
+
+def test_intact_checkpoint_resumes(run_copy):
+    assert latest_checkpoint(run_copy) is not None
+    assert main(["train", "--run_dir", str(run_copy), "--quiet"]) == 0
+    assert (run_copy / "done").is_file()
+
+
+@pytest.mark.parametrize(
+    ("damage", "expected"),
+    [
+        (lambda cp: (cp / "state.json").write_text("{garbled"), "its state.json is unreadable"),
+        (lambda cp: (cp / "state.json").write_text("[1, 2]"), "its state.json is unreadable"),
+        (lambda cp: (cp / "state.json").unlink(), "it has no state.json"),
+        (lambda cp: (cp / "model.zip").write_bytes(b""), "model.zip is missing or empty"),
+        (
+            lambda cp: (cp / "model.zip").write_bytes((cp / "model.zip").read_bytes()[:300]),
+            "model.zip is not a readable zip",
+        ),
+        (
+            lambda cp: (cp / "replay_buffer.pkl").write_bytes((cp / "replay_buffer.pkl").read_bytes()[:200]),
+            "replay buffer replay_buffer.pkl is damaged",
+        ),
+    ],
+    ids=["garbled-state", "state-not-an-object", "missing-state", "empty-model", "truncated-model", "truncated-buffer"],
+)
+def test_damaged_checkpoint_is_reported_and_nothing_changes(run_copy, capsys, damage, expected):
+    damage(_checkpoint_dir(run_copy))
+    before = _snapshot(run_copy)
+    assert main(["train", "--run_dir", str(run_copy), "--quiet"]) == 2
+    line = _one_error_line(capsys)
+    assert expected in line and str(_checkpoint_dir(run_copy)) in line and "nothing was changed" in line
+    assert _snapshot(run_copy) == before  # scores, model, buffer: all kept
+
+
+def test_damaged_newest_checkpoint_names_the_intact_earlier_one(run_copy, capsys):
+    newest = _checkpoint_dir(run_copy)
+    earlier = newest.with_name("epoch-000002")
+    import shutil
+
+    shutil.copytree(newest, earlier)
+    (newest / "state.json").write_text("")
+    assert main(["train", "--run_dir", str(run_copy), "--quiet", "--dry_run"]) == 2
+    line = _one_error_line(capsys)
+    assert f"the earlier checkpoint {earlier} (epoch 3) is intact" in line
+
+
+def test_busy_run_is_busy_even_while_its_checkpoint_changes(run_copy, capsys):
+    """The lock is taken before the checkpoints are read: a damaged (half-replaced) checkpoint of a run
+    another process holds reads as busy (exit 75), not as damaged."""
+    (_checkpoint_dir(run_copy) / "state.json").unlink()
+    other = RunLock(run_copy)  # another open file: flock conflicts as with another process
+    other.acquire()
+    try:
+        assert main(["train", "--run_dir", str(run_copy), "--quiet"]) == EXIT_BUSY
+        assert "being trained by another process" in capsys.readouterr().err
+        assert main(["train", "--run_dir", str(run_copy), "--dry_run"]) == EXIT_BUSY
+    finally:
+        other.release()
+
+
+def test_unstarted_folder_takes_the_corrected_config(tmp_path, capsys):
+    """A run that failed before its first checkpoint or score has not started: the corrected command runs."""
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--quiet", n_timesteps=200) == 0
+    for name in ("done", "scores.csv", "final_model.zip", "best_model.zip", "best.json"):
+        (run_dir / name).unlink(missing_ok=True)
+    import shutil
+
+    shutil.rmtree(run_dir / "checkpoints")
+    assert _train(tmp_path, run_dir, "--quiet", n_timesteps=200, learning_rate=5.0e-4) == 0
+    assert yaml.safe_load((run_dir / "config.yml").read_text())["hyperparams"]["learning_rate"] == 5.0e-4
+    # A started run still refuses another config.
+    assert _train(tmp_path, run_dir, "--quiet", n_timesteps=200, learning_rate=1.0e-4) == 2
+    assert "holds a different config" in capsys.readouterr().err
+
+
+# --- code and resources from untrusted files ----------------------------------------------------------
+
+HOSTILE = {
+    "popen": {"score": "subprocess:Popen", "score_kwargs": {"args": "touch {marker}", "shell": True}},
+    "system": {"score": "os:system", "score_kwargs": {"command": "touch {marker}"}},
+    "demonstrator": {"demonstrations": 100, "demonstrator": "os:getcwd"},
+}
+
+
+def _hostile(name: str, marker: Path) -> dict[str, Any]:
+    entry = yaml.safe_load(yaml.safe_dump(HOSTILE[name]).replace("{marker}", str(marker)))
+    return entry
+
+
+@pytest.mark.parametrize("name", sorted(HOSTILE))
+def test_config_cannot_import_and_call_other_modules(tmp_path, capsys, name):
+    marker = tmp_path / "pwned"
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--dry_run", **_hostile(name, marker)) == 2
+    line = _one_error_line(capsys)
+    assert "not trusted" in line and "--trust-module" in line
+    assert not marker.exists() and not run_dir.exists()
+
+
+def test_sweep_list_cannot_run_code_from_an_experiment_file(tmp_path, capsys):
+    from _tiny import write_pendulum_prior
+
+    marker = tmp_path / "pwned"
+    prior = write_pendulum_prior(tmp_path)
+    experiment = write_tiny_experiment(tmp_path, prior)
+    data = yaml.safe_load(experiment.read_text())
+    data["hyperparams"].update(_hostile("popen", marker))
+    experiment.write_text(yaml.safe_dump(data, allow_unicode=True))
+    assert main(["sweep", str(experiment), "--root", str(tmp_path / "sweep"), "--list"]) == 2
+    assert "not trusted" in capsys.readouterr().err
+    assert not marker.exists() and not (tmp_path / "sweep").exists()
+
+
+def test_trusted_module_is_imported_when_named_on_the_command_line(tmp_path, monkeypatch, capsys):
+    module = tmp_path / "my_scores.py"
+    module.write_text(
+        "def half(summary):\n    return {'score': 0.5}\n"  # a user's own score function
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--dry_run", score="my_scores:half", score_kwargs={}) == 2
+    assert "--trust-module my_scores" in capsys.readouterr().err
+    trusted = ("--dry_run", "--trust-module", "my_scores")
+    assert _train(tmp_path, run_dir, *trusted, score="my_scores:half", score_kwargs={}) == 0
+    assert os.environ[TRUST_ENV] == "my_scores"  # handed to the processes a sweep starts
+    assert main(["train", "--run_dir", str(run_dir), "--trust-module", "not a module"]) == 2
+
+
+def test_yaml_bombs_and_binary_files_are_one_error(tmp_path):
+    binary = tmp_path / "binary.yml"
+    binary.write_bytes(bytes(range(256)) * 4)
+    deep = tmp_path / "deep.yml"
+    deep.write_text("policy_kwargs: " + "[" * 5000 + "]" * 5000 + "\n")
+    bomb = tmp_path / "bomb.yml"
+    lines = ['a: &a ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]']
+    for i, name in enumerate("bcdefghi"):
+        previous = "abcdefghi"[i]
+        lines.append(f"{name}: &{name} [" + ",".join([f"*{previous}"] * 9) + "]")
+    lines.append("policy_kwargs: *i")
+    bomb.write_text("\n".join(lines) + "\n")
+    duplicate = tmp_path / "duplicate.yml"
+    duplicate.write_text("gamma: 0.99\nbatch_size: 32\ngamma: 0.5\n")
+    expected = {
+        binary: "not a UTF-8 text file",
+        deep: f"nested deeper than {MAX_DEPTH} levels",
+        bomb: "aliases expand to more than",
+        duplicate: "duplicate key 'gamma' at line 3 (first at line 1)",
+    }
+    for path, message in expected.items():
+        with pytest.raises(ConfigError, match="") as info:
+            load_yaml(path)
+        assert message in str(info.value) and str(path) in str(info.value), str(info.value)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_yaml(tmp_path)  # a folder
+    fifo = tmp_path / "fifo.yml"
+    os.mkfifo(fifo)
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_yaml(fifo)  # refused without opening it (reading a FIFO would block)
+    flow = "{" + ", ".join(lines[:-1]) + ", x: *i}"  # the same bomb in one --set value
+    with pytest.raises(ConfigError, match="aliases expand"):
+        parse_assignment("policy_kwargs=" + flow)
+
+
+def test_merge_keys_are_not_duplicates():
+    text = "base: &base {gamma: 0.9, tau: 0.01}\nentry:\n  <<: *base\n  gamma: 0.99\n"
+    assert load_yaml_text(text, "t")["entry"] == {"gamma": 0.99, "tau": 0.01}
+    with pytest.raises(YamlError, match="duplicate key 'gamma'"):
+        load_yaml_text("entry:\n  <<: {tau: 1}\n  gamma: 1\n  gamma: 2\n", "t")
+
+
+def test_hostile_hyperparams_file_through_the_cli(tmp_path, capsys):
+    file = tmp_path / "bad.yml"
+    file.write_text(f"{PENDULUM}:\n  n_timesteps: 200\n  n_timesteps: 400\n")
+    run_dir = tmp_path / "run"
+    args = ["train", "--env", PENDULUM, "--hyperparams", str(file), "--run_dir", str(run_dir), "--dry_run"]
+    assert main(args) == 2
+    assert "duplicate key 'n_timesteps'" in _one_error_line(capsys)
+    file.write_bytes(b"\xff\xfe\x00binary")
+    assert main(args) == 2
+    assert "not a UTF-8 text file" in _one_error_line(capsys)
+    assert not run_dir.exists()
+
+
+# --- values that cannot train -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key"),
+    [
+        ({"batch_size": 0}, "batch_size"),
+        ({"train_freq": 0}, "train_freq"),
+        ({"eval_seed": -1}, "eval_seed"),
+        ({"buffer_size": -5}, "buffer_size"),
+        ({"gamma": 1.5}, "gamma"),
+        ({"gamma": -0.1}, "gamma"),
+        ({"tau": 0.0}, "tau"),
+        ({"tau": 1.5}, "tau"),
+        ({"gradient_steps": -2}, "gradient_steps"),
+        ({"gradient_steps": 0}, "gradient_steps"),
+        ({"learning_starts": -1}, "learning_starts"),
+        ({"huber_delta": float("inf")}, "huber_delta"),
+        ({"policy_kwargs": "dict(net_arch=[0])"}, "net_arch"),
+        ({"policy_kwargs": "dict(net_arch=[16, -4])"}, "net_arch"),
+        ({"policy_kwargs": "dict(net_arch=dict(pi=[16], qf=[0]))"}, "net_arch"),
+        ({"buffer_size": 10**12}, "buffer_size"),
+    ],
+    ids=lambda value: str(value) if not isinstance(value, dict) else "-".join(f"{k}={v}" for k, v in value.items()),
+)
+def test_values_that_cannot_train_are_refused_before_writing(tmp_path, capsys, overrides, key):
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--dry_run", **overrides) == 2
+    line = _one_error_line(capsys)
+    assert key in line, line
+    assert _train(tmp_path, run_dir, "--quiet", **overrides) == 2
+    capsys.readouterr()
+    assert not run_dir.exists()
+
+
+def test_walker_mass_the_physics_engine_cannot_hold_is_refused_before_writing(tmp_path, capsys):
+    walker = "sb3_kreg/BipedalWalkerMass-v0"
+    file = tmp_path / "walker.yml"
+    file.write_text(yaml.safe_dump({walker: {**TINY, "score": "bipedal", "score_kwargs": {}}}))
+    run_dir = tmp_path / "run"
+    args = ["train", "--env", walker, "--hyperparams", str(file), "--run_dir", str(run_dir), "--mass_scale", "1e39"]
+    assert main([*args, "--dry_run"]) == 2
+    line = _one_error_line(capsys)
+    assert "mass_scale" in line and "fails when it runs" in line
+    assert not run_dir.exists()
+
+
+def test_buffer_memory_error_says_how_much(tmp_path, capsys):
+    assert _train(tmp_path, tmp_path / "run", "--dry_run", buffer_size=10**12) == 2
+    line = _one_error_line(capsys)
+    assert "GiB of memory" in line and "lower buffer_size" in line
+
+
+class _NaNReward(gym.Wrapper):
+    def step(self, action):
+        obs, _, terminated, truncated, info = self.env.step(action)
+        return obs, float("nan"), terminated, truncated, info
+
+
+def _nan_env(nan_reward: bool = False) -> gym.Env:
+    env = gym.make("Pendulum-v1")
+    return _NaNReward(env) if nan_reward else env
+
+
+def test_evaluation_env_returning_nan_stops_the_run(tmp_path, capsys):
+    env_id = "tests/NaNEvalPendulum-v0"
+    if env_id not in gym.registry:
+        gym.register(env_id, entry_point=_nan_env, max_episode_steps=200)
+    file = tmp_path / "nan.yml"
+    file.write_text(yaml.safe_dump({env_id: {**TINY, "eval_env_kwargs": {"nan_reward": True}}}))
+    run_dir = tmp_path / "run"
+    assert main(["train", "--env", env_id, "--hyperparams", str(file), "--run_dir", str(run_dir), "--quiet"]) == 3
+    err = capsys.readouterr().err
+    assert "could not be scored" in err and "non-finite reward" in err and "learning_rate" not in err
+    assert not (run_dir / "done").exists() and not (run_dir / "scores.csv").exists()
+
+
+@pytest.mark.parametrize(
+    ("code", "advice"), [(errno.ENOSPC, "free disk space"), (errno.EROFS, "read-only"), (errno.EACCES, "may not")]
+)
+def test_disk_full_or_read_only_is_one_line(tmp_path, capsys, monkeypatch, code, advice):
+    def fail(path: Any, text: str) -> None:
+        raise OSError(code, os.strerror(code), str(path))
+
+    monkeypatch.setattr(runner_module, "atomic_write_text", fail)
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--quiet", n_timesteps=200) == 74
+    line = _one_error_line(capsys)
+    assert advice in line and "config.yml" in line
+
+
+def test_prior_free_config_passing_dry_run_trains_its_first_epoch(tmp_path):
+    """What --dry_run accepts trains: the check builds and runs the env and the evaluation env."""
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--dry_run", n_timesteps=200) == 0
+    assert not run_dir.exists()
+    assert _train(tmp_path, run_dir, "--quiet", n_timesteps=200) == 0
+    assert [row["epoch"] for row in score_rows(run_dir)] == ["1"]
+
+
+def test_checkpoint_model_without_its_policy_is_damaged(run_copy):
+    """A checkpoint's model.zip with its members is accepted; one without 'policy.pth' is damaged."""
+    model = _checkpoint_dir(run_copy) / "model.zip"
+    with zipfile.ZipFile(model) as archive:
+        members = {name: archive.read(name) for name in archive.namelist() if name != "policy.pth"}
+    with zipfile.ZipFile(model, "w") as archive:
+        for name, data in members.items():
+            archive.writestr(name, data)
+    with pytest.raises(ConfigError, match=r"model.zip lacks \['policy.pth'\]"):
+        latest_checkpoint(run_copy)
