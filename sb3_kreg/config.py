@@ -1013,7 +1013,14 @@ EXPERIMENT_KEYS = (
     "presets",
     "arms",
     "robustness",
+    "analysis",
 )
+
+#: Transfer metrics an experiment's pre-registered ``analysis`` may name (see :mod:`sb3_kreg.metrics`).
+ANALYSIS_METRICS = ("mean_score", "asymptotic", "min_asymptotic", "initial", "time_to_threshold")
+#: Keys of an experiment's ``analysis`` section.
+ANALYSIS_KEYS = ("registered", "primary", "secondary", "comparisons", "test", "order", "alpha", "stages", "notes")
+ANALYSIS_TESTS = ("permutation", "permutation+welch")
 PRESET_KEYS = ("description", "seeds", "hyperparams", "arms", "robustness")
 ARM_RESERVED_KEYS = ("algo", "env", "label", "paper")
 PAPER_KEYS = (
@@ -1038,7 +1045,10 @@ class Experiment:
     time-to-threshold), ``reference`` (the arm other arms are compared with), ``default_preset``,
     ``presets`` (``{name: {seeds, hyperparams, arms, robustness, description}}``), ``arms``
     (``{name: {hyperparameter: value, ..., algo?, env?, label?, paper?}}``) and ``robustness`` (Fig. 4:
-    ``arms``, ``mass_scales``, ``n_eval_episodes``, ``env``, ``env_kwargs``, ``select``, ``eval_seed``).
+    ``arms``, ``mass_scales``, ``n_eval_episodes``, ``env``, ``env_kwargs``, ``select``, ``eval_seed``), and
+    ``analysis``: the analysis fixed before the first run (:data:`ANALYSIS_KEYS`: the date ``registered``, the
+    ``primary`` metric, the ``secondary`` ones in testing order, the arms ``comparisons`` makes with the
+    reference, the ``test``, ``order``, ``alpha``, the ``stages`` in runs per arm, ``notes``).
     An arm's ``paper`` holds what the paper reports for it (:data:`PAPER_KEYS`: ``figure``,
     ``time_to_threshold`` in the paper's epochs or ``never`` with the ``threshold`` it refers to,
     ``asymptotic``, ``asymptotic_delta`` and ``min_asymptotic_delta`` to the paper's reference, ``claim``),
@@ -1061,6 +1071,7 @@ class Experiment:
     presets: dict[str, Preset]
     arms: dict[str, dict[str, Any]]
     robustness: dict[str, Any] | None
+    analysis: dict[str, Any] | None = None
 
     def preset(self, name: str | None) -> Preset:
         """A preset by name (``None``: :attr:`default_preset`).
@@ -1319,4 +1330,47 @@ def load_experiment(name: str | os.PathLike) -> Experiment:
         presets=presets,
         arms=arms,
         robustness=robustness,
+        analysis=_check_analysis(data.get("analysis"), f"{where}: analysis", list(arms), reference),
     )
+
+
+def _check_analysis(section: Any, where: str, arms: Sequence[str], reference: str | None) -> dict[str, Any] | None:
+    """Validate a pre-registered analysis (see :class:`Experiment`)."""
+    if section is None:
+        return None
+    data = _mapping(section, where)
+    _check_keys(data, ANALYSIS_KEYS, where)
+    for key in ("registered", "primary", "comparisons"):
+        if key not in data:
+            raise ConfigError(f"{where}: {key} is missing")
+    if reference is None:
+        raise ConfigError(f"{where}: needs the experiment's reference arm (the comparisons are made with it)")
+    if not re.fullmatch(r"\d{4}-\d{2}-\d{2}", str(data["registered"])):
+        raise ConfigError(f"{where}: registered: expected a date YYYY-MM-DD, got {data['registered']!r}")
+    data["registered"] = str(data["registered"])
+    metrics = [data["primary"], *(data.get("secondary") or [])]
+    for metric in metrics:
+        if metric not in ANALYSIS_METRICS:
+            raise ConfigError(f"{where}: unknown metric {metric!r}{_suggest(str(metric), ANALYSIS_METRICS)}")
+    comparisons = data["comparisons"]
+    if not isinstance(comparisons, list) or not comparisons:
+        raise ConfigError(f"{where}: comparisons: expected a list of arms, got {comparisons!r}")
+    for arm in comparisons:
+        if arm not in arms or arm == reference:
+            raise ConfigError(f"{where}: comparisons: {arm!r} is not an arm other than the reference {reference!r}")
+    test = data.get("test", "permutation+welch")
+    if test not in ANALYSIS_TESTS:
+        raise ConfigError(f"{where}: test: expected one of {list(ANALYSIS_TESTS)}, got {test!r}")
+    data["test"] = test
+    alpha = data.get("alpha", 0.05)
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0 < alpha <= 0.5:
+        raise ConfigError(f"{where}: alpha: expected a number in (0, 0.5], got {alpha!r}")
+    data["alpha"] = float(alpha)
+    stages = data.get("stages", [])
+    if (
+        not isinstance(stages, list)
+        or any(isinstance(n, bool) or not isinstance(n, int) or n < 2 for n in stages)
+        or stages != sorted(set(stages))
+    ):
+        raise ConfigError(f"{where}: stages: expected increasing runs per arm (ints >= 2), got {stages!r}")
+    return data

@@ -168,6 +168,7 @@ def _sweep_record(experiment: Experiment, preset: str, runs: Sequence[SweepRun],
         "seeds": seeds,
         "epoch_steps": runs[0].spec.hyperparams["epoch_steps"] if runs else None,
         "robustness": experiment.robustness_settings(preset),
+        **({"analysis": experiment.analysis} if experiment.analysis else {}),
     }
 
 

@@ -369,3 +369,38 @@ def test_fig2_td3_differs_from_fig2_only_in_the_algorithm(shipped_walker_priors)
         ddpg_spec, td3_spec = fig2.spec(arm, 2), td3.spec(arm, 2)
         assert (ddpg_spec.algo, td3_spec.algo) == ("kreg_ddpg", "kreg_td3")
         assert td3_spec.hyperparams == ddpg_spec.hyperparams and td3_spec.env == ddpg_spec.env
+
+
+ANALYSIS = {
+    "registered": "2026-12-16",
+    "primary": "mean_score",
+    "secondary": ["asymptotic", "min_asymptotic"],
+    "comparisons": ["kreg"],
+    "stages": [10, 20],
+}
+
+
+def test_preregistered_analysis_is_validated_and_recorded(tmp_path):
+    from _tiny import write_tiny_experiment
+
+    from sb3_kreg.config import load_experiment
+    from sb3_kreg.sweep import plan_sweep, write_sweep_files
+
+    prior = write_pendulum_prior(tmp_path)
+    experiment = load_experiment(write_tiny_experiment(tmp_path, prior, analysis=ANALYSIS))
+    assert experiment.analysis == {**ANALYSIS, "test": "permutation+welch", "alpha": 0.05}
+    root = tmp_path / "sweep"
+    write_sweep_files(experiment, "cpu", root, plan_sweep(experiment, "cpu", root))
+    assert yaml.safe_load((root / "sweep.yml").read_text())["analysis"]["primary"] == "mean_score"
+    bad = {
+        "primary": ("mean_scor", "unknown metric 'mean_scor'; did you mean 'mean_score'?"),
+        "comparisons": (["reference"], "is not an arm other than the reference"),
+        "stages": ([20, 10], "expected increasing runs per arm"),
+        "registered": ("yesterday", "expected a date YYYY-MM-DD"),
+        "alpha": (0.9, "expected a number in (0, 0.5]"),
+    }
+    for key, (value, message) in bad.items():
+        path = write_tiny_experiment(tmp_path, prior, analysis={**ANALYSIS, key: value})
+        with pytest.raises(ConfigError, match="analysis") as info:
+            load_experiment(path)
+        assert message in str(info.value), str(info.value)
