@@ -1,8 +1,10 @@
 """Export a trained policy as a small prior file: its actor's weights plus a provenance record.
 
 A prior file pair ``<name>.pth`` (the actor's ``state_dict``, tensors only, loadable with
-``torch.load(weights_only=True)``) and ``<name>.json`` (where it came from and how well it scores) is what
-this package ships in ``sb3_kreg/priors/`` and what ``prior=<name>`` or ``prior=<path>.pth`` loads.
+``torch.load(weights_only=True)``) and ``<name>.json`` (where it came from, the observation and action
+spaces it was trained on, bounds included, and how well it scores) is what this package ships in
+``sb3_kreg/priors/`` and what ``prior=<name>`` or ``prior=<path>.pth`` loads; the loader refuses the prior
+for a model whose spaces differ from the recorded ones.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_kreg.common.atomic import atomic_write, atomic_write_text
+from sb3_kreg.common.prior import space_records
 from sb3_kreg.common.regularizer import tensor_hash
 from sb3_kreg.evaluation import evaluate_score
 
@@ -72,8 +75,7 @@ def export_prior(
         "sha256": tensor_hash(state),
         "algo": type(model).__name__,
         "net_arch": [int(state[key].shape[0]) for key in state if key.endswith("weight")][:-1],
-        "observation_shape": list(model.observation_space.shape or ()),
-        "action_shape": list(model.action_space.shape or ()),
+        **space_records(model.observation_space, model.action_space),
         "num_timesteps": int(model.num_timesteps),
         "evaluation": {"env": env_id, "n_episodes": n_episodes, "eval_seed": eval_seed, "score": score},
         "scores_by_mass_scale": scores,
