@@ -40,10 +40,11 @@ SHIPPED_PRIORS_DIR = Path(__file__).resolve().parent.parent / "priors"
 _MiB = 1 << 20
 
 #: The most bytes of actor weights a prior file may hold (16 MiB: 4 Mi float32 parameters, 32 times the
-#: walker's ``net_arch=[400, 300]`` actor). Everything read from a file is capped relative to it: a ``.pth``
-#: actor file at this plus 1 MiB, an SB3 zip's ``policy.pth`` (actor, critics and their targets) at
-#: :data:`POLICY_TO_ACTOR` times this, its ``data`` entry and a sidecar ``.json`` at :data:`MAX_JSON_BYTES`.
-#: Pass ``max_actor_bytes`` to :func:`load_prior` for a larger actor.
+#: walker's ``net_arch=[400, 300]`` actor). What is read from a file is capped relative to it, before it is
+#: read: a ``.pth`` actor file at this plus 1 MiB; an SB3 zip's ``policy.pth`` entry (actor, critics and
+#: their targets) at :data:`POLICY_TO_ACTOR` times this, as its size in the zip directory says before it is
+#: inflated; the zip's ``data`` entry and a ``.pth`` prior's sidecar at :data:`MAX_JSON_BYTES`. Pass
+#: ``max_actor_bytes`` to :func:`load_prior` for a larger actor.
 MAX_ACTOR_BYTES = 16 * _MiB
 
 #: How many times the actor's bytes an SB3 zip's ``policy.pth`` may take.
@@ -129,7 +130,7 @@ class SpaceSummary:
         :raises ValueError: naming the field that is malformed
         """
         if not isinstance(record, Mapping):
-            raise ValueError(f"{where} is a {type(record).__name__}, expected an object with 'kind' and 'shape'")
+            raise ValueError(f"{where} is a JSON {_json_type(record)}, expected an object with 'kind' and 'shape'")
         kind = record.get("kind")
         if not isinstance(kind, str) or not 0 < len(kind) <= 64:
             raise ValueError(f"{where}.kind is {_short(kind)}, expected a space class name such as 'Box'")
@@ -180,8 +181,16 @@ class SpaceSummary:
 
 
 def _short(value: object) -> str:
+    """A value for a message, cut at 80 characters."""
     text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+_JSON_TYPES = {dict: "object", list: "array", str: "string", int: "number", float: "number", bool: "boolean"}
+
+
+def _json_type(value: object) -> str:
+    return "null" if value is None else _JSON_TYPES.get(type(value), type(value).__name__)
 
 
 def _parse_shape(value: object, where: str) -> tuple[int, ...]:
@@ -463,7 +472,7 @@ def _parse_json(raw: bytes, where: str) -> dict[str, Any]:
     except (ValueError, RecursionError) as error:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
         raise ValueError(f"{where} is not JSON ({type(error).__name__}: {str(error)[:200]})") from None
     if not isinstance(value, dict):
-        raise ValueError(f"{where} holds a JSON {type(value).__name__}, expected an object")
+        raise ValueError(f"{where} holds a JSON {_json_type(value)}, expected an object")
     return value
 
 
@@ -492,13 +501,12 @@ def _open_regular(path: Path, where: str) -> IO[bytes]:
         raise FileNotFoundError(f"{where} not found") from None
     except OSError as error:
         raise ValueError(f"{where} cannot be opened ({error.strerror or error})") from None
-    file = os.fdopen(fd, "rb")
     mode = os.fstat(fd).st_mode
     if not stat.S_ISREG(mode):
-        file.close()
+        os.close(fd)
         kind = _file_kind(mode)
         raise ValueError(f"{where} is {kind}, not a prior file" if kind.startswith("a ") else f"{where} is {kind}")
-    return file
+    return os.fdopen(fd, "rb")
 
 
 def _read_capped(file: IO[bytes], limit: int, why: str, where: str) -> bytes:
@@ -521,13 +529,15 @@ def _space_fields(data: Mapping[str, Any], where: str) -> tuple[SpaceSummary | N
     found: list[SpaceSummary | None] = []
     for key in ("observation_space", "action_space"):
         entry = data.get(key)
-        found.append(SpaceSummary.from_json(entry, f"{where}: data.{key}") if isinstance(entry, dict) else None)
+        if entry is not None and not isinstance(entry, dict):
+            raise ValueError(f"{where}: data.{key} is a JSON {_json_type(entry)}, expected an object")
+        found.append(SpaceSummary.from_json(entry, f"{where}: data.{key}") if entry is not None else None)
     return found[0], found[1]
 
 
 def _load_zip(archive: zipfile.ZipFile, where: str, name: str, max_actor_bytes: int) -> Prior:
     names = archive.namelist()
-    policy_limit = POLICY_TO_ACTOR * max_actor_bytes + _OVERHEAD_BYTES
+    policy_limit = POLICY_TO_ACTOR * max_actor_bytes
     why = (
         f"for the policy of an actor of at most {_human(max_actor_bytes)} "
         f"({POLICY_TO_ACTOR} times the actor: actor, critics and their targets)"
