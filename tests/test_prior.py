@@ -471,3 +471,11 @@ def test_shipped_sidecars_record_the_walker_spaces():
                 prior=name,
                 policy_kwargs={"net_arch": [400, 300]},
             )
+
+
+def test_values_beyond_the_actors_dtype_are_refused(source_model):
+    state = {k: v.double() for k, v in source_model.policy.actor.state_dict().items()}
+    state["mu.0.bias"] = th.full_like(state["mu.0.bias"], 1e300)
+    prior = load_prior(state)
+    with pytest.raises(ValueError, match=r"parameter 'mu\.0\.bias' has values beyond the range of the actor's dtype"):
+        check_prior_fits(prior, source_model.policy.actor, source_model.observation_space, source_model.action_space)

@@ -454,15 +454,13 @@ def _read_entry(archive: zipfile.ZipFile, name: str, limit: int, why: str, where
         with archive.open(info) as entry:
             # Chunked: the decompressor yields at most a chunk per read, and reading stops at the
             # directory's size, so a directory that understates it cannot make this read more.
-            while chunk := entry.read(_READ_CHUNK):
+            while total <= limit and (chunk := entry.read(_READ_CHUNK)):
                 total += len(chunk)
-                if total > limit:
-                    raise ValueError(f"{where}: entry {name!r} inflates to more than {_human(limit)}")
                 chunks.append(chunk)
-    except ValueError:
-        raise
     except Exception as error:  # damaged data: bad CRC, truncated stream, invalid deflate data, ...
         raise ValueError(f"{where}: entry {name!r} is damaged ({type(error).__name__}: {error})") from None
+    if total > limit:
+        raise ValueError(f"{where}: entry {name!r} inflates to more than {_human(limit)}")
     return b"".join(chunks)
 
 
@@ -784,6 +782,11 @@ def check_prior_fits(
                 "and spaces"
             )
         fitted[name] = tensor.to(dtype=param.dtype)
+        if not bool(th.isfinite(fitted[name]).all()):
+            raise ValueError(
+                f"Prior {prior.source!r}: parameter {name!r} has values beyond the range of the actor's dtype "
+                f"{param.dtype} (they become inf when cast from {tensor.dtype})"
+            )
     known = set(names) | {name for name, _ in actor.named_buffers()}
     extra = [name for name in prior.actor_state if name not in known]
     if extra:
