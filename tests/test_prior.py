@@ -479,3 +479,16 @@ def test_values_beyond_the_actors_dtype_are_refused(source_model):
     prior = load_prior(state)
     with pytest.raises(ValueError, match=r"parameter 'mu\.0\.bias' has values beyond the range of the actor's dtype"):
         check_prior_fits(prior, source_model.policy.actor, source_model.observation_space, source_model.action_space)
+
+
+def test_zip_directory_and_json_caps(source_zip, tmp_path, monkeypatch):
+    from sb3_kreg.common import prior as prior_module
+
+    monkeypatch.setattr(prior_module, "MAX_ZIP_DIRECTORY_BYTES", 100)
+    monkeypatch.setattr(zipfile, "ZipFile", None)  # the directory is refused before zipfile reads it
+    with pytest.raises(ValueError, match=r"source\.zip': its zip directory takes \d+ bytes, more than the 100 bytes"):
+        load_prior(source_zip)
+    monkeypatch.undo()
+    monkeypatch.setattr(prior_module, "MAX_JSON_BYTES", 1000)
+    with pytest.raises(ValueError, match=r"entry 'data' would inflate to [\d.]+ KiB, more than the 1000 bytes allowed"):
+        load_prior(source_zip)
