@@ -492,3 +492,12 @@ def test_zip_directory_and_json_caps(source_zip, tmp_path, monkeypatch):
     monkeypatch.setattr(prior_module, "MAX_JSON_BYTES", 1000)
     with pytest.raises(ValueError, match=r"entry 'data' would inflate to [\d.]+ KiB, more than the 1000 bytes allowed"):
         load_prior(source_zip)
+
+
+def test_odd_paths_keep_the_contract(tmp_path):
+    with pytest.raises(FileNotFoundError, match="~no-such-user-here"):
+        load_prior("~no-such-user-here/prior.zip")
+    with pytest.raises(ValueError, match="NUL"):
+        load_prior(str(tmp_path / "a\0b.zip"))
+    with pytest.raises(TypeError, match="got bytes"):
+        load_prior(tmp_path.as_posix().encode())

@@ -657,7 +657,10 @@ def resolve_prior_path(name: str | os.PathLike) -> Path:
         return shipped
     if "\0" in text:
         raise ValueError(f"Prior path {text!r} contains a NUL character")
-    path = Path(text).expanduser()
+    try:
+        path = Path(text).expanduser()
+    except RuntimeError as error:  # '~user' of no known user
+        raise FileNotFoundError(f"Prior {text!r} not found: {error}") from None
     try:
         mode = path.stat().st_mode
     except FileNotFoundError:
