@@ -6,10 +6,13 @@ mean, minimum and maximum score over the evaluation episodes of each epoch (:cla
 - :func:`time_to_threshold`: the first epoch whose score reaches a threshold, ``None`` if none does.
 - :func:`asymptotic_performance`: the mean score of the last quarter of the epochs; on the min curve it is
   the *minimum asymptotic performance* (:func:`minimum_asymptotic_performance`).
-- :func:`initial_performance`: the mean score of the first quarter of the epochs (its difference between
-  two arms is Taylor and Stone's *jumpstart*, averaged over the early epochs).
+- :func:`initial_performance`: the mean score of the first quarter of the epochs after learning starts (its
+  difference between two arms is Taylor and Stone's *jumpstart*, averaged over the early epochs).
 - :func:`aggregate_runs`: the paper's aggregation, the epoch-wise average of each curve over repetitions.
-- :func:`bootstrap_ci` and :func:`interquartile_mean`: uncertainty and a robust average over repetitions.
+- :func:`t_ci` and :func:`welch_test`: Student t intervals of an arm's mean and Welch's interval and test of
+  the difference of two arms (they keep their coverage with few runs, where a percentile bootstrap interval,
+  :func:`bootstrap_ci`, is too narrow); :func:`holm`: Holm's adjustment of a family of p-values.
+- :func:`interquartile_mean`: a robust average over repetitions.
 - :func:`transfer_metrics`: all of the above for a set of runs (:class:`TransferMetrics`).
 - :func:`runs_needed`: how many runs per arm a difference of a given size needs, from the spread of runs.
 - :func:`permutation_test`: the two-sided p-value of a difference of means between two arms' runs, exact
@@ -46,20 +49,26 @@ __all__ = [
     "RunLike",
     "ScoreCurves",
     "TransferMetrics",
+    "WelchResult",
     "aggregate_runs",
     "as_score_curves",
     "asymptotic_performance",
     "bootstrap_ci",
     "bootstrap_diff_ci",
     "fraction_count",
+    "holm",
     "initial_performance",
     "interquartile_mean",
     "minimum_asymptotic_performance",
     "permutation_test",
     "read_score_csv",
     "runs_needed",
+    "student_t_cdf",
+    "student_t_ppf",
+    "t_ci",
     "time_to_threshold",
     "transfer_metrics",
+    "welch_test",
 ]
 
 
@@ -184,17 +193,24 @@ def fraction_count(n_epochs: int, fraction: float = 0.25) -> int:
     return max(1, math.ceil(round(fraction * n_epochs, 9)))
 
 
-def initial_performance(curve: Sequence[float] | np.ndarray, fraction: float = 0.25) -> float:
-    """The mean score of the first ``fraction`` of the epochs: how well an arm starts.
+def initial_performance(curve: Sequence[float] | np.ndarray, fraction: float = 0.25, skip: int = 0) -> float:
+    """The mean score of the first ``fraction`` of the epochs after the first ``skip``: how well an arm starts.
 
-    The number of epochs averaged is ``ceil(fraction * epochs)``, at least one, as in
-    :func:`asymptotic_performance`.
+    ``skip`` leaves out the epochs before learning starts (``learning_starts`` steps: their policy is the
+    untrained one, the same in every arm that starts from the same weights). The number of epochs averaged
+    is ``ceil(fraction * (epochs − skip))``, at least one, as in :func:`asymptotic_performance`.
+
+    >>> initial_performance([0.1, 0.1, 0.4, 0.6, 0.8, 0.9], fraction=0.5, skip=2)  # epochs 3 and 4
+    0.5
 
     :param curve: one score per epoch.
-    :param fraction: share of the epochs, in (0, 1].
+    :param fraction: share of the epochs after ``skip``, in (0, 1].
+    :param skip: the epochs left out at the start (fewer than the curve has).
     """
     values = _curve(curve)
-    return asymptotic_performance(values[::-1], fraction)
+    if isinstance(skip, bool) or not isinstance(skip, (int, np.integer)) or not 0 <= skip < values.size:
+        raise ValueError(f"skip must be an int in [0, {values.size}) for a curve of {values.size} epochs, got {skip!r}")
+    return asymptotic_performance(values[skip:][::-1], fraction)
 
 
 def minimum_asymptotic_performance(run: RunLike, fraction: float = 0.25) -> float:
@@ -391,6 +407,169 @@ def permutation_test(
     return float((np.count_nonzero(diffs >= observed - tolerance) + extra) / (splits.shape[0] + extra))
 
 
+def _regularized_beta(x: float, a: float, b: float) -> float:
+    """The regularized incomplete beta function ``I_x(a, b)``, by its continued fraction (modified Lentz)."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    if x > (a + 1.0) / (a + b + 2.0):  # the fraction converges fast below this point: use the symmetry
+        return 1.0 - _regularized_beta(1.0 - x, b, a)
+    log_front = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
+    tiny = 1e-300
+    c, d = 1.0, 1.0 - (a + b) * x / (a + 1.0)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    fraction = d
+    for m in range(1, 500):
+        for numerator in (
+            m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+            -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1)),
+        ):
+            d = 1.0 + numerator * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + numerator / c
+            c = c if abs(c) > tiny else tiny
+            fraction *= c * d
+        if abs(c * d - 1.0) < 1e-15:
+            break
+    return math.exp(log_front) * fraction / a
+
+
+def student_t_cdf(t: float, df: float) -> float:
+    """The cumulative distribution function of Student's t distribution.
+
+    >>> round(student_t_cdf(1.0, 1.0), 12)  # df 1 is the Cauchy distribution: 1/2 + atan(t)/π
+    0.75
+
+    :param t: the value.
+    :param df: degrees of freedom (> 0, not necessarily an integer, as Welch's).
+    """
+    if not df > 0 or not math.isfinite(df):
+        raise ValueError(f"df must be a finite number > 0, got {df!r}")
+    if math.isinf(t):
+        return 1.0 if t > 0 else 0.0
+    tail = 0.5 * _regularized_beta(df / (df + t * t), df / 2.0, 0.5)
+    return 1.0 - tail if t > 0 else tail
+
+
+def student_t_ppf(q: float, df: float) -> float:
+    """The quantile function of Student's t distribution (the inverse of :func:`student_t_cdf`).
+
+    >>> round(student_t_ppf(0.975, 4), 4)  # the t table's two-sided 5 % value for 4 degrees of freedom
+    2.7764
+
+    :param q: the probability, in (0, 1).
+    :param df: degrees of freedom (> 0).
+    """
+    if not 0.0 < q < 1.0:
+        raise ValueError(f"q must be in (0, 1), got {q!r}")
+    if q < 0.5:
+        return -student_t_ppf(1.0 - q, df)
+    low, high = 0.0, 1.0
+    while student_t_cdf(high, df) < q:  # bracket the quantile
+        low, high = high, 2.0 * high
+    for _ in range(200):  # bisection to machine precision
+        middle = 0.5 * (low + high)
+        if middle in (low, high):
+            break
+        if student_t_cdf(middle, df) < q:
+            low = middle
+        else:
+            high = middle
+    return 0.5 * (low + high)
+
+
+def t_ci(values: Sequence[float] | np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
+    """Student t confidence interval of the mean of repetitions, ``mean ± t_(n-1) · s / √n``.
+
+    Unlike a percentile bootstrap interval, it keeps its coverage with few repetitions (when their values
+    are roughly normal), because the t quantile accounts for the uncertain spread.
+
+    :param values: one value per repetition (at least 2).
+    :param confidence: coverage of the interval, in (0, 1).
+    :return: ``(low, high)``.
+    """
+    data = _values(values)
+    if data.size < 2:
+        raise ValueError(f"a t interval needs at least 2 values, got {data.size}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    half = student_t_ppf(0.5 + confidence / 2.0, data.size - 1) * float(np.std(data, ddof=1)) / math.sqrt(data.size)
+    mean = float(np.mean(data))
+    return mean - half, mean + half
+
+
+@dataclass(frozen=True)
+class WelchResult:
+    """Welch's t test and interval of a difference of two arms' means (see :func:`welch_test`).
+
+    :param diff: ``mean(values) − mean(reference)``.
+    :param ci: its confidence interval.
+    :param p_value: the two-sided p-value of "no difference".
+    :param df: the Welch–Satterthwaite degrees of freedom (``inf`` when neither arm has a spread).
+    """
+
+    diff: float
+    ci: tuple[float, float]
+    p_value: float
+    df: float
+
+
+def welch_test(
+    values: Sequence[float] | np.ndarray, reference: Sequence[float] | np.ndarray, confidence: float = 0.95
+) -> WelchResult:
+    """Welch's two-sample t test and t interval of ``mean(values) − mean(reference)`` (unequal variances).
+
+    With standard error ``se = √(s_a²/n_a + s_b²/n_b)`` and the Welch–Satterthwaite degrees of freedom
+    ``df = se⁴ / ((s_a²/n_a)²/(n_a−1) + (s_b²/n_b)²/(n_b−1))``, the interval is ``diff ± t_df · se`` and the
+    p-value ``2 · P(T_df ≥ |diff| / se)``. Without any spread the interval is the difference itself and p is
+    1 for no difference, 0 otherwise.
+
+    :param values: one value per run of the arm (at least 2).
+    :param reference: one value per run of the reference arm (at least 2).
+    :param confidence: coverage of the interval, in (0, 1).
+    """
+    a, b = _values(values), _values(reference)
+    if min(a.size, b.size) < 2:
+        raise ValueError(f"Welch's test needs at least 2 runs per arm, got {a.size} and {b.size}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    diff = float(a.mean() - b.mean())
+    var_a, var_b = float(np.var(a, ddof=1)) / a.size, float(np.var(b, ddof=1)) / b.size
+    se = math.sqrt(var_a + var_b)
+    if se <= 1e-12 * max(1.0, abs(diff)):
+        return WelchResult(diff, (diff, diff), 1.0 if diff == 0 else 0.0, math.inf)
+    df = (var_a + var_b) ** 2 / (var_a**2 / (a.size - 1) + var_b**2 / (b.size - 1))
+    half = student_t_ppf(0.5 + confidence / 2.0, df) * se
+    p_value = min(1.0, 2.0 * (1.0 - student_t_cdf(abs(diff) / se, df)))
+    return WelchResult(diff, (diff - half, diff + half), p_value, df)
+
+
+def holm(p_values: Sequence[float] | np.ndarray) -> np.ndarray:
+    """Holm's step-down adjustment of a family of p-values (it controls the family-wise error rate).
+
+    The ``k``-th smallest of ``m`` p-values is multiplied by ``m − k + 1``; each adjusted value is then at
+    least the one before it in that order, and at most 1. A test is significant at level ``α`` for the
+    family when its adjusted p-value is at most ``α``.
+
+    >>> holm([0.01, 0.04, 0.03, 0.005]).round(3).tolist()
+    [0.03, 0.06, 0.06, 0.02]
+
+    :param p_values: the family's p-values, in any order.
+    :return: the adjusted p-values, in the same order.
+    """
+    p = np.asarray(p_values, dtype=np.float64)
+    if p.ndim != 1:
+        raise ValueError(f"p_values must be one-dimensional, got shape {p.shape}")
+    if p.size and (not np.all(np.isfinite(p)) or p.min() < 0 or p.max() > 1):
+        raise ValueError(f"p-values must be in [0, 1], got {p!r}")
+    order = np.argsort(p, kind="stable")
+    scaled = np.minimum(1.0, np.maximum.accumulate(p[order] * (p.size - np.arange(p.size))))
+    adjusted = np.empty_like(p)
+    adjusted[order] = scaled
+    return adjusted
+
+
 @dataclass(frozen=True)
 class TransferMetrics:
     """Transfer metrics of a set of repetitions (see :func:`transfer_metrics`).
@@ -405,18 +584,20 @@ class TransferMetrics:
     :param per_run_time_to_threshold: time-to-threshold of each run's mean curve (``None``: never).
     :param per_run_asymptotic: asymptotic performance of each run.
     :param per_run_min_asymptotic: minimum asymptotic performance of each run.
-    :param asymptotic_ci: bootstrap CI of the mean of ``per_run_asymptotic``.
-    :param min_asymptotic_ci: bootstrap CI of the mean of ``per_run_min_asymptotic``.
+    :param asymptotic_ci: t interval (:func:`t_ci`) of the mean of ``per_run_asymptotic`` (a single run: the
+        value itself).
+    :param min_asymptotic_ci: t interval of the mean of ``per_run_min_asymptotic``.
     :param asymptotic_iqm: interquartile mean of ``per_run_asymptotic``.
     :param min_asymptotic_iqm: interquartile mean of ``per_run_min_asymptotic``.
     :param fraction_reached: share of runs whose mean curve reaches the threshold.
     :param mean_score: mean of the aggregated mean curve over all epochs (the area under the curve per epoch:
         how early and how much the arm learned within the budget).
     :param per_run_mean_score: the same for each run.
-    :param mean_score_ci: bootstrap CI of the mean of ``per_run_mean_score``.
+    :param mean_score_ci: t interval of the mean of ``per_run_mean_score``.
     :param initial: initial performance (:func:`initial_performance`) of the aggregated mean curve.
     :param per_run_initial: the same for each run.
-    :param initial_ci: bootstrap CI of the mean of ``per_run_initial``.
+    :param initial_ci: t interval of the mean of ``per_run_initial``.
+    :param initial_skip: the epochs before learning starts that the initial performance leaves out.
     """
 
     threshold: float
@@ -440,26 +621,33 @@ class TransferMetrics:
     initial: float
     per_run_initial: np.ndarray
     initial_ci: tuple[float, float]
+    initial_skip: int = 0
+
+
+def _mean_ci(values: np.ndarray, confidence: float) -> tuple[float, float]:
+    """:func:`t_ci`, or the mean itself for a single value."""
+    if values.size < 2:
+        mean = float(np.mean(values))
+        return mean, mean
+    return t_ci(values, confidence)
 
 
 def transfer_metrics(
     runs: Sequence[RunLike],
     threshold: float,
     fraction: float = 0.25,
-    n_resamples: int = 10_000,
     confidence: float = 0.95,
-    seed: int | None = 0,
+    initial_skip: int = 0,
 ) -> TransferMetrics:
     """Time-to-threshold, initial, mean, asymptotic and minimum asymptotic performance, per run and
     aggregated.
 
     :param runs: the repetitions (see :data:`RunLike`), all with the same number of epochs.
     :param threshold: score threshold (the paper: 0.9 for the half-mass walker, 0.8 for the original mass).
-    :param fraction: share of the last epochs for the asymptotic performance (and of the first ones for the
-        initial performance).
-    :param n_resamples: bootstrap resamples for the confidence intervals.
-    :param confidence: coverage of the confidence intervals.
-    :param seed: seed of the bootstrap.
+    :param fraction: share of the last epochs for the asymptotic performance (and of the first ones after
+        ``initial_skip`` for the initial performance).
+    :param confidence: coverage of the t intervals over runs.
+    :param initial_skip: epochs before learning starts, left out of the initial performance.
     """
     curves = _runs(runs)
     aggregate = aggregate_runs(curves)
@@ -467,7 +655,7 @@ def transfer_metrics(
     min_asymptotic = np.array([asymptotic_performance(c.min, fraction) for c in curves])
     per_run_ttt = tuple(time_to_threshold(c.mean, threshold) for c in curves)
     per_run_mean = np.array([float(np.mean(c.mean)) for c in curves])
-    initial = np.array([initial_performance(c.mean, fraction) for c in curves])
+    initial = np.array([initial_performance(c.mean, fraction, initial_skip) for c in curves])
     return TransferMetrics(
         threshold=float(threshold),
         n_runs=len(curves),
@@ -479,15 +667,16 @@ def transfer_metrics(
         per_run_time_to_threshold=per_run_ttt,
         per_run_asymptotic=asymptotic,
         per_run_min_asymptotic=min_asymptotic,
-        asymptotic_ci=bootstrap_ci(asymptotic, n_resamples=n_resamples, confidence=confidence, seed=seed),
-        min_asymptotic_ci=bootstrap_ci(min_asymptotic, n_resamples=n_resamples, confidence=confidence, seed=seed),
+        asymptotic_ci=_mean_ci(asymptotic, confidence),
+        min_asymptotic_ci=_mean_ci(min_asymptotic, confidence),
         asymptotic_iqm=interquartile_mean(asymptotic),
         min_asymptotic_iqm=interquartile_mean(min_asymptotic),
         fraction_reached=sum(t is not None for t in per_run_ttt) / len(curves),
         mean_score=float(np.mean(aggregate.mean)),
         per_run_mean_score=per_run_mean,
-        mean_score_ci=bootstrap_ci(per_run_mean, n_resamples=n_resamples, confidence=confidence, seed=seed),
-        initial=initial_performance(aggregate.mean, fraction),
+        mean_score_ci=_mean_ci(per_run_mean, confidence),
+        initial=initial_performance(aggregate.mean, fraction, initial_skip),
         per_run_initial=initial,
-        initial_ci=bootstrap_ci(initial, n_resamples=n_resamples, confidence=confidence, seed=seed),
+        initial_ci=_mean_ci(initial, confidence),
+        initial_skip=int(initial_skip),
     )

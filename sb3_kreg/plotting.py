@@ -6,7 +6,8 @@
   dash-dotted), asymptotic performance (red solid), minimum asymptotic performance (green dashed).
 - :func:`plot_robustness`: Fig. 4, the average score over mass scales with min/max error bars per policy.
 - :func:`plot_value_estimates`: the critic's value estimate per epoch of every run (from ``training.csv``).
-- :func:`report_markdown`: a table of the transfer metrics with bootstrap confidence intervals.
+- :func:`report_markdown`: a table of the transfer metrics with t intervals, Welch intervals of the differences
+  to the reference, permutation p-values and their Holm adjustment within the report's family of tests.
 
 Figures are drawn with matplotlib's Agg backend (no display needed).
 """
@@ -27,20 +28,24 @@ import yaml
 from sb3_kreg.metrics import (
     ScoreCurves,
     TransferMetrics,
+    WelchResult,
     asymptotic_performance,
-    bootstrap_ci,
-    bootstrap_diff_ci,
     fraction_count,
+    holm,
     permutation_test,
     read_score_csv,
     runs_needed,
+    t_ci,
     transfer_metrics,
+    welch_test,
 )
 from sb3_kreg.training_log import TRAINING_LOG
 
 __all__ = [
     "ArmResults",
+    "Comparison",
     "SweepResults",
+    "adjust_family",
     "group_robustness",
     "load_results",
     "plot_robustness",
@@ -63,6 +68,8 @@ class ArmResults:
         ``sweep.yml``; empty when the paper has no such arm).
     :param value_estimates: by run, the critic's value estimate per epoch (``q_estimate`` of the run's
         ``training.csv``, NaN where an epoch logged none), for the runs that have one.
+    :param pre_learning_epochs: by run, the epochs before learning starts (``learning_starts // epoch_steps``
+        of the run's ``config.yml``), for the runs that have one.
     """
 
     name: str
@@ -71,6 +78,7 @@ class ArmResults:
     finished: list[str] = field(default_factory=list)
     paper: dict[str, Any] = field(default_factory=dict)
     value_estimates: dict[str, np.ndarray] = field(default_factory=dict)
+    pre_learning_epochs: dict[str, int] = field(default_factory=dict)
 
     @property
     def n_epochs(self) -> int:
@@ -82,14 +90,16 @@ class ArmResults:
         n = self.n_epochs if n_epochs is None else min(n_epochs, self.n_epochs)
         return [ScoreCurves(c.mean[:n], c.min[:n], c.max[:n]) for c in self.runs.values()]
 
-    def metrics(self, threshold: float, n_epochs: int | None = None) -> TransferMetrics | None:
+    def metrics(self, threshold: float, n_epochs: int | None = None, initial_skip: int = 0) -> TransferMetrics | None:
         """The arm's transfer metrics, ``None`` without epochs.
 
         :param threshold: the time-to-threshold threshold.
         :param n_epochs: cut the runs to this many epochs (default: all the epochs every run has).
+        :param initial_skip: epochs before learning starts, left out of the initial performance (fewer when
+            the runs have no more epochs than that).
         """
         n = self.n_epochs if n_epochs is None else min(n_epochs, self.n_epochs)
-        return transfer_metrics(self.truncated(n), threshold) if n else None
+        return transfer_metrics(self.truncated(n), threshold, initial_skip=min(initial_skip, n - 1)) if n else None
 
 
 @dataclass
@@ -113,6 +123,12 @@ class SweepResults:
     epoch_steps: int | None = None
     robustness_csv: Path | None = None
 
+    @property
+    def initial_skip(self) -> int:
+        """The epochs the initial performance leaves out, the same for every arm so that all compare the same
+        epochs: the most epochs before learning starts of any run (0 without ``config.yml`` files)."""
+        return max((n for arm in self.arms for n in arm.pre_learning_epochs.values()), default=0)
+
 
 def _read_value_estimates(run_dir: Path) -> np.ndarray | None:
     """The ``q_estimate`` column of a run's ``training.csv`` (NaN for empty cells), ``None`` without the file."""
@@ -121,6 +137,20 @@ def _read_value_estimates(run_dir: Path) -> np.ndarray | None:
         return None
     with open(path, newline="") as file:
         return np.array([float(row["q_estimate"] or "nan") for row in csv.DictReader(file)], dtype=np.float64)
+
+
+def _pre_learning_epochs(run_dir: Path) -> int | None:
+    """The epochs of a run before learning starts, from its ``config.yml`` (``None`` without one)."""
+    path = run_dir / "config.yml"
+    if not path.is_file():
+        return None
+    hyperparams = (yaml.safe_load(path.read_text()) or {}).get("hyperparams") or {}
+    starts, epoch_steps = hyperparams.get("learning_starts"), hyperparams.get("epoch_steps")
+    if not isinstance(starts, int) or not isinstance(epoch_steps, int) or epoch_steps < 1:
+        return None
+    # SB3 trains once more than learning_starts steps are collected: an epoch ending at or before that
+    # step scores the untrained policy.
+    return max(0, starts) // epoch_steps
 
 
 def _read_run(run_dir: Path) -> ScoreCurves | None:
@@ -153,6 +183,9 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
         curves = _read_run(root) if not finished_only or (root / "done").is_file() else None
         if curves is not None:
             arm.runs[root.name] = curves
+            skip = _pre_learning_epochs(root)
+            if skip is not None:
+                arm.pre_learning_epochs[root.name] = skip
         if (root / "done").is_file():
             arm.finished.append(root.name)
         arms.append(arm)
@@ -172,6 +205,9 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
                     estimates = _read_value_estimates(run_dir)
                     if estimates is not None:
                         arm.value_estimates[run_dir.name] = estimates
+                    skip = _pre_learning_epochs(run_dir)
+                    if skip is not None:
+                        arm.pre_learning_epochs[run_dir.name] = skip
                 if (run_dir / "done").is_file():
                     arm.finished.append(run_dir.name)
             arms.append(arm)
@@ -396,39 +432,87 @@ def _ci(value: float, ci: tuple[float, float], n_runs: int) -> str:
     return f"{value:.3f}" if n_runs < 2 else f"{value:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
 
 
-def _delta(values: np.ndarray, reference: np.ndarray) -> str:
-    """Difference of the means to the reference arm with its 95 % bootstrap CI and permutation p-value (none
-    with a single run)."""
-    diff = f"{float(np.mean(values) - np.mean(reference)):+.3f}"
+@dataclass
+class Comparison:
+    """An arm's difference to the reference on one metric.
+
+    :param diff: difference of the means over runs.
+    :param welch: Welch's interval and test (``None`` with a single run in either arm).
+    :param p_value: two-sided permutation p-value (``None`` with a single run in either arm).
+    :param holm: the permutation p-value Holm-adjusted within the report's family of tests (``None``: not
+        adjusted).
+    """
+
+    diff: float
+    welch: WelchResult | None = None
+    p_value: float | None = None
+    holm: float | None = None
+
+
+def _compare(values: np.ndarray, reference: np.ndarray) -> Comparison:
+    """An arm's :class:`Comparison` to the reference from the per-run values of both."""
+    diff = float(np.mean(values) - np.mean(reference))
     if min(values.size, reference.size) < 2:
-        return diff
-    low, high = bootstrap_diff_ci(values, reference)
-    p_value = permutation_test(values, reference)
-    p_text = f"{p_value:.2f}" if p_value >= 0.01 else f"{p_value:.1g}"
-    return f"{diff} [{low:+.3f}, {high:+.3f}] p {p_text}"
+        return Comparison(diff)
+    return Comparison(diff, welch_test(values, reference), permutation_test(values, reference))
+
+
+def _p(value: float) -> str:
+    """A p-value as a cell: two decimals, one significant digit below 0.01."""
+    return f"{value:.2f}" if value >= 0.01 else f"{value:.1g}"
+
+
+def _format(comparison: Comparison | None) -> str:
+    """A Δ cell: the difference, its 95 % Welch t interval, the permutation p and its Holm adjustment."""
+    if comparison is None:
+        return ""
+    text = f"{comparison.diff:+.3f}"
+    if comparison.welch is None or comparison.p_value is None:
+        return text
+    low, high = comparison.welch.ci
+    text += f" [{low:+.3f}, {high:+.3f}] p {_p(comparison.p_value)}"
+    return text if comparison.holm is None else f"{text}, Holm {_p(comparison.holm)}"
+
+
+def _delta(values: np.ndarray, reference: np.ndarray) -> str:
+    """Difference of the means to the reference arm with its 95 % Welch t interval and permutation p-value
+    (none with a single run)."""
+    return _format(_compare(values, reference))
+
+
+def adjust_family(comparisons: Sequence[Comparison | None]) -> int:
+    """Holm-adjust the permutation p-values of a family of comparisons in place (:func:`~sb3_kreg.metrics.holm`).
+
+    :param comparisons: the family (``None`` and comparisons without a p-value are not tests and left out).
+    :return: the number of tests in the family.
+    """
+    tests = [c for c in comparisons if c is not None and c.p_value is not None]
+    for comparison, adjusted in zip(tests, holm([c.p_value for c in tests]), strict=True):  # type: ignore[misc]
+        comparison.holm = float(adjusted)
+    return len(tests)
 
 
 DELTA_METRICS = ("initial", "mean_score", "asymptotic", "min_asymptotic")
 
 
 def _common_metrics(
-    arm: ArmResults, reference: ArmResults | None, threshold: float
+    arm: ArmResults, reference: ArmResults | None, threshold: float, initial_skip: int = 0
 ) -> tuple[TransferMetrics, TransferMetrics] | None:
     """An arm's and the reference's metrics, both cut to their common epochs (``None``: nothing to compare)."""
     if reference is None or arm is reference:
         return None
     n = min(arm.n_epochs, reference.n_epochs)
-    ours, theirs = arm.metrics(threshold, n), reference.metrics(threshold, n)
+    ours, theirs = arm.metrics(threshold, n, initial_skip), reference.metrics(threshold, n, initial_skip)
     return None if ours is None or theirs is None else (ours, theirs)
 
 
-def _deltas(both: tuple[TransferMetrics, TransferMetrics] | None) -> dict[str, str]:
-    """The Δ cells of an arm by metric (:data:`DELTA_METRICS`), from :func:`_common_metrics` (empty: none)."""
+def _comparisons(both: tuple[TransferMetrics, TransferMetrics] | None) -> dict[str, Comparison | None]:
+    """An arm's comparisons by metric (:data:`DELTA_METRICS`), from :func:`_common_metrics` (``None``: none)."""
     if both is None:
-        return dict.fromkeys(DELTA_METRICS, "")
+        return dict.fromkeys(DELTA_METRICS)
     ours, theirs = both
     return {
-        name: _delta(getattr(ours, f"per_run_{name}"), getattr(theirs, f"per_run_{name}")) for name in DELTA_METRICS
+        name: _compare(getattr(ours, f"per_run_{name}"), getattr(theirs, f"per_run_{name}")) for name in DELTA_METRICS
     }
 
 
@@ -447,8 +531,8 @@ def _arm_of(label: str) -> str:
 
 def robustness_markdown(csv_path: str | Path, reference: str = "reference") -> list[str]:
     """Fig. 4 as Markdown lines: the score by mass scale per policy or arm (:func:`group_robustness`) and, for
-    arms of several policies, each policy's mean score over all mass scales averaged per arm, with 95 %
-    bootstrap CIs over the policies and the difference to the reference arm.
+    arms of several policies, each policy's mean score over all mass scales averaged per arm, with 95 % t
+    intervals over the policies and the difference to the reference arm (Welch interval, permutation p).
 
     :param csv_path: a ``robustness.csv``.
     :param reference: the label of the arm the differences are taken to (default ``"reference"``; when no arm
@@ -487,15 +571,15 @@ def robustness_markdown(csv_path: str | Path, reference: str = "reference") -> l
     base = reference if reference in arms else next(iter(arms))
     lines += [
         "",
-        f"Mean score over all {len(masses)} mass scales, per policy, averaged per arm [95 % bootstrap CI over "
-        f"its policies]; Δ: to the {base} arm [95 % bootstrap CI of the difference] and the p-value of an exact "
-        "permutation test.",
+        f"Mean score over all {len(masses)} mass scales, per policy, averaged per arm [95 % t interval over "
+        f"its policies]; Δ: to the {base} arm [95 % Welch t interval of the difference] and the p-value of an "
+        "exact permutation test.",
         "",
         "| arm | policies | mean over mass scales | Δ |",
         "| --- | --- | --- | --- |",
     ]
     for arm, values in arms.items():
-        low, high = bootstrap_ci(values)
+        low, high = t_ci(values)
         delta = "" if arm == base else _delta(values, arms[base])
         lines.append(f"| {arm} | {values.size} | {values.mean():.3f} [{low:.3f}, {high:.3f}] | {delta} |")
     return lines
@@ -531,7 +615,7 @@ def _paper_lines(
     :param results: the sweep's results.
     :param metrics: each arm's metrics.
     :param common: each arm's and the reference's metrics over their common epochs (:func:`_common_metrics`).
-    :param deltas: each arm's Δ cells (:func:`_deltas`), as in the main table.
+    :param deltas: each arm's Δ cells by metric, as in the main table.
     """
     if not any(arm.paper for arm in results.arms):
         return []
@@ -617,16 +701,77 @@ def _runs_needed_lines(
     ]
 
 
+def _initial_epochs(n_epochs: int, skip: int) -> str:
+    """The epochs the initial performance averages, as text (``"3–8"``)."""
+    skip = min(skip, n_epochs - 1)
+    first, last = skip + 1, skip + fraction_count(n_epochs - skip)
+    return str(first) if first == last else f"{first}–{last}"
+
+
+PRIMARY_HEADING = "## Primary endpoint: asymptotic performance"
+
+
+def _primary_lines(
+    results: SweepResults,
+    common: dict[str, tuple[TransferMetrics, TransferMetrics] | None],
+    primary: dict[str, Comparison],
+) -> list[str]:
+    """The report's section of the primary endpoint: each arm's asymptotic Δ to the reference with Welch's
+    interval and test, the permutation p Holm-adjusted within the primary family, and the runs per arm that
+    the observed Δ would need (:func:`~sb3_kreg.metrics.runs_needed`)."""
+    rows = []
+    for arm in results.arms:
+        comparison, both = primary.get(arm.name), common[arm.name]
+        if comparison is None or both is None or comparison.welch is None or comparison.p_value is None:
+            continue
+        ours, theirs = both
+        welch = comparison.welch
+        spread = float(np.std(ours.per_run_asymptotic, ddof=1) + np.std(theirs.per_run_asymptotic, ddof=1))
+        if comparison.diff == 0 or spread == 0:
+            needed = "—"
+        else:
+            needed = str(runs_needed(ours.per_run_asymptotic, theirs.per_run_asymptotic, comparison.diff))
+        holm_text = "" if comparison.holm is None else _p(comparison.holm)
+        rows.append(
+            f"| {arm.label} | {ours.n_runs} / {theirs.n_runs} | {comparison.diff:+.3f} | "
+            f"[{welch.ci[0]:+.3f}, {welch.ci[1]:+.3f}] | {_p(welch.p_value)} | {_p(comparison.p_value)} | "
+            f"{holm_text} | {needed} |"
+        )
+    if not rows:
+        return []
+    return [
+        "",
+        PRIMARY_HEADING,
+        "",
+        "The paper's claims concern the asymptotic performance (the score after the reference has learned), so "
+        "the asymptotic Δ to the reference is the one primary endpoint of each arm's claim, fixed by the paper "
+        "and not picked from these numbers; the other columns above are secondary. Family: the "
+        f"{len(rows)} primary test{'' if len(rows) == 1 else 's'} below, one per arm; Holm adjusts the "
+        "permutation p within it. Welch: the difference's 95 % t interval and two-sided p (unequal variances). "
+        "Runs per arm: what the observed Δ would need for a two-sided test at 5 % with 80 % power, from the "
+        "spread of the runs so far (the observed Δ of few runs is itself uncertain, so read it as an order of "
+        "magnitude).",
+        "",
+        "| arm | runs (arm / reference) | Δ asymptotic | Welch 95 % interval | Welch p | permutation p | "
+        "Holm (primary family) | runs per arm needed |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        *rows,
+    ]
+
+
 def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
-    """A Markdown report: one row of transfer metrics per arm, and the robustness table if there is one.
+    """A Markdown report: one row of transfer metrics per arm, the primary endpoint, and the robustness
+    table if there is one.
 
     Metrics are over the runs of each arm cut to their common number of epochs: time-to-threshold of the
     averaged mean curve (and how many runs reach the threshold), the initial performance (first quarter of
-    the epochs), the mean score over all epochs (how early and how much an arm learned within the budget),
-    asymptotic and minimum asymptotic performance (last
-    quarter of the epochs), each with a 95 % bootstrap confidence interval over runs and its difference Δ
-    to the reference arm with the bootstrap interval of that difference. When the sweep recorded the
-    paper's numbers (the arms' ``paper`` in the experiment file), a section puts them beside ours.
+    the epochs after learning starts, :attr:`SweepResults.initial_skip`), the mean score over all epochs
+    (how early and how much an arm learned within the budget), asymptotic and minimum asymptotic performance
+    (last quarter of the epochs), each with a 95 % t interval over runs and its difference Δ to the
+    reference arm with Welch's 95 % t interval, the permutation p-value and its Holm adjustment within the
+    table's family of tests. The primary endpoint (asymptotic Δ) has its own family and the runs per arm it
+    would need. When the sweep recorded the paper's numbers (the arms' ``paper`` in the experiment file), a
+    section puts them beside ours.
 
     :param results: from :func:`load_results`.
     :param figures: figure files to link (relative to the report's folder when possible).
@@ -637,24 +782,45 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
         if results.robustness_csv is not None:
             lines += robustness_markdown(results.robustness_csv)
         return "\n".join(lines + _figure_lines(results, figures)) + "\n"
-    threshold = results.threshold
-    metrics = {arm.name: arm.metrics(threshold) for arm in results.arms}
+    threshold, skip = results.threshold, results.initial_skip
+    metrics = {arm.name: arm.metrics(threshold, initial_skip=skip) for arm in results.arms}
     ref_arm = next((arm for arm in results.arms if arm.name == results.reference and arm.n_epochs), None)
-    common = {arm.name: _common_metrics(arm, ref_arm, threshold) for arm in results.arms}
-    deltas = {name: _deltas(both) for name, both in common.items()}
+    common = {arm.name: _common_metrics(arm, ref_arm, threshold, skip) for arm in results.arms}
+    comparisons = {name: _comparisons(both) for name, both in common.items()}
+    primary = {
+        name: _compare(both[0].per_run_asymptotic, both[1].per_run_asymptotic)
+        for name, both in common.items()
+        if both is not None
+    }
+    n_tests = adjust_family([c for by_metric in comparisons.values() for c in by_metric.values()])
+    adjust_family(list(primary.values()))
+    deltas = {name: {metric: _format(c) for metric, c in by_metric.items()} for name, by_metric in comparisons.items()}
+    n_epochs = min((m.n_epochs for m in metrics.values() if m is not None), default=0)
+    initial_text = (
+        f"the first quarter of the epochs after learning starts: epochs {_initial_epochs(n_epochs, skip)} of "
+        f"{n_epochs}; the first {skip} score the untrained policy, as many steps as the runs' `learning_starts`"
+        if skip
+        else "the first quarter of the epochs"
+    )
+    family = (
+        f"Holm: p adjusted within this table's family of {n_tests} Δ tests (the arms' differences to the "
+        "reference on the 4 metrics). "
+        if n_tests > 1
+        else ""
+    )
     lines = [
         f"# {results.title}",
         "",
         f"Threshold {threshold:g}. Time to threshold: first epoch at which the runs' average score reaches "
-        "it. Initial: mean score of the first quarter of the epochs (its Δ: how much an arm is ahead at the "
-        "start, Taylor and Stone's jumpstart). Mean score: over all epochs. Asymptotic: mean score of the last "
-        "quarter of the epochs; min. asymptotic: the same for the per-epoch minimum over the evaluation "
-        "episodes. [95 % bootstrap CI over runs.] Δ: difference to the reference arm"
+        f"it. Initial: mean score of {initial_text} (its Δ: how much an arm is ahead at the start, Taylor "
+        "and Stone's jumpstart). Mean score: over all epochs. Asymptotic: mean score of the last quarter of the "
+        "epochs; min. asymptotic: the same for the per-epoch minimum over the evaluation episodes. [95 % t "
+        "interval over runs.] Δ: difference to the reference arm"
         + (f" ({results.reference})" if results.reference else " (none set)")
-        + ", both arms cut to the epochs they have in common, with the bootstrap CI of the difference and "
-        "the two-sided p-value of a permutation test (p: exact, over every split of the runs, up to 20 000 "
-        "splits, e.g. 8 + 8 runs). With 5 runs or fewer a percentile bootstrap "
-        "interval is too narrow, so read it as a lower bound on the uncertainty; p is valid at any number of "
+        + ", both arms cut to the epochs they have in common, [95 % Welch t interval of the difference] and "
+        "p, the two-sided p-value of a permutation test (exact, over every split of the runs, up to 20 000 "
+        f"splits, e.g. 8 + 8 runs). {family}A t interval assumes roughly normal run values; with 5 runs a "
+        "percentile bootstrap interval would be too narrow, so none is shown. p is valid at any number of "
         "runs, but it cannot be small with few (2 runs against 5: at least 0.048, 3 against 5: 0.018, 5 against "
         "5: 0.008). A single run has neither.",
         "",
@@ -679,6 +845,7 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     unfinished = [arm.label for arm in results.arms if len(arm.finished) < len(arm.runs)]
     if unfinished:
         lines += ["", f"Not finished yet (partial curves): {', '.join(unfinished)}."]
+    lines += _primary_lines(results, common, primary)
     lines += _paper_lines(results, metrics, common, deltas)
     with_values = any(arm.value_estimates for arm in results.arms)
     lines += [

@@ -425,9 +425,10 @@ def test_best_candidate_after_the_checkpoint_is_dropped_on_resume(tmp_path):
     assert (tmp_path / BEST_MODEL).read_text() == "epoch 3 model"
 
 
-def _fake_sweep(root, arms, paper=None):
+def _fake_sweep(root, arms, paper=None, learning_starts=None):
     """A sweep folder with hand-written score curves: ``arms`` maps arm -> list of per-run mean curves;
-    ``paper`` maps arm -> the paper's numbers recorded for it."""
+    ``paper`` maps arm -> the paper's numbers recorded for it; ``learning_starts``: steps before learning
+    starts, recorded in each run's ``config.yml`` (epochs of 10 steps; none: no ``config.yml``)."""
     root.mkdir()
     record = {
         "experiment": "fake",
@@ -444,6 +445,9 @@ def _fake_sweep(root, arms, paper=None):
             rows = [f"{i + 1},{(i + 1) * 10},{v},{max(v - 0.1, 0)},{min(v + 0.1, 1)}" for i, v in enumerate(curve)]
             (run / "scores.csv").write_text("epoch,timesteps,score_mean,score_min,score_max\n" + "\n".join(rows) + "\n")
             (run / "done").write_text("")
+            if learning_starts is not None:
+                hyperparams = {"learning_starts": learning_starts, "epoch_steps": 10}
+                (run / "config.yml").write_text(yaml.safe_dump({"hyperparams": hyperparams}))
 
 
 def test_report_differences_and_threshold(tmp_path, capsys):
@@ -452,25 +456,36 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     rising = [[0.3, 0.6, 0.7, 0.7], [0.4, 0.6, 0.8, 0.7], [0.3, 0.7, 0.7, 0.8]]
     _fake_sweep(root, {"reference": flat, "kreg": rising, "same": flat})
     assert main(["report", str(root), "--threshold", "0.5"]) == 0
-    table = (root / "report.md").read_text().split("## Per run")[0]
+    text = (root / "report.md").read_text()
+    table, primary = text.split("## Per run")[0].split("## Primary endpoint")
     rows = {line.split("|")[1].strip(): line for line in table.splitlines() if "|" in line}
     kreg = [cell.strip() for cell in rows["kreg"].split("|")[1:-1]]
     assert kreg[3] == "2" and kreg[4] == "3/3"  # time to the 0.5 threshold, from --threshold
-    assert kreg[5] == "0.333 [0.300, 0.400]" and kreg[6].startswith("+0.200 [")  # initial: first epoch only
+    # initial: first epoch only, 0.3, 0.4, 0.3; t interval 0.3333 ± t_(0.975, 2) × 0.0577 / √3 = ± 4.303 × 0.0333
+    assert kreg[5] == "0.333 [0.190, 0.477]" and kreg[6].startswith("+0.200 [+0.069, +0.331] p 0.1")
 
     def interval_and_p(cell):
-        interval, p_value = cell.split("[")[1].split("] p ")
+        interval, p_values = cell.split("[")[1].split("] p ")
         low, high = (float(x) for x in interval.split(","))
-        return low, high, float(p_value)
+        p_value, holm = p_values.split(", Holm ")
+        return low, high, float(p_value), float(holm)
 
-    for column in (6, 8, 10):  # initial, mean score and asymptotic: better than the reference at 95 %
-        low, high, p_value = interval_and_p(kreg[column])
+    # The family: 2 arms × 4 metrics = 8 tests; kreg's 4 at p 0.1, same's 4 at p 1: Holm 8 × 0.1 = 0.8.
+    assert "family of 8 Δ tests" in table
+    for column in (6, 8, 10, 12):  # initial, mean score, asymptotic and min.: better than the reference at 95 %
+        low, high, p_value, holm = interval_and_p(kreg[column])
         # every kreg run above every reference run: 2 of the 20 splits of 3 + 3 runs are as extreme
-        assert 0 < low < high and p_value == 0.1
+        assert 0 < low < high and p_value == 0.1 and holm == 0.8
     same = [cell.strip() for cell in rows["same"].split("|")[1:-1]]
     assert same[3] == "never" and all(same[column].startswith("+0.000 [") for column in (6, 8, 10))
-    low, high, p_value = interval_and_p(same[8])
-    assert low <= 0 <= high and p_value == 1.0
+    low, high, p_value, holm = interval_and_p(same[8])
+    assert low <= 0 <= high and p_value == 1.0 and holm == 1.0
+    # The primary endpoint, the asymptotic Δ (0.7, 0.7, 0.8 against 0.1, 0.1, 0.2): its own family of 2 tests,
+    # Welch's interval 0.6 ± t_(0.975, 4) × 0.0471 and p (t = 12.7), and the runs per arm this Δ needs, from the spread:
+    # 7.849 × (0.0577² + 0.0577²) / 0.6² + 0.960 = 1.10: the least, 2.
+    assert "Family: the 2 primary tests below" in primary
+    assert "| kreg | 3 / 3 | +0.600 | [+0.469, +0.731] | 0.0002 | 0.10 | 0.20 | 2 |" in primary
+    assert "| same | 3 / 3 | +0.000 | [-0.131, +0.131] | 1.00 | 1.00 | 1.00 | — |" in primary
     reference = [cell.strip() for cell in rows["reference"].split("|")[1:-1]]
     assert reference[6] == reference[8] == reference[10] == reference[12] == ""  # no difference to itself
     per_run = (root / "report.md").read_text().split("## Per run")[1]
@@ -488,6 +503,32 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| kreg |"))
     cells = [cell.strip() for cell in row.split("|")[1:-1]]
     assert cells[7] == "0.633" and cells[8] == "+0.400" and "[" not in row and " p " not in row  # 4 common epochs
+
+
+def test_report_initial_leaves_out_the_epochs_before_learning_starts(tmp_path):
+    from sb3_kreg.plotting import load_results
+
+    start, tail = [0.1, 0.1], [0.5] * 6  # the untrained policy's 2 epochs, the same in every arm
+    arms = {
+        "reference": [[*start, 0.2, 0.3, *tail], [*start, 0.3, 0.2, *tail]],
+        "kreg": [[*start, 0.6, 0.7, *tail], [*start, 0.7, 0.6, *tail]],
+    }
+    root = tmp_path / "sweep"
+    _fake_sweep(root, arms, learning_starts=20)  # 20 steps: 2 epochs of 10 score the untrained policy
+    assert load_results(root).initial_skip == 2
+    assert main(["report", str(root)]) == 0
+    text = (root / "report.md").read_text()
+    assert "epochs 3–4 of 10; the first 2 score the untrained policy" in text  # a quarter of the 8 after them
+    assert "| kreg | seed-0 | 10 | never | 0.650 |" in text and "| reference | seed-1 | 10 | never | 0.250 |" in text
+    row = next(line for line in text.splitlines() if line.startswith("| kreg | 2 (2) |"))
+    assert "| 0.650 [0.650, 0.650] | +0.400 [+0.400, +0.400] p 0.33" in row
+    # Counting them, the first quarter would be epochs 1-3: (0.1 + 0.1 + 0.6) / 3 = 0.267.
+    unskipped = tmp_path / "unskipped"
+    _fake_sweep(unskipped, arms, learning_starts=5)  # learning starts within the first epoch: none left out
+    assert load_results(unskipped).initial_skip == 0
+    assert main(["report", str(unskipped)]) == 0
+    text = (unskipped / "report.md").read_text()
+    assert "| kreg | seed-0 | 10 | never | 0.267 |" in text and "epochs 3–4" not in text
 
 
 def test_report_puts_the_papers_numbers_beside_ours(tmp_path):
@@ -522,9 +563,11 @@ def test_report_puts_the_papers_numbers_beside_ours(tmp_path):
     assert rows["reference"] == ["Fig. 2a", "never / never", "— / 0.100 [0.100, 0.100]", "", "", ""]
     figure, ttt, asym, d_asym, d_min, claim = rows["kreg"]
     assert (figure, ttt, claim) == ("Fig. 2c", "148 / 2", "the best λ")  # same threshold: no "(at …)"
-    assert asym == "— / 0.800 [0.700, 0.900]"  # the paper states no absolute asymptotic for it
-    # p 0.33: with 2 + 2 runs the observed split and its mirror are 2 of 6
-    assert (d_asym, d_min) == ("+0.13 / +0.700 [+0.600, +0.800] p 0.33", "+0.29 / +0.700 [+0.600, +0.800] p 0.33")
+    assert asym == "— / 0.800 [-0.471, 2.071]"  # the paper states no absolute asymptotic for it; 0.8 ± 12.706 × 0.1
+    # p 0.33: with 2 + 2 runs the observed split and its mirror are 2 of 6; Holm over 3 arms × 4 metrics: 1.
+    # Welch: the reference has no spread, so df = 1 and 0.7 ± 12.706 × 0.1.
+    cell = "{} / +0.700 [-0.571, +1.971] p 0.33, Holm 1.00"
+    assert (d_asym, d_min) == (cell.format("+0.13"), cell.format("+0.29"))
     assert rows["other"][:3] == ["not in the paper", "— / never", "— / 0.100 [0.100, 0.100]"]
     # The runs per arm each of the paper's Δ would need, from the spread of ours:
     # 7.849 × (0.1414² + 0²) / 0.13² + 0.960 = 10.25 and 7.849 × 0.02 / 0.29² + 0.960 = 2.83.
@@ -632,11 +675,12 @@ def test_robustness_table_compares_arms_over_mass_scales(tmp_path):
     lines = robustness_markdown(path)
     assert lines[0] == "## Robustness (score by mass scale: mean [min, max])"
     # p: 4 of the 6 splits of the 4 policies' means (0.6, 0.4 | 0.4, 0.2) differ by 0.2 or more
-    assert "| λ = 0.1 | 2 | 0.500 [0.400, 0.600] | +0.200 [+0.000, +0.400] p 0.67 |" in lines
-    assert "| reference | 2 | 0.300 [0.200, 0.400] |  |" in lines
+    # t intervals of 2 policies: 0.5 ± t_(0.975, 1) × 0.1; Welch: 0.2 ± t_(0.975, 2) × 0.1414 = ± 4.303 × 0.1414
+    assert "| λ = 0.1 | 2 | 0.500 [-0.771, 1.771] | +0.200 [-0.408, +0.808] p 0.67 |" in lines
+    assert "| reference | 2 | 0.300 [-0.971, 1.571] |  |" in lines
     # A folder of that CSV alone (as results/fig4-cpu): report and plot regenerate its table and figure.
     assert main(["report", str(tmp_path)]) == 0
-    assert "| λ = 0.1 | 2 | 0.500 [0.400, 0.600] |" in (tmp_path / "report.md").read_text()
+    assert "| λ = 0.1 | 2 | 0.500 [-0.771, 1.771] |" in (tmp_path / "report.md").read_text()
     assert main(["plot", str(tmp_path)]) == 0
     assert [figure.name for figure in (tmp_path / "figures").iterdir()] == ["robustness.png"]
 

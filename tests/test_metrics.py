@@ -10,14 +10,19 @@ from sb3_kreg.metrics import (
     asymptotic_performance,
     bootstrap_ci,
     bootstrap_diff_ci,
+    holm,
     initial_performance,
     interquartile_mean,
     minimum_asymptotic_performance,
     permutation_test,
     read_score_csv,
     runs_needed,
+    student_t_cdf,
+    student_t_ppf,
+    t_ci,
     time_to_threshold,
     transfer_metrics,
+    welch_test,
 )
 
 
@@ -102,7 +107,7 @@ def test_bootstrap_ci():
 def test_transfer_metrics():
     fast = np.array([[0.5, 0.3, 0.7], [0.95, 0.9, 1.0], [0.95, 0.9, 1.0], [1.0, 0.9, 1.0]])
     slow = np.array([[0.1, 0.0, 0.2], [0.3, 0.1, 0.5], [0.5, 0.3, 0.7], [0.6, 0.4, 0.8]])
-    metrics = transfer_metrics([fast, slow], threshold=0.9, n_resamples=200)
+    metrics = transfer_metrics([fast, slow], threshold=0.9)
     assert metrics.n_runs == 2 and metrics.n_epochs == 4
     assert metrics.per_run_time_to_threshold == (2, None)
     assert metrics.fraction_reached == 0.5
@@ -111,7 +116,8 @@ def test_transfer_metrics():
     np.testing.assert_allclose(metrics.per_run_min_asymptotic, [0.9, 0.4])
     assert metrics.asymptotic == pytest.approx(0.8)
     assert metrics.min_asymptotic == pytest.approx(0.65)
-    assert metrics.asymptotic_ci[0] >= 0.6 - 1e-12 and metrics.asymptotic_ci[1] <= 1.0 + 1e-12
+    # t interval of (1.0, 0.6): 0.8 ± t_(0.975, 1) × 0.2828 / √2 = 0.8 ± 12.706 × 0.2
+    assert metrics.asymptotic_ci == (pytest.approx(-1.74124, abs=1e-4), pytest.approx(3.34124, abs=1e-4))
     assert metrics.asymptotic_iqm == pytest.approx(0.8)
     np.testing.assert_allclose(metrics.per_run_mean_score, [0.85, 0.375])  # the mean curve over all epochs
     assert metrics.mean_score == pytest.approx(0.6125)
@@ -169,7 +175,14 @@ def test_initial_performance():
     ]
     metrics = transfer_metrics(runs, threshold=0.9)
     assert metrics.initial == pytest.approx(0.2) and list(metrics.per_run_initial) == pytest.approx([0.1, 0.3])
-    assert metrics.initial_ci[0] == pytest.approx(0.1) and metrics.initial_ci[1] == pytest.approx(0.3)
+    assert metrics.initial_ci == (pytest.approx(0.2 - 1.270620, abs=1e-5), pytest.approx(0.2 + 1.270620, abs=1e-5))
+    # The epochs before learning starts are left out: the first quarter of the epochs after them.
+    assert initial_performance([0.1, 0.1, 0.3, 0.5, 0.7, 0.9], skip=2) == pytest.approx(0.3)  # 1 of 4 epochs
+    assert initial_performance([0.1, 0.1, 0.3, 0.5, 0.7, 0.9], fraction=0.5, skip=2) == pytest.approx(0.4)
+    assert transfer_metrics(runs, threshold=0.9, initial_skip=1).initial == pytest.approx(0.5)
+    assert transfer_metrics(runs, threshold=0.9, initial_skip=1).initial_skip == 1
+    with pytest.raises(ValueError, match=r"skip must be an int in \[0, 2\)"):
+        initial_performance([0.2, 0.4], skip=2)
 
 
 def test_permutation_test():
@@ -193,3 +206,84 @@ def test_permutation_test():
     assert permutation_test([1e-13, 2e-13, 3e-13], [4e-13, 5e-13, 6e-13]) == pytest.approx(0.1)
     with pytest.raises(ValueError, match="n_resamples must be an int >= 1, got 0"):
         permutation_test([1.0], [2.0], n_resamples=0)
+
+
+@pytest.mark.parametrize(
+    ("q", "df", "expected"),
+    [  # the two-sided values of a printed t table, and the normal limit
+        (0.975, 1, 12.7062),
+        (0.975, 2, 4.3027),
+        (0.975, 4, 2.7764),
+        (0.975, 10, 2.2281),
+        (0.995, 30, 2.7500),
+        (0.95, 8, 1.8595),
+        (0.975, 1e7, 1.9600),
+    ],
+)
+def test_student_t_quantiles_match_the_table(q, df, expected):
+    assert student_t_ppf(q, df) == pytest.approx(expected, abs=5e-5)
+    assert student_t_ppf(1 - q, df) == pytest.approx(-expected, abs=5e-5)  # symmetric
+    assert student_t_cdf(student_t_ppf(q, df), df) == pytest.approx(q, abs=1e-12)
+
+
+def test_student_t_cdf_closed_forms():
+    for t in (-30.0, -2.5, -0.3, 0.0, 0.7, 4.0, 100.0):
+        assert student_t_cdf(t, 1) == pytest.approx(0.5 + math.atan(t) / math.pi, abs=1e-13)  # Cauchy
+        assert student_t_cdf(t, 2) == pytest.approx(0.5 + t / (2 * math.sqrt(2 + t * t)), abs=1e-13)
+    assert student_t_cdf(1.5, 2.5) < student_t_cdf(1.5, 25)  # heavier tails with fewer degrees of freedom
+    assert student_t_cdf(math.inf, 3) == 1.0 and student_t_cdf(-math.inf, 3) == 0.0
+    with pytest.raises(ValueError, match="df must be a finite number > 0"):
+        student_t_cdf(1.0, 0)
+    with pytest.raises(ValueError, match=r"q must be in \(0, 1\)"):
+        student_t_ppf(1.0, 3)
+
+
+def test_t_ci_by_hand():
+    # 1..5: mean 3, s = √2.5 = 1.5811, se = 0.7071, t_(0.975, 4) = 2.7764: 3 ± 1.9633
+    low, high = t_ci([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert (low, high) == (pytest.approx(1.03676, abs=1e-5), pytest.approx(4.96324, abs=1e-5))
+    low90, high90 = t_ci([1.0, 2.0, 3.0, 4.0, 5.0], confidence=0.9)  # t_(0.95, 4) = 2.1318
+    assert (low90, high90) == (pytest.approx(3 - 1.50740, abs=1e-4), pytest.approx(3 + 1.50740, abs=1e-4))
+    assert t_ci([0.4, 0.4, 0.4]) == (pytest.approx(0.4), pytest.approx(0.4))
+    # with 5 runs a percentile bootstrap interval is narrower than the t interval
+    values = [0.05, 0.1, 0.2, 0.3, 0.8]
+    boot_low, boot_high = bootstrap_ci(values)
+    low, high = t_ci(values)
+    assert high - low > 1.2 * (boot_high - boot_low)
+    with pytest.raises(ValueError, match="a t interval needs at least 2 values, got 1"):
+        t_ci([0.5])
+
+
+def test_welch_test_by_hand():
+    # a = 1..4, b = 2, 4, 6, 8: diff −2.5, s²/n = 0.41667 and 1.66667, se = 1.44338,
+    # df = 2.08333² / (0.41667² / 3 + 1.66667² / 3) = 4.41176; t = −1.7321
+    result = welch_test([1.0, 2.0, 3.0, 4.0], [2.0, 4.0, 6.0, 8.0])
+    assert result.diff == pytest.approx(-2.5)
+    assert result.df == pytest.approx(4.411765, abs=1e-6)
+    half = student_t_ppf(0.975, result.df) * math.sqrt(25 / 12)
+    assert result.ci == (pytest.approx(-2.5 - half), pytest.approx(-2.5 + half))
+    assert result.ci == (pytest.approx(-6.3642, abs=1e-4), pytest.approx(1.3642, abs=1e-4))
+    assert result.p_value == pytest.approx(2 * student_t_cdf(-2.5 / math.sqrt(25 / 12), result.df))
+    assert result.p_value == pytest.approx(0.1516, abs=1e-4)
+    swapped = welch_test([2.0, 4.0, 6.0, 8.0], [1.0, 2.0, 3.0, 4.0])
+    assert swapped.diff == 2.5 and swapped.p_value == pytest.approx(result.p_value)  # two-sided
+    # equal variances and sizes: df = 2(n − 1), as Student's test
+    assert welch_test([0.0, 1.0, 2.0], [1.0, 2.0, 3.0]).df == pytest.approx(4.0)
+    assert welch_test([0.5, 0.5], [0.5, 0.5]).p_value == 1.0
+    no_spread = welch_test([0.7, 0.7], [0.5, 0.5])
+    assert no_spread.ci == (pytest.approx(0.2), pytest.approx(0.2)) and no_spread.p_value == 0.0
+    with pytest.raises(ValueError, match="at least 2 runs per arm, got 1 and 2"):
+        welch_test([0.5], [0.1, 0.2])
+
+
+def test_holm_textbook_example():
+    # Holm (1979) step-down: sorted 0.005, 0.01, 0.03, 0.04 times 4, 3, 2, 1 = 0.02, 0.03, 0.06, 0.04 → 0.06
+    np.testing.assert_allclose(holm([0.01, 0.04, 0.03, 0.005]), [0.03, 0.06, 0.06, 0.02])
+    np.testing.assert_allclose(holm([0.2, 0.5]), [0.4, 0.5])
+    np.testing.assert_allclose(holm([0.3, 0.6, 0.9]), [0.9, 1.0, 1.0])  # capped at 1
+    np.testing.assert_allclose(holm([0.04]), [0.04])  # a family of one is not adjusted
+    assert holm([]).size == 0
+    # 24 tests whose smallest is 0.008: 0.008 × 24 = 0.192
+    assert holm([0.008] + [0.5] * 23)[0] == pytest.approx(0.192)
+    with pytest.raises(ValueError, match=r"p-values must be in \[0, 1\]"):
+        holm([0.5, 1.5])
