@@ -6,6 +6,7 @@
   dash-dotted), asymptotic performance (red solid), minimum asymptotic performance (green dashed).
 - :func:`plot_robustness`: Fig. 4, the average score over mass scales with min/max error bars per policy.
 - :func:`plot_value_estimates`: the critic's value estimate per epoch of every run (from ``training.csv``).
+- :func:`compare_arms_markdown`: a direct comparison of two arms (e.g. two values of λ).
 - :func:`report_markdown`: a table of the transfer metrics with t intervals, Welch intervals of the differences
   to the reference, permutation p-values and their Holm adjustment within the report's family of tests.
 
@@ -46,6 +47,7 @@ __all__ = [
     "Comparison",
     "SweepResults",
     "adjust_family",
+    "compare_arms_markdown",
     "group_robustness",
     "load_results",
     "plot_robustness",
@@ -899,3 +901,61 @@ def _figure_lines(results: SweepResults, figures: Sequence[Path]) -> list[str]:
             link = figure
         lines.append(f"![{figure.stem}]({link.as_posix()})")
     return lines
+
+
+def compare_arms_markdown(results: SweepResults, arm: str, other: str) -> str:
+    """A direct comparison of two arms (neither need be the reference) as Markdown: on each metric the
+    difference of their means over runs, Welch's 95 % t interval and p, the permutation p, and both p
+    Holm-adjusted within this comparison's family of 4 tests.
+
+    Both arms are cut to the epochs they have in common; the initial performance leaves out the epochs
+    before learning starts (:attr:`SweepResults.initial_skip`).
+
+    :param results: from :func:`load_results`.
+    :param arm: the arm whose mean comes first in the difference (its folder name).
+    :param other: the arm it is compared with.
+    :return: the Markdown text.
+    :raises ValueError: when an arm is missing or has fewer than 2 runs.
+    """
+    by_name = {a.name: a for a in results.arms}
+    for name in (arm, other):
+        if name not in by_name or len(by_name[name].runs) < 2:
+            raise ValueError(f"{name!r} is not an arm of {results.root} with at least 2 runs")
+    first, second = by_name[arm], by_name[other]
+    n = min(first.n_epochs, second.n_epochs)
+    skip = min(results.initial_skip, n - 1)
+    ours, theirs = first.metrics(results.threshold, n, skip), second.metrics(results.threshold, n, skip)
+    assert ours is not None and theirs is not None
+    labels = {
+        "initial": f"initial (epochs {_initial_epochs(n, skip)})",
+        "mean_score": "mean score",
+        "asymptotic": "asymptotic",
+        "min_asymptotic": "min. asymptotic",
+    }
+    tests = {
+        name: (
+            welch_test(getattr(ours, f"per_run_{name}"), getattr(theirs, f"per_run_{name}")),
+            permutation_test(getattr(ours, f"per_run_{name}"), getattr(theirs, f"per_run_{name}")),
+        )
+        for name in DELTA_METRICS
+    }
+    welch_holm = holm([welch.p_value for welch, _ in tests.values()])
+    permutation_holm = holm([p for _, p in tests.values()])
+    lines = [
+        f"# {results.title}: {first.label} against {second.label}",
+        "",
+        f"{ours.n_runs} runs against {theirs.n_runs}, {n} epochs. Δ: {first.label} − {second.label}, the "
+        "difference of the means over runs, with Welch's 95 % t interval and two-sided p, and the two-sided p of "
+        "an exact permutation test; Holm: each p adjusted within this comparison's family of 4 tests.",
+        "",
+        "| metric | Δ | Welch 95 % interval | Welch p (Holm) | permutation p (Holm) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for index, name in enumerate(DELTA_METRICS):
+        welch, p_value = tests[name]
+        lines.append(
+            f"| {labels[name]} | {welch.diff:+.3f} | [{welch.ci[0]:+.3f}, {welch.ci[1]:+.3f}] | "
+            f"{_p(welch.p_value)} ({_p(float(welch_holm[index]))}) | "
+            f"{_p(p_value)} ({_p(float(permutation_holm[index]))}) |"
+        )
+    return "\n".join(lines) + "\n"

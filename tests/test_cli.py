@@ -505,6 +505,26 @@ def test_report_differences_and_threshold(tmp_path, capsys):
     assert cells[7] == "0.633" and cells[8] == "+0.400" and "[" not in row and " p " not in row  # 4 common epochs
 
 
+def test_compare_arms_directly(tmp_path):
+    from sb3_kreg.plotting import compare_arms_markdown, load_results
+
+    root = tmp_path / "sweep"
+    flat = [[0.1, 0.1, 0.1, 0.1], [0.2, 0.1, 0.2, 0.1], [0.1, 0.2, 0.1, 0.2]]
+    rising = [[0.3, 0.6, 0.7, 0.7], [0.4, 0.6, 0.8, 0.7], [0.3, 0.7, 0.7, 0.8]]
+    _fake_sweep(root, {"reference": flat, "kreg": rising, "same": flat})
+    text = compare_arms_markdown(load_results(root), "kreg", "same")
+    assert text.startswith("# fake: kreg against same\n") and "3 runs against 3, 4 epochs" in text
+    # asymptotic 0.7, 0.7, 0.8 against 0.1, 0.1, 0.2: 0.6 ± t_(0.975, 4) × 0.0471; permutation p 2/20 on
+    # each of the 4 metrics, Holm 4 × 0.1
+    assert "| asymptotic | +0.600 | [+0.469, +0.731] | 0.0002 (" in text
+    assert text.count("| 0.10 (0.40) |") == 4
+    assert "| initial (epochs 1) | +0.200 | [+0.069, +0.331] |" in text
+    reverse = compare_arms_markdown(load_results(root), "same", "kreg")
+    assert "| asymptotic | -0.600 | [-0.731, -0.469] |" in reverse
+    with pytest.raises(ValueError, match="'nope' is not an arm of"):
+        compare_arms_markdown(load_results(root), "kreg", "nope")
+
+
 def test_report_initial_leaves_out_the_epochs_before_learning_starts(tmp_path):
     from sb3_kreg.plotting import load_results
 
