@@ -488,8 +488,8 @@ def adjust_family(comparisons: Sequence[Comparison | None]) -> int:
     :param comparisons: the family (``None`` and comparisons without a p-value are not tests and left out).
     :return: the number of tests in the family.
     """
-    tests = [c for c in comparisons if c is not None and c.p_value is not None]
-    for comparison, adjusted in zip(tests, holm([c.p_value for c in tests]), strict=True):  # type: ignore[misc]
+    tests = [(c, c.p_value) for c in comparisons if c is not None and c.p_value is not None]
+    for (comparison, _), adjusted in zip(tests, holm([p for _, p in tests]), strict=True):
         comparison.holm = float(adjusted)
     return len(tests)
 

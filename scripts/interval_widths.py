@@ -32,9 +32,11 @@ def interval_widths(roots: list[Path]) -> str:
             for metric in DELTA_METRICS:
                 values, ref = getattr(both[0], f"per_run_{metric}"), getattr(both[1], f"per_run_{metric}")
                 boot, welch = bootstrap_diff_ci(values, ref), welch_test(values, ref).ci
-                ratio = (welch[1] - welch[0]) / (boot[1] - boot[0])
+                width = boot[1] - boot[0]
+                ratio = (welch[1] - welch[0]) / width if width > 0 else float("nan")
                 flip = (boot[0] > 0 or boot[1] < 0) and not (welch[0] > 0 or welch[1] < 0)
-                ratios.append(ratio)
+                if width > 0:
+                    ratios.append(ratio)
                 flips += flip
                 rows.append(
                     f"| {root.name} | {arm.label} | {metric} | [{boot[0]:+.3f}, {boot[1]:+.3f}] | "

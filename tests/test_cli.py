@@ -525,6 +525,32 @@ def test_compare_arms_directly(tmp_path):
         compare_arms_markdown(load_results(root), "kreg", "nope")
 
 
+def _script(name):
+    """A module of ``scripts/`` loaded from its file."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parent.parent / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_compare_and_interval_width_scripts(tmp_path, capsys):
+    root = tmp_path / "sweep"
+    flat = [[0.1, 0.1, 0.1, 0.1], [0.2, 0.1, 0.2, 0.1], [0.1, 0.2, 0.1, 0.2]]
+    rising = [[0.3, 0.6, 0.7, 0.7], [0.4, 0.6, 0.8, 0.7], [0.3, 0.7, 0.7, 0.8]]
+    _fake_sweep(root, {"reference": flat, "kreg": rising, "same": flat})
+    out = tmp_path / "compare.md"
+    assert _script("compare_arms").main([str(root), "kreg", "reference", "--output", str(out)]) == 0
+    assert "| asymptotic | +0.600 | [+0.469, +0.731] |" in out.read_text() == capsys.readouterr().out
+    text = _script("interval_widths").interval_widths([root])
+    rows = [line for line in text.splitlines() if line.startswith(f"| {root.name} |")]
+    assert len(rows) == 8  # 2 arms × 4 metrics
+    # with 3 runs per arm Welch's interval is wider than the percentile bootstrap's on every cell
+    assert all(float(row.split(" | ")[5]) > 1 for row in rows)
+    assert "8 Δ cells" in text
+
+
 def test_report_initial_leaves_out_the_epochs_before_learning_starts(tmp_path):
     from sb3_kreg.plotting import load_results
 
