@@ -145,7 +145,7 @@ def test_bad_arguments_are_named(prior_model, kwargs, error, match):
 
 def test_coef_without_prior_is_an_error():
     with pytest.raises(ValueError, match="needs a prior"):
-        KRegDDPG("MlpPolicy", "Pendulum-v1", **TINY)
+        KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.1, **TINY)
     with pytest.raises(ValueError, match="needs a prior"):
         KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, init_from_prior=True, **TINY)
 

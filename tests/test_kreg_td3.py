@@ -222,4 +222,4 @@ def test_bad_td3_arguments_are_named(kwargs, match):
 
 def test_coef_without_prior_is_an_error():
     with pytest.raises(ValueError, match="needs a prior"):
-        KRegTD3("MlpPolicy", "Pendulum-v1", **TINY)
+        KRegTD3("MlpPolicy", "Pendulum-v1", kreg_coef=0.1, **TINY)

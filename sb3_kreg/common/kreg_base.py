@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import contextlib
+import io
+import json
 import math
+import pathlib
+import zipfile
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
@@ -15,9 +20,10 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
 from stable_baselines3.common.preprocessing import preprocess_obs
+from stable_baselines3.common.save_util import load_from_zip_file, open_path
 from stable_baselines3.common.torch_layers import FlattenExtractor
-from stable_baselines3.common.type_aliases import ReplayBufferSamples, TensorDict
-from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples, TensorDict
+from stable_baselines3.common.utils import get_device, polyak_update
 from stable_baselines3.td3.policies import Actor, CnnPolicy, MultiInputPolicy, TD3Policy
 from torch.nn import functional as F
 
@@ -43,6 +49,13 @@ from sb3_kreg.common.regularizer import (
 
 CRITIC_LOSSES = ("huber", "mse")
 PRECISIONS = ("float32", "bf16")
+#: λ when ``kreg_coef`` is not given and a prior is: the paper's best value. Without a prior λ defaults to 0.
+DEFAULT_KREG_COEF = 0.1
+#: The zip entry that holds θᴷ (by actor parameter name). Not a ``.pth`` file: stock SB3 loads every ``.pth``
+#: entry of a zip into an attribute of that name, and ignores other entries, so stock DDPG/TD3 open our zips.
+THETA_K_ENTRY = "kreg_theta_k.pt"
+
+SelfKRegBase = TypeVar("SelfKRegBase", bound="KRegBase")
 
 
 class KRegBase(TD3):
@@ -69,7 +82,7 @@ class KRegBase(TD3):
     def _init_kreg(
         self,
         prior: PriorSource | None,
-        kreg_coef: KRegCoef,
+        kreg_coef: KRegCoef | None,
         critic_loss: str,
         huber_delta: float,
         init_from_prior: bool,
@@ -92,6 +105,9 @@ class KRegBase(TD3):
         if exact and precision != "float32":
             raise ValueError(f"exact=True runs SB3's float32 step; it cannot use precision={precision!r}")
         self.kreg_algo = self.algo_name
+        if kreg_coef is None:
+            # SB3's drop-in: ``KRegDDPG("MlpPolicy", env)`` is DDPG with the Huber critic; a prior turns λ on.
+            kreg_coef = DEFAULT_KREG_COEF if prior is not None else 0.0
         self.kreg_coef = kreg_coef
         self.kreg_coef_schedule = make_kreg_coef_schedule(kreg_coef)
         self.critic_loss = critic_loss
@@ -106,6 +122,10 @@ class KRegBase(TD3):
         self.kreg: KnowledgeRegularizer | None = None
 
     def _setup_model(self) -> None:
+        if self.policy_class is TD3Policy:
+            # A zip saved by stock DDPG/TD3, or by this class (which saves its MlpPolicy under SB3's name so
+            # that stock SB3 can open it): SB3's MlpPolicy is TD3Policy, ours is the same with a cheaper mode switch.
+            self.policy_class = MlpPolicy
         super()._setup_model()
         # Rebuilt here, not only in __init__, so that ``KRegDDPG.load(path, kreg_coef=...)`` takes effect
         # (SB3 rebuilds its learning-rate schedule the same way).
@@ -166,10 +186,111 @@ class KRegBase(TD3):
         exact_match: bool = True,
         device: th.device | str = "auto",
     ) -> None:
+        theta_k = None
+        if not isinstance(load_path_or_dict, dict):
+            theta_k = _read_zip(load_path_or_dict, device)[1]
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+            load_path_or_dict = params
+        # Zips saved before θᴷ moved to its own entry hold it as the state dict "kreg".
+        old_theta_k = load_path_or_dict.pop("kreg", None)
         super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
+        if old_theta_k is not None and self.kreg is not None:
+            self.kreg.load_state_dict(old_theta_k)  # type: ignore[arg-type]  # a state dict, as TensorDict holds
+        if theta_k is not None:
+            self._set_theta_k(theta_k)
         # Loading an optimizer's state also restores its saved kernel choice (e.g. from a model saved with
         # exact=True or before issue 4): choose again for this model's mode.
         self._set_optimizer_kernels()
+
+    def _set_theta_k(self, theta_k: dict[str, th.Tensor]) -> None:
+        """Copy a saved θᴷ (by actor parameter name) into the regularizer."""
+        if self.kreg is None:
+            self.kreg = KnowledgeRegularizer.like(self.actor).to(self.device)
+        self.kreg.load_state_dict(
+            {f"theta_k_{index}": theta_k[name] for index, name in enumerate(self.kreg.param_names)}
+        )
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """
+        Save the model as SB3 does, in a zip that stock DDPG/TD3 can load too.
+
+        θᴷ goes in its own zip entry (``kreg_theta_k.pt``), which stock SB3 ignores, and the policy class is
+        saved under SB3's name. ``KRegDDPG.load``/``KRegTD3.load`` restore both.
+
+        :param path: path to the file (or a file-like) where to save the model
+        :param exclude: names of parameters that should be excluded in addition to the default ones
+        :param include: names of parameters that might be excluded but should be included anyway
+        """
+        buffer = io.BytesIO()
+        with self._saved_as_stock_policy():
+            super().save(buffer, exclude=exclude, include=include)
+        if self.kreg is not None:
+            with zipfile.ZipFile(buffer, mode="a") as archive, archive.open(THETA_K_ENTRY, mode="w") as entry:
+                th.save({name: t.detach().cpu() for name, t in self.kreg.prior_state_dict().items()}, entry)
+        file = open_path(path, "w", verbose=0, suffix="zip")
+        file.write(buffer.getvalue())
+        if isinstance(path, (str, pathlib.Path)):
+            file.close()
+
+    @contextlib.contextmanager
+    def _saved_as_stock_policy(self) -> Iterator[None]:
+        """Save this package's MlpPolicy as SB3's (they share their weights), so no import of ours is pickled."""
+        policy_class = self.policy_class
+        if policy_class is MlpPolicy:
+            self.policy_class = TD3Policy
+        try:
+            yield
+        finally:
+            self.policy_class = policy_class
+
+    @classmethod
+    def load(
+        cls: type[SelfKRegBase],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfKRegBase:
+        """
+        Load a model saved by this class, or a stock DDPG/TD3 zip as a model without a prior.
+
+        A stock zip keeps its MSE critic loss and ``kreg_coef=0`` unless ``critic_loss=...`` (or a prior, via
+        :func:`~sb3_kreg.load_prior`, on a new model) is given. The arguments are SB3's
+        :meth:`~stable_baselines3.common.base_class.BaseAlgorithm.load`'s.
+
+        :param path: path to the file (or a file-like) where to load the agent from
+        :param env: the new environment to run the loaded model on
+        :param device: Device on which the code should run.
+        :param custom_objects: Dictionary of objects to replace upon loading
+        :param print_system_info: Whether to print system info from the saved model
+        :param force_reset: Force call to ``reset()`` before training
+        :param kwargs: extra arguments to change the model when loading
+        :return: new model instance with loaded parameters
+        """
+        data_keys, theta_k = _read_zip(path, device)
+        if "kreg_algo" not in data_keys:
+            # Saved by stock SB3: a model without a prior, trained with SB3's MSE critic loss.
+            kwargs.setdefault("critic_loss", "mse")
+        model = super().load(
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+        if theta_k is not None:
+            model._set_theta_k(theta_k)
+        return model
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
         """bfloat16 autocast for ``precision="bf16"``, else nothing."""
@@ -459,6 +580,9 @@ class KRegBase(TD3):
     def _excluded_save_params(self) -> list[str]:
         return [
             *super()._excluded_save_params(),
+            # θᴷ: its own zip entry (see save). The schedule: rebuilt from kreg_coef in _setup_model.
+            "kreg",
+            "kreg_coef_schedule",
             "_prior_source",
             "_actor_params",
             "_critic_params",
@@ -472,11 +596,32 @@ class KRegBase(TD3):
             "_critic_stepper",
         ]
 
-    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        state_dicts, torch_variables = super()._get_torch_save_params()
-        if self.kreg is not None:
-            state_dicts = [*state_dicts, "kreg"]
-        return state_dicts, torch_variables
+
+def _read_zip(
+    path: str | pathlib.Path | io.BufferedIOBase, device: th.device | str
+) -> tuple[set[str], dict[str, th.Tensor] | None]:
+    """
+    The keys of a model zip's ``data`` (read as JSON: nothing is unpickled) and its θᴷ entry, if any.
+
+    :param path: the zip, as SB3's ``load`` takes it (a file-like is read and rewound)
+    :param device: where to put θᴷ
+    """
+    file = open_path(path, "r", verbose=0, suffix="zip")
+    position = file.tell()
+    try:
+        with zipfile.ZipFile(file) as archive:
+            names = archive.namelist()
+            data_keys = set(json.loads(archive.read("data"))) if "data" in names else set()
+            theta_k = None
+            if THETA_K_ENTRY in names:
+                with archive.open(THETA_K_ENTRY) as entry:
+                    theta_k = th.load(io.BytesIO(entry.read()), map_location=get_device(device), weights_only=True)
+    finally:
+        if isinstance(path, (str, pathlib.Path)):
+            file.close()
+        else:
+            file.seek(position)
+    return data_keys, theta_k
 
 
 def _mean(values: list[float]) -> float:

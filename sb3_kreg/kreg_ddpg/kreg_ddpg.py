@@ -51,9 +51,10 @@ class KRegDDPG(KRegBase, DDPG):
         KRegTD3 (only its weights are read; nothing in it is unpickled), a ``.pth`` actor state dict, the
         name of a shipped prior, a loaded SB3 model, a ``TD3Policy``, its actor, or an actor state dict.
         It must have the same spaces and actor architecture. ``None`` trains without a prior
-        (then ``kreg_coef`` must be 0).
+        (then ``kreg_coef`` must be 0 or left out).
     :param kreg_coef: λ, the strength of the knowledge regularizer: a float >= 0 or a schedule
-        ``f(progress_remaining) -> float`` like SB3's learning-rate schedules. The paper's best value is 0.1.
+        ``f(progress_remaining) -> float`` like SB3's learning-rate schedules. ``None`` (the default): the
+        paper's best value, 0.1, when a prior is given, else 0 (so that the model is a drop-in for SB3's).
     :param critic_loss: ``"huber"`` (the paper's bounded-gradient loss) or ``"mse"`` (SB3's DDPG)
     :param huber_delta: σ, the bound of the Huber loss: quadratic for ``|δ| <= σ``, linear outside
     :param init_from_prior: start the actor and target actor at θᴷ (naive fine-tuning); the paper
@@ -96,7 +97,7 @@ class KRegDDPG(KRegBase, DDPG):
         seed: int | None = None,
         device: th.device | str = "auto",
         prior: PriorSource | None = None,
-        kreg_coef: KRegCoef = 0.1,
+        kreg_coef: KRegCoef | None = None,
         critic_loss: str = "huber",
         huber_delta: float = 1.0,
         init_from_prior: bool = False,
