@@ -9,6 +9,8 @@ Commands:
 - ``robustness``: Fig. 4's curve (score by mass scale) for one or more saved models.
 - ``sweep``: an experiment file's runs (arms × seeds), in parallel here or on a Ray cluster; resumable.
 - ``plot``: a sweep's figures; ``report``: its Markdown table of transfer metrics.
+- ``zoo``: an rl-zoo3 script (``train``, ``enjoy``, ``record_video``, ...) with our algorithms registered
+  (see :mod:`sb3_kreg.zoo`).
 
 Exit status: 0 success, 1 a sweep with failed runs, 2 a bad command line or config (nothing written),
 3 training stopped on a non-finite value, 75 the run is busy in another process, 130 interrupted.
@@ -80,7 +82,16 @@ def _build_parser() -> argparse.ArgumentParser:
         prog="sb3-kreg",
         description="Knowledge-regularized DDPG and TD3 (Gottwald et al., 'Learning to Walk with Prior Knowledge').",
     )
+    from sb3_kreg import __version__
+
+    parser.add_argument("--version", action="version", version=f"sb3-kreg {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
+    # Listed for the help only: main() hands `zoo ...` to sb3_kreg.zoo before parsing (rl-zoo3 parses the rest).
+    commands.add_parser(
+        "zoo",
+        help="run an rl-zoo3 script with kreg_ddpg and kreg_td3 registered: zoo train|enjoy|record_video|... ARGS",
+        add_help=False,
+    )
 
     train = commands.add_parser(
         "train",
@@ -642,6 +653,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     :param argv: the arguments (default: ``sys.argv[1:]``).
     :return: the exit status.
     """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["zoo"]:
+        from sb3_kreg import zoo
+
+        return zoo.main(argv[1:])
     parser = _build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
