@@ -53,6 +53,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_kreg.callbacks import ScoreCallback
 from sb3_kreg.common.atomic import atomic_write, atomic_write_text, fsync_dir
 from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, _import, algo_class, model_kwargs
+from sb3_kreg.progress import EpochBar, SpeedEstimate
 
 __all__ = [
     "CHECKPOINTS",
@@ -571,16 +572,19 @@ class EpochEnd(BaseCallback):
         self.best_checked_epoch = -1
         self.last_checkpoint: Checkpoint | None = None
         self._start_time = time.perf_counter()
-        self._start_steps = 0
         self._earlier_train_time = train_time_s
+        self._speed: SpeedEstimate | None = None
+        self._bar = EpochBar(score_callback.epoch_steps, name, enabled=None if echo is not None else False)
 
     def _on_training_start(self) -> None:
         self.checkpointed_epoch = self.score_callback.epoch
         self.best_checked_epoch = self.score_callback.epoch
         self._start_time = time.perf_counter()
-        self._start_steps = self.num_timesteps
+        self._speed = SpeedEstimate(getattr(self.model, "learning_starts", 0), self.n_timesteps)
+        self._speed.update(self.num_timesteps, self._start_time)
 
     def _on_step(self) -> bool:
+        self._bar.update(self.num_timesteps)
         # Runs right after the score callback in the same step, before the step's gradient update: the
         # model now is exactly the policy that was just scored, so that is the one kept as the best.
         epoch = self.score_callback.epoch
@@ -605,6 +609,7 @@ class EpochEnd(BaseCallback):
 
     def _on_training_end(self) -> None:
         self._on_rollout_start()  # the last epoch: no rollout follows, the last gradient steps are done
+        self._bar.close()
 
     def _keep_best(self, epoch: int) -> None:
         """Keep this epoch's model as the best candidate when its score beats every earlier epoch's.
@@ -634,15 +639,22 @@ class EpochEnd(BaseCallback):
             return
         header, rows = _read_scores(self.run_dir / SCORES)
         score = {key: float(value) for key, value in zip(header, rows[-1], strict=True)} if rows else {}
-        elapsed = time.perf_counter() - self._start_time
-        speed = (self.num_timesteps - self._start_steps) / max(elapsed, 1e-9)
-        eta = (self.n_timesteps - self.num_timesteps) / max(speed, 1e-9)
+        # Speed and ETA from the steps after the warm-up (random actions, no gradient steps), smoothed.
+        assert self._speed is not None
+        self._speed.update(self.num_timesteps, time.perf_counter())
+        eta = self._speed.eta(self.num_timesteps)
+        if self._speed.speed is not None:
+            speed = f"{self._speed.speed:.1f} steps/s"
+        else:
+            speed = f"{self._speed.warmup_speed or 0.0:.1f} steps/s (warm-up)"
         epochs = self.n_timesteps // self.score_callback.epoch_steps if self.score_callback.epoch_steps else "?"
         nan = float("nan")
+        self._bar.close()
         self.echo(
             f"[{self.name}] epoch {epoch}/{epochs} | {self.num_timesteps}/{self.n_timesteps} steps | "
-            f"{speed:.1f} steps/s | score {score.get('score_mean', nan):.3f} "
-            f"[{score.get('score_min', nan):.3f}, {score.get('score_max', nan):.3f}] | ETA {_duration(eta)}"
+            f"{speed} | score {score.get('score_mean', nan):.3f} "
+            f"[{score.get('score_min', nan):.3f}, {score.get('score_max', nan):.3f}] | "
+            f"ETA {'?' if eta is None else _duration(eta)}"
         )
 
 
