@@ -589,6 +589,9 @@ def _check_prior(value: Any, where: str) -> str | None:
             "--prior runs/<source-run>/final_model.zip"
         )
     path = Path(value).expanduser()
+    if path.exists() and not path.is_file():
+        kind = "a directory" if path.is_dir() else "not a regular file"
+        raise ConfigError(f"{where}: prior {value!r} is {kind} (expected an SB3 .zip or a .pth file)")
     if not path.is_file():
         raise ConfigError(f"{where}: prior file {value!r} does not exist (expected an SB3 .zip or a .pth file)")
     return str(path.resolve())

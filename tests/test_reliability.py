@@ -403,3 +403,14 @@ def test_checkpoint_model_without_its_policy_is_damaged(run_copy):
             archive.writestr(name, data)
     with pytest.raises(ConfigError, match=r"model.zip lacks \['policy.pth'\]"):
         latest_checkpoint(run_copy)
+
+
+def test_prior_that_is_a_folder_or_fifo_is_named_not_missing(tmp_path, capsys):
+    folder = tmp_path / "prior.zip"
+    folder.mkdir()
+    fifo = tmp_path / "prior.pth"
+    os.mkfifo(fifo)
+    for path, kind in ((folder, "is a directory"), (fifo, "is not a regular file")):
+        assert _train(tmp_path, tmp_path / "run", "--dry_run", "--prior", str(path)) == 2
+        line = _one_error_line(capsys)
+        assert kind in line and "does not exist" not in line
