@@ -72,6 +72,12 @@ results: setup
 		fi; \
 	done
 	if [ -d results/fig4-cpu ]; then $(BIN)/sb3-kreg plot results/fig4-cpu && $(BIN)/sb3-kreg report results/fig4-cpu; fi
+	for pair in "fig2-cpu kreg-0.01 kreg-0.1" "fig2-cpu kreg-0.1 reference" "fig2-cpu kreg-1 reference" \
+		"fig3-cpu kreg-0.1 reference" "fig3-cpu demonstrations kreg-0.1"; do \
+		set -- $$pair; \
+		$(BIN)/python scripts/compare_arms.py results/$$1 $$2 $$3 --finished --output results/$$1/compare-$$2-$$3.md; \
+	done
+	$(BIN)/python scripts/interval_widths.py results/fig2-cpu results/fig3-cpu --output results/interval-widths.md
 	$(BIN)/python scripts/plot_probe.py
 
 slow: setup

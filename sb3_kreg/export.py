@@ -22,7 +22,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from sb3_kreg.common.atomic import atomic_write, atomic_write_text
 from sb3_kreg.common.prior import space_records
 from sb3_kreg.common.regularizer import tensor_hash
-from sb3_kreg.evaluation import evaluate_score
+from sb3_kreg.evaluation import evaluate_score, one_torch_thread
 
 __all__ = ["export_prior"]
 
@@ -64,9 +64,10 @@ def export_prior(
     for mass_scale in mass_scales:
         env = gym.make(env_id, mass_scale=mass_scale)
         try:
-            summary = evaluate_score(
-                model, env, n_episodes=n_episodes, seed=eval_seed, score_fn=score, score_kwargs=score_kwargs
-            ).summary()
+            with one_torch_thread():  # as `train` evaluates: the walker is chaotic under reassociation
+                summary = evaluate_score(
+                    model, env, n_episodes=n_episodes, seed=eval_seed, score_fn=score, score_kwargs=score_kwargs
+                ).summary()
         finally:
             env.close()
         scores[str(mass_scale)] = {key: round(value, 4) for key, value in summary.items()}
@@ -77,7 +78,13 @@ def export_prior(
         "net_arch": [int(state[key].shape[0]) for key in state if key.endswith("weight")][:-1],
         **space_records(model.observation_space, model.action_space),
         "num_timesteps": int(model.num_timesteps),
-        "evaluation": {"env": env_id, "n_episodes": n_episodes, "eval_seed": eval_seed, "score": score},
+        "evaluation": {
+            "env": env_id,
+            "n_episodes": n_episodes,
+            "eval_seed": eval_seed,
+            "score": score,
+            "torch_threads": 1,
+        },
         "scores_by_mass_scale": scores,
         "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         **(provenance or {}),
