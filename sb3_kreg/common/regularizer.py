@@ -174,7 +174,7 @@ class KnowledgeRegularizer(nn.Module):
         return th.stack([diff.square().sum() for diff in diffs]).sum()
 
     @th.no_grad()
-    def add_penalty_grad_(self, params: list[th.Tensor], coef: float) -> th.Tensor:
+    def add_penalty_grad_(self, params: list[th.Tensor], coef: float | th.Tensor) -> th.Tensor:
         """
         Add the penalty's gradient ``2λ · (θ − θᴷ)`` to each parameter's ``.grad``, in place.
 
@@ -183,13 +183,26 @@ class KnowledgeRegularizer(nn.Module):
         of issue 4 calls it right after the actor's backward pass. With ``coef == 0`` only the
         distance is computed (for logging).
 
+        A population of networks stacked along a leading member axis (θ and θᴷ of shape ``[K, ...]``) passes
+        one λ per member as a tensor of shape ``[K]``: each member then gets its own ``2λₖ · (θₖ − θₖᴷ)`` and
+        its own distance.
+
         :param params: the network's current parameters, in ``param_names`` order
-        :param coef: λ
-        :return: ``‖θ − θᴷ‖₂`` (so the penalty is ``λ · distance²``)
+        :param coef: λ, or one λ per member (a tensor of shape ``[K]``)
+        :return: ``‖θ − θᴷ‖₂`` (so the penalty is ``λ · distance²``), of shape ``[K]`` for a tensor ``coef``
         """
         if len(params) != len(self.param_names):
             raise ValueError(f"Expected {len(self.param_names)} parameters, got {len(params)}")
         diffs = th._foreach_sub(params, self.prior_tensors)
+        if isinstance(coef, th.Tensor):
+            squared = th.stack([diff.flatten(1).square().sum(1) for diff in diffs]).sum(0)
+            for param, diff in zip(params, diffs, strict=True):
+                scale = (2.0 * coef).view(-1, *(1,) * (diff.dim() - 1))
+                if param.grad is None:
+                    param.grad = diff.mul_(scale)
+                else:
+                    param.grad.addcmul_(diff, scale)
+            return squared.sqrt()
         distance = th.linalg.vector_norm(th.stack(th._foreach_norm(diffs)))
         if coef != 0:
             grads = []
