@@ -141,17 +141,38 @@ def _build_parser() -> argparse.ArgumentParser:
         help="how this model was picked, for the record (default for a run's best_model.zip: its best epoch)",
     )
 
+    from sb3_kreg.sweep import DEFAULT_POPULATION_SIZE
+
     sweep = commands.add_parser("sweep", help="run an experiment file's runs (arms × seeds), resumable")
     shipped = ", ".join(sorted(path.stem for path in EXPERIMENTS_DIR.glob("*.yml")))
     sweep.add_argument("experiment", help=f"a shipped experiment ({shipped}) or an experiment file")
     sweep.add_argument("--preset", help="the preset (default: the experiment's default_preset, cpu)")
     sweep.add_argument("--root", help="the sweep folder (default runs/<experiment>-<preset>)")
     sweep.add_argument("--jobs", type=int, default=None, help="runs at a time (default: CPUs, at most the runs)")
-    sweep.add_argument("--backend", choices=("local", "ray"), default="local", help="local processes or Ray")
+    sweep.add_argument(
+        "--backend",
+        choices=("local", "ray", "population"),
+        default="local",
+        help="local processes, Ray, or local processes that each train a population of runs",
+    )
+    sweep.add_argument(
+        "--population-size",
+        type=int,
+        default=None,
+        help=f"runs per population (--backend population; default {DEFAULT_POPULATION_SIZE})",
+    )
     sweep.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
     sweep.add_argument("--arms", nargs="+", help="run only these arms (any arm of the experiment)")
     sweep.add_argument("--seeds", nargs="+", type=int, help="run these seeds instead of the preset's")
     sweep.add_argument("--list", action="store_true", help="list the runs and their state; run nothing")
+
+    population = commands.add_parser(
+        "train-population", help="train planned run folders (same env and shapes) as one population"
+    )
+    population.add_argument("run_dirs", nargs="+", help="run folders, each with its config.yml")
+    population.add_argument("--names", nargs="+", help="one name per run for the progress lines")
+    population.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    population.add_argument("--quiet", action="store_true", help="no progress lines")
 
     plot = commands.add_parser("plot", help="figures of a sweep folder (or a run folder)")
     plot.add_argument("root", help="the sweep folder")
@@ -497,7 +518,7 @@ def _robustness(args: argparse.Namespace) -> int:
 def _sweep(args: argparse.Namespace) -> int:
     import os
 
-    from sb3_kreg.sweep import plan_sweep, run_sweep
+    from sb3_kreg.sweep import DEFAULT_POPULATION_SIZE, plan_sweep, run_sweep
 
     experiment = load_experiment(args.experiment)
     preset = experiment.preset(args.preset).name
@@ -513,6 +534,9 @@ def _sweep(args: argparse.Namespace) -> int:
     if jobs is None:
         n_runs = len(args.arms or experiment.preset(preset).arms) * len(args.seeds or experiment.preset(preset).seeds)
         jobs = max(1, min(os.cpu_count() or 1, n_runs))
+    population_size = args.population_size
+    if population_size is not None and args.backend != "population":
+        raise ConfigError("--population-size needs --backend population")
     return run_sweep(
         experiment,
         preset,
@@ -523,7 +547,43 @@ def _sweep(args: argparse.Namespace) -> int:
         arms=args.arms,
         seeds=args.seeds,
         echo=lambda line: print(line, flush=True),
+        population_size=population_size or DEFAULT_POPULATION_SIZE,
     )
+
+
+def _train_population(args: argparse.Namespace) -> int:
+    import torch as th
+
+    from sb3_kreg.population.trainer import train_population
+    from sb3_kreg.runner import EXIT_BUSY, RunBusyError, prepare_run
+
+    if args.threads < 1:
+        raise ConfigError(f"--threads: expected an int >= 1, got {args.threads}")
+    run_dirs = [Path(run_dir) for run_dir in args.run_dirs]
+    if args.names is not None and len(args.names) != len(run_dirs):
+        raise ConfigError(f"--names: expected {len(run_dirs)} names, got {len(args.names)}")
+    specs = []
+    for run_dir in run_dirs:
+        if not (run_dir / "config.yml").is_file():
+            raise ConfigError(f"run folder {str(run_dir)!r} has no config.yml (plan it with sweep, or use train)")
+        specs.append(RunSpec.from_file(run_dir / "config.yml"))
+    th.set_num_threads(args.threads)
+    prepared = [prepare_run(spec, run_dir) for spec, run_dir in zip(specs, run_dirs, strict=True)]
+    echo = None if args.quiet else (lambda line: print(line, flush=True))
+    names = args.names or [str(run_dir) for run_dir in run_dirs]
+    if echo is not None:
+        echo(f"[population] {len(prepared)} runs of {specs[0].algo} on {specs[0].env}: {', '.join(names)}")
+    try:
+        results = train_population(prepared, names=names, echo=echo)
+    except RunBusyError as error:
+        print(f"sb3-kreg train-population: error: {error}", file=sys.stderr)
+        return EXIT_BUSY
+    except ValueError as error:  # the runs cannot share a population
+        raise ConfigError(str(error)) from None
+    for result in results:
+        if result.status in ("interrupted", "non_finite"):
+            print(result.message, file=sys.stderr)
+    return max(result.exit_code for result in results)
 
 
 def _load_results(args: argparse.Namespace) -> SweepResults:
@@ -631,6 +691,7 @@ COMMANDS = {
     "export-prior": _export_prior,
     "robustness": _robustness,
     "sweep": _sweep,
+    "train-population": _train_population,
     "plot": _plot,
     "report": _report,
 }

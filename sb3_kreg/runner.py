@@ -685,49 +685,67 @@ def train_run(prepared: PreparedRun, name: str | None = None, echo: Callable[[st
     :param name: the run's name in progress lines (default: the folder's name).
     :param echo: where progress lines go (``None``: nowhere).
     """
-    spec, run_dir, model = prepared.spec, prepared.run_dir, prepared.model
+    run_dir = prepared.run_dir
     name = name or run_dir.name
-    say = echo or (lambda _line: None)
     run_dir.mkdir(parents=True, exist_ok=True)
     lock = RunLock(run_dir)
     lock.acquire()
     try:
-        if is_finished(run_dir):
-            return RunResult("already_finished", run_dir, _epochs(run_dir), spec.hyperparams["n_timesteps"])
-        checkpoint = latest_checkpoint(run_dir)
-        if (checkpoint and checkpoint.path) != (prepared.checkpoint and prepared.checkpoint.path):
-            raise RunBusyError(f"run {str(run_dir)!r} changed while it was being prepared; start it again")
-        _clean_checkpoints(run_dir, checkpoint)
-        if checkpoint is None:
-            for stale in (SCORES, FINAL_MODEL, BEST_MODEL, BEST, BEST_PENDING_MODEL, BEST_PENDING):
-                (run_dir / stale).unlink(missing_ok=True)
-            shutil.rmtree(run_dir / "tb", ignore_errors=True)
-            if not (run_dir / CONFIG).is_file():
-                atomic_write_text(run_dir / CONFIG, spec.to_yaml())
-            if prepared.demonstrator is not None:
-                from sb3_kreg.demonstrations import fill_model_replay_buffer
-
-                demo_env = _make_env(spec.env, spec.hyperparams["env_kwargs"], "demonstration env")
-                try:
-                    fill_model_replay_buffer(
-                        model, demo_env, prepared.demonstrator, spec.hyperparams["demonstrations"], seed=spec.seed
-                    )
-                finally:
-                    demo_env.close()
-                say(f"[{name}] replay buffer filled with {spec.hyperparams['demonstrations']} demonstration steps")
-        else:
-            _truncate_scores(run_dir, checkpoint.epoch)
-            promote_best(run_dir, checkpoint.epoch)
-            model.load_replay_buffer(checkpoint.replay_buffer)  # type: ignore[attr-defined]
-            model.set_random_seed(_resume_seed(spec.seed, checkpoint.epoch))
-            say(
-                f"[{name}] resuming after epoch {checkpoint.epoch} (step {checkpoint.num_timesteps}, "
-                f"replay buffer {checkpoint.replay_buffer_size} transitions)"
-            )
+        finished, checkpoint = start_run(prepared, name, echo)
+        if finished is not None:
+            return finished
         return _learn(prepared, checkpoint, name, echo)
     finally:
         lock.release()
         prepared.env.close()
+
+
+def start_run(
+    prepared: PreparedRun, name: str, echo: Callable[[str], None] | None = print
+) -> tuple[RunResult | None, Checkpoint | None]:
+    """Set a locked run folder up for training: a fresh start (config, demonstrations) or a resume (scores
+    truncated to the checkpoint, replay buffer loaded). :func:`train_run` calls it with the run's lock held.
+
+    :param prepared: from :func:`prepare_run`.
+    :param name: the run's name in progress lines.
+    :param echo: where progress lines go (``None``: nowhere).
+    :return: ``(already_finished result, None)`` for a finished run, else ``(None, the checkpoint it resumes)``.
+    """
+    spec, run_dir, model = prepared.spec, prepared.run_dir, prepared.model
+    say = echo or (lambda _line: None)
+    if is_finished(run_dir):
+        return RunResult("already_finished", run_dir, _epochs(run_dir), spec.hyperparams["n_timesteps"]), None
+    checkpoint = latest_checkpoint(run_dir)
+    if (checkpoint and checkpoint.path) != (prepared.checkpoint and prepared.checkpoint.path):
+        raise RunBusyError(f"run {str(run_dir)!r} changed while it was being prepared; start it again")
+    _clean_checkpoints(run_dir, checkpoint)
+    if checkpoint is None:
+        for stale in (SCORES, FINAL_MODEL, BEST_MODEL, BEST, BEST_PENDING_MODEL, BEST_PENDING):
+            (run_dir / stale).unlink(missing_ok=True)
+        shutil.rmtree(run_dir / "tb", ignore_errors=True)
+        if not (run_dir / CONFIG).is_file():
+            atomic_write_text(run_dir / CONFIG, spec.to_yaml())
+        if prepared.demonstrator is not None:
+            from sb3_kreg.demonstrations import fill_model_replay_buffer
+
+            demo_env = _make_env(spec.env, spec.hyperparams["env_kwargs"], "demonstration env")
+            try:
+                fill_model_replay_buffer(
+                    model, demo_env, prepared.demonstrator, spec.hyperparams["demonstrations"], seed=spec.seed
+                )
+            finally:
+                demo_env.close()
+            say(f"[{name}] replay buffer filled with {spec.hyperparams['demonstrations']} demonstration steps")
+    else:
+        _truncate_scores(run_dir, checkpoint.epoch)
+        promote_best(run_dir, checkpoint.epoch)
+        model.load_replay_buffer(checkpoint.replay_buffer)  # type: ignore[attr-defined]
+        model.set_random_seed(_resume_seed(spec.seed, checkpoint.epoch))
+        say(
+            f"[{name}] resuming after epoch {checkpoint.epoch} (step {checkpoint.num_timesteps}, "
+            f"replay buffer {checkpoint.replay_buffer_size} transitions)"
+        )
+    return None, checkpoint
 
 
 def _epochs(run_dir: Path) -> int:
@@ -750,23 +768,48 @@ def _learn(prepared: PreparedRun, checkpoint: Checkpoint | None, name: str, echo
                 tb_log_name=spec.algo,
             )
     except KeyboardInterrupt:
-        last = epoch_end.last_checkpoint or checkpoint
+        return stopped_run(prepared, epoch_end.last_checkpoint or checkpoint, name)
+    except FloatingPointError as error:
+        return stopped_run(prepared, epoch_end.last_checkpoint or checkpoint, name, error)
+    return finish_run(prepared, epoch_end, name, start)
+
+
+def stopped_run(
+    prepared: PreparedRun, last: Checkpoint | None, name: str, error: FloatingPointError | None = None
+) -> RunResult:
+    """The result of a run stopped by Ctrl-C (``error=None``) or by a non-finite loss; its checkpoint stays.
+
+    :param prepared: the run.
+    :param last: its last complete checkpoint (``None``: none yet).
+    :param name: the run's name in the message.
+    :param error: the error that stopped it.
+    """
+    run_dir, model = prepared.run_dir, prepared.model
+    if error is None:
         where = f"epoch {last.epoch}, step {last.num_timesteps}" if last else "none yet: it starts afresh"
         message = (
             f"[{name}] interrupted at step {model.num_timesteps}; last checkpoint: {where}. "
             f"Resume with: sb3-kreg train --run_dir {run_dir}"
         )
         return RunResult("interrupted", run_dir, _epochs(run_dir), int(model.num_timesteps), message)
-    except FloatingPointError as error:
-        last = epoch_end.last_checkpoint or checkpoint
-        where = f"{last.path} (epoch {last.epoch}, step {last.num_timesteps})" if last else "none (no epoch finished)"
-        message = (
-            f"[{name}] training stopped: {type(error).__name__}: {error}. The last good checkpoint is {where}; "
-            "it is kept. Change the settings (e.g. a smaller learning_rate) in a new run folder, or resume this "
-            f"one with: sb3-kreg train --run_dir {run_dir}"
-        )
-        return RunResult("non_finite", run_dir, _epochs(run_dir), int(model.num_timesteps), message)
+    where = f"{last.path} (epoch {last.epoch}, step {last.num_timesteps})" if last else "none (no epoch finished)"
+    message = (
+        f"[{name}] training stopped: {type(error).__name__}: {error}. The last good checkpoint is {where}; "
+        "it is kept. Change the settings (e.g. a smaller learning_rate) in a new run folder, or resume this "
+        f"one with: sb3-kreg train --run_dir {run_dir}"
+    )
+    return RunResult("non_finite", run_dir, _epochs(run_dir), int(model.num_timesteps), message)
 
+
+def finish_run(prepared: PreparedRun, epoch_end: EpochEnd, name: str, start: float) -> RunResult:
+    """Write a trained run's final model and ``done`` marker, and drop its replay buffer.
+
+    :param prepared: the run, trained to the end of its budget.
+    :param epoch_end: its epoch callback (for the training time).
+    :param name: the run's name in the message.
+    :param start: ``time.perf_counter()`` when this process started training it.
+    """
+    run_dir, model = prepared.run_dir, prepared.model
     atomic_write(run_dir / FINAL_MODEL, model.save)
     buffer = getattr(model, "replay_buffer", None)
     header, rows = _read_scores(run_dir / SCORES)

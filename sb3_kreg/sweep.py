@@ -269,44 +269,87 @@ class _LogRelay:
         self.offsets[path] = offset + complete
 
 
-def _run_local(runs: Sequence[SweepRun], jobs: int, echo: Echo) -> list[_Outcome]:
+def _population_argv(runs: Sequence[SweepRun]) -> list[str]:
+    names = [run.name for run in runs]
+    return ["train-population", *(str(run.run_dir) for run in runs), "--names", *names, "--threads", "1"]
+
+
+def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun]]:
+    """Split runs into populations of at most ``size`` runs that can share a process.
+
+    Runs share a population when they have the same algorithm (KRegDDPG or KRegTD3), env and hyperparameters
+    except those a member keeps for itself (:data:`MEMBER_KEYS`; the seed too); any other run (``exact=True``,
+    another algorithm) is a group of its own, trained by ``train``.
+
+    :param runs: the runs, in the order to train them.
+    :param size: the most runs in one population.
+    :return: the groups, each in the runs' order.
+    """
+    groups: dict[str, list[list[SweepRun]]] = {}
+    for run in runs:
+        hp = run.spec.hyperparams
+        if run.spec.algo not in POPULATION_ALGOS or hp.get("exact"):
+            key = f"alone:{run.name}"
+        else:
+            shared = {k: v for k, v in hp.items() if k not in MEMBER_KEYS}
+            key = yaml.safe_dump([run.spec.algo, run.spec.env, shared], sort_keys=True)
+        chunks = groups.setdefault(key, [[]])
+        if len(chunks[-1]) >= size:
+            chunks.append([])
+        chunks[-1].append(run)
+    return [chunk for chunks in groups.values() for chunk in chunks]
+
+
+def _run_local(runs: Sequence[SweepRun], jobs: int, echo: Echo, population_size: int | None = None) -> list[_Outcome]:
+    """Train the runs in local processes, ``jobs`` at a time: one run per process, or with ``population_size``
+    one population of up to that many runs per process (whose log is its first run's ``train.log``)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-    pending = list(runs)
-    active: dict[subprocess.Popen, tuple[SweepRun, Any]] = {}
+    pending = [[run] for run in runs] if population_size is None else population_groups(runs, population_size)
+    active: dict[subprocess.Popen, tuple[list[SweepRun], Any]] = {}
     outcomes: list[_Outcome] = []
     relay = _LogRelay(echo)
     preexec = _die_with_parent if sys.platform.startswith("linux") else None
     try:
         while pending or active:
             while pending and len(active) < jobs:
-                run = pending.pop(0)
-                if _busy(run.run_dir):  # another sweep or train has it: no process started for it
-                    outcomes.append(_Outcome(run, EXIT_BUSY))
-                    _report(run, EXIT_BUSY, len(outcomes), len(runs), echo)
+                group = []
+                for run in pending.pop(0):
+                    if _busy(run.run_dir):  # another sweep or train has it: no process started for it
+                        outcomes.append(_Outcome(run, EXIT_BUSY))
+                        _report(run, EXIT_BUSY, len(outcomes), len(runs), echo)
+                    else:
+                        group.append(run)
+                if not group:
                     continue
-                log_path = relay.start(run)
+                log_path = relay.start(group[0])
                 log = open(log_path, "ab")  # noqa: SIM115 - the run's output, closed when it ends
+                argv = _train_argv(group[0]) if population_size is None else _population_argv(group)
                 proc = subprocess.Popen(
-                    [sys.executable, "-m", "sb3_kreg", *_train_argv(run)],
+                    [sys.executable, "-m", "sb3_kreg", *argv],
                     stdout=log,
                     stderr=subprocess.STDOUT,
                     env=env,
                     preexec_fn=preexec,  # the sweep starts runs from its only thread
                 )
-                active[proc] = (run, log)
-                echo(f"[sweep] started {run.name} (log: {log_path})")
+                active[proc] = (group, log)
+                names = ", ".join(run.name for run in group)
+                what = f"a population of {len(group)}: {names}" if population_size is not None else names
+                echo(f"[sweep] started {what} (log: {log_path})")
             time.sleep(0.2)
             for proc in list(active):
-                run, log = active[proc]
-                relay.poll(run)
+                group, log = active[proc]
+                relay.poll(group[0])
                 code = proc.poll()
                 if code is None:
                     continue
-                relay.poll(run)
+                relay.poll(group[0])
                 log.close()
                 del active[proc]
-                outcomes.append(_Outcome(run, code))
-                _report(run, code, len(outcomes), len(runs), echo)
+                for run in group:
+                    # A population's exit status is its worst member's: each run is judged by its own folder.
+                    run_code = code if len(group) == 1 else (0 if is_finished(run.run_dir) else code or 1)
+                    outcomes.append(_Outcome(run, run_code))
+                    _report(run, run_code, len(outcomes), len(runs), echo)
     except KeyboardInterrupt:
         echo("[sweep] interrupted: stopping the runs (each keeps its last checkpoint)")
         for proc in active:
@@ -320,6 +363,14 @@ def _run_local(runs: Sequence[SweepRun], jobs: int, echo: Echo) -> list[_Outcome
                 proc.kill()
         raise
     return outcomes
+
+
+#: The algorithms a population trains (:mod:`sb3_kreg.population`).
+POPULATION_ALGOS = ("kreg_ddpg", "kreg_td3")
+#: Hyperparameters that members of one population may set each for itself (besides the seed).
+MEMBER_KEYS = ("kreg_coef", "prior", "init_from_prior", "demonstrations", "demonstrator", "n_timesteps", "eval_seed")
+#: Runs per population by default (benchmarks/bench_population.py: the best K for bf16 on a 2-core CPU).
+DEFAULT_POPULATION_SIZE = 16
 
 
 def _busy(run_dir: Path) -> bool:
@@ -417,6 +468,7 @@ def run_sweep(
     arms: Sequence[str] | None = None,
     seeds: Sequence[int] | None = None,
     echo: Echo = print,
+    population_size: int = DEFAULT_POPULATION_SIZE,
 ) -> int:
     """Validate, write the sweep folder, train every unfinished run, then score robustness if asked.
 
@@ -424,16 +476,19 @@ def run_sweep(
     :param preset: the preset's name (``None``: the default).
     :param root: the sweep folder.
     :param jobs: runs at a time (local backend; the CPUs of a local Ray instance).
-    :param backend: ``local`` or ``ray``.
+    :param backend: ``local``, ``ray`` or ``population`` (local processes, each training a population of runs).
     :param address: the Ray cluster's address (``None``: start a local instance).
     :param arms: the arms to run (default: the preset's).
     :param seeds: the seeds (default: the preset's).
     :param echo: where progress lines go.
+    :param population_size: the most runs in one population (``population`` backend).
     :return: 0 when every run finished or is being trained by another process (a second sweep of the same
         folder shares the runs with the first: it skips those the first is training), 1 if a run failed.
     """
-    if backend not in ("local", "ray"):
-        raise ConfigError(f"--backend: expected 'local' or 'ray', got {backend!r}")
+    if backend not in ("local", "ray", "population"):
+        raise ConfigError(f"--backend: expected 'local', 'ray' or 'population', got {backend!r}")
+    if isinstance(population_size, bool) or not isinstance(population_size, int) or population_size < 1:
+        raise ConfigError(f"--population-size: expected an int >= 1, got {population_size!r}")
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ConfigError(f"--jobs: expected an int >= 1, got {jobs!r}")
     preset_name = experiment.preset(preset).name
@@ -444,7 +499,10 @@ def run_sweep(
         f"[sweep] {experiment.name} (preset {preset_name}): {len(runs)} runs, {len(runs) - len(todo)} already "
         f"done, {len(todo)} to run with the {backend} backend, {jobs} at a time; folder {root}"
     )
-    outcomes = _run_ray(todo, jobs, address, echo) if backend == "ray" else _run_local(todo, jobs, echo)
+    if backend == "ray":
+        outcomes = _run_ray(todo, jobs, address, echo)
+    else:
+        outcomes = _run_local(todo, jobs, echo, population_size if backend == "population" else None)
     failed = [outcome for outcome in outcomes if outcome.exit_code not in (0, EXIT_BUSY)]
     busy = [outcome.run.name for outcome in outcomes if outcome.exit_code == EXIT_BUSY]
     if failed:

@@ -3,15 +3,24 @@
 No timings here: benchmarks/bench_population.py measures speed.
 """
 
+import itertools
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch as th
+from _tiny import PENDULUM, score_rows, sigkill_when, write_pendulum_prior, write_tiny_experiment
+from _tiny import TINY as TINY_RUN
 from stable_baselines3 import DDPG
 
 from sb3_kreg import KRegDDPG, KRegTD3
+from sb3_kreg.cli import main
 from sb3_kreg.common.fast import sample_plain_replay
 from sb3_kreg.population import Population
-from sb3_kreg.population.core import stack_batches
+from sb3_kreg.population.core import stack_batches, unstacked
+from sb3_kreg.runner import latest_checkpoint
 
 NET = {"net_arch": [16, 16]}
 TINY = {"learning_starts": 100, "batch_size": 32, "policy_kwargs": NET}
@@ -31,12 +40,12 @@ def _member(algo=KRegDDPG, seed=3, kreg_coef=0.5, prior_seed=11, steps=150, **kw
 def _member_state(population, index):
     """Member ``index``'s slice of every stacked network and Adam moment."""
     nets = [population.actor, population.actor_target, *population.critics, *population.critic_targets]
-    tensors = [param[index] for net in nets for param in net.parameters]
+    tensors = [unstacked(param, index) for net in nets for param in net.parameters]
     for optimizer in population.optimizers.values():
         for param in optimizer.param_groups[0]["params"]:
             state = optimizer.state[param]
-            tensors += [state["exp_avg"][index], state["exp_avg_sq"][index]]
-    return [tensor.detach().clone() for tensor in tensors]
+            tensors += [unstacked(state["exp_avg"], index), unstacked(state["exp_avg_sq"], index)]
+    return tensors
 
 
 def _model_state(model):
@@ -172,3 +181,116 @@ def test_members_must_share_shapes_and_hyperparameters():
         Population([_member(steps=0), _member(steps=0, gamma=0.9)])
     with pytest.raises(ValueError, match="exact"):
         Population([KRegDDPG("MlpPolicy", "Pendulum-v1", exact=True, kreg_coef=0.0, **TINY)])
+
+
+# --- the trainer: run folders, resume, faults ---------------------------------------------------------
+
+
+def _plan(tmp_path, n_runs, n_timesteps=600, **overrides):
+    """Planned run folders (config.yml only) of tiny Pendulum runs: seeds 0.., every second one with a prior."""
+    from sb3_kreg.config import make_spec
+    from sb3_kreg.runner import check_same_spec
+
+    prior = write_pendulum_prior(tmp_path)
+    run_dirs = []
+    for seed in range(n_runs):
+        arm = {"prior": str(prior), "kreg_coef": 0.1 * seed} if seed % 2 else {}
+        spec = make_spec("kreg_ddpg", PENDULUM, seed, [("tiny", {**TINY_RUN, "n_timesteps": n_timesteps, **arm})])
+        run_dir = tmp_path / f"seed-{seed}"
+        run_dir.mkdir()
+        check_same_spec(spec, run_dir)
+        (run_dir / "config.yml").write_text(spec.to_yaml())
+        run_dirs.append(run_dir)
+    return run_dirs
+
+
+def _population_argv(run_dirs):
+    return [sys.executable, "-m", "sb3_kreg", "train-population", *map(str, run_dirs), "--quiet"]
+
+
+def test_sweep_population_backend_writes_normal_run_folders(tmp_path, capsys):
+    """Four runs (two arms × two seeds) in one population: each a complete run folder, skipped once done."""
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path), seeds=2)
+    root = tmp_path / "sweep"
+    argv = ["sweep", str(experiment), "--root", str(root), "--jobs", "1", "--backend", "population"]
+    assert main([*argv, "--population-size", "4"]) == 0
+    out = capsys.readouterr().out
+    assert "started a population of 4" in out
+    for run_dir in sorted(root.glob("*/seed-*")):
+        assert (run_dir / "done").is_file() and (run_dir / "config.yml").is_file()
+        assert [row["timesteps"] for row in score_rows(run_dir)] == ["200", "400", "600"]
+        assert list((run_dir / "tb").rglob("events.out.tfevents.*"))
+        final = KRegDDPG.load(run_dir / "final_model.zip")
+        assert final.num_timesteps == 600 and final._n_updates == 500
+        assert (run_dir / "best_model.zip").is_file() and list((run_dir / "checkpoints").glob("epoch-000003"))
+    # Members differ (own seeds, priors, λ): no two final actors are the same.
+    actors = [KRegDDPG.load(path).actor.state_dict() for path in sorted(root.glob("*/seed-*/final_model.zip"))]
+    assert all(not th.equal(a["mu.0.weight"], b["mu.0.weight"]) for a, b in itertools.pairwise(actors))
+    assert main([*argv, "--population-size", "4"]) == 0
+    assert "4 already done, 0 to run" in capsys.readouterr().out
+    assert main(["report", str(root)]) == 0
+    # The same TensorBoard tags as the same run trained alone.
+    single = tmp_path / "single"
+    assert main(["sweep", str(experiment), "--root", str(single), "--jobs", "1", "--arms", "kreg", "--seeds", "0"]) == 0
+    tags = _tensorboard_tags(root / "kreg" / "seed-0" / "tb")
+    assert {"train/critic_loss", "train/actor_loss", "train/kreg_loss", "eval/score_mean"} <= tags
+    assert tags == _tensorboard_tags(single / "kreg" / "seed-0" / "tb")
+
+
+def _tensorboard_tags(folder):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tags = set()
+    for path in folder.rglob("events.out.tfevents.*"):
+        accumulator = EventAccumulator(str(path))
+        accumulator.Reload()
+        tags |= set(accumulator.Tags()["scalars"])
+    return tags
+
+
+def test_sigkill_then_resume_with_a_new_member(tmp_path):
+    """A population killed mid-epoch resumes every member from its last checkpoint; a fresh member added to it
+    catches up first. No member loses or repeats an epoch."""
+    run_dirs = _plan(tmp_path, 3, n_timesteps=2400)
+
+    def ready() -> bool:
+        checkpoints = [latest_checkpoint(run_dir) for run_dir in run_dirs[:2]]
+        return all(checkpoint is not None and checkpoint.epoch >= 3 for checkpoint in checkpoints)
+
+    sigkill_when(_population_argv(run_dirs[:2]), tmp_path / "log.txt", ready)
+    assert not any((run_dir / "done").exists() for run_dir in run_dirs)
+    result = subprocess.run(_population_argv(run_dirs), capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+    for run_dir in run_dirs:
+        rows = score_rows(run_dir)
+        assert [int(row["epoch"]) for row in rows] == list(range(1, 13))
+        assert [int(row["timesteps"]) for row in rows] == list(range(200, 2401, 200))
+        done = json.loads((run_dir / "done").read_text())
+        assert done["num_timesteps"] == 2400 and done["replay_buffer_size"] == 2400
+
+
+def test_non_finite_member_stops_alone(tmp_path, monkeypatch):
+    """A member whose critic loss turns NaN stops with the single run's message; the others finish."""
+    from sb3_kreg.config import RunSpec
+    from sb3_kreg.population import trainer
+    from sb3_kreg.runner import prepare_run
+
+    run_dirs = _plan(tmp_path, 3)
+    prepared = [prepare_run(RunSpec.from_file(run_dir / "config.yml"), run_dir) for run_dir in run_dirs]
+    poisoned = prepared[1].model
+    update = Population.update
+
+    def poisoning_update(self, batch, kreg_coefs):
+        if self.n_updates == 250 and poisoned in self.members:
+            with th.no_grad():
+                self.critics[0].parameters[0][self.members.index(poisoned)] = float("nan")
+        return update(self, batch, kreg_coefs)
+
+    monkeypatch.setattr(Population, "update", poisoning_update)
+    results = trainer.train_population(prepared, echo=None)
+    assert [result.status for result in results] == ["finished", "non_finite", "finished"]
+    assert "critic loss is nan at gradient update 251" in results[1].message
+    assert "epoch-000001" in results[1].message  # the last good checkpoint (step 200), kept
+    assert not (run_dirs[1] / "done").exists() and latest_checkpoint(run_dirs[1]).epoch == 1
+    for run_dir in (run_dirs[0], run_dirs[2]):
+        assert len(score_rows(run_dir)) == 3 and (run_dir / "done").is_file()

@@ -195,14 +195,15 @@ class KnowledgeRegularizer(nn.Module):
             raise ValueError(f"Expected {len(self.param_names)} parameters, got {len(params)}")
         diffs = th._foreach_sub(params, self.prior_tensors)
         if isinstance(coef, th.Tensor):
-            squared = th.stack([diff.flatten(1).square().sum(1) for diff in diffs]).sum(0)
+            norms = [th.linalg.vector_norm(diff, dim=tuple(range(1, diff.dim()))) for diff in diffs]
+            distance = th.linalg.vector_norm(th.stack(norms), dim=0)
             for param, diff in zip(params, diffs, strict=True):
                 scale = (2.0 * coef).view(-1, *(1,) * (diff.dim() - 1))
                 if param.grad is None:
                     param.grad = diff.mul_(scale)
                 else:
                     param.grad.addcmul_(diff, scale)
-            return squared.sqrt()
+            return distance
         distance = th.linalg.vector_norm(th.stack(th._foreach_norm(diffs)))
         if coef != 0:
             grads = []

@@ -3,8 +3,8 @@
 A :class:`Population` takes K models of the same shapes and hyperparameters (each with its own seed,
 replay buffer, prior θᴷ, λ, initialisation, action noise) and keeps a copy of their networks and Adam
 states stacked along a leading member axis: every weight of shape ``[out, in]`` becomes one tensor of
-shape ``[K, out, in]``, the layout of ``torch.func.stack_module_state``. One update then runs each layer
-of all K members as one batched matrix product (``torch.baddbmm``), so the per-op overhead of a small
+shape ``[K, in, out]`` (transposed: see :func:`stacked`). One update then runs each layer of all K
+members as one batched matrix product (``torch.baddbmm``), so the per-op overhead of a small
 network is paid once for K members and the products are large enough for the CPU's matrix units.
 
 Members share no data, gradients or statistics: the losses are summed over members only to make one
@@ -35,7 +35,7 @@ from sb3_kreg.common.fast import FusedAdamStepper, MLPKernel, flush_denormals, s
 from sb3_kreg.common.kreg_base import KRegBase, _Kernels
 from sb3_kreg.common.regularizer import KnowledgeRegularizer, evaluate_kreg_coef
 
-__all__ = ["Population", "PopulationUpdate", "StackedMLP", "shared_settings", "stack_batches"]
+__all__ = ["Population", "PopulationUpdate", "StackedMLP", "shared_settings", "stack_batches", "stacked", "unstacked"]
 
 #: Settings all members of a population must share (the batched update runs one of each).
 SHARED_ATTRIBUTES = (
@@ -50,6 +50,7 @@ SHARED_ATTRIBUTES = (
     "precision",
     "learning_starts",
     "gradient_steps",
+    "train_freq",
     "device",
 )
 
@@ -87,12 +88,30 @@ def _prior_or_placeholder(member: KRegBase) -> list[th.Tensor]:
     return [param.detach() for param in member.actor.parameters()]
 
 
+def stacked(tensors: Sequence[th.Tensor]) -> th.Tensor:
+    """
+    Member tensors in a population's layout: stacked along a new leading axis, each weight ``[out, in]``
+    transposed to ``[in, out]``.
+
+    A layer is then ``x @ W + b`` with ``x`` of shape ``[K, B, in]``. In ``nn.Linear``'s ``[out, in]`` layout the
+    products read ``W`` transposed and autograd returns transposed weight gradients, which it copies to the
+    weights' layout (measured: one [400, 300] layer's bf16 forward and backward at K = 16 takes twice as long).
+    """
+    return th.stack([tensor.detach().t() if tensor.dim() == 2 else tensor.detach() for tensor in tensors])
+
+
+def unstacked(tensor: th.Tensor, index: int) -> th.Tensor:
+    """Member ``index``'s copy of a tensor in a population's layout (:func:`stacked`), in the member's layout."""
+    part = tensor.detach()[index]
+    return (part.t() if part.dim() == 2 else part).clone(memory_format=th.contiguous_format)
+
+
 class StackedMLP:
     """
     K plain MLPs of one shape (:class:`~sb3_kreg.common.fast.MLPKernel` layouts), their weights stacked.
 
-    Weights have shape ``[K, out, in]`` and biases ``[K, out]``; the input ``[K, B, in]``. Autograd computes
-    the backward pass, over the batched products.
+    Weights have shape ``[K, in, out]`` and biases ``[K, out]`` (see :func:`stacked`); the input ``[K, B, in]``.
+    Autograd computes the backward pass, over the batched products.
 
     :param kernels: one kernel per member (the networks to copy)
     """
@@ -101,10 +120,11 @@ class StackedMLP:
         first = kernels[0]
         self.activation = first.activation
         self.squash = first.squash
-        self._activation = th.relu if self.activation == "relu" else th.tanh
+        # In place on each product's fresh output (baddbmm's backward does not need it; the activation's does).
+        self._activation = th.relu_ if self.activation == "relu" else th.tanh_
         with th.no_grad():
             self.parameters: list[th.Tensor] = [
-                th.stack([kernel.parameters[index].detach() for kernel in kernels]).requires_grad_()
+                stacked([kernel.parameters[index] for kernel in kernels]).requires_grad_()
                 for index in range(len(first.parameters))
             ]
 
@@ -126,7 +146,7 @@ class StackedMLP:
         for index, (weight, bias) in enumerate(pairs):
             if dtype is not None:
                 weight, bias = weight.to(dtype), bias.to(dtype)
-            x = th.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+            x = th.baddbmm(bias.unsqueeze(1), x, weight)
             if index < last:
                 x = self._activation(x)
         return th.tanh(x) if self.squash else x
@@ -193,6 +213,7 @@ class Population:
         self.device = first.device
         self.dtype = th.bfloat16 if first.precision == "bf16" else None
         self.n_updates = first._n_updates
+        self.non_finite: list[tuple[int, NonFiniteError]] = []
         kernels = [member._kernels for member in self.members]
         assert all(kernel is not None for kernel in kernels)  # checked by shared_settings (shapes)
         self._build([kernel for kernel in kernels if kernel is not None])
@@ -211,8 +232,8 @@ class Population:
             # Members without a prior train with λ = 0 (KRegBase enforces it): their θᴷ is a placeholder.
             priors = [_prior_or_placeholder(member) for member in self.members]
             names = [str(i) for i in range(len(priors[0]))]
-            stacked = {name: th.stack([prior[i] for prior in priors]) for i, name in enumerate(names)}
-            self.kreg = KnowledgeRegularizer(stacked, names)
+            thetas = {name: stacked([prior[i] for prior in priors]) for i, name in enumerate(names)}
+            self.kreg = KnowledgeRegularizer(thetas, names)
         self._make_optimizers()
 
     def _critic_params(self) -> list[th.Tensor]:
@@ -245,8 +266,8 @@ class Population:
                         raise ValueError(f"the members' {net} optimizers have taken different numbers of steps")
                     optimizer.state[param] = {
                         "step": th.tensor(steps.pop(), dtype=th.float32, device=param.device),
-                        "exp_avg": th.stack([state["exp_avg"] for state in per_member]),
-                        "exp_avg_sq": th.stack([state["exp_avg_sq"] for state in per_member]),
+                        "exp_avg": stacked([state["exp_avg"] for state in per_member]),
+                        "exp_avg_sq": stacked([state["exp_avg_sq"] for state in per_member]),
                     }
             self.optimizers[net] = optimizer
             self._steppers[net] = FusedAdamStepper(optimizer)
@@ -258,30 +279,48 @@ class Population:
         return pairs
 
     @th.no_grad()
-    def write_back(self) -> None:
-        """Copy each member's slice (networks, targets, Adam state, update count) into its model."""
-        for index, member in enumerate(self.members):
+    def write_back(self, indices: Sequence[int] | None = None) -> None:
+        """
+        Copy members' slices (networks, targets, Adam state, update count) into their models, e.g. before a
+        model is scored or saved.
+
+        :param indices: the members' positions (None: all)
+        """
+        for index in range(len(self.members)) if indices is None else indices:
+            member = self.members[index]
             kernels = member._kernels
             assert kernels is not None
-            for stacked, kernel in self._all_nets(kernels):
-                for source, target in zip(stacked.parameters, kernel.parameters, strict=True):
-                    target.copy_(source[index])
-            for net, params in (("actor", self.actor.parameters), ("critic", self._critic_params())):
-                optimizer = self.optimizers[net]
-                member_optimizer = getattr(member, net).optimizer
-                for param, member_param in zip(params, getattr(member, net).parameters(), strict=True):
+            for mlp, kernel in self._all_nets(kernels):
+                for source, target in zip(mlp.parameters, kernel.parameters, strict=True):
+                    target.copy_(unstacked(source, index))
+            for name, params in (("actor", self.actor.parameters), ("critic", self._critic_params())):
+                optimizer = self.optimizers[name]
+                network = getattr(member, name)
+                for param, member_param in zip(params, network.parameters(), strict=True):
                     state = optimizer.state.get(param)
                     if not state:
                         continue
-                    member_optimizer.state[member_param] = {
+                    network.optimizer.state[member_param] = {
                         "step": state["step"].detach().clone(),
-                        "exp_avg": state["exp_avg"][index].clone(),
-                        "exp_avg_sq": state["exp_avg_sq"][index].clone(),
+                        "exp_avg": unstacked(state["exp_avg"], index),
+                        "exp_avg_sq": unstacked(state["exp_avg_sq"], index),
                     }
-                # The members' stepper must collect its (now filled) state again before its next step.
-                stepper = member._actor_stepper if net == "actor" else member._critic_stepper
-                stepper._state = None
+            # The member's own steppers collect the (now replaced) state again if it ever trains alone.
+            member._actor_stepper = FusedAdamStepper(member.actor.optimizer)
+            member._critic_stepper = FusedAdamStepper(member.critic.optimizer)
             member._n_updates = self.n_updates
+
+    @th.no_grad()
+    def write_back_actors(self) -> None:
+        """Copy every member's actor (only) into its model, so that it acts with its current policy."""
+        targets, sources = [], []
+        for index, member in enumerate(self.members):
+            kernels = member._kernels
+            assert kernels is not None
+            targets += kernels.actor.parameters
+            sources += [param[index].t() if param.dim() == 3 else param[index] for param in self.actor.parameters]
+            member._n_updates = self.n_updates
+        th._foreach_copy_(targets, sources)
 
     def remove(self, index: int) -> KRegBase:
         """
@@ -297,8 +336,8 @@ class Population:
         old = {
             name: (optimizer, list(optimizer.param_groups[0]["params"])) for name, optimizer in self.optimizers.items()
         }
-        for stacked in [self.actor, self.actor_target, *self.critics, *self.critic_targets]:
-            stacked.select(keep)
+        for mlp in [self.actor, self.actor_target, *self.critics, *self.critic_targets]:
+            mlp.select(keep)
         if self.kreg is not None:
             self.kreg = KnowledgeRegularizer(
                 {name: theta.index_select(0, keep) for name, theta in self.kreg.prior_state_dict().items()},
@@ -361,8 +400,8 @@ class Population:
 
         :param gradient_steps: updates to run
         :return: the losses of the last update (None if ``gradient_steps`` is 0)
-        :raises NonFiniteError: never for one member alone: see :attr:`non_finite` (members whose loss turned
-            NaN or infinite in the last update, with the error each would have raised)
+        Members whose loss turned NaN or infinite in any of these updates are listed in :attr:`non_finite`
+        (position and the error a single run would have raised); nothing is raised.
         """
         first = self.members[0]
         lr = first.lr_schedule(first._current_progress_remaining)
@@ -371,9 +410,13 @@ class Population:
                 group["lr"] = lr
         coefs = self.kreg_coefs()
         result = None
+        non_finite: dict[int, NonFiniteError] = {}
         with flush_denormals(self.device.type == "cpu"):
             for _ in range(gradient_steps):
                 result = self.update(self.sample(), coefs)
+                for index, error in self.non_finite:
+                    non_finite.setdefault(index, error)
+        self.non_finite = sorted(non_finite.items())
         return result
 
     def update(self, batch: ReplayBufferSamples, kreg_coefs: th.Tensor) -> PopulationUpdate:
@@ -391,7 +434,7 @@ class Population:
         first = self.members[0]
         dtype = self.dtype
         self.n_updates += 1
-        self.non_finite: list[tuple[int, NonFiniteError]] = []
+        self.non_finite = []
         observations, actions, next_observations = batch.observations, batch.actions, batch.next_observations
         if dtype is not None:
             observations, actions, next_observations = (

@@ -1,0 +1,223 @@
+"""Train prepared runs as one population: each member writes a normal run folder.
+
+Each member is a run prepared by :func:`~sb3_kreg.runner.prepare_run` (its own env, model, replay buffer,
+score and epoch callbacks) and set up by :func:`~sb3_kreg.runner.start_run` under its own lock, exactly as
+``sb3-kreg train`` does. Every member then collects its env steps with SB3's own ``collect_rollouts`` (its
+callbacks score the epochs, keep the best model and write the checkpoints), and one batched
+:class:`~sb3_kreg.population.core.Population` update replaces the K ``train()`` calls. Before anything reads
+or saves a member's model (an epoch's score, the best model, a checkpoint, the final model) the member's
+slice of the population is written back into it; after each update only the actors are (to act).
+
+Members resumed from checkpoints of different epochs (a kill between two members' checkpoints) are
+brought level first: the members furthest behind train as their own population until they reach the next
+ones, so that no member loses or repeats an epoch and all share an update count when they train together.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_kreg.common.kreg_base import KRegBase
+from sb3_kreg.population.core import Population, PopulationUpdate
+from sb3_kreg.runner import (
+    Checkpoint,
+    EpochEnd,
+    PreparedRun,
+    RunLock,
+    RunResult,
+    finish_run,
+    start_run,
+    stopped_run,
+)
+
+__all__ = ["train_population"]
+
+
+@dataclass
+class _Member:
+    prepared: PreparedRun
+    name: str
+    lock: RunLock
+    checkpoint: Checkpoint | None = None
+    epoch_end: EpochEnd | None = None
+    callback: BaseCallback | None = None
+    total: int = 0
+    start: float = field(default_factory=time.perf_counter)
+    result: RunResult | None = None
+
+    @property
+    def model(self) -> KRegBase:
+        model = self.prepared.model
+        assert isinstance(model, KRegBase)
+        return model
+
+    def needs_write_back(self) -> bool:
+        """Whether the next rollout may score, save or checkpoint the model (then it must be up to date)."""
+        score, epoch_end = self.prepared.score_callback, self.epoch_end
+        assert epoch_end is not None
+        if score.epoch != epoch_end.checkpointed_epoch or score.epoch_steps is None:
+            return True  # a checkpoint is due, or epochs end with episodes (any step may score)
+        return self.model.num_timesteps + self.model.train_freq.frequency >= score._next_epoch_at  # type: ignore[union-attr]
+
+
+def train_population(
+    prepared_runs: Sequence[PreparedRun],
+    names: Sequence[str] | None = None,
+    echo: Callable[[str], None] | None = print,
+) -> list[RunResult]:
+    """
+    Train (or resume) runs as one population, each to the end of its budget.
+
+    Each run's folder, lock, checkpoints, scores, TensorBoard events, best and final models are those of
+    :func:`~sb3_kreg.runner.train_run`. A member whose loss turns NaN or infinite stops alone, with
+    :func:`~sb3_kreg.runner.train_run`'s ``non_finite`` result and message (its last checkpoint stays); the
+    others go on. Ctrl-C stops all of them (``interrupted``).
+
+    :param prepared_runs: from :func:`~sb3_kreg.runner.prepare_run`; KRegDDPG or KRegTD3 models that can share a
+        population (:func:`~sb3_kreg.population.core.shared_settings`)
+    :param names: the runs' names in progress lines (default: their folders' names)
+    :param echo: where progress lines go (``None``: nowhere)
+    :return: one result per run, in order
+    :raises RunBusyError: if another process trains one of the runs (none is started then)
+    """
+    say = echo or (lambda _line: None)
+    members = [
+        _Member(prepared, names[index] if names else prepared.run_dir.name, RunLock(prepared.run_dir))
+        for index, prepared in enumerate(prepared_runs)
+    ]
+    locked: list[_Member] = []
+    try:
+        for member in members:
+            member.prepared.run_dir.mkdir(parents=True, exist_ok=True)
+            member.lock.acquire()
+            locked.append(member)
+        for member in members:
+            member.result, member.checkpoint = start_run(member.prepared, member.name, echo)
+            if member.result is None:
+                _setup_learn(member, echo)
+        try:
+            _train(members, say)
+        except KeyboardInterrupt:
+            for member in members:
+                if member.result is None:
+                    assert member.epoch_end is not None
+                    last = member.epoch_end.last_checkpoint or member.checkpoint
+                    member.result = stopped_run(member.prepared, last, member.name)
+    finally:
+        for member in locked:
+            member.lock.release()
+        for member in members:
+            member.prepared.env.close()
+    results = [member.result for member in members]
+    assert all(result is not None for result in results)
+    return results  # type: ignore[return-value]
+
+
+def _setup_learn(member: _Member, echo: Callable[[str], None] | None) -> None:
+    """What ``learn()`` does before its loop, with :func:`~sb3_kreg.runner.train_run`'s callbacks."""
+    prepared, model = member.prepared, member.model
+    n_timesteps = prepared.spec.hyperparams["n_timesteps"]
+    earlier = 0.0 if member.checkpoint is None else member.checkpoint.train_time_s
+    member.epoch_end = EpochEnd(prepared.score_callback, prepared.run_dir, n_timesteps, member.name, echo, earlier)
+    member.total, member.callback = model._setup_learn(
+        n_timesteps - model.num_timesteps,
+        [prepared.score_callback, member.epoch_end],
+        reset_num_timesteps=member.checkpoint is None,
+        tb_log_name=prepared.spec.algo,
+    )
+    member.callback.on_training_start(locals(), globals())
+    member.start = time.perf_counter()
+
+
+def _train(members: list[_Member], say: Callable[[str], None]) -> None:
+    population: Population | None = None
+    while True:
+        active = [member for member in members if member.result is None]
+        for member in active:
+            if member.model.num_timesteps >= member.total:
+                _finish(member, population)
+        active = [member for member in active if member.result is None]
+        if not active:
+            return
+        # The members furthest behind move first (all of them, once level).
+        step = min(member.model.num_timesteps for member in active)
+        group = [member for member in active if member.model.num_timesteps == step]
+        models = [member.model for member in group]
+        if population is None or population.members != models:
+            if population is not None:
+                population.write_back()
+            population = Population(models)
+        for index, member in enumerate(group):
+            if member.needs_write_back():
+                population.write_back([index])
+        stopped = []
+        for member in group:
+            model = member.model
+            assert member.callback is not None and model.env is not None
+            rollout = model.collect_rollouts(
+                model.env,
+                callback=member.callback,
+                train_freq=model.train_freq,  # type: ignore[arg-type]
+                replay_buffer=model.replay_buffer,  # type: ignore[arg-type]
+                action_noise=model.action_noise,
+                learning_starts=model.learning_starts,
+                log_interval=4,
+            )
+            if not rollout.continue_training:
+                stopped.append(member)
+        first = models[0]
+        if first.num_timesteps > first.learning_starts and first.gradient_steps != 0:
+            gradient_steps = first.gradient_steps if first.gradient_steps > 0 else first.train_freq.frequency  # type: ignore[union-attr]
+            update = population.train(gradient_steps)
+            assert update is not None
+            _record(population, update)
+            for index, error in sorted(population.non_finite, key=lambda item: item[0], reverse=True):
+                member = group[index]
+                population.remove(index)
+                assert member.epoch_end is not None
+                last = member.epoch_end.last_checkpoint or member.checkpoint
+                member.result = stopped_run(member.prepared, last, member.name, error)
+                say(member.result.message)
+            population.write_back_actors()
+        for member in stopped:
+            if member.result is None:
+                member.total = member.model.num_timesteps  # a callback ended training, as learn() would
+        if not population.members:
+            population = None
+
+
+def _finish(member: _Member, population: Population | None) -> None:
+    """Write the member's model back, end its training (last checkpoint) and write its final model."""
+    model = member.model
+    if population is not None and model in population.members:
+        index = population.members.index(model)
+        population.write_back([index])
+        population.remove(index)
+    assert member.callback is not None and member.epoch_end is not None
+    member.callback.on_training_end()
+    member.result = finish_run(member.prepared, member.epoch_end, member.name, member.start)
+    if member.epoch_end.echo is not None:
+        member.epoch_end.echo(member.result.message)
+
+
+def _record(population: Population, update: PopulationUpdate) -> None:
+    """Each member's training values, under the tags of :meth:`~sb3_kreg.common.kreg_base.KRegBase.train`."""
+    coefs = population.kreg_coefs().tolist()
+    lr = population.optimizers["actor"].param_groups[0]["lr"]
+    for index, model in enumerate(population.members):
+        logger = model.logger
+        logger.record("train/learning_rate", lr)
+        logger.record("train/n_updates", population.n_updates, exclude="tensorboard")
+        logger.record("train/critic_loss", update.critic_loss[index])
+        logger.record("train/kreg_coef", coefs[index])
+        if update.actor_loss is not None:
+            logger.record("train/actor_loss", update.actor_loss[index])
+        if update.kreg_loss is not None and update.prior_distance is not None:
+            kreg_loss, distance = update.kreg_loss[index], update.prior_distance[index]
+            if kreg_loss is not None and distance is not None:
+                logger.record("train/kreg_loss", kreg_loss)
+                logger.record("train/prior_distance", distance)
