@@ -34,7 +34,7 @@ from sb3_kreg.runner import (
     stopped_run,
 )
 
-__all__ = ["train_population"]
+__all__ = ["population_step", "train_population"]
 
 
 @dataclass
@@ -154,26 +154,9 @@ def _train(members: list[_Member], say: Callable[[str], None]) -> None:
         for index, member in enumerate(group):
             if member.needs_write_back():
                 population.write_back([index])
-        stopped = []
-        for member in group:
-            model = member.model
-            assert member.callback is not None and model.env is not None
-            rollout = model.collect_rollouts(
-                model.env,
-                callback=member.callback,
-                train_freq=model.train_freq,  # type: ignore[arg-type]
-                replay_buffer=model.replay_buffer,  # type: ignore[arg-type]
-                action_noise=model.action_noise,
-                learning_starts=model.learning_starts,
-                log_interval=4,
-            )
-            if not rollout.continue_training:
-                stopped.append(member)
-        first = models[0]
-        if first.num_timesteps > first.learning_starts and first.gradient_steps != 0:
-            gradient_steps = first.gradient_steps if first.gradient_steps > 0 else first.train_freq.frequency  # type: ignore[union-attr]
-            update = population.train(gradient_steps)
-            assert update is not None
+        continuing, update = population_step(population, [member.callback for member in group])  # type: ignore[misc]
+        stopped = [member for member, go_on in zip(group, continuing, strict=True) if not go_on]
+        if update is not None:
             _record(population, update)
             for index, error in sorted(population.non_finite, key=lambda item: item[0], reverse=True):
                 member = group[index]
@@ -182,12 +165,47 @@ def _train(members: list[_Member], say: Callable[[str], None]) -> None:
                 last = member.epoch_end.last_checkpoint or member.checkpoint
                 member.result = stopped_run(member.prepared, last, member.name, error)
                 say(member.result.message)
-            population.write_back_actors()
         for member in stopped:
             if member.result is None:
                 member.total = member.model.num_timesteps  # a callback ended training, as learn() would
         if not population.members:
             population = None
+
+
+def population_step(
+    population: Population, callbacks: Sequence[BaseCallback]
+) -> tuple[list[bool], PopulationUpdate | None]:
+    """
+    One step of ``learn()``'s loop for every member: its rollout (SB3's ``collect_rollouts``, with its
+    callback), then one batched update of all members once past ``learning_starts``, then the actors
+    written back (to act).
+
+    :param population: the members, level in their step counts
+    :param callbacks: each member's callback (as ``_setup_learn`` returns it)
+    :return: whether each member goes on (its callback did not stop it), and the update's losses (None if
+        no update ran). Members with a non-finite loss are in ``population.non_finite``.
+    """
+    continuing = []
+    for model, callback in zip(population.members, callbacks, strict=True):
+        assert model.env is not None
+        rollout = model.collect_rollouts(
+            model.env,
+            callback=callback,
+            train_freq=model.train_freq,  # type: ignore[arg-type]
+            replay_buffer=model.replay_buffer,  # type: ignore[arg-type]
+            action_noise=model.action_noise,
+            learning_starts=model.learning_starts,
+            log_interval=4,
+        )
+        continuing.append(rollout.continue_training)
+    first = population.members[0]
+    population.non_finite = []
+    if first.num_timesteps <= first.learning_starts or first.gradient_steps == 0:
+        return continuing, None
+    gradient_steps = first.gradient_steps if first.gradient_steps > 0 else first.train_freq.frequency  # type: ignore[union-attr]
+    update = population.train(gradient_steps)
+    population.write_back_actors()
+    return continuing, update
 
 
 def _finish(member: _Member, population: Population | None) -> None:
