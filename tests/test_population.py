@@ -294,3 +294,20 @@ def test_non_finite_member_stops_alone(tmp_path, monkeypatch):
     assert not (run_dirs[1] / "done").exists() and latest_checkpoint(run_dirs[1]).epoch == 1
     for run_dir in (run_dirs[0], run_dirs[2]):
         assert len(score_rows(run_dir)) == 3 and (run_dir / "done").is_file()
+
+
+def test_population_groups_split_by_shared_settings_and_size(tmp_path):
+    """Runs differing only in member keys share a population (up to the size); others do not."""
+    from sb3_kreg.config import make_spec
+    from sb3_kreg.sweep import SweepRun, population_groups
+
+    prior = write_pendulum_prior(tmp_path)
+
+    def run(seed, **overrides):
+        spec = make_spec("kreg_ddpg", PENDULUM, seed, [("tiny", {**TINY_RUN, **overrides})])
+        return SweepRun(f"arm-{len(overrides)}", seed, spec, tmp_path / str(seed))
+
+    members = [run(0), run(1, prior=str(prior), kreg_coef=0.5), run(2, prior=str(prior), init_from_prior=True)]
+    other_gamma, exact = run(3, gamma=0.9), run(4, exact=True)
+    groups = population_groups([*members, other_gamma, exact, run(5)], size=3)
+    assert [[r.seed for r in group] for group in groups] == [[0, 1, 2], [5], [3], [4]]

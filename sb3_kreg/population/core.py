@@ -398,10 +398,11 @@ class Population:
         ``gradient_steps`` batched updates, each with one fresh batch per member; the learning rate and λ
         follow member 0's progress (members move in lockstep) and each member's own λ schedule.
 
+        Members whose loss turned NaN or infinite in any of these updates are listed in ``non_finite``
+        (position and the error a single run would have raised); nothing is raised.
+
         :param gradient_steps: updates to run
         :return: the losses of the last update (None if ``gradient_steps`` is 0)
-        Members whose loss turned NaN or infinite in any of these updates are listed in :attr:`non_finite`
-        (position and the error a single run would have raised); nothing is raised.
         """
         first = self.members[0]
         lr = first.lr_schedule(first._current_progress_remaining)
