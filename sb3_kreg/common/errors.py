@@ -10,7 +10,7 @@ class NonFiniteError(FloatingPointError):
     A training loss became NaN or infinite.
 
     Raised inside the training step before the optimizer applies the gradient of that loss, so the
-    network it would have updated keeps its last finite parameters (issue 7 uses this to stop or
+    network it would have updated keeps its last finite parameters (the runner uses this to stop or
     restart a diverging run).
 
     :param quantity: which loss, e.g. ``"critic loss"``

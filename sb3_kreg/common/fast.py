@@ -1,4 +1,4 @@
-"""Reusable pieces of a fast off-policy training step (issue 4).
+"""Reusable pieces of a fast off-policy training step.
 
 Each one computes what its stock Stable-Baselines3 counterpart computes, up to floating-point
 reassociation, with fewer passes over memory or fewer Python-level operations:

@@ -1,4 +1,4 @@
-"""Policies of KRegDDPG and KRegTD3: SB3's TD3 policies, without a mode switch where it cannot matter (issue 4)."""
+"""Policies of KRegDDPG and KRegTD3: SB3's TD3 policies, without a mode switch where it cannot matter."""
 
 from __future__ import annotations
 
