@@ -6,10 +6,20 @@ from sb3_kreg.common.prior import Prior, load_prior, shipped_priors
 from sb3_kreg.common.regularizer import KnowledgeRegularizer
 from sb3_kreg.envs import register_envs
 from sb3_kreg.kreg_ddpg import KRegDDPG
+from sb3_kreg.kreg_sac import KRegSAC
 from sb3_kreg.kreg_td3 import KRegTD3
 
 register_envs()
 
 __version__ = (Path(__file__).parent / "version.txt").read_text().strip()
 
-__all__ = ["KRegDDPG", "KRegTD3", "KnowledgeRegularizer", "Prior", "__version__", "load_prior", "shipped_priors"]
+__all__ = [
+    "KRegDDPG",
+    "KRegSAC",
+    "KRegTD3",
+    "KnowledgeRegularizer",
+    "Prior",
+    "__version__",
+    "load_prior",
+    "shipped_priors",
+]

@@ -89,6 +89,7 @@ EXPERIMENTS_DIR = PACKAGE_DIR / "experiments"
 ALGOS: dict[str, str] = {
     "kreg_ddpg": "sb3_kreg.kreg_ddpg:KRegDDPG",
     "kreg_td3": "sb3_kreg.kreg_td3:KRegTD3",
+    "kreg_sac": "sb3_kreg.kreg_sac:KRegSAC",
     "ddpg": "stable_baselines3:DDPG",
     "td3": "stable_baselines3:TD3",
 }

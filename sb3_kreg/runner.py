@@ -471,7 +471,7 @@ def _make_score_callback(spec: RunSpec, run_dir: Path) -> ScoreCallback:
 
 def detect_algo(path: Path) -> str:
     """The algorithm of a saved model: from the ``config.yml`` of its run folder, else from the readable
-    JSON of the zip; nothing is unpickled. A KRegDDPG or KRegTD3 model stores its name as ``kreg_algo`` (older
+    JSON of the zip; nothing is unpickled. A KRegDDPG, KRegTD3 or KRegSAC model stores its name as ``kreg_algo`` (older
     ones only ``kreg_coef``); a DDPG is a TD3 with one critic, ``policy_delay`` 1 and no target policy smoothing.
 
     :param path: a model zip (``final_model.zip``, ``checkpoints/epoch-*/model.zip`` or any SB3 zip).
@@ -486,6 +486,8 @@ def detect_algo(path: Path) -> str:
             data = json.loads(archive.read("data"))
     except (OSError, KeyError, ValueError, zipfile.BadZipFile) as error:
         raise ConfigError(f"{str(path)!r} is not an SB3 model zip ({error})") from None
+    if data.get("kreg_algo") == "kreg_sac":
+        return "kreg_sac"
     if "policy_delay" not in data or "target_noise_clip" not in data:
         raise ConfigError(
             f"{str(path)!r} is not a model of SB3's TD3 family (expected DDPG, TD3, KRegDDPG or KRegTD3): "

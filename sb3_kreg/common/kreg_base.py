@@ -3,12 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import io
-import json
-import math
-import pathlib
-import zipfile
-from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
@@ -20,14 +14,12 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
 from stable_baselines3.common.preprocessing import preprocess_obs
-from stable_baselines3.common.save_util import load_from_zip_file, open_path
 from stable_baselines3.common.torch_layers import FlattenExtractor
-from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples, TensorDict
-from stable_baselines3.common.utils import get_device, polyak_update
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.td3.policies import Actor, CnnPolicy, MultiInputPolicy, TD3Policy
 from torch.nn import functional as F
 
-from sb3_kreg.common.errors import NonFiniteError
 from sb3_kreg.common.fast import (
     FusedAdamStepper,
     MLPKernel,
@@ -37,28 +29,34 @@ from sb3_kreg.common.fast import (
     set_adam_kernel_,
     soft_update_,
 )
-from sb3_kreg.common.policies import MlpPolicy
-from sb3_kreg.common.prior import PriorSource, check_prior_fits, load_prior
-from sb3_kreg.common.regularizer import (
-    KnowledgeRegularizer,
-    KRegCoef,
-    evaluate_kreg_coef,
-    huber_loss,
-    make_kreg_coef_schedule,
+from sb3_kreg.common.kreg_mixin import (
+    ACTION_PRIOR_ENTRY,
+    CRITIC_LOSSES,
+    DEFAULT_KREG_COEF,
+    KREG_SPACES,
+    PRECISIONS,
+    THETA_K_ENTRY,
+    KRegMixin,
+    read_kreg_entries,
 )
+from sb3_kreg.common.policies import MlpPolicy
+from sb3_kreg.common.regularizer import action_penalty_grad, evaluate_kreg_coef, huber_loss
 
-CRITIC_LOSSES = ("huber", "mse")
-PRECISIONS = ("float32", "bf16")
-#: λ when ``kreg_coef`` is not given and a prior is: the paper's best value. Without a prior λ defaults to 0.
-DEFAULT_KREG_COEF = 0.1
-#: The zip entry that holds θᴷ (by actor parameter name). Not a ``.pth`` file: stock SB3 loads every ``.pth``
-#: entry of a zip into an attribute of that name, and ignores other entries, so stock DDPG/TD3 open our zips.
-THETA_K_ENTRY = "kreg_theta_k.pt"
+__all__ = [
+    "ACTION_PRIOR_ENTRY",
+    "CRITIC_LOSSES",
+    "DEFAULT_KREG_COEF",
+    "KREG_SPACES",
+    "PRECISIONS",
+    "THETA_K_ENTRY",
+    "KRegBase",
+    "read_kreg_entries",
+]
 
 SelfKRegBase = TypeVar("SelfKRegBase", bound="KRegBase")
 
 
-class KRegBase(TD3):
+class KRegBase(KRegMixin, TD3):
     """
     The knowledge-regularized update for SB3's TD3 family, shared by :class:`~sb3_kreg.KRegDDPG` and
     :class:`~sb3_kreg.KRegTD3` (which differ only in TD3's twin critics, delayed actor updates and target
@@ -75,51 +73,6 @@ class KRegBase(TD3):
         "CnnPolicy": CnnPolicy,
         "MultiInputPolicy": MultiInputPolicy,
     }
-    #: The class's name in :data:`~sb3_kreg.ALGOS`, saved with the model as ``kreg_algo`` (what tells a KRegDDPG
-    #: with two critics from a KRegTD3 in a zip).
-    algo_name: ClassVar[str]
-
-    def _init_kreg(
-        self,
-        prior: PriorSource | None,
-        kreg_coef: KRegCoef | None,
-        critic_loss: str,
-        huber_delta: float,
-        init_from_prior: bool,
-        exact: bool,
-        precision: str,
-    ) -> None:
-        """Validate and set the regularizer's arguments (see the subclasses' ``:param:`` entries)."""
-        if critic_loss not in CRITIC_LOSSES:
-            raise ValueError(f"critic_loss must be one of {CRITIC_LOSSES}, got {critic_loss!r}")
-        if isinstance(huber_delta, bool) or not isinstance(huber_delta, (int, float)) or not huber_delta > 0:
-            raise ValueError(f"huber_delta must be a float > 0, got {huber_delta!r}")
-        if not isinstance(init_from_prior, bool):
-            raise TypeError(f"init_from_prior must be a bool, got {init_from_prior!r}")
-        if init_from_prior and prior is None:
-            raise ValueError("init_from_prior=True needs a prior")
-        if not isinstance(exact, bool):
-            raise TypeError(f"exact must be a bool, got {exact!r}")
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        if exact and precision != "float32":
-            raise ValueError(f"exact=True runs SB3's float32 step; it cannot use precision={precision!r}")
-        self.kreg_algo = self.algo_name
-        if kreg_coef is None:
-            # SB3's drop-in: ``KRegDDPG("MlpPolicy", env)`` is DDPG with the Huber critic; a prior turns λ on.
-            kreg_coef = DEFAULT_KREG_COEF if prior is not None else 0.0
-        self.kreg_coef = kreg_coef
-        self.kreg_coef_schedule = make_kreg_coef_schedule(kreg_coef)
-        self.critic_loss = critic_loss
-        self.huber_delta = float(huber_delta)
-        self.init_from_prior = init_from_prior
-        self.exact = exact
-        self.precision = precision
-        # The prior as given (a path, a model, ...): used once in _setup_model, never saved.
-        self._prior_source = load_prior(prior) if prior is not None else None
-        # Plain provenance saved with the model: file name and hash of θᴷ (None: no prior).
-        self.prior_info: dict[str, str] | None = self._prior_source.info if self._prior_source is not None else None
-        self.kreg: KnowledgeRegularizer | None = None
 
     def _setup_model(self) -> None:
         if self.policy_class is TD3Policy:
@@ -127,29 +80,21 @@ class KRegBase(TD3):
             # that stock SB3 can open it): SB3's MlpPolicy is TD3Policy, ours is the same with a cheaper mode switch.
             self.policy_class = MlpPolicy
         super()._setup_model()
-        # Rebuilt here, not only in __init__, so that ``KRegDDPG.load(path, kreg_coef=...)`` takes effect
-        # (SB3 rebuilds its learning-rate schedule the same way).
-        self.kreg_coef_schedule = make_kreg_coef_schedule(self.kreg_coef)
-        if self._prior_source is not None:
-            theta_k = check_prior_fits(self._prior_source, self.actor, self.observation_space, self.action_space)
-            self.kreg = KnowledgeRegularizer(theta_k, list(theta_k)).to(self.device)
-            self._prior_source = None
-            if self.init_from_prior:
-                with th.no_grad():
-                    for name, param in self.actor.named_parameters():
-                        param.copy_(theta_k[name])
-                self.actor_target.load_state_dict(self.actor.state_dict())
-        elif self.prior_info is not None:
-            # Loading a saved model: θᴷ is copied in from its state dict right after this.
-            self.kreg = KnowledgeRegularizer.like(self.actor).to(self.device)
-        if self.kreg is None and any(
-            evaluate_kreg_coef(self.kreg_coef_schedule, progress) > 0 for progress in (1.0, 0.75, 0.5, 0.25, 0.0)
-        ):
-            raise ValueError(
-                f"kreg_coef={self.kreg_coef!r} needs a prior: pass prior=... or kreg_coef=0 to train without one"
-            )
+        self._setup_prior()
         self._actor_params: list[th.Tensor] = list(self.actor.parameters())
         self._setup_fast_step()
+
+    def _copy_actor_to_target(self) -> None:
+        self.actor_target.load_state_dict(self.actor.state_dict())
+
+    def _after_set_parameters(self) -> None:
+        # Loading an optimizer's state also restores its saved kernel choice (e.g. from a model saved with
+        # exact=True): choose again for this model's mode.
+        self._set_optimizer_kernels()
+
+    def _stock_policy_class(self) -> type[TD3Policy] | None:
+        # This package's MlpPolicy is saved as SB3's (they share their weights), so no import of ours is pickled.
+        return TD3Policy if self.policy_class is MlpPolicy else None
 
     def _setup_fast_step(self) -> None:
         """Prepare the fast step (``exact=False``): fused optimizers, cached tensor lists, what can be skipped."""
@@ -180,118 +125,6 @@ class KRegBase(TD3):
         self._actor_stepper = FusedAdamStepper(self.actor.optimizer)
         self._critic_stepper = FusedAdamStepper(self.critic.optimizer)
 
-    def set_parameters(
-        self,
-        load_path_or_dict: str | TensorDict,
-        exact_match: bool = True,
-        device: th.device | str = "auto",
-    ) -> None:
-        theta_k = None
-        if not isinstance(load_path_or_dict, dict):
-            theta_k = _read_zip(load_path_or_dict, device)[1]
-            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
-            load_path_or_dict = params
-        # Zips saved before θᴷ moved to its own entry hold it as the state dict "kreg".
-        old_theta_k = load_path_or_dict.pop("kreg", None)
-        super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
-        if old_theta_k is not None and self.kreg is not None:
-            self.kreg.load_state_dict(old_theta_k)  # type: ignore[arg-type]  # a state dict, as TensorDict holds
-        if theta_k is not None:
-            self._set_theta_k(theta_k)
-        # Loading an optimizer's state also restores its saved kernel choice (e.g. from a model saved with
-        # exact=True or before issue 4): choose again for this model's mode.
-        self._set_optimizer_kernels()
-
-    def _set_theta_k(self, theta_k: dict[str, th.Tensor]) -> None:
-        """Copy a saved θᴷ (by actor parameter name) into the regularizer."""
-        if self.kreg is None:
-            self.kreg = KnowledgeRegularizer.like(self.actor).to(self.device)
-        self.kreg.load_state_dict(
-            {f"theta_k_{index}": theta_k[name] for index, name in enumerate(self.kreg.param_names)}
-        )
-
-    def save(
-        self,
-        path: str | pathlib.Path | io.BufferedIOBase,
-        exclude: Iterable[str] | None = None,
-        include: Iterable[str] | None = None,
-    ) -> None:
-        """
-        Save the model as SB3 does, in a zip that stock DDPG/TD3 can load too.
-
-        θᴷ goes in its own zip entry (``kreg_theta_k.pt``), which stock SB3 ignores, and the policy class is
-        saved under SB3's name. ``KRegDDPG.load``/``KRegTD3.load`` restore both.
-
-        :param path: path to the file (or a file-like) where to save the model
-        :param exclude: names of parameters that should be excluded in addition to the default ones
-        :param include: names of parameters that might be excluded but should be included anyway
-        """
-        buffer = io.BytesIO()
-        with self._saved_as_stock_policy():
-            super().save(buffer, exclude=exclude, include=include)
-        if self.kreg is not None:
-            with zipfile.ZipFile(buffer, mode="a") as archive, archive.open(THETA_K_ENTRY, mode="w") as entry:
-                th.save({name: t.detach().cpu() for name, t in self.kreg.prior_state_dict().items()}, entry)
-        file = open_path(path, "w", verbose=0, suffix="zip")
-        file.write(buffer.getvalue())
-        if isinstance(path, (str, pathlib.Path)):
-            file.close()
-
-    @contextlib.contextmanager
-    def _saved_as_stock_policy(self) -> Iterator[None]:
-        """Save this package's MlpPolicy as SB3's (they share their weights), so no import of ours is pickled."""
-        policy_class = self.policy_class
-        if policy_class is MlpPolicy:
-            self.policy_class = TD3Policy
-        try:
-            yield
-        finally:
-            self.policy_class = policy_class
-
-    @classmethod
-    def load(
-        cls: type[SelfKRegBase],
-        path: str | pathlib.Path | io.BufferedIOBase,
-        env: GymEnv | None = None,
-        device: th.device | str = "auto",
-        custom_objects: dict[str, Any] | None = None,
-        print_system_info: bool = False,
-        force_reset: bool = True,
-        **kwargs: Any,
-    ) -> SelfKRegBase:
-        """
-        Load a model saved by this class, or a stock DDPG/TD3 zip as a model without a prior.
-
-        A stock zip keeps its MSE critic loss and ``kreg_coef=0`` unless ``critic_loss=...`` (or a prior, via
-        :func:`~sb3_kreg.load_prior`, on a new model) is given. The arguments are SB3's
-        :meth:`~stable_baselines3.common.base_class.BaseAlgorithm.load`'s.
-
-        :param path: path to the file (or a file-like) where to load the agent from
-        :param env: the new environment to run the loaded model on
-        :param device: Device on which the code should run.
-        :param custom_objects: Dictionary of objects to replace upon loading
-        :param print_system_info: Whether to print system info from the saved model
-        :param force_reset: Force call to ``reset()`` before training
-        :param kwargs: extra arguments to change the model when loading
-        :return: new model instance with loaded parameters
-        """
-        data_keys, theta_k = _read_zip(path, device)
-        if "kreg_algo" not in data_keys:
-            # Saved by stock SB3: a model without a prior, trained with SB3's MSE critic loss.
-            kwargs.setdefault("critic_loss", "mse")
-        model = super().load(
-            path,
-            env=env,
-            device=device,
-            custom_objects=custom_objects,
-            print_system_info=print_system_info,
-            force_reset=force_reset,
-            **kwargs,
-        )
-        if theta_k is not None:
-            model._set_theta_k(theta_k)
-        return model
-
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
         """bfloat16 autocast for ``precision="bf16"``, else nothing."""
         if self.precision == "bf16":
@@ -302,11 +135,6 @@ class KRegBase(TD3):
         if self.critic_loss == "mse":
             return F.mse_loss(current_q, target_q)
         return huber_loss(current_q - target_q, self.huber_delta)
-
-    def _check_finite(self, quantity: str, value: float) -> None:
-        """Raise :class:`NonFiniteError` for a NaN or infinite loss (issue 7): called before the optimizer step."""
-        if not math.isfinite(value):
-            raise NonFiniteError(quantity, value, self._n_updates, self.num_timesteps)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         if not self._mode_free:
@@ -333,12 +161,9 @@ class KRegBase(TD3):
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/critic_loss", _mean(critic_losses))
-        self.logger.record("train/kreg_coef", kreg_coef)
         if actor_losses:
             self.logger.record("train/actor_loss", _mean(actor_losses))
-        if kreg_losses:
-            self.logger.record("train/kreg_loss", _mean(kreg_losses))
-            self.logger.record("train/prior_distance", _mean(distances))
+        self._record_kreg(kreg_coef, kreg_losses, distances)
 
     def _exact_update(
         self, batch_size: int, kreg_coef: float
@@ -368,11 +193,19 @@ class KRegBase(TD3):
         if self._n_updates % self.policy_delay != 0:
             return critic_loss_value, None, None, None
         # Eq. (4): J(θ) = E[−Q(s, π_θ(s))]
-        actor_loss = -self.critic.q1_forward(replay_data.observations, self.actor(replay_data.observations)).mean()
+        actions_pi = self.actor(replay_data.observations)
+        actor_loss = -self.critic.q1_forward(replay_data.observations, actions_pi).mean()
         actor_loss_value = actor_loss.item()
         self._check_finite("actor loss", actor_loss_value)
         loss = actor_loss
         kreg_loss_value = distance_value = None
+        if self.action_prior is not None:
+            # The action-space regularizer: λ · E_s ‖π_θ(s) − πᴷ(s)‖² on the same replay states.
+            penalty, kreg_loss_value, distance_value = self._action_penalty(
+                replay_data.observations, actions_pi, kreg_coef
+            )
+            if penalty is not None:
+                loss = actor_loss + penalty
         if self.kreg is not None:
             if kreg_coef > 0:
                 # Eq. (5): J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², in the same gradient step
@@ -435,15 +268,23 @@ class KRegBase(TD3):
         # Eq. (4): J(θ) = E[−Q(s, π_θ(s))]. A new autocast region: the critic's bf16 weight copies cached
         # by the first one are stale after its optimizer step.
         with self._autocast():
-            actor_q = self.critic.q1_forward(replay_data.observations, self.actor(replay_data.observations))
+            actions_pi = self.actor(replay_data.observations)
+            actor_q = self.critic.q1_forward(replay_data.observations, actions_pi)
         actor_loss = -actor_q.float().mean()
         actor_loss_value = actor_loss.item()
         self._check_finite("actor loss", actor_loss_value)
+        penalty, action_kreg_loss, action_distance = self._action_penalty(
+            replay_data.observations, actions_pi, kreg_coef
+        )
+        if penalty is not None:
+            actor_loss = actor_loss + penalty
         _clear_grads(self._actor_params)
         # Gradients for the actor's parameters only. Stock DDPG and TD3 also compute the critic's weight
         # gradients here (a third of this backward's matrix work) and discard them at the next zero_grad.
         actor_loss.backward(inputs=self._actor_params)
         kreg_loss_value, distance_value = self._finish_actor_update(kreg_coef)
+        if self.action_prior is not None:
+            kreg_loss_value, distance_value = action_kreg_loss, action_distance
         soft_update_(self.critic_batch_norm_stats_target, self.critic_batch_norm_stats, 1.0)
         soft_update_(self.actor_batch_norm_stats_target, self.actor_batch_norm_stats, 1.0)
         return critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
@@ -549,9 +390,20 @@ class KRegBase(TD3):
             grad_q, actor_q, q1_inputs, q1_weights, param_grads=False, input_columns=slice(observations.shape[1], None)
         )
         assert grad_pi is not None
+        action_kreg_loss = action_distance = None
+        if self.action_prior is not None:
+            # The action-space regularizer's gradient w.r.t. the action, 2λ/B · (π_θ(s) − πᴷ(s)), joins dJ/dπ.
+            grad_kreg, distance = action_penalty_grad(pi, self.action_prior(replay_data.observations), kreg_coef)
+            action_distance = distance.item()
+            action_kreg_loss = kreg_coef * action_distance**2
+            self._check_finite("kreg loss", action_kreg_loss)
+            if kreg_coef > 0:
+                grad_pi = grad_pi + grad_kreg.to(grad_pi.dtype)
         grads, _ = actor.backward(grad_pi, pi, actor_inputs, actor_weights)
         _set_grads(actor.parameters, grads)
         kreg_loss_value, distance_value = self._finish_actor_update(kreg_coef)
+        if self.action_prior is not None:
+            kreg_loss_value, distance_value = action_kreg_loss, action_distance
         return critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
 
     def _sample_action(
@@ -580,10 +432,7 @@ class KRegBase(TD3):
     def _excluded_save_params(self) -> list[str]:
         return [
             *super()._excluded_save_params(),
-            # θᴷ: its own zip entry (see save). The schedule: rebuilt from kreg_coef in _setup_model.
-            "kreg",
-            "kreg_coef_schedule",
-            "_prior_source",
+            *self._kreg_excluded_save_params(),
             "_actor_params",
             "_critic_params",
             "_actor_target_params",
@@ -595,33 +444,6 @@ class KRegBase(TD3):
             "_actor_stepper",
             "_critic_stepper",
         ]
-
-
-def _read_zip(
-    path: str | pathlib.Path | io.BufferedIOBase, device: th.device | str
-) -> tuple[set[str], dict[str, th.Tensor] | None]:
-    """
-    The keys of a model zip's ``data`` (read as JSON: nothing is unpickled) and its θᴷ entry, if any.
-
-    :param path: the zip, as SB3's ``load`` takes it (a file-like is read and rewound)
-    :param device: where to put θᴷ
-    """
-    file = open_path(path, "r", verbose=0, suffix="zip")
-    position = file.tell()
-    try:
-        with zipfile.ZipFile(file) as archive:
-            names = archive.namelist()
-            data_keys = set(json.loads(archive.read("data"))) if "data" in names else set()
-            theta_k = None
-            if THETA_K_ENTRY in names:
-                with archive.open(THETA_K_ENTRY) as entry:
-                    theta_k = th.load(io.BytesIO(entry.read()), map_location=get_device(device), weights_only=True)
-    finally:
-        if isinstance(path, (str, pathlib.Path)):
-            file.close()
-        else:
-            file.seek(position)
-    return data_keys, theta_k
 
 
 def _mean(values: list[float]) -> float:

@@ -18,7 +18,7 @@ import os
 import stat
 import struct
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Union
@@ -680,7 +680,7 @@ def load_prior(source: PriorSource, max_actor_bytes: int | None = None) -> Prior
     """
     Read θᴷ from any supported source.
 
-    :param source: a path to an SB3 ``.zip`` saved by DDPG, TD3, KRegDDPG or KRegTD3, or to a ``.pth``
+    :param source: a path to an SB3 ``.zip`` saved by DDPG, TD3, SAC or their KReg variants, or to a ``.pth``
         actor state dict; a shipped prior's name; a loaded SB3 model; a ``TD3Policy``; its actor; an actor
         (or policy) state dict; or a :class:`Prior`
     :param max_actor_bytes: for files, the most bytes of actor weights accepted (default
@@ -714,7 +714,7 @@ def _from_module(module: nn.Module, where: str) -> Prior:
     if isinstance(actor, nn.Module):
         module, where = actor, f"{where} (its actor)"
     elif not hasattr(module, "mu"):
-        raise TypeError(f"prior {where} has no deterministic actor (expected a DDPG/TD3 policy or its actor)")
+        raise TypeError(f"prior {where} has no actor (expected a DDPG/TD3/SAC policy or its actor)")
     observation_space = getattr(module, "observation_space", None)
     action_space = getattr(module, "action_space", None)
     return Prior(
@@ -769,8 +769,15 @@ def check_prior_fits(
                 f"Prior {prior.source!r} was trained for {label} space {theirs}, "
                 f"but the model's {label} space is {mine}: {difference}"
             )
-    fitted: dict[str, th.Tensor] = {}
     names = [name for name, _ in actor.named_parameters()]
+    prior_family, actor_family = _actor_family(prior.actor_state), _actor_family(names)
+    if prior_family is not None and actor_family is not None and prior_family != actor_family:
+        raise ValueError(
+            f"Prior {prior.source!r} is {_FAMILY_NAMES[prior_family]}, but the model's actor is "
+            f"{_FAMILY_NAMES[actor_family]}: their weights do not correspond, so a weight-space prior must come "
+            "from the same kind of actor. Pass kreg_space='actions' to regularize toward its actions instead"
+        )
+    fitted: dict[str, th.Tensor] = {}
     for name, param in actor.named_parameters():
         if name not in prior.actor_state:
             raise ValueError(
@@ -799,3 +806,19 @@ def check_prior_fits(
             "the prior needs the same actor architecture (net_arch)"
         )
     return fitted
+
+
+_FAMILY_NAMES = {
+    "deterministic": "a DDPG/TD3 actor (deterministic, layers 'mu.*')",
+    "gaussian": "a SAC actor (Gaussian, layers 'latent_pi.*', 'mu', 'log_std')",
+}
+
+
+def _actor_family(names: Iterable[str]) -> str | None:
+    """Which SB3 actor a set of parameter names belongs to: 'deterministic' (DDPG/TD3), 'gaussian' (SAC) or None."""
+    names = list(names)
+    if any(name.startswith("latent_pi.") or name.startswith("log_std") for name in names):
+        return "gaussian"
+    if any(name.startswith("mu.") for name in names):
+        return "deterministic"
+    return None

@@ -214,3 +214,36 @@ class KnowledgeRegularizer(nn.Module):
     def hash(self) -> str:
         """SHA-256 of θᴷ, stored with saved models to identify the prior."""
         return tensor_hash(self.prior_state_dict())
+
+
+def action_penalty(actions: th.Tensor, prior_actions: th.Tensor, coef: float) -> tuple[th.Tensor, th.Tensor]:
+    """
+    The action-space regularizer ``λ · E_s ‖π_θ(s) − πᴷ(s)‖²`` over a batch of states.
+
+    Actions are in the policy's normalised space ([-1, 1] per dimension); the squared distance is summed
+    over action dimensions and averaged over the batch.
+
+    :param actions: ``π_θ(s)`` for the batch, shape ``(B, action_dim)``, differentiable
+    :param prior_actions: ``πᴷ(s)`` for the same states, shape ``(B, action_dim)``, constant
+    :param coef: λ
+    :return: ``(λ · E‖π_θ − πᴷ‖², sqrt(E‖π_θ − πᴷ‖²))``; the distance is detached, so the penalty is
+        ``λ · distance²`` as in the weight space
+    """
+    squared = (actions - prior_actions).square().flatten(1).sum(dim=1).mean()
+    return coef * squared, squared.detach().sqrt()
+
+
+@th.no_grad()
+def action_penalty_grad(actions: th.Tensor, prior_actions: th.Tensor, coef: float) -> tuple[th.Tensor, th.Tensor]:
+    """
+    The gradient of :func:`action_penalty` with respect to the actions, ``2λ/B · (π_θ(s) − πᴷ(s))``, for
+    the fast step's hand-written backward pass.
+
+    :param actions: ``π_θ(s)``, shape ``(B, action_dim)``
+    :param prior_actions: ``πᴷ(s)``, same shape
+    :param coef: λ
+    :return: ``(gradient, distance)`` with the distance of :func:`action_penalty`
+    """
+    diff = actions.float() - prior_actions.float()
+    distance = diff.square().sum(dim=1).mean().sqrt()
+    return diff.mul_(2.0 * coef / actions.shape[0]), distance

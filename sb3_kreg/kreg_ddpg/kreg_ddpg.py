@@ -11,8 +11,8 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.td3.policies import TD3Policy
 
+from sb3_kreg.common.action_prior import ActionPriorSource
 from sb3_kreg.common.kreg_base import KRegBase
-from sb3_kreg.common.prior import PriorSource
 from sb3_kreg.common.regularizer import KRegCoef
 
 SelfKRegDDPG = TypeVar("SelfKRegDDPG", bound="KRegDDPG")
@@ -69,6 +69,11 @@ class KRegDDPG(KRegBase, DDPG):
     :param precision: ``"float32"`` or ``"bf16"``: run the networks' matrix work in bfloat16 (CPU or CUDA;
         weights, gradients, Adam and the losses stay float32), about 3× cheaper on CPUs with AMX. Opt-in:
         see ``docs/performance.md`` for its effect on learning. Not available with ``exact=True``
+    :param kreg_space: where the regularizer acts: ``"weights"`` (the paper's ``λ · Σ(θ − θᴷ)²``; the prior
+        must have the actor's architecture) or ``"actions"`` (``λ · E_s ‖π_θ(s) − πᴷ(s)‖²`` over the replay
+        batch, in the normalised action space; the prior may be any policy with the same spaces: a prior file
+        of any layer sizes, an SB3 model or policy of any algorithm, or a callable ``obs_batch -> action_batch``
+        in the env's units). See ``docs/priors.md``
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     """
 
@@ -96,13 +101,14 @@ class KRegDDPG(KRegBase, DDPG):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
-        prior: PriorSource | None = None,
+        prior: ActionPriorSource | None = None,
         kreg_coef: KRegCoef | None = None,
         critic_loss: str = "huber",
         huber_delta: float = 1.0,
         init_from_prior: bool = False,
         exact: bool = False,
         precision: str = "float32",
+        kreg_space: str = "weights",
         _init_setup_model: bool = True,
     ) -> None:
         super().__init__(
@@ -130,7 +136,7 @@ class KRegDDPG(KRegBase, DDPG):
             device=device,
             _init_setup_model=False,
         )
-        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, exact, precision)
+        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, exact, precision, kreg_space)
         if _init_setup_model:
             self._setup_model()
 

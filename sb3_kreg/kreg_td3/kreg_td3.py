@@ -10,8 +10,8 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.td3.policies import TD3Policy
 
+from sb3_kreg.common.action_prior import ActionPriorSource
 from sb3_kreg.common.kreg_base import KRegBase
-from sb3_kreg.common.prior import PriorSource
 from sb3_kreg.common.regularizer import KRegCoef
 
 SelfKRegTD3 = TypeVar("SelfKRegTD3", bound="KRegTD3")
@@ -75,6 +75,11 @@ class KRegTD3(KRegBase):
     :param precision: ``"float32"`` or ``"bf16"``: run the networks' matrix work in bfloat16 (CPU or CUDA;
         weights, gradients, Adam and the losses stay float32), about 3× cheaper on CPUs with AMX. Opt-in:
         see ``docs/performance.md`` for its effect on learning. Not available with ``exact=True``
+    :param kreg_space: where the regularizer acts: ``"weights"`` (the paper's ``λ · Σ(θ − θᴷ)²``; the prior
+        must have the actor's architecture) or ``"actions"`` (``λ · E_s ‖π_θ(s) − πᴷ(s)‖²`` over the replay
+        batch, in the normalised action space; the prior may be any policy with the same spaces: a prior file
+        of any layer sizes, an SB3 model or policy of any algorithm, or a callable ``obs_batch -> action_batch``
+        in the env's units). See ``docs/priors.md``
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     """
 
@@ -106,13 +111,14 @@ class KRegTD3(KRegBase):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
-        prior: PriorSource | None = None,
+        prior: ActionPriorSource | None = None,
         kreg_coef: KRegCoef | None = None,
         critic_loss: str = "huber",
         huber_delta: float = 1.0,
         init_from_prior: bool = False,
         exact: bool = False,
         precision: str = "float32",
+        kreg_space: str = "weights",
         _init_setup_model: bool = True,
     ) -> None:
         super().__init__(
@@ -149,7 +155,7 @@ class KRegTD3(KRegBase):
         for name, value in (("target_policy_noise", target_policy_noise), ("target_noise_clip", target_noise_clip)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
                 raise ValueError(f"{name} must be a float >= 0, got {value!r}")
-        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, exact, precision)
+        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, exact, precision, kreg_space)
         if _init_setup_model:
             self._setup_model()
 

@@ -1,0 +1,384 @@
+"""What every KReg algorithm shares, whatever its SB3 parent: the prior, λ, the critic loss, save and load.
+
+:class:`KRegMixin` holds the regularizer's arguments and their checks, builds the regularizer of either space
+(``kreg_space="weights"``: θᴷ, :class:`~sb3_kreg.KnowledgeRegularizer`; ``"actions"``: πᴷ,
+:class:`~sb3_kreg.common.action_prior.ActionPrior`) once the networks exist, and saves and loads it in its own
+zip entries, read back with ``weights_only=True``. The TD3 family (:class:`~sb3_kreg.common.kreg_base.KRegBase`)
+and :class:`~sb3_kreg.KRegSAC` put it before their SB3 parent and write their own ``train()``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import pathlib
+import zipfile
+from collections.abc import Iterable
+from typing import Any, ClassVar, TypeVar
+
+import torch as th
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.save_util import load_from_zip_file, open_path
+from stable_baselines3.common.type_aliases import GymEnv, TensorDict
+from stable_baselines3.common.utils import get_device
+from torch import nn
+
+from sb3_kreg.common.action_prior import ActionPrior, load_action_prior, prior_actor_from_saved
+from sb3_kreg.common.errors import NonFiniteError
+from sb3_kreg.common.prior import check_prior_fits, load_prior
+from sb3_kreg.common.regularizer import (
+    KnowledgeRegularizer,
+    KRegCoef,
+    action_penalty,
+    evaluate_kreg_coef,
+    make_kreg_coef_schedule,
+)
+
+CRITIC_LOSSES = ("huber", "mse")
+PRECISIONS = ("float32", "bf16")
+#: Where the regularizer acts: on the actor's weights (the paper's) or on its actions.
+KREG_SPACES = ("weights", "actions")
+#: λ when ``kreg_coef`` is not given and a prior is: the paper's best value. Without a prior λ defaults to 0.
+DEFAULT_KREG_COEF = 0.1
+#: The zip entry that holds θᴷ (by actor parameter name). Not a ``.pth`` file: stock SB3 loads every ``.pth``
+#: entry of a zip into an attribute of that name, and ignores other entries, so stock SB3 opens our zips.
+THETA_K_ENTRY = "kreg_theta_k.pt"
+#: The zip entry of an action-space prior saved as weights: ``{"spec": PriorActor.spec, "state": weights}``.
+ACTION_PRIOR_ENTRY = "kreg_action_prior.pt"
+
+SelfKRegMixin = TypeVar("SelfKRegMixin", bound="KRegMixin")
+
+
+class KRegMixin(OffPolicyAlgorithm):
+    """
+    The prior and the regularizer's arguments, for a KReg algorithm placed before its SB3 parent.
+
+    Not for direct use: a subclass's ``__init__`` calls its SB3 parent's with ``_init_setup_model=False``,
+    then :meth:`_init_kreg`, then ``_setup_model``, which calls :meth:`_setup_prior` once the actor exists.
+    """
+
+    #: The class's name in :data:`~sb3_kreg.ALGOS`, saved with the model as ``kreg_algo``.
+    algo_name: ClassVar[str]
+    actor: Any
+
+    def _init_kreg(
+        self,
+        prior: Any,
+        kreg_coef: KRegCoef | None,
+        critic_loss: str,
+        huber_delta: float,
+        init_from_prior: bool,
+        exact: bool,
+        precision: str,
+        kreg_space: str = "weights",
+    ) -> None:
+        """Validate and set the regularizer's arguments (see the subclasses' ``:param:`` entries)."""
+        if critic_loss not in CRITIC_LOSSES:
+            raise ValueError(f"critic_loss must be one of {CRITIC_LOSSES}, got {critic_loss!r}")
+        if isinstance(huber_delta, bool) or not isinstance(huber_delta, (int, float)) or not huber_delta > 0:
+            raise ValueError(f"huber_delta must be a float > 0, got {huber_delta!r}")
+        if not isinstance(init_from_prior, bool):
+            raise TypeError(f"init_from_prior must be a bool, got {init_from_prior!r}")
+        if init_from_prior and prior is None:
+            raise ValueError("init_from_prior=True needs a prior")
+        if not isinstance(exact, bool):
+            raise TypeError(f"exact must be a bool, got {exact!r}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        if exact and precision != "float32":
+            raise ValueError(f"exact=True runs SB3's float32 step; it cannot use precision={precision!r}")
+        if kreg_space not in KREG_SPACES:
+            raise ValueError(f"kreg_space must be one of {KREG_SPACES}, got {kreg_space!r}")
+        if init_from_prior and kreg_space == "actions":
+            raise ValueError(
+                "init_from_prior=True copies θᴷ into the actor, which needs kreg_space='weights' (an action-space "
+                "prior may have any architecture)"
+            )
+        self.kreg_algo = self.algo_name
+        if kreg_coef is None:
+            # SB3's drop-in: ``KRegDDPG("MlpPolicy", env)`` is DDPG with the Huber critic; a prior turns λ on.
+            kreg_coef = DEFAULT_KREG_COEF if prior is not None else 0.0
+        self.kreg_coef = kreg_coef
+        self.kreg_coef_schedule = make_kreg_coef_schedule(kreg_coef)
+        self.critic_loss = critic_loss
+        self.huber_delta = float(huber_delta)
+        self.init_from_prior = init_from_prior
+        self.exact = exact
+        self.precision = precision
+        self.kreg_space = kreg_space
+        self.kreg: KnowledgeRegularizer | None = None
+        self.action_prior: ActionPrior | None = None
+        if kreg_space == "weights":
+            # The prior as given (a path, a model, ...): used once in _setup_model, never saved.
+            self._prior_source: Any = load_prior(prior) if prior is not None else None
+            # Plain provenance saved with the model: file name and hash of θᴷ (None: no prior).
+            self.prior_info: dict[str, str] | None = self._prior_source.info if self._prior_source is not None else None
+        else:
+            # Read in _setup_model, against the model's spaces and device.
+            self._prior_source = prior
+            self.prior_info = None
+
+    def _setup_prior(self) -> None:
+        """Build the regularizer once the actor exists (called by the subclass's ``_setup_model``)."""
+        # Rebuilt here, not only in __init__, so that ``KRegDDPG.load(path, kreg_coef=...)`` takes effect
+        # (SB3 rebuilds its learning-rate schedule the same way).
+        self.kreg_coef_schedule = make_kreg_coef_schedule(self.kreg_coef)
+        kreg_space = getattr(self, "kreg_space", "weights")  # models saved before kreg_space: weights
+        self.kreg_space = kreg_space
+        self.action_prior = getattr(self, "action_prior", None)
+        if kreg_space == "actions":
+            if self._prior_source is not None:
+                self.action_prior = load_action_prior(
+                    self._prior_source, self.observation_space, self.action_space, self.device
+                )
+                self.prior_info = self.action_prior.info
+                self._prior_source = None
+            # else: loading a saved model; load() restores πᴷ (or asks for it) right after this.
+        elif self._prior_source is not None:
+            theta_k = check_prior_fits(self._prior_source, self.actor, self.observation_space, self.action_space)
+            self.kreg = KnowledgeRegularizer(theta_k, list(theta_k)).to(self.device)
+            self._prior_source = None
+            if self.init_from_prior:
+                with th.no_grad():
+                    for name, param in self.actor.named_parameters():
+                        param.copy_(theta_k[name])
+                self._copy_actor_to_target()
+        elif self.prior_info is not None:
+            # Loading a saved model: θᴷ is copied in from its state dict right after this.
+            self.kreg = KnowledgeRegularizer.like(self.actor).to(self.device)
+        if (
+            self.kreg is None
+            and self.action_prior is None
+            and self.prior_info is None
+            and any(evaluate_kreg_coef(self.kreg_coef_schedule, p) > 0 for p in (1.0, 0.75, 0.5, 0.25, 0.0))
+        ):
+            raise ValueError(
+                f"kreg_coef={self.kreg_coef!r} needs a prior: pass prior=... or kreg_coef=0 to train without one"
+            )
+
+    def _copy_actor_to_target(self) -> None:
+        """After ``init_from_prior``: the target actor (if the algorithm has one) starts at θᴷ too."""
+
+    def _check_finite(self, quantity: str, value: float) -> None:
+        """Raise :class:`NonFiniteError` for a NaN or infinite loss: called before the optimizer step."""
+        if not math.isfinite(value):
+            raise NonFiniteError(quantity, value, self._n_updates, self.num_timesteps)
+
+    def _action_penalty(
+        self, observations: th.Tensor, actions: th.Tensor, kreg_coef: float
+    ) -> tuple[th.Tensor | None, float | None, float | None]:
+        """
+        The action-space regularizer for a batch, in autograd (the exact step and the fast step's autograd path).
+
+        :param observations: the replay batch's observations
+        :param actions: ``π_θ(s)`` for them, differentiable
+        :param kreg_coef: λ
+        :return: the penalty to add to the actor's loss (None when λ = 0: only logged), its value and the
+            distance ``sqrt(E‖π_θ − πᴷ‖²)``; all None without an action prior
+        """
+        if self.action_prior is None:
+            return None, None, None
+        prior_actions = self.action_prior(observations)
+        if kreg_coef > 0:
+            penalty, distance = action_penalty(actions.float(), prior_actions, kreg_coef)
+        else:
+            with th.no_grad():
+                penalty, distance = action_penalty(actions.float(), prior_actions, 0.0)
+        value = penalty.item()
+        self._check_finite("kreg loss", value)
+        return (penalty if kreg_coef > 0 else None), value, distance.item()
+
+    def _record_kreg(self, kreg_coef: float, kreg_losses: list[float], distances: list[float]) -> None:
+        """Log λ and, where there is a prior, the regularizer's loss and the distance to the prior."""
+        self.logger.record("train/kreg_coef", kreg_coef)
+        if kreg_losses:
+            distance_key = "train/prior_action_distance" if self.kreg_space == "actions" else "train/prior_distance"
+            self.logger.record("train/kreg_loss", sum(kreg_losses) / len(kreg_losses))
+            self.logger.record(distance_key, sum(distances) / len(distances))
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | TensorDict,
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        theta_k = action_saved = None
+        if not isinstance(load_path_or_dict, dict):
+            _, theta_k, action_saved = read_kreg_entries(load_path_or_dict, device)
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+            load_path_or_dict = params
+        # Zips saved before θᴷ moved to its own entry hold it as the state dict "kreg".
+        old_theta_k = load_path_or_dict.pop("kreg", None)
+        super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
+        if old_theta_k is not None and self.kreg is not None:
+            self.kreg.load_state_dict(old_theta_k)  # type: ignore[arg-type]  # a state dict, as TensorDict holds
+        if theta_k is not None:
+            self._set_theta_k(theta_k)
+        if action_saved is not None:
+            self._set_action_prior_weights(action_saved, "the loaded parameters")
+        self._after_set_parameters()
+
+    def _after_set_parameters(self) -> None:
+        """Hook: what the subclass re-derives after an optimizer state was loaded."""
+
+    def _set_theta_k(self, theta_k: dict[str, th.Tensor]) -> None:
+        """Copy a saved θᴷ (by actor parameter name) into the regularizer."""
+        if self.kreg is None:
+            self.kreg = KnowledgeRegularizer.like(self.actor).to(self.device)
+        self.kreg.load_state_dict(
+            {f"theta_k_{index}": theta_k[name] for index, name in enumerate(self.kreg.param_names)}
+        )
+
+    def _set_action_prior_weights(self, saved: object, where: str) -> None:
+        """Rebuild a saved action-space prior network."""
+        network = prior_actor_from_saved(saved, f"{where}: {ACTION_PRIOR_ENTRY}")
+        source = self.prior_info["source"] if self.prior_info else "saved action prior"
+        self.action_prior = load_action_prior(
+            ActionPrior(source, self.action_space, network=network),  # type: ignore[arg-type]  # a Box (checked)
+            self.observation_space,
+            self.action_space,
+            self.device,
+        )
+
+    def _stock_policy_class(self) -> type[nn.Module] | None:
+        """Hook: the SB3 class to save this model's policy class as (None: as it is)."""
+        return None
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """
+        Save the model as SB3 does, in a zip that stock SB3 can load too.
+
+        θᴷ goes in its own zip entry (``kreg_theta_k.pt``), an action-space prior network in another
+        (``kreg_action_prior.pt``); stock SB3 ignores both. A callable prior is not saved: it is re-supplied
+        to ``load(path, prior=...)``. The policy class is saved under SB3's name.
+
+        :param path: path to the file (or a file-like) where to save the model
+        :param exclude: names of parameters that should be excluded in addition to the default ones
+        :param include: names of parameters that might be excluded but should be included anyway
+        """
+        buffer = io.BytesIO()
+        policy_class, stock = self.policy_class, self._stock_policy_class()
+        if stock is not None:
+            self.policy_class = stock  # type: ignore[assignment]
+        try:
+            super().save(buffer, exclude=exclude, include=include)
+        finally:
+            self.policy_class = policy_class
+        entries: dict[str, object] = {}
+        if self.kreg is not None:
+            entries[THETA_K_ENTRY] = {name: t.detach().cpu() for name, t in self.kreg.prior_state_dict().items()}
+        if self.action_prior is not None and self.action_prior.network is not None:
+            network = self.action_prior.network
+            entries[ACTION_PRIOR_ENTRY] = {
+                "spec": network.spec,
+                "state": {name: t.detach().cpu() for name, t in network.state_dict().items()},
+            }
+        for name, value in entries.items():
+            with zipfile.ZipFile(buffer, mode="a") as archive, archive.open(name, mode="w") as entry:
+                th.save(value, entry)
+        file = open_path(path, "w", verbose=0, suffix="zip")
+        file.write(buffer.getvalue())
+        if isinstance(path, (str, pathlib.Path)):
+            file.close()
+
+    @classmethod
+    def load(
+        cls: type[SelfKRegMixin],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfKRegMixin:
+        """
+        Load a model saved by this class, or a stock SB3 zip of its parent as a model without a prior.
+
+        A stock zip keeps its MSE critic loss and ``kreg_coef=0`` unless ``critic_loss=...`` is given. A model
+        trained with a callable action-space prior needs it again: ``load(path, prior=my_controller)``. The
+        other arguments are SB3's :meth:`~stable_baselines3.common.base_class.BaseAlgorithm.load`'s.
+
+        :param path: path to the file (or a file-like) where to load the agent from
+        :param env: the new environment to run the loaded model on
+        :param device: Device on which the code should run.
+        :param custom_objects: Dictionary of objects to replace upon loading
+        :param print_system_info: Whether to print system info from the saved model
+        :param force_reset: Force call to ``reset()`` before training
+        :param kwargs: extra arguments to change the model when loading (``prior=``: an action-space prior)
+        :return: new model instance with loaded parameters
+        """
+        prior = kwargs.pop("prior", None)
+        data, theta_k, action_saved = read_kreg_entries(path, device)
+        if "kreg_algo" not in data:
+            # Saved by stock SB3: a model without a prior, trained with SB3's MSE critic loss.
+            kwargs.setdefault("critic_loss", "mse")
+        kreg_space = data.get("kreg_space", "weights")
+        if prior is not None and kreg_space != "actions":
+            raise ValueError(
+                f"prior= on load re-supplies an action-space prior, but {path!r} was saved with "
+                f"kreg_space={kreg_space!r} (its θᴷ is saved with it)"
+            )
+        model = super().load(
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+        if theta_k is not None:
+            model._set_theta_k(theta_k)
+        if prior is not None:
+            model.action_prior = load_action_prior(prior, model.observation_space, model.action_space, model.device)
+            model.prior_info = model.action_prior.info
+        elif action_saved is not None:
+            model._set_action_prior_weights(action_saved, repr(str(path)))
+        elif kreg_space == "actions" and model.prior_info is not None:
+            raise ValueError(
+                f"{str(path)!r} was trained with the action-space prior {model.prior_info.get('source')!r}, a "
+                f"callable that is not saved as weights: re-supply it, {cls.__name__}.load(path, prior=...)"
+            )
+        return model
+
+    def _kreg_excluded_save_params(self) -> list[str]:
+        # θᴷ and πᴷ: their own zip entries (see save). The schedule: rebuilt from kreg_coef in _setup_model.
+        return ["kreg", "kreg_coef_schedule", "_prior_source", "action_prior"]
+
+
+def read_kreg_entries(
+    path: str | pathlib.Path | io.BufferedIOBase, device: th.device | str
+) -> tuple[dict[str, Any], dict[str, th.Tensor] | None, object | None]:
+    """
+    A model zip's ``data`` (read as JSON: nothing is unpickled), its θᴷ entry and its action-prior entry.
+
+    :param path: the zip, as SB3's ``load`` takes it (a file-like is read and rewound)
+    :param device: where to put the tensors
+    """
+    file = open_path(path, "r", verbose=0, suffix="zip")
+    position = file.tell()
+    found: dict[str, object] = {}
+    try:
+        with zipfile.ZipFile(file) as archive:
+            names = archive.namelist()
+            data = json.loads(archive.read("data")) if "data" in names else {}
+            for name in (THETA_K_ENTRY, ACTION_PRIOR_ENTRY):
+                if name in names:
+                    with archive.open(name) as entry:
+                        found[name] = th.load(
+                            io.BytesIO(entry.read()), map_location=get_device(device), weights_only=True
+                        )
+    finally:
+        if isinstance(path, (str, pathlib.Path)):
+            file.close()
+        else:
+            file.seek(position)
+    theta_k = found.get(THETA_K_ENTRY)
+    return data, theta_k, found.get(ACTION_PRIOR_ENTRY)  # type: ignore[return-value]
