@@ -194,7 +194,31 @@ def _build_parser() -> argparse.ArgumentParser:
     for command in (plot, report):
         command.add_argument("--threshold", type=float, help="time-to-threshold threshold (default: the sweep's)")
         command.add_argument("--finished", action="store_true", help="only finished runs (default: all, cut)")
-    for command in (train, evaluate, robustness, export, sweep):
+    clone = commands.add_parser(
+        "clone-prior",
+        help="behaviour-clone a controller into an actor, written as a prior file (<name>.pth/.json)",
+        description=(
+            "Run a controller with exploration noise, label the states it visits with its actions (plus optional "
+            "DAgger rounds), fit a DDPG/TD3 actor of --net_arch to them, and write the prior file pair with the "
+            "fit's held-out error and the clone's scores."
+        ),
+    )
+    clone.add_argument("controller", help="a registered controller (bipedal-heuristic) or MODULE:attribute (trusted)")
+    clone.add_argument("--env", default="sb3_kreg/BipedalWalkerMass-v0", help="env id (default: the mass walker)")
+    clone.add_argument("--name", required=True, help="the prior's name (file stem)")
+    clone.add_argument("--output", default=".", help="folder to write into")
+    clone.add_argument(*_flag("net_arch"), nargs="+", type=int, default=[400, 300], help="hidden layers (400 300)")
+    clone.add_argument(*_flag("n_states"), type=int, default=50_000, help="states collected (default 50000)")
+    clone.add_argument(*_flag("noise_std"), type=float, default=0.1, help="exploration noise (fraction, 0.1)")
+    clone.add_argument(*_flag("dagger_rounds"), type=int, default=0, help="DAgger rounds (default 0)")
+    clone.add_argument("--epochs", type=int, default=30, help="fit epochs (default 30)")
+    clone.add_argument(*_flag("batch_size"), type=int, default=256, help="fit minibatch size (default 256)")
+    clone.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    clone.add_argument(*_flag("mass_scales"), nargs="+", type=float, default=[1.0, 0.5], help="masses to score on")
+    clone.add_argument(*_flag("n_eval_episodes"), type=int, default=10, help="episodes per mass (default 10)")
+    clone.add_argument("--score", default="bipedal", help="score name (default bipedal)")
+    clone.add_argument(*_flag("score_kwargs"), nargs="+", metavar="KEY=VALUE", help="score kwargs")
+    for command in (train, evaluate, robustness, export, sweep, clone):
         command.add_argument(
             *_flag("trust_module"),
             dest="trust_modules",
@@ -681,10 +705,47 @@ def _export_prior(args: argparse.Namespace) -> int:
     return 0
 
 
+def _clone_prior(args: argparse.Namespace) -> int:
+    from sb3_kreg.clone import clone_prior
+    from sb3_kreg.config import DEMONSTRATORS
+    from sb3_kreg.registry import import_registered
+
+    name = args.controller if ":" in args.controller else args.controller.replace("-", "_")
+    try:
+        factory = import_registered(name, DEMONSTRATORS, "controller")
+        controller = factory() if isinstance(factory, type) else factory
+        weights, meta, record = clone_prior(
+            controller,
+            args.env,
+            args.name,
+            args.output,
+            net_arch=args.net_arch,
+            n_states=args.n_states,
+            noise_std=args.noise_std,
+            dagger_rounds=args.dagger_rounds,
+            epochs=args.epochs,
+            batch_size=args.batch_size,
+            seed=args.seed,
+            mass_scales=args.mass_scales,
+            n_eval_episodes=args.n_eval_episodes,
+            score=args.score,
+            score_kwargs=_assignments(args.score_kwargs, "--score_kwargs"),
+            provenance={"command": "sb3-kreg clone-prior " + " ".join(sys.argv[2:])},
+        )
+    except (ValueError, TypeError, ImportError) as error:
+        raise ConfigError(str(error)) from None
+    print(f"held-out RMS action error {record['held_out_rms_error']} on {record['n_held_out']} states")
+    for mass_scale, summary in record["scores_by_mass_scale"].items():
+        print(f"mass {mass_scale}: score {summary.get('score_mean')}")
+    print(f"wrote {weights} and {meta}")
+    return 0
+
+
 COMMANDS = {
     "train": _train,
     "evaluate": _evaluate,
     "export-prior": _export_prior,
+    "clone-prior": _clone_prior,
     "robustness": _robustness,
     "sweep": _sweep,
     "plot": _plot,

@@ -26,10 +26,7 @@ def _replay_gap(model, prior_fn):
     n = model.replay_buffer.size()
     obs = th.as_tensor(model.replay_buffer.observations[:n, 0], dtype=th.float32)
     with th.no_grad():
-        if isinstance(model, KRegSAC):
-            actions = model.actor(obs, deterministic=True)
-        else:
-            actions = model.actor(obs)
+        actions = model.actor(obs, deterministic=True) if isinstance(model, KRegSAC) else model.actor(obs)
     return (actions - prior_fn(obs)).square().sum(dim=1).mean().sqrt().item()
 
 

@@ -1,0 +1,253 @@
+"""Behaviour cloning of a controller into an actor: a prior for any KReg algorithm, in either space.
+
+:func:`clone_prior` runs a controller (``BipedalHeuristic``, a PID, any ``obs -> action`` callable with an
+optional ``reset()``) in an env with Gaussian exploration noise on the executed action, so that the states
+it visits cover some of its own mistakes; it labels every visited state with the controller's noise-free
+action, optionally adds DAgger rounds (the clone acts, the controller labels), fits an SB3 DDPG/TD3 actor of
+the chosen ``net_arch`` by least squares in the normalised action space, and writes the prior file pair
+``<name>.pth`` / ``<name>.json`` that ``prior=<path>.pth`` loads (``sb3-kreg clone-prior`` on the command line).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+from sb3_kreg.common.action_prior import PriorActor
+from sb3_kreg.common.atomic import atomic_write, atomic_write_text
+from sb3_kreg.common.prior import space_records
+from sb3_kreg.common.regularizer import tensor_hash
+from sb3_kreg.evaluation import evaluate_score
+
+__all__ = ["CloneResult", "clone_prior", "collect_states"]
+
+CloneResult = dict[str, Any]
+
+
+class _CloneController:
+    """The clone as a :class:`~sb3_kreg.demonstrations.Controller`: its action in the env's units."""
+
+    def __init__(self, network: PriorActor, action_space: gym.spaces.Box) -> None:
+        self.network, self.low, self.high = network, action_space.low, action_space.high
+
+    def reset(self) -> None:
+        """Stateless."""
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        with th.no_grad():
+            scaled = self.network(th.as_tensor(obs, dtype=th.float32).reshape(1, -1))[0].numpy()
+        return (self.low + 0.5 * (scaled + 1.0) * (self.high - self.low)).astype(np.float32)
+
+
+def _normalise(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
+    return np.clip(2.0 * (np.asarray(action, dtype=np.float64) - space.low) / (space.high - space.low) - 1.0, -1, 1)
+
+
+def collect_states(
+    env: gym.Env,
+    controller: Callable[[np.ndarray], Any],
+    n_states: int,
+    noise_std: float,
+    rng: np.random.Generator,
+    actor: Callable[[np.ndarray], np.ndarray] | None = None,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """
+    States an env visits and the controller's (noise-free, normalised) action in each.
+
+    :param env: the env (a Box action space)
+    :param controller: ``controller(obs) -> action`` in the env's units (``reset()`` each episode, if it has one)
+    :param n_states: how many states to collect
+    :param noise_std: std of the Gaussian noise added to the executed action, as a fraction of the half-range
+    :param rng: the noise's generator
+    :param actor: who acts (DAgger): None for the controller itself; the controller still sees every state
+    :param seed: seed of the first episode
+    :return: observations ``(n, obs_dim)`` and the controller's actions in [-1, 1] ``(n, action_dim)``
+    """
+    space = env.action_space
+    assert isinstance(space, gym.spaces.Box)
+    observations: list[np.ndarray] = []
+    actions: list[np.ndarray] = []
+    episode = 0
+    while len(observations) < n_states:
+        obs, _ = env.reset(seed=seed + episode)
+        if hasattr(controller, "reset"):
+            controller.reset()
+        episode += 1
+        done = False
+        while not done and len(observations) < n_states:
+            label = np.asarray(controller(obs), dtype=np.float64).reshape(space.shape)
+            observations.append(np.asarray(obs, dtype=np.float32).reshape(-1))
+            actions.append(_normalise(label, space))
+            act = label if actor is None else actor(obs)
+            noise = rng.normal(0.0, noise_std, size=space.shape) * 0.5 * (space.high - space.low)
+            obs, _, terminated, truncated, _ = env.step(np.clip(act + noise, space.low, space.high).astype(np.float32))
+            done = terminated or truncated
+    return np.stack(observations), np.stack(actions).astype(np.float32)
+
+
+def _fit(
+    network: PriorActor, obs: np.ndarray, actions: np.ndarray, epochs: int, batch_size: int, lr: float, seed: int
+) -> None:
+    generator = th.Generator().manual_seed(seed)
+    network.requires_grad_(True)
+    optimizer = th.optim.Adam(network.parameters(), lr=lr)
+    x, y = th.as_tensor(obs), th.as_tensor(actions)
+    for _ in range(epochs):
+        order = th.randperm(len(x), generator=generator)
+        for start in range(0, len(x), batch_size):
+            index = order[start : start + batch_size]
+            loss = (network(x[index]) - y[index]).square().sum(dim=1).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+    network.requires_grad_(False)
+
+
+def _rms_error(network: PriorActor, obs: np.ndarray, actions: np.ndarray) -> float:
+    """sqrt(E‖clone(s) − controller(s)‖²) in the normalised action space."""
+    with th.no_grad():
+        return float((network(th.as_tensor(obs)) - th.as_tensor(actions)).square().sum(dim=1).mean().sqrt())
+
+
+def clone_prior(
+    controller: Callable[[np.ndarray], Any],
+    env_id: str,
+    name: str,
+    output: str | Path,
+    net_arch: Sequence[int] = (400, 300),
+    n_states: int = 50_000,
+    noise_std: float = 0.1,
+    dagger_rounds: int = 0,
+    held_out: float = 0.1,
+    epochs: int = 30,
+    batch_size: int = 256,
+    learning_rate: float = 1e-3,
+    seed: int = 0,
+    env_kwargs: dict[str, Any] | None = None,
+    mass_scales: Sequence[float] = (1.0, 0.5),
+    n_eval_episodes: int = 10,
+    score: str = "bipedal",
+    score_kwargs: dict[str, Any] | None = None,
+    provenance: dict[str, Any] | None = None,
+) -> tuple[Path, Path, CloneResult]:
+    """
+    Clone a controller into an SB3 DDPG/TD3 actor and write it as a prior file pair.
+
+    :param controller: ``controller(obs) -> action`` in the env's units (``reset()`` each episode if it has one)
+    :param env_id: the env to collect states in (and, with ``mass_scale``, to score the clone on)
+    :param name: the prior's file stem
+    :param output: the folder to write ``<name>.pth`` and ``<name>.json`` into
+    :param net_arch: the actor's hidden layers
+    :param n_states: states collected with the controller acting (each DAgger round collects as many again)
+    :param noise_std: exploration noise on the executed action, as a fraction of the action half-range
+    :param dagger_rounds: rounds in which the clone acts (with the noise) and the controller labels the states
+    :param held_out: fraction of the states kept out of the fit to measure its error
+    :param epochs: passes over the training states per fit
+    :param batch_size: fit minibatch size
+    :param learning_rate: Adam's learning rate for the fit
+    :param seed: seed of the noise, the episodes and the fit
+    :param env_kwargs: kwargs of the collection env
+    :param mass_scales: masses to score the clone on (``mass_scale`` env kwarg); empty: no scoring
+    :param n_eval_episodes: evaluation episodes per mass
+    :param score: score function name (see :func:`~sb3_kreg.evaluation.evaluate_score`)
+    :param score_kwargs: its arguments
+    :param provenance: anything else to record (the command)
+    :return: the two paths and the record written to the sidecar
+    """
+    if not name or "/" in name or name.startswith("."):
+        raise ValueError(f"name must be a plain file stem, got {name!r}")
+    if not 0 < held_out < 1:
+        raise ValueError(f"held_out must be in (0, 1), got {held_out!r}")
+    for label, value in (("n_states", n_states), ("epochs", epochs), ("batch_size", batch_size)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{label} must be an int >= 1, got {value!r}")
+    if isinstance(dagger_rounds, bool) or not isinstance(dagger_rounds, int) or dagger_rounds < 0:
+        raise ValueError(f"dagger_rounds must be an int >= 0, got {dagger_rounds!r}")
+    if not (isinstance(noise_std, (int, float)) and math.isfinite(noise_std) and noise_std >= 0):
+        raise ValueError(f"noise_std must be a float >= 0, got {noise_std!r}")
+    env = gym.make(env_id, **(env_kwargs or {}))
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
+        raise ValueError(f"clone-prior needs Box observation and action spaces, {env_id!r} has {env.action_space}")
+    rng = np.random.default_rng(seed)
+    obs, actions = collect_states(env, controller, n_states, noise_std, rng, seed=seed)
+    n_test = max(1, round(held_out * len(obs)))
+    order = rng.permutation(len(obs))
+    test_obs, test_actions = obs[order[:n_test]], actions[order[:n_test]]
+    train_obs, train_actions = obs[order[n_test:]], actions[order[n_test:]]
+    th.manual_seed(seed)
+    sizes = [int(np.prod(env.observation_space.shape)), *[int(n) for n in net_arch], int(np.prod(space.shape))]
+    network = PriorActor("deterministic", sizes)
+    _fit(network, train_obs, train_actions, epochs, batch_size, learning_rate, seed)
+    rounds = [{"states": len(train_obs), "held_out_rms_error": round(_rms_error(network, test_obs, test_actions), 5)}]
+    for round_index in range(dagger_rounds):
+        clone = _CloneController(network, space)
+        new_obs, new_actions = collect_states(
+            env, controller, n_states, noise_std, rng, actor=clone, seed=seed + 100_000 * (round_index + 1)
+        )
+        train_obs, train_actions = np.concatenate([train_obs, new_obs]), np.concatenate([train_actions, new_actions])
+        _fit(network, train_obs, train_actions, epochs, batch_size, learning_rate, seed + round_index + 1)
+        rounds.append(
+            {"states": len(train_obs), "held_out_rms_error": round(_rms_error(network, test_obs, test_actions), 5)}
+        )
+    env.close()
+    state = {key: value.detach().clone() for key, value in network.state_dict().items()}
+    scores: dict[str, dict[str, float]] = {}
+    for mass_scale in mass_scales:
+        eval_env = gym.make(env_id, **{**(env_kwargs or {}), "mass_scale": mass_scale})
+        try:
+            summary = evaluate_score(
+                _CloneController(network, space),
+                eval_env,
+                n_episodes=n_eval_episodes,
+                seed=1_000_000,
+                score_fn=score,
+                score_kwargs=score_kwargs,
+            ).summary()
+        finally:
+            eval_env.close()
+        scores[str(mass_scale)] = {key: round(value, 4) for key, value in summary.items()}
+    record: CloneResult = {
+        "name": name,
+        "sha256": tensor_hash(state),
+        "algo": "behaviour cloning",
+        "net_arch": [int(n) for n in net_arch],
+        **space_records(env.observation_space, space),
+        "controller": getattr(controller, "__qualname__", None) or type(controller).__name__,
+        "env": env_id,
+        "env_kwargs": env_kwargs or {},
+        "clone_kwargs": {
+            "n_states": n_states,
+            "noise_std": noise_std,
+            "dagger_rounds": dagger_rounds,
+            "held_out": held_out,
+            "epochs": epochs,
+            "batch_size": batch_size,
+            "learning_rate": learning_rate,
+            "seed": seed,
+        },
+        "n_states": len(train_obs) + len(test_obs),
+        "n_held_out": len(test_obs),
+        "train_rms_error": round(_rms_error(network, train_obs, train_actions), 5),
+        "held_out_rms_error": rounds[-1]["held_out_rms_error"],
+        "rounds": rounds,
+        "evaluation": {"env": env_id, "n_episodes": n_eval_episodes, "eval_seed": 1_000_000, "score": score},
+        "scores_by_mass_scale": scores,
+        "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        **(provenance or {}),
+    }
+    folder = Path(output)
+    folder.mkdir(parents=True, exist_ok=True)
+    weights, meta = folder / f"{name}.pth", folder / f"{name}.json"
+    atomic_write(weights, lambda file: th.save(state, file))
+    atomic_write_text(meta, json.dumps(record, indent=1, ensure_ascii=False) + "\n")
+    return weights, meta, record
