@@ -490,8 +490,8 @@ def detect_algo(path: Path) -> str:
         return "kreg_sac"
     if "policy_delay" not in data or "target_noise_clip" not in data:
         raise ConfigError(
-            f"{str(path)!r} is not a model of SB3's TD3 family (expected DDPG, TD3, KRegDDPG or KRegTD3): "
-            "its data has no policy_delay or target_noise_clip"
+            f"{str(path)!r} is not a model of SB3's TD3 family (expected DDPG, TD3, KRegDDPG or KRegTD3) nor a "
+            "KRegSAC: its data has no policy_delay or target_noise_clip, nor kreg_algo 'kreg_sac'"
         )
     if data.get("kreg_algo") in ("kreg_ddpg", "kreg_td3"):  # saved since 0.1.0 (older zips: the heuristic below)
         return str(data["kreg_algo"])
