@@ -235,7 +235,7 @@ class KRegBase(KRegMixin, TD3):
 
     def _fast_update(self, batch_size: int, kreg_coef: float) -> tuple[float, float | None, float | None, float | None]:
         """
-        One gradient update of the fast step (issue 4): the same update as :meth:`_exact_update` up to
+        One gradient update of the fast step: the same update as :meth:`_exact_update` up to
         floating-point reassociation (``tests/test_fast_step.py`` checks it), with less work.
         """
         replay_data = self._sample_replay(batch_size)

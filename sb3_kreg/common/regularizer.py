@@ -180,7 +180,7 @@ class KnowledgeRegularizer(nn.Module):
 
         The same gradient as ``forward(params, coef)[0].backward()`` (up to rounding), in three
         multi-tensor ops instead of an autograd graph of about twenty nodes: the fast training step
-        of issue 4 calls it right after the actor's backward pass. With ``coef == 0`` only the
+        calls it right after the actor's backward pass. With ``coef == 0`` only the
         distance is computed (for logging).
 
         A population of networks stacked along a leading member axis (θ and θᴷ of shape ``[K, ...]``) passes

@@ -61,7 +61,7 @@ class KRegDDPG(KRegBase, DDPG):
         starts from random weights, which is the default
     :param exact: run SB3's own training step and action selection, op for op: with ``kreg_coef=0`` and
         ``critic_loss="mse"`` training is then bitwise identical to stock DDPG. The default (False) runs
-        the fast step of issue 4, which computes the same update up to floating-point reassociation with
+        the fast step, which computes the same update up to floating-point reassociation with
         less work: fused Adam, a one-pass Polyak update, no critic weight gradients in the actor update, no
         zero target-noise draw, no per-step mode switch, lean replay sampling and action selection, and,
         for SB3's plain MLP actor and critic, forward and backward passes written out without autograd.

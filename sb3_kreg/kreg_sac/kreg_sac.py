@@ -321,7 +321,7 @@ class KRegSAC(KRegMixin, SAC):
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
             else:
                 soft_update_(self._critic_target_params, self._critic_params, self.tau)
-            # Copy running stats (SB3 issue 996)
+            # Batch-norm running statistics: copied to the targets, not averaged.
             polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
         return ent_coef_value, ent_coef_loss_value, critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
 
