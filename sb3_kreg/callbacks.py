@@ -1,6 +1,11 @@
 """SB3 callbacks.
 
 - :class:`ScoreCallback`: the paper's per-epoch score (section IV.A), to TensorBoard and to ``scores.csv``.
+- :class:`DemonstrationCallback`: the paper's learning-from-demonstration baseline: fills the replay buffer
+  with a controller's transitions when training starts.
+
+Both are built from plain keyword arguments and find the task from the training env, so a hyperparameter
+file can name them in rl-zoo3's ``callback:`` key (``sb3-kreg train`` reads the same entries).
 
 Example:
 
@@ -26,7 +31,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_kreg.evaluation import evaluate_score, make_score
 
-__all__ = ["DEFAULT_EPOCH_STEPS", "DEFAULT_EVAL_SEED", "ScoreCallback"]
+__all__ = ["DEFAULT_EPOCH_STEPS", "DEFAULT_EVAL_SEED", "DemonstrationCallback", "ScoreCallback", "training_env_spec"]
 
 #: Training steps per epoch unless told otherwise; see :class:`ScoreCallback`.
 DEFAULT_EPOCH_STEPS = 10_000
@@ -38,6 +43,22 @@ def _positive_int(name: str, value: Any) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"{name} must be an int >= 1, got {value!r}")
     return int(value)
+
+
+def training_env_spec(callback: BaseCallback) -> tuple[str, dict[str, Any]]:
+    """The id and ``gym.make`` kwargs of a callback's training env (its first env, for a VecEnv of several).
+
+    :param callback: a callback whose ``init_callback`` has run.
+    :raises ValueError: if the training env has no Gymnasium spec (not made by ``gym.make``).
+    """
+    env = callback.training_env
+    spec = env.get_attr("spec", indices=[0])[0] if env is not None else None
+    if spec is None:
+        raise ValueError(
+            f"{type(callback).__name__}: the training env has no Gymnasium spec (it was not made with gym.make): "
+            "give the env id explicitly"
+        )
+    return spec.id, dict(spec.kwargs or {})
 
 
 class ScoreCallback(BaseCallback):
@@ -63,10 +84,13 @@ class ScoreCallback(BaseCallback):
     is either fully present or absent. To continue a run's timeline, resume with
     ``learn(..., reset_num_timesteps=False)``.
 
-    All arguments are plain values, so a YAML config can name this callback.
+    All arguments are plain values, so a YAML config can name this callback (rl-zoo3's ``callback:`` key):
+    without ``eval_env_id`` it scores on the training env's id and kwargs.
 
-    :param eval_env_id: Gymnasium id of the evaluation env, e.g. ``"sb3_kreg/BipedalWalkerHalfMass-v0"``.
-    :param eval_env_kwargs: kwargs for ``gym.make`` (e.g. ``{"mass_scale": 0.5}``).
+    :param eval_env_id: Gymnasium id of the evaluation env, e.g. ``"sb3_kreg/BipedalWalkerHalfMass-v0"``;
+        ``None``: the training env's id.
+    :param eval_env_kwargs: kwargs for ``gym.make`` (e.g. ``{"mass_scale": 0.5}``); ``None``: the training
+        env's kwargs when ``eval_env_id`` is ``None`` too, else none.
     :param epoch_steps: training steps per epoch (default :data:`DEFAULT_EPOCH_STEPS` when
         ``epoch_episodes`` is not given).
     :param epoch_episodes: training episodes per epoch, instead of ``epoch_steps``.
@@ -75,8 +99,9 @@ class ScoreCallback(BaseCallback):
     :param score: score name or ``"module:attribute"`` path, see :func:`sb3_kreg.evaluation.make_score`
         (``"bipedal"`` or ``"normalized_return"``).
     :param score_kwargs: keyword arguments of the score, e.g. ``{"low": -1600, "high": -150}``.
-    :param run_dir: folder of ``scores.csv``; defaults to the model logger's folder, which changes on every
-        ``learn()`` with ``reset_num_timesteps=True``: give it explicitly to resume.
+    :param run_dir: folder of ``scores.csv``; defaults to the model logger's folder (under rl-zoo3: the
+        TensorBoard run folder of ``-tb DIR``, else SB3's default, ``$SB3_LOGDIR`` or a temporary folder), which
+        changes on every ``learn()`` with ``reset_num_timesteps=True``: give it explicitly to resume.
     :param csv_name: name of the CSV file.
     :param deterministic: whether the policy acts deterministically during evaluation.
     :param verbose: 1 prints a line per epoch.
@@ -84,7 +109,7 @@ class ScoreCallback(BaseCallback):
 
     def __init__(
         self,
-        eval_env_id: str,
+        eval_env_id: str | None = None,
         eval_env_kwargs: dict[str, Any] | None = None,
         epoch_steps: int | None = None,
         epoch_episodes: int | None = None,
@@ -98,8 +123,8 @@ class ScoreCallback(BaseCallback):
         verbose: int = 0,
     ):
         super().__init__(verbose=verbose)
-        if not isinstance(eval_env_id, str) or not eval_env_id:
-            raise TypeError(f"eval_env_id must be a Gymnasium id (str), got {eval_env_id!r}")
+        if eval_env_id is not None and (not isinstance(eval_env_id, str) or not eval_env_id):
+            raise TypeError(f"eval_env_id must be a Gymnasium id (str) or None, got {eval_env_id!r}")
         if eval_env_kwargs is not None and not isinstance(eval_env_kwargs, dict):
             raise TypeError(f"eval_env_kwargs must be a dict or None, got {eval_env_kwargs!r}")
         if epoch_steps is not None and epoch_episodes is not None:
@@ -115,7 +140,7 @@ class ScoreCallback(BaseCallback):
         if not isinstance(csv_name, str) or not csv_name or os.sep in csv_name:
             raise ValueError(f"csv_name must be a file name, got {csv_name!r}")
         self.eval_env_id = eval_env_id
-        self.eval_env_kwargs = dict(eval_env_kwargs or {})
+        self.eval_env_kwargs = None if eval_env_kwargs is None else dict(eval_env_kwargs)
         self.epoch_steps = None if epoch_steps is None else _positive_int("epoch_steps", epoch_steps)
         self.epoch_episodes = None if epoch_episodes is None else _positive_int("epoch_episodes", epoch_episodes)
         self.n_eval_episodes = _positive_int("n_eval_episodes", n_eval_episodes)
@@ -144,10 +169,16 @@ class ScoreCallback(BaseCallback):
         if run_dir is None:
             raise ValueError("ScoreCallback needs run_dir: the model's logger has no folder")
         self.csv_path = Path(run_dir) / self.csv_name
+        if self.verbose >= 1:
+            print(f"ScoreCallback: scores to {self.csv_path}")
         self._header, self._rows = self._read_csv(self.csv_path)
         self.epoch = int(self._rows[-1][0]) if self._rows else 0
+        if self.eval_env_id is None:
+            self.eval_env_id, training_kwargs = training_env_spec(self)
+            if self.eval_env_kwargs is None:
+                self.eval_env_kwargs = training_kwargs
         if self._eval_env is None:
-            self._eval_env = gym.make(self.eval_env_id, **self.eval_env_kwargs)
+            self._eval_env = gym.make(self.eval_env_id, **(self.eval_env_kwargs or {}))
 
     @staticmethod
     def _read_csv(path: Path) -> tuple[list[str] | None, list[list[str]]]:
@@ -259,3 +290,68 @@ class ScoreCallback(BaseCallback):
             file.flush()
             os.fsync(file.fileno())
         os.replace(tmp_path, self.csv_path)
+
+
+class DemonstrationCallback(BaseCallback):
+    """Fill the model's replay buffer with ``n_steps`` transitions of a demonstrator when training starts.
+
+    The paper's learning-from-demonstration baseline, as a callback a hyperparameter file can name. It fills
+    only a fresh model (no timesteps, an empty buffer), so a resumed run or a second ``learn()`` is never
+    filled twice. The demonstrations run on their own env, made like the training env (same id and kwargs).
+
+    :param n_steps: transitions to add; 0 adds none.
+    :param demonstrator: a registered demonstrator (``"bipedal_heuristic"``) or a trusted ``"module:attribute"``;
+        ``None``: ``bipedal_heuristic`` on BipedalWalker envs.
+    :param seed: seed of the first demonstration episode; ``None``: the model's seed (0 if it has none).
+    :param verbose: 1 prints a line when the buffer is filled.
+    """
+
+    def __init__(self, n_steps: int, demonstrator: str | None = None, seed: int | None = None, verbose: int = 0):
+        super().__init__(verbose=verbose)
+        if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 0:
+            raise ValueError(f"n_steps must be an int >= 0, got {n_steps!r}")
+        if demonstrator is not None and (not isinstance(demonstrator, str) or not demonstrator):
+            raise TypeError(f"demonstrator must be a name or 'module:attribute' path (str), got {demonstrator!r}")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+            raise TypeError(f"seed must be an int or None, got {seed!r}")
+        if demonstrator is not None:
+            from sb3_kreg.config import DEMONSTRATORS
+            from sb3_kreg.registry import check_registered
+
+            check_registered(demonstrator, DEMONSTRATORS, "demonstrator")
+        self.n_steps = int(n_steps)
+        self.demonstrator = demonstrator
+        self.seed = seed
+        self.filled = 0
+
+    def _on_training_start(self) -> None:
+        from sb3_kreg.config import DEMONSTRATORS
+        from sb3_kreg.demonstrations import fill_model_replay_buffer
+        from sb3_kreg.registry import import_registered
+
+        buffer = getattr(self.model, "replay_buffer", None)
+        if self.n_steps == 0 or self.model.num_timesteps > 0 or (buffer is not None and buffer.size() > 0):
+            return
+        env_id, env_kwargs = training_env_spec(self)
+        name = self.demonstrator
+        if name is None:
+            if "BipedalWalker" not in env_id:
+                raise ValueError(
+                    f"DemonstrationCallback needs a demonstrator for {env_id!r} (the default 'bipedal_heuristic' "
+                    "only fits BipedalWalker envs)"
+                )
+            name = "bipedal_heuristic"
+        factory = import_registered(name, DEMONSTRATORS, "demonstrator")
+        controller = factory() if isinstance(factory, type) else factory
+        seed = self.seed if self.seed is not None else (self.model.seed if self.model.seed is not None else 0)
+        env = gym.make(env_id, **env_kwargs)
+        try:
+            fill_model_replay_buffer(self.model, env, controller, self.n_steps, seed=seed)
+        finally:
+            env.close()
+        self.filled = self.n_steps
+        if self.verbose >= 1:
+            print(f"DemonstrationCallback: replay buffer filled with {self.n_steps} steps of {name}")
+
+    def _on_step(self) -> bool:
+        return True

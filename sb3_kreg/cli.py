@@ -87,9 +87,37 @@ def _add_config_args(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--prior", help="θᴷ: a .zip/.pth file or a shipped prior name ('null': none)")
     group.add_argument(*_flag("kreg_coef"), type=float, help="λ, the knowledge regularizer's strength")
     group.add_argument("--seed", type=int, help="seed (default 0)")
-    group.add_argument(*_flag("n_timesteps"), type=int, help="training budget in env steps")
-    group.add_argument("--hyperparams", metavar="FILE", help="hyperparameter file (default: shipped <algo>.yml)")
+    group.add_argument("-n", *_flag("n_timesteps"), type=int, help="training budget in env steps")
+    group.add_argument(
+        "--hyperparams",
+        "-conf",
+        "--conf-file",
+        metavar="FILE",
+        help="hyperparameter file (default: shipped <algo>.yml)",
+    )
     group.add_argument("--set", nargs="+", metavar="KEY=VALUE", default=[], help="override hyperparameters")
+    group.add_argument(
+        "-params",
+        dest="params",
+        nargs="+",
+        metavar="KEY:VALUE",
+        default=[],
+        help="rl-zoo3's spelling of --set (KEY:VALUE or KEY=VALUE)",
+    )
+    group.add_argument(
+        *_flag("eval_freq"),
+        type=int,
+        metavar="N",
+        help="score every N steps: rl-zoo3's spelling of --set epoch_steps=N",
+    )
+    group.add_argument("--device", help="torch device of the model (cpu, cuda, auto): --set device=DEVICE")
+    group.add_argument(
+        "-tb",
+        "--tensorboard-log",
+        dest="tensorboard_log",
+        metavar="DIR",
+        help="refused: the TensorBoard log is <run folder>/tb (choose --run_dir or --root)",
+    )
     group.add_argument("--experiment", help="take the config from an experiment's arm (name or file)")
     group.add_argument("--arm", help="the experiment's arm")
     group.add_argument("--preset", help="the experiment's preset (default: its default_preset)")
@@ -126,7 +154,9 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_config_args(train)
     where = train.add_argument_group("where and how")
     where.add_argument(*_flag("run_dir"), help="the run folder (default: derived from the config under --root)")
-    where.add_argument("--root", default=str(DEFAULT_ROOT), help="base folder of derived run folders (runs)")
+    where.add_argument(
+        "--root", "-f", "--log-folder", default=str(DEFAULT_ROOT), help="base folder of derived run folders (runs)"
+    )
     where.add_argument("--resume", action="store_true", help="require a checkpoint to resume from")
     where.add_argument(*_flag("dry_run"), action="store_true", help="validate and print the config; write nothing")
     where.add_argument("--threads", type=int, default=1, help="torch threads (default 1: reproducible)")
@@ -224,8 +254,31 @@ def _assignments(values: Sequence[str] | None, option: str) -> dict[str, Any]:
     return dict(parse_assignment(text, option) for text in values or [])
 
 
+def _zoo_assignment(text: str) -> str:
+    """rl-zoo3's ``-params KEY:VALUE`` as ``KEY=VALUE`` (``KEY=VALUE`` is kept)."""
+    key, colon, value = text.partition(":")
+    if not colon or "=" in key:
+        return text
+    return f"{key}={value}"
+
+
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    if args.tensorboard_log is not None:
+        raise ConfigError(
+            f"-tb/--tensorboard-log {args.tensorboard_log}: sb3-kreg train writes the TensorBoard log into the run "
+            "folder (<run folder>/tb); choose the run folder with --run_dir, or its base folder with --root/-f"
+        )
     overrides = _assignments(args.set, "--set")
+    overrides.update(_assignments([_zoo_assignment(text) for text in args.params], "-params"))
+    if args.eval_freq is not None:
+        if args.eval_freq < 1:
+            raise ConfigError(
+                f"--eval-freq: expected an int >= 1 (the steps between two scores, epoch_steps), got "
+                f"{args.eval_freq}: sb3-kreg train scores every epoch and cannot turn scoring off"
+            )
+        overrides["epoch_steps"] = args.eval_freq
+    if args.device is not None:
+        overrides["device"] = args.device
     env_kwargs = _assignments(args.env_kwargs, "--env_kwargs")
     if args.mass_scale is not None:
         env_kwargs["mass_scale"] = args.mass_scale

@@ -11,12 +11,22 @@
 - :class:`Experiment` and :func:`load_experiment`: an experiment file (arms × seeds, presets).
 - :func:`model_kwargs`: a spec's hyperparameters as constructor arguments (noise, schedules, classes).
 
-**Hyperparameter file.** One entry per env id (or ``default``), as in rl-zoo3. Keys the loader consumes
-itself (:data:`RUN_KEYS`): ``n_timesteps``, ``policy``, ``n_envs`` (1 only), ``normalize`` (false only),
-``env_kwargs``, ``noise_type``/``noise_std``, and this package's evaluation and demonstration keys
-(``epoch_steps``, ``n_eval_episodes``, ``eval_seed``, ``score``, ``score_kwargs``, ``eval_env_kwargs``,
-``demonstrations``, ``demonstrator``). Every other key is an argument of the algorithm's constructor
-(``gamma``, ``kreg_coef``, ``prior``, ...), checked against its signature and type hints.
+**Hyperparameter file.** One entry per env id (or ``default``), in rl-zoo3's format: rl-zoo3's own loader
+reads our files as they are. Keys the loader consumes itself (:data:`RUN_KEYS`): ``n_timesteps``, ``policy``,
+``n_envs``, ``normalize`` (false only), ``env_kwargs``, ``noise_type``/``noise_std`` and ``callback``. Every
+other key is an argument of the algorithm's constructor (``gamma``, ``kreg_coef``, ``prior``, ...), checked
+against its signature and type hints.
+
+**Callbacks.** Scoring and demonstrations are rl-zoo3 ``callback:`` entries, e.g.
+``- sb3_kreg.callbacks.ScoreCallback: {epoch_steps: 2000, score: bipedal}`` and
+``- sb3_kreg.callbacks.DemonstrationCallback: {n_steps: 10000}``. Internally (in a run's ``config.yml``, in
+experiment files, presets and ``--set``) their arguments are flat keys (:data:`CALLBACK_KEYS`):
+``epoch_steps``, ``n_eval_episodes``, ``eval_seed``, ``score``, ``score_kwargs``, ``eval_env_kwargs``, and
+``demonstrations``, ``demonstrator`` (the demonstration callback's ``n_steps`` and ``demonstrator``).
+:func:`flatten_callbacks` is the one place that maps the entries to the keys, so both spellings give the
+same run (and the same :meth:`RunSpec.identity`). Other ``callback:`` entries must be registered callbacks
+(:data:`sb3_kreg.registry.CALLBACKS`) or classes of modules trusted with ``--trust-module``; they stay in
+``callback`` and the runner adds them to its own.
 
 YAML reads ``1e-3`` (no dot) as a string: write ``1.0e-3`` or ``!!float 1e-3``. Strings ``"dict(...)"`` are
 parsed as literals (:func:`parse_literal`), never evaluated; ``nn.ReLU``-style names are allowed for
@@ -48,7 +58,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import yaml
 
-from sb3_kreg.registry import check_registered
+from sb3_kreg.registry import check_callback, check_registered
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file, load_yaml_text
 
 if TYPE_CHECKING:
@@ -56,6 +66,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ALGOS",
+    "CALLBACK_KEYS",
     "DEMONSTRATORS",
     "EXPERIMENTS_DIR",
     "HYPERPARAMS_DIR",
@@ -68,6 +79,7 @@ __all__ = [
     "algo_class",
     "check_env_id",
     "check_hyperparams",
+    "flatten_callbacks",
     "load_experiment",
     "load_hyperparams",
     "load_yaml",
@@ -295,7 +307,6 @@ UNSUPPORTED_KEYS: dict[str, str] = {
     "frame_stack": "is not supported (the paper's tasks have state observations)",
     "env_wrapper": "is not supported: register a Gymnasium id with the wrapper instead",
     "vec_env_wrapper": "is not supported",
-    "callback": "is not supported: the runner sets its own callbacks (score, checkpoints)",
     "hyperparams": "is not a hyperparameter key (hyperparameter entries are flat mappings)",
 }
 
@@ -481,9 +492,7 @@ def _optional_dict(value: Any, where: str) -> dict[str, Any] | None:
 
 
 def _n_envs(value: Any, where: str) -> int:
-    if value != 1 or isinstance(value, bool):
-        raise ConfigError(f"{where}: only n_envs: 1 is supported (one env per run, as in the paper), got {value!r}")
-    return 1
+    return _positive_int(value, where)
 
 
 def _normalize(value: Any, where: str) -> bool:
@@ -531,6 +540,7 @@ RUN_KEYS: dict[str, Callable[[Any, str], Any]] = {
     "eval_env_kwargs": _optional_dict,
     "demonstrations": _non_negative_int,
     "demonstrator": _str,
+    "callback": lambda value, where: _other_callbacks(value, where),  # defined with the callback entries below
 }
 
 #: Defaults of the runner's keys (``score`` and ``demonstrator`` default by env, see :func:`check_hyperparams`).
@@ -597,6 +607,103 @@ def _check_prior(value: Any, where: str) -> str | None:
     return str(path.resolve())
 
 
+SCORE_CALLBACK = "sb3_kreg.callbacks.ScoreCallback"
+DEMONSTRATION_CALLBACK = "sb3_kreg.callbacks.DemonstrationCallback"
+
+#: The flat keys of this package's ``callback:`` entries: ``{callback: {argument: key}}``.
+CALLBACK_KEYS: dict[str, dict[str, str]] = {
+    SCORE_CALLBACK: {
+        key: key for key in ("epoch_steps", "n_eval_episodes", "eval_seed", "score", "score_kwargs", "eval_env_kwargs")
+    },
+    DEMONSTRATION_CALLBACK: {"n_steps": "demonstrations", "demonstrator": "demonstrator"},
+}
+
+#: Arguments of our callbacks that ``sb3-kreg train`` sets itself, and why.
+_RUNNER_CALLBACK_ARGS: dict[str, str] = {
+    "eval_env_id": "is the run's env (--env)",
+    "run_dir": "is the run folder (--run_dir)",
+    "csv_name": "is scores.csv, the run folder's",
+    "epoch_episodes": "is not supported: epochs are counted in steps (epoch_steps)",
+    "deterministic": "is true: the paper scores the deterministic policy",
+    "seed": "is the run's seed",
+}
+
+
+def _callback_entries(value: Any, where: str) -> list[tuple[str, dict[str, Any]]]:
+    """``callback:`` as rl-zoo3 reads it (a name, a ``{name: kwargs}``, or a list of them) as pairs."""
+    if value is None:
+        return []
+    items = value if isinstance(value, list) else [value]
+    entries = []
+    for item in items:
+        kwargs: dict[str, Any] = {}
+        if isinstance(item, str):
+            name = item
+        elif isinstance(item, Mapping) and len(item) == 1:
+            name, raw = next(iter(item.items()))
+            kwargs = _mapping(raw, f"{where}: {name}")
+        else:
+            raise ConfigError(
+                f"{where}: expected a callback class path or a mapping {{path: {{argument: value}}}} (one per list "
+                f"item), got {item!r}"
+            )
+        try:
+            check_callback(name)
+        except ValueError as error:
+            raise ConfigError(f"{where}: {error}") from None
+        entries.append((str(name), kwargs))
+    return entries
+
+
+def _other_callbacks(value: Any, where: str) -> list[dict[str, dict[str, Any]]]:
+    """The ``callback`` key as stored: entries other than ours, each ``{path: kwargs}``."""
+    entries = _callback_entries(value, where)
+    for name, _ in entries:
+        if name in CALLBACK_KEYS:
+            raise ConfigError(f"{where}: {name} is given as its flat keys here (e.g. epoch_steps), not as an entry")
+    return [{name: kwargs} for name, kwargs in entries]
+
+
+def flatten_callbacks(hyperparams: Mapping[str, Any], where: str = "hyperparams") -> dict[str, Any]:
+    """A hyperparameter mapping with its ``ScoreCallback``/``DemonstrationCallback`` entries as flat keys.
+
+    ``callback: [{sb3_kreg.callbacks.ScoreCallback: {epoch_steps: 2000}}]`` becomes ``epoch_steps: 2000``;
+    the demonstration callback's ``n_steps`` becomes ``demonstrations``. Other entries stay in ``callback``
+    (dropped when none is left). Every entry is checked against the registry first: nothing is imported.
+
+    :param hyperparams: one layer of hyperparameters (a file's entry, an experiment's, the command line).
+    :param where: the layer's source, for errors.
+    :raises ConfigError: for an unregistered or untrusted callback, an argument ``sb3-kreg train`` sets itself
+        or does not know, or a key given both flat and in an entry.
+    """
+    if "callback" not in hyperparams:
+        return dict(hyperparams)
+    out = {key: value for key, value in hyperparams.items() if key != "callback"}
+    others = []
+    for name, kwargs in _callback_entries(hyperparams["callback"], f"{where}: callback"):
+        if name not in CALLBACK_KEYS:
+            others.append({name: kwargs})
+            continue
+        keys = CALLBACK_KEYS[name]
+        for argument, value in kwargs.items():
+            at = f"{where}: callback: {name}: {argument}"
+            if argument == "verbose":
+                continue  # the runner prints its own progress lines
+            if argument in _RUNNER_CALLBACK_ARGS:
+                raise ConfigError(f"{at} {_RUNNER_CALLBACK_ARGS[argument]}: sb3-kreg train sets it")
+            if argument not in keys:
+                raise ConfigError(
+                    f"{at}: unknown argument{_suggest(argument, list(keys))} (sb3-kreg train reads {sorted(keys)})"
+                )
+            key = keys[argument]
+            if key in out:
+                raise ConfigError(f"{at}: {key} is also set as a key of its own here: set it in one place")
+            out[key] = value
+    if others:
+        out["callback"] = others
+    return out
+
+
 def check_hyperparams(
     algo: str, hyperparams: Mapping[str, Any], env_id: str, sources: Mapping[str, str] | None = None
 ) -> dict[str, Any]:
@@ -619,6 +726,10 @@ def check_hyperparams(
         return f"{sources.get(key, 'hyperparams')}: {key}"
 
     out: dict[str, Any] = {}
+    for key in hyperparams:
+        if not isinstance(key, str):
+            raise ConfigError(f"hyperparams: keys must be strings, got {key!r}")
+    hyperparams = flatten_callbacks(hyperparams, sources.get("callback", "hyperparams"))
     for key, value in hyperparams.items():
         if not isinstance(key, str):
             raise ConfigError(f"hyperparams: keys must be strings, got {key!r}")
@@ -649,6 +760,17 @@ def check_hyperparams(
         raise ConfigError(
             f"{where('policy')}: unknown policy {out['policy']!r}{_suggest(out['policy'], list(policy_aliases))} "
             f"(expected one of {sorted(policy_aliases)})"
+        )
+    n_envs = out.get("n_envs", 1)
+    if out["epoch_steps"] % n_envs:
+        raise ConfigError(
+            f"{where('n_envs')}: epoch_steps ({out['epoch_steps']}) is not a multiple of n_envs ({n_envs}): the "
+            "envs step together, so every epoch must end after a whole number of steps of all of them"
+        )
+    if n_envs > 1 and out["demonstrations"] > 0:
+        raise ConfigError(
+            f"{where('demonstrations')}: demonstrations need n_envs: 1 (the demonstrator fills a replay buffer of "
+            f"one env), got n_envs {n_envs}"
         )
     if out["n_timesteps"] % out["epoch_steps"]:
         raise ConfigError(
@@ -901,7 +1023,9 @@ def make_spec(
 ) -> RunSpec:
     """Merge layers of hyperparameters (later layers win) and validate them into a :class:`RunSpec`.
 
-    ``env_kwargs`` and ``score_kwargs`` merge key by key; other keys are replaced whole.
+    Each layer's ``callback:`` entries of ours become flat keys first (:func:`flatten_callbacks`), so that a
+    later layer's ``epoch_steps`` overrides an earlier one's ``ScoreCallback`` entry. ``env_kwargs`` and
+    ``score_kwargs`` merge key by key; other keys (the other callbacks' list included) are replaced whole.
 
     :param algo: algorithm name.
     :param env: env id.
@@ -919,7 +1043,7 @@ def make_spec(
     merged: dict[str, Any] = {}
     sources: dict[str, str] = {}
     for source, layer in layers:
-        for key, value in layer.items():
+        for key, value in flatten_callbacks(layer, source).items():
             if key in ("env_kwargs", "score_kwargs") and isinstance(merged.get(key), dict):
                 value = {**merged[key], **_dict(value, f"{source}: {key}")}
             merged[key] = copy.deepcopy(value)

@@ -6,6 +6,10 @@ Such a name is looked up in a registry of this package's own (``bipedal``, ``bip
 ``--trust-module NAME`` on the command line, or :func:`trust_modules` in Python. Anything else is refused
 before it is imported, so a config from someone else cannot run code (``subprocess:Popen``, ``os:system``).
 
+A hyperparameter file's ``callback:`` entries (rl-zoo3's key) name callback classes by dotted path, as
+rl-zoo3 does: this package's and SB3's are registered (:data:`CALLBACKS`); any other is refused unless its
+top-level module is trusted the same way (:func:`check_callback`, :func:`import_callback`).
+
 Trusted modules are also handed to child processes (a sweep's local runs) through the environment
 variable :data:`TRUST_ENV`.
 """
@@ -17,10 +21,31 @@ import os
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-__all__ = ["TRUST_ENV", "check_registered", "import_registered", "trust_modules", "trusted_modules"]
+__all__ = [
+    "CALLBACKS",
+    "TRUST_ENV",
+    "check_callback",
+    "check_registered",
+    "import_callback",
+    "import_registered",
+    "trust_modules",
+    "trusted_modules",
+]
 
 #: Environment variable holding the trusted top-level modules, comma-separated.
 TRUST_ENV = "SB3_KREG_TRUST_MODULES"
+
+_SB3_CALLBACKS = "stable_baselines3.common.callbacks"
+#: Callbacks a config's ``callback:`` may name without ``--trust-module``: dotted path (rl-zoo3's spelling)
+#: to ``module:attribute``. SB3's are those that can be built from plain keyword arguments.
+CALLBACKS: dict[str, str] = {
+    "sb3_kreg.callbacks.ScoreCallback": "sb3_kreg.callbacks:ScoreCallback",
+    "sb3_kreg.callbacks.DemonstrationCallback": "sb3_kreg.callbacks:DemonstrationCallback",
+    **{
+        f"{_SB3_CALLBACKS}.{name}": f"{_SB3_CALLBACKS}:{name}"
+        for name in ("CheckpointCallback", "LogEveryNTimesteps", "ProgressBarCallback", "StopTrainingOnMaxEpisodes")
+    },
+}
 
 
 def _valid_module(name: str) -> bool:
@@ -85,3 +110,36 @@ def check_registered(value: str, registry: Mapping[str, str], what: str) -> None
             f"the registered {what}s {sorted(registry)}, or a 'module:attribute' of your own module if you trust "
             f"it on the command line (--trust-module {top})"
         )
+
+
+def _callback_path(name: str) -> str:
+    """``"pkg.module.Class"`` as ``"pkg.module:Class"`` (a ``module:attribute`` path is kept)."""
+    if name in CALLBACKS:
+        return CALLBACKS[name]
+    if ":" in name or "." not in name:
+        return name
+    module, _, attribute = name.rpartition(".")
+    return f"{module}:{attribute}"
+
+
+def check_callback(name: str) -> None:
+    """Check that a ``callback:`` entry may be imported: a registered callback (:data:`CALLBACKS`) or a
+    class of a trusted module. Nothing is imported.
+
+    :param name: the dotted path, e.g. ``"sb3_kreg.callbacks.ScoreCallback"``.
+    :raises ValueError: for a malformed name, or one whose module is not trusted.
+    """
+    if not isinstance(name, str) or not all(part.isidentifier() for part in name.replace(":", ".").split(".")):
+        raise ValueError(f"callback: expected a dotted class path such as {sorted(CALLBACKS)[0]!r}, got {name!r}")
+    check_registered(_callback_path(name), CALLBACKS, "callback")
+
+
+def import_callback(name: str) -> Any:
+    """The callback class a ``callback:`` entry names (after :func:`check_callback`).
+
+    :param name: the dotted path.
+    :raises ValueError: as :func:`check_callback`.
+    :raises ImportError: if a trusted path cannot be imported.
+    """
+    check_callback(name)
+    return import_registered(_callback_path(name), CALLBACKS, "callback")

@@ -39,7 +39,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, TextIO
@@ -48,13 +48,14 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_kreg.callbacks import ScoreCallback
 from sb3_kreg.common.atomic import atomic_write, atomic_write_text, fsync_dir
 from sb3_kreg.common.errors import NonFiniteError
 from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, algo_class, model_kwargs
 from sb3_kreg.progress import EpochBar, SpeedEstimate
-from sb3_kreg.registry import import_registered
+from sb3_kreg.registry import import_callback, import_registered
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
 __all__ = [
@@ -213,6 +214,11 @@ def _write_synced(path: Path, write: Callable[[Any], object]) -> None:
         os.fsync(file.fileno())
 
 
+def _transitions(buffer: Any) -> int:
+    """Transitions in a replay buffer (SB3's ``size()`` counts rows, one transition per env each)."""
+    return 0 if buffer is None else int(buffer.size()) * int(getattr(buffer, "n_envs", 1))
+
+
 def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int, train_time_s: float | None = None) -> Checkpoint:
     """Write a checkpoint atomically (see the module docstring) and delete the older ones.
 
@@ -230,7 +236,7 @@ def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int, train_time
         shutil.rmtree(tmp)
     tmp.mkdir()
     buffer = getattr(model, "replay_buffer", None)
-    size = int(buffer.size()) if buffer is not None else 0
+    size = _transitions(buffer)
     try:
         _write_synced(tmp / "model.zip", model.save)
         if buffer is not None:
@@ -402,7 +408,7 @@ def _available_memory() -> int | None:
     return None
 
 
-def check_buffer_memory(spec: RunSpec, env: gym.Env) -> None:
+def check_buffer_memory(spec: RunSpec, env: gym.Env | VecEnv) -> None:
     """Refuse a ``buffer_size`` whose replay buffer would not fit in the memory available.
 
     :param spec: the run's config.
@@ -429,7 +435,39 @@ def _eval_env_kwargs(spec: RunSpec) -> dict[str, Any]:
     return dict(spec.hyperparams["env_kwargs"] if kwargs is None else kwargs)
 
 
-def _make_model(spec: RunSpec, env: gym.Env, tensorboard_log: str) -> BaseAlgorithm:
+def _make_training_env(spec: RunSpec) -> gym.Env | VecEnv:
+    """The run's env: one env, or a :class:`~stable_baselines3.common.vec_env.DummyVecEnv` of ``n_envs``
+    (SB3 wraps each in a ``Monitor``, as it wraps a single env). Each is made and tried first."""
+    kwargs = spec.hyperparams["env_kwargs"]
+    n_envs = spec.hyperparams.get("n_envs", 1)
+    env = _make_env(spec.env, kwargs, "env", check=True)
+    if n_envs == 1:
+        return env
+    env.close()
+    from stable_baselines3.common.monitor import Monitor
+
+    def make() -> gym.Env:
+        return Monitor(_make_env(spec.env, kwargs, "env"))
+
+    return DummyVecEnv([make] * n_envs)
+
+
+def _make_extra_callbacks(spec: RunSpec) -> list[BaseCallback]:
+    """The spec's ``callback`` entries other than the score and demonstrations (registered or trusted)."""
+    callbacks = []
+    for entry in spec.hyperparams.get("callback") or []:
+        ((name, kwargs),) = entry.items()
+        try:
+            callback = import_callback(name)(**kwargs)
+        except (ImportError, ValueError, TypeError) as error:
+            raise ConfigError(f"callback: {name} with {kwargs}: {type(error).__name__}: {error}") from None
+        if not isinstance(callback, BaseCallback):
+            raise ConfigError(f"callback: {name} is not an SB3 callback (BaseCallback), got {type(callback).__name__}")
+        callbacks.append(callback)
+    return callbacks
+
+
+def _make_model(spec: RunSpec, env: gym.Env | VecEnv, tensorboard_log: str) -> BaseAlgorithm:
     cls = algo_class(spec.algo)
     assert env.action_space.shape is not None
     kwargs = model_kwargs(spec, int(np.prod(env.action_space.shape)))
@@ -569,11 +607,12 @@ class PreparedRun:
 
     spec: RunSpec
     run_dir: Path
-    env: gym.Env
+    env: gym.Env | VecEnv
     model: BaseAlgorithm
     checkpoint: Checkpoint | None
     score_callback: ScoreCallback
     demonstrator: Any
+    callbacks: list[BaseCallback] = field(default_factory=list)
 
 
 def _stored_spec(run_dir: Path) -> RunSpec | None:
@@ -627,7 +666,8 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
     """
     check_run_folder(run_dir)
     check_same_spec(spec, run_dir, replace_plan)
-    env = _make_env(spec.env, spec.hyperparams["env_kwargs"], "env", check=True)
+    extra_callbacks = _make_extra_callbacks(spec)
+    env = _make_training_env(spec)
     _make_env(spec.env, _eval_env_kwargs(spec), "evaluation env", check=True).close()
     try:
         check_buffer_memory(spec, env)
@@ -653,7 +693,9 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
     demonstrator = None
     if spec.hyperparams["demonstrations"] > 0 and checkpoint is None:
         demonstrator = _make_demonstrator(spec.hyperparams["demonstrator"])
-    return PreparedRun(spec, run_dir, env, model, checkpoint, _make_score_callback(spec, run_dir), demonstrator)
+    return PreparedRun(
+        spec, run_dir, env, model, checkpoint, _make_score_callback(spec, run_dir), demonstrator, extra_callbacks
+    )
 
 
 def _read_scores(path: Path) -> tuple[list[str], list[list[str]]]:
@@ -928,7 +970,7 @@ def _learn(prepared: PreparedRun, checkpoint: Checkpoint | None, name: str, echo
         if remaining > 0:
             model.learn(
                 remaining,
-                callback=[prepared.score_callback, epoch_end],
+                callback=[prepared.score_callback, epoch_end, *prepared.callbacks],
                 reset_num_timesteps=checkpoint is None,
                 tb_log_name=spec.algo,
             )
@@ -959,7 +1001,7 @@ def _learn(prepared: PreparedRun, checkpoint: Checkpoint | None, name: str, echo
     done = {
         "epochs": len(rows),
         "num_timesteps": int(model.num_timesteps),
-        "replay_buffer_size": int(buffer.size()) if buffer is not None else 0,
+        "replay_buffer_size": _transitions(buffer),
         "score_mean": float(last_row["score_mean"]) if "score_mean" in last_row else None,
         "wall_time_s": round(time.perf_counter() - start, 1),  # this process only
         "train_time_s": None if (train_time := epoch_end.train_time_s()) is None else round(train_time, 1),

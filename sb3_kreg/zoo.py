@@ -9,10 +9,12 @@ script then runs unchanged, as ``python -m rl_zoo3.<script>`` would (:func:`run_
   The ``sb3_kreg/…`` env ids are registered by importing this package.
 - :func:`sample_kreg_params`: the Optuna sampler: λ (log-uniform) and the usual off-policy learning settings,
   never the network architecture (the prior's θᴷ must keep fitting the actor).
-- :func:`zoo_hyperparams_file`: a copy of a hyperparameter file without this package's own keys
-  (:data:`SB3_KREG_KEYS`), which rl-zoo3 would pass to the constructor.
 - :func:`main`: the ``sb3-kreg zoo`` command: registers, defaults ``--conf-file`` to the shipped
   ``<algo>.yml`` for our algorithms, hands over to rl-zoo3.
+
+Our hyperparameter files are rl-zoo3's format as they are: the paper's score and demonstrations are
+``callback:`` entries (:class:`~sb3_kreg.callbacks.ScoreCallback`,
+:class:`~sb3_kreg.callbacks.DemonstrationCallback`), which rl-zoo3 builds from their keyword arguments.
 
 Example::
 
@@ -27,13 +29,11 @@ import importlib
 import importlib.util
 import re
 import sys
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, OrnsteinUhlenbeckActionNoise
 from stable_baselines3.common.utils import LinearSchedule
 
@@ -43,31 +43,16 @@ from sb3_kreg.kreg_td3 import KRegTD3
 
 __all__ = [
     "KREG_COEF_RANGE",
-    "SB3_KREG_KEYS",
     "ZOO_ALGOS",
     "convert_kreg_params",
     "main",
     "register",
     "run_script",
     "sample_kreg_params",
-    "zoo_hyperparams_file",
 ]
 
 #: Our algorithms by their rl-zoo3 name (``--algo``).
 ZOO_ALGOS: dict[str, type[KRegDDPG] | type[KRegTD3]] = {"kreg_ddpg": KRegDDPG, "kreg_td3": KRegTD3}
-
-#: Keys of this package's hyperparameter files that only ``sb3-kreg train`` reads (scoring per epoch,
-#: demonstrations); rl-zoo3 would pass them to the constructor, so :func:`zoo_hyperparams_file` leaves them out.
-SB3_KREG_KEYS = (
-    "epoch_steps",
-    "n_eval_episodes",
-    "eval_seed",
-    "score",
-    "score_kwargs",
-    "eval_env_kwargs",
-    "demonstrations",
-    "demonstrator",
-)
 
 #: The λ range of the Optuna sampler (log-uniform): the decades the paper compares, 1e-4 to 1.
 KREG_COEF_RANGE = (1e-4, 1.0)
@@ -165,32 +150,6 @@ def register() -> None:
         ExperimentManager._preprocess_schedules = staticmethod(_with_kreg_coef_schedule(preprocess))  # type: ignore[method-assign]
 
 
-def zoo_hyperparams_file(source: str | Path, folder: str | Path) -> tuple[Path, list[str]]:
-    """
-    A copy of a hyperparameter file for rl-zoo3: its entries without :data:`SB3_KREG_KEYS`.
-
-    YAML anchors and merges are resolved; every other key is kept as written.
-
-    :param source: a hyperparameter file (this package's format, a superset of rl-zoo3's)
-    :param folder: where to write the copy (same file name)
-    :return: the copy's path and the keys left out (sorted)
-    """
-    source = Path(source)
-    entries = yaml.safe_load(source.read_text())
-    if not isinstance(entries, dict):
-        raise ValueError(f"{source}: expected a mapping of env ids to hyperparameters")
-    dropped: set[str] = set()
-    clean: dict[str, Any] = {}
-    for env_id, entry in entries.items():
-        if isinstance(entry, dict):
-            dropped.update(key for key in entry if key in SB3_KREG_KEYS)
-            entry = {key: value for key, value in entry.items() if key not in SB3_KREG_KEYS}
-        clean[env_id] = entry
-    target = Path(folder) / source.name
-    target.write_text(yaml.safe_dump(clean, sort_keys=False))
-    return target, sorted(dropped)
-
-
 def _module(script: str) -> str:
     """The rl-zoo3 module of a script name: ``train`` → ``rl_zoo3.train``, ``plot_train`` → ``rl_zoo3.plots.…``."""
     spec = importlib.util.find_spec("rl_zoo3")
@@ -226,24 +185,15 @@ def run_script(script: str, args: Sequence[str]) -> None:
         sys.argv = argv
 
 
-def _conf_args(args: Sequence[str], folder: Path) -> list[str]:
-    """``train``'s arguments, with ``--conf-file`` a zoo-clean copy of ours (the shipped one by default)."""
+def _conf_args(args: Sequence[str]) -> list[str]:
+    """``train``'s arguments, with ``--conf-file`` defaulting to our shipped file for our algorithms."""
     parser = argparse.ArgumentParser(add_help=False)
     parser.add_argument("--algo")
     parser.add_argument("-conf", "--conf-file", dest="conf")
-    known, rest = parser.parse_known_args(list(args))
-    if known.algo not in ZOO_ALGOS:
+    known, _ = parser.parse_known_args(list(args))
+    if known.algo not in ZOO_ALGOS or known.conf is not None:
         return list(args)
-    if known.conf is None:
-        source = HYPERPARAMS_DIR / f"{known.algo}.yml"
-    elif known.conf.endswith((".yml", ".yaml")):
-        source = Path(known.conf)
-    else:  # a Python file or module: rl-zoo3's own
-        return list(args)
-    conf, dropped = zoo_hyperparams_file(source, folder)
-    if dropped:
-        print(f"sb3-kreg zoo: {source} without sb3-kreg's own keys ({', '.join(dropped)})", flush=True)
-    return [*rest, "--algo", known.algo, "--conf-file", str(conf)]
+    return [*args, "--conf-file", str(HYPERPARAMS_DIR / f"{known.algo}.yml")]
 
 
 def main(argv: Sequence[str]) -> int:
@@ -268,12 +218,11 @@ def main(argv: Sequence[str]) -> int:
     except (ImportError, ValueError) as error:
         print(f"sb3-kreg zoo: error: {error}", file=sys.stderr)
         return 2
-    with tempfile.TemporaryDirectory(prefix="sb3-kreg-zoo-") as folder:
-        if script == "train":
-            args = _conf_args(args, Path(folder))
-        try:
-            run_script(script, args)
-        except SystemExit as exit_:
-            code = exit_.code
-            return code if isinstance(code, int) else (0 if code is None else 1)
+    if script == "train":
+        args = _conf_args(args)
+    try:
+        run_script(script, args)
+    except SystemExit as exit_:
+        code = exit_.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
     return 0

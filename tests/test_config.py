@@ -137,9 +137,9 @@ def test_wrong_type_names_key_and_expectation(key, value, message):
         ("tensorboard_log", "tb", "set by the runner"),
         ("action_noise", None, "noise_type and noise_std"),
         ("frame_stack", 4, "not supported"),
-        ("callback", "x", "not supported"),
+        ("callback", "x", "unknown callback 'x'"),
         ("normalize", True, "only normalize: false"),
-        ("n_envs", 4, "only n_envs: 1"),
+        ("n_envs", 0, "expected an int >= 1"),
     ],
 )
 def test_reserved_and_unsupported_keys(key, value, message):

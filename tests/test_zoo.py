@@ -13,7 +13,7 @@ from stable_baselines3.common.utils import LinearSchedule
 
 from sb3_kreg import KRegDDPG
 from sb3_kreg.cli import main
-from sb3_kreg.config import HYPERPARAMS_DIR, RUN_KEYS
+from sb3_kreg.config import CALLBACK_KEYS, HYPERPARAMS_DIR, RUN_KEYS
 
 needs_zoo = pytest.mark.skipif(
     importlib.util.find_spec("rl_zoo3") is None or importlib.util.find_spec("optuna") is None,
@@ -43,7 +43,6 @@ def trained(tmp_path_factory, prior) -> Path:
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         assert main(["zoo", "train", "--algo", "kreg_ddpg", "--env", "Pendulum-v1", *args]) == 0
-    assert "without sb3-kreg's own keys (epoch_steps, n_eval_episodes, score, score_kwargs)" in out.getvalue()
     return logs
 
 
@@ -56,6 +55,16 @@ def test_zoo_train_writes_the_zoos_log_layout(trained):
     config = dict(yaml.load((run / "Pendulum-v1" / "config.yml").read_text(), Loader=yaml.UnsafeLoader))
     assert config["kreg_coef"] == "lin_0.1" and config["critic_loss"] == "huber"
     assert not set(config) & {"epoch_steps", "score", "n_eval_episodes"}
+    assert config["callback"] == [
+        {
+            "sb3_kreg.callbacks.ScoreCallback": {
+                "epoch_steps": 1000,
+                "n_eval_episodes": 5,
+                "score": "normalized_return",
+                "score_kwargs": {"low": -1600, "high": -150},
+            }
+        }
+    ]
 
     model = KRegDDPG.load(run / "Pendulum-v1.zip")
     assert model.kreg is not None and model.num_timesteps == 300
@@ -132,20 +141,16 @@ def test_register_adds_our_algorithms_and_kreg_coef_schedules_once():
     assert ExperimentManager._preprocess_schedules({"kreg_coef": 0.3})["kreg_coef"] == 0.3
 
 
-def test_zoo_file_leaves_out_exactly_our_own_keys(tmp_path):
-    from sb3_kreg.zoo import SB3_KREG_KEYS, zoo_hyperparams_file
+def test_zoo_train_reads_our_shipped_file_as_it_is():
+    from sb3_kreg.zoo import _conf_args
 
-    # Every key our loader consumes is either one rl-zoo3 consumes too or one the zoo file leaves out.
-    assert set(RUN_KEYS) <= ZOO_OWN_KEYS | set(SB3_KREG_KEYS)
-    for algo in ("kreg_ddpg", "kreg_td3"):
-        source = HYPERPARAMS_DIR / f"{algo}.yml"
-        path, dropped = zoo_hyperparams_file(source, tmp_path)
-        original, clean = yaml.safe_load(source.read_text()), yaml.safe_load(path.read_text())
-        assert list(clean) == list(original) and "epoch_steps" in dropped
-        for env_id, entry in original.items():
-            assert clean[env_id] == {k: v for k, v in entry.items() if k not in SB3_KREG_KEYS}
-        walker = clean["sb3_kreg/BipedalWalkerHalfMass-v0"]
-        assert walker["prior"] == "walker-original-mass" and walker["kreg_coef"] == 0.1
+    # The keys our loader reads from a file are rl-zoo3's own; ours are flat keys of its callback entries.
+    flat = {key for keys in CALLBACK_KEYS.values() for key in keys.values()}
+    assert set(RUN_KEYS) - flat == ZOO_OWN_KEYS | {"callback"}
+    args = ["--algo", "kreg_td3", "--env", "Pendulum-v1"]
+    assert _conf_args(args) == [*args, "--conf-file", str(HYPERPARAMS_DIR / "kreg_td3.yml")]
+    assert _conf_args([*args, "-conf", "mine.yml"]) == [*args, "-conf", "mine.yml"]
+    assert _conf_args(["--algo", "ddpg", "--env", "Pendulum-v1"]) == ["--algo", "ddpg", "--env", "Pendulum-v1"]
 
 
 def test_without_rl_zoo3_the_command_says_how_to_install_it(monkeypatch, capsys):

@@ -31,8 +31,8 @@ presets:
     hyperparams:
       n_timesteps: 120000
       buffer_size: 120000
-      epoch_steps: 5000
-      n_eval_episodes: 10
+      callback:
+        - sb3_kreg.callbacks.ScoreCallback: {epoch_steps: 5000, n_eval_episodes: 10}
 arms:
   reference:
     label: reference (TD3)

@@ -33,15 +33,15 @@ presets:
       episodes per epoch, all 7 arms (fine-tune included), the paper's [400, 300] networks. The reference
       starts to walk on the half-mass walker after ~60k steps here (results/probe; [64, 64] networks had not
       started by 90k), so 120k is about the least budget at which an effect can show. One run takes about
-      19-27 minutes on one core with a second run beside it (sessions 2-5 of the study); 35 runs: about
-      6-8 hours with sweep --jobs 2, resumable across sessions.
+      19-27 minutes on one core with a second run beside it (as measured for the CPU study); 35 runs: about
+      6-8 hours with sweep --jobs 2, resumable after an interruption.
     seeds: 5
     arms: [reference, kreg-1, kreg-0.1, kreg-0.01, kreg-0.001, kreg-0.0001, fine-tune]
     hyperparams:
       n_timesteps: 120000
       buffer_size: 120000
-      epoch_steps: 5000
-      n_eval_episodes: 10
+      callback:
+        - sb3_kreg.callbacks.ScoreCallback: {epoch_steps: 5000, n_eval_episodes: 10}
 arms:
   reference:            # Fig. 2a: from scratch, same Huber critic, no prior
     label: reference

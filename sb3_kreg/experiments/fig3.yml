@@ -23,13 +23,13 @@ presets:
     description: >
       the CPU study of docs/results.md: 5 repetitions × 200k steps = 40 epochs of 5000 steps (the heavier
       walker learns more slowly), 10 evaluation episodes per epoch; buffer_size 210k (200k plus room for the
-      10k demonstrations). 15 runs: several hours on 2 cores (sweep --jobs 2); runs resume across sessions.
+      10k demonstrations). 15 runs: several hours on 2 cores (sweep --jobs 2); runs resume after an interruption.
     seeds: 5
     hyperparams:
       n_timesteps: 200000
       buffer_size: 210000
-      epoch_steps: 5000
-      n_eval_episodes: 10
+      callback:
+        - sb3_kreg.callbacks.ScoreCallback: {epoch_steps: 5000, n_eval_episodes: 10}
 arms:
   reference:            # Fig. 3a: from scratch, same Huber critic, no prior
     label: reference
@@ -49,8 +49,8 @@ arms:
       claim: higher scores than the reference and than λ = 0.1
     prior: null
     kreg_coef: 0.0
-    demonstrations: 10000
-    demonstrator: bipedal_heuristic
+    callback:
+      - sb3_kreg.callbacks.DemonstrationCallback: {n_steps: 10000, demonstrator: bipedal_heuristic}
     learning_starts: 0  # the demonstrations replace the 10k random warm-up steps
   kreg-0.1:             # Fig. 3c: knowledge regularizer, no demonstrations
     label: λ = 0.1

@@ -1,9 +1,15 @@
-# KRegDDPG (algo: kreg_ddpg) hyperparameters, in rl-zoo3's format: one entry per env id.
+# KRegDDPG (algo: kreg_ddpg) hyperparameters, in rl-zoo3's format: one entry per env id. The file is read as
+# it is by rl-zoo3 (sb3-kreg zoo train) and by sb3-kreg train/sweep.
 #
-# Keys consumed by the loader: n_timesteps, policy, n_envs (1 only), normalize (false only), env_kwargs,
-# noise_type/noise_std, and sb3-kreg's epoch_steps, n_eval_episodes, eval_seed, score, score_kwargs,
-# eval_env_kwargs, demonstrations, demonstrator. Every other key is a KRegDDPG constructor argument
-# (kreg_coef, prior, critic_loss, ... included). Write floats with a dot or !!float: YAML reads 1e-3 as a string.
+# Keys consumed by the loaders: n_timesteps, policy, n_envs, normalize (false only), env_kwargs,
+# noise_type/noise_std and callback. Every other key is a KRegDDPG constructor argument (kreg_coef, prior,
+# critic_loss, ... included). Write floats with a dot or !!float: YAML reads 1e-3 as a string.
+#
+# The paper's score is a callback, sb3_kreg.callbacks.ScoreCallback: epoch_steps, n_eval_episodes,
+# eval_seed, score, score_kwargs, eval_env_kwargs (it scores on the training env's id and env_kwargs);
+# demonstrations are sb3_kreg.callbacks.DemonstrationCallback: n_steps, demonstrator. sb3-kreg train reads
+# these entries as the flat keys of the same names (n_steps: demonstrations), which experiment files and
+# --set may also use, e.g. --set epoch_steps=5000.
 #
 # The walker entries start from rl-zoo3's DDPG entry for BipedalWalker-v3 (n_timesteps 1e6, buffer 200k,
 # learning_starts 10k, normal noise 0.1, lr 1e-3, net_arch [400, 300], train_freq 1, gradient_steps 1).
@@ -32,10 +38,9 @@ sb3_kreg/BipedalWalkerMass-v0: &walker
   # Fig. 2's transfer: prior from the original-mass walker, λ = 0.1 (the paper's best value)
   prior: walker-original-mass
   kreg_coef: 0.1
-  # the paper's score, 10 deterministic episodes per epoch
-  epoch_steps: 2000
-  n_eval_episodes: 10
-  score: bipedal
+  # the paper's score, 10 deterministic episodes every 2000 steps (an epoch)
+  callback:
+    - sb3_kreg.callbacks.ScoreCallback: {epoch_steps: 2000, n_eval_episodes: 10, score: bipedal}
 
 # Fig. 2's target task: half the mass, prior learned on the original mass.
 sb3_kreg/BipedalWalkerHalfMass-v0:
@@ -64,10 +69,12 @@ sb3_kreg/PendulumMass-v0: &pendulum
   learning_rate: !!float 1e-3
   critic_loss: huber
   kreg_coef: 0.0
-  epoch_steps: 1000
-  n_eval_episodes: 5
-  score: normalized_return
-  score_kwargs: {low: -1600, high: -150}
+  callback:
+    - sb3_kreg.callbacks.ScoreCallback:
+        epoch_steps: 1000
+        n_eval_episodes: 5
+        score: normalized_return
+        score_kwargs: {low: -1600, high: -150}
 
 Pendulum-v1:
   <<: *pendulum

@@ -1,7 +1,8 @@
-# KRegTD3 (algo: kreg_td3) hyperparameters, in rl-zoo3's format: one entry per env id.
+# KRegTD3 (algo: kreg_td3) hyperparameters, in rl-zoo3's format: one entry per env id, read as
+# it is by rl-zoo3 and by sb3-kreg train/sweep.
 #
-# Keys consumed by the loader are those of kreg_ddpg.yml; every other key is a KRegTD3 constructor
-# argument (policy_delay, target_policy_noise, target_noise_clip, kreg_coef, prior, ... included).
+# Keys consumed by the loaders are those of kreg_ddpg.yml (scoring: a ScoreCallback entry); every other key
+# is a KRegTD3 constructor argument (policy_delay, target_policy_noise, target_noise_clip, kreg_coef, prior, ...).
 #
 # The entries are kreg_ddpg.yml's, so that kreg_td3 and kreg_ddpg differ only in what TD3 adds: twin
 # critics, policy_delay 2, target policy smoothing (noise 0.2 clipped at 0.5), SB3's TD3 defaults.
@@ -26,10 +27,9 @@ sb3_kreg/BipedalWalkerMass-v0: &walker
   # Fig. 2's transfer: prior from the original-mass walker, λ = 0.1 (the paper's best value)
   prior: walker-original-mass
   kreg_coef: 0.1
-  # the paper's score, 10 deterministic episodes per epoch
-  epoch_steps: 2000
-  n_eval_episodes: 10
-  score: bipedal
+  # the paper's score, 10 deterministic episodes every 2000 steps (an epoch)
+  callback:
+    - sb3_kreg.callbacks.ScoreCallback: {epoch_steps: 2000, n_eval_episodes: 10, score: bipedal}
 
 # Fig. 2's target task: half the mass, prior learned on the original mass.
 sb3_kreg/BipedalWalkerHalfMass-v0:
@@ -58,10 +58,12 @@ sb3_kreg/PendulumMass-v0: &pendulum
   learning_rate: !!float 1e-3
   critic_loss: huber
   kreg_coef: 0.0
-  epoch_steps: 1000
-  n_eval_episodes: 5
-  score: normalized_return
-  score_kwargs: {low: -1600, high: -150}
+  callback:
+    - sb3_kreg.callbacks.ScoreCallback:
+        epoch_steps: 1000
+        n_eval_episodes: 5
+        score: normalized_return
+        score_kwargs: {low: -1600, high: -150}
 
 Pendulum-v1:
   <<: *pendulum
