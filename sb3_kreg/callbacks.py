@@ -46,7 +46,8 @@ def _positive_int(name: str, value: Any) -> int:
 
 
 def training_env_spec(callback: BaseCallback) -> tuple[str, dict[str, Any]]:
-    """The id and ``gym.make`` kwargs of a callback's training env (its first env, for a VecEnv of several).
+    """The id and ``gym.make`` kwargs of a callback's training env (its first env, for a VecEnv of several),
+    without ``render_mode``.
 
     :param callback: a callback whose ``init_callback`` has run.
     :raises ValueError: if the training env has no Gymnasium spec (not made by ``gym.make``).
@@ -58,7 +59,9 @@ def training_env_spec(callback: BaseCallback) -> tuple[str, dict[str, Any]]:
             f"{type(callback).__name__}: the training env has no Gymnasium spec (it was not made with gym.make): "
             "give the env id explicitly"
         )
-    return spec.id, dict(spec.kwargs or {})
+    kwargs = dict(spec.kwargs or {})
+    kwargs.pop("render_mode", None)  # a SubprocVecEnv's envs render to arrays; scoring needs no rendering
+    return spec.id, kwargs
 
 
 class ScoreCallback(BaseCallback):

@@ -241,6 +241,24 @@ def test_score_callback_takes_the_eval_env_from_a_vec_env_of_two(tmp_path):
     assert [row["timesteps"] for row in score_rows(tmp_path)] == ["100", "200"]
 
 
+def test_score_callback_takes_the_eval_env_from_a_subproc_vec_env(tmp_path):
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    env = make_vec_env("Pendulum-v1", n_envs=2, vec_env_cls=SubprocVecEnv, env_kwargs={"g": 9.0}, seed=0)
+    try:
+        model = DDPG("MlpPolicy", env, policy_kwargs={"net_arch": [8]}, learning_starts=50, seed=0)
+        callback = ScoreCallback(
+            epoch_steps=100, n_eval_episodes=1, score="normalized_return", score_kwargs={"low": -1600, "high": -150}
+        )
+        model.set_logger(configure(str(tmp_path), ["csv"]))
+        callback.init_callback(model)
+    finally:
+        env.close()
+    assert (callback.eval_env_id, callback.eval_env_kwargs) == ("Pendulum-v1", {"g": 9.0})
+    assert callback.csv_path == tmp_path / "scores.csv"
+    callback._on_training_end()
+
+
 class _Interrupt(BaseCallback):
     """Ctrl-C once the run has passed ``at`` steps."""
 
