@@ -58,7 +58,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import yaml
 
-from sb3_kreg.registry import check_callback, check_registered
+from sb3_kreg.registry import CALLBACKS, check_callback, check_registered
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file, load_yaml_text
 
 if TYPE_CHECKING:
@@ -651,7 +651,8 @@ def _callback_entries(value: Any, where: str) -> list[tuple[str, dict[str, Any]]
             check_callback(name)
         except ValueError as error:
             raise ConfigError(f"{where}: {error}") from None
-        entries.append((str(name), kwargs))
+        dotted = {path: dotted for dotted, path in CALLBACKS.items()}
+        entries.append((dotted.get(name, name), kwargs))  # "module:Class" of a registered one: its dotted name
     return entries
 
 
