@@ -4,7 +4,7 @@ rl-zoo3 (``pip install "sb3-kreg[zoo]"``) keeps its algorithms, Optuna samplers 
 module-level tables and has no plugin hook, so :func:`register` adds this package's entries to them; every
 script then runs unchanged, as ``python -m rl_zoo3.<script>`` would (:func:`run_script`).
 
-- :func:`register`: ``kreg_ddpg`` and ``kreg_td3`` in rl-zoo3's algorithms, their Optuna sampler and
+- :func:`register`: ``kreg_ddpg``, ``kreg_td3`` and ``kreg_sac`` in rl-zoo3's algorithms, their Optuna sampler and
   converter, and ``kreg_coef`` among the keys whose ``lin_<value>`` spellings rl-zoo3 turns into schedules.
   The ``sb3_kreg/…`` env ids are registered by importing this package.
 - :func:`sample_kreg_params`: the Optuna sampler: λ (log-uniform) and the usual off-policy learning settings,
@@ -39,6 +39,7 @@ from stable_baselines3.common.utils import LinearSchedule
 
 from sb3_kreg.config import HYPERPARAMS_DIR
 from sb3_kreg.kreg_ddpg import KRegDDPG
+from sb3_kreg.kreg_sac import KRegSAC
 from sb3_kreg.kreg_td3 import KRegTD3
 
 __all__ = [
@@ -49,10 +50,15 @@ __all__ = [
     "register",
     "run_script",
     "sample_kreg_params",
+    "sample_kreg_sac_params",
 ]
 
 #: Our algorithms by their rl-zoo3 name (``--algo``).
-ZOO_ALGOS: dict[str, type[KRegDDPG] | type[KRegTD3]] = {"kreg_ddpg": KRegDDPG, "kreg_td3": KRegTD3}
+ZOO_ALGOS: dict[str, type[KRegDDPG] | type[KRegTD3] | type[KRegSAC]] = {
+    "kreg_ddpg": KRegDDPG,
+    "kreg_td3": KRegTD3,
+    "kreg_sac": KRegSAC,
+}
 
 #: The λ range of the Optuna sampler (log-uniform): the decades the paper compares, 1e-4 to 1.
 KREG_COEF_RANGE = (1e-4, 1.0)
@@ -61,8 +67,8 @@ _NOISE = {"normal": NormalActionNoise, "ornstein-uhlenbeck": OrnsteinUhlenbeckAc
 _MISSING = 'rl-zoo3 is not installed: pip install "sb3-kreg[zoo]" (or rl_zoo3 optuna)'
 
 
-def _suggest_kreg_params(trial: Any) -> dict[str, Any]:
-    """The sampled values, by the names Optuna records (and :func:`convert_kreg_params` reads)."""
+def _suggest_learning_params(trial: Any) -> dict[str, Any]:
+    """λ and the learning settings every algorithm of ours shares, by the names Optuna records."""
     return {
         "kreg_coef": trial.suggest_float("kreg_coef", *KREG_COEF_RANGE, log=True),
         "learning_rate": trial.suggest_float("learning_rate", 1e-5, 2e-3, log=True),
@@ -70,6 +76,13 @@ def _suggest_kreg_params(trial: Any) -> dict[str, Any]:
         "gamma": trial.suggest_categorical("gamma", [0.95, 0.98, 0.99, 0.995]),
         "tau": trial.suggest_float("tau", 1e-3, 0.08, log=True),
         "train_freq": trial.suggest_int("train_freq", 1, 10),
+    }
+
+
+def _suggest_kreg_params(trial: Any) -> dict[str, Any]:
+    """The sampled values, by the names Optuna records (and :func:`convert_kreg_params` reads)."""
+    return {
+        **_suggest_learning_params(trial),
         "noise_type": trial.suggest_categorical("noise_type", list(_NOISE)),
         "noise_std": trial.suggest_float("noise_std", 0.0, 0.5),
     }
@@ -113,6 +126,22 @@ def sample_kreg_params(trial: Any, n_actions: int, n_envs: int, additional_args:
     return hyperparams
 
 
+def sample_kreg_sac_params(
+    trial: Any, n_actions: int, n_envs: int, additional_args: Mapping[str, Any]
+) -> dict[str, Any]:
+    """
+    rl-zoo3's Optuna sampler for ``kreg_sac``: λ and the learning settings of :func:`sample_kreg_params`,
+    without action noise (SAC explores with its own stochastic policy), never the architecture.
+
+    :param trial: the Optuna trial
+    :param n_actions: the action dimension (unused)
+    :param n_envs: the number of envs (unused)
+    :param additional_args: rl-zoo3's extra arguments (unused)
+    :return: constructor arguments
+    """
+    return convert_kreg_params(_suggest_learning_params(trial))
+
+
 def _with_kreg_coef_schedule(preprocess: Callable[[dict[str, Any]], dict[str, Any]]) -> Callable[..., Any]:
     """rl-zoo3's schedule step, extended to ``kreg_coef``: its strings parsed as rl-zoo3 parses a learning rate."""
 
@@ -131,7 +160,7 @@ def _with_kreg_coef_schedule(preprocess: Callable[[dict[str, Any]], dict[str, An
 
 def register() -> None:
     """
-    Add ``kreg_ddpg`` and ``kreg_td3`` to rl-zoo3: algorithms, Optuna sampler and converter, ``kreg_coef``
+    Add ``kreg_ddpg``, ``kreg_td3`` and ``kreg_sac`` to rl-zoo3: algorithms, Optuna sampler and converter, ``kreg_coef``
     schedules. Idempotent.
 
     :raises ImportError: if rl-zoo3 is not installed
@@ -143,7 +172,8 @@ def register() -> None:
         raise ImportError(_MISSING) from error
     for name, algo in ZOO_ALGOS.items():
         utils.ALGOS[name] = algo
-        hyperparams_opt.HYPERPARAMS_SAMPLER[name] = sample_kreg_params
+        sampler = sample_kreg_sac_params if name == "kreg_sac" else sample_kreg_params
+        hyperparams_opt.HYPERPARAMS_SAMPLER[name] = sampler
         hyperparams_opt.HYPERPARAMS_CONVERTER[name] = convert_kreg_params
     preprocess = ExperimentManager._preprocess_schedules
     if not getattr(preprocess, "sb3_kreg", False):
@@ -207,7 +237,8 @@ def main(argv: Sequence[str]) -> int:
         print(
             "usage: sb3-kreg zoo SCRIPT [rl-zoo3's arguments]\n\n"
             "Runs rl-zoo3's SCRIPT (train, enjoy, record_video, record_training, plot_train, ...) with --algo\n"
-            "kreg_ddpg and kreg_td3 registered; for them `train` defaults --conf-file to sb3-kreg's shipped file.\n"
+            "kreg_ddpg, kreg_td3 and kreg_sac registered; for them `train` defaults --conf-file to sb3-kreg's\n"
+            "shipped file.\n"
             "`sb3-kreg zoo SCRIPT --help` shows rl-zoo3's own help."
         )
         return 0 if argv else 2

@@ -66,11 +66,10 @@ def test_zoo_experiment_manager_builds_every_entry_of_every_shipped_file(algo, e
         argparse.Namespace(), algo, env_id, str(tmp_path), config=str(HYPERPARAMS_DIR / f"{algo}.yml"), verbose=0
     )
     model, _ = manager.setup_experiment()
+    (score,) = [callback for callback in manager.callbacks if isinstance(callback, ScoreCallback)]
     try:
-        assert (
-            type(model).__name__ == {"ddpg": "DDPG", "td3": "TD3", "kreg_ddpg": "KRegDDPG", "kreg_td3": "KRegTD3"}[algo]
-        )
-        (score,) = [callback for callback in manager.callbacks if isinstance(callback, ScoreCallback)]
+        names = {"ddpg": "DDPG", "td3": "TD3", "kreg_ddpg": "KRegDDPG", "kreg_td3": "KRegTD3", "kreg_sac": "KRegSAC"}
+        assert type(model).__name__ == names[algo]
         model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
         score.init_callback(model)  # finds its eval env from the training env, as it does under the zoo
         assert score.eval_env_id == env_id

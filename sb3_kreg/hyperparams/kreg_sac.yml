@@ -1,6 +1,7 @@
-# KRegSAC (algo: kreg_sac) hyperparameters, in rl-zoo3's format: one entry per env id.
+# KRegSAC (algo: kreg_sac) hyperparameters, in rl-zoo3's format: one entry per env id, read as it is by
+# rl-zoo3 and by sb3-kreg train/sweep.
 #
-# Keys consumed by the loader are those of kreg_ddpg.yml; every other key is a KRegSAC constructor
+# Keys consumed by the loaders are those of kreg_ddpg.yml (scoring: a ScoreCallback entry); every other key is a KRegSAC constructor
 # argument (ent_coef, target_update_interval, kreg_coef, kreg_space, prior, ... included).
 #
 # The walker entries take rl-zoo3's SAC entry for BipedalWalker-v3 (learning rate 7.3e-4, buffer 3e5,
@@ -29,10 +30,9 @@ sb3_kreg/BipedalWalkerMass-v0: &walker
   prior: walker-original-mass
   kreg_space: actions
   kreg_coef: 0.1
-  # the paper's score, 10 deterministic episodes per epoch
-  epoch_steps: 2000
-  n_eval_episodes: 10
-  score: bipedal
+  # the paper's score, 10 deterministic episodes every 2000 steps (an epoch)
+  callback:
+    - sb3_kreg.callbacks.ScoreCallback: {epoch_steps: 2000, n_eval_episodes: 10, score: bipedal}
 
 # Fig. 2's target task: half the mass, prior learned on the original mass.
 sb3_kreg/BipedalWalkerHalfMass-v0:
@@ -59,10 +59,9 @@ sb3_kreg/PendulumMass-v0: &pendulum
   learning_rate: !!float 1e-3
   critic_loss: huber
   kreg_coef: 0.0
-  epoch_steps: 1000
-  n_eval_episodes: 5
-  score: normalized_return
-  score_kwargs: {low: -1600, high: -150}
+  callback:
+    - sb3_kreg.callbacks.ScoreCallback:
+        {epoch_steps: 1000, n_eval_episodes: 5, score: normalized_return, score_kwargs: {low: -1600, high: -150}}
 
 Pendulum-v1:
   <<: *pendulum
