@@ -73,6 +73,7 @@ __all__ = [
     "load_model",
     "prepare_run",
     "read_run_config",
+    "train_folder",
     "train_run",
     "write_checkpoint",
 ]
@@ -914,6 +915,31 @@ def train_run(
     finally:
         lock.release()
         prepared.env.close()
+
+
+def train_folder(run_dir: Path, name: str | None = None, echo: Callable[[str], None] | None = print) -> RunResult:
+    """Train (or resume) the run that a folder's ``config.yml`` describes, as ``sb3-kreg train --run_dir``
+    does: the folder is checked, and the lock is taken before the checkpoints are read.
+
+    :param run_dir: the run folder (its ``config.yml`` written by a sweep or an earlier ``train``).
+    :param name: the run's name in progress lines (default: the folder's name).
+    :param echo: where progress lines go (``None``: nowhere).
+    :raises ConfigError: for a folder that holds no run, a bad config or a damaged checkpoint.
+    :raises RunBusyError: if another process trains the run.
+    """
+    check_run_folder(run_dir)
+    if not (run_dir / CONFIG).is_file():
+        raise ConfigError(f"run folder {str(run_dir)!r} has no {CONFIG}: plan it with a sweep, or use train")
+    spec = RunSpec.from_file(run_dir / CONFIG)
+    if is_finished(run_dir):
+        return RunResult("already_finished", run_dir, _epochs(run_dir), spec.hyperparams["n_timesteps"])
+    lock = RunLock(run_dir)
+    lock.acquire()
+    try:
+        prepared = prepare_run(spec, run_dir, replace_plan=True)
+        return train_run(prepared, name=name, echo=echo, lock=lock)
+    finally:
+        lock.release()
 
 
 def start_run(

@@ -398,23 +398,37 @@ def _report(run: SweepRun, code: int, n_done: int, n_total: int, echo: Echo) -> 
 
 
 def ray_train(run_dir: str, name: str, trust: Sequence[str] = ()) -> int:
-    """The Ray task of a run: ``sb3-kreg train --run_dir <run_dir>`` in the worker, with one torch thread
-    and its output appended to the run's ``train.log``, as with the local backend.
+    """The Ray task of a run: :func:`~sb3_kreg.runner.train_folder` in the worker (what
+    ``sb3-kreg train --run_dir <run_dir>`` does), with one torch thread and its output appended to the run's
+    ``train.log``, as with the local backend.
 
     :param run_dir: the run folder (its ``config.yml`` is written by the sweep).
     :param name: the run's name in progress lines.
     :param trust: the modules the sweep's command line trusts (``--trust-module``; a worker does not inherit them).
     :return: the exit status.
     """
-    from sb3_kreg.cli import main
+    import torch as th
 
-    trust_args = [f"--trust-module={module}" for module in trust]
+    from sb3_kreg.registry import trust_modules
+    from sb3_kreg.runner import EXIT_BUSY, train_folder
+
+    trust_modules(trust)
+    th.set_num_threads(1)
     with (
         open(Path(run_dir) / "train.log", "a", buffering=1) as log,
         contextlib.redirect_stdout(log),
         contextlib.redirect_stderr(log),
     ):
-        return main(["train", "--run_dir", run_dir, "--threads", "1", "--name", name, *trust_args])
+        try:
+            result = train_folder(Path(run_dir), name=name, echo=lambda line: print(line, flush=True))
+        except RunBusyError as error:
+            print(f"sb3-kreg train: error: {error}", file=sys.stderr)
+            return EXIT_BUSY
+        except ConfigError as error:
+            print(f"sb3-kreg train: error: {error}", file=sys.stderr)
+            return 2
+        print(result.message or f"[{name}] {result.status}", file=sys.stderr if result.exit_code else sys.stdout)
+        return result.exit_code
 
 
 def _run_ray(runs: Sequence[SweepRun], jobs: int, address: str | None, echo: Echo) -> list[_Outcome]:
