@@ -438,13 +438,13 @@ def _eval_env_kwargs(spec: RunSpec) -> dict[str, Any]:
 
 def _make_training_env(spec: RunSpec) -> gym.Env | VecEnv:
     """The run's env: one env, or a :class:`~stable_baselines3.common.vec_env.DummyVecEnv` of ``n_envs``
-    (SB3 wraps each in a ``Monitor``, as it wraps a single env). Each is made and tried first."""
+    (SB3 wraps each in a ``Monitor``, as it wraps a single env). A separate instance is tried first, so the
+    training env starts as fresh as it did before the check (a walker's world carries state across resets)."""
     kwargs = spec.hyperparams["env_kwargs"]
     n_envs = spec.hyperparams.get("n_envs", 1)
-    env = _make_env(spec.env, kwargs, "env", check=True)
+    _make_env(spec.env, kwargs, "env", check=True).close()
     if n_envs == 1:
-        return env
-    env.close()
+        return _make_env(spec.env, kwargs, "env")
     from stable_baselines3.common.monitor import Monitor
 
     def make() -> gym.Env:
