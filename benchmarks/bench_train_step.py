@@ -1,4 +1,4 @@
-"""Training speed of KRegDDPG against stock SB3 DDPG (issue 4), measured as interleaved A/B ratios.
+"""Training speed of KRegDDPG against stock SB3 DDPG, measured as interleaved A/B ratios.
 
 Three measurements, each in a few minutes on a 2-core CPU:
 

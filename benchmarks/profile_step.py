@@ -1,4 +1,4 @@
-"""Where the fast training step's time goes (issue 4): a cProfile of KRegDDPG's ``learn()`` and the cost of
+"""Where the fast training step's time goes: a cProfile of KRegDDPG's ``learn()`` and the cost of
 one [400, 300] layer's forward with its operands hot in L2 or cycled through many weight sets (cold).
 
     python benchmarks/profile_step.py profile      # top functions by own time over 600 env steps

@@ -1,4 +1,4 @@
-"""The fast training step of KRegDDPG (issue 4): same update as the stock step, exact mode, bf16, NaN checks.
+"""The fast training step of KRegDDPG: same update as the stock step, exact mode, bf16, NaN checks.
 
 No timings here: benchmarks/bench_train_step.py measures speed; these tests check correctness only.
 """
