@@ -10,7 +10,6 @@ the chosen ``net_arch`` by least squares in the normalised action space, and wri
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable, Sequence
 from datetime import datetime, timezone
@@ -22,10 +21,10 @@ import numpy as np
 import torch as th
 
 from sb3_kreg.common.action_prior import PriorActor
-from sb3_kreg.common.atomic import atomic_write, atomic_write_text
 from sb3_kreg.common.prior import space_records
 from sb3_kreg.common.regularizer import tensor_hash
-from sb3_kreg.evaluation import evaluate_score
+from sb3_kreg.evaluation import evaluate_score, one_torch_thread
+from sb3_kreg.export import write_prior_files
 
 __all__ = ["CloneResult", "clone_prior", "collect_states"]
 
@@ -205,14 +204,15 @@ def clone_prior(
     for mass_scale in mass_scales:
         eval_env = gym.make(env_id, **{**(env_kwargs or {}), "mass_scale": mass_scale})
         try:
-            summary = evaluate_score(
-                _CloneController(network, space),
-                eval_env,
-                n_episodes=n_eval_episodes,
-                seed=1_000_000,
-                score_fn=score,
-                score_kwargs=score_kwargs,
-            ).summary()
+            with one_torch_thread():  # as export-prior scores: the walker is chaotic under reassociation
+                summary = evaluate_score(
+                    _CloneController(network, space),
+                    eval_env,
+                    n_episodes=n_eval_episodes,
+                    seed=1_000_000,
+                    score_fn=score,
+                    score_kwargs=score_kwargs,
+                ).summary()
         finally:
             eval_env.close()
         scores[str(mass_scale)] = {key: round(value, 4) for key, value in summary.items()}
@@ -240,14 +240,16 @@ def clone_prior(
         "train_rms_error": round(_rms_error(network, train_obs, train_actions), 5),
         "held_out_rms_error": rounds[-1]["held_out_rms_error"],
         "rounds": rounds,
-        "evaluation": {"env": env_id, "n_episodes": n_eval_episodes, "eval_seed": 1_000_000, "score": score},
+        "evaluation": {
+            "env": env_id,
+            "n_episodes": n_eval_episodes,
+            "eval_seed": 1_000_000,
+            "score": score,
+            "torch_threads": 1,
+        },
         "scores_by_mass_scale": scores,
         "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         **(provenance or {}),
     }
-    folder = Path(output)
-    folder.mkdir(parents=True, exist_ok=True)
-    weights, meta = folder / f"{name}.pth", folder / f"{name}.json"
-    atomic_write(weights, lambda file: th.save(state, file))
-    atomic_write_text(meta, json.dumps(record, indent=1, ensure_ascii=False) + "\n")
+    weights, meta = write_prior_files(state, record, output, name)
     return weights, meta, record

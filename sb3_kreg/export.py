@@ -89,6 +89,20 @@ def export_prior(
         "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         **(provenance or {}),
     }
+    return write_prior_files(state, record, output, name)
+
+
+def write_prior_files(
+    state: dict[str, th.Tensor], record: dict[str, Any], output: str | Path, name: str
+) -> tuple[Path, Path]:
+    """Write a prior's weights and sidecar, ``<output>/<name>.pth`` and ``<output>/<name>.json``, atomically.
+
+    :param state: the actor's state dict
+    :param record: the sidecar's content
+    :param output: the folder (made if missing)
+    :param name: the file stem
+    :return: the two paths
+    """
     folder = Path(output)
     folder.mkdir(parents=True, exist_ok=True)
     weights, meta = folder / f"{name}.pth", folder / f"{name}.json"
