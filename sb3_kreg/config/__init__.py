@@ -1,0 +1,122 @@
+"""Configuration: zoo-style hyperparameter files, experiment files and the resolved config of one run.
+
+The package has four modules, each importing only those before it:
+
+- :mod:`sb3_kreg.config.values`: plain values: :func:`parse_literal` (``"dict(net_arch=[400, 300])"`` and
+  other Python literals without ``eval``), :func:`parse_assignment`, :func:`load_yaml`, schedules
+  (:class:`LinearSchedule`) and the type-hint checks.
+- :mod:`sb3_kreg.config.hyperparams`: :func:`check_hyperparams`: the keys and types of a hyperparameter
+  mapping against the algorithm's constructor and the keys the runner consumes (:data:`RUN_KEYS`); unknown
+  keys are an error naming the closest valid key. :func:`flatten_callbacks`: rl-zoo3 ``callback:`` entries.
+- :mod:`sb3_kreg.config.spec`: :class:`RunSpec`, everything that defines one run (algorithm, env id, seed,
+  hyperparameters), written to the run folder as ``config.yml``; :func:`load_hyperparams` (the entry of a
+  hyperparameter file for one env id), :func:`make_spec` (layers of hyperparameters merged and validated)
+  and :func:`model_kwargs` (a spec's hyperparameters as constructor arguments).
+- :mod:`sb3_kreg.config.experiment`: :class:`Experiment` and :func:`load_experiment`: an experiment file
+  (arms × seeds, presets, robustness and analysis sections).
+
+Every name is importable from ``sb3_kreg.config`` itself.
+
+YAML reads ``1e-3`` (no dot) as a string: write ``1.0e-3`` or ``!!float 1e-3``. Strings ``"dict(...)"`` are
+parsed as literals (:func:`parse_literal`), never evaluated; ``nn.ReLU``-style names are allowed for
+activation functions and optimizers. ``"lin_<value>"`` is a linear schedule from ``value`` to 0 for
+schedule arguments (``learning_rate``, ``kreg_coef``).
+"""
+
+from pathlib import Path
+
+from sb3_kreg.config.experiment import (
+    ANALYSIS_KEYS,
+    ANALYSIS_METRICS,
+    ANALYSIS_TESTS,
+    ARM_RESERVED_KEYS,
+    EXPERIMENT_KEYS,
+    EXPERIMENTS_DIR,
+    PAPER_KEYS,
+    PRESET_KEYS,
+    ROBUSTNESS_KEYS,
+    SELECT_RULES,
+    Experiment,
+    Preset,
+    load_experiment,
+    resolve_experiment_path,
+)
+from sb3_kreg.config.hyperparams import (
+    ALGOS,
+    CALLBACK_KEYS,
+    DEMONSTRATION_CALLBACK,
+    DEMONSTRATORS,
+    NOISE_TYPES,
+    RESERVED_KEYS,
+    RUN_DEFAULTS,
+    RUN_KEYS,
+    SCORE_CALLBACK,
+    UNSUPPORTED_KEYS,
+    algo_class,
+    check_env_id,
+    check_hyperparams,
+    flatten_callbacks,
+)
+from sb3_kreg.config.spec import (
+    HYPERPARAMS_DIR,
+    RunSpec,
+    load_hyperparams,
+    make_spec,
+    model_kwargs,
+    resolve_hyperparams_path,
+)
+from sb3_kreg.config.values import (
+    ALLOWED_CLASSES,
+    ConfigError,
+    LinearSchedule,
+    load_yaml,
+    parse_assignment,
+    parse_literal,
+)
+
+#: The installed ``sb3_kreg`` package's folder.
+PACKAGE_DIR = Path(__file__).resolve().parent.parent
+
+__all__ = [
+    "ALGOS",
+    "ALLOWED_CLASSES",
+    "ANALYSIS_KEYS",
+    "ANALYSIS_METRICS",
+    "ANALYSIS_TESTS",
+    "ARM_RESERVED_KEYS",
+    "CALLBACK_KEYS",
+    "DEMONSTRATION_CALLBACK",
+    "DEMONSTRATORS",
+    "EXPERIMENTS_DIR",
+    "EXPERIMENT_KEYS",
+    "HYPERPARAMS_DIR",
+    "NOISE_TYPES",
+    "PACKAGE_DIR",
+    "PAPER_KEYS",
+    "PRESET_KEYS",
+    "RESERVED_KEYS",
+    "ROBUSTNESS_KEYS",
+    "RUN_DEFAULTS",
+    "RUN_KEYS",
+    "SCORE_CALLBACK",
+    "SELECT_RULES",
+    "UNSUPPORTED_KEYS",
+    "ConfigError",
+    "Experiment",
+    "LinearSchedule",
+    "Preset",
+    "RunSpec",
+    "algo_class",
+    "check_env_id",
+    "check_hyperparams",
+    "flatten_callbacks",
+    "load_experiment",
+    "load_hyperparams",
+    "load_yaml",
+    "make_spec",
+    "model_kwargs",
+    "parse_assignment",
+    "parse_literal",
+    "resolve_experiment_path",
+    "resolve_hyperparams_path",
+]

@@ -1,0 +1,515 @@
+"""The hyperparameters of one run: the algorithm's constructor arguments and the keys the runner consumes.
+
+**Hyperparameter file.** One entry per env id (or ``default``), in rl-zoo3's format: rl-zoo3's own loader
+reads our files as they are. Keys the loader consumes itself (:data:`RUN_KEYS`): ``n_timesteps``, ``policy``,
+``n_envs``, ``normalize`` (false only), ``env_kwargs``, ``noise_type``/``noise_std`` and ``callback``. Every
+other key is an argument of the algorithm's constructor (``gamma``, ``kreg_coef``, ``prior``, ...), checked
+against its signature and type hints (:func:`check_hyperparams`); unknown keys are an error naming the
+closest valid key.
+
+**Callbacks.** Scoring and demonstrations are rl-zoo3 ``callback:`` entries, e.g.
+``- sb3_kreg.callbacks.ScoreCallback: {epoch_steps: 2000, score: bipedal}`` and
+``- sb3_kreg.callbacks.DemonstrationCallback: {n_steps: 10000}``. Internally (in a run's ``config.yml``, in
+experiment files, presets and ``--set``) their arguments are flat keys (:data:`CALLBACK_KEYS`):
+``epoch_steps``, ``n_eval_episodes``, ``eval_seed``, ``score``, ``score_kwargs``, ``eval_env_kwargs``, and
+``demonstrations``, ``demonstrator`` (the demonstration callback's ``n_steps`` and ``demonstrator``).
+:func:`flatten_callbacks` is the one place that maps the entries to the keys, so both spellings give the
+same run (and the same :meth:`~sb3_kreg.config.spec.RunSpec.identity`). Other ``callback:`` entries must be
+registered callbacks (:data:`sb3_kreg.registry.CALLBACKS`) or classes of modules trusted with
+``--trust-module``; they stay in ``callback`` and the runner adds them to its own.
+
+Validation imports nothing at import time beyond :mod:`sb3_kreg.registry`: the score (to check its
+arguments, :mod:`sb3_kreg.evaluation`), the shipped priors' folder (:mod:`sb3_kreg.common.prior`) and the
+algorithm classes are imported when :func:`check_hyperparams` needs them.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+import os
+import typing
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from sb3_kreg.config.values import (
+    ConfigError,
+    as_dict,
+    as_mapping,
+    check_value,
+    import_object,
+    non_empty_str,
+    non_negative_int,
+    optional_dict,
+    positive_int,
+    suggest,
+)
+from sb3_kreg.registry import CALLBACKS, check_callback, check_registered
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
+
+__all__ = [
+    "ALGOS",
+    "CALLBACK_KEYS",
+    "DEMONSTRATORS",
+    "RESERVED_KEYS",
+    "RUN_DEFAULTS",
+    "RUN_KEYS",
+    "UNSUPPORTED_KEYS",
+    "algo_class",
+    "check_env_id",
+    "check_hyperparams",
+    "flatten_callbacks",
+]
+
+#: Algorithms by the name configs and the CLI use: ``module:class``, imported on demand.
+ALGOS: dict[str, str] = {
+    "kreg_ddpg": "sb3_kreg.kreg_ddpg:KRegDDPG",
+    "kreg_td3": "sb3_kreg.kreg_td3:KRegTD3",
+    "kreg_sac": "sb3_kreg.kreg_sac:KRegSAC",
+    "ddpg": "stable_baselines3:DDPG",
+    "td3": "stable_baselines3:TD3",
+}
+
+#: Demonstrators for ``demonstrator:`` by name (a ``"module:attribute"`` path is accepted too).
+DEMONSTRATORS: dict[str, str] = {"bipedal_heuristic": "sb3_kreg.demonstrations:BipedalHeuristic"}
+
+NOISE_TYPES = ("normal", "ornstein-uhlenbeck")
+
+
+# --- algorithms and their arguments ---------------------------------------------------------------------
+
+
+def algo_class(algo: str) -> type[BaseAlgorithm]:
+    """The algorithm class of a name in :data:`ALGOS`.
+
+    :param algo: a name of :data:`ALGOS` (``"kreg_ddpg"``, ``"kreg_td3"``, ``"ddpg"``, ``"td3"``).
+    :raises ConfigError: for an unknown name, suggesting the closest.
+    """
+    if algo not in ALGOS:
+        raise ConfigError(f"unknown algo {algo!r}{suggest(algo, list(ALGOS))} (expected one of {sorted(ALGOS)})")
+    return import_object(ALGOS[algo])
+
+
+#: Constructor arguments a config may not set, and why.
+RESERVED_KEYS: dict[str, str] = {
+    "env": "is the env id: give it as the run's env (--env), not as a hyperparameter",
+    "seed": "is set per run (--seed, or an experiment's seeds), not as a hyperparameter",
+    "action_noise": "is built from noise_type and noise_std",
+    "tensorboard_log": "is set by the runner (the run folder's tb/)",
+    "verbose": "is set by the runner",
+    "_init_setup_model": "is internal to SB3",
+}
+
+#: rl-zoo3 keys this package does not support, and why.
+UNSUPPORTED_KEYS: dict[str, str] = {
+    "frame_stack": "is not supported (the paper's tasks have state observations)",
+    "env_wrapper": "is not supported: register a Gymnasium id with the wrapper instead",
+    "vec_env_wrapper": "is not supported",
+    "hyperparams": "is not a hyperparameter key (hyperparameter entries are flat mappings)",
+}
+
+
+def _constructor_hints(cls: type) -> dict[str, Any]:
+    """Each settable constructor argument and its type hint (``Any`` where the hint cannot be resolved)."""
+    import inspect
+
+    init = cls.__init__  # type: ignore[misc]
+    signature = inspect.signature(init)
+    hints: dict[str, Any] = {}
+    for name, parameter in signature.parameters.items():
+        if name == "self" or parameter.kind in (parameter.VAR_POSITIONAL, parameter.VAR_KEYWORD):
+            continue
+        annotation = init.__annotations__.get(name, Any)
+
+        def stub() -> None: ...
+
+        stub.__annotations__ = {"value": annotation}
+        try:
+            hints[name] = typing.get_type_hints(stub, globalns=init.__globals__)["value"]
+        except Exception:
+            hints[name] = Any
+    return hints
+
+
+# --- the keys the runner consumes --------------------------------------------------------------------
+
+
+def _n_envs(value: Any, where: str) -> int:
+    return positive_int(value, where)
+
+
+def _normalize(value: Any, where: str) -> bool:
+    if value is not False:
+        raise ConfigError(
+            f"{where}: only normalize: false is supported, got {value!r}: the knowledge regularizer compares "
+            "actor weights, which are only comparable under the same observation scaling as the prior's"
+        )
+    return False
+
+
+def _noise_type(value: Any, where: str) -> str | None:
+    if value is not None and value not in NOISE_TYPES:
+        suggestion = suggest(value, NOISE_TYPES) if isinstance(value, str) else ""
+        raise ConfigError(f"{where}: expected one of {list(NOISE_TYPES)} or null, got {value!r}{suggestion}")
+    return value
+
+
+def _noise_std(value: Any, where: str) -> float | list[float]:
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0:
+        return float(value)
+    if (
+        isinstance(value, list)
+        and value
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in value)
+    ):
+        return [float(v) for v in value]
+    raise ConfigError(f"{where}: expected a float >= 0 or a list of them (one per action), got {value!r}")
+
+
+#: Keys consumed by the runner (not passed to the constructor), with their checks.
+RUN_KEYS: dict[str, Callable[[Any, str], Any]] = {
+    "n_timesteps": positive_int,
+    "policy": non_empty_str,
+    "n_envs": _n_envs,
+    "normalize": _normalize,
+    "env_kwargs": as_dict,
+    "noise_type": _noise_type,
+    "noise_std": _noise_std,
+    "epoch_steps": positive_int,
+    "n_eval_episodes": positive_int,
+    "eval_seed": non_negative_int,
+    "score": non_empty_str,
+    "score_kwargs": as_dict,
+    "eval_env_kwargs": optional_dict,
+    "demonstrations": non_negative_int,
+    "demonstrator": non_empty_str,
+    "callback": lambda value, where: _other_callbacks(value, where),  # defined with the callback entries below
+}
+
+#: Defaults of the runner's keys (``score`` and ``demonstrator`` default by env, see :func:`check_hyperparams`).
+RUN_DEFAULTS: dict[str, Any] = {
+    "policy": "MlpPolicy",
+    "env_kwargs": {},
+    "epoch_steps": 10_000,
+    "n_eval_episodes": 10,
+    "eval_seed": 1_000_000,
+    "score_kwargs": {},
+    "demonstrations": 0,
+}
+
+
+def check_env_id(env_id: Any, where: str = "env") -> str:
+    """Check that a Gymnasium id is registered (the ``sb3_kreg/`` ids included).
+
+    :param env_id: the id.
+    :param where: how to name it in errors.
+    :raises ConfigError: naming the closest registered ids.
+    """
+    import gymnasium as gym
+
+    import sb3_kreg.envs  # noqa: F401  (registers the sb3_kreg/ ids)
+
+    if not isinstance(env_id, str) or not env_id:
+        raise ConfigError(f"{where}: expected a Gymnasium env id (string), got {env_id!r}")
+    if env_id not in gym.registry:
+        matches = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.5)
+        hint = f"; did you mean {' or '.join(repr(m) for m in matches)}?" if matches else ""
+        raise ConfigError(f"{where}: unknown env id {env_id!r}{hint}")
+    return env_id
+
+
+def _is_walker(env_id: str) -> bool:
+    return "BipedalWalker" in env_id
+
+
+def _check_prior(value: Any, where: str) -> str | None:
+    from sb3_kreg.common.prior import SHIPPED_PRIORS_DIR, shipped_priors
+
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value:
+        raise ConfigError(
+            f"{where}: expected a path to a .zip/.pth file or a shipped prior name, got {type(value).__name__} "
+            f"{value!r}"
+        )
+    looks_like_name = "/" not in value and os.sep not in value and not value.endswith((".zip", ".pth"))
+    if looks_like_name:
+        if (SHIPPED_PRIORS_DIR / f"{value}.pth").is_file():
+            return value
+        raise ConfigError(
+            f"{where}: shipped prior {value!r} is not installed (installed: {shipped_priors() or 'none'}; "
+            f"expected {SHIPPED_PRIORS_DIR / (value + '.pth')}): pass a prior file instead, e.g. "
+            "--prior runs/<source-run>/final_model.zip"
+        )
+    path = Path(value).expanduser()
+    if path.exists() and not path.is_file():
+        kind = "a directory" if path.is_dir() else "not a regular file"
+        raise ConfigError(f"{where}: prior {value!r} is {kind} (expected an SB3 .zip or a .pth file)")
+    if not path.is_file():
+        raise ConfigError(f"{where}: prior file {value!r} does not exist (expected an SB3 .zip or a .pth file)")
+    return str(path.resolve())
+
+
+SCORE_CALLBACK = "sb3_kreg.callbacks.ScoreCallback"
+DEMONSTRATION_CALLBACK = "sb3_kreg.callbacks.DemonstrationCallback"
+
+#: The flat keys of this package's ``callback:`` entries: ``{callback: {argument: key}}``.
+CALLBACK_KEYS: dict[str, dict[str, str]] = {
+    SCORE_CALLBACK: {
+        key: key for key in ("epoch_steps", "n_eval_episodes", "eval_seed", "score", "score_kwargs", "eval_env_kwargs")
+    },
+    DEMONSTRATION_CALLBACK: {"n_steps": "demonstrations", "demonstrator": "demonstrator"},
+}
+
+#: Arguments of our callbacks that ``sb3-kreg train`` sets itself, and why.
+_RUNNER_CALLBACK_ARGS: dict[str, str] = {
+    "eval_env_id": "is the run's env (--env)",
+    "run_dir": "is the run folder (--run_dir)",
+    "csv_name": "is scores.csv, the run folder's",
+    "epoch_episodes": "is not supported: epochs are counted in steps (epoch_steps)",
+    "deterministic": "is true: the paper scores the deterministic policy",
+    "seed": "is the run's seed",
+}
+
+
+def _callback_entries(value: Any, where: str) -> list[tuple[str, dict[str, Any]]]:
+    """``callback:`` as rl-zoo3 reads it (a name, a ``{name: kwargs}``, or a list of them) as pairs."""
+    if value is None:
+        return []
+    items = value if isinstance(value, list) else [value]
+    entries = []
+    for item in items:
+        kwargs: dict[str, Any] = {}
+        if isinstance(item, str):
+            name = item
+        elif isinstance(item, Mapping) and len(item) == 1:
+            name, raw = next(iter(item.items()))
+            kwargs = as_mapping(raw, f"{where}: {name}")
+        else:
+            raise ConfigError(
+                f"{where}: expected a callback class path or a mapping {{path: {{argument: value}}}} (one per list "
+                f"item), got {item!r}"
+            )
+        try:
+            check_callback(name)
+        except ValueError as error:
+            raise ConfigError(f"{where}: {error}") from None
+        dotted = {path: dotted for dotted, path in CALLBACKS.items()}
+        entries.append((dotted.get(name, name), kwargs))  # "module:Class" of a registered one: its dotted name
+    return entries
+
+
+def _other_callbacks(value: Any, where: str) -> list[dict[str, dict[str, Any]]]:
+    """The ``callback`` key as stored: entries other than ours, each ``{path: kwargs}``."""
+    entries = _callback_entries(value, where)
+    for name, _ in entries:
+        if name in CALLBACK_KEYS:
+            raise ConfigError(f"{where}: {name} is given as its flat keys here (e.g. epoch_steps), not as an entry")
+    return [{name: kwargs} for name, kwargs in entries]
+
+
+def flatten_callbacks(hyperparams: Mapping[str, Any], where: str = "hyperparams") -> dict[str, Any]:
+    """A hyperparameter mapping with its ``ScoreCallback``/``DemonstrationCallback`` entries as flat keys.
+
+    ``callback: [{sb3_kreg.callbacks.ScoreCallback: {epoch_steps: 2000}}]`` becomes ``epoch_steps: 2000``;
+    the demonstration callback's ``n_steps`` becomes ``demonstrations``. Other entries stay in ``callback``
+    (dropped when none is left). Every entry is checked against the registry first: nothing is imported.
+
+    :param hyperparams: one layer of hyperparameters (a file's entry, an experiment's, the command line).
+    :param where: the layer's source, for errors.
+    :raises ConfigError: for an unregistered or untrusted callback, an argument ``sb3-kreg train`` sets itself
+        or does not know, or a key given both flat and in an entry.
+    """
+    if "callback" not in hyperparams:
+        return dict(hyperparams)
+    out = {key: value for key, value in hyperparams.items() if key != "callback"}
+    others = []
+    for name, kwargs in _callback_entries(hyperparams["callback"], f"{where}: callback"):
+        if name not in CALLBACK_KEYS:
+            others.append({name: kwargs})
+            continue
+        keys = CALLBACK_KEYS[name]
+        for argument, value in kwargs.items():
+            at = f"{where}: callback: {name}: {argument}"
+            if argument == "verbose":
+                continue  # the runner prints its own progress lines
+            if argument in _RUNNER_CALLBACK_ARGS:
+                raise ConfigError(f"{at} {_RUNNER_CALLBACK_ARGS[argument]}: sb3-kreg train sets it")
+            if argument not in keys:
+                raise ConfigError(
+                    f"{at}: unknown argument{suggest(argument, list(keys))} (sb3-kreg train reads {sorted(keys)})"
+                )
+            key = keys[argument]
+            if key in out:
+                raise ConfigError(f"{at}: {key} is also set as a key of its own here: set it in one place")
+            out[key] = value
+    if others:
+        out["callback"] = others
+    return out
+
+
+def check_hyperparams(
+    algo: str, hyperparams: Mapping[str, Any], env_id: str, sources: Mapping[str, str] | None = None
+) -> dict[str, Any]:
+    """Validate a merged hyperparameter mapping and fill in the runner's defaults.
+
+    :param algo: the algorithm's name (:data:`ALGOS`).
+    :param hyperparams: the mapping.
+    :param env_id: the run's env id (for env-dependent defaults: the walker's score and demonstrator).
+    :param sources: where each key came from, for error messages (default: ``"hyperparams"``).
+    :return: the normalized mapping (plain YAML data), with defaults of :data:`RUN_DEFAULTS` filled in.
+    :raises ConfigError: on the first bad key or value, naming it and what was expected.
+    """
+    cls = algo_class(algo)
+    hints = _constructor_hints(cls)
+    constructor_keys = [k for k in hints if k not in RESERVED_KEYS and k not in ("policy", "env")]
+    valid = sorted(set(RUN_KEYS) | set(constructor_keys))
+    sources = sources or {}
+
+    def where(key: str) -> str:
+        return f"{sources.get(key, 'hyperparams')}: {key}"
+
+    out: dict[str, Any] = {}
+    for key in hyperparams:
+        if not isinstance(key, str):
+            raise ConfigError(f"hyperparams: keys must be strings, got {key!r}")
+    hyperparams = flatten_callbacks(hyperparams, sources.get("callback", "hyperparams"))
+    for key, value in hyperparams.items():
+        if not isinstance(key, str):
+            raise ConfigError(f"hyperparams: keys must be strings, got {key!r}")
+        if key in RESERVED_KEYS:
+            raise ConfigError(f"{where(key)} {RESERVED_KEYS[key]}")
+        if key in UNSUPPORTED_KEYS:
+            raise ConfigError(f"{where(key)} {UNSUPPORTED_KEYS[key]}")
+        if key not in valid:
+            others = [name for name in ALGOS if name != algo and key in _constructor_hints(algo_class(name))]
+            elsewhere = f"; it is an argument of algo {others[0]!r}" if others else ""
+            raise ConfigError(
+                f"{sources.get(key, 'hyperparams')}: unknown key {key!r}{suggest(key, valid)} "
+                f"(not a key of the loader nor an argument of {cls.__name__}, algo {algo!r}{elsewhere})"
+            )
+        if key in RUN_KEYS:
+            out[key] = RUN_KEYS[key](value, where(key))
+        elif key == "prior":
+            out[key] = _check_prior(value, where(key))
+        else:
+            out[key] = check_value(value, hints[key], where(key))
+    for key, default in RUN_DEFAULTS.items():
+        out.setdefault(key, copy.deepcopy(default))
+
+    if "n_timesteps" not in out:
+        raise ConfigError(f"hyperparams for {env_id!r}: n_timesteps is missing (the training budget in env steps)")
+    policy_aliases = getattr(cls, "policy_aliases", {})
+    if out["policy"] not in policy_aliases:
+        raise ConfigError(
+            f"{where('policy')}: unknown policy {out['policy']!r}{suggest(out['policy'], list(policy_aliases))} "
+            f"(expected one of {sorted(policy_aliases)})"
+        )
+    n_envs = out.get("n_envs", 1)
+    if out["epoch_steps"] % n_envs:
+        raise ConfigError(
+            f"{where('n_envs')}: epoch_steps ({out['epoch_steps']}) is not a multiple of n_envs ({n_envs}): the "
+            "envs step together, so every epoch must end after a whole number of steps of all of them"
+        )
+    if n_envs > 1 and out["demonstrations"] > 0:
+        raise ConfigError(
+            f"{where('demonstrations')}: demonstrations need n_envs: 1 (the demonstrator fills a replay buffer of "
+            f"one env), got n_envs {n_envs}"
+        )
+    if out["n_timesteps"] % out["epoch_steps"]:
+        raise ConfigError(
+            f"{where('n_timesteps')}: {out['n_timesteps']} is not a multiple of epoch_steps ({out['epoch_steps']}): "
+            "every epoch, the last one included, must end with a score"
+        )
+    if "noise_std" in out and out.get("noise_type") is None:
+        raise ConfigError(f"{where('noise_std')}: noise_std is set but noise_type is not (expected 'normal')")
+    if out.get("noise_type") is not None and "noise_std" not in out:
+        raise ConfigError(f"{where('noise_type')}: noise_type needs noise_std")
+    if "score" not in out:
+        if not _is_walker(env_id):
+            raise ConfigError(
+                f"hyperparams for {env_id!r}: score is missing; the default 'bipedal' only fits BipedalWalker envs "
+                "(e.g. score: normalized_return with score_kwargs: {low: -1600, high: -150} for Pendulum)"
+            )
+        out["score"] = "bipedal"
+    from sb3_kreg.evaluation import make_score
+
+    try:
+        make_score(out["score"], out["score_kwargs"])
+    except (ValueError, TypeError, ImportError, AttributeError) as error:
+        raise ConfigError(f"{where('score')}: {error}") from None
+    if out["demonstrations"] > 0:
+        if "demonstrator" not in out:
+            if not _is_walker(env_id):
+                raise ConfigError(
+                    f"{where('demonstrations')}: demonstrations need a demonstrator for {env_id!r} "
+                    "(the default 'bipedal_heuristic' only fits BipedalWalker envs)"
+                )
+            out["demonstrator"] = "bipedal_heuristic"
+        buffer_size = out.get("buffer_size", 1_000_000)
+        if out["demonstrations"] > buffer_size:
+            raise ConfigError(
+                f"{where('demonstrations')}: {out['demonstrations']} demonstrations exceed buffer_size {buffer_size}"
+            )
+    if "demonstrator" in out:
+        name = out["demonstrator"]
+        try:
+            check_registered(name, DEMONSTRATORS, "demonstrator")
+        except ValueError as error:
+            raise ConfigError(f"{where('demonstrator')}: {error}{suggest(name, list(DEMONSTRATORS))}") from None
+    for key in ("learning_rate", "kreg_coef"):
+        if isinstance(out.get(key), (int, float)) and not math.isfinite(out[key]):
+            raise ConfigError(f"{where(key)}: expected a finite number, got {out[key]!r}")
+    _check_ranges(out, where)
+    return dict(sorted(out.items()))
+
+
+def _in_range(value: Any, ok: Callable[[float], bool], allowed: str, where: str) -> None:
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and not (math.isfinite(value) and ok(value)):
+        raise ConfigError(f"{where}: expected {allowed}, got {value!r}")
+
+
+def _check_net_arch(value: Any, where: str) -> None:
+    layers = value if isinstance(value, list) else None
+    if isinstance(value, dict):
+        for key, sizes in value.items():
+            _check_net_arch(sizes, f"{where}.{key}")
+        return
+    if layers is None:
+        raise ConfigError(f"{where}: expected a list of layer sizes (ints >= 1) or a dict of them, got {value!r}")
+    for size in layers:
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise ConfigError(f"{where}: layer sizes must be ints >= 1, got {size!r} in {layers}")
+
+
+def _check_ranges(out: Mapping[str, Any], where: Callable[[str], str]) -> None:
+    """Refuse values of the right type that cannot train (a batch of 0, a discount above 1, ...)."""
+    limits: dict[str, tuple[Callable[[float], bool], str]] = {
+        "batch_size": (lambda v: v >= 1, "an int >= 1"),
+        "buffer_size": (lambda v: v >= 1, "an int >= 1"),
+        "learning_starts": (lambda v: v >= 0, "an int >= 0"),
+        "gamma": (lambda v: 0 <= v <= 1, "a float in [0, 1]"),
+        "tau": (lambda v: 0 < v <= 1, "a float in (0, 1]"),
+        "huber_delta": (lambda v: v > 0, "a finite float > 0"),
+        "learning_rate": (lambda v: v > 0, "a finite float > 0"),
+        "gradient_steps": (lambda v: v >= 1 or v == -1, "an int >= 1, or -1 (as many as env steps)"),
+        "policy_delay": (lambda v: v >= 1, "an int >= 1"),
+        "target_policy_noise": (lambda v: v >= 0, "a finite float >= 0"),
+        "target_noise_clip": (lambda v: v >= 0, "a finite float >= 0"),
+    }
+    for key, (ok, allowed) in limits.items():
+        if key in out:
+            _in_range(out[key], ok, allowed, where(key))
+    train_freq = out.get("train_freq")
+    if train_freq is not None:
+        frequency = train_freq[0] if isinstance(train_freq, list) else train_freq
+        _in_range(frequency, lambda v: v >= 1, "a train frequency >= 1", where("train_freq"))
+        if isinstance(train_freq, list) and train_freq[1] not in ("step", "episode"):
+            raise ConfigError(f"{where('train_freq')}: the unit must be 'step' or 'episode', got {train_freq[1]!r}")
+    policy_kwargs = out.get("policy_kwargs")
+    if isinstance(policy_kwargs, dict) and "net_arch" in policy_kwargs:
+        _check_net_arch(policy_kwargs["net_arch"], f"{where('policy_kwargs')}: net_arch")
