@@ -8,6 +8,7 @@ from sb3_kreg.common.regularizer import (
     KnowledgeRegularizer,
     evaluate_kreg_coef,
     huber_loss,
+    kreg_coef_positive_somewhere,
     make_kreg_coef_schedule,
 )
 
@@ -85,3 +86,31 @@ def test_schedule_is_evaluated_and_checked():
     with pytest.raises(ValueError, match="-1"):
         make_kreg_coef_schedule(lambda _: -1.0)
     assert make_kreg_coef_schedule(np.float32(0.1))(0.3) == pytest.approx(0.1)
+
+
+def test_positive_somewhere_is_exact_for_the_supported_schedules():
+    """Constant and linear schedules (ours, SB3's, in SB3's FloatSchedule) against a dense grid of progress."""
+    from stable_baselines3.common.utils import ConstantSchedule, FloatSchedule, LinearSchedule
+
+    from sb3_kreg.config import LinearSchedule as Lin
+
+    grid = np.linspace(0.0, 1.0, 1001)
+    schedules = [make_kreg_coef_schedule(value) for value in (0.0, 0.1)] + [Lin(0.0), Lin(0.3)]
+    schedules += [ConstantSchedule(value) for value in (0.0, 0.2)]
+    schedules += [
+        LinearSchedule(start, end, fraction)
+        for start in (0.0, 0.5)
+        for end in (0.0, 0.4)
+        for fraction in (0.05, 0.3, 1.0, 1.5)
+    ]
+    schedules += [FloatSchedule(schedule) for schedule in list(schedules)]
+    for schedule in schedules:
+        assert kreg_coef_positive_somewhere(schedule) == any(schedule(p) > 0 for p in grid), schedule
+
+
+def test_positive_somewhere_sees_other_callables_at_its_points_only():
+    def bump(progress: float) -> float:  # positive only around progress_remaining 0.6
+        return max(0.0, 0.05 - abs(progress - 0.6))
+
+    assert bump(0.6) > 0 and not kreg_coef_positive_somewhere(bump)
+    assert kreg_coef_positive_somewhere(lambda progress: 0.1 * (progress == 0.5))

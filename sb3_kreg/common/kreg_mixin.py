@@ -31,7 +31,7 @@ from sb3_kreg.common.regularizer import (
     KnowledgeRegularizer,
     KRegCoef,
     action_penalty,
-    evaluate_kreg_coef,
+    kreg_coef_positive_somewhere,
     make_kreg_coef_schedule,
 )
 
@@ -151,7 +151,7 @@ class KRegMixin(OffPolicyAlgorithm):
             self.kreg is None
             and self.action_prior is None
             and self.prior_info is None
-            and any(evaluate_kreg_coef(self.kreg_coef_schedule, p) > 0 for p in (1.0, 0.75, 0.5, 0.25, 0.0))
+            and kreg_coef_positive_somewhere(self.kreg_coef_schedule)
         ):
             raise ValueError(
                 f"kreg_coef={self.kreg_coef!r} needs a prior: pass prior=... or kreg_coef=0 to train without one"

@@ -69,6 +69,28 @@ def evaluate_kreg_coef(schedule: Callable[[float], float], progress_remaining: f
     )
 
 
+#: Where :func:`kreg_coef_positive_somewhere` evaluates a schedule: ``progress_remaining`` from 1 to 0.
+KREG_COEF_CHECK_POINTS = (1.0, 0.75, 0.5, 0.25, 0.0)
+
+
+def kreg_coef_positive_somewhere(schedule: Callable[[float], float]) -> bool:
+    """
+    Whether a λ schedule is > 0 at some point of training, from its values (each checked) at
+    :data:`KREG_COEF_CHECK_POINTS`, the ends of training included.
+
+    Exact for the schedules this package builds or reads: a constant (:class:`ConstantCoef`, SB3's
+    ``ConstantSchedule``), ``"lin_<value>"`` (:class:`sb3_kreg.config.LinearSchedule`: from the value to 0) and
+    SB3's ``LinearSchedule`` (what ``sb3_kreg.zoo`` makes of rl-zoo3's ``lin_`` strings), also inside SB3's
+    ``FloatSchedule``. Each is linear from ``progress_remaining`` 1 to a breakpoint and constant after it, so
+    its largest value over training is at 1 or at 0, and both are evaluated. Any other callable is seen at
+    these points only: one that is positive only between them counts as zero here.
+
+    :param schedule: the schedule
+    :return: whether λ > 0 at one of the points
+    """
+    return any(evaluate_kreg_coef(schedule, progress) > 0 for progress in KREG_COEF_CHECK_POINTS)
+
+
 class ConstantCoef:
     """A constant λ that pickles without cloudpickle-ing a lambda."""
 
