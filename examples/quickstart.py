@@ -20,8 +20,8 @@ from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_kreg import KRegDDPG
 from sb3_kreg.callbacks import ScoreCallback
+from sb3_kreg.figures import pyplot
 from sb3_kreg.metrics import read_score_csv
-from sb3_kreg.plotting import _pyplot
 
 ENV = "sb3_kreg/BipedalWalkerHalfMass-v0"
 
@@ -55,7 +55,7 @@ def main() -> None:
     model.save(out / "model.zip")
 
     curves = read_score_csv(out / "scores.csv")
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.5))
     x = np.arange(1, len(curves.mean) + 1)
     ax.fill_between(x, curves.min, curves.max, alpha=0.25, label="min-max over 10 episodes")

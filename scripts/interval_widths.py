@@ -13,7 +13,8 @@ import argparse
 from pathlib import Path
 
 from sb3_kreg.metrics import bootstrap_diff_ci, welch_test
-from sb3_kreg.plotting import DELTA_METRICS, _common_metrics, load_results
+from sb3_kreg.report import DELTA_METRICS, common_metrics
+from sb3_kreg.results import load_results
 
 
 def interval_widths(roots: list[Path]) -> str:
@@ -26,7 +27,7 @@ def interval_widths(roots: list[Path]) -> str:
         results = load_results(root, finished_only=True)
         reference = next((arm for arm in results.arms if arm.name == results.reference), None)
         for arm in results.arms:
-            both = _common_metrics(arm, reference, results.threshold, results.initial_skip)
+            both = common_metrics(arm, reference, results.threshold, results.initial_skip)
             if both is None or min(both[0].n_runs, both[1].n_runs) < 2:
                 continue
             for metric in DELTA_METRICS:

@@ -6,14 +6,14 @@ from pathlib import Path
 
 import numpy as np
 
+from sb3_kreg.figures import pyplot
 from sb3_kreg.metrics import read_score_csv
-from sb3_kreg.plotting import _pyplot
 
 ROOT = Path(__file__).resolve().parent.parent / "results" / "probe"
 
 
 def main() -> None:
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for csv_path in sorted(ROOT.glob("*/scores.csv")):
         curves = read_score_csv(csv_path)

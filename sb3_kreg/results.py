@@ -1,0 +1,262 @@
+"""Reading results: every arm's score curves from a sweep folder (or a single run folder), and Fig. 4's
+``robustness.csv``.
+
+- :func:`load_results`: a sweep folder as :class:`SweepResults` (``<arm>/seed-<k>/scores.csv``, with each
+  run's value estimates from ``training.csv`` and its epochs before learning starts from ``config.yml``).
+- :func:`read_robustness_csv` and :func:`group_robustness`: Fig. 4's scores by policy, and by arm.
+
+:mod:`sb3_kreg.figures` draws these results, :mod:`sb3_kreg.report` writes them up.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from sb3_kreg.metrics import ScoreCurves, TransferMetrics, read_score_csv, transfer_metrics
+from sb3_kreg.training_log import TRAINING_LOG
+
+__all__ = [
+    "ArmResults",
+    "SweepResults",
+    "group_robustness",
+    "load_results",
+    "read_robustness_csv",
+    "robustness_arm",
+]
+
+
+@dataclass
+class ArmResults:
+    """The runs of one arm.
+
+    :param name: the arm's name (its folder).
+    :param label: its display name.
+    :param runs: score curves by run name (``seed-<k>``), runs with at least one epoch.
+    :param finished: names of the finished runs.
+    :param paper: what the paper reports for the arm (the experiment file's ``paper`` mapping, recorded in
+        ``sweep.yml``; empty when the paper has no such arm).
+    :param value_estimates: by run, the critic's value estimate per epoch (``q_estimate`` of the run's
+        ``training.csv``, NaN where an epoch logged none), for the runs that have one.
+    :param pre_learning_epochs: by run, the epochs before learning starts (``learning_starts // epoch_steps``
+        of the run's ``config.yml``), for the runs that have one.
+    """
+
+    name: str
+    label: str
+    runs: dict[str, ScoreCurves] = field(default_factory=dict)
+    finished: list[str] = field(default_factory=list)
+    paper: dict[str, Any] = field(default_factory=dict)
+    value_estimates: dict[str, np.ndarray] = field(default_factory=dict)
+    pre_learning_epochs: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def n_epochs(self) -> int:
+        """Epochs common to all runs (the shortest run)."""
+        return min((curves.n_epochs for curves in self.runs.values()), default=0)
+
+    def truncated(self, n_epochs: int | None = None) -> list[ScoreCurves]:
+        """The runs cut to ``n_epochs`` (default :attr:`n_epochs`), for aggregation."""
+        n = self.n_epochs if n_epochs is None else min(n_epochs, self.n_epochs)
+        return [ScoreCurves(c.mean[:n], c.min[:n], c.max[:n]) for c in self.runs.values()]
+
+    def metrics(self, threshold: float, n_epochs: int | None = None, initial_skip: int = 0) -> TransferMetrics | None:
+        """The arm's transfer metrics, ``None`` without epochs.
+
+        :param threshold: the time-to-threshold threshold.
+        :param n_epochs: cut the runs to this many epochs (default: all the epochs every run has).
+        :param initial_skip: epochs before learning starts, left out of the initial performance (fewer when
+            the runs have no more epochs than that).
+        """
+        n = self.n_epochs if n_epochs is None else min(n_epochs, self.n_epochs)
+        return transfer_metrics(self.truncated(n), threshold, initial_skip=min(initial_skip, n - 1)) if n else None
+
+
+@dataclass
+class SweepResults:
+    """What a sweep folder holds.
+
+    :param root: the folder.
+    :param title: experiment name and preset.
+    :param threshold: the time-to-threshold threshold.
+    :param reference: the reference arm, if any.
+    :param arms: the arms, in the experiment's order.
+    :param epoch_steps: training steps per epoch.
+    :param robustness_csv: ``robustness.csv``, if present.
+    """
+
+    root: Path
+    title: str
+    threshold: float
+    reference: str | None
+    arms: list[ArmResults]
+    epoch_steps: int | None = None
+    robustness_csv: Path | None = None
+
+    @property
+    def initial_skip(self) -> int:
+        """The epochs the initial performance leaves out, the same for every arm so that all compare the same
+        epochs: the most epochs before learning starts of any run (0 without ``config.yml`` files)."""
+        return max((n for arm in self.arms for n in arm.pre_learning_epochs.values()), default=0)
+
+
+def _read_value_estimates(run_dir: Path) -> np.ndarray | None:
+    """The ``q_estimate`` column of a run's ``training.csv`` (NaN for empty cells), ``None`` without the file."""
+    path = run_dir / TRAINING_LOG
+    if not path.is_file():
+        return None
+    with open(path, newline="") as file:
+        return np.array([float(row["q_estimate"] or "nan") for row in csv.DictReader(file)], dtype=np.float64)
+
+
+def _pre_learning_epochs(run_dir: Path) -> int | None:
+    """The epochs of a run before learning starts, from its ``config.yml`` (``None`` without one)."""
+    path = run_dir / "config.yml"
+    if not path.is_file():
+        return None
+    hyperparams = (yaml.safe_load(path.read_text()) or {}).get("hyperparams") or {}
+    starts, epoch_steps = hyperparams.get("learning_starts"), hyperparams.get("epoch_steps")
+    if not isinstance(starts, int) or not isinstance(epoch_steps, int) or epoch_steps < 1:
+        return None
+    # SB3 trains once more than learning_starts steps are collected: an epoch ending at or before that
+    # step scores the untrained policy.
+    return max(0, starts) // epoch_steps
+
+
+def _read_scores(run_dir: Path) -> ScoreCurves | None:
+    """A run's score curves from its ``scores.csv`` (``None`` without the file or without an epoch)."""
+    path = run_dir / "scores.csv"
+    if not path.is_file():
+        return None
+    try:
+        return read_score_csv(path)
+    except ValueError:
+        return None  # no epoch yet
+
+
+def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
+    """Read a sweep folder (with its ``sweep.yml``), a folder of ``<arm>/seed-<k>`` runs, or one run folder.
+
+    :param root: the folder.
+    :param finished_only: leave out runs that are not finished (by default they count, cut to the epochs
+        every run of their arm has).
+    :raises FileNotFoundError: when it holds no runs.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{str(root)!r} is not a folder")
+    record: dict[str, Any] = {}
+    if (root / "sweep.yml").is_file():
+        record = yaml.safe_load((root / "sweep.yml").read_text()) or {}
+    arms: list[ArmResults] = []
+    if (root / "scores.csv").is_file():  # a single run folder
+        arm = ArmResults(root.name, f"{root.parent.name}/{root.name}")
+        curves = _read_scores(root) if not finished_only or (root / "done").is_file() else None
+        if curves is not None:
+            arm.runs[root.name] = curves
+            skip = _pre_learning_epochs(root)
+            if skip is not None:
+                arm.pre_learning_epochs[root.name] = skip
+        if (root / "done").is_file():
+            arm.finished.append(root.name)
+        arms.append(arm)
+    else:
+        names = list(record.get("arms") or {}) or sorted(
+            p.name for p in root.iterdir() if p.is_dir() and any(p.glob("seed-*/scores.csv"))
+        )
+        for name in names:
+            entry = (record.get("arms") or {}).get(name) or {}
+            arm = ArmResults(name, str(entry.get("label", name)), paper=dict(entry.get("paper") or {}))
+            for run_dir in sorted((root / name).glob("seed-*"), key=lambda p: int(p.name.split("-")[-1])):
+                if finished_only and not (run_dir / "done").is_file():
+                    continue
+                curves = _read_scores(run_dir)
+                if curves is not None:
+                    arm.runs[run_dir.name] = curves
+                    estimates = _read_value_estimates(run_dir)
+                    if estimates is not None:
+                        arm.value_estimates[run_dir.name] = estimates
+                    skip = _pre_learning_epochs(run_dir)
+                    if skip is not None:
+                        arm.pre_learning_epochs[run_dir.name] = skip
+                if (run_dir / "done").is_file():
+                    arm.finished.append(run_dir.name)
+            arms.append(arm)
+    robustness = root / "robustness.csv"
+    if not any(arm.runs for arm in arms) and not robustness.is_file():  # a robustness.csv alone is a result too
+        if finished_only:
+            raise FileNotFoundError(
+                f"{str(root)!r} holds no finished run yet (leave out --finished to see partial runs)"
+            )
+        raise FileNotFoundError(
+            f"{str(root)!r} holds no scored runs (no <arm>/seed-<k>/scores.csv with an epoch) and no robustness.csv"
+        )
+    if not any(arm.runs for arm in arms):
+        arms = []
+    title = str(record.get("experiment", arms[0].label if len(arms) == 1 else root.name))
+    if record.get("preset"):
+        title += f" ({record['preset']} preset)"
+    return SweepResults(
+        root=root,
+        title=title,
+        threshold=float(record.get("threshold", 0.9)),
+        reference=record.get("reference"),
+        arms=arms,
+        epoch_steps=record.get("epoch_steps"),
+        robustness_csv=robustness if robustness.is_file() else None,
+    )
+
+
+def read_robustness_csv(path: str | Path) -> dict[str, list[tuple[float, float, float, float]]]:
+    """Robustness rows by label: ``(mass_scale, score_mean, score_min, score_max)``, sorted by mass.
+
+    :param path: a ``robustness.csv``.
+    """
+    series: dict[str, list[tuple[float, float, float, float]]] = {}
+    with open(path, newline="") as file:
+        for row in csv.DictReader(file):
+            series.setdefault(row["label"], []).append(
+                (float(row["mass_scale"]), float(row["score_mean"]), float(row["score_min"]), float(row["score_max"]))
+            )
+    return {label: sorted(points) for label, points in series.items()}
+
+
+def group_robustness(
+    series: dict[str, list[tuple[float, float, float, float]]],
+) -> dict[str, list[tuple[float, float, float, float, int]]]:
+    """Group robustness series of several runs of one arm (labels ``"<arm> (seed-<k>)"``) by arm.
+
+    :param series: from :func:`read_robustness_csv`.
+    :return: per group ``(mass_scale, mean, low, high, n_policies)`` by mass: for one policy its mean score
+        and its episodes' minimum and maximum; for several the mean of their mean scores and the lowest and
+        highest of those means.
+    """
+    groups: dict[str, list[str]] = {}
+    for label in series:
+        groups.setdefault(robustness_arm(label), []).append(label)
+    grouped: dict[str, list[tuple[float, float, float, float, int]]] = {}
+    for group, labels in groups.items():
+        if len(labels) == 1:  # one policy: keep its own label (which run was picked)
+            grouped[labels[0]] = [(*point, 1) for point in series[labels[0]]]
+            continue
+        masses = sorted({point[0] for label in labels for point in series[label]})
+        points = []
+        for mass in masses:
+            means = [point[1] for label in labels for point in series[label] if point[0] == mass]
+            points.append((mass, float(np.mean(means)), min(means), max(means), len(means)))
+        grouped[group] = points
+    return grouped
+
+
+def robustness_arm(label: str) -> str:
+    """The arm of a robustness label ``"<arm> (seed-<k>)"`` (the label itself otherwise).
+
+    :param label: a label of ``robustness.csv``.
+    """
+    return re.sub(r" \(seed-\d+\)$", "", label)
