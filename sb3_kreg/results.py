@@ -23,6 +23,8 @@ from sb3_kreg.metrics import ScoreCurves, TransferMetrics, read_score_csv, trans
 from sb3_kreg.training_log import TRAINING_LOG
 
 __all__ = [
+    "ROBUSTNESS_CSV",
+    "SWEEP_FILE",
     "ArmResults",
     "SweepResults",
     "group_robustness",
@@ -30,6 +32,11 @@ __all__ = [
     "read_robustness_csv",
     "robustness_arm",
 ]
+
+#: A sweep folder's record of its experiment, preset, arms and settings (written by :mod:`sb3_kreg.sweep`).
+SWEEP_FILE = "sweep.yml"
+#: A sweep folder's Fig. 4 scores (written by :mod:`sb3_kreg.robustness`).
+ROBUSTNESS_CSV = "robustness.csv"
 
 
 @dataclass
@@ -152,8 +159,8 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
     if not root.is_dir():
         raise FileNotFoundError(f"{str(root)!r} is not a folder")
     record: dict[str, Any] = {}
-    if (root / "sweep.yml").is_file():
-        record = yaml.safe_load((root / "sweep.yml").read_text()) or {}
+    if (root / SWEEP_FILE).is_file():
+        record = yaml.safe_load((root / SWEEP_FILE).read_text()) or {}
     arms: list[ArmResults] = []
     if (root / "scores.csv").is_file():  # a single run folder
         arm = ArmResults(root.name, f"{root.parent.name}/{root.name}")
@@ -188,7 +195,7 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
                 if (run_dir / "done").is_file():
                     arm.finished.append(run_dir.name)
             arms.append(arm)
-    robustness = root / "robustness.csv"
+    robustness = root / ROBUSTNESS_CSV
     if not any(arm.runs for arm in arms) and not robustness.is_file():  # a robustness.csv alone is a result too
         if finished_only:
             raise FileNotFoundError(

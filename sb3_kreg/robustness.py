@@ -1,0 +1,216 @@
+"""Fig. 4, robustness: policies scored across mass scales, every one on the same episodes at every scale.
+
+- :func:`robustness_rows`: score models across mass scales (:func:`sb3_kreg.evaluation.robustness_curve`),
+  in this process or one process per model.
+- :func:`sweep_robustness`: for a sweep folder, pick the policies of its ``robustness`` arms and write
+  ``<root>/robustness.csv`` (:func:`write_robustness_csv`).
+
+:func:`sb3_kreg.figures.plot_robustness` draws the CSV and :func:`sb3_kreg.report.robustness_markdown`
+tabulates it.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from sb3_kreg.common.atomic import atomic_write_text
+from sb3_kreg.config import ConfigError
+from sb3_kreg.results import ROBUSTNESS_CSV, SWEEP_FILE
+from sb3_kreg.runner import FINAL_MODEL, SCORES, is_finished, read_run_config
+from sb3_kreg.safe_yaml import YamlError, load_yaml_file
+
+__all__ = ["robustness_rows", "sweep_robustness", "write_robustness_csv"]
+
+Echo = Callable[[str], None]
+
+
+def _asymptotic_of(run_dir: Path, rule: str) -> float:
+    from sb3_kreg.metrics import asymptotic_performance, read_score_csv
+
+    curves = read_score_csv(run_dir / SCORES)
+    return asymptotic_performance(curves.min if rule == "min_asymptotic" else curves.mean)
+
+
+def write_robustness_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
+    """Write robustness rows (``label, model, mass_scale, score_mean, score_min, score_max``) atomically.
+
+    :param path: the CSV file.
+    :param rows: one mapping per (model, mass scale).
+    """
+    buffer = io.StringIO()
+    writer = csv.DictWriter(
+        buffer, ["label", "model", "mass_scale", "score_mean", "score_min", "score_max"], lineterminator="\n"
+    )
+    writer.writeheader()
+    for row in rows:
+        writer.writerow(row)
+    atomic_write_text(path, buffer.getvalue())
+
+
+def _robustness_points(
+    path: Path,
+    algo: str | None,
+    mass_scales: Sequence[float],
+    n_eval_episodes: int,
+    eval_seed: int,
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    score: str,
+    score_kwargs: dict[str, Any],
+) -> list[dict[str, Any]]:
+    """One model's robustness curve as CSV fields (a worker of :func:`robustness_rows`), with one torch thread
+    (:func:`~sb3_kreg.evaluation.one_torch_thread`, as sweeps train and evaluate)."""
+    from sb3_kreg import evaluation
+    from sb3_kreg.runner import load_model
+
+    with evaluation.one_torch_thread():
+        points = evaluation.robustness_curve(
+            load_model(path, algo),
+            mass_scales,
+            n_episodes=n_eval_episodes,
+            seed=eval_seed,
+            env_id=env_id,
+            env_kwargs=env_kwargs,
+            score_fn=score,
+            score_kwargs=score_kwargs,
+        )
+    return [point._asdict() for point in points]
+
+
+def robustness_rows(
+    models: Sequence[tuple[str, Path]],
+    mass_scales: Sequence[float],
+    n_eval_episodes: int,
+    eval_seed: int,
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    score: str,
+    score_kwargs: dict[str, Any],
+    algo: str | None = None,
+    echo: Echo | None = None,
+    jobs: int = 1,
+) -> list[dict[str, Any]]:
+    """Score models across mass scales (:func:`sb3_kreg.evaluation.robustness_curve`), every model on the
+    same episodes (seeds) at every scale.
+
+    :param models: ``(label, model zip)`` pairs.
+    :param mass_scales: the scales.
+    :param n_eval_episodes: episodes per scale.
+    :param eval_seed: seed of the first episode.
+    :param env_id: an env id with a ``mass_scale`` kwarg.
+    :param env_kwargs: its other kwargs.
+    :param score: the score's name.
+    :param score_kwargs: the score's kwargs.
+    :param algo: the models' algorithm (default: detected per model).
+    :param echo: where progress lines go.
+    :param jobs: models scored at once, each in its own process (1: in this process). Every model is scored
+        with one torch thread, so the rows are the same, in the same order, whatever the number.
+    :return: the CSV rows, model by model in the order given.
+    """
+    if jobs < 1:
+        raise ConfigError(f"jobs: expected an integer >= 1, got {jobs}")
+    labels = [label for label, _ in models]
+    repeated = sorted({label for label in labels if labels.count(label) > 1})
+    if repeated:  # the CSV groups rows by label: two models under one label would be merged into one policy
+        clashes = "; ".join(
+            f"{label!r}: " + ", ".join(str(p) for name, p in models if name == label) for label in repeated
+        )
+        raise ConfigError(f"robustness: every model needs its own label; repeated: {clashes}")
+    settings = (mass_scales, n_eval_episodes, eval_seed, env_id, env_kwargs, score, score_kwargs)
+    results: dict[int, list[dict[str, Any]]] = {}
+
+    def done(index: int, points: list[dict[str, Any]]) -> None:
+        results[index] = points
+        if echo is not None:
+            summary = ", ".join(f"{p['mass_scale']:g}: {p['score_mean']:.2f}" for p in points)
+            echo(f"[robustness] {models[index][0]}: {summary}")
+
+    if jobs == 1 or len(models) == 1:
+        for index, (_, path) in enumerate(models):
+            done(index, _robustness_points(path, algo, *settings))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        context = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked torch thread pools
+        with ProcessPoolExecutor(max_workers=min(jobs, len(models)), mp_context=context) as pool:
+            futures = {
+                pool.submit(_robustness_points, path, algo, *settings): index for index, (_, path) in enumerate(models)
+            }
+            for future in as_completed(futures):
+                index = futures[future]
+                try:
+                    points = future.result()
+                except Exception as error:  # stop at once: the queued models are cancelled, nothing is written
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    label, path = models[index]
+                    kind = ConfigError if isinstance(error, ConfigError) else RuntimeError
+                    raise kind(f"robustness of {label!r} ({path}) failed: {error}") from error
+                done(index, points)
+    return [
+        {"label": label, "model": str(path), **point}
+        for index, (label, path) in enumerate(models)
+        for point in results[index]
+    ]
+
+
+def sweep_robustness(root: Path, echo: Echo | None = print, jobs: int = 1) -> Path | None:
+    """Fig. 4 for a sweep: pick the best finished run of each robustness arm (``select: asymptotic`` or
+    ``min_asymptotic``, as the paper hand-picks one good policy), or every finished run (``select: all``),
+    and score its final model across mass scales; writes ``<root>/robustness.csv``.
+
+    :param root: the sweep folder (with a ``robustness`` section in its ``sweep.yml``).
+    :param echo: where progress lines go.
+    :param jobs: models scored at once (see :func:`robustness_rows`).
+    :return: the CSV, or ``None`` when the sweep has no robustness section or no finished run.
+    """
+    try:
+        record = load_yaml_file(root / SWEEP_FILE) or {}
+    except YamlError as error:
+        raise ConfigError(str(error)) from None
+    settings = record.get("robustness") if isinstance(record, dict) else None
+    if not settings:
+        return None
+    rule = settings.get("select", "asymptotic")
+    chosen = []
+    for arm in settings["arms"]:
+        finished = [path for path in sorted((root / arm).glob("seed-*")) if is_finished(path)]
+        if not finished:
+            if echo is not None:
+                echo(f"[robustness] arm {arm!r} has no finished run yet: skipped")
+            continue
+        label = (record.get("arms") or {}).get(arm, {}).get("label", arm)
+        if rule == "all":  # every finished run: the curve of the arm, not of one hand-picked policy
+            chosen += [(f"{label} ({path.name})", path / FINAL_MODEL) for path in finished]
+            continue
+        best = max(finished, key=lambda path: _asymptotic_of(path, rule))
+        chosen.append((f"{label} ({best.name})", best / FINAL_MODEL))
+    if not chosen:
+        return None
+    first = read_run_config(chosen[0][1])
+    if first is None:
+        raise ConfigError(f"{chosen[0][1].parent} has no readable config.yml")
+    hp = first["hyperparams"]
+    env_kwargs = dict(settings.get("env_kwargs", hp.get("env_kwargs", {})))
+    env_kwargs.pop("mass_scale", None)
+    rows = robustness_rows(
+        chosen,
+        settings.get("mass_scales", [round(0.5 + 0.1 * i, 2) for i in range(11)]),
+        settings.get("n_eval_episodes", 10),
+        settings.get("eval_seed", hp.get("eval_seed", 1_000_000)),
+        settings.get("env", first["env"]),
+        env_kwargs,
+        hp.get("score", "bipedal"),
+        hp.get("score_kwargs", {}),
+        echo=echo,
+        jobs=jobs,
+    )
+    path = root / ROBUSTNESS_CSV
+    write_robustness_csv(path, rows)
+    if echo is not None:
+        echo(f"[robustness] wrote {path}")
+    return path
