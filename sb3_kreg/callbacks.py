@@ -17,8 +17,6 @@ Example:
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import os
 import warnings
@@ -29,14 +27,14 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_kreg.evaluation import evaluate_score, make_score
+from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, default_demonstrator, evaluate_score, make_score
+from sb3_kreg.run_folder import SCORES, read_scores, write_scores
 
 __all__ = ["DEFAULT_EPOCH_STEPS", "DEFAULT_EVAL_SEED", "DemonstrationCallback", "ScoreCallback", "training_env_spec"]
 
 #: Training steps per epoch unless told otherwise; see :class:`ScoreCallback`.
 DEFAULT_EPOCH_STEPS = 10_000
-#: Seed of the first evaluation episode; far from the small seeds training runs use.
-DEFAULT_EVAL_SEED = 1_000_000
+# DEFAULT_EVAL_SEED, the seed of the first evaluation episode, is sb3_kreg.evaluation's (re-exported here).
 
 
 def _positive_int(name: str, value: Any) -> int:
@@ -121,7 +119,7 @@ class ScoreCallback(BaseCallback):
         score: str = "bipedal",
         score_kwargs: dict[str, Any] | None = None,
         run_dir: str | None = None,
-        csv_name: str = "scores.csv",
+        csv_name: str = SCORES,
         deterministic: bool = True,
         verbose: int = 0,
     ):
@@ -174,29 +172,16 @@ class ScoreCallback(BaseCallback):
         self.csv_path = Path(run_dir) / self.csv_name
         if self.verbose >= 1:
             print(f"ScoreCallback: scores to {self.csv_path}")
-        self._header, self._rows = self._read_csv(self.csv_path)
-        self.epoch = int(self._rows[-1][0]) if self._rows else 0
+        scores = read_scores(self.csv_path)
+        self._header = list(scores.header) or None
+        self._rows = [list(row) for row in scores.rows]
+        self.epoch = scores.last_epoch
         if self.eval_env_id is None:
             self.eval_env_id, training_kwargs = training_env_spec(self)
             if self.eval_env_kwargs is None:
                 self.eval_env_kwargs = training_kwargs
         if self._eval_env is None:
             self._eval_env = gym.make(self.eval_env_id, **(self.eval_env_kwargs or {}))
-
-    @staticmethod
-    def _read_csv(path: Path) -> tuple[list[str] | None, list[list[str]]]:
-        if not path.exists():
-            return None, []
-        rows = list(csv.reader(io.StringIO(path.read_text())))
-        if not rows:
-            return None, []
-        header, body = rows[0], rows[1:]
-        if not header or header[0] != "epoch":
-            raise ValueError(f"{path} is not a scores CSV: its header is {header!r}")
-        for row in body:
-            if len(row) != len(header):
-                raise ValueError(f"{path}: row {row!r} has {len(row)} fields, the header {len(header)}")
-        return header, body
 
     def _on_training_start(self) -> None:
         timesteps = self.model.num_timesteps
@@ -281,18 +266,9 @@ class ScoreCallback(BaseCallback):
                 f"{self.csv_path} has columns {self._header}, this score writes {columns}: use another run_dir"
             )
         self._rows.append([repr(v) if isinstance(v, float) else str(v) for v in values.values()])
-        buffer = io.StringIO()
-        writer = csv.writer(buffer, lineterminator="\n")
-        writer.writerow(self._header)
-        writer.writerows(self._rows)
-        # Write a full copy next to the file, then rename over it: a reader or a crash never sees half a row.
+        # The whole file is replaced atomically: a reader or a crash never sees half a row.
         self.csv_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp_path = self.csv_path.with_name(self.csv_path.name + ".tmp")
-        with open(tmp_path, "w", newline="") as file:
-            file.write(buffer.getvalue())
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(tmp_path, self.csv_path)
+        write_scores(self.csv_path, self._header, self._rows)
 
 
 class DemonstrationCallback(BaseCallback):
@@ -336,14 +312,12 @@ class DemonstrationCallback(BaseCallback):
         if self.n_steps == 0 or self.model.num_timesteps > 0 or (buffer is not None and buffer.size() > 0):
             return
         env_id, env_kwargs = training_env_spec(self)
-        name = self.demonstrator
+        name = self.demonstrator or default_demonstrator(env_id)
         if name is None:
-            if "BipedalWalker" not in env_id:
-                raise ValueError(
-                    f"DemonstrationCallback needs a demonstrator for {env_id!r} (the default 'bipedal_heuristic' "
-                    "only fits BipedalWalker envs)"
-                )
-            name = "bipedal_heuristic"
+            raise ValueError(
+                f"DemonstrationCallback needs a demonstrator for {env_id!r} (the default 'bipedal_heuristic' "
+                "only fits BipedalWalker envs)"
+            )
         factory = import_registered(name, DEMONSTRATORS, "demonstrator")
         controller = factory() if isinstance(factory, type) else factory
         seed = self.seed if self.seed is not None else (self.model.seed if self.model.seed is not None else 0)

@@ -12,8 +12,9 @@ Commands:
 - ``zoo``: an rl-zoo3 script (``train``, ``enjoy``, ``record_video``, ...) with our algorithms registered
   (see :mod:`sb3_kreg.zoo`).
 
-Exit status: 0 success, 1 a sweep with failed runs, 2 a bad command line or config (nothing written),
-3 training stopped on a non-finite value, 75 the run is busy in another process, 130 interrupted.
+Exit status (:mod:`sb3_kreg.exit_codes`): 0 success, 1 a sweep with failed runs, 2 a bad command line or
+config (nothing written), 3 training stopped on a non-finite value, 74 a file cannot be written or read, 75 the
+run is busy in another process, 130 interrupted.
 
 Option names are the config keys (``--kreg_coef``, ``--prior``, ``--mass_scale``, ``--n_timesteps``); the
 dashed spellings (``--kreg-coef``) work too.
@@ -42,19 +43,56 @@ from sb3_kreg.config import (
     parse_assignment,
     resolve_hyperparams_path,
 )
+from sb3_kreg.evaluation import (
+    DEFAULT_EVAL_SEED,
+    PRIOR_MASS_SCALES,
+    ROBUSTNESS_MASS_SCALES,
+    default_score,
+    mass_scaled_env,
+)
+from sb3_kreg.exit_codes import (
+    EXIT_BUSY,
+    EXIT_CONFIG,
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_IO,
+    EXIT_NON_FINITE,
+    EXIT_OK,
+    result_exit_code,
+)
 from sb3_kreg.registry import trust_modules
+from sb3_kreg.run_folder import (
+    BEST,
+    BEST_MODEL,
+    CONFIG,
+    FIGURES,
+    FINAL_MODEL,
+    REPORT,
+    ROBUSTNESS_CSV,
+    SCORES,
+    SWEEP_FILE,
+    TENSORBOARD,
+    RunBusyError,
+)
 
 if TYPE_CHECKING:
     from sb3_kreg.plotting import SweepResults
 
-__all__ = ["MAIN_JOB", "main"]
+__all__ = [
+    "EXIT_BUSY",
+    "EXIT_CONFIG",
+    "EXIT_FAILED",
+    "EXIT_INTERRUPTED",
+    "EXIT_IO",
+    "EXIT_NON_FINITE",
+    "EXIT_OK",
+    "MAIN_JOB",
+    "main",
+]
 
 #: ``sb3-kreg train`` with no arguments: experiment, arm, preset and seed of the paper's main transfer.
 MAIN_JOB = {"experiment": "fig2", "arm": "kreg-0.1", "preset": "cpu", "seed": 0}
 DEFAULT_ROOT = Path("runs")
-EXIT_CONFIG = 2
-#: The exit status when a file cannot be written or read (disk full, read-only folder): ``EX_IOERR``.
-EXIT_IO = 74
 
 
 def _os_error(error: OSError) -> str:
@@ -177,7 +215,7 @@ def _build_parser() -> argparse.ArgumentParser:
         *_flag("mass_scales"),
         nargs="+",
         type=float,
-        default=[round(0.5 + 0.1 * i, 2) for i in range(11)],
+        default=list(ROBUSTNESS_MASS_SCALES),
         help="mass scales (default 0.5, 0.6, ..., 1.5)",
     )
     robustness.add_argument("--output", default="robustness", help="folder of robustness.csv/.png/.md")
@@ -193,7 +231,11 @@ def _build_parser() -> argparse.ArgumentParser:
     export.add_argument("--output", default=".", help="folder to write into (ship: sb3_kreg/priors)")
     _add_eval_args(export)
     export.add_argument(
-        *_flag("mass_scales"), nargs="+", type=float, default=[1.0, 0.5], help="masses to score it on (1.0 0.5)"
+        *_flag("mass_scales"),
+        nargs="+",
+        type=float,
+        default=list(PRIOR_MASS_SCALES),
+        help="masses to score it on (1.0 0.5)",
     )
     export.add_argument(*_flag("train_command"), help="the command that trained it, for the record")
     export.add_argument(
@@ -265,7 +307,9 @@ def _build_parser() -> argparse.ArgumentParser:
     clone.add_argument("--epochs", type=int, default=30, help="fit epochs (default 30)")
     clone.add_argument(*_flag("batch_size"), type=int, default=256, help="fit minibatch size (default 256)")
     clone.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    clone.add_argument(*_flag("mass_scales"), nargs="+", type=float, default=[1.0, 0.5], help="masses to score on")
+    clone.add_argument(
+        *_flag("mass_scales"), nargs="+", type=float, default=list(PRIOR_MASS_SCALES), help="masses to score on"
+    )
     clone.add_argument(*_flag("n_eval_episodes"), type=int, default=10, help="episodes per mass (default 10)")
     clone.add_argument("--score", default="bipedal", help="score name (default bipedal)")
     clone.add_argument(*_flag("score_kwargs"), nargs="+", metavar="KEY=VALUE", help="score kwargs")
@@ -365,7 +409,7 @@ def _from_experiment(
 
 def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]:
     """The spec and run folder of ``train``; the third value names the main job when it is the default."""
-    from sb3_kreg.runner import run_started
+    from sb3_kreg.run_folder import run_started
 
     overrides = _overrides(args)
     cli = ("command line", overrides)
@@ -396,8 +440,8 @@ def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]
         spec = make_spec(algo, args.env, seed, [(f"{file} ({args.env})", entry), cli], {"hyperparams_file": str(file)})
         if run_dir is None:
             run_dir = root / args.env.replace("/", "_") / f"{algo}-{_short_hash(spec)}" / f"seed-{seed}"
-    elif run_dir is not None and (run_dir / "config.yml").is_file():
-        config = run_dir / "config.yml"
+    elif run_dir is not None and (run_dir / CONFIG).is_file():
+        config = run_dir / CONFIG
         try:
             stored = RunSpec.from_file(config)
         except ConfigError as error:
@@ -431,76 +475,53 @@ def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]
 
 
 def _train(args: argparse.Namespace) -> int:
-    from sb3_kreg.runner import EXIT_BUSY, RunBusyError, RunLock, check_run_folder, is_finished
+    import torch as th
+
+    from sb3_kreg.runner import train_folder
 
     if args.threads < 1:
         raise ConfigError(f"--threads: expected an int >= 1, got {args.threads}")
     spec, run_dir, main_job = _resolve_train(args)
-    check_run_folder(run_dir)
-    # The lock comes before the checkpoints are read: a run another process is resuming is busy, not damaged.
-    lock = RunLock(run_dir)
+    th.set_num_threads(args.threads)
+    echo = None if args.quiet else (lambda line: print(line, flush=True))
     try:
-        if run_dir.is_dir() and not is_finished(run_dir):  # a finished run never changes: nothing to lock
-            if args.dry_run:
-                if lock.held_elsewhere():
-                    raise RunBusyError(f"run {str(run_dir)!r} is being trained by another process")
-            else:
-                lock.acquire()
-        return _train_locked(args, spec, run_dir, main_job, lock)
+        result = train_folder(
+            run_dir,
+            spec,
+            name=args.name or str(run_dir),
+            echo=echo,
+            resume=args.resume,
+            dry_run=args.dry_run,
+            title=main_job,
+        )
     except RunBusyError as error:
         print(f"sb3-kreg train: error: {error}", file=sys.stderr)
         return EXIT_BUSY
-    finally:
-        lock.release()
-
-
-def _train_locked(args: argparse.Namespace, spec: RunSpec, run_dir: Path, main_job: str | None, lock: Any) -> int:
-    import torch as th
-
-    from sb3_kreg.runner import check_same_spec, is_finished, latest_checkpoint, prepare_run, train_run
-
-    check_same_spec(spec, run_dir, replace_plan=True)
-    if args.resume and latest_checkpoint(run_dir) is None:
-        raise ConfigError(f"--resume: run folder {str(run_dir)!r} has no checkpoint to resume from")
-    if is_finished(run_dir):
-        if args.dry_run:
-            print(spec.to_yaml(), end="")
-        print(f"{run_dir} is already finished (it has a 'done' marker); nothing to do")
-        return 0
-    th.set_num_threads(args.threads)
-    prepared = prepare_run(spec, run_dir, replace_plan=True)
     if args.dry_run:
-        prepared.env.close()
         print(spec.to_yaml(), end="")
-        state = f"resumes after epoch {prepared.checkpoint.epoch}" if prepared.checkpoint else "starts afresh"
-        print(f"# valid; would train into {run_dir} ({state}); nothing written")
-        return 0
-    echo = None if args.quiet else (lambda line: print(line, flush=True))
-    name = args.name or str(run_dir)
-    if echo is not None:
-        what = f"{spec.algo} on {spec.env}, seed {spec.seed}, {spec.hyperparams['n_timesteps']} steps"
-        echo(f"[{name}] {main_job + ': ' if main_job else ''}{what} -> {run_dir}")
-    result = train_run(prepared, name=name, echo=echo, lock=lock)
+    if result.status == "already_finished":
+        print(f"{run_dir} is already finished (it has a 'done' marker); nothing to do")
+        return EXIT_OK
+    if result.status == "valid":
+        print(f"# {result.message}")
+        return EXIT_OK
     if result.status in ("interrupted", "non_finite"):
         print(result.message, file=sys.stderr)
-        return result.exit_code
-    if result.status == "already_finished":
-        print(f"{run_dir} is already finished; nothing to do")
-        return 0
+        return result_exit_code(result.status)
     if not args.quiet:
         print(result.message)
-        print(f"  scores:      {run_dir / 'scores.csv'}")
-        print(f"  model:       {run_dir / 'final_model.zip'}")
-        print(f"  TensorBoard: tensorboard --logdir {run_dir / 'tb'}")
+        print(f"  scores:      {run_dir / SCORES}")
+        print(f"  model:       {run_dir / FINAL_MODEL}")
+        print(f"  TensorBoard: tensorboard --logdir {run_dir / TENSORBOARD}")
         print(f"  figure:      sb3-kreg plot {run_dir}")
-    return 0
+    return EXIT_OK
 
 
 # --- evaluate / robustness ------------------------------------------------------------------------------
 
 
 def _eval_settings(args: argparse.Namespace, model: Path) -> dict[str, Any]:
-    from sb3_kreg.runner import read_run_config
+    from sb3_kreg.models import read_run_config
 
     config = read_run_config(model)
     hp: dict[str, Any] = config["hyperparams"] if config is not None else {}
@@ -514,12 +535,12 @@ def _eval_settings(args: argparse.Namespace, model: Path) -> dict[str, Any]:
     if args.score and ":" in args.score:  # typed on the command line: the user names their own module
         trust_modules([args.score.partition(":")[0]])
     if score is None:
-        if "BipedalWalker" not in env:
+        score = default_score(env)
+        if score is None:
             raise ConfigError(f"--score is needed for {env!r} (e.g. normalized_return with --score_kwargs)")
-        score = "bipedal"
     score_kwargs = dict(hp.get("score_kwargs", {})) if args.score is None else {}
     score_kwargs.update(_assignments(args.score_kwargs, "--score_kwargs"))
-    eval_seed = args.eval_seed if args.eval_seed is not None else hp.get("eval_seed", 1_000_000)
+    eval_seed = args.eval_seed if args.eval_seed is not None else hp.get("eval_seed", DEFAULT_EVAL_SEED)
     if args.n_eval_episodes < 1:
         raise ConfigError(f"--n_eval_episodes: expected an int >= 1, got {args.n_eval_episodes}")
     from sb3_kreg.evaluation import make_score
@@ -542,7 +563,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
     from sb3_kreg.evaluation import evaluate_score, one_torch_thread
-    from sb3_kreg.runner import _make_env, load_model
+    from sb3_kreg.models import load_model
+    from sb3_kreg.runner import make_env
 
     model_path = Path(args.model)
     if not model_path.is_file():
@@ -551,7 +573,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.mass_scale is not None:
         settings["env_kwargs"]["mass_scale"] = args.mass_scale
     model = load_model(model_path, settings["algo"])
-    env: gym.Env = _make_env(settings["env"], settings["env_kwargs"], "--env")
+    env: gym.Env = make_env(settings["env"], settings["env_kwargs"], "--env")
     try:
         with one_torch_thread():  # as `train` evaluates by default, so best.json's scores reproduce
             result = evaluate_score(
@@ -582,9 +604,9 @@ def _model_label(path: Path) -> str:
     curve uses, so the runs of an arm are averaged; the arm's folder name outside a sweep), ``<run>/epoch-<k>``
     for a checkpoint, else the file's stem."""
     run_dir = path.resolve().parent
-    if path.name == "final_model.zip" and run_dir.name.startswith("seed-"):
+    if path.name == FINAL_MODEL and run_dir.name.startswith("seed-"):
         arm = run_dir.parent.name
-        sweep_file = run_dir.parent.parent / "sweep.yml"
+        sweep_file = run_dir.parent.parent / SWEEP_FILE
         if sweep_file.is_file():
             from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
@@ -637,11 +659,12 @@ def _robustness(args: argparse.Namespace) -> int:
     )
     output = Path(args.output)
     output.mkdir(parents=True, exist_ok=True)
-    write_robustness_csv(output / "robustness.csv", rows)
-    figure = plot_robustness(output / "robustness.csv", output / "robustness.png", "score by mass scale")
-    table = output / "robustness.md"
-    atomic_write_text(table, "\n".join(robustness_markdown(output / "robustness.csv")) + "\n")
-    print(f"wrote {output / 'robustness.csv'}, {figure} and {table}")
+    csv_path = output / ROBUSTNESS_CSV
+    write_robustness_csv(csv_path, rows)
+    figure = plot_robustness(csv_path, csv_path.with_suffix(".png"), "score by mass scale")
+    table = csv_path.with_suffix(".md")
+    atomic_write_text(table, "\n".join(robustness_markdown(csv_path)) + "\n")
+    print(f"wrote {csv_path}, {figure} and {table}")
     return 0
 
 
@@ -688,7 +711,8 @@ def _train_population(args: argparse.Namespace) -> int:
     import torch as th
 
     from sb3_kreg.population.trainer import train_population
-    from sb3_kreg.runner import EXIT_BUSY, RunBusyError, RunLock, prepare_run
+    from sb3_kreg.run_folder import RunLock
+    from sb3_kreg.runner import prepare_run
 
     if args.threads < 1:
         raise ConfigError(f"--threads: expected an int >= 1, got {args.threads}")
@@ -697,9 +721,9 @@ def _train_population(args: argparse.Namespace) -> int:
         raise ConfigError(f"--names: expected {len(run_dirs)} names, got {len(args.names)}")
     specs = []
     for run_dir in run_dirs:
-        if not (run_dir / "config.yml").is_file():
-            raise ConfigError(f"run folder {str(run_dir)!r} has no config.yml (plan it with sweep, or use train)")
-        specs.append(RunSpec.from_file(run_dir / "config.yml"))
+        if not (run_dir / CONFIG).is_file():
+            raise ConfigError(f"run folder {str(run_dir)!r} has no {CONFIG} (plan it with sweep, or use train)")
+        specs.append(RunSpec.from_file(run_dir / CONFIG))
     th.set_num_threads(args.threads)
     # The locks come before the checkpoints are read, as for `train`.
     locks = [RunLock(run_dir) for run_dir in run_dirs]
@@ -723,7 +747,7 @@ def _train_population(args: argparse.Namespace) -> int:
     for result in results:
         if result.status in ("interrupted", "non_finite"):
             print(result.message, file=sys.stderr)
-    return max(result.exit_code for result in results)
+    return max(result_exit_code(result.status) for result in results)
 
 
 def _load_results(args: argparse.Namespace) -> SweepResults:
@@ -745,7 +769,7 @@ def _plot(args: argparse.Namespace) -> int:
     from sb3_kreg.plotting import plot_robustness, plot_scores, plot_value_estimates
 
     results = _load_results(args)
-    output = Path(args.output) if args.output else results.root / "figures"
+    output = Path(args.output) if args.output else results.root / FIGURES
     written = [plot_scores(results, output / f"scores.{args.format}")] if results.arms else []
     if any(arm.value_estimates for arm in results.arms):
         written.append(plot_value_estimates(results, output / f"value_estimates.{args.format}"))
@@ -764,9 +788,9 @@ def _report(args: argparse.Namespace) -> int:
     from sb3_kreg.plotting import report_markdown
 
     results = _load_results(args)
-    figures = sorted((results.root / "figures").glob("*.png")) if (results.root / "figures").is_dir() else []
+    figures = sorted((results.root / FIGURES).glob("*.png")) if (results.root / FIGURES).is_dir() else []
     text = report_markdown(results, figures)
-    output = Path(args.output) if args.output else results.root / "report.md"
+    output = Path(args.output) if args.output else results.root / REPORT
     from sb3_kreg.common.atomic import atomic_write_text
 
     output.parent.mkdir(parents=True, exist_ok=True)
@@ -778,13 +802,13 @@ def _report(args: argparse.Namespace) -> int:
 
 def _export_prior(args: argparse.Namespace) -> int:
     from sb3_kreg.export import export_prior
-    from sb3_kreg.runner import BEST, load_model, read_run_config
+    from sb3_kreg.models import load_model, read_run_config
 
     model_path = Path(args.model)
     if not model_path.is_file():
         raise ConfigError(f"model {args.model!r} does not exist")
     settings = _eval_settings(args, model_path)
-    env_id = settings["env"] if "BipedalWalker" not in settings["env"] else "sb3_kreg/BipedalWalkerMass-v0"
+    env_id = mass_scaled_env(settings["env"])
     provenance: dict[str, object] = {"source_model": str(model_path)}
     if args.train_command:
         provenance["train_command"] = args.train_command
@@ -794,7 +818,7 @@ def _export_prior(args: argparse.Namespace) -> int:
     best = model_path.parent / BEST
     if args.selection:
         provenance["selection"] = {"rule": args.selection}
-    elif model_path.name == "best_model.zip" and best.is_file():
+    elif model_path.name == BEST_MODEL and best.is_file():
         provenance["selection"] = {
             "rule": "epoch with the highest score_mean (ties: score_min)",
             **json.loads(best.read_text()),
@@ -905,7 +929,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_IO
     except KeyboardInterrupt:
         print(f"sb3-kreg {args.command}: interrupted; run the same command again to resume", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":  # pragma: no cover

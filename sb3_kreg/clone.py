@@ -23,7 +23,7 @@ import torch as th
 from sb3_kreg.common.action_prior import PriorActor
 from sb3_kreg.common.prior import space_records
 from sb3_kreg.common.regularizer import tensor_hash
-from sb3_kreg.evaluation import evaluate_score, one_torch_thread
+from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, PRIOR_MASS_SCALES, evaluate_score, one_torch_thread
 from sb3_kreg.export import write_prior_files
 
 __all__ = ["CloneResult", "clone_prior", "collect_states"]
@@ -132,7 +132,7 @@ def clone_prior(
     learning_rate: float = 1e-3,
     seed: int = 0,
     env_kwargs: dict[str, Any] | None = None,
-    mass_scales: Sequence[float] = (1.0, 0.5),
+    mass_scales: Sequence[float] = PRIOR_MASS_SCALES,
     n_eval_episodes: int = 10,
     score: str = "bipedal",
     score_kwargs: dict[str, Any] | None = None,
@@ -209,7 +209,7 @@ def clone_prior(
                     _CloneController(network, space),
                     eval_env,
                     n_episodes=n_eval_episodes,
-                    seed=1_000_000,
+                    seed=DEFAULT_EVAL_SEED,
                     score_fn=score,
                     score_kwargs=score_kwargs,
                 ).summary()
@@ -243,7 +243,7 @@ def clone_prior(
         "evaluation": {
             "env": env_id,
             "n_episodes": n_eval_episodes,
-            "eval_seed": 1_000_000,
+            "eval_seed": DEFAULT_EVAL_SEED,
             "score": score,
             "torch_threads": 1,
         },

@@ -7,6 +7,9 @@
   ``"module:attribute"`` path, or a callable.
 - :func:`evaluate_score`: run episodes of a model, policy or controller on a plain Gymnasium env and score them.
 - :func:`robustness_curve`: the paper's Fig. 4, the score of one policy across walker mass scales.
+- Defaults: :data:`DEFAULT_EVAL_SEED`, :data:`ROBUSTNESS_MASS_SCALES`, :data:`PRIOR_MASS_SCALES`, and per env
+  family (:data:`ENV_DEFAULTS`) the score, the demonstrator and the mass-scaled env of an env id
+  (:func:`default_score`, :func:`default_demonstrator`, :func:`mass_scaled_env`).
 
 A score function is any callable ``score_fn(episode: EpisodeSummary) -> Mapping[str, float]`` whose result
 holds ``"score"`` (in [0, 1]) and, optionally, sub-scores under other keys.
@@ -33,15 +36,23 @@ from sb3_kreg.envs.bipedal import BIPEDAL_GOAL_X
 from sb3_kreg.registry import import_registered
 
 __all__ = [
+    "DEFAULT_EVAL_SEED",
+    "ENV_DEFAULTS",
+    "PRIOR_MASS_SCALES",
+    "ROBUSTNESS_MASS_SCALES",
     "SCORES",
     "BipedalScore",
+    "EnvDefaults",
     "EpisodeSummary",
     "EvaluationResult",
     "NormalizedReturnScore",
     "RobustnessPoint",
     "ScoreFn",
+    "default_demonstrator",
+    "default_score",
     "evaluate_score",
     "make_score",
+    "mass_scaled_env",
     "one_torch_thread",
     "robustness_curve",
 ]
@@ -190,6 +201,77 @@ def make_score(score: str | ScoreFn = "bipedal", score_kwargs: Mapping[str, Any]
     return target
 
 
+# --- defaults -----------------------------------------------------------------------------------------
+
+#: Seed of the first evaluation episode unless a config says otherwise; far from the small seeds training
+#: runs use. Episode ``i`` of an evaluation is seeded ``eval_seed + i``.
+DEFAULT_EVAL_SEED = 1_000_000
+#: The mass scales of the paper's Fig. 4: 0.5, 0.6, ..., 1.5.
+ROBUSTNESS_MASS_SCALES: tuple[float, ...] = tuple(round(0.5 + 0.1 * i, 2) for i in range(11))
+#: The mass scales a prior file is scored on: the walker's own mass and the paper's target, half of it.
+PRIOR_MASS_SCALES: tuple[float, ...] = (1.0, 0.5)
+
+
+@dataclass(frozen=True)
+class EnvDefaults:
+    """What a config of an env family gets when it leaves a setting out.
+
+    :param score: the score's name in :data:`SCORES`.
+    :param demonstrator: the demonstrator's name (see :data:`sb3_kreg.config.DEMONSTRATORS`); ``None``: none fits.
+    :param mass_env: an env id of the family with a ``mass_scale`` kwarg, to score its policies across masses;
+        ``None``: the env's own id.
+    """
+
+    score: str
+    demonstrator: str | None = None
+    mass_env: str | None = None
+
+
+#: Defaults by env family: the family's key starts the env's name (its id without namespace), e.g.
+#: ``BipedalWalker-v3``, ``BipedalWalkerHardcore-v3`` and ``sb3_kreg/BipedalWalkerHalfMass-v0`` are walkers.
+#: Other envs have no default score: their configs name one (e.g. ``normalized_return`` with its bounds).
+ENV_DEFAULTS: dict[str, EnvDefaults] = {
+    "BipedalWalker": EnvDefaults("bipedal", "bipedal_heuristic", "sb3_kreg/BipedalWalkerMass-v0"),
+}
+
+
+def _env_defaults(env_id: str) -> EnvDefaults | None:
+    name = env_id.rsplit("/", 1)[-1]
+    for family, defaults in ENV_DEFAULTS.items():
+        if name.startswith(family):
+            return defaults
+    return None
+
+
+def default_score(env_id: str) -> str | None:
+    """The score an env's config gets when it names none (``"bipedal"`` for walkers), ``None`` if none fits.
+
+    :param env_id: a Gymnasium id.
+    """
+    defaults = _env_defaults(env_id)
+    return None if defaults is None else defaults.score
+
+
+def default_demonstrator(env_id: str) -> str | None:
+    """The demonstrator an env's config gets when it names none (``"bipedal_heuristic"`` for walkers), ``None``
+    if none fits.
+
+    :param env_id: a Gymnasium id.
+    """
+    defaults = _env_defaults(env_id)
+    return None if defaults is None else defaults.demonstrator
+
+
+def mass_scaled_env(env_id: str) -> str:
+    """The env id to score a policy of ``env_id`` on across mass scales: its family's mass-scaled id
+    (``sb3_kreg/BipedalWalkerMass-v0`` for walkers), else ``env_id`` itself.
+
+    :param env_id: a Gymnasium id.
+    """
+    defaults = _env_defaults(env_id)
+    return env_id if defaults is None or defaults.mass_env is None else defaults.mass_env
+
+
 @dataclass(frozen=True)
 class EvaluationResult:
     """Per-episode results of :func:`evaluate_score`.
@@ -336,7 +418,7 @@ def robustness_curve(
 ) -> list[RobustnessPoint]:
     """Score one policy across mass scales (the paper's Fig. 4).
 
-    For a saved policy, load it first (:func:`sb3_kreg.runner.load_model` detects its algorithm).
+    For a saved policy, load it first (:func:`sb3_kreg.models.load_model` detects its algorithm).
 
     :param model_or_policy: what :func:`evaluate_score` accepts.
     :param mass_scales: the scales to test, e.g. ``np.linspace(0.5, 1.5, 11)``.

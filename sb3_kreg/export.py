@@ -22,7 +22,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from sb3_kreg.common.atomic import atomic_write, atomic_write_text
 from sb3_kreg.common.prior import space_records
 from sb3_kreg.common.regularizer import tensor_hash
-from sb3_kreg.evaluation import evaluate_score, one_torch_thread
+from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, PRIOR_MASS_SCALES, evaluate_score, one_torch_thread
 
 __all__ = ["export_prior"]
 
@@ -32,9 +32,9 @@ def export_prior(
     name: str,
     output: str | Path,
     env_id: str,
-    mass_scales: Sequence[float] = (1.0, 0.5),
+    mass_scales: Sequence[float] = PRIOR_MASS_SCALES,
     n_episodes: int = 10,
-    eval_seed: int = 1_000_000,
+    eval_seed: int = DEFAULT_EVAL_SEED,
     score: str = "bipedal",
     score_kwargs: dict[str, Any] | None = None,
     provenance: dict[str, Any] | None = None,

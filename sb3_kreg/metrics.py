@@ -34,9 +34,10 @@ None
 
 from __future__ import annotations
 
-import csv
+import errno
 import itertools
 import math
+import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -142,16 +143,21 @@ def as_score_curves(run: RunLike) -> ScoreCurves:
 
 
 def read_score_csv(path: str | Path) -> ScoreCurves:
-    """Read a run's curves from a ``scores.csv`` written by :class:`~sb3_kreg.callbacks.ScoreCallback`.
+    """Read a run's curves from a ``scores.csv`` written by :class:`~sb3_kreg.callbacks.ScoreCallback`
+    (through :func:`sb3_kreg.run_folder.read_scores`, which checks it).
 
-    :param path: the CSV file.
+    :param path: the CSV file, or the run folder.
+    :raises FileNotFoundError: if there is no such file.
+    :raises ValueError: if it has no epochs, or is not a scores CSV (:class:`~sb3_kreg.run_folder.ScoresError`).
     """
-    with open(path, newline="") as file:
-        rows = list(csv.DictReader(file))
-    if not rows:
-        raise ValueError(f"{path} has no epochs")
-    columns = (np.array([float(row[key]) for row in rows]) for key in ("score_mean", "score_min", "score_max"))
-    return ScoreCurves(*columns)
+    from sb3_kreg.run_folder import read_scores  # here: importing this module needs numpy only
+
+    scores = read_scores(path)
+    if not scores.path.is_file():
+        raise FileNotFoundError(errno.ENOENT, os.strerror(errno.ENOENT), str(scores.path))
+    if not scores.rows:
+        raise ValueError(f"{scores.path} has no epochs")
+    return as_score_curves({key: scores.column(key) for key in ("score_mean", "score_min", "score_max")})
 
 
 def time_to_threshold(curve: Sequence[float] | np.ndarray, threshold: float) -> int | None:

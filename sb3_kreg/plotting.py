@@ -30,16 +30,17 @@ from sb3_kreg.metrics import (
     ScoreCurves,
     TransferMetrics,
     WelchResult,
+    as_score_curves,
     asymptotic_performance,
     fraction_count,
     holm,
     permutation_test,
-    read_score_csv,
     runs_needed,
     t_ci,
     transfer_metrics,
     welch_test,
 )
+from sb3_kreg.run_folder import read_scores
 from sb3_kreg.training_log import TRAINING_LOG
 
 __all__ = [
@@ -156,13 +157,12 @@ def _pre_learning_epochs(run_dir: Path) -> int | None:
 
 
 def _read_run(run_dir: Path) -> ScoreCurves | None:
-    path = run_dir / "scores.csv"
-    if not path.is_file():
+    """A run's curves, ``None`` before its first epoch; a damaged ``scores.csv`` raises
+    :class:`~sb3_kreg.run_folder.ScoresError`."""
+    scores = read_scores(run_dir)
+    if not scores.rows:
         return None
-    try:
-        return read_score_csv(path)
-    except ValueError:
-        return None  # no epoch yet
+    return as_score_curves({key: scores.column(key) for key in ("score_mean", "score_min", "score_max")})
 
 
 def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:

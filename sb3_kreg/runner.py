@@ -1,25 +1,12 @@
 """One training run in its own folder: build, validate, train, checkpoint every epoch, resume.
 
-Run folder layout (``<run_dir>/``):
-
-- ``config.yml``: the resolved :class:`~sb3_kreg.config.RunSpec`, written after validation, before anything else.
-- ``scores.csv``: one row per epoch, the paper's score (:class:`~sb3_kreg.callbacks.ScoreCallback`).
-- ``tb/<algo>_1/``: TensorBoard events: SB3's ``train/*`` and ``rollout/*``, and ``eval/score_*``.
-- ``checkpoints/epoch-<k>/``: ``model.zip``, ``replay_buffer.pkl`` and ``state.json`` after epoch ``k``; only
-  the latest complete one is kept. The replay buffer is deleted once the run is done.
-- ``final_model.zip``: the model after the last epoch.
-- ``best_model.zip`` and ``best.json``: the policy scored best so far (highest ``score_mean``, ties: the
-  higher ``score_min``), as SB3's ``EvalCallback`` keeps one; ``best.json`` says which epoch. It is saved
-  the moment it is scored, and becomes ``best_model.zip`` once that epoch's checkpoint exists.
-- ``done``: written last (JSON: epochs, timesteps, final score, wall time); a folder with it is finished.
-- ``.lock``: held (``flock``) by the process training the run; a second process refuses to start.
-- ``train.log``: the run's console output, when a sweep runs it.
+The folder's files, its checkpoints and its lock are those of :mod:`sb3_kreg.run_folder`; :func:`train_folder`
+trains one (``sb3-kreg train`` and a sweep's runs call it).
 
 **Checkpoints.** After every epoch, once its row is in ``scores.csv`` and the step's transition and gradient
-steps are done (see :class:`EpochEnd`), the model and replay buffer are written into
-``checkpoints/.epoch-<k>.tmp-<pid>/`` (each file fsynced), which is then renamed to ``checkpoints/epoch-<k>/``,
-an atomic step; only then is the previous checkpoint deleted. A kill at any moment leaves the previous
-checkpoint or the new one, complete.
+steps are done (see :class:`EpochEnd`), the model and replay buffer are written as a checkpoint
+(:func:`~sb3_kreg.run_folder.write_checkpoint`, atomic); only then is the previous checkpoint deleted. A kill at
+any moment leaves the previous checkpoint or the new one, complete.
 
 **Resume.** A folder with a checkpoint and no ``done`` is resumed: the model and its replay buffer are
 loaded, rows of ``scores.csv`` after the checkpoint's epoch are dropped (a kill between a row and its
@@ -27,22 +14,21 @@ checkpoint), the random generators are reseeded from ``(seed, epoch)``, and trai
 ``learn(remaining, reset_num_timesteps=False)``: no epoch is missing or repeated. The episode that was
 running at the checkpoint is not continued (the env restarts), and TensorBoard keeps the events written
 after the checkpoint, so its curves may show that stretch twice.
+
+Model loading (:func:`detect_algo`, :func:`read_run_config`, :func:`load_model`) lives in :mod:`sb3_kreg.models`,
+the run folder's names and functions in :mod:`sb3_kreg.run_folder`; both are re-exported here.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
-import io
-import json
 import os
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -51,334 +37,97 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_kreg.callbacks import ScoreCallback
-from sb3_kreg.common.atomic import atomic_write, atomic_write_text, fsync_dir
+from sb3_kreg.common.atomic import atomic_write, atomic_write_text
 from sb3_kreg.common.errors import NonFiniteError
 from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, algo_class, model_kwargs
+from sb3_kreg.exit_codes import EXIT_BUSY, result_exit_code
+from sb3_kreg.models import detect_algo, load_model, read_run_config
 from sb3_kreg.progress import EpochBar, SpeedEstimate
 from sb3_kreg.registry import import_callback, import_registered
-from sb3_kreg.safe_yaml import YamlError, load_yaml_file
+from sb3_kreg.run_folder import (
+    BEST,
+    BEST_MODEL,
+    BEST_PENDING,
+    BEST_PENDING_MODEL,
+    CHECKPOINTS,
+    CONFIG,
+    DONE,
+    FINAL_MODEL,
+    SCORES,
+    TENSORBOARD,
+    Checkpoint,
+    DamagedCheckpointError,
+    RunBusyError,
+    RunLock,
+    best_rank,
+    buffer_transitions,
+    check_run_folder,
+    clean_checkpoints,
+    clear_results,
+    drop_replay_buffers,
+    is_finished,
+    latest_checkpoint,
+    mark_finished,
+    promote_best,
+    read_scores,
+    run_started,
+    truncate_scores,
+    write_best_candidate,
+    write_checkpoint,
+)
 
 __all__ = [
+    "BEST",
+    "BEST_MODEL",
+    "BEST_PENDING",
+    "BEST_PENDING_MODEL",
     "CHECKPOINTS",
+    "CONFIG",
+    "DONE",
+    "EXIT_BUSY",
+    "FINAL_MODEL",
+    "SCORES",
     "Checkpoint",
     "DamagedCheckpointError",
+    "EpochEnd",
+    "PreparedRun",
     "RunBusyError",
     "RunLock",
     "RunResult",
     "check_buffer_memory",
     "check_run_folder",
+    "check_same_spec",
     "detect_algo",
+    "finish_run",
     "is_finished",
     "latest_checkpoint",
     "load_model",
+    "make_env",
     "prepare_run",
+    "promote_best",
     "read_run_config",
+    "run_started",
+    "start_run",
+    "stopped_run",
     "train_folder",
     "train_run",
     "write_checkpoint",
 ]
 
-CHECKPOINTS = "checkpoints"
-CONFIG = "config.yml"
-SCORES = "scores.csv"
-DONE = "done"
-FINAL_MODEL = "final_model.zip"
-BEST_MODEL = "best_model.zip"
-BEST = "best.json"
-# The best model of an epoch waits here until that epoch's checkpoint exists (see promote_best).
-BEST_PENDING_MODEL = ".best_model.pending.zip"
-BEST_PENDING = ".best.pending.json"
-
-
-class RunBusyError(RuntimeError):
-    """Another process holds the run folder's lock."""
-
-
-class DamagedCheckpointError(ConfigError):
-    """A checkpoint of a run folder is damaged (a file missing, truncated or garbled); nothing was changed."""
-
-
-#: The exit status of ``sb3-kreg train`` when another process holds the run's lock (``EX_TEMPFAIL``).
-EXIT_BUSY = 75
-
-
-# --- checkpoints --------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Checkpoint:
-    """A complete checkpoint.
-
-    :param path: its folder, ``checkpoints/epoch-<k>``.
-    :param epoch: the last epoch scored before it.
-    :param num_timesteps: the model's step count.
-    :param replay_buffer_size: transitions in its replay buffer.
-    :param train_time_s: seconds spent training up to it, summed over the processes that trained the run
-        (resumes included; the lost work after a kill's last checkpoint is not counted). ``None`` for a
-        checkpoint from before this was recorded.
-    """
-
-    path: Path
-    epoch: int
-    num_timesteps: int
-    replay_buffer_size: int
-    train_time_s: float | None = None
-
-    @property
-    def model(self) -> Path:
-        """The model zip."""
-        return self.path / "model.zip"
-
-    @property
-    def replay_buffer(self) -> Path:
-        """The pickled replay buffer."""
-        return self.path / "replay_buffer.pkl"
-
-
-def _checkpoint_name(epoch: int) -> str:
-    return f"epoch-{epoch:06d}"
-
-
-def _read_checkpoint(path: Path) -> Checkpoint:
-    """The checkpoint in ``path``, checked for what a resume needs; raises ``ValueError`` saying what is wrong."""
-    import zipfile
-
-    state_file = path / "state.json"
-    if not state_file.is_file():
-        raise ValueError("it has no state.json")
-    try:
-        state = json.loads(state_file.read_text())
-        if not isinstance(state, dict):
-            raise TypeError(f"a JSON {type(state).__name__}, not an object")
-        train_time = state.get("train_time_s")
-        checkpoint = Checkpoint(
-            path,
-            int(state["epoch"]),
-            int(state["num_timesteps"]),
-            int(state["replay_buffer_size"]),
-            None if train_time is None else float(train_time),
-        )
-    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as error:
-        raise ValueError(f"its state.json is unreadable ({type(error).__name__}: {error})") from None
-    if not checkpoint.model.is_file() or checkpoint.model.stat().st_size == 0:
-        raise ValueError("its model.zip is missing or empty")
-    try:
-        with zipfile.ZipFile(checkpoint.model) as archive:
-            missing = {"data", "policy.pth"} - set(archive.namelist())
-            damaged = archive.testzip()
-    except (OSError, zipfile.BadZipFile, ValueError, EOFError) as error:
-        raise ValueError(f"its model.zip is not a readable zip ({error})") from None
-    if missing or damaged is not None:
-        what = f"lacks {sorted(missing)}" if missing else f"has a damaged entry {damaged!r}"
-        raise ValueError(f"its model.zip {what}")
-    return checkpoint
-
-
-def latest_checkpoint(run_dir: Path) -> Checkpoint | None:
-    """The newest checkpoint of a run folder, ``None`` if there is none.
-
-    Temporary folders of a checkpoint being written (``.epoch-*``) are ignored. A damaged newest checkpoint
-    is never taken for "no checkpoint" (which would start the run afresh and delete its training).
-
-    :param run_dir: the run folder.
-    :raises DamagedCheckpointError: if the newest checkpoint is damaged, naming it, what is wrong, and
-        whether an earlier intact one is there to resume from.
-    """
-    folder = run_dir / CHECKPOINTS
-    if not folder.is_dir():
-        return None
-    paths = sorted(path for path in folder.glob("epoch-*") if path.is_dir())
-    if not paths:
-        return None
-    try:
-        return _read_checkpoint(paths[-1])
-    except ValueError as error:
-        problem = str(error)
-    earlier = None
-    for path in reversed(paths[:-1]):
-        with contextlib.suppress(ValueError):
-            earlier = _read_checkpoint(path)
-            break
-    hint = (
-        f"the earlier checkpoint {earlier.path} (epoch {earlier.epoch}) is intact: move the damaged one out of "
-        f"{folder} to resume from it"
-        if earlier is not None
-        else "no intact checkpoint is left: restore the folder from a backup, or delete the run folder to start again"
-    )
-    raise DamagedCheckpointError(f"checkpoint {paths[-1]} is damaged: {problem}; nothing was changed; {hint}")
-
-
-def _write_synced(path: Path, write: Callable[[Any], object]) -> None:
-    with open(path, "wb") as file:
-        write(file)
-        file.flush()
-        os.fsync(file.fileno())
-
-
-def _transitions(buffer: Any) -> int:
-    """Transitions in a replay buffer (SB3's ``size()`` counts rows, one transition per env each)."""
-    return 0 if buffer is None else int(buffer.size()) * int(getattr(buffer, "n_envs", 1))
-
-
-def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int, train_time_s: float | None = None) -> Checkpoint:
-    """Write a checkpoint atomically (see the module docstring) and delete the older ones.
-
-    :param model: the model, whose replay buffer is saved too.
-    :param run_dir: the run folder.
-    :param epoch: the last epoch scored.
-    :param train_time_s: seconds of training so far, all processes together (``None``: unknown).
-    :return: the new checkpoint.
-    """
-    folder = run_dir / CHECKPOINTS
-    folder.mkdir(parents=True, exist_ok=True)
-    final = folder / _checkpoint_name(epoch)
-    tmp = folder / f".{final.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    buffer = getattr(model, "replay_buffer", None)
-    size = _transitions(buffer)
-    try:
-        _write_synced(tmp / "model.zip", model.save)
-        if buffer is not None:
-            _write_synced(tmp / "replay_buffer.pkl", model.save_replay_buffer)  # type: ignore[attr-defined]
-        state = {
-            "epoch": epoch,
-            "num_timesteps": int(model.num_timesteps),
-            "replay_buffer_size": size,
-            "saved_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        }
-        if train_time_s is not None:
-            state["train_time_s"] = round(train_time_s, 1)
-        _write_synced(tmp / "state.json", lambda file: file.write(json.dumps(state, indent=1).encode()))
-        fsync_dir(tmp)
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-        fsync_dir(folder)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    # Only now that the new checkpoint is complete do the older ones go.
-    for old in folder.glob("epoch-*"):
-        if old.name < final.name:
-            shutil.rmtree(old, ignore_errors=True)
-    return Checkpoint(final, epoch, int(model.num_timesteps), size, train_time_s)
-
-
-def _clean_checkpoints(run_dir: Path, keep: Checkpoint | None) -> None:
-    """Remove temporary checkpoint folders, and every checkpoint other than ``keep``."""
-    folder = run_dir / CHECKPOINTS
-    if not folder.is_dir():
-        return
-    for path in folder.iterdir():
-        if keep is None or path != keep.path:
-            if path.is_dir():
-                shutil.rmtree(path, ignore_errors=True)
-            else:
-                path.unlink(missing_ok=True)
-
-
-#: What a run folder may hold before its ``config.yml`` exists (the lock, a sweep's log of a run it starts).
-_OWN_BEFORE_CONFIG = frozenset({".lock", "train.log"})
-
-
-def check_run_folder(run_dir: Path) -> None:
-    """Refuse a folder that exists and holds something other than a run of this package.
-
-    A run folder is new, empty, or has a ``config.yml``. Anything else (a folder of the user's own files) is
-    refused without touching it: a fresh start deletes ``tb/``, ``checkpoints/`` and the score files.
-
-    :param run_dir: the run folder.
-    :raises ConfigError: naming the folder and some of what it holds.
-    """
-    if not run_dir.exists():
-        return
-    if not run_dir.is_dir():
-        raise ConfigError(f"run folder {str(run_dir)!r} exists but is not a folder")
-    if (run_dir / CONFIG).is_file():
-        return
-    foreign = sorted(path.name for path in run_dir.iterdir() if path.name not in _OWN_BEFORE_CONFIG)
-    if foreign:
-        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
-        raise ConfigError(
-            f"run folder {str(run_dir)!r} is not empty and holds no sb3-kreg run (no {CONFIG}; it holds {shown}): "
-            "choose a new or empty folder; nothing in it was touched"
-        )
-
-
-def is_finished(run_dir: Path) -> bool:
-    """Whether a run folder holds a finished run (its ``done`` marker).
-
-    :param run_dir: the run folder.
-    """
-    return (run_dir / DONE).is_file()
-
-
-# --- the lock -----------------------------------------------------------------------------------------
-
-
-class RunLock:
-    """An exclusive ``flock`` on ``<run_dir>/.lock``, released when the process ends, even by SIGKILL.
-
-    :param run_dir: the run folder (must exist).
-    """
-
-    def __init__(self, run_dir: Path):
-        self.path = run_dir / ".lock"
-        self._file: TextIO | None = None
-
-    def acquire(self) -> None:
-        """Take the lock, or raise :class:`RunBusyError` naming the holder's pid."""
-        try:
-            import fcntl
-        except ImportError:  # pragma: no cover - not on Unix: no lock
-            return
-        file = open(self.path, "a+")  # noqa: SIM115 - held open: the lock lives as long as the file
-        try:
-            fcntl.flock(file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            file.seek(0)
-            holder = file.read().strip() or "?"
-            file.close()
-            raise RunBusyError(
-                f"run {str(self.path.parent)!r} is being trained by another process (pid {holder})"
-            ) from None
-        file.seek(0)
-        file.truncate()
-        file.write(str(os.getpid()))
-        file.flush()
-        self._file = file
-
-    def release(self) -> None:
-        """Release the lock."""
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-
-    @property
-    def held(self) -> bool:
-        """Whether this object holds the lock."""
-        return self._file is not None
-
-    def held_elsewhere(self) -> bool:
-        """Whether another process holds the lock now (checked by taking and releasing it; the folder must exist)."""
-        if self.held:
-            return False
-        try:
-            self.acquire()
-        except RunBusyError:
-            return True
-        self.release()
-        return False
-
 
 # --- building the pieces ------------------------------------------------------------------------------
 
 
-def _make_env(env_id: str, kwargs: dict[str, Any], what: str, check: bool = False) -> gym.Env:
+def make_env(env_id: str, kwargs: dict[str, Any], what: str, check: bool = False) -> gym.Env:
     """Make an env; with ``check``, also reset it and take one step, so that settings the env only rejects
-    when it runs (a mass that overflows the physics engine, say) are refused before anything is written."""
+    when it runs (a mass that overflows the physics engine, say) are refused before anything is written.
+
+    :param env_id: a Gymnasium id (the ``sb3_kreg/`` ids are registered here).
+    :param kwargs: its ``gym.make`` kwargs.
+    :param what: how errors name it (``"env"``, ``"evaluation env"``, ``"--env"``).
+    :param check: also reset it and take one step.
+    :raises ConfigError: if it cannot be made, or fails when it runs.
+    """
     import sb3_kreg.envs  # noqa: F401  (registers the sb3_kreg/ ids)
 
     try:
@@ -442,13 +191,13 @@ def _make_training_env(spec: RunSpec) -> gym.Env | VecEnv:
     training env starts as fresh as it did before the check (a walker's world carries state across resets)."""
     kwargs = spec.hyperparams["env_kwargs"]
     n_envs = spec.hyperparams.get("n_envs", 1)
-    _make_env(spec.env, kwargs, "env", check=True).close()
+    make_env(spec.env, kwargs, "env", check=True).close()
     if n_envs == 1:
-        return _make_env(spec.env, kwargs, "env")
+        return make_env(spec.env, kwargs, "env")
     from stable_baselines3.common.monitor import Monitor
 
     def make() -> gym.Env:
-        return Monitor(_make_env(spec.env, kwargs, "env"))
+        return Monitor(make_env(spec.env, kwargs, "env"))
 
     return DummyVecEnv([make] * n_envs)
 
@@ -508,84 +257,15 @@ def _make_score_callback(spec: RunSpec, run_dir: Path) -> ScoreCallback:
         raise ConfigError(f"evaluation settings: {error}") from None
 
 
-def detect_algo(path: Path) -> str:
-    """The algorithm of a saved model: from the ``config.yml`` of its run folder, else from the readable
-    JSON of the zip; nothing is unpickled. A KRegDDPG, KRegTD3 or KRegSAC model stores its name as ``kreg_algo`` (older
-    ones only ``kreg_coef``); a DDPG is a TD3 with one critic, ``policy_delay`` 1 and no target policy smoothing.
-
-    :param path: a model zip (``final_model.zip``, ``checkpoints/epoch-*/model.zip`` or any SB3 zip).
-    """
-    import zipfile
-
-    config = read_run_config(path)
-    if config is not None and isinstance(config.get("algo"), str):
-        return config["algo"]
-    try:
-        with zipfile.ZipFile(path) as archive:
-            data = json.loads(archive.read("data"))
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as error:
-        raise ConfigError(f"{str(path)!r} is not an SB3 model zip ({error})") from None
-    if data.get("kreg_algo") == "kreg_sac":
-        return "kreg_sac"
-    if "policy_delay" not in data or "target_noise_clip" not in data:
-        raise ConfigError(
-            f"{str(path)!r} is not a model of SB3's TD3 family (expected DDPG, TD3, KRegDDPG or KRegTD3) nor a "
-            "KRegSAC: its data has no policy_delay or target_noise_clip, nor kreg_algo 'kreg_sac'"
-        )
-    if data.get("kreg_algo") in ("kreg_ddpg", "kreg_td3"):  # saved since 0.1.0 (older zips: the heuristic below)
-        return str(data["kreg_algo"])
-    policy_kwargs = data.get("policy_kwargs")
-    n_critics = policy_kwargs.get("n_critics", 2) if isinstance(policy_kwargs, dict) else None
-    is_ddpg = data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0 and n_critics in (1, None)
-    family = "ddpg" if is_ddpg else "td3"
-    return f"kreg_{family}" if "kreg_coef" in data else family
-
-
-def read_run_config(model_or_run: Path) -> dict[str, Any] | None:
-    """The ``config.yml`` of a run folder as plain data, without validating it again (its prior file may
-    have moved since); for a model zip, that of the run folder it is in.
-
-    :param model_or_run: a run folder, its ``final_model.zip`` or a checkpoint's ``model.zip``.
-    :return: the parsed file, ``None`` if there is none or it is not a run config.
-    """
-    folders = [model_or_run] if model_or_run.is_dir() else [model_or_run.parent, model_or_run.parent.parent.parent]
-    for folder in folders:
-        config = folder / CONFIG
-        if config.is_file():
-            with contextlib.suppress(YamlError):
-                data = load_yaml_file(config)
-                if isinstance(data, dict) and isinstance(data.get("hyperparams"), dict) and "env" in data:
-                    return data
-    return None
-
-
-def load_model(path: str | os.PathLike, algo: str | None = None, env: Any = None) -> BaseAlgorithm:
-    """Load a saved model (our own files: SB3's loader unpickles them).
-
-    :param path: the model zip.
-    :param algo: its algorithm (default: :func:`detect_algo`).
-    :param env: an env to attach (for training), or ``None`` for prediction.
-    """
-    model_path = Path(path)
-    if not model_path.is_file():
-        raise ConfigError(f"model {str(path)!r} does not exist")
-    import zipfile
-
-    cls = algo_class(algo or detect_algo(model_path))
-    try:
-        return cls.load(model_path, env=env, device="cpu")
-    except (zipfile.BadZipFile, KeyError, ValueError) as error:  # not a zip, a zip without SB3's members, …
-        raise ConfigError(f"{str(path)!r} could not be loaded as a {cls.__name__} model ({error})") from None
-
-
 # --- training -----------------------------------------------------------------------------------------
 
 
 @dataclass
 class RunResult:
-    """How :func:`train_run` ended.
+    """How :func:`train_run` (or :func:`train_folder`) ended.
 
-    :param status: ``finished``, ``already_finished``, ``interrupted`` or ``non_finite``.
+    :param status: ``finished``, ``already_finished``, ``interrupted``, ``non_finite``, or ``valid`` (a dry run
+        of :func:`train_folder` that found nothing wrong).
     :param run_dir: the run folder.
     :param epochs: epochs in ``scores.csv``.
     :param num_timesteps: the model's step count at the end.
@@ -600,8 +280,8 @@ class RunResult:
 
     @property
     def exit_code(self) -> int:
-        """The CLI's exit status for this result."""
-        return {"finished": 0, "already_finished": 0, "interrupted": 130, "non_finite": 3}[self.status]
+        """The ``sb3-kreg`` exit status for this result (:func:`sb3_kreg.exit_codes.result_exit_code`)."""
+        return result_exit_code(self.status)
 
 
 @dataclass
@@ -621,22 +301,6 @@ class PreparedRun:
 def _stored_spec(run_dir: Path) -> RunSpec | None:
     config = run_dir / CONFIG
     return RunSpec.from_file(config) if config.is_file() else None
-
-
-def run_started(run_dir: Path) -> bool:
-    """Whether a run folder has training to lose: it is finished, has a checkpoint or has scores.
-
-    A folder with only the ``config.yml`` a sweep planned (or a first epoch cut short, which restarts from
-    scratch) has not started.
-
-    :param run_dir: the run folder.
-    """
-    if is_finished(run_dir) or (run_dir / SCORES).is_file():
-        return True
-    try:
-        return latest_checkpoint(run_dir) is not None
-    except DamagedCheckpointError:
-        return True  # a damaged checkpoint is still training to lose
 
 
 def check_same_spec(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> None:
@@ -671,14 +335,14 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
     check_same_spec(spec, run_dir, replace_plan)
     extra_callbacks = _make_extra_callbacks(spec)
     env = _make_training_env(spec)
-    _make_env(spec.env, _eval_env_kwargs(spec), "evaluation env", check=True).close()
+    make_env(spec.env, _eval_env_kwargs(spec), "evaluation env", check=True).close()
     try:
         check_buffer_memory(spec, env)
         checkpoint = latest_checkpoint(run_dir) if not is_finished(run_dir) else None
     except ConfigError:
         env.close()
         raise
-    tensorboard_log = str(run_dir / "tb")
+    tensorboard_log = str(run_dir / TENSORBOARD)
     model = _make_model(spec, env, tensorboard_log)
     if checkpoint is not None:
         # Built fresh first (the config is validated the same way); then replaced by the checkpoint.
@@ -699,30 +363,6 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
     return PreparedRun(
         spec, run_dir, env, model, checkpoint, _make_score_callback(spec, run_dir), demonstrator, extra_callbacks
     )
-
-
-def _read_scores(path: Path) -> tuple[list[str], list[list[str]]]:
-    if not path.is_file():
-        return [], []
-    rows = list(csv.reader(io.StringIO(path.read_text())))
-    return (rows[0], rows[1:]) if rows else ([], [])
-
-
-def _truncate_scores(run_dir: Path, epoch: int) -> None:
-    """Drop the rows of ``scores.csv`` after ``epoch``: they were scored after the checkpoint."""
-    path = run_dir / SCORES
-    header, rows = _read_scores(path)
-    if not header:
-        return
-    kept = [row for row in rows if int(row[0]) <= epoch]
-    if len(kept) < epoch:
-        raise RuntimeError(f"{path} has {len(kept)} epochs, but the checkpoint was written after epoch {epoch}")
-    if len(kept) != len(rows):
-        buffer = io.StringIO()
-        writer = csv.writer(buffer, lineterminator="\n")
-        writer.writerow(header)
-        writer.writerows(kept)
-        atomic_write_text(path, buffer.getvalue())
 
 
 def _duration(seconds: float) -> str:
@@ -814,28 +454,23 @@ class EpochEnd(BaseCallback):
         The candidate is promoted to ``best_model.zip`` only once the epoch's checkpoint is written
         (:func:`promote_best`): a kill before that drops the epoch on resume, and its candidate with it.
         """
-        header, rows = _read_scores(self.run_dir / SCORES)
-        if not rows:
+        row = read_scores(self.run_dir).last()
+        if not row:
             return
-        row = {key: float(value) for key, value in zip(header, rows[-1], strict=True)}
         rank = (row["score_mean"], row["score_min"])
         if not all(np.isfinite(rank)):
             return
-        for path in (self.run_dir / BEST, self.run_dir / BEST_PENDING):
-            if path.is_file():
-                best = json.loads(path.read_text())
-                if rank <= (best["score_mean"], best["score_min"]):
-                    return
-        atomic_write(self.run_dir / BEST_PENDING_MODEL, self.model.save)
-        best = {"epoch": epoch, "num_timesteps": int(self.num_timesteps)}
-        best.update({key: row[key] for key in ("score_mean", "score_min", "score_max")})
-        atomic_write_text(self.run_dir / BEST_PENDING, json.dumps(best, indent=1) + "\n")
+        best = best_rank(self.run_dir)
+        if best is not None and rank <= best:
+            return
+        record: dict[str, Any] = {"epoch": epoch, "num_timesteps": int(self.num_timesteps)}
+        record.update({key: row[key] for key in ("score_mean", "score_min", "score_max")})
+        write_best_candidate(self.run_dir, self.model.save, record)
 
     def _progress(self, epoch: int) -> None:
         if self.echo is None:
             return
-        header, rows = _read_scores(self.run_dir / SCORES)
-        score = {key: float(value) for key, value in zip(header, rows[-1], strict=True)} if rows else {}
+        score = read_scores(self.run_dir).last()
         # Speed and ETA from the steps after the warm-up (random actions, no gradient steps), smoothed.
         assert self._speed is not None
         self._speed.update(self.num_timesteps, time.perf_counter())
@@ -853,30 +488,6 @@ class EpochEnd(BaseCallback):
             f"[{score.get('score_min', nan):.3f}, {score.get('score_max', nan):.3f}] | "
             f"ETA {'?' if eta is None else _duration(eta)}"
         )
-
-
-def promote_best(run_dir: Path, checkpoint_epoch: int) -> None:
-    """Make the pending best model (if any) ``best_model.zip``, once its epoch is checkpointed.
-
-    A candidate from an epoch after ``checkpoint_epoch`` belongs to a stretch that a resume trains again:
-    it is dropped. The model is moved before its record, so a kill between the two renames is finished
-    by the next call (on resume).
-
-    :param run_dir: the run folder.
-    :param checkpoint_epoch: the epoch of the latest complete checkpoint.
-    """
-    pending, pending_model = run_dir / BEST_PENDING, run_dir / BEST_PENDING_MODEL
-    if not pending.is_file():
-        pending_model.unlink(missing_ok=True)
-        return
-    if json.loads(pending.read_text())["epoch"] > checkpoint_epoch:
-        pending_model.unlink(missing_ok=True)
-        pending.unlink()
-        return
-    if pending_model.is_file():
-        os.replace(pending_model, run_dir / BEST_MODEL)
-    os.replace(pending, run_dir / BEST)
-    fsync_dir(run_dir)
 
 
 def _resume_seed(seed: int, epoch: int) -> int:
@@ -917,26 +528,63 @@ def train_run(
         prepared.env.close()
 
 
-def train_folder(run_dir: Path, name: str | None = None, echo: Callable[[str], None] | None = print) -> RunResult:
-    """Train (or resume) the run that a folder's ``config.yml`` describes, as ``sb3-kreg train --run_dir``
-    does: the folder is checked, and the lock is taken before the checkpoints are read.
+def train_folder(
+    run_dir: Path,
+    spec: RunSpec | None = None,
+    name: str | None = None,
+    echo: Callable[[str], None] | None = print,
+    resume: bool = False,
+    dry_run: bool = False,
+    title: str | None = None,
+) -> RunResult:
+    """Train (or resume) a run folder to the end of its budget: what ``sb3-kreg train`` and a sweep's runs do.
 
-    :param run_dir: the run folder (its ``config.yml`` written by a sweep or an earlier ``train``).
+    The folder is checked (:func:`~sb3_kreg.run_folder.check_run_folder`), its lock is taken before the
+    checkpoints are read (a run another process is resuming is busy, not damaged), a started run must hold
+    the same config, then the run is validated (:func:`prepare_run`) and trained (:func:`train_run`). A
+    finished run is left as it is (status ``already_finished``).
+
+    :param run_dir: the run folder.
+    :param spec: the run's config; ``None``: the folder's ``config.yml`` (written by a sweep or an earlier run).
     :param name: the run's name in progress lines (default: the folder's name).
     :param echo: where progress lines go (``None``: nowhere).
-    :raises ConfigError: for a folder that holds no run, a bad config or a damaged checkpoint.
+    :param resume: refuse a folder without a checkpoint to resume from.
+    :param dry_run: validate everything and write nothing: status ``valid``, the message saying what a run
+        would do.
+    :param title: what the first progress line says before the run's description (e.g. that it is the main job).
+    :raises ConfigError: for a folder that holds no run or another config, a bad config, or a damaged checkpoint.
     :raises RunBusyError: if another process trains the run.
     """
     check_run_folder(run_dir)
-    if not (run_dir / CONFIG).is_file():
-        raise ConfigError(f"run folder {str(run_dir)!r} has no {CONFIG}: plan it with a sweep, or use train")
-    spec = RunSpec.from_file(run_dir / CONFIG)
-    if is_finished(run_dir):
-        return RunResult("already_finished", run_dir, _epochs(run_dir), spec.hyperparams["n_timesteps"])
+    stored = spec is None
+    if spec is None:
+        if not (run_dir / CONFIG).is_file():
+            raise ConfigError(f"run folder {str(run_dir)!r} has no {CONFIG}: plan it with a sweep, or use train")
+        spec = RunSpec.from_file(run_dir / CONFIG)
     lock = RunLock(run_dir)
-    lock.acquire()
     try:
+        if run_dir.is_dir() and not is_finished(run_dir):  # a finished run never changes: nothing to lock
+            if not dry_run:
+                lock.acquire()
+            elif lock.held_elsewhere():
+                raise RunBusyError(f"run {str(run_dir)!r} is being trained by another process")
+        if not stored:
+            check_same_spec(spec, run_dir, replace_plan=True)
+        if resume and latest_checkpoint(run_dir) is None:
+            raise ConfigError(f"--resume: run folder {str(run_dir)!r} has no checkpoint to resume from")
+        if is_finished(run_dir):
+            return RunResult("already_finished", run_dir, _epochs(run_dir), spec.hyperparams["n_timesteps"])
         prepared = prepare_run(spec, run_dir, replace_plan=True)
+        if dry_run:
+            prepared.env.close()
+            last = prepared.checkpoint
+            state = f"resumes after epoch {last.epoch}" if last else "starts afresh"
+            message = f"valid; would train into {run_dir} ({state}); nothing written"
+            return RunResult("valid", run_dir, _epochs(run_dir), int(prepared.model.num_timesteps), message)
+        name = name or run_dir.name
+        if echo is not None:
+            what = f"{spec.algo} on {spec.env}, seed {spec.seed}, {spec.hyperparams['n_timesteps']} steps"
+            echo(f"[{name}] {title + ': ' if title else ''}{what} -> {run_dir}")
         return train_run(prepared, name=name, echo=echo, lock=lock)
     finally:
         lock.release()
@@ -970,11 +618,9 @@ def start_run(
                 f"{checkpoint.replay_buffer.name} is damaged ({type(error).__name__}: {error}); nothing was "
                 "changed; restore it from a backup, or delete the run folder to start again"
             ) from None
-    _clean_checkpoints(run_dir, checkpoint)
+    clean_checkpoints(run_dir, checkpoint)
     if checkpoint is None:
-        for stale in (SCORES, FINAL_MODEL, BEST_MODEL, BEST, BEST_PENDING_MODEL, BEST_PENDING):
-            (run_dir / stale).unlink(missing_ok=True)
-        shutil.rmtree(run_dir / "tb", ignore_errors=True)
+        clear_results(run_dir)
         config_text = spec.to_yaml()
         config = run_dir / CONFIG
         if not config.is_file() or config.read_text() != config_text:
@@ -982,7 +628,7 @@ def start_run(
         if prepared.demonstrator is not None:
             from sb3_kreg.demonstrations import fill_model_replay_buffer
 
-            demo_env = _make_env(spec.env, spec.hyperparams["env_kwargs"], "demonstration env")
+            demo_env = make_env(spec.env, spec.hyperparams["env_kwargs"], "demonstration env")
             try:
                 fill_model_replay_buffer(
                     model, demo_env, prepared.demonstrator, spec.hyperparams["demonstrations"], seed=spec.seed
@@ -991,7 +637,7 @@ def start_run(
                 demo_env.close()
             say(f"[{name}] replay buffer filled with {spec.hyperparams['demonstrations']} demonstration steps")
     else:
-        _truncate_scores(run_dir, checkpoint.epoch)
+        truncate_scores(run_dir, checkpoint.epoch)
         promote_best(run_dir, checkpoint.epoch)
         model.set_random_seed(_resume_seed(spec.seed, checkpoint.epoch))
         say(
@@ -1002,7 +648,7 @@ def start_run(
 
 
 def _epochs(run_dir: Path) -> int:
-    return len(_read_scores(run_dir / SCORES)[1])
+    return len(read_scores(run_dir))
 
 
 def _learn(prepared: PreparedRun, checkpoint: Checkpoint | None, name: str, echo: Any) -> RunResult:
@@ -1067,20 +713,18 @@ def finish_run(prepared: PreparedRun, epoch_end: EpochEnd, name: str, start: flo
     run_dir, model = prepared.run_dir, prepared.model
     atomic_write(run_dir / FINAL_MODEL, model.save)
     buffer = getattr(model, "replay_buffer", None)
-    header, rows = _read_scores(run_dir / SCORES)
-    last_row = dict(zip(header, rows[-1], strict=True)) if rows else {}
+    scores = read_scores(run_dir)
+    last_row = scores.last()
     done = {
-        "epochs": len(rows),
+        "epochs": len(scores),
         "num_timesteps": int(model.num_timesteps),
-        "replay_buffer_size": _transitions(buffer),
-        "score_mean": float(last_row["score_mean"]) if "score_mean" in last_row else None,
+        "replay_buffer_size": buffer_transitions(buffer),
+        "score_mean": last_row.get("score_mean"),
         "wall_time_s": round(time.perf_counter() - start, 1),  # this process only
         "train_time_s": None if (train_time := epoch_end.train_time_s()) is None else round(train_time, 1),
         "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
-    atomic_write_text(run_dir / DONE, json.dumps(done, indent=1) + "\n")
-    # The run is finished: its replay buffer is no longer needed (the checkpoint's model stays).
-    for buffer in (run_dir / CHECKPOINTS).glob("epoch-*/replay_buffer.pkl"):
-        buffer.unlink(missing_ok=True)
-    message = f"[{name}] finished: {len(rows)} epochs, {model.num_timesteps} steps, results in {run_dir}"
-    return RunResult("finished", run_dir, len(rows), int(model.num_timesteps), message)
+    mark_finished(run_dir, done)
+    drop_replay_buffers(run_dir)  # the run is finished: its replay buffer is no longer needed
+    message = f"[{name}] finished: {len(scores)} epochs, {model.num_timesteps} steps, results in {run_dir}"
+    return RunResult("finished", run_dir, len(scores), int(model.num_timesteps), message)

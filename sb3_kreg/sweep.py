@@ -5,7 +5,7 @@ Sweep folder layout (``<root>/``, default ``runs/<experiment>-<preset>``):
 - ``sweep.yml``: experiment, preset, arms (with labels and the paper's numbers), seeds, threshold, reference
   arm, robustness settings.
 - ``experiment.yml``: a copy of the experiment file.
-- ``<arm>/seed-<k>/``: one run folder each (see :mod:`sb3_kreg.runner`), with ``train.log``.
+- ``<arm>/seed-<k>/``: one run folder each (see :mod:`sb3_kreg.run_folder`), with ``train.log``.
 - ``robustness.csv``: Fig. 4's scores, when the experiment has a ``robustness`` section.
 - ``figures/`` and ``report.md``: from ``sb3-kreg plot`` and ``sb3-kreg report``.
 
@@ -41,27 +41,28 @@ import yaml
 
 from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.config import ConfigError, Experiment, RunSpec
+from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, ROBUSTNESS_MASS_SCALES
+from sb3_kreg.exit_codes import EXIT_BUSY, EXIT_CONFIG, EXIT_FAILED
+from sb3_kreg.models import read_run_config
 from sb3_kreg.registry import trusted_modules
-from sb3_kreg.runner import (
+from sb3_kreg.run_folder import (
     CONFIG,
-    EXIT_BUSY,
+    EXPERIMENT_COPY,
     FINAL_MODEL,
+    ROBUSTNESS_CSV,
     SCORES,
+    SWEEP_FILE,
+    TRAIN_LOG,
     RunBusyError,
     RunLock,
-    check_same_spec,
     is_finished,
     latest_checkpoint,
-    prepare_run,
-    read_run_config,
     run_started,
 )
+from sb3_kreg.runner import check_same_spec, prepare_run
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
 __all__ = ["SWEEP_FILE", "SweepRun", "plan_sweep", "run_sweep", "sweep_robustness", "write_sweep_files"]
-
-SWEEP_FILE = "sweep.yml"
-ROBUSTNESS_CSV = "robustness.csv"
 
 Echo = Callable[[str], None]
 
@@ -186,7 +187,7 @@ def write_sweep_files(experiment: Experiment, preset: str, root: Path, runs: Seq
     """
     record = _sweep_record(experiment, preset, runs, root)
     root.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(root / "experiment.yml", experiment.path.read_text())
+    atomic_write_text(root / EXPERIMENT_COPY, experiment.path.read_text())
     atomic_write_text(root / SWEEP_FILE, yaml.safe_dump(record, sort_keys=False, allow_unicode=True))
     for run in runs:
         run.run_dir.mkdir(parents=True, exist_ok=True)
@@ -253,12 +254,12 @@ class _LogRelay:
         self.offsets: dict[Path, int] = {}
 
     def start(self, run: SweepRun) -> Path:
-        path = run.run_dir / "train.log"
+        path = run.run_dir / TRAIN_LOG
         self.offsets[path] = path.stat().st_size if path.exists() else 0
         return path
 
     def poll(self, run: SweepRun) -> None:
-        path = run.run_dir / "train.log"
+        path = run.run_dir / TRAIN_LOG
         offset = self.offsets.get(path, 0)
         try:
             with open(path, "rb") as file:
@@ -318,7 +319,7 @@ def _run_local(runs: Sequence[SweepRun], jobs: int, echo: Echo, population_size:
             while pending and len(active) < jobs:
                 group = []
                 for run in pending.pop(0):
-                    if _busy(run.run_dir):  # another sweep or train has it: no process started for it
+                    if RunLock(run.run_dir).held_elsewhere():  # another sweep or train has it: not started
                         outcomes.append(_Outcome(run, EXIT_BUSY))
                         _report(run, EXIT_BUSY, len(outcomes), len(runs), echo)
                     else:
@@ -377,24 +378,13 @@ MEMBER_KEYS = ("kreg_coef", "prior", "init_from_prior", "demonstrations", "demon
 DEFAULT_POPULATION_SIZE = 16
 
 
-def _busy(run_dir: Path) -> bool:
-    """Whether another process holds the run's lock right now (the lock is released at once if not)."""
-    lock = RunLock(run_dir)
-    try:
-        lock.acquire()
-    except RunBusyError:
-        return True
-    lock.release()
-    return False
-
-
 def _report(run: SweepRun, code: int, n_done: int, n_total: int, echo: Echo) -> None:
     if code == 0:
         echo(f"[sweep] finished {run.name} ({n_done}/{n_total})")
     elif code == EXIT_BUSY:
         echo(f"[sweep] skipped {run.name}: another process is training it ({n_done}/{n_total})")
     else:
-        echo(f"[sweep] FAILED {run.name} (exit {code}, {n_done}/{n_total}): {_tail(run.run_dir / 'train.log')}")
+        echo(f"[sweep] FAILED {run.name} (exit {code}, {n_done}/{n_total}): {_tail(run.run_dir / TRAIN_LOG)}")
 
 
 def ray_train(run_dir: str, name: str, trust: Sequence[str] = ()) -> int:
@@ -410,12 +400,12 @@ def ray_train(run_dir: str, name: str, trust: Sequence[str] = ()) -> int:
     import torch as th
 
     from sb3_kreg.registry import trust_modules
-    from sb3_kreg.runner import EXIT_BUSY, train_folder
+    from sb3_kreg.runner import train_folder
 
     trust_modules(trust)
     th.set_num_threads(1)
     with (
-        open(Path(run_dir) / "train.log", "a", buffering=1) as log,
+        open(Path(run_dir) / TRAIN_LOG, "a", buffering=1) as log,
         contextlib.redirect_stdout(log),
         contextlib.redirect_stderr(log),
     ):
@@ -426,7 +416,7 @@ def ray_train(run_dir: str, name: str, trust: Sequence[str] = ()) -> int:
             return EXIT_BUSY
         except ConfigError as error:
             print(f"sb3-kreg train: error: {error}", file=sys.stderr)
-            return 2
+            return EXIT_CONFIG
         print(result.message or f"[{name}] {result.status}", file=sys.stderr if result.exit_code else sys.stdout)
         return result.exit_code
 
@@ -528,8 +518,8 @@ def run_sweep(
     if failed:
         echo(f"[sweep] {len(failed)} run(s) failed; rerun the same command to retry them:")
         for outcome in failed:
-            echo(f"  {outcome.run.name}: exit {outcome.exit_code}, log {outcome.run.run_dir / 'train.log'}")
-        return 1
+            echo(f"  {outcome.run.name}: exit {outcome.exit_code}, log {outcome.run.run_dir / TRAIN_LOG}")
+        return EXIT_FAILED
     if busy:
         echo(
             f"[sweep] {len(busy)} run(s) left to the process(es) training them: {', '.join(busy)}. Rerun the "
@@ -585,7 +575,7 @@ def _robustness_points(
     """One model's robustness curve as CSV fields (a worker of :func:`robustness_rows`), with one torch thread
     (:func:`~sb3_kreg.evaluation.one_torch_thread`, as sweeps train and evaluate)."""
     from sb3_kreg import evaluation
-    from sb3_kreg.runner import load_model
+    from sb3_kreg.models import load_model
 
     with evaluation.one_torch_thread():
         points = evaluation.robustness_curve(
@@ -719,9 +709,9 @@ def sweep_robustness(root: Path, echo: Echo | None = print, jobs: int = 1) -> Pa
     env_kwargs.pop("mass_scale", None)
     rows = robustness_rows(
         chosen,
-        settings.get("mass_scales", [round(0.5 + 0.1 * i, 2) for i in range(11)]),
+        settings.get("mass_scales", list(ROBUSTNESS_MASS_SCALES)),
         settings.get("n_eval_episodes", 10),
-        settings.get("eval_seed", hp.get("eval_seed", 1_000_000)),
+        settings.get("eval_seed", hp.get("eval_seed", DEFAULT_EVAL_SEED)),
         settings.get("env", first["env"]),
         env_kwargs,
         hp.get("score", "bipedal"),

@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 
 from sb3_kreg.common.atomic import atomic_write_text
+from sb3_kreg.run_folder import SCORES, TENSORBOARD, TRAINING_LOG, read_scores
 
 __all__ = ["TRAINING_COLUMNS", "TRAINING_LOG", "read_scalars", "training_log_rows", "write_training_csv"]
 
-TRAINING_LOG = "training.csv"
 TRAINING_COLUMNS = ("epoch", "timesteps", "q_estimate", "critic_loss", "prior_distance")
 # column -> (TensorBoard tag, sign)
 _SERIES = {
@@ -54,7 +54,7 @@ def read_scalars(
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     files = []
-    for path in Path(run_dir, "tb").glob("**/events.out.tfevents.*"):
+    for path in Path(run_dir, TENSORBOARD).glob("**/events.out.tfevents.*"):
         events = EventAccumulator(str(path), size_guidance={"scalars": 0})
         events.Reload()
         present = set(events.Tags().get("scalars", []))
@@ -110,13 +110,12 @@ def write_training_csv(run_dir: str | Path, output: str | Path, epoch_steps: int
     :raises FileNotFoundError: when the run has no ``scores.csv`` or no TensorBoard events.
     """
     run_dir, output = Path(run_dir), Path(output)
-    scores = run_dir / "scores.csv"
+    scores = run_dir / SCORES
     if not scores.is_file():
         raise FileNotFoundError(f"{str(scores)!r} does not exist")
-    if not any(Path(run_dir, "tb").glob("**/events.out.tfevents.*")):
-        raise FileNotFoundError(f"{str(run_dir / 'tb')!r} holds no TensorBoard event file")
-    with open(scores, newline="") as file:
-        n_epochs = sum(1 for _ in csv.DictReader(file))
+    if not any((run_dir / TENSORBOARD).glob("**/events.out.tfevents.*")):
+        raise FileNotFoundError(f"{str(run_dir / TENSORBOARD)!r} holds no TensorBoard event file")
+    n_epochs = len(read_scores(scores))
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, TRAINING_COLUMNS, lineterminator="\n")
     writer.writeheader()

@@ -1,12 +1,14 @@
 """Crash-safe file writes: a reader, or a process killed mid-write, never sees half a file.
 
 - :func:`atomic_write`: write a file through a callback into a temporary file next to it, ``fsync`` it,
-  then ``os.replace`` it over the target.
+  then ``os.replace`` it over the target, and ``fsync`` the folder.
 - :func:`atomic_write_text`: the same for a string.
+- :func:`atomic_write_folder`: the same for a folder of files (a checkpoint).
+- :func:`write_synced`: write a file and ``fsync`` it (the files inside such a folder).
 - :func:`fsync_dir`: make a rename in a folder durable.
 
-The temporary file lives in the target's folder (a rename is atomic only within one file system) and is
-named ``.<name>.tmp-<pid>``; one left behind by a killed process is harmless and ignored by readers.
+The temporary file (or folder) lives in the target's folder (a rename is atomic only within one file system)
+and is named ``.<name>.tmp-<pid>``; one left behind by a killed process is harmless and ignored by readers.
 
 Example:
 
@@ -25,7 +27,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write", "atomic_write_text", "fsync_dir", "temporary_name"]
+__all__ = ["atomic_write", "atomic_write_folder", "atomic_write_text", "fsync_dir", "temporary_name", "write_synced"]
 
 
 def temporary_name(path: Path) -> Path:
@@ -53,10 +55,23 @@ def fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+def write_synced(path: str | os.PathLike, write: Callable[[Any], object]) -> None:
+    """Write a file through a callback and ``fsync`` it (not atomic by itself: see :func:`atomic_write`).
+
+    :param path: the file.
+    :param write: called with the file opened for binary writing.
+    """
+    with open(path, "wb") as file:
+        write(file)
+        file.flush()
+        os.fsync(file.fileno())
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[Any], object]) -> None:
     """Write ``path`` atomically: ``write(file)`` fills a temporary file, which then replaces ``path``.
 
-    If ``write`` raises (or the process dies), ``path`` keeps its previous content.
+    If ``write`` raises (or the process dies), ``path`` keeps its previous content and the temporary file is
+    removed (a killed process's stays, under its own name).
 
     :param path: the target file; its folder must exist.
     :param write: called with the temporary file opened for binary writing.
@@ -64,10 +79,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Any], object]) -> Non
     target = Path(path)
     tmp = temporary_name(target)
     try:
-        with open(tmp, "wb") as file:
-            write(file)
-            file.flush()
-            os.fsync(file.fileno())
+        write_synced(tmp, write)
         os.replace(tmp, target)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -84,3 +96,32 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """
     data = text.encode("utf-8")
     atomic_write(path, lambda file: file.write(data))
+
+
+def atomic_write_folder(path: str | os.PathLike, fill: Callable[[Path], object]) -> None:
+    """Write the folder ``path`` atomically: ``fill(folder)`` writes its files (with :func:`write_synced`) into a
+    temporary folder next to it, which then replaces ``path``.
+
+    If ``fill`` raises (or the process dies), ``path`` is as it was and the temporary folder is removed. An
+    existing ``path`` is deleted just before the rename (a folder cannot be renamed over a full one).
+
+    :param path: the target folder; its parent must exist.
+    :param fill: called with the temporary folder, empty.
+    """
+    import shutil
+
+    target = Path(path)
+    tmp = temporary_name(target)
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        fill(tmp)
+        fsync_dir(tmp)
+        if target.exists():
+            shutil.rmtree(target)
+        os.replace(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    fsync_dir(target.parent)

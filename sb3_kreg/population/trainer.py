@@ -23,16 +23,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_kreg.common.kreg_base import KRegBase
 from sb3_kreg.population.core import Population, PopulationUpdate
-from sb3_kreg.runner import (
-    Checkpoint,
-    EpochEnd,
-    PreparedRun,
-    RunLock,
-    RunResult,
-    finish_run,
-    start_run,
-    stopped_run,
-)
+from sb3_kreg.run_folder import Checkpoint, RunLock
+from sb3_kreg.runner import EpochEnd, PreparedRun, RunResult, finish_run, start_run, stopped_run
 
 __all__ = ["population_step", "train_population"]
 

@@ -1,0 +1,55 @@
+"""The exit statuses of the ``sb3-kreg`` command, which a sweep reads back from the runs it starts (processes
+or Ray tasks).
+
+======  ==============================================================================
+status  meaning
+======  ==============================================================================
+0       success (a run finished, or was finished already)
+1       a sweep with failed runs
+2       a bad command line or config; nothing written
+3       training stopped on a non-finite value (its last checkpoint is kept)
+74      a file cannot be written or read (disk full, read-only folder): ``EX_IOERR``
+75      the run is busy: another process trains it (``EX_TEMPFAIL``)
+130     interrupted (Ctrl-C); the run resumes from its last checkpoint
+======  ==============================================================================
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "EXIT_BUSY",
+    "EXIT_CONFIG",
+    "EXIT_FAILED",
+    "EXIT_INTERRUPTED",
+    "EXIT_IO",
+    "EXIT_NON_FINITE",
+    "EXIT_OK",
+    "result_exit_code",
+]
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_CONFIG = 2
+EXIT_NON_FINITE = 3
+EXIT_IO = 74
+EXIT_BUSY = 75
+EXIT_INTERRUPTED = 130
+
+_BY_STATUS = {
+    "finished": EXIT_OK,
+    "already_finished": EXIT_OK,
+    "valid": EXIT_OK,
+    "interrupted": EXIT_INTERRUPTED,
+    "non_finite": EXIT_NON_FINITE,
+}
+
+
+def result_exit_code(status: str) -> int:
+    """The exit status of a run that ended with ``status`` (:attr:`sb3_kreg.runner.RunResult.status`).
+
+    :param status: ``finished``, ``already_finished``, ``valid``, ``interrupted`` or ``non_finite``.
+    :raises ValueError: for another status.
+    """
+    if status not in _BY_STATUS:
+        raise ValueError(f"status: expected one of {list(_BY_STATUS)}, got {status!r}")
+    return _BY_STATUS[status]

@@ -1,0 +1,92 @@
+"""Saved models: which algorithm a zip holds, the config of the run it comes from, and loading it.
+
+- :func:`detect_algo`: the algorithm of a model zip, read without unpickling anything.
+- :func:`read_run_config`: the ``config.yml`` of a run folder, or of the run folder a model zip is in.
+- :func:`load_model`: load a model zip with the class of its algorithm.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from sb3_kreg.config import ConfigError, algo_class
+from sb3_kreg.run_folder import CONFIG
+from sb3_kreg.safe_yaml import YamlError, load_yaml_file
+
+__all__ = ["detect_algo", "load_model", "read_run_config"]
+
+
+def detect_algo(path: Path) -> str:
+    """The algorithm of a saved model: from the ``config.yml`` of its run folder, else from the readable
+    JSON of the zip; nothing is unpickled. A KRegDDPG, KRegTD3 or KRegSAC model stores its name as ``kreg_algo`` (older
+    ones only ``kreg_coef``); a DDPG is a TD3 with one critic, ``policy_delay`` 1 and no target policy smoothing.
+
+    :param path: a model zip (``final_model.zip``, ``checkpoints/epoch-*/model.zip`` or any SB3 zip).
+    """
+    import zipfile
+
+    config = read_run_config(path)
+    if config is not None and isinstance(config.get("algo"), str):
+        return config["algo"]
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as error:
+        raise ConfigError(f"{str(path)!r} is not an SB3 model zip ({error})") from None
+    if data.get("kreg_algo") == "kreg_sac":
+        return "kreg_sac"
+    if "policy_delay" not in data or "target_noise_clip" not in data:
+        raise ConfigError(
+            f"{str(path)!r} is not a model of SB3's TD3 family (expected DDPG, TD3, KRegDDPG or KRegTD3) nor a "
+            "KRegSAC: its data has no policy_delay or target_noise_clip, nor kreg_algo 'kreg_sac'"
+        )
+    if data.get("kreg_algo") in ("kreg_ddpg", "kreg_td3"):  # saved since 0.1.0 (older zips: the heuristic below)
+        return str(data["kreg_algo"])
+    policy_kwargs = data.get("policy_kwargs")
+    n_critics = policy_kwargs.get("n_critics", 2) if isinstance(policy_kwargs, dict) else None
+    is_ddpg = data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0 and n_critics in (1, None)
+    family = "ddpg" if is_ddpg else "td3"
+    return f"kreg_{family}" if "kreg_coef" in data else family
+
+
+def read_run_config(model_or_run: Path) -> dict[str, Any] | None:
+    """The ``config.yml`` of a run folder as plain data, without validating it again (its prior file may
+    have moved since); for a model zip, that of the run folder it is in.
+
+    :param model_or_run: a run folder, its ``final_model.zip`` or a checkpoint's ``model.zip``.
+    :return: the parsed file, ``None`` if there is none or it is not a run config.
+    """
+    folders = [model_or_run] if model_or_run.is_dir() else [model_or_run.parent, model_or_run.parent.parent.parent]
+    for folder in folders:
+        config = folder / CONFIG
+        if config.is_file():
+            with contextlib.suppress(YamlError):
+                data = load_yaml_file(config)
+                if isinstance(data, dict) and isinstance(data.get("hyperparams"), dict) and "env" in data:
+                    return data
+    return None
+
+
+def load_model(path: str | os.PathLike, algo: str | None = None, env: Any = None) -> BaseAlgorithm:
+    """Load a saved model (our own files: SB3's loader unpickles them).
+
+    :param path: the model zip.
+    :param algo: its algorithm (default: :func:`detect_algo`).
+    :param env: an env to attach (for training), or ``None`` for prediction.
+    """
+    model_path = Path(path)
+    if not model_path.is_file():
+        raise ConfigError(f"model {str(path)!r} does not exist")
+    import zipfile
+
+    cls = algo_class(algo or detect_algo(model_path))
+    try:
+        return cls.load(model_path, env=env, device="cpu")
+    except (zipfile.BadZipFile, KeyError, ValueError) as error:  # not a zip, a zip without SB3's members, …
+        raise ConfigError(f"{str(path)!r} could not be loaded as a {cls.__name__} model ({error})") from None
