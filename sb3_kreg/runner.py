@@ -15,8 +15,9 @@ checkpoint), the random generators are reseeded from ``(seed, epoch)``, and trai
 running at the checkpoint is not continued (the env restarts), and TensorBoard keeps the events written
 after the checkpoint, so its curves may show that stretch twice.
 
-Model loading (:func:`detect_algo`, :func:`read_run_config`, :func:`load_model`) lives in :mod:`sb3_kreg.models`,
-the run folder's names and functions in :mod:`sb3_kreg.run_folder`; both are re-exported here.
+Model loading (:func:`~sb3_kreg.models.detect_algo`, :func:`~sb3_kreg.models.read_run_config`,
+:func:`~sb3_kreg.models.load_model`) lives in :mod:`sb3_kreg.models`, the run folder's names and functions in
+:mod:`sb3_kreg.run_folder`; both are re-exported here.
 """
 
 from __future__ import annotations
@@ -308,8 +309,9 @@ def check_same_spec(spec: RunSpec, run_dir: Path, replace_plan: bool = False) ->
 
     :param spec: the config to run.
     :param run_dir: the run folder.
-    :param replace_plan: accept another config in a folder that has not started (:func:`run_started`),
-        whose ``config.yml`` is only a plan (a sweep replaces it; ``train`` refuses it)
+    :param replace_plan: accept another config in a folder that has not started
+        (:func:`~sb3_kreg.run_folder.run_started`), whose ``config.yml`` is only a plan (a sweep replaces it;
+        ``train`` refuses it)
     :raises ConfigError: listing the differences.
     """
     if replace_plan and not run_started(run_dir):
@@ -452,7 +454,8 @@ class EpochEnd(BaseCallback):
         """Keep this epoch's model as the best candidate when its score beats every earlier epoch's.
 
         The candidate is promoted to ``best_model.zip`` only once the epoch's checkpoint is written
-        (:func:`promote_best`): a kill before that drops the epoch on resume, and its candidate with it.
+        (:func:`~sb3_kreg.run_folder.promote_best`): a kill before that drops the epoch on resume, and its
+        candidate with it.
         """
         row = read_scores(self.run_dir).last()
         if not row:

@@ -176,7 +176,7 @@ def _sweep_record(experiment: Experiment, preset: str, runs: Sequence[SweepRun],
 def write_sweep_files(experiment: Experiment, preset: str, root: Path, runs: Sequence[SweepRun]) -> None:
     """Write ``sweep.yml``, ``experiment.yml`` and the ``config.yml`` of each run not started yet.
 
-    A run that has not started (:func:`~sb3_kreg.runner.run_started`) gets the current config even if an
+    A run that has not started (:func:`~sb3_kreg.run_folder.run_started`) gets the current config even if an
     earlier sweep planned another one (a changed experiment file or prior file), unless another process is
     training it right now.
 

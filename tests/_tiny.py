@@ -36,6 +36,14 @@ def write_tiny_hyperparams(folder: Path, **overrides: Any) -> Path:
     return path
 
 
+def train_tiny(tmp_path: Path, run_dir: Path, *extra: str) -> int:
+    """``sb3-kreg train`` of the tiny Pendulum entry into ``run_dir``, with ``extra`` options."""
+    from sb3_kreg.cli import main
+
+    hyperparams = str(write_tiny_hyperparams(tmp_path))
+    return main(["train", "--env", PENDULUM, "--hyperparams", hyperparams, "--run_dir", str(run_dir), *extra])
+
+
 def write_pendulum_prior(folder: Path) -> Path:
     """θᴷ for the tiny Pendulum actor: a fresh actor's state dict as a ``.pth`` file."""
     from sb3_kreg import KRegDDPG
@@ -116,3 +124,28 @@ def sigkill_when(argv: list[str], log_path: Path, ready: Any, timeout: float = 1
         finally:
             if proc.poll() is None:
                 proc.kill()
+
+
+def fake_sweep(root: Path, arms: dict[str, list[list[float]]], paper: Any = None, learning_starts: Any = None) -> None:
+    """A sweep folder with hand-written score curves: ``arms`` maps arm -> list of per-run mean curves;
+    ``paper`` maps arm -> the paper's numbers recorded for it; ``learning_starts``: steps before learning
+    starts, recorded in each run's ``config.yml`` (epochs of 10 steps; none: no ``config.yml``)."""
+    root.mkdir()
+    record = {
+        "experiment": "fake",
+        "threshold": 0.9,
+        "reference": "reference",
+        "epoch_steps": 10,
+        "arms": {a: {"label": a, **({"paper": paper[a]} if paper and a in paper else {})} for a in arms},
+    }
+    (root / "sweep.yml").write_text(yaml.safe_dump(record))
+    for arm, runs in arms.items():
+        for seed, curve in enumerate(runs):
+            run = root / arm / f"seed-{seed}"
+            run.mkdir(parents=True)
+            rows = [f"{i + 1},{(i + 1) * 10},{v},{max(v - 0.1, 0)},{min(v + 0.1, 1)}" for i, v in enumerate(curve)]
+            (run / "scores.csv").write_text("epoch,timesteps,score_mean,score_min,score_max\n" + "\n".join(rows) + "\n")
+            (run / "done").write_text("")
+            if learning_starts is not None:
+                hyperparams = {"learning_starts": learning_starts, "epoch_steps": 10}
+                (run / "config.yml").write_text(yaml.safe_dump({"hyperparams": hyperparams}))

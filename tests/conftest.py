@@ -1,5 +1,6 @@
 import pytest
 import torch as th
+from _tiny import train_tiny
 
 
 @pytest.fixture(autouse=True)
@@ -9,3 +10,12 @@ def _one_thread():
     th.set_num_threads(1)
     yield
     th.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def trained(tmp_path_factory):
+    """One finished tiny run (half mass, 3 epochs), shared by the tests that only read it."""
+    tmp_path = tmp_path_factory.mktemp("trained")
+    run_dir = tmp_path / "run"
+    assert train_tiny(tmp_path, run_dir, "--mass_scale", "0.5", "--quiet") == 0
+    return run_dir

@@ -206,3 +206,19 @@ def test_score_callback_arguments():
         ScoreCallback("sb3_kreg/PendulumMass-v0", score="nope")
     with pytest.raises(TypeError, match="score must be"):
         ScoreCallback("sb3_kreg/PendulumMass-v0", score=_own_score)  # type: ignore[arg-type]
+
+
+def test_evaluation_defaults_by_env_family():
+    from sb3_kreg import callbacks, evaluation
+    from sb3_kreg.evaluation import default_demonstrator, default_score, mass_scaled_env
+
+    walkers = ["BipedalWalker-v3", "BipedalWalkerHardcore-v3", "sb3_kreg/BipedalWalkerHalfMass-v0"]
+    for env_id in walkers:
+        assert default_score(env_id) == "bipedal" and default_demonstrator(env_id) == "bipedal_heuristic"
+        assert mass_scaled_env(env_id) == "sb3_kreg/BipedalWalkerMass-v0"
+    for env_id in ("Pendulum-v1", "sb3_kreg/PendulumMass-v0"):
+        assert default_score(env_id) is None and default_demonstrator(env_id) is None
+        assert mass_scaled_env(env_id) == env_id
+    assert callbacks.DEFAULT_EVAL_SEED == evaluation.DEFAULT_EVAL_SEED == ScoreCallback().eval_seed == 1_000_000
+    assert evaluation.ROBUSTNESS_MASS_SCALES == (0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5)
+    assert evaluation.PRIOR_MASS_SCALES == (1.0, 0.5)

@@ -1,0 +1,277 @@
+"""The run folder (sb3_kreg.run_folder): atomic writes, checkpoints, the best model, one checked reader of
+scores.csv for every reader, and the lock across processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from _tiny import PENDULUM, train_tiny
+
+import sb3_kreg.runner as runner
+from sb3_kreg import run_folder
+from sb3_kreg.cli import main
+from sb3_kreg.common.atomic import atomic_write, atomic_write_folder, atomic_write_text, write_synced
+from sb3_kreg.models import load_model
+from sb3_kreg.run_folder import (
+    BEST,
+    BEST_MODEL,
+    BEST_PENDING,
+    BEST_PENDING_MODEL,
+    RunBusyError,
+    RunLock,
+    ScoresError,
+    latest_checkpoint,
+    promote_best,
+    read_scores,
+    truncate_scores,
+    write_checkpoint,
+)
+
+HEADER = "epoch,timesteps,score_mean,score_min,score_max\n"
+
+
+# --- atomic writes ------------------------------------------------------------------------------------
+
+
+def test_atomic_write_replaces_the_file_and_leaves_no_temporary_file(tmp_path):
+    path = tmp_path / "state.json"
+    atomic_write_text(path, "old\n")
+    atomic_write(path, lambda file: file.write(b"new\n"))
+    assert path.read_text() == "new\n" and sorted(p.name for p in tmp_path.iterdir()) == ["state.json"]
+
+
+@pytest.mark.parametrize("error", [OSError("disk full"), KeyboardInterrupt()], ids=["os-error", "ctrl-c"])
+def test_atomic_write_failing_mid_write_keeps_the_old_content(tmp_path, error):
+    path = tmp_path / "best.json"
+    atomic_write_text(path, "old\n")
+
+    def half_then_fail(file):
+        file.write(b"half a fi")
+        raise error
+
+    with pytest.raises(type(error)):
+        atomic_write(path, half_then_fail)
+    assert path.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["best.json"]  # no temporary file left
+    with pytest.raises(type(error)):
+        atomic_write(tmp_path / "new.json", half_then_fail)
+    assert not (tmp_path / "new.json").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["best.json"]
+
+
+def test_atomic_folder_write_failing_mid_write_keeps_the_old_folder(tmp_path):
+    target = tmp_path / "epoch-000001"
+    atomic_write_folder(target, lambda folder: write_synced(folder / "model.zip", lambda file: file.write(b"old")))
+
+    def fail(folder: Path) -> None:
+        write_synced(folder / "model.zip", lambda file: file.write(b"new"))
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write_folder(target, fail)
+    assert (target / "model.zip").read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["epoch-000001"]
+    atomic_write_folder(target, lambda folder: write_synced(folder / "model.zip", lambda file: file.write(b"new")))
+    assert (target / "model.zip").read_bytes() == b"new" and len(list(tmp_path.iterdir())) == 1
+
+
+# --- checkpoints and the best model -------------------------------------------------------------------
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    run_dir = tmp_path / "run"
+    assert train_tiny(tmp_path, run_dir, "--quiet", "--n_timesteps", "200") == 0
+    model = load_model(run_dir / "final_model.zip", env=None)
+    model.replay_buffer = None  # type: ignore[assignment]
+    good = latest_checkpoint(run_dir)
+    assert good is not None
+
+    def failing_save(path, *args, **kwargs):
+        path.write(b"half a zip")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(model, "save", failing_save)
+    with pytest.raises(OSError, match="disk full"):
+        write_checkpoint(model, run_dir, epoch=2)
+    (run_dir / "checkpoints" / ".epoch-000009.tmp-12345").mkdir()  # a killed writer's leftovers
+    assert latest_checkpoint(run_dir) == good
+    load_model(good.model)
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == [".epoch-000009.tmp-12345", "epoch-000001"]
+
+
+def test_best_candidate_after_the_checkpoint_is_dropped_on_resume(tmp_path):
+    (tmp_path / BEST).write_text(json.dumps({"epoch": 2, "score_mean": 0.5, "score_min": 0.1}))
+    (tmp_path / BEST_MODEL).write_text("epoch 2 model")
+    (tmp_path / BEST_PENDING).write_text(json.dumps({"epoch": 4, "score_mean": 0.9, "score_min": 0.2}))
+    (tmp_path / BEST_PENDING_MODEL).write_text("epoch 4 model")
+    promote_best(tmp_path, checkpoint_epoch=3)  # epoch 4 is trained again after the resume
+    assert json.loads((tmp_path / BEST).read_text())["epoch"] == 2
+    assert (tmp_path / BEST_MODEL).read_text() == "epoch 2 model"
+    assert not (tmp_path / BEST_PENDING).exists() and not (tmp_path / BEST_PENDING_MODEL).exists()
+    (tmp_path / BEST_PENDING).write_text(json.dumps({"epoch": 3, "score_mean": 0.9, "score_min": 0.2}))
+    (tmp_path / BEST_PENDING_MODEL).write_text("epoch 3 model")
+    promote_best(tmp_path, checkpoint_epoch=3)
+    assert json.loads((tmp_path / BEST).read_text())["epoch"] == 3
+    assert (tmp_path / BEST_MODEL).read_text() == "epoch 3 model"
+
+
+# --- scores.csv ---------------------------------------------------------------------------------------
+
+
+def test_read_scores_of_a_run(tmp_path):
+    assert len(read_scores(tmp_path)) == 0 and read_scores(tmp_path).last() == {}  # no file: no epoch yet
+    (tmp_path / "scores.csv").write_text(HEADER + "1,10,0.5,0.1,0.9\n2,20,0.6,0.2,1.0\n")
+    scores = read_scores(tmp_path)
+    assert scores == read_scores(tmp_path / "scores.csv") and len(scores) == 2 and scores.last_epoch == 2
+    assert scores.last() == {"epoch": 2.0, "timesteps": 20.0, "score_mean": 0.6, "score_min": 0.2, "score_max": 1.0}
+    assert list(scores.column("score_min")) == [0.1, 0.2]
+    with pytest.raises(ScoresError, match="has no column 'return_mean'"):
+        scores.column("return_mean")
+    truncate_scores(tmp_path, 1)  # rows after the checkpoint's epoch go, the others stay as written
+    assert (tmp_path / "scores.csv").read_text() == HEADER + "1,10,0.5,0.1,0.9\n"
+
+
+DAMAGED = {
+    "cut-short": (HEADER + "1,10,0.5,0.1,0.9\n2,20,0.6", "line 3 has 3 fields, the header 5: the file is cut short"),
+    "garbled": (HEADER + "1,10,0.5,0.1,0.9\n2,20,0.6,zz,1.0\n", "line 3: score_min is 'zz', expected a number"),
+    "not-scores": ("name,value\nx,1\n", "is not a scores CSV: its header is ['name', 'value']"),
+    "binary": (b"\xff\xfe\x00epoch", "is not a scores CSV: it is not UTF-8 text"),
+}
+
+
+def _damage(path: Path, content: str | bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        path.write_text(content)
+
+
+@pytest.mark.parametrize("kind", sorted(DAMAGED))
+def test_a_damaged_scores_csv_is_the_same_clear_error_for_every_reader(tmp_path, capsys, kind):
+    from stable_baselines3 import DDPG
+
+    from sb3_kreg.callbacks import ScoreCallback
+    from sb3_kreg.metrics import read_score_csv
+    from sb3_kreg.plotting import load_results
+    from sb3_kreg.training_log import write_training_csv
+
+    content, expected = DAMAGED[kind]
+    run_dir = tmp_path / "sweep" / "arm" / "seed-0"
+    scores = run_dir / "scores.csv"
+    _damage(scores, content)
+    (run_dir / "tb").mkdir()
+    (run_dir / "tb" / "events.out.tfevents.1").write_bytes(b"")
+    before = scores.read_bytes()
+    readers = {
+        "read_scores": lambda: read_scores(run_dir),
+        "read_score_csv": lambda: read_score_csv(scores),
+        "load_results": lambda: load_results(tmp_path / "sweep"),
+        "truncate_scores (resume)": lambda: truncate_scores(run_dir, 1),
+        "write_training_csv": lambda: write_training_csv(run_dir, tmp_path / "training.csv", epoch_steps=10),
+    }
+    for name, read in readers.items():
+        with pytest.raises(ScoresError) as info:
+            read()
+        assert str(scores) in str(info.value) and expected in str(info.value), (name, str(info.value))
+    model = DDPG("MlpPolicy", PENDULUM, learning_starts=10, seed=0)
+    callback = ScoreCallback(run_dir=str(run_dir), epoch_steps=10, n_eval_episodes=1, score="normalized_return",
+                             score_kwargs={"low": -1600, "high": -150})  # fmt: skip
+    with pytest.raises(ScoresError) as info:
+        model.learn(10, callback=callback)
+    assert expected in str(info.value)
+    assert main(["report", str(tmp_path / "sweep")]) == 2  # one line, exit 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and expected in err and "Traceback" not in err
+    assert scores.read_bytes() == before and not (tmp_path / "training.csv").exists()
+
+
+# --- the lock -----------------------------------------------------------------------------------------
+
+HOLDER = textwrap.dedent(
+    """
+    import sys, time
+    from pathlib import Path
+    from sb3_kreg.run_folder import RunLock
+    lock = RunLock(Path(sys.argv[1]))
+    lock.acquire()
+    print("held", flush=True)
+    sys.stdin.readline()  # until the test says so
+    lock.release()
+    print("released", flush=True)
+    sys.stdin.readline()
+    """
+)
+
+
+def _holder(run_dir: Path) -> subprocess.Popen:
+    """Another process that takes the run's lock (it prints ``held``), releases it on a line of input (it
+    prints ``released``), and ends on the next."""
+    package_root = str(Path(run_folder.__file__).parent.parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))}
+    return subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(run_dir)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env
+    )
+
+
+def test_the_lock_is_busy_across_processes(tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    holder = _holder(run_dir)
+    try:
+        assert holder.stdout is not None and holder.stdin is not None
+        assert holder.stdout.readline().strip() == "held"
+        lock = RunLock(run_dir)
+        with pytest.raises(RunBusyError, match=rf"is being trained by another process \(pid {holder.pid}\)"):
+            lock.acquire()
+        assert lock.held_elsewhere() and not lock.held
+        holder.stdin.write("\n")
+        holder.stdin.flush()
+        assert holder.stdout.readline().strip() == "released"
+        assert not lock.held_elsewhere()  # released by the holder while it still runs
+        lock.acquire()
+        assert lock.held and (run_dir / ".lock").read_text() == str(os.getpid())
+        lock.release()
+        assert not lock.held
+        holder.stdin.write("\n")
+        holder.stdin.flush()
+        assert holder.wait(30) == 0
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+
+
+def test_a_killed_holder_releases_the_lock(tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    holder = _holder(run_dir)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        assert RunLock(run_dir).held_elsewhere()
+        holder.kill()
+        holder.wait(30)
+        assert not RunLock(run_dir).held_elsewhere()
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+
+
+# --- names users import from the runner ---------------------------------------------------------------
+
+
+def test_the_runner_re_exports_what_moved():
+    from sb3_kreg import exit_codes, models
+
+    for name in ("Checkpoint", "DamagedCheckpointError", "RunBusyError", "RunLock", "check_run_folder",
+                 "is_finished", "latest_checkpoint", "promote_best", "run_started", "write_checkpoint",
+                 "BEST", "BEST_MODEL", "BEST_PENDING", "BEST_PENDING_MODEL", "CHECKPOINTS", "CONFIG", "DONE",
+                 "FINAL_MODEL", "SCORES"):  # fmt: skip
+        assert getattr(runner, name) is getattr(run_folder, name), name
+    for name in ("detect_algo", "load_model", "read_run_config"):
+        assert getattr(runner, name) is getattr(models, name), name
+    assert runner.EXIT_BUSY == exit_codes.EXIT_BUSY == 75
