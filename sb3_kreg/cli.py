@@ -564,7 +564,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     from sb3_kreg.evaluation import evaluate_score, one_torch_thread
     from sb3_kreg.models import load_model
-    from sb3_kreg.runner import make_env
+    from sb3_kreg.preparation import make_env
 
     model_path = Path(args.model)
     if not model_path.is_file():
@@ -711,8 +711,8 @@ def _train_population(args: argparse.Namespace) -> int:
     import torch as th
 
     from sb3_kreg.population.trainer import train_population
+    from sb3_kreg.preparation import prepare_run
     from sb3_kreg.run_folder import RunLock
-    from sb3_kreg.runner import prepare_run
 
     if args.threads < 1:
         raise ConfigError(f"--threads: expected an int >= 1, got {args.threads}")

@@ -15,36 +15,32 @@ checkpoint), the random generators are reseeded from ``(seed, epoch)``, and trai
 running at the checkpoint is not continued (the env restarts), and TensorBoard keeps the events written
 after the checkpoint, so its curves may show that stretch twice.
 
-Model loading (:func:`~sb3_kreg.models.detect_algo`, :func:`~sb3_kreg.models.read_run_config`,
-:func:`~sb3_kreg.models.load_model`) lives in :mod:`sb3_kreg.models`, the run folder's names and functions in
-:mod:`sb3_kreg.run_folder`; both are re-exported here.
+Validating and building a run (:func:`~sb3_kreg.preparation.prepare_run`) lives in :mod:`sb3_kreg.preparation`,
+model loading (:func:`~sb3_kreg.models.load_model`, :func:`~sb3_kreg.models.detect_algo`) in
+:mod:`sb3_kreg.models`, the run folder's names and functions in :mod:`sb3_kreg.run_folder`; their names are
+re-exported here.
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_kreg.callbacks import ScoreCallback
 from sb3_kreg.common.atomic import atomic_write, atomic_write_text
 from sb3_kreg.common.errors import NonFiniteError
-from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, algo_class, model_kwargs
+from sb3_kreg.config import ConfigError, RunSpec
 from sb3_kreg.exit_codes import EXIT_BUSY, result_exit_code
 from sb3_kreg.models import detect_algo, load_model, read_run_config
+from sb3_kreg.preparation import PreparedRun, check_buffer_memory, check_same_spec, make_env, prepare_run
 from sb3_kreg.progress import EpochBar, SpeedEstimate
-from sb3_kreg.registry import import_callback, import_registered
 from sb3_kreg.run_folder import (
     BEST,
     BEST_MODEL,
@@ -55,7 +51,6 @@ from sb3_kreg.run_folder import (
     DONE,
     FINAL_MODEL,
     SCORES,
-    TENSORBOARD,
     Checkpoint,
     DamagedCheckpointError,
     RunBusyError,
@@ -116,148 +111,6 @@ __all__ = [
 ]
 
 
-# --- building the pieces ------------------------------------------------------------------------------
-
-
-def make_env(env_id: str, kwargs: dict[str, Any], what: str, check: bool = False) -> gym.Env:
-    """Make an env; with ``check``, also reset it and take one step, so that settings the env only rejects
-    when it runs (a mass that overflows the physics engine, say) are refused before anything is written.
-
-    :param env_id: a Gymnasium id (the ``sb3_kreg/`` ids are registered here).
-    :param kwargs: its ``gym.make`` kwargs.
-    :param what: how errors name it (``"env"``, ``"evaluation env"``, ``"--env"``).
-    :param check: also reset it and take one step.
-    :raises ConfigError: if it cannot be made, or fails when it runs.
-    """
-    import sb3_kreg.envs  # noqa: F401  (registers the sb3_kreg/ ids)
-
-    try:
-        env = gym.make(env_id, **kwargs)
-    except (TypeError, ValueError, gym.error.Error) as error:
-        raise ConfigError(f"{what}: cannot make {env_id!r} with env_kwargs {kwargs}: {error}") from None
-    if check:
-        try:
-            env.reset(seed=0)
-            env.step(env.action_space.sample())
-            env.reset(seed=0)
-        except Exception as error:  # whatever the env raises: it cannot run with these settings
-            env.close()
-            raise ConfigError(
-                f"{what}: {env_id!r} with env_kwargs {kwargs} fails when it runs ({type(error).__name__}: {error})"
-            ) from None
-    return env
-
-
-def _available_memory() -> int | None:
-    """Bytes of memory available to a new allocation (Linux: ``MemAvailable``), ``None`` if unknown."""
-    with contextlib.suppress(OSError, ValueError, IndexError):
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    with contextlib.suppress(AttributeError, ValueError, OSError):
-        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    return None
-
-
-def check_buffer_memory(spec: RunSpec, env: gym.Env | VecEnv) -> None:
-    """Refuse a ``buffer_size`` whose replay buffer would not fit in the memory available.
-
-    :param spec: the run's config.
-    :param env: its env (for the sizes of an observation and an action).
-    :raises ConfigError: saying how much the buffer needs and how much is available.
-    """
-    size = spec.hyperparams.get("buffer_size", 1_000_000)
-    obs_space, action_space = env.observation_space, env.action_space
-    if not isinstance(size, int) or obs_space.shape is None or action_space.shape is None:
-        return
-    obs_bytes = int(np.prod(obs_space.shape)) * np.dtype(obs_space.dtype or np.float32).itemsize
-    action_bytes = int(np.prod(action_space.shape)) * np.dtype(action_space.dtype or np.float32).itemsize
-    needed = size * (2 * obs_bytes + action_bytes + 3 * 4)  # obs, next obs, action, reward, done, timeout
-    available = _available_memory()
-    if available is not None and needed > available:
-        raise ConfigError(
-            f"buffer_size: {size} transitions of {spec.env!r} need {needed / 2**30:.1f} GiB of memory for the "
-            f"replay buffer, but {available / 2**30:.1f} GiB is available: lower buffer_size"
-        )
-
-
-def _eval_env_kwargs(spec: RunSpec) -> dict[str, Any]:
-    kwargs = spec.hyperparams.get("eval_env_kwargs")
-    return dict(spec.hyperparams["env_kwargs"] if kwargs is None else kwargs)
-
-
-def _make_training_env(spec: RunSpec) -> gym.Env | VecEnv:
-    """The run's env: one env, or a :class:`~stable_baselines3.common.vec_env.DummyVecEnv` of ``n_envs``
-    (SB3 wraps each in a ``Monitor``, as it wraps a single env). A separate instance is tried first, so the
-    training env starts as fresh as it did before the check (a walker's world carries state across resets)."""
-    kwargs = spec.hyperparams["env_kwargs"]
-    n_envs = spec.hyperparams.get("n_envs", 1)
-    make_env(spec.env, kwargs, "env", check=True).close()
-    if n_envs == 1:
-        return make_env(spec.env, kwargs, "env")
-    from stable_baselines3.common.monitor import Monitor
-
-    def make() -> gym.Env:
-        return Monitor(make_env(spec.env, kwargs, "env"))
-
-    return DummyVecEnv([make] * n_envs)
-
-
-def _make_extra_callbacks(spec: RunSpec) -> list[BaseCallback]:
-    """The spec's ``callback`` entries other than the score and demonstrations (registered or trusted)."""
-    callbacks = []
-    for entry in spec.hyperparams.get("callback") or []:
-        ((name, kwargs),) = entry.items()
-        try:
-            callback = import_callback(name)(**kwargs)
-        except (ImportError, ValueError, TypeError) as error:
-            raise ConfigError(f"callback: {name} with {kwargs}: {type(error).__name__}: {error}") from None
-        if not isinstance(callback, BaseCallback):
-            raise ConfigError(f"callback: {name} is not an SB3 callback (BaseCallback), got {type(callback).__name__}")
-        callbacks.append(callback)
-    return callbacks
-
-
-def _make_model(spec: RunSpec, env: gym.Env | VecEnv, tensorboard_log: str) -> BaseAlgorithm:
-    cls = algo_class(spec.algo)
-    assert env.action_space.shape is not None
-    kwargs = model_kwargs(spec, int(np.prod(env.action_space.shape)))
-    try:
-        return cls(
-            spec.hyperparams["policy"], env, seed=spec.seed, tensorboard_log=tensorboard_log, verbose=0, **kwargs
-        )
-    except (ValueError, TypeError, KeyError, FileNotFoundError, AssertionError) as error:
-        raise ConfigError(f"{cls.__name__} rejects the config: {error}") from None
-
-
-def _make_demonstrator(name: str) -> Any:
-    try:
-        factory = import_registered(name, DEMONSTRATORS, "demonstrator")
-    except (ImportError, AttributeError, ValueError) as error:
-        raise ConfigError(f"demonstrator {name!r} cannot be imported: {error}") from None
-    controller = factory() if isinstance(factory, type) else factory
-    if not callable(controller):
-        raise ConfigError(f"demonstrator {name!r} is not a controller (callable)")
-    return controller
-
-
-def _make_score_callback(spec: RunSpec, run_dir: Path) -> ScoreCallback:
-    hp = spec.hyperparams
-    try:
-        return ScoreCallback(
-            spec.env,
-            eval_env_kwargs=_eval_env_kwargs(spec),
-            epoch_steps=hp["epoch_steps"],
-            n_eval_episodes=hp["n_eval_episodes"],
-            eval_seed=hp["eval_seed"],
-            score=hp["score"],
-            score_kwargs=hp["score_kwargs"],
-            run_dir=str(run_dir),
-        )
-    except (ValueError, TypeError) as error:
-        raise ConfigError(f"evaluation settings: {error}") from None
-
-
 # --- training -----------------------------------------------------------------------------------------
 
 
@@ -283,88 +136,6 @@ class RunResult:
     def exit_code(self) -> int:
         """The ``sb3-kreg`` exit status for this result (:func:`sb3_kreg.exit_codes.result_exit_code`)."""
         return result_exit_code(self.status)
-
-
-@dataclass
-class PreparedRun:
-    """A validated run, ready to write its folder and train (see :func:`prepare_run`)."""
-
-    spec: RunSpec
-    run_dir: Path
-    env: gym.Env | VecEnv
-    model: BaseAlgorithm
-    checkpoint: Checkpoint | None
-    score_callback: ScoreCallback
-    demonstrator: Any
-    callbacks: list[BaseCallback] = field(default_factory=list)
-
-
-def _stored_spec(run_dir: Path) -> RunSpec | None:
-    config = run_dir / CONFIG
-    return RunSpec.from_file(config) if config.is_file() else None
-
-
-def check_same_spec(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> None:
-    """Refuse a run folder that holds another config.
-
-    :param spec: the config to run.
-    :param run_dir: the run folder.
-    :param replace_plan: accept another config in a folder that has not started
-        (:func:`~sb3_kreg.run_folder.run_started`), whose ``config.yml`` is only a plan (a sweep replaces it;
-        ``train`` refuses it)
-    :raises ConfigError: listing the differences.
-    """
-    if replace_plan and not run_started(run_dir):
-        return
-    stored = _stored_spec(run_dir)
-    if stored is not None and stored.identity() != spec.identity():
-        raise ConfigError(
-            f"run folder {str(run_dir)!r} holds a different config ({'; '.join(spec.differences(stored))}, "
-            "given != stored): choose another run folder, or delete this one to start again"
-        )
-
-
-def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> PreparedRun:
-    """Validate everything a run needs without writing anything: envs, model (fresh, or loaded from the
-    latest checkpoint), demonstrator, score.
-
-    :param spec: the run's config.
-    :param run_dir: the run folder (may not exist yet).
-    :param replace_plan: see :func:`check_same_spec`
-    :raises ConfigError: on the first problem.
-    """
-    check_run_folder(run_dir)
-    check_same_spec(spec, run_dir, replace_plan)
-    extra_callbacks = _make_extra_callbacks(spec)
-    env = _make_training_env(spec)
-    make_env(spec.env, _eval_env_kwargs(spec), "evaluation env", check=True).close()
-    try:
-        check_buffer_memory(spec, env)
-        checkpoint = latest_checkpoint(run_dir) if not is_finished(run_dir) else None
-    except ConfigError:
-        env.close()
-        raise
-    tensorboard_log = str(run_dir / TENSORBOARD)
-    model = _make_model(spec, env, tensorboard_log)
-    if checkpoint is not None:
-        # Built fresh first (the config is validated the same way); then replaced by the checkpoint.
-        if not checkpoint.replay_buffer.is_file():
-            raise ConfigError(f"checkpoint {checkpoint.path} has no replay buffer: the run cannot be resumed")
-        try:
-            model = algo_class(spec.algo).load(
-                checkpoint.model, env=env, device=model.device, tensorboard_log=tensorboard_log, verbose=0
-            )
-        except Exception as error:  # a checkpoint this code did not write, or a damaged disk
-            raise DamagedCheckpointError(
-                f"checkpoint {checkpoint.model} cannot be loaded ({type(error).__name__}: {error}); nothing was "
-                "changed; restore it from a backup, or delete the run folder to start again"
-            ) from None
-    demonstrator = None
-    if spec.hyperparams["demonstrations"] > 0 and checkpoint is None:
-        demonstrator = _make_demonstrator(spec.hyperparams["demonstrator"])
-    return PreparedRun(
-        spec, run_dir, env, model, checkpoint, _make_score_callback(spec, run_dir), demonstrator, extra_callbacks
-    )
 
 
 def _duration(seconds: float) -> str:

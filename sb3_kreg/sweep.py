@@ -44,6 +44,7 @@ from sb3_kreg.config import ConfigError, Experiment, RunSpec
 from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, ROBUSTNESS_MASS_SCALES
 from sb3_kreg.exit_codes import EXIT_BUSY, EXIT_CONFIG, EXIT_FAILED
 from sb3_kreg.models import read_run_config
+from sb3_kreg.preparation import check_same_spec, prepare_run
 from sb3_kreg.registry import trusted_modules
 from sb3_kreg.run_folder import (
     CONFIG,
@@ -59,7 +60,6 @@ from sb3_kreg.run_folder import (
     latest_checkpoint,
     run_started,
 )
-from sb3_kreg.runner import check_same_spec, prepare_run
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
 __all__ = ["SWEEP_FILE", "SweepRun", "plan_sweep", "run_sweep", "sweep_robustness", "write_sweep_files"]

@@ -265,7 +265,7 @@ def test_a_killed_holder_releases_the_lock(tmp_path):
 
 
 def test_the_runner_re_exports_what_moved():
-    from sb3_kreg import exit_codes, models
+    from sb3_kreg import exit_codes, models, preparation
 
     for name in ("Checkpoint", "DamagedCheckpointError", "RunBusyError", "RunLock", "check_run_folder",
                  "is_finished", "latest_checkpoint", "promote_best", "run_started", "write_checkpoint",
@@ -274,4 +274,6 @@ def test_the_runner_re_exports_what_moved():
         assert getattr(runner, name) is getattr(run_folder, name), name
     for name in ("detect_algo", "load_model", "read_run_config"):
         assert getattr(runner, name) is getattr(models, name), name
+    for name in ("PreparedRun", "check_buffer_memory", "check_same_spec", "make_env", "prepare_run"):
+        assert getattr(runner, name) is getattr(preparation, name), name
     assert runner.EXIT_BUSY == exit_codes.EXIT_BUSY == 75
