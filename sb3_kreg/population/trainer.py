@@ -1,6 +1,6 @@
 """Train prepared runs as one population: each member writes a normal run folder.
 
-Each member is a run prepared by :func:`~sb3_kreg.preparation.prepare_run` (its own env, model, replay buffer,
+Each member is a run prepared by :func:`~sb3_kreg.runner.prepare_run` (its own env, model, replay buffer,
 score and epoch callbacks) and set up by :func:`~sb3_kreg.runner.start_run` under its own lock, exactly as
 ``sb3-kreg train`` does. Every member then collects its env steps with SB3's own ``collect_rollouts`` (its
 callbacks score the epochs, keep the best model and write the checkpoints), and one batched
@@ -71,11 +71,11 @@ def train_population(
     :func:`~sb3_kreg.runner.train_run`'s ``non_finite`` result and message (its last checkpoint stays); the
     others go on. Ctrl-C stops all of them (``interrupted``).
 
-    :param prepared_runs: from :func:`~sb3_kreg.preparation.prepare_run`; KRegDDPG or KRegTD3 models that can share a
+    :param prepared_runs: from :func:`~sb3_kreg.runner.prepare_run`; KRegDDPG or KRegTD3 models that can share a
         population (:func:`~sb3_kreg.population.core.shared_settings`)
     :param names: the runs' names in progress lines (default: their folders' names)
     :param echo: where progress lines go (``None``: nowhere)
-    :param locks: the runs' locks, if the caller took them before :func:`~sb3_kreg.preparation.prepare_run` read the
+    :param locks: the runs' locks, if the caller took them before :func:`~sb3_kreg.runner.prepare_run` read the
         checkpoints (released here); ``None``: taken here
     :return: one result per run, in order
     :raises RunBusyError: if another process trains one of the runs (none is started then)
