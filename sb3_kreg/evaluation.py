@@ -7,6 +7,9 @@
   ``"module:attribute"`` path, or a callable.
 - :func:`evaluate_score`: run episodes of a model, policy or controller on a plain Gymnasium env and score them.
 - :func:`robustness_curve`: the paper's Fig. 4, the score of one policy across walker mass scales.
+- Defaults (defined in :mod:`sb3_kreg.evaluation_defaults`, importable from here): ``DEFAULT_EVAL_SEED``,
+  ``ROBUSTNESS_MASS_SCALES``, ``PRIOR_MASS_SCALES``, and per env family the score, the demonstrator and the
+  mass-scaled env of an env id (``default_score``, ``default_demonstrator``, ``mass_scaled_env``).
 
 A score function is any callable ``score_fn(episode: EpisodeSummary) -> Mapping[str, float]`` whose result
 holds ``"score"`` (in [0, 1]) and, optionally, sub-scores under other keys.
@@ -30,6 +33,18 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_kreg.envs.bipedal import BIPEDAL_GOAL_X
+
+# The defaults, importable from here too (documented in sb3_kreg.evaluation_defaults).
+from sb3_kreg.evaluation_defaults import (  # noqa: F401
+    DEFAULT_EVAL_SEED,
+    ENV_DEFAULTS,
+    PRIOR_MASS_SCALES,
+    ROBUSTNESS_MASS_SCALES,
+    EnvDefaults,
+    default_demonstrator,
+    default_score,
+    mass_scaled_env,
+)
 from sb3_kreg.registry import import_registered
 
 __all__ = [
@@ -336,7 +351,7 @@ def robustness_curve(
 ) -> list[RobustnessPoint]:
     """Score one policy across mass scales (the paper's Fig. 4).
 
-    For a saved policy, load it first (:func:`sb3_kreg.runner.load_model` detects its algorithm).
+    For a saved policy, load it first (:func:`sb3_kreg.models.load_model` detects its algorithm).
 
     :param model_or_policy: what :func:`evaluate_score` accepts.
     :param mass_scales: the scales to test, e.g. ``np.linspace(0.5, 1.5, 11)``.

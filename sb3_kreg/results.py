@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sb3_kreg.metrics import ScoreCurves, TransferMetrics, read_score_csv, transfer_metrics
+from sb3_kreg.metrics import ScoreCurves, TransferMetrics, as_score_curves, transfer_metrics
+from sb3_kreg.run_folder import CONFIG, DONE, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, read_scores
 from sb3_kreg.training_log import TRAINING_LOG
 
 __all__ = [
@@ -32,11 +33,6 @@ __all__ = [
     "read_robustness_csv",
     "robustness_arm",
 ]
-
-#: A sweep folder's record of its experiment, preset, arms and settings (written by :mod:`sb3_kreg.sweep`).
-SWEEP_FILE = "sweep.yml"
-#: A sweep folder's Fig. 4 scores (written by :mod:`sb3_kreg.robustness`).
-ROBUSTNESS_CSV = "robustness.csv"
 
 
 @dataclass
@@ -124,7 +120,7 @@ def _read_value_estimates(run_dir: Path) -> np.ndarray | None:
 
 def _pre_learning_epochs(run_dir: Path) -> int | None:
     """The epochs of a run before learning starts, from its ``config.yml`` (``None`` without one)."""
-    path = run_dir / "config.yml"
+    path = run_dir / CONFIG
     if not path.is_file():
         return None
     hyperparams = (yaml.safe_load(path.read_text()) or {}).get("hyperparams") or {}
@@ -137,14 +133,14 @@ def _pre_learning_epochs(run_dir: Path) -> int | None:
 
 
 def _read_scores(run_dir: Path) -> ScoreCurves | None:
-    """A run's score curves from its ``scores.csv`` (``None`` without the file or without an epoch)."""
-    path = run_dir / "scores.csv"
-    if not path.is_file():
+    """A run's score curves, ``None`` before its first epoch; a damaged ``scores.csv`` raises
+    :class:`~sb3_kreg.run_folder.ScoresError`."""
+    if not (run_dir / SCORES).is_file():
         return None
-    try:
-        return read_score_csv(path)
-    except ValueError:
-        return None  # no epoch yet
+    scores = read_scores(run_dir)
+    if not scores.rows:
+        return None
+    return as_score_curves({key: scores.column(key) for key in ("score_mean", "score_min", "score_max")})
 
 
 def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
@@ -162,26 +158,26 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
     if (root / SWEEP_FILE).is_file():
         record = yaml.safe_load((root / SWEEP_FILE).read_text()) or {}
     arms: list[ArmResults] = []
-    if (root / "scores.csv").is_file():  # a single run folder
+    if (root / SCORES).is_file():  # a single run folder
         arm = ArmResults(root.name, f"{root.parent.name}/{root.name}")
-        curves = _read_scores(root) if not finished_only or (root / "done").is_file() else None
+        curves = _read_scores(root) if not finished_only or (root / DONE).is_file() else None
         if curves is not None:
             arm.runs[root.name] = curves
             skip = _pre_learning_epochs(root)
             if skip is not None:
                 arm.pre_learning_epochs[root.name] = skip
-        if (root / "done").is_file():
+        if (root / DONE).is_file():
             arm.finished.append(root.name)
         arms.append(arm)
     else:
         names = list(record.get("arms") or {}) or sorted(
-            p.name for p in root.iterdir() if p.is_dir() and any(p.glob("seed-*/scores.csv"))
+            p.name for p in root.iterdir() if p.is_dir() and any(p.glob(f"seed-*/{SCORES}"))
         )
         for name in names:
             entry = (record.get("arms") or {}).get(name) or {}
             arm = ArmResults(name, str(entry.get("label", name)), paper=dict(entry.get("paper") or {}))
             for run_dir in sorted((root / name).glob("seed-*"), key=lambda p: int(p.name.split("-")[-1])):
-                if finished_only and not (run_dir / "done").is_file():
+                if finished_only and not (run_dir / DONE).is_file():
                     continue
                 curves = _read_scores(run_dir)
                 if curves is not None:
@@ -192,7 +188,7 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
                     skip = _pre_learning_epochs(run_dir)
                     if skip is not None:
                         arm.pre_learning_epochs[run_dir.name] = skip
-                if (run_dir / "done").is_file():
+                if (run_dir / DONE).is_file():
                     arm.finished.append(run_dir.name)
             arms.append(arm)
     robustness = root / ROBUSTNESS_CSV

@@ -19,8 +19,9 @@ from typing import Any
 
 from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.config import ConfigError
-from sb3_kreg.results import ROBUSTNESS_CSV, SWEEP_FILE
-from sb3_kreg.runner import FINAL_MODEL, SCORES, is_finished, read_run_config
+from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, ROBUSTNESS_MASS_SCALES
+from sb3_kreg.models import read_run_config
+from sb3_kreg.run_folder import FINAL_MODEL, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, is_finished
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
 __all__ = ["robustness_rows", "sweep_robustness", "write_robustness_csv"]
@@ -65,7 +66,7 @@ def _robustness_points(
     """One model's robustness curve as CSV fields (a worker of :func:`robustness_rows`), with one torch thread
     (:func:`~sb3_kreg.evaluation.one_torch_thread`, as sweeps train and evaluate)."""
     from sb3_kreg import evaluation
-    from sb3_kreg.runner import load_model
+    from sb3_kreg.models import load_model
 
     with evaluation.one_torch_thread():
         points = evaluation.robustness_curve(
@@ -199,9 +200,9 @@ def sweep_robustness(root: Path, echo: Echo | None = print, jobs: int = 1) -> Pa
     env_kwargs.pop("mass_scale", None)
     rows = robustness_rows(
         chosen,
-        settings.get("mass_scales", [round(0.5 + 0.1 * i, 2) for i in range(11)]),
+        settings.get("mass_scales", list(ROBUSTNESS_MASS_SCALES)),
         settings.get("n_eval_episodes", 10),
-        settings.get("eval_seed", hp.get("eval_seed", 1_000_000)),
+        settings.get("eval_seed", hp.get("eval_seed", DEFAULT_EVAL_SEED)),
         settings.get("env", first["env"]),
         env_kwargs,
         hp.get("score", "bipedal"),

@@ -46,6 +46,7 @@ from sb3_kreg.config.values import (
     positive_int,
     suggest,
 )
+from sb3_kreg.evaluation_defaults import DEFAULT_EVAL_SEED, default_demonstrator, default_score
 from sb3_kreg.registry import CALLBACKS, check_callback, check_registered
 
 if TYPE_CHECKING:
@@ -196,7 +197,7 @@ RUN_DEFAULTS: dict[str, Any] = {
     "env_kwargs": {},
     "epoch_steps": 10_000,
     "n_eval_episodes": 10,
-    "eval_seed": 1_000_000,
+    "eval_seed": DEFAULT_EVAL_SEED,
     "score_kwargs": {},
     "demonstrations": 0,
 }
@@ -220,10 +221,6 @@ def check_env_id(env_id: Any, where: str = "env") -> str:
         hint = f"; did you mean {' or '.join(repr(m) for m in matches)}?" if matches else ""
         raise ConfigError(f"{where}: unknown env id {env_id!r}{hint}")
     return env_id
-
-
-def _is_walker(env_id: str) -> bool:
-    return "BipedalWalker" in env_id
 
 
 def _check_prior(value: Any, where: str) -> str | None:
@@ -430,12 +427,13 @@ def check_hyperparams(
     if out.get("noise_type") is not None and "noise_std" not in out:
         raise ConfigError(f"{where('noise_type')}: noise_type needs noise_std")
     if "score" not in out:
-        if not _is_walker(env_id):
+        score = default_score(env_id)
+        if score is None:
             raise ConfigError(
                 f"hyperparams for {env_id!r}: score is missing; the default 'bipedal' only fits BipedalWalker envs "
                 "(e.g. score: normalized_return with score_kwargs: {low: -1600, high: -150} for Pendulum)"
             )
-        out["score"] = "bipedal"
+        out["score"] = score
     from sb3_kreg.evaluation import make_score
 
     try:
@@ -444,12 +442,13 @@ def check_hyperparams(
         raise ConfigError(f"{where('score')}: {error}") from None
     if out["demonstrations"] > 0:
         if "demonstrator" not in out:
-            if not _is_walker(env_id):
+            demonstrator = default_demonstrator(env_id)
+            if demonstrator is None:
                 raise ConfigError(
                     f"{where('demonstrations')}: demonstrations need a demonstrator for {env_id!r} "
                     "(the default 'bipedal_heuristic' only fits BipedalWalker envs)"
                 )
-            out["demonstrator"] = "bipedal_heuristic"
+            out["demonstrator"] = demonstrator
         buffer_size = out.get("buffer_size", 1_000_000)
         if out["demonstrations"] > buffer_size:
             raise ConfigError(
