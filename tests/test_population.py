@@ -19,7 +19,7 @@ from sb3_kreg import KRegDDPG, KRegTD3
 from sb3_kreg.cli import main
 from sb3_kreg.common.fast import sample_plain_replay
 from sb3_kreg.population import Population
-from sb3_kreg.population.core import stack_batches, unstacked
+from sb3_kreg.population.core import stack_batches
 from sb3_kreg.runner import latest_checkpoint
 
 NET = {"net_arch": [16, 16]}
@@ -38,14 +38,8 @@ def _member(algo=KRegDDPG, seed=3, kreg_coef=0.5, prior_seed=11, steps=150, **kw
 
 
 def _member_state(population, index):
-    """Member ``index``'s slice of every stacked network and Adam moment."""
-    nets = [population.actor, population.actor_target, *population.critics, *population.critic_targets]
-    tensors = [unstacked(param, index) for net in nets for param in net.parameters]
-    for optimizer in population.optimizers.values():
-        for param in optimizer.param_groups[0]["params"]:
-            state = optimizer.state[param]
-            tensors += [unstacked(state["exp_avg"], index), unstacked(state["exp_avg_sq"], index)]
-    return tensors
+    """Member ``index``'s slice of every stacked network and Adam moment, in its model's layout."""
+    return population.member_tensors(index)
 
 
 def _model_state(model):
@@ -278,15 +272,15 @@ def test_non_finite_member_stops_alone(tmp_path, monkeypatch):
     run_dirs = _plan(tmp_path, 3)
     prepared = [prepare_run(RunSpec.from_file(run_dir / "config.yml"), run_dir) for run_dir in run_dirs]
     poisoned = prepared[1].model
-    update = Population.update
+    update = Population._update
 
-    def poisoning_update(self, batch, kreg_coefs):
+    def poisoning_update(self, kreg_coefs):
         if self.n_updates == 250 and poisoned in self.members:
             with th.no_grad():
                 self.critics[0].parameters[0][self.members.index(poisoned)] = float("nan")
-        return update(self, batch, kreg_coefs)
+        return update(self, kreg_coefs)
 
-    monkeypatch.setattr(Population, "update", poisoning_update)
+    monkeypatch.setattr(Population, "_update", poisoning_update)
     results = trainer.train_population(prepared, echo=None)
     assert [result.status for result in results] == ["finished", "non_finite", "finished"]
     assert "critic loss is nan at gradient update 251" in results[1].message

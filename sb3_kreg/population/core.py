@@ -2,18 +2,20 @@
 
 A :class:`Population` takes K models of the same shapes and hyperparameters (each with its own seed,
 replay buffer, prior θᴷ, λ, initialisation, action noise) and keeps a copy of their networks and Adam
-states stacked along a leading member axis: every weight of shape ``[out, in]`` becomes one tensor of
-shape ``[K, in, out]`` (transposed: see :func:`stacked`). One update then runs each layer of all K
-members as one batched matrix product (``torch.baddbmm``), so the per-op overhead of a small
-network is paid once for K members and the products are large enough for the CPU's matrix units.
+states stacked along a leading member axis (:class:`~sb3_kreg.population.stacked.StackedMLP`: one
+``[K, in + 1, out]`` tensor per layer, weights and bias together, all layers of a network in one flat
+tensor). One update then runs each layer of all K members as one batched matrix product, so the per-op
+overhead of a small network is paid once for K members and the products are large enough for the CPU's
+matrix units.
 
-Members share no data, gradients or statistics: the losses are summed over members only to make one
-backward pass, and every member's gradient is that of its own loss (members' losses are independent
-functions of disjoint slices). The losses are the members' own: the critic loss is
-:meth:`~sb3_kreg.common.kreg_base.KRegBase._critic_loss` (the Huber loss of
-:func:`~sb3_kreg.common.regularizer.huber_loss`) mapped over the member axis with ``torch.vmap``; the
-regularizer is :meth:`~sb3_kreg.common.regularizer.KnowledgeRegularizer.add_penalty_grad_` with one λ per
-member; Adam is PyTorch's fused kernel, elementwise, so a stacked step is K separate steps.
+The update is the fast step of :class:`~sb3_kreg.common.kreg_base.KRegBase` with its passes written out (as
+the single run's ``_kernel_update`` does), batched over members: the TD target from the target networks,
+the critic's Huber (or squared) TD loss and its gradient ``clamp(δ, ±σ)/B`` (or ``2δ/B``), the actor's
+``−Q₁(s, π(s))`` through the critic as just updated, the regularizer's gradient ``2λ(θ − θᴷ)`` with one λ
+per member, PyTorch's fused Adam (elementwise: a stacked step is K separate steps) and the Polyak update.
+Members share no data, gradients or statistics: every batched product multiplies each member's slice by
+its own weights, and every elementwise pass is elementwise. A population of one computes the single run's
+update up to floating-point reassociation (``tests/test_population.py``).
 
 The models themselves keep their own tensors: :meth:`Population.write_back` copies each member's slice
 (networks, targets, Adam moments, update count) into its model before anything reads or saves it, so a
@@ -27,15 +29,21 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from torch.nn import functional as F
 
 from sb3_kreg.common.errors import NonFiniteError
 from sb3_kreg.common.fast import FusedAdamStepper, MLPKernel, flush_denormals, sample_plain_replay, soft_update_
 from sb3_kreg.common.kreg_base import KRegBase, _Kernels
-from sb3_kreg.common.regularizer import KnowledgeRegularizer, evaluate_kreg_coef
+from sb3_kreg.common.regularizer import evaluate_kreg_coef
+from sb3_kreg.population.stacked import StackedMLP, Workspace, ones_column_buffer
 
-__all__ = ["Population", "PopulationUpdate", "StackedMLP", "shared_settings", "stack_batches", "stacked", "unstacked"]
+__all__ = ["Population", "PopulationUpdate", "StackedMLP", "shared_settings", "stack_batches"]
 
 #: Settings all members of a population must share (the batched update runs one of each).
 SHARED_ATTRIBUTES = (
@@ -88,73 +96,25 @@ def _prior_or_placeholder(member: KRegBase) -> list[th.Tensor]:
     return [param.detach() for param in member.actor.parameters()]
 
 
-def stacked(tensors: Sequence[th.Tensor]) -> th.Tensor:
-    """
-    Member tensors in a population's layout: stacked along a new leading axis, each weight ``[out, in]``
-    transposed to ``[in, out]``.
-
-    A layer is then ``x @ W + b`` with ``x`` of shape ``[K, B, in]``. In ``nn.Linear``'s ``[out, in]`` layout the
-    products read ``W`` transposed and autograd returns transposed weight gradients, which it copies to the
-    weights' layout (measured: one [400, 300] layer's bf16 forward and backward at K = 16 takes twice as long).
-    """
-    return th.stack([tensor.detach().t() if tensor.dim() == 2 else tensor.detach() for tensor in tensors])
+def stack_batches(batches: Sequence[ReplayBufferSamples]) -> ReplayBufferSamples:
+    """One batch per member, stacked along a leading member axis (SB3's plain replay fields)."""
+    if any(batch.discounts is not None for batch in batches):
+        raise ValueError("a population trains on plain replay batches (no n-step discounts)")
+    fields = zip(*(batch[:5] for batch in batches), strict=True)
+    return ReplayBufferSamples(*(th.stack(field) for field in fields))
 
 
-def unstacked(tensor: th.Tensor, index: int) -> th.Tensor:
-    """Member ``index``'s copy of a tensor in a population's layout (:func:`stacked`), in the member's layout."""
-    part = tensor.detach()[index]
-    return (part.t() if part.dim() == 2 else part).clone(memory_format=th.contiguous_format)
-
-
-class StackedMLP:
-    """
-    K plain MLPs of one shape (:class:`~sb3_kreg.common.fast.MLPKernel` layouts), their weights stacked.
-
-    Weights have shape ``[K, in, out]`` and biases ``[K, out]`` (see :func:`stacked`); the input ``[K, B, in]``.
-    Autograd computes the backward pass, over the batched products.
-
-    :param kernels: one kernel per member (the networks to copy)
-    """
-
-    def __init__(self, kernels: Sequence[MLPKernel]) -> None:
-        first = kernels[0]
-        self.activation = first.activation
-        self.squash = first.squash
-        # In place on each product's fresh output (baddbmm's backward does not need it; the activation's does).
-        self._activation = th.relu_ if self.activation == "relu" else th.tanh_
-        with th.no_grad():
-            self.parameters: list[th.Tensor] = [
-                stacked([kernel.parameters[index] for kernel in kernels]).requires_grad_()
-                for index in range(len(first.parameters))
-            ]
-
-    @property
-    def pairs(self) -> list[tuple[th.Tensor, th.Tensor]]:
-        """``(weight, bias)`` of each layer."""
-        params = self.parameters
-        return [(params[index], params[index + 1]) for index in range(0, len(params), 2)]
-
-    def forward(self, x: th.Tensor, dtype: th.dtype | None = None) -> th.Tensor:
-        """
-        The K networks' outputs, ``[K, B, out]``.
-
-        :param x: the inputs, ``[K, B, in]`` (already in ``dtype``)
-        :param dtype: the dtype of the matrix work (``th.bfloat16``), or None for the weights' own
-        """
-        pairs = self.pairs
-        last = len(pairs) - 1
-        for index, (weight, bias) in enumerate(pairs):
-            if dtype is not None:
-                weight, bias = weight.to(dtype), bias.to(dtype)
-            x = th.baddbmm(bias.unsqueeze(1), x, weight)
-            if index < last:
-                x = self._activation(x)
-        return th.tanh(x) if self.squash else x
-
-    def select(self, index: th.Tensor) -> None:
-        """Keep only the members at ``index`` (a 1-D index tensor), in that order."""
-        with th.no_grad():
-            self.parameters = [param.detach().index_select(0, index).requires_grad_() for param in self.parameters]
+def _check_member(index: int, member: KRegBase) -> None:
+    """What the batched update needs beyond :func:`shared_settings`: plain replay, flat float observations."""
+    buffer = member.replay_buffer
+    if type(buffer) is not ReplayBuffer or buffer.optimize_memory_usage or member._vec_normalize_env is not None:
+        raise ValueError(
+            f"member {index}: a population samples plain replay buffers (SB3's ReplayBuffer without "
+            f"optimize_memory_usage or VecNormalize), got {type(buffer).__name__}"
+        )
+    space = member.observation_space
+    if not isinstance(space, spaces.Box) or is_image_space(space):
+        raise ValueError(f"member {index}: a population needs a non-image Box observation space, got {space}")
 
 
 @dataclass
@@ -173,12 +133,24 @@ class PopulationUpdate:
     prior_distance: list[float | None] | None = None
 
 
-def stack_batches(batches: Sequence[ReplayBufferSamples]) -> ReplayBufferSamples:
-    """One batch per member, stacked along a leading member axis (SB3's plain replay fields)."""
-    if any(batch.discounts is not None for batch in batches):
-        raise ValueError("a population trains on plain replay batches (no n-step discounts)")
-    fields = zip(*(batch[:5] for batch in batches), strict=True)
-    return ReplayBufferSamples(*(th.stack(field) for field in fields))
+def critic_loss_and_grad(
+    current_q: th.Tensor, target_q: th.Tensor, kind: str, huber_delta: float
+) -> tuple[th.Tensor, th.Tensor]:
+    """
+    Each member's critic loss and its gradient w.r.t. ``current_q``: the single run's kernel step, per member.
+
+    :param current_q: ``[K, B, 1]`` float32
+    :param target_q: ``[K, B, 1]`` float32
+    :param kind: ``"huber"`` (bound ``huber_delta``) or ``"mse"``
+    :param huber_delta: the Huber bound σ
+    :return: the losses ``[K]`` (means over the batch) and dLoss/dQ ``[K, B, 1]``
+    """
+    batch_size = current_q.shape[1] * current_q.shape[2]
+    td_error = current_q - target_q
+    if kind == "mse":
+        return td_error.square().mean(dim=(1, 2)), td_error.mul_(2.0 / batch_size)
+    loss = F.huber_loss(current_q, target_q, reduction="none", delta=huber_delta).mean(dim=(1, 2))
+    return loss, td_error.clamp_(-huber_delta, huber_delta).mul_(1.0 / batch_size)
 
 
 class Population:
@@ -187,8 +159,8 @@ class Population:
 
     The models must share :func:`shared_settings` (algorithm, network shapes, hyperparameters, device) and
     their update count; each keeps its own seed, replay buffer, prior, λ schedule, initialisation and action
-    noise. Only SB3's default MLP networks qualify (the layout :class:`~sb3_kreg.common.fast.MLPKernel`
-    covers), run with the fast step (``exact=False``).
+    noise. Only SB3's default MLP networks on Box observations with plain replay buffers qualify (the layout
+    :class:`~sb3_kreg.common.fast.MLPKernel` covers), run with the fast step (``exact=False``).
 
     :param members: the models; their current networks and Adam states are copied in
     """
@@ -210,10 +182,16 @@ class Population:
                 raise ValueError(f"member {index} differs from member 0 in {', '.join(differing)}")
             if member._n_updates != first._n_updates:
                 raise ValueError(f"member {index} has {member._n_updates} updates, member 0 {first._n_updates}")
+        for index, member in enumerate(self.members):
+            _check_member(index, member)
         self.device = first.device
+        #: The dtype of the matrix work: bfloat16 for ``precision="bf16"``, else None (the weights' float32).
         self.dtype = th.bfloat16 if first.precision == "bf16" else None
+        self.batch_size = first.batch_size
         self.n_updates = first._n_updates
         self.non_finite: list[tuple[int, NonFiniteError]] = []
+        #: Whether every model's own actor equals its slice here (False after an update, until written back).
+        self.actors_written_back = True
         kernels = [member._kernels for member in self.members]
         assert all(kernel is not None for kernel in kernels)  # checked by shared_settings (shapes)
         self._build([kernel for kernel in kernels if kernel is not None])
@@ -221,31 +199,36 @@ class Population:
     # --- stacking -----------------------------------------------------------------------------------------
 
     def _build(self, kernels: list[_Kernels]) -> None:
-        self.actor = StackedMLP([kernel.actor for kernel in kernels])
-        self.actor_target = StackedMLP([kernel.actor_target for kernel in kernels])
-        n_critics = len(kernels[0].critics)
-        self.critics = [StackedMLP([kernel.critics[i] for kernel in kernels]) for i in range(n_critics)]
-        self.critic_targets = [StackedMLP([kernel.critic_targets[i] for kernel in kernels]) for i in range(n_critics)]
-        self._with_prior = [member.kreg is not None for member in self.members]
-        self.kreg: KnowledgeRegularizer | None = None
-        if any(self._with_prior):
-            # Members without a prior train with λ = 0 (KRegBase enforces it): their θᴷ is a placeholder.
-            priors = [_prior_or_placeholder(member) for member in self.members]
-            names = [str(i) for i in range(len(priors[0]))]
-            thetas = {name: stacked([prior[i] for prior in priors]) for i, name in enumerate(names)}
-            self.kreg = KnowledgeRegularizer(thetas, names)
-        self._make_optimizers()
+        def stack(nets: list[MLPKernel]) -> StackedMLP:
+            return StackedMLP.of([net.parameters for net in nets], nets[0].activation, nets[0].squash)
 
-    def _critic_params(self) -> list[th.Tensor]:
-        return [param for critic in self.critics for param in critic.parameters]
+        self.actor = stack([kernel.actor for kernel in kernels])
+        self.actor_target = stack([kernel.actor_target for kernel in kernels])
+        n_critics = len(kernels[0].critics)
+        self.critics = [stack([kernel.critics[i] for kernel in kernels]) for i in range(n_critics)]
+        self.critic_targets = [stack([kernel.critic_targets[i] for kernel in kernels]) for i in range(n_critics)]
+        self._with_prior = [member.kreg is not None for member in self.members]
+        #: θᴷ of every member in the actor's layout (a placeholder for members without a prior, whose λ is 0).
+        self.prior: th.Tensor | None = None
+        if any(self._with_prior):
+            self.prior = self.actor.layout.pack([_prior_or_placeholder(member) for member in self.members])
+        self._make_optimizers()
+        self._allocate()
+
+    def _nets(self) -> list[StackedMLP]:
+        return [self.actor, self.actor_target, *self.critics, *self.critic_targets]
+
+    def _trained(self) -> dict[str, list[StackedMLP]]:
+        return {"actor": [self.actor], "critic": self.critics}
 
     def _make_optimizers(self) -> None:
         """Fused Adam over the stacked tensors, with the members' Adam moments stacked in (if any)."""
         first = self.members[0]
         self.optimizers: dict[str, th.optim.Adam] = {}
         self._steppers: dict[str, FusedAdamStepper] = {}
-        for net, params in (("actor", self.actor.parameters), ("critic", self._critic_params())):
+        for net, mlps in self._trained().items():
             group = getattr(first, net).optimizer.param_groups[0]
+            params = [mlp.flat for mlp in mlps]
             optimizer = th.optim.Adam(
                 params,
                 lr=group["lr"],
@@ -259,24 +242,79 @@ class Population:
                 for member in self.members
             ]
             if states[0] and states[0][0]:
-                for index, param in enumerate(params):
-                    per_member = [state[index] for state in states]
-                    steps = {float(state["step"]) for state in per_member}
-                    if len(steps) != 1:
-                        raise ValueError(f"the members' {net} optimizers have taken different numbers of steps")
-                    optimizer.state[param] = {
-                        "step": th.tensor(steps.pop(), dtype=th.float32, device=param.device),
-                        "exp_avg": stacked([state["exp_avg"] for state in per_member]),
-                        "exp_avg_sq": stacked([state["exp_avg_sq"] for state in per_member]),
+                steps = {float(state["step"]) for member_states in states for state in member_states}
+                if len(steps) != 1:
+                    raise ValueError(f"the members' {net} optimizers have taken different numbers of steps")
+                step = steps.pop()
+                start = 0
+                for mlp in mlps:  # TD3's critic optimizer holds both critics' parameters, one after the other
+                    count = 2 * len(mlp.parameters)
+                    moments = {
+                        key: mlp.layout.pack(
+                            [[state[key] for state in member[start : start + count]] for member in states]
+                        )
+                        for key in ("exp_avg", "exp_avg_sq")
                     }
+                    optimizer.state[mlp.flat] = {
+                        "step": th.tensor(step, dtype=th.float32, device=mlp.flat.device),
+                        **moments,
+                    }
+                    start += count
+            for mlp in mlps:
+                mlp.flat.grad = th.zeros_like(mlp.flat)
             self.optimizers[net] = optimizer
             self._steppers[net] = FusedAdamStepper(optimizer)
 
-    def _all_nets(self, kernels: _Kernels) -> list[tuple[StackedMLP, MLPKernel]]:
-        pairs = [(self.actor, kernels.actor), (self.actor_target, kernels.actor_target)]
-        pairs += list(zip(self.critics, kernels.critics, strict=True))
-        pairs += list(zip(self.critic_targets, kernels.critic_targets, strict=True))
-        return pairs
+    def _allocate(self) -> None:
+        """The buffers of an update: inputs with their ones column, activations, bf16 copies and gradients."""
+        k, batch, device = len(self.members), self.batch_size, self.device
+        matrix = self.dtype or th.float32
+        self._obs_dim = self.actor.layout.shapes[0][0]
+        self._action_dim = self.actor.layout.shapes[-1][1]
+        width = self._obs_dim + self._action_dim
+        self._obs_in = ones_column_buffer(k, batch, self._obs_dim, matrix, device)
+        self._next_obs_in = ones_column_buffer(k, batch, self._obs_dim, matrix, device)
+        self._critic_in = ones_column_buffer(k, batch, width, matrix, device)
+        self._next_critic_in = ones_column_buffer(k, batch, width, matrix, device)
+        # The batch as sampled (float32), before its copy into the input buffers.
+        self._staged = {
+            "observations": np.zeros((k, batch, self._obs_dim), dtype=np.float32),
+            "actions": np.zeros((k, batch, self._action_dim), dtype=np.float32),
+            "next_observations": np.zeros((k, batch, self._obs_dim), dtype=np.float32),
+            "dones": np.zeros((k, batch, 1), dtype=np.float32),
+            "timeouts": np.zeros((k, batch, 1), dtype=np.float32),
+            "rewards": np.zeros((k, batch, 1), dtype=np.float32),
+        }
+        self._actor_ws = Workspace(self.actor.layout, batch, matrix, device)
+        self._critic_ws = Workspace(self.critics[0].layout, batch, matrix, device)
+        self._act_buffers: dict[int, tuple[th.Tensor, Workspace]] = {}
+        # bf16: one cast copy per layout (a network's copy is dead once its passes are done: targets, online
+        # networks and TD3's two critics take turns) and one bf16 gradient per layout, cast into the float32 .grad.
+        self._actor_cast = self._critic_cast = self._actor_grad = self._critic_grad = None
+        if self.dtype is not None:
+            self._actor_cast = self.actor.layout.empty(self.dtype, device)
+            self._critic_cast = self.critics[0].layout.empty(self.dtype, device)
+            self._actor_grad = self.actor.layout.empty(self.dtype, device)
+            self._critic_grad = self.critics[0].layout.empty(self.dtype, device)
+        self._diff = self.actor.layout.empty(th.float32, device) if self.prior is not None else None
+
+    @th.no_grad()
+    def member_tensors(self, index: int) -> list[th.Tensor]:
+        """
+        Member ``index``'s state in its model's layout (copies): the parameters of the actor, actor target,
+        critics and critic targets (weight, bias of each layer), then each trained parameter's Adam moments
+        (``exp_avg``, ``exp_avg_sq``), actor first.
+        """
+        tensors = [t for mlp in self._nets() for t in mlp.layout.member(mlp.flat, index)]
+        for net, mlps in self._trained().items():
+            optimizer = self.optimizers[net]
+            for mlp in mlps:
+                state = optimizer.state.get(mlp.flat)
+                if not state:
+                    continue
+                moments = [mlp.layout.member(state[key], index) for key in ("exp_avg", "exp_avg_sq")]
+                tensors += [t for pair in zip(*moments, strict=True) for t in pair]
+        return tensors
 
     @th.no_grad()
     def write_back(self, indices: Sequence[int] | None = None) -> None:
@@ -290,25 +328,36 @@ class Population:
             member = self.members[index]
             kernels = member._kernels
             assert kernels is not None
-            for mlp, kernel in self._all_nets(kernels):
-                for source, target in zip(mlp.parameters, kernel.parameters, strict=True):
-                    target.copy_(unstacked(source, index))
-            for name, params in (("actor", self.actor.parameters), ("critic", self._critic_params())):
-                optimizer = self.optimizers[name]
-                network = getattr(member, name)
-                for param, member_param in zip(params, network.parameters(), strict=True):
-                    state = optimizer.state.get(param)
-                    if not state:
-                        continue
-                    network.optimizer.state[member_param] = {
-                        "step": state["step"].detach().clone(),
-                        "exp_avg": unstacked(state["exp_avg"], index),
-                        "exp_avg_sq": unstacked(state["exp_avg_sq"], index),
-                    }
+            pairs = [(self.actor, kernels.actor), (self.actor_target, kernels.actor_target)]
+            pairs += list(zip(self.critics, kernels.critics, strict=True))
+            pairs += list(zip(self.critic_targets, kernels.critic_targets, strict=True))
+            for mlp, kernel in pairs:
+                th._foreach_copy_(kernel.parameters, mlp.layout.member(mlp.flat, index))
+            for net, mlps in self._trained().items():
+                optimizer = self.optimizers[net]
+                network = getattr(member, net)
+                member_params = list(network.parameters())
+                start = 0
+                for mlp in mlps:
+                    state = optimizer.state.get(mlp.flat)
+                    count = 2 * len(mlp.parameters)
+                    if state:
+                        moments = [mlp.layout.member(state[key], index) for key in ("exp_avg", "exp_avg_sq")]
+                        for param, exp_avg, exp_avg_sq in zip(
+                            member_params[start : start + count], *moments, strict=True
+                        ):
+                            network.optimizer.state[param] = {
+                                "step": state["step"].detach().clone(),
+                                "exp_avg": exp_avg,
+                                "exp_avg_sq": exp_avg_sq,
+                            }
+                    start += count
             # The member's own steppers collect the (now replaced) state again if it ever trains alone.
             member._actor_stepper = FusedAdamStepper(member.actor.optimizer)
             member._critic_stepper = FusedAdamStepper(member.critic.optimizer)
             member._n_updates = self.n_updates
+        if indices is None or len(set(indices)) == len(self.members):
+            self.actors_written_back = True
 
     @th.no_grad()
     def write_back_actors(self) -> None:
@@ -318,9 +367,10 @@ class Population:
             kernels = member._kernels
             assert kernels is not None
             targets += kernels.actor.parameters
-            sources += [param[index].t() if param.dim() == 3 else param[index] for param in self.actor.parameters]
+            sources += self.actor.layout.member(self.actor.flat, index)
             member._n_updates = self.n_updates
         th._foreach_copy_(targets, sources)
+        self.actors_written_back = True
 
     def remove(self, index: int) -> KRegBase:
         """
@@ -331,32 +381,32 @@ class Population:
         """
         keep = th.tensor([i for i in range(len(self.members)) if i != index], device=self.device)
         member = self.members.pop(index)
+        self._with_prior.pop(index)
         if not self.members:
             return member
-        old = {
-            name: (optimizer, list(optimizer.param_groups[0]["params"])) for name, optimizer in self.optimizers.items()
+        old_states = {
+            net: [self.optimizers[net].state.get(mlp.flat) for mlp in mlps] for net, mlps in self._trained().items()
         }
-        for mlp in [self.actor, self.actor_target, *self.critics, *self.critic_targets]:
+        old_layout = self.actor.layout  # every network's layout has K members; the actor's also fits θᴷ
+        old_layouts = {id(mlp): mlp.layout for mlp in self._nets()}
+        for mlp in self._nets():
             mlp.select(keep)
-        if self.kreg is not None:
-            self.kreg = KnowledgeRegularizer(
-                {name: theta.index_select(0, keep) for name, theta in self.kreg.prior_state_dict().items()},
-                self.kreg.param_names,
+        if self.prior is not None:
+            self.prior = old_layout.select(self.prior, keep)[1]
+        for net, mlps in self._trained().items():
+            optimizer = self.optimizers[net]
+            new = th.optim.Adam(
+                [mlp.flat for mlp in mlps], **{k: v for k, v in optimizer.param_groups[0].items() if k != "params"}
             )
-        self._with_prior.pop(index)
-        for net, params in (("actor", self.actor.parameters), ("critic", self._critic_params())):
-            optimizer, old_params = old[net]
-            new = th.optim.Adam(params, **{k: v for k, v in optimizer.param_groups[0].items() if k != "params"})
-            for old_param, param in zip(old_params, params, strict=True):
-                state = optimizer.state.get(old_param)
+            for mlp, state in zip(mlps, old_states[net], strict=True):
+                mlp.flat.grad = th.zeros_like(mlp.flat)
                 if state:
-                    new.state[param] = {
-                        "step": state["step"],
-                        "exp_avg": state["exp_avg"].index_select(0, keep),
-                        "exp_avg_sq": state["exp_avg_sq"].index_select(0, keep),
-                    }
+                    new.state[mlp.flat] = {"step": state["step"]}
+                    for key in ("exp_avg", "exp_avg_sq"):
+                        new.state[mlp.flat][key] = old_layouts[id(mlp)].select(state[key], keep)[1]
             self.optimizers[net] = new
             self._steppers[net] = FusedAdamStepper(new)
+        self._allocate()
         return member
 
     def __len__(self) -> int:
@@ -367,20 +417,82 @@ class Population:
     @th.no_grad()
     def act(self, observations: th.Tensor) -> th.Tensor:
         """
-        Each member's deterministic action, in the actor's scaled range [-1, 1].
+        Each member's deterministic action, in the actor's scaled range [-1, 1], from its float32 weights (as a
+        single run acts; the products are batched over members, so they equal the run's up to reassociation).
 
         :param observations: ``[K, n, obs_dim]`` float32 features (one row per env of each member)
         :return: ``[K, n, action_dim]``
         """
-        return self.actor.forward(observations.to(self.dtype) if self.dtype else observations, self.dtype).float()
+        n = observations.shape[1]
+        if n not in self._act_buffers:
+            layout = self.actor.layout
+            inputs = ones_column_buffer(len(self.members), n, self._obs_dim, th.float32, self.device)
+            self._act_buffers[n] = (inputs, Workspace(layout, n, th.float32, self.device))
+        inputs, workspace = self._act_buffers[n]
+        inputs[..., : self._obs_dim].copy_(observations)
+        return self.actor.forward(inputs, self.actor.parameters, workspace)
 
     # --- training -----------------------------------------------------------------------------------------
 
     def sample(self) -> ReplayBufferSamples:
         """One batch per member from its own replay buffer, stacked: each field ``[K, B, ...]``."""
-        batch_size = self.members[0].batch_size
-        batches = [sample_plain_replay(member.replay_buffer, batch_size) for member in self.members]  # type: ignore[arg-type]
+        batches = [sample_plain_replay(member.replay_buffer, self.batch_size) for member in self.members]  # type: ignore[arg-type]
         return stack_batches(batches)
+
+    def _draw(self) -> None:
+        """
+        :meth:`sample` without the copies: each member's batch (the same indices from the same NumPy random
+        stream as :func:`~sb3_kreg.common.fast.sample_plain_replay`) gathered straight into the staged arrays.
+        """
+        staged = self._staged
+        batch_size = self.batch_size
+        for index, member in enumerate(self.members):
+            buffer = member.replay_buffer
+            assert buffer is not None
+            upper_bound = buffer.buffer_size if buffer.full else buffer.pos
+            batch_inds = np.random.randint(0, upper_bound, size=batch_size)
+            env_inds = np.random.randint(0, high=buffer.n_envs, size=(batch_size,))
+            rows = batch_inds * buffer.n_envs + env_inds if buffer.n_envs > 1 else batch_inds
+            n_rows = buffer.buffer_size * buffer.n_envs
+            for name in staged:
+                array = getattr(buffer, name)
+                target = staged[name][index]
+                source = array.reshape(n_rows, -1)
+                if source.dtype == target.dtype:
+                    np.take(source, rows, axis=0, out=target, mode="clip")
+                else:
+                    target[...] = source.take(rows, axis=0)
+        self._load_staged()
+
+    def _load_staged(self) -> None:
+        """Copy the staged batch into the input buffers (cast to the matrix work's dtype)."""
+        staged = {name: th.from_numpy(array) for name, array in self._staged.items()}
+        if self.device.type != "cpu":
+            staged = {name: tensor.to(self.device, non_blocking=True) for name, tensor in staged.items()}
+        obs, width = self._obs_dim, self._obs_dim + self._action_dim
+        self._obs_in[..., :obs].copy_(staged["observations"])
+        self._critic_in[..., :obs].copy_(staged["observations"])
+        self._critic_in[..., obs:width].copy_(staged["actions"])
+        self._next_obs_in[..., :obs].copy_(staged["next_observations"])
+        self._next_critic_in[..., :obs].copy_(staged["next_observations"])
+        # Only dones that are not due to timeouts, as in SB3.
+        self._rewards = staged["rewards"]
+        self._dones = staged["dones"] * (1 - staged["timeouts"])
+
+    def _load(self, batch: ReplayBufferSamples) -> None:
+        """Copy a stacked batch (:func:`stack_batches`) into the input buffers."""
+        k, batch_size = len(self.members), self.batch_size
+        fields = {
+            "observations": batch.observations,
+            "actions": batch.actions,
+            "next_observations": batch.next_observations,
+            "rewards": batch.rewards,
+        }
+        for name, tensor in fields.items():
+            self._staged[name][...] = tensor.detach().cpu().reshape(k, batch_size, -1).numpy()
+        self._staged["dones"][...] = batch.dones.detach().cpu().reshape(k, batch_size, 1).numpy()
+        self._staged["timeouts"][...] = 0.0  # already applied to the batch's dones
+        self._load_staged()
 
     def kreg_coefs(self) -> th.Tensor:
         """Each member's λ now (its own schedule at its own progress), ``[K]``."""
@@ -414,7 +526,8 @@ class Population:
         non_finite: dict[int, NonFiniteError] = {}
         with flush_denormals(self.device.type == "cpu"):
             for _ in range(gradient_steps):
-                result = self.update(self.sample(), coefs)
+                self._draw()
+                result = self._update(coefs)
                 for index, error in self.non_finite:
                     non_finite.setdefault(index, error)
         self.non_finite = sorted(non_finite.items())
@@ -428,74 +541,123 @@ class Population:
         Non-finite losses do not raise: the members concerned are listed in :attr:`non_finite` (their slices
         are garbage from then on; the caller removes them) and the others' updates are unaffected.
 
-        :param batch: each field ``[K, B, ...]``
+        :param batch: each field ``[K, B, ...]`` (:func:`stack_batches`)
         :param kreg_coefs: λ per member, ``[K]``
         :return: each member's losses
         """
+        self._load(batch)
+        return self._update(kreg_coefs)
+
+    @th.no_grad()
+    def _update(self, kreg_coefs: th.Tensor) -> PopulationUpdate:
+        """One update from the batch in the input buffers (:meth:`_draw` or :meth:`_load`)."""
         first = self.members[0]
-        dtype = self.dtype
         self.n_updates += 1
         self.non_finite = []
-        observations, actions, next_observations = batch.observations, batch.actions, batch.next_observations
-        if dtype is not None:
-            observations, actions, next_observations = (
-                observations.to(dtype),
-                actions.to(dtype),
-                next_observations.to(dtype),
-            )
+        self.actors_written_back = False
+        obs, width = self._obs_dim, self._obs_dim + self._action_dim
 
-        with th.no_grad():
-            next_actions = self.actor_target.forward(next_observations, dtype)
-            if first.target_noise_clip > 0:
-                # TD3's target policy smoothing (DDPG's clip is 0: its noise is exactly 0 and not drawn).
-                noise = th.randn_like(next_actions).mul_(first.target_policy_noise)
-                noise = noise.clamp_(-first.target_noise_clip, first.target_noise_clip)
-                next_actions = (next_actions + noise).clamp(-1, 1)
-            target_input = th.cat([next_observations, next_actions], dim=2)
-            next_qs = [critic.forward(target_input, dtype) for critic in self.critic_targets]
-            next_q = next_qs[0] if len(next_qs) == 1 else th.min(th.cat(next_qs, dim=2), dim=2, keepdim=True)[0]
-            target_q = batch.rewards + (1 - batch.dones) * first.gamma * next_q.float()
+        # The TD target, from the target networks. The target actor writes its actions into the target
+        # critic's input.
+        next_actions = self._next_critic_in[..., obs:width]
+        weights = self.actor_target.weights(self._actor_cast)
+        self.actor_target.forward(self._next_obs_in, weights, self._actor_ws, out=next_actions)
+        if first.target_noise_clip > 0:
+            # TD3's target policy smoothing (DDPG's clip is 0: its noise is exactly 0 and not drawn).
+            noise = th.randn_like(next_actions).mul_(first.target_policy_noise)
+            noise = noise.clamp_(-first.target_noise_clip, first.target_noise_clip)
+            next_actions.copy_((next_actions + noise).clamp_(-1, 1))
+        next_q: th.Tensor | None = None
+        for target in self.critic_targets:
+            q = target.forward(self._next_critic_in, target.weights(self._critic_cast), self._critic_ws)
+            next_q = q if next_q is None else th.minimum(next_q, q)
+        assert next_q is not None
+        target_q = self._rewards + (1 - self._dones) * first.gamma * next_q.float()
 
-        # Each member's critic loss, the per-run step's own definition mapped over the member axis.
-        member_loss = th.vmap(first._critic_loss)
-        critic_input = th.cat([observations, actions], dim=2)
-        critic_losses = [member_loss(critic.forward(critic_input, dtype).float(), target_q) for critic in self.critics]
-        critic_loss = critic_losses[0] if len(critic_losses) == 1 else th.stack(critic_losses).sum(0)
+        # Each critic: forward, the loss's gradient, backward into its gradient (bf16: cast into the float32 .grad).
+        critic_loss: th.Tensor | None = None
+        for critic in self.critics:
+            weights = critic.weights(self._critic_cast)
+            current_q = critic.forward(self._critic_in, weights, self._critic_ws)
+            loss, grad_q = critic_loss_and_grad(current_q.float(), target_q, first.critic_loss, first.huber_delta)
+            grad = critic.flat.grad if self._critic_grad is None else self._critic_grad
+            assert grad is not None
+            grads = critic.layout.views(grad)
+            critic.backward(grad_q.to(current_q.dtype), current_q, self._critic_in, weights, self._critic_ws, grads)
+            if self._critic_grad is not None:
+                critic.flat.grad.copy_(self._critic_grad)  # type: ignore[union-attr]
+            critic_loss = loss if critic_loss is None else critic_loss + loss
+        assert critic_loss is not None
         critic_loss_values = critic_loss.tolist()
         self._note_non_finite("critic loss", critic_loss_values)
-        critic_params = self._critic_params()
-        for param in critic_params:
-            param.grad = None
-        # One backward for all members: d(Σₖ Lₖ)/dθₖ = dLₖ/dθₖ, as each Lₖ depends on member k's slice only.
-        critic_loss.sum().backward(inputs=critic_params)
         self._steppers["critic"].step()
         result = PopulationUpdate(critic_loss_values)
         if self.n_updates % first.policy_delay != 0:
             return result
 
-        # Eq. (4): J(θ) = E[−Q(s, π_θ(s))], through the critic as just updated.
-        actor_q = self.critics[0].forward(th.cat([observations, self.actor.forward(observations, dtype)], dim=2), dtype)
+        # Eq. (4): J(θ) = E[−Q₁(s, π_θ(s))], through the critic as just updated. The actor writes π(s) into the
+        # critic's input (the batch's actions there are not needed any more).
+        actor, q1 = self.actor, self.critics[0]
+        actor_weights = actor.weights(self._actor_cast)
+        pi = self._critic_in[..., obs:width]
+        actor.forward(self._obs_in, actor_weights, self._actor_ws, out=pi)
+        q1_weights = q1.weights(self._critic_cast)
+        actor_q = q1.forward(self._critic_in, q1_weights, self._critic_ws)
         actor_loss = -actor_q.float().mean(dim=(1, 2))
-        actor_params = self.actor.parameters
-        for param in actor_params:
-            param.grad = None
-        actor_loss.sum().backward(inputs=actor_params)
+        # dJ/dQ = −1/B; only the action's gradient through the critic, none for the critic's weights.
+        grad_q = th.full_like(actor_q, -1.0 / self.batch_size)
+        grad_input = q1.backward(grad_q, actor_q, self._critic_in, q1_weights, self._critic_ws, input_grad=True)
+        assert grad_input is not None
+        grad = actor.flat.grad if self._actor_grad is None else self._actor_grad
+        assert grad is not None and actor.flat.grad is not None
+        actor.backward(
+            grad_input[..., obs:width], pi, self._obs_in, actor_weights, self._actor_ws, actor.layout.views(grad)
+        )
         result.actor_loss = actor_loss.tolist()
         self._note_non_finite("actor loss", result.actor_loss)
-        if self.kreg is not None:
-            # Eq. (5): J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², each member with its own λ and θᴷ.
-            distances = self.kreg.add_penalty_grad_(actor_params, kreg_coefs).tolist()
+        if self.prior is not None:
+            # Eq. (5): J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², each member with its own λ and θᴷ: the penalty's gradient
+            # 2λₖ(θₖ − θₖᴷ) joins the actor's (in bf16: while its gradient is cast to float32).
+            distances = self._add_penalty_grad(kreg_coefs).tolist()
             coefs = kreg_coefs.tolist()
             result.prior_distance = [d if has else None for d, has in zip(distances, self._with_prior, strict=True)]
             result.kreg_loss = [
                 c * d**2 if has else None for c, d, has in zip(coefs, distances, self._with_prior, strict=True)
             ]
             self._note_non_finite("kreg loss", [v if v is not None else 0.0 for v in result.kreg_loss])
+        elif self._actor_grad is not None:
+            actor.flat.grad.copy_(self._actor_grad)
         self._steppers["actor"].step()
-        targets = [p for net in [*self.critic_targets, self.actor_target] for p in net.parameters]
-        sources = [p for net in [*self.critics, self.actor] for p in net.parameters]
+        targets = [net.flat for net in [*self.critic_targets, self.actor_target]]
+        sources = [net.flat for net in [*self.critics, self.actor]]
         soft_update_(targets, sources, first.tau)
         return result
+
+    def _add_penalty_grad(self, kreg_coefs: th.Tensor) -> th.Tensor:
+        """
+        Add ``2λₖ(θₖ − θₖᴷ)`` to each member's actor gradient (the stacked form of
+        :meth:`~sb3_kreg.common.regularizer.KnowledgeRegularizer.add_penalty_grad_`); in bf16 the float32
+        gradient is written from the bf16 one in the same pass.
+
+        :param kreg_coefs: λ per member, ``[K]``
+        :return: ``‖θₖ − θₖᴷ‖₂`` per member, ``[K]``
+        """
+        assert self.prior is not None and self._diff is not None
+        actor, k = self.actor, len(self.members)
+        diff = th.sub(actor.flat, self.prior, out=self._diff)
+        diffs = [layer.view(k, -1) for layer in actor.layout.views(diff)]
+        distance = th.linalg.vector_norm(th.stack([th.linalg.vector_norm(d, dim=1) for d in diffs]), dim=0)
+        scale = (2.0 * kreg_coefs).view(k, 1)
+        assert actor.flat.grad is not None
+        grads = [layer.view(k, -1) for layer in actor.layout.views(actor.flat.grad)]
+        if self._actor_grad is None:
+            for grad, d in zip(grads, diffs, strict=True):
+                grad.addcmul_(d, scale)
+        else:
+            sources = [layer.view(k, -1) for layer in actor.layout.views(self._actor_grad)]
+            for grad, source, d in zip(grads, sources, diffs, strict=True):
+                th.addcmul(source, d, scale, out=grad)
+        return distance
 
     def _note_non_finite(self, quantity: str, values: list[float]) -> None:
         noted = {index for index, _ in self.non_finite}

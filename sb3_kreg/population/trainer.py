@@ -23,6 +23,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_kreg.common.kreg_base import KRegBase
 from sb3_kreg.population.core import Population, PopulationUpdate
+from sb3_kreg.population.rollout import can_act_batched, collect_population_rollouts
 from sb3_kreg.runner import (
     Checkpoint,
     EpochEnd,
@@ -184,35 +185,45 @@ def population_step(
     population: Population, callbacks: Sequence[BaseCallback]
 ) -> tuple[list[bool], PopulationUpdate | None]:
     """
-    One step of ``learn()``'s loop for every member: its rollout (SB3's ``collect_rollouts``, with its
-    callback), then one batched update of all members once past ``learning_starts``, then the actors
-    written back (to act).
+    One step of ``learn()``'s loop for every member: its rollout, then one batched update of all members once
+    past ``learning_starts``.
+
+    Past ``learning_starts`` the members act together (:func:`~sb3_kreg.population.rollout.collect_population_rollouts`:
+    one batched forward of the population's actors, each member's own noise, env and bookkeeping), so their
+    models' actors are not read and need no copy after each update. Before (random actions), or where that
+    loop does not apply, each member runs SB3's own ``collect_rollouts`` with its actor written back first.
 
     :param population: the members, level in their step counts
     :param callbacks: each member's callback (as ``_setup_learn`` returns it)
     :return: whether each member goes on (its callback did not stop it), and the update's losses (None if
         no update ran). Members with a non-finite loss are in ``population.non_finite``.
     """
-    continuing = []
-    for model, callback in zip(population.members, callbacks, strict=True):
-        assert model.env is not None
-        rollout = model.collect_rollouts(
-            model.env,
-            callback=callback,
-            train_freq=model.train_freq,  # type: ignore[arg-type]
-            replay_buffer=model.replay_buffer,  # type: ignore[arg-type]
-            action_noise=model.action_noise,
-            learning_starts=model.learning_starts,
-            log_interval=4,
-        )
-        continuing.append(rollout.continue_training)
+    if can_act_batched(population):
+        continuing = collect_population_rollouts(population, callbacks, log_interval=4)
+    else:
+        if not population.actors_written_back:
+            population.write_back_actors()
+        continuing = []
+        for model, callback in zip(population.members, callbacks, strict=True):
+            assert model.env is not None
+            rollout = model.collect_rollouts(
+                model.env,
+                callback=callback,
+                train_freq=model.train_freq,  # type: ignore[arg-type]
+                replay_buffer=model.replay_buffer,  # type: ignore[arg-type]
+                action_noise=model.action_noise,
+                learning_starts=model.learning_starts,
+                log_interval=4,
+            )
+            continuing.append(rollout.continue_training)
     first = population.members[0]
     population.non_finite = []
     if first.num_timesteps <= first.learning_starts or first.gradient_steps == 0:
         return continuing, None
     gradient_steps = first.gradient_steps if first.gradient_steps > 0 else first.train_freq.frequency  # type: ignore[union-attr]
     update = population.train(gradient_steps)
-    population.write_back_actors()
+    for model in population.members:
+        model._n_updates = population.n_updates
     return continuing, update
 
 

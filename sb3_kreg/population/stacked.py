@@ -1,0 +1,259 @@
+"""K MLPs of one shape stacked along a member axis, with their forward and backward passes written out.
+
+Layer ``j`` of all K members is one tensor of shape ``[K, in_j + 1, out_j]``: member ``k``'s weight, transposed
+(rows ``0 … in_j − 1``), then its bias (row ``in_j``). With inputs that end in a column of ones, a layer is one
+batched product ``x @ T`` with the bias inside the product, and the gradient of weight and bias together is one
+product ``xᵀ @ g`` (its last row, ``1ᵀ g``, is the bias gradient). Measured on one core (bf16, K = 16): the
+bias as a separate ``baddbmm`` term, or a separate add, costs about half as much again as the product itself.
+
+All layers of a network live in one flat tensor, layer after layer (member-major inside each layer), so each
+layer is a contiguous ``[K, in + 1, out]`` view (a strided view would make the products copy it) and the
+elementwise passes of an update (Adam, the Polyak update, the bf16 casts, the regularizer's ``θ − θᴷ``) are one
+kernel per network. The passes run without autograd; the gradients are the ones autograd computes for
+``nn.Linear`` layers, up to floating-point reassociation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch as th
+
+__all__ = ["StackedLayout", "StackedMLP", "Workspace", "ones_column_buffer"]
+
+
+class StackedLayout:
+    """
+    Where each layer of K stacked MLPs of one shape lives in a flat tensor.
+
+    :param shapes: ``(in, out)`` of each layer
+    :param k: the number of members
+    """
+
+    def __init__(self, shapes: Sequence[tuple[int, int]], k: int) -> None:
+        if k < 1:
+            raise ValueError(f"a stacked layout needs at least one member, got k={k}")
+        self.shapes = [(int(n_in), int(n_out)) for n_in, n_out in shapes]
+        self.k = k
+        self.offsets: list[int] = []
+        offset = 0
+        for n_in, n_out in self.shapes:
+            self.offsets.append(offset)
+            offset += k * (n_in + 1) * n_out
+        self.numel = offset
+        #: Parameters of one member.
+        self.member_numel = offset // k
+
+    def views(self, flat: th.Tensor) -> list[th.Tensor]:
+        """Each layer of ``flat`` as a ``[K, in + 1, out]`` view."""
+        return [
+            flat[offset : offset + self.k * (n_in + 1) * n_out].view(self.k, n_in + 1, n_out)
+            for offset, (n_in, n_out) in zip(self.offsets, self.shapes, strict=True)
+        ]
+
+    def empty(self, dtype: th.dtype = th.float32, device: th.device | str = "cpu") -> th.Tensor:
+        """An uninitialised flat tensor of this layout."""
+        return th.empty(self.numel, dtype=dtype, device=device)
+
+    @th.no_grad()
+    def pack(self, members: Sequence[Sequence[th.Tensor]]) -> th.Tensor:
+        """
+        The members' tensors in this layout.
+
+        :param members: per member its tensors in ``nn.Linear`` layout: ``weight [out, in]``, ``bias [out]`` of
+            each layer in turn (a network's parameters, or its Adam moments, or a prior θᴷ)
+        :return: a new flat float32 tensor on the first tensor's device
+        """
+        if len(members) != self.k:
+            raise ValueError(f"expected {self.k} members, got {len(members)}")
+        first = members[0][0]
+        flat = self.empty(th.float32, first.device)
+        for index, layer in enumerate(self.views(flat)):
+            n_in, n_out = self.shapes[index]
+            for member, tensors in enumerate(members):
+                weight, bias = tensors[2 * index], tensors[2 * index + 1]
+                if tuple(weight.shape) != (n_out, n_in) or tuple(bias.shape) != (n_out,):
+                    raise ValueError(
+                        f"member {member}, layer {index}: expected weight {(n_out, n_in)} and bias {(n_out,)}, "
+                        f"got {tuple(weight.shape)} and {tuple(bias.shape)}"
+                    )
+                layer[member, :n_in].copy_(weight.detach().t())
+                layer[member, n_in].copy_(bias.detach())
+        return flat
+
+    def member(self, flat: th.Tensor, index: int) -> list[th.Tensor]:
+        """Member ``index``'s tensors of ``flat`` in ``nn.Linear`` layout (copies): weight, bias of each layer."""
+        tensors: list[th.Tensor] = []
+        for layer, (n_in, _) in zip(self.views(flat), self.shapes, strict=True):
+            part = layer[index].detach()
+            tensors.append(part[:n_in].t().clone(memory_format=th.contiguous_format))
+            tensors.append(part[n_in].clone())
+        return tensors
+
+    def select(self, flat: th.Tensor, keep: th.Tensor) -> tuple[StackedLayout, th.Tensor]:
+        """The members at ``keep`` (a 1-D index tensor), in that order: their layout and flat tensor."""
+        layout = StackedLayout(self.shapes, len(keep))
+        parts = [layer.index_select(0, keep).reshape(-1) for layer in self.views(flat.detach())]
+        return layout, th.cat(parts)
+
+
+class Workspace:
+    """
+    The hidden activations of one forward pass of K stacked MLPs, kept for the backward pass.
+
+    Each hidden layer's output goes into a ``[K, B, out + 1]`` buffer whose last column is ones (the next layer's
+    bias input); the buffers are reused from pass to pass.
+
+    :param layout: the networks' layout
+    :param batch: rows per member
+    :param dtype: the dtype of the matrix work
+    :param device: where the buffers live
+    """
+
+    def __init__(self, layout: StackedLayout, batch: int, dtype: th.dtype, device: th.device | str = "cpu") -> None:
+        k = layout.k
+        self.hidden: list[th.Tensor] = []
+        # The backward pass's gradients w.r.t. each hidden layer's output: masked over the buffer's full width
+        # (contiguous: the bf16 kernels for strided operands are several times slower), then without the ones.
+        self.masked: list[th.Tensor] = []
+        self.grads: list[th.Tensor] = []
+        for _, n_out in layout.shapes[:-1]:
+            buffer = th.empty(k, batch, n_out + 1, dtype=dtype, device=device)
+            buffer[..., n_out] = 1.0
+            self.hidden.append(buffer)
+            self.masked.append(th.empty(k, batch, n_out + 1, dtype=dtype, device=device))
+            self.grads.append(th.empty(k, batch, n_out, dtype=dtype, device=device))
+
+
+def ones_column_buffer(k: int, batch: int, width: int, dtype: th.dtype, device: th.device | str = "cpu") -> th.Tensor:
+    """A ``[k, batch, width + 1]`` input buffer for a stacked network: ``width`` columns to fill, then ones."""
+    buffer = th.zeros(k, batch, width + 1, dtype=dtype, device=device)
+    buffer[..., width] = 1.0
+    return buffer
+
+
+class StackedMLP:
+    """
+    K plain MLPs of one shape (SB3's ``create_mlp`` layout: linear layers with one hidden activation, ReLU or
+    tanh, and optionally a final tanh), stacked: see the module's description.
+
+    :param layout: the layers' shapes and the number of members
+    :param flat: the parameters (float32, :class:`StackedLayout` order)
+    :param activation: ``"relu"`` or ``"tanh"``
+    :param squash: whether a tanh follows the last layer
+    """
+
+    def __init__(self, layout: StackedLayout, flat: th.Tensor, activation: str, squash: bool) -> None:
+        if activation not in ("relu", "tanh"):
+            raise ValueError(f"activation must be 'relu' or 'tanh', got {activation!r}")
+        if flat.shape != (layout.numel,):
+            raise ValueError(f"expected a flat tensor of {layout.numel} values, got shape {tuple(flat.shape)}")
+        self.layout = layout
+        self.flat = flat
+        self.activation = activation
+        self.squash = squash
+        #: The layers, ``[K, in + 1, out]`` views of :attr:`flat`.
+        self.parameters: list[th.Tensor] = layout.views(flat)
+
+    @classmethod
+    def of(cls, members: Sequence[Sequence[th.Tensor]], activation: str, squash: bool) -> StackedMLP:
+        """
+        Stack members' networks.
+
+        :param members: per member its parameters in ``nn.Linear`` layout (weight, bias of each layer)
+        :param activation: ``"relu"`` or ``"tanh"``
+        :param squash: whether a tanh follows the last layer
+        """
+        first = members[0]
+        shapes = [(first[index].shape[1], first[index].shape[0]) for index in range(0, len(first), 2)]
+        layout = StackedLayout(shapes, len(members))
+        return cls(layout, layout.pack(members), activation, squash)
+
+    def weights(self, into: th.Tensor | None = None) -> list[th.Tensor]:
+        """
+        The layers for a pass: the parameters themselves, or copies cast into ``into`` (a flat tensor of this
+        layout in the matrix work's dtype, e.g. bfloat16).
+        """
+        if into is None:
+            return self.parameters
+        into.copy_(self.flat)
+        return self.layout.views(into)
+
+    def forward(
+        self, x: th.Tensor, weights: list[th.Tensor], workspace: Workspace, out: th.Tensor | None = None
+    ) -> th.Tensor:
+        """
+        The K networks' outputs.
+
+        :param x: the inputs, ``[K, B, in + 1]`` with ones in the last column, in the weights' dtype
+        :param weights: from :meth:`weights`
+        :param workspace: where the hidden activations go (kept for :meth:`backward`)
+        :param out: where the output goes (e.g. a view of another network's input buffer); None: a new tensor
+        :return: ``[K, B, out]``
+        """
+        last = len(weights) - 1
+        for index, weight in enumerate(weights):
+            product = th.bmm(x, weight)
+            if index < last:
+                hidden = workspace.hidden[index]
+                view = hidden[..., : product.shape[2]]
+                if self.activation == "relu":
+                    th.clamp_min(product, 0, out=view)
+                else:
+                    th.tanh(product, out=view)
+                x = hidden
+            elif self.squash:
+                # tanh into a strided view runs a slow kernel: into a new tensor, then copied.
+                return th.tanh(product) if out is None else out.copy_(th.tanh_(product))
+            elif out is not None:
+                return out.copy_(product)
+            else:
+                return product
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def backward(
+        self,
+        grad: th.Tensor,
+        output: th.Tensor,
+        x: th.Tensor,
+        weights: list[th.Tensor],
+        workspace: Workspace,
+        grads: list[th.Tensor] | None = None,
+        input_grad: bool = False,
+    ) -> th.Tensor | None:
+        """
+        Back through the forward pass that produced ``output`` from ``x``.
+
+        :param grad: dLoss/dOutput, ``[K, B, out]``
+        :param output: what :meth:`forward` returned
+        :param x: the forward pass's input
+        :param weights: the weights the forward pass used
+        :param workspace: the forward pass's workspace
+        :param grads: where each layer's gradient goes (``[K, in + 1, out]`` tensors, e.g. views of a flat
+            gradient); None: no parameter gradients (as for the critic in the actor's update)
+        :param input_grad: return the gradient w.r.t. ``x`` (``[K, B, in + 1]``; its last column is that of the
+            ones, to be ignored)
+        """
+        if self.squash:
+            grad = th.ops.aten.tanh_backward(grad, output)
+        for index in range(len(weights) - 1, -1, -1):
+            layer_input = x if index == 0 else workspace.hidden[index - 1]
+            if grads is not None:
+                th.bmm(layer_input.transpose(1, 2), grad, out=grads[index])
+            if index == 0:
+                return th.bmm(grad, weights[0].transpose(1, 2)) if input_grad else None
+            n_in = self.layout.shapes[index][0]
+            # Over the full width, ones column included (its gradient is dropped).
+            input_grad_full = th.bmm(grad, weights[index].transpose(1, 2))
+            masked = workspace.masked[index - 1]
+            if self.activation == "relu":
+                th.ops.aten.threshold_backward.grad_input(input_grad_full, layer_input, 0, grad_input=masked)
+            else:
+                th.ops.aten.tanh_backward.grad_input(input_grad_full, layer_input, grad_input=masked)
+            grad = workspace.grads[index - 1].copy_(masked[..., :n_in])
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def select(self, keep: th.Tensor) -> None:
+        """Keep only the members at ``keep`` (a 1-D index tensor), in that order."""
+        self.layout, self.flat = self.layout.select(self.flat, keep)
+        self.parameters = self.layout.views(self.flat)
