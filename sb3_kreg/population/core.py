@@ -251,7 +251,8 @@ class Population:
                     count = 2 * len(mlp.parameters)
                     moments = {
                         key: mlp.layout.pack(
-                            [[state[key] for state in member[start : start + count]] for member in states]
+                            [[state[key] for state in member[start : start + count]] for member in states],
+                            constants=False,
                         )
                         for key in ("exp_avg", "exp_avg_sq")
                     }
@@ -291,12 +292,18 @@ class Population:
         # bf16: one cast copy per layout (a network's copy is dead once its passes are done: targets, online
         # networks and TD3's two critics take turns) and one bf16 gradient per layout, cast into the float32 .grad.
         self._actor_cast = self._critic_cast = self._actor_grad = self._critic_grad = None
+        # The critics' own bf16 copies: the one made for the actor's update is still current when the next update
+        # starts (nothing changes a critic in between), so it is reused then (see _critic_weights).
+        self._critic_casts: list[th.Tensor] = []
+        self._critic_cast_keys: list[tuple[int, int] | None] = [None] * len(self.critics)
+        self._critic_steps = 0
         if self.dtype is not None:
-            self._actor_cast = self.actor.layout.empty(self.dtype, device)
-            self._critic_cast = self.critics[0].layout.empty(self.dtype, device)
-            self._actor_grad = self.actor.layout.empty(self.dtype, device)
-            self._critic_grad = self.critics[0].layout.empty(self.dtype, device)
-        self._diff = self.actor.layout.empty(th.float32, device) if self.prior is not None else None
+            self._actor_cast = self.actor.layout.zeros(self.dtype, device)
+            self._critic_cast = self.critics[0].layout.zeros(self.dtype, device)
+            self._critic_casts = [critic.layout.zeros(self.dtype, device) for critic in self.critics]
+            self._actor_grad = self.actor.layout.zeros(self.dtype, device)
+            self._critic_grad = self.critics[0].layout.zeros(self.dtype, device)
+        self._diff = self.actor.layout.zeros(th.float32, device) if self.prior is not None else None
 
     @th.no_grad()
     def member_tensors(self, index: int) -> list[th.Tensor]:
@@ -430,7 +437,7 @@ class Population:
             self._act_buffers[n] = (inputs, Workspace(layout, n, th.float32, self.device))
         inputs, workspace = self._act_buffers[n]
         inputs[..., : self._obs_dim].copy_(observations)
-        return self.actor.forward(inputs, self.actor.parameters, workspace)
+        return self.actor.forward(inputs, self.actor.parameters, workspace).clone()
 
     # --- training -----------------------------------------------------------------------------------------
 
@@ -548,6 +555,18 @@ class Population:
         self._load(batch)
         return self._update(kreg_coefs)
 
+    def _critic_weights(self, index: int) -> list[th.Tensor]:
+        """Critic ``index``'s layers for a pass: float32 itself, or its bf16 copy (cast again only if it changed)."""
+        critic = self.critics[index]
+        if self.dtype is None:
+            return critic.parameters
+        # Adam's fused kernel does not bump the tensor's version counter: count its steps too.
+        key = (critic.flat._version, self._critic_steps)
+        if self._critic_cast_keys[index] == key:
+            return critic.layout.views(self._critic_casts[index])
+        self._critic_cast_keys[index] = key
+        return critic.weights(self._critic_casts[index])
+
     @th.no_grad()
     def _update(self, kreg_coefs: th.Tensor) -> PopulationUpdate:
         """One update from the batch in the input buffers (:meth:`_draw` or :meth:`_load`)."""
@@ -569,15 +588,15 @@ class Population:
             next_actions.copy_((next_actions + noise).clamp_(-1, 1))
         next_q: th.Tensor | None = None
         for target in self.critic_targets:
-            q = target.forward(self._next_critic_in, target.weights(self._critic_cast), self._critic_ws)
-            next_q = q if next_q is None else th.minimum(next_q, q)
+            q = target.forward(self._next_critic_in, target.weights(self._critic_cast), self._critic_ws).float()
+            next_q = q if next_q is None else th.minimum(next_q, q)  # TD3: the smaller of its two critics
         assert next_q is not None
-        target_q = self._rewards + (1 - self._dones) * first.gamma * next_q.float()
+        target_q = self._rewards + (1 - self._dones) * first.gamma * next_q
 
         # Each critic: forward, the loss's gradient, backward into its gradient (bf16: cast into the float32 .grad).
         critic_loss: th.Tensor | None = None
-        for critic in self.critics:
-            weights = critic.weights(self._critic_cast)
+        for index, critic in enumerate(self.critics):
+            weights = self._critic_weights(index)
             current_q = critic.forward(self._critic_in, weights, self._critic_ws)
             loss, grad_q = critic_loss_and_grad(current_q.float(), target_q, first.critic_loss, first.huber_delta)
             grad = critic.flat.grad if self._critic_grad is None else self._critic_grad
@@ -591,6 +610,7 @@ class Population:
         critic_loss_values = critic_loss.tolist()
         self._note_non_finite("critic loss", critic_loss_values)
         self._steppers["critic"].step()
+        self._critic_steps += 1
         result = PopulationUpdate(critic_loss_values)
         if self.n_updates % first.policy_delay != 0:
             return result
@@ -601,7 +621,7 @@ class Population:
         actor_weights = actor.weights(self._actor_cast)
         pi = self._critic_in[..., obs:width]
         actor.forward(self._obs_in, actor_weights, self._actor_ws, out=pi)
-        q1_weights = q1.weights(self._critic_cast)
+        q1_weights = self._critic_weights(0)
         actor_q = q1.forward(self._critic_in, q1_weights, self._critic_ws)
         actor_loss = -actor_q.float().mean(dim=(1, 2))
         # dJ/dQ = −1/B; only the action's gradient through the critic, none for the critic's weights.
@@ -617,7 +637,7 @@ class Population:
         self._note_non_finite("actor loss", result.actor_loss)
         if self.prior is not None:
             # Eq. (5): J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², each member with its own λ and θᴷ: the penalty's gradient
-            # 2λₖ(θₖ − θₖᴷ) joins the actor's (in bf16: while its gradient is cast to float32).
+            # 2λₖ(θₖ − θₖᴷ) joins the actor's.
             distances = self._add_penalty_grad(kreg_coefs).tolist()
             coefs = kreg_coefs.tolist()
             result.prior_distance = [d if has else None for d, has in zip(distances, self._with_prior, strict=True)]
@@ -636,8 +656,8 @@ class Population:
     def _add_penalty_grad(self, kreg_coefs: th.Tensor) -> th.Tensor:
         """
         Add ``2λₖ(θₖ − θₖᴷ)`` to each member's actor gradient (the stacked form of
-        :meth:`~sb3_kreg.common.regularizer.KnowledgeRegularizer.add_penalty_grad_`); in bf16 the float32
-        gradient is written from the bf16 one in the same pass.
+        :meth:`~sb3_kreg.common.regularizer.KnowledgeRegularizer.add_penalty_grad_`), after the bf16 gradient's
+        cast to float32.
 
         :param kreg_coefs: λ per member, ``[K]``
         :return: ``‖θₖ − θₖᴷ‖₂`` per member, ``[K]``
@@ -650,13 +670,10 @@ class Population:
         scale = (2.0 * kreg_coefs).view(k, 1)
         assert actor.flat.grad is not None
         grads = [layer.view(k, -1) for layer in actor.layout.views(actor.flat.grad)]
-        if self._actor_grad is None:
-            for grad, d in zip(grads, diffs, strict=True):
-                grad.addcmul_(d, scale)
-        else:
-            sources = [layer.view(k, -1) for layer in actor.layout.views(self._actor_grad)]
-            for grad, source, d in zip(grads, sources, diffs, strict=True):
-                th.addcmul(source, d, scale, out=grad)
+        if self._actor_grad is not None:
+            actor.flat.grad.copy_(self._actor_grad)  # (an addcmul reading the bf16 gradient is twice as slow)
+        for grad, d in zip(grads, diffs, strict=True):
+            grad.addcmul_(d, scale)
         return distance
 
     def _note_non_finite(self, quantity: str, values: list[float]) -> None:

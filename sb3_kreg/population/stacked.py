@@ -1,16 +1,23 @@
 """K MLPs of one shape stacked along a member axis, with their forward and backward passes written out.
 
-Layer ``j`` of all K members is one tensor of shape ``[K, in_j + 1, out_j]``: member ``k``'s weight, transposed
-(rows ``0 … in_j − 1``), then its bias (row ``in_j``). With inputs that end in a column of ones, a layer is one
-batched product ``x @ T`` with the bias inside the product, and the gradient of weight and bias together is one
-product ``xᵀ @ g`` (its last row, ``1ᵀ g``, is the bias gradient). Measured on one core (bf16, K = 16): the
-bias as a separate ``baddbmm`` term, or a separate add, costs about half as much again as the product itself.
+Layer ``j`` of all K members is one tensor of shape ``[K, in_j + 1, out_j (+ 1)]``: member ``k``'s weight,
+transposed (rows ``0 … in_j − 1``), then its bias (row ``in_j``). With inputs that end in a column of ones, a
+layer is one batched product ``x @ T`` with the bias inside the product, and the gradient of weight and bias
+together is one product ``xᵀ @ g`` (its last row, ``1ᵀ g``, is the bias gradient). Measured on one core
+(bf16, K = 16): the bias as a separate ``baddbmm`` term, or a separate add, costs about half as much again as
+the product itself.
+
+A hidden layer has one more output column, a constant unit (weights 0, bias 1) whose activation is the next
+layer's column of ones: every activation and gradient buffer is then contiguous, as the bf16 elementwise
+kernels need (on strided operands they run several times slower), and the products write their outputs
+whole. The unit's gradient is set to zero in the backward pass, so Adam, the Polyak update and the
+regularizer (whose θᴷ holds the same constants) never move it; :meth:`StackedLayout.member` leaves it out.
 
 All layers of a network live in one flat tensor, layer after layer (member-major inside each layer), so each
-layer is a contiguous ``[K, in + 1, out]`` view (a strided view would make the products copy it) and the
-elementwise passes of an update (Adam, the Polyak update, the bf16 casts, the regularizer's ``θ − θᴷ``) are one
-kernel per network. The passes run without autograd; the gradients are the ones autograd computes for
-``nn.Linear`` layers, up to floating-point reassociation.
+layer is a contiguous view (a strided one would make the products copy it) and the elementwise passes of an
+update (Adam, the Polyak update, the bf16 casts, the regularizer's ``θ − θᴷ``) are one kernel per network.
+The passes run without autograd; the gradients are the ones autograd computes for ``nn.Linear`` layers, up to
+floating-point reassociation (the constant unit adds exact zeros and ones).
 """
 
 from __future__ import annotations
@@ -21,12 +28,15 @@ import torch as th
 
 __all__ = ["StackedLayout", "StackedMLP", "Workspace", "ones_column_buffer"]
 
+#: A flat tensor's length is a multiple of this (64 values: whole AVX-512 vectors of float32 and bfloat16).
+PAD = 64
+
 
 class StackedLayout:
     """
     Where each layer of K stacked MLPs of one shape lives in a flat tensor.
 
-    :param shapes: ``(in, out)`` of each layer
+    :param shapes: ``(in, out)`` of each layer (the networks' own sizes)
     :param k: the number of members
     """
 
@@ -35,41 +45,48 @@ class StackedLayout:
             raise ValueError(f"a stacked layout needs at least one member, got k={k}")
         self.shapes = [(int(n_in), int(n_out)) for n_in, n_out in shapes]
         self.k = k
+        last = len(self.shapes) - 1
+        #: ``(rows, columns)`` of each layer's tensor: the bias row, and a hidden layer's constant unit.
+        self.blocks = [(n_in + 1, n_out + (index < last)) for index, (n_in, n_out) in enumerate(self.shapes)]
         self.offsets: list[int] = []
         offset = 0
-        for n_in, n_out in self.shapes:
+        for rows, columns in self.blocks:
             self.offsets.append(offset)
-            offset += k * (n_in + 1) * n_out
-        self.numel = offset
-        #: Parameters of one member.
-        self.member_numel = offset // k
+            offset += k * rows * columns
+        # Zero padding to a whole number of vectors: elementwise kernels run the last partial vector through a
+        # scalar loop that rounds differently, which would make a member's update depend on K.
+        self.numel = -(-offset // PAD) * PAD
 
     def views(self, flat: th.Tensor) -> list[th.Tensor]:
-        """Each layer of ``flat`` as a ``[K, in + 1, out]`` view."""
+        """Each layer of ``flat`` as a ``[K, rows, columns]`` view."""
         return [
-            flat[offset : offset + self.k * (n_in + 1) * n_out].view(self.k, n_in + 1, n_out)
-            for offset, (n_in, n_out) in zip(self.offsets, self.shapes, strict=True)
+            flat[offset : offset + self.k * rows * columns].view(self.k, rows, columns)
+            for offset, (rows, columns) in zip(self.offsets, self.blocks, strict=True)
         ]
 
-    def empty(self, dtype: th.dtype = th.float32, device: th.device | str = "cpu") -> th.Tensor:
-        """An uninitialised flat tensor of this layout."""
-        return th.empty(self.numel, dtype=dtype, device=device)
+    def zeros(self, dtype: th.dtype = th.float32, device: th.device | str = "cpu") -> th.Tensor:
+        """A flat tensor of this layout, all zeros."""
+        return th.zeros(self.numel, dtype=dtype, device=device)
 
     @th.no_grad()
-    def pack(self, members: Sequence[Sequence[th.Tensor]]) -> th.Tensor:
+    def pack(self, members: Sequence[Sequence[th.Tensor]], constants: bool = True) -> th.Tensor:
         """
         The members' tensors in this layout.
 
         :param members: per member its tensors in ``nn.Linear`` layout: ``weight [out, in]``, ``bias [out]`` of
             each layer in turn (a network's parameters, or its Adam moments, or a prior θᴷ)
+        :param constants: give the hidden layers' constant units their bias 1 (parameters and priors); False:
+            zeros there too (Adam moments)
         :return: a new flat float32 tensor on the first tensor's device
         """
         if len(members) != self.k:
             raise ValueError(f"expected {self.k} members, got {len(members)}")
         first = members[0][0]
-        flat = self.empty(th.float32, first.device)
+        flat = th.zeros(self.numel, dtype=th.float32, device=first.device)
         for index, layer in enumerate(self.views(flat)):
             n_in, n_out = self.shapes[index]
+            if constants and layer.shape[2] > n_out:
+                layer[:, n_in, n_out] = 1.0
             for member, tensors in enumerate(members):
                 weight, bias = tensors[2 * index], tensors[2 * index + 1]
                 if tuple(weight.shape) != (n_out, n_in) or tuple(bias.shape) != (n_out,):
@@ -77,32 +94,33 @@ class StackedLayout:
                         f"member {member}, layer {index}: expected weight {(n_out, n_in)} and bias {(n_out,)}, "
                         f"got {tuple(weight.shape)} and {tuple(bias.shape)}"
                     )
-                layer[member, :n_in].copy_(weight.detach().t())
-                layer[member, n_in].copy_(bias.detach())
+                layer[member, :n_in, :n_out].copy_(weight.detach().t())
+                layer[member, n_in, :n_out].copy_(bias.detach())
         return flat
 
     def member(self, flat: th.Tensor, index: int) -> list[th.Tensor]:
         """Member ``index``'s tensors of ``flat`` in ``nn.Linear`` layout (copies): weight, bias of each layer."""
         tensors: list[th.Tensor] = []
-        for layer, (n_in, _) in zip(self.views(flat), self.shapes, strict=True):
+        for layer, (n_in, n_out) in zip(self.views(flat), self.shapes, strict=True):
             part = layer[index].detach()
-            tensors.append(part[:n_in].t().clone(memory_format=th.contiguous_format))
-            tensors.append(part[n_in].clone())
+            tensors.append(part[:n_in, :n_out].t().clone(memory_format=th.contiguous_format))
+            tensors.append(part[n_in, :n_out].clone())
         return tensors
 
     def select(self, flat: th.Tensor, keep: th.Tensor) -> tuple[StackedLayout, th.Tensor]:
         """The members at ``keep`` (a 1-D index tensor), in that order: their layout and flat tensor."""
         layout = StackedLayout(self.shapes, len(keep))
-        parts = [layer.index_select(0, keep).reshape(-1) for layer in self.views(flat.detach())]
-        return layout, th.cat(parts)
+        selected = th.zeros(layout.numel, dtype=flat.dtype, device=flat.device)
+        for source, target in zip(self.views(flat.detach()), layout.views(selected), strict=True):
+            th.index_select(source, 0, keep, out=target)
+        return layout, selected
 
 
 class Workspace:
     """
-    The hidden activations of one forward pass of K stacked MLPs, kept for the backward pass.
-
-    Each hidden layer's output goes into a ``[K, B, out + 1]`` buffer whose last column is ones (the next layer's
-    bias input); the buffers are reused from pass to pass.
+    The buffers of one forward and backward pass of K stacked MLPs, reused from pass to pass: each layer's
+    product, each hidden layer's activation (kept for the backward pass; its last column is the constant
+    unit's ones) and each hidden layer's gradient.
 
     :param layout: the networks' layout
     :param batch: rows per member
@@ -112,17 +130,15 @@ class Workspace:
 
     def __init__(self, layout: StackedLayout, batch: int, dtype: th.dtype, device: th.device | str = "cpu") -> None:
         k = layout.k
-        self.hidden: list[th.Tensor] = []
-        # The backward pass's gradients w.r.t. each hidden layer's output: masked over the buffer's full width
-        # (contiguous: the bf16 kernels for strided operands are several times slower), then without the ones.
-        self.masked: list[th.Tensor] = []
-        self.grads: list[th.Tensor] = []
-        for _, n_out in layout.shapes[:-1]:
-            buffer = th.empty(k, batch, n_out + 1, dtype=dtype, device=device)
-            buffer[..., n_out] = 1.0
-            self.hidden.append(buffer)
-            self.masked.append(th.empty(k, batch, n_out + 1, dtype=dtype, device=device))
-            self.grads.append(th.empty(k, batch, n_out, dtype=dtype, device=device))
+
+        def buffer(columns: int) -> th.Tensor:
+            return th.empty(k, batch, columns, dtype=dtype, device=device)
+
+        self.products = [buffer(columns) for _, columns in layout.blocks]
+        self.hidden = [buffer(columns) for _, columns in layout.blocks[:-1]]
+        # dLoss/d(hidden output) over the full width (as the product w.r.t. the input gives it), then masked.
+        self.input_grads = [buffer(columns) for _, columns in layout.blocks[:-1]]
+        self.grads = [buffer(columns) for _, columns in layout.blocks[:-1]]
 
 
 def ones_column_buffer(k: int, batch: int, width: int, dtype: th.dtype, device: th.device | str = "cpu") -> th.Tensor:
@@ -187,24 +203,24 @@ class StackedMLP:
 
         :param x: the inputs, ``[K, B, in + 1]`` with ones in the last column, in the weights' dtype
         :param weights: from :meth:`weights`
-        :param workspace: where the hidden activations go (kept for :meth:`backward`)
-        :param out: where the output goes (e.g. a view of another network's input buffer); None: a new tensor
+        :param workspace: where the activations go (kept for :meth:`backward`)
+        :param out: where the output goes (e.g. a view of another network's input buffer); None: the
+            workspace's buffer (valid until the workspace's next pass)
         :return: ``[K, B, out]``
         """
         last = len(weights) - 1
         for index, weight in enumerate(weights):
-            product = th.bmm(x, weight)
+            product = th.bmm(x, weight, out=workspace.products[index])
             if index < last:
                 hidden = workspace.hidden[index]
-                view = hidden[..., : product.shape[2]]
                 if self.activation == "relu":
-                    th.clamp_min(product, 0, out=view)
+                    th.clamp_min(product, 0, out=hidden)  # the constant unit: relu(1) = 1
                 else:
-                    th.tanh(product, out=view)
+                    th.tanh(product, out=hidden)
+                    hidden[..., -1] = 1.0
                 x = hidden
             elif self.squash:
-                # tanh into a strided view runs a slow kernel: into a new tensor, then copied.
-                return th.tanh(product) if out is None else out.copy_(th.tanh_(product))
+                return th.tanh(product, out=product) if out is None else out.copy_(th.tanh(product))
             elif out is not None:
                 return out.copy_(product)
             else:
@@ -229,8 +245,8 @@ class StackedMLP:
         :param x: the forward pass's input
         :param weights: the weights the forward pass used
         :param workspace: the forward pass's workspace
-        :param grads: where each layer's gradient goes (``[K, in + 1, out]`` tensors, e.g. views of a flat
-            gradient); None: no parameter gradients (as for the critic in the actor's update)
+        :param grads: where each layer's gradient goes (its layout's views, e.g. of a flat gradient); None: no
+            parameter gradients (as for the critic in the actor's update)
         :param input_grad: return the gradient w.r.t. ``x`` (``[K, B, in + 1]``; its last column is that of the
             ones, to be ignored)
         """
@@ -242,15 +258,14 @@ class StackedMLP:
                 th.bmm(layer_input.transpose(1, 2), grad, out=grads[index])
             if index == 0:
                 return th.bmm(grad, weights[0].transpose(1, 2)) if input_grad else None
-            n_in = self.layout.shapes[index][0]
-            # Over the full width, ones column included (its gradient is dropped).
-            input_grad_full = th.bmm(grad, weights[index].transpose(1, 2))
-            masked = workspace.masked[index - 1]
+            full = th.bmm(grad, weights[index].transpose(1, 2), out=workspace.input_grads[index - 1])
+            masked = workspace.grads[index - 1]
             if self.activation == "relu":
-                th.ops.aten.threshold_backward.grad_input(input_grad_full, layer_input, 0, grad_input=masked)
+                th.ops.aten.threshold_backward.grad_input(full, layer_input, 0, grad_input=masked)
             else:
-                th.ops.aten.tanh_backward.grad_input(input_grad_full, layer_input, grad_input=masked)
-            grad = workspace.grads[index - 1].copy_(masked[..., :n_in])
+                th.ops.aten.tanh_backward.grad_input(full, layer_input, grad_input=masked)
+            masked[..., -1] = 0.0  # the constant unit does not train
+            grad = masked
         raise AssertionError("unreachable")  # pragma: no cover
 
     def select(self, keep: th.Tensor) -> None:
