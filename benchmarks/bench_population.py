@@ -4,10 +4,10 @@ Stock ``DDPG`` (one model, one env) and populations of K ``KRegDDPG`` members (e
 replay buffer and random prior, λ = 0.1, Huber loss) in float32 and bf16, on BipedalWalker-v3 with
 rl-zoo3's DDPG settings ([400, 300], batch 256, train_freq 1, gradient_steps 1) and one torch thread.
 A population's step is the trainer's (:func:`~sb3_kreg.population.trainer.population_step`): every
-member's ``collect_rollouts`` (acting, env step, storing), one batched update, the actors written back;
-no evaluation. After each model's learning-starts phase the variants take turns for ``--seconds`` each, in
-a rotating order, so a slow period of the shared machine hits all alike; each ratio is the median over
-rounds of (member env steps/s) / (stock env steps/s of the same round).
+member's rollout step (one batched forward of the members' actors, then each member's noise, env step and
+storing), then one batched update; no evaluation. After each model's learning-starts phase the variants
+take turns for ``--seconds`` each, in a rotating order, so a slow period of the shared machine hits all
+alike; each ratio is the median over rounds of (member env steps/s) / (stock env steps/s of the same round).
 
 Run from the repository root: ``python benchmarks/bench_population.py`` (about 10 minutes with the
 defaults); see ``docs/performance.md`` for results.
@@ -136,12 +136,17 @@ class PopulationVariant:
                 model_bytes += sum(t.numel() * t.element_size() for t in state.values() if th.is_tensor(t))
         population = self.population
         nets = [population.actor, population.actor_target, *population.critics, *population.critic_targets]
-        stacked = sum(p.numel() * p.element_size() for net in nets for p in net.parameters)
+        tensors = [net.flat for net in nets] + [net.flat.grad for net in nets if net.flat.grad is not None]
         for optimizer in population.optimizers.values():
             for state in optimizer.state.values():
-                stacked += sum(t.numel() * t.element_size() for t in state.values() if th.is_tensor(t))
-        if population.kreg is not None:
-            stacked += sum(t.numel() * t.element_size() for t in population.kreg.prior_tensors)
+                tensors += [t for t in state.values() if th.is_tensor(t)]
+        # θᴷ, and the update's buffers: bf16 copies and gradients, activations, the batch.
+        tensors += [t for t in vars(population).values() if th.is_tensor(t)]
+        tensors += population._critic_casts
+        for workspace in (population._actor_ws, population._critic_ws):
+            tensors += workspace.products + workspace.hidden + workspace.input_grads + workspace.grads
+        stacked = sum(t.numel() * t.element_size() for t in tensors)
+        stacked += sum(array.nbytes for array in population._staged.values())
         buffer = model.replay_buffer
         assert buffer is not None
         buffer_bytes = sum(
@@ -202,7 +207,9 @@ def main() -> None:
             f"| {name} | {statistics.median(speeds[name]):.1f} | {statistics.median(ratios[name]):.2f} "
             f"[{low:.2f}–{high:.2f}] | {ms_text} |"
         )
-    print("\nmemory per member (MiB): model = networks + Adam; stacked = its share of the population's copies")
+    print(
+        "\nmemory per member (MiB): model = networks + Adam; stacked = its share of the population's copies and buffers"
+    )
     for name in names:
         if name != "stock DDPG":
             memory = variants[name].memory_mib(args.buffer_size)

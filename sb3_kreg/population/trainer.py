@@ -2,11 +2,13 @@
 
 Each member is a run prepared by :func:`~sb3_kreg.runner.prepare_run` (its own env, model, replay buffer,
 score and epoch callbacks) and set up by :func:`~sb3_kreg.runner.start_run` under its own lock, exactly as
-``sb3-kreg train`` does. Every member then collects its env steps with SB3's own ``collect_rollouts`` (its
-callbacks score the epochs, keep the best model and write the checkpoints), and one batched
-:class:`~sb3_kreg.population.core.Population` update replaces the K ``train()`` calls. Before anything reads
-or saves a member's model (an epoch's score, the best model, a checkpoint, the final model) the member's
-slice of the population is written back into it; after each update only the actors are (to act).
+``sb3-kreg train`` does. Every member then collects its env steps with its callbacks (which score the
+epochs, keep the best model and write the checkpoints): SB3's own ``collect_rollouts`` while actions are
+random, then :func:`~sb3_kreg.population.rollout.collect_population_rollouts`, whose actions come from one
+batched forward of the population's actors. One batched :class:`~sb3_kreg.population.core.Population` update
+replaces the K ``train()`` calls. Before anything reads or saves a member's model (an epoch's score, the best
+model, a checkpoint, the final model) the member's slice of the population is written back into it;
+between those times a model's networks are as of its last write-back.
 
 Members resumed from checkpoints of different epochs (a kill between two members' checkpoints) are
 brought level first: the members furthest behind train as their own population until they reach the next
