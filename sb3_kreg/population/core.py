@@ -43,7 +43,7 @@ from sb3_kreg.common.kreg_base import KRegBase, _Kernels
 from sb3_kreg.common.regularizer import evaluate_kreg_coef
 from sb3_kreg.population.stacked import StackedMLP, Workspace, ones_column_buffer
 
-__all__ = ["Population", "PopulationUpdate", "StackedMLP", "shared_settings", "stack_batches"]
+__all__ = ["Population", "PopulationUpdate", "StackedMLP", "shared_settings", "stack_batches", "stacked", "unstacked"]
 
 #: Settings all members of a population must share (the batched update runs one of each).
 SHARED_ATTRIBUTES = (
@@ -94,6 +94,17 @@ def _prior_or_placeholder(member: KRegBase) -> list[th.Tensor]:
     if member.kreg is not None:
         return member.kreg.prior_tensors
     return [param.detach() for param in member.actor.parameters()]
+
+
+def stacked(tensors: Sequence[th.Tensor]) -> th.Tensor:
+    """Tensors stacked along a new leading axis, each weight ``[out, in]`` transposed to ``[in, out]``."""
+    return th.stack([tensor.detach().t() if tensor.dim() == 2 else tensor.detach() for tensor in tensors])
+
+
+def unstacked(tensor: th.Tensor, index: int) -> th.Tensor:
+    """Entry ``index`` of a tensor :func:`stacked` made, in its own layout (a copy)."""
+    part = tensor.detach()[index]
+    return (part.t() if part.dim() == 2 else part).clone(memory_format=th.contiguous_format)
 
 
 def stack_batches(batches: Sequence[ReplayBufferSamples]) -> ReplayBufferSamples:
