@@ -3,6 +3,7 @@
 - :func:`detect_algo`: the algorithm of a model zip, read without unpickling anything.
 - :func:`read_run_config`: the ``config.yml`` of a run folder, or of the run folder a model zip is in.
 - :func:`load_model`: load a model zip with the class of its algorithm.
+- :func:`controller_prior`: ``load``'s ``prior=`` for a run trained with a controller as its action-space prior.
 """
 
 from __future__ import annotations
@@ -16,10 +17,11 @@ from typing import Any
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_kreg.config import ConfigError, algo_class
+from sb3_kreg.registry import controller_name
 from sb3_kreg.run_folder import CONFIG
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
-__all__ = ["detect_algo", "load_model", "read_run_config"]
+__all__ = ["controller_prior", "detect_algo", "load_model", "read_run_config"]
 
 
 def detect_algo(path: Path) -> str:
@@ -73,8 +75,20 @@ def read_run_config(model_or_run: Path) -> dict[str, Any] | None:
     return None
 
 
+def controller_prior(hyperparams: Any) -> dict[str, Any]:
+    """``load``'s ``prior=`` for a model trained with a controller as its action-space prior (code, not saved
+    with the model: re-supplied from the run's config), else nothing.
+
+    :param hyperparams: the run's hyperparameters (its ``config.yml``'s ``hyperparams``).
+    :return: ``{"prior": name}`` for a controller ``prior`` (``bipedal-heuristic``), else ``{}``.
+    """
+    named = controller_name(hyperparams.get("prior")) if isinstance(hyperparams, dict) else None
+    return {"prior": named} if named is not None else {}
+
+
 def load_model(path: str | os.PathLike, algo: str | None = None, env: Any = None) -> BaseAlgorithm:
-    """Load a saved model (our own files: SB3's loader unpickles them).
+    """Load a saved model (our own files: SB3's loader unpickles them). A model of a run folder trained with a
+    controller as its prior (``prior: bipedal-heuristic``) gets it again from the run's ``config.yml``.
 
     :param path: the model zip.
     :param algo: its algorithm (default: :func:`detect_algo`).
@@ -86,7 +100,9 @@ def load_model(path: str | os.PathLike, algo: str | None = None, env: Any = None
     import zipfile
 
     cls = algo_class(algo or detect_algo(model_path))
+    config = read_run_config(model_path)
+    resupply = controller_prior(config["hyperparams"]) if config is not None else {}
     try:
-        return cls.load(model_path, env=env, device="cpu")
+        return cls.load(model_path, env=env, device="cpu", **resupply)
     except (zipfile.BadZipFile, KeyError, ValueError) as error:  # not a zip, a zip without SB3's members, …
         raise ConfigError(f"{str(path)!r} could not be loaded as a {cls.__name__} model ({error})") from None

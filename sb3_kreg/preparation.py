@@ -20,6 +20,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_kreg.callbacks import ScoreCallback
 from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, algo_class, model_kwargs
+from sb3_kreg.models import controller_prior
 from sb3_kreg.registry import import_callback, import_registered
 from sb3_kreg.run_folder import (
     CONFIG,
@@ -241,7 +242,12 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
             raise ConfigError(f"checkpoint {checkpoint.path} has no replay buffer: the run cannot be resumed")
         try:
             model = algo_class(spec.algo).load(
-                checkpoint.model, env=env, device=model.device, tensorboard_log=tensorboard_log, verbose=0
+                checkpoint.model,
+                env=env,
+                device=model.device,
+                tensorboard_log=tensorboard_log,
+                verbose=0,
+                **controller_prior(spec.hyperparams),
             )
         except Exception as error:  # a checkpoint this code did not write, or a damaged disk
             raise DamagedCheckpointError(

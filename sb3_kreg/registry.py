@@ -10,6 +10,11 @@ A hyperparameter file's ``callback:`` entries (rl-zoo3's key) name callback clas
 rl-zoo3 does: this package's and SB3's are registered (:data:`CALLBACKS`); any other is refused unless its
 top-level module is trusted the same way (:func:`check_callback`, :func:`import_callback`).
 
+A controller (``obs -> action`` of one observation, such as ``BipedalHeuristic``) is named the same way:
+registered in :data:`CONTROLLERS` (``bipedal-heuristic``) or a trusted ``"module:attribute"``; a config names
+one as a ``demonstrator``, as an action-space ``prior`` (:func:`controller_name`, :func:`make_controller`) and
+``sb3-kreg clone-prior`` takes one.
+
 Trusted modules are also handed to child processes (a sweep's local runs) through the environment
 variable :data:`TRUST_ENV`.
 """
@@ -18,16 +23,20 @@ from __future__ import annotations
 
 import importlib
 import os
+import re
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 __all__ = [
     "CALLBACKS",
+    "CONTROLLERS",
     "TRUST_ENV",
     "check_callback",
     "check_registered",
+    "controller_name",
     "import_callback",
     "import_registered",
+    "make_controller",
     "trust_modules",
     "trusted_modules",
 ]
@@ -46,6 +55,13 @@ CALLBACKS: dict[str, str] = {
         for name in ("CheckpointCallback", "LogEveryNTimesteps", "ProgressBarCallback", "StopTrainingOnMaxEpisodes")
     },
 }
+
+
+#: Controllers a config may name without ``--trust-module``, spelled with ``-`` or ``_``: name to
+#: ``module:attribute`` (a class is instantiated without arguments).
+CONTROLLERS: dict[str, str] = {"bipedal-heuristic": "sb3_kreg.demonstrations:BipedalHeuristic"}
+
+_MODULE_ATTRIBUTE = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
 
 
 def _valid_module(name: str) -> bool:
@@ -143,3 +159,34 @@ def import_callback(name: str) -> Any:
     """
     check_callback(name)
     return import_registered(_callback_path(name), CALLBACKS, "callback")
+
+
+def controller_name(value: object) -> str | None:
+    """The controller a config value names, or None when it names none (a prior file, a shipped prior).
+
+    :param value: the config's value, e.g. ``"bipedal_heuristic"`` or ``"my_pkg.control:Pid"``.
+    :return: a registered name in its :data:`CONTROLLERS` spelling (``"bipedal-heuristic"``), or the
+        ``"module:attribute"`` path as given (whether its module is trusted is checked by :func:`make_controller`).
+    """
+    if not isinstance(value, str):
+        return None
+    if value.replace("_", "-") in CONTROLLERS:
+        return value.replace("_", "-")
+    return value if _MODULE_ATTRIBUTE.fullmatch(value) else None
+
+
+def make_controller(value: str, what: str = "controller") -> Any:
+    """A fresh controller that a config names (:func:`controller_name`); a class is instantiated without arguments.
+
+    :param value: a registered controller name or a ``"module:attribute"`` path of a trusted module.
+    :param what: what it is, for errors (``"prior"``).
+    :raises ValueError: for an unknown name, or a path whose module is not trusted (nothing is imported).
+    :raises ImportError: if a trusted path cannot be imported.
+    :raises TypeError: if what it names is not callable.
+    """
+    name = controller_name(value) or value
+    factory = import_registered(name, CONTROLLERS, what)
+    controller = factory() if isinstance(factory, type) else factory
+    if not callable(controller):
+        raise TypeError(f"{what} {value!r} is not a controller (a callable obs -> action): {type(controller).__name__}")
+    return controller

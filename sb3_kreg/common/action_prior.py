@@ -7,8 +7,8 @@ In the action space the prior need not share the actor's architecture, nor even 
 - :class:`ActionPrior`: πᴷ as the regularizer calls it, ``obs_batch -> normalised action batch``, checked at
   every call (shape, type, finite values), from a :class:`PriorActor`, an SB3 model or policy of any
   algorithm with the same spaces, or a plain callable ``obs_batch -> action_batch`` in the env's units.
-- :func:`load_action_prior`: any of those, or a prior file read as :func:`~sb3_kreg.load_prior` reads it
-  (weights only, nothing unpickled).
+- :func:`load_action_prior`: any of those, a prior file read as :func:`~sb3_kreg.load_prior` reads it
+  (weights only, nothing unpickled), or a controller named as a config names one (``"bipedal-heuristic"``).
 - :class:`PerState`: a controller of one observation (``BipedalHeuristic``) as a callable of a batch.
 """
 
@@ -28,6 +28,7 @@ from torch import nn
 
 from sb3_kreg.common.prior import Prior, SpaceSummary, _actor_state_from_policy_state, load_prior
 from sb3_kreg.common.regularizer import tensor_hash
+from sb3_kreg.registry import controller_name, make_controller
 
 __all__ = ["ACTIVATIONS", "ActionPrior", "ActionPriorSource", "PerState", "PriorActor", "load_action_prior"]
 
@@ -322,19 +323,25 @@ def load_action_prior(
     once on two sampled observations (so that a bad prior fails here, naming itself).
 
     :param source: a prior file or shipped prior name (an SB3 DDPG/TD3/SAC zip or ``.pth`` actor of any
-        layer sizes; read for its weights only, hidden activation ReLU, SB3's default); an SB3 model or policy
+        layer sizes; read for its weights only, hidden activation ReLU, SB3's default); the name of a controller
+        of one observation (``"bipedal-heuristic"``, or a ``"module:attribute"`` of a trusted module, see
+        :func:`~sb3_kreg.registry.make_controller`), called through :class:`PerState`; an SB3 model or policy
         of any algorithm; an SB3 actor or its state dict; a :class:`PriorActor`; an :class:`ActionPrior`; or a
         callable ``obs_batch -> action_batch`` returning actions in the env's units
     :param observation_space: the model's observation space
     :param action_space: the model's action space (a Box)
     :param device: where the prior's network runs
     :raises TypeError: for a source of an unsupported type, or a callable returning non-numeric actions
-    :raises ValueError: naming the prior, for mismatched spaces or wrongly shaped or non-finite actions
+    :raises ValueError: naming the prior, for mismatched spaces or wrongly shaped or non-finite actions, or a
+        controller path whose module is not trusted
     """
     if not isinstance(action_space, spaces.Box):
         raise ValueError(f"kreg_space='actions' needs a Box action space, got {action_space}")
+    named = controller_name(source) if isinstance(source, str) else None
     if isinstance(source, ActionPrior):
         prior = source
+    elif named is not None:
+        prior = ActionPrior(named, action_space, function=PerState(make_controller(named)))
     elif isinstance(source, PriorActor):
         prior = ActionPrior(type(source).__name__, action_space, network=source)
     elif isinstance(source, (str, os.PathLike, Prior, Mapping)):

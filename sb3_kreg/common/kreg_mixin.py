@@ -34,6 +34,7 @@ from sb3_kreg.common.regularizer import (
     kreg_coef_positive_somewhere,
     make_kreg_coef_schedule,
 )
+from sb3_kreg.registry import controller_name
 
 CRITIC_LOSSES = ("huber", "mse")
 PRECISIONS = ("float32", "bf16")
@@ -342,9 +343,11 @@ class KRegMixin(OffPolicyAlgorithm):
         elif action_saved is not None:
             model._set_action_prior_weights(action_saved, repr(str(path)))
         elif kreg_space == "actions" and model.prior_info is not None:
+            source = model.prior_info.get("source")
+            again = repr(source) if controller_name(source) is not None else "..."  # a controller's name loads it
             raise ValueError(
-                f"{str(path)!r} was trained with the action-space prior {model.prior_info.get('source')!r}, a "
-                f"callable that is not saved as weights: re-supply it, {cls.__name__}.load(path, prior=...)"
+                f"{str(path)!r} was trained with the action-space prior {source!r}, a "
+                f"callable that is not saved as weights: re-supply it, {cls.__name__}.load(path, prior={again})"
             )
         return model
 

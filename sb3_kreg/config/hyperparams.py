@@ -47,7 +47,7 @@ from sb3_kreg.config.values import (
     suggest,
 )
 from sb3_kreg.evaluation_defaults import DEFAULT_EVAL_SEED, default_demonstrator, default_score
-from sb3_kreg.registry import CALLBACKS, check_callback, check_registered
+from sb3_kreg.registry import CALLBACKS, CONTROLLERS, check_callback, check_registered, controller_name
 
 if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
@@ -76,7 +76,7 @@ ALGOS: dict[str, str] = {
 }
 
 #: Demonstrators for ``demonstrator:`` by name (a ``"module:attribute"`` path is accepted too).
-DEMONSTRATORS: dict[str, str] = {"bipedal_heuristic": "sb3_kreg.demonstrations:BipedalHeuristic"}
+DEMONSTRATORS: dict[str, str] = {name.replace("-", "_"): path for name, path in CONTROLLERS.items()}
 
 NOISE_TYPES = ("normal", "ornstein-uhlenbeck")
 
@@ -230,9 +230,16 @@ def _check_prior(value: Any, where: str) -> str | None:
         return None
     if not isinstance(value, str) or not value:
         raise ConfigError(
-            f"{where}: expected a path to a .zip/.pth file or a shipped prior name, got {type(value).__name__} "
-            f"{value!r}"
+            f"{where}: expected a path to a .zip/.pth file, a shipped prior name or a controller, got "
+            f"{type(value).__name__} {value!r}"
         )
+    named = controller_name(value)  # an action-space prior: a registered controller or a trusted module's
+    if named is not None:
+        try:
+            check_registered(named, CONTROLLERS, "controller")
+        except ValueError as error:
+            raise ConfigError(f"{where}: {error}") from None
+        return named
     looks_like_name = "/" not in value and os.sep not in value and not value.endswith((".zip", ".pth"))
     if looks_like_name:
         if (SHIPPED_PRIORS_DIR / f"{value}.pth").is_file():
@@ -460,6 +467,13 @@ def check_hyperparams(
             check_registered(name, DEMONSTRATORS, "demonstrator")
         except ValueError as error:
             raise ConfigError(f"{where('demonstrator')}: {error}{suggest(name, list(DEMONSTRATORS))}") from None
+    named = controller_name(out.get("prior"))
+    if named is not None and out.get("kreg_space", "weights") != "actions":
+        raise ConfigError(
+            f"{where('prior')}: {named!r} is a controller, a prior for kreg_space: actions only (the weight-space "
+            f"regularizer needs θᴷ, a file of the actor's architecture: sb3-kreg clone-prior {named} --name ... "
+            "writes one)"
+        )
     for key in ("learning_rate", "kreg_coef"):
         if isinstance(out.get(key), (int, float)) and not math.isfinite(out[key]):
             raise ConfigError(f"{where(key)}: expected a finite number, got {out[key]!r}")

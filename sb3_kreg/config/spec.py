@@ -33,6 +33,7 @@ from sb3_kreg.config.values import (
     resolve_schedule,
     suggest,
 )
+from sb3_kreg.registry import controller_name
 
 __all__ = [
     "HYPERPARAMS_DIR",
@@ -181,7 +182,7 @@ def load_hyperparams(path: Path, env_id: str) -> dict[str, Any]:
 
 def _prior_sha(hyperparams: Mapping[str, Any], where: str) -> str | None:
     prior = hyperparams.get("prior")
-    if prior is None:
+    if prior is None or controller_name(prior) is not None:  # a controller is code, not weights to hash
         return None
     from sb3_kreg.common.prior import load_prior
 
