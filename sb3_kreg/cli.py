@@ -122,7 +122,9 @@ def _add_config_args(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--env", help="Gymnasium env id, e.g. sb3_kreg/BipedalWalkerHalfMass-v0")
     group.add_argument(*_flag("env_kwargs"), nargs="+", metavar="KEY=VALUE", help="env kwargs, e.g. mass_scale=0.5")
     group.add_argument(*_flag("mass_scale"), type=float, help="shorthand for --env_kwargs mass_scale=X")
-    group.add_argument("--prior", help="θᴷ: a .zip/.pth file or a shipped prior name ('null': none)")
+    group.add_argument(
+        "--prior", help="a .zip/.pth file, a shipped prior name, or (kreg_space actions) a controller; 'null': none"
+    )
     group.add_argument(*_flag("kreg_coef"), type=float, help="λ, the knowledge regularizer's strength")
     group.add_argument("--seed", type=int, help="seed (default 0)")
     group.add_argument("-n", *_flag("n_timesteps"), type=int, help="training budget in env steps")

@@ -4,7 +4,8 @@
 optional ``reset()``) in an env with Gaussian exploration noise on the executed action, so that the states
 it visits cover some of its own mistakes; it labels every visited state with the controller's noise-free
 action, optionally adds DAgger rounds (the clone acts, the controller labels), fits an SB3 DDPG/TD3 actor of
-the chosen ``net_arch`` by least squares in the normalised action space, and writes the prior file pair
+the chosen ``net_arch`` by least squares in the normalised action space (all on one torch thread, so the same
+command gives the same weights anywhere), and writes the prior file pair
 ``<name>.pth`` / ``<name>.json`` that ``prior=<path>.pth`` loads (``sb3-kreg clone-prior`` on the command line).
 """
 
@@ -117,6 +118,52 @@ def _rms_error(network: PriorActor, obs: np.ndarray, actions: np.ndarray) -> flo
         return float((network(th.as_tensor(obs)) - th.as_tensor(actions)).square().sum(dim=1).mean().sqrt())
 
 
+def _clone(
+    env: gym.Env,
+    controller: Callable[[np.ndarray], Any],
+    net_arch: Sequence[int],
+    n_states: int,
+    noise_std: float,
+    dagger_rounds: int,
+    held_out: float,
+    epochs: int,
+    batch_size: int,
+    learning_rate: float,
+    seed: int,
+) -> tuple[PriorActor, dict[str, Any]]:
+    """Collect, split, fit and run the DAgger rounds (see :func:`clone_prior`): the clone and its fit's record."""
+    space = env.action_space
+    assert isinstance(space, gym.spaces.Box) and env.observation_space.shape is not None
+    rng = np.random.default_rng(seed)
+    obs, actions = collect_states(env, controller, n_states, noise_std, rng, seed=seed)
+    n_test = max(1, round(held_out * len(obs)))
+    order = rng.permutation(len(obs))
+    test_obs, test_actions = obs[order[:n_test]], actions[order[:n_test]]
+    train_obs, train_actions = obs[order[n_test:]], actions[order[n_test:]]
+    th.manual_seed(seed)
+    sizes = [int(np.prod(env.observation_space.shape)), *[int(n) for n in net_arch], int(np.prod(space.shape))]
+    network = PriorActor("deterministic", sizes)
+    _fit(network, train_obs, train_actions, epochs, batch_size, learning_rate, seed)
+    rounds = [{"states": len(train_obs), "held_out_rms_error": round(_rms_error(network, test_obs, test_actions), 5)}]
+    for round_index in range(dagger_rounds):
+        clone = _CloneController(network, space)
+        new_obs, new_actions = collect_states(
+            env, controller, n_states, noise_std, rng, actor=clone, seed=seed + 100_000 * (round_index + 1)
+        )
+        train_obs, train_actions = np.concatenate([train_obs, new_obs]), np.concatenate([train_actions, new_actions])
+        _fit(network, train_obs, train_actions, epochs, batch_size, learning_rate, seed + round_index + 1)
+        rounds.append(
+            {"states": len(train_obs), "held_out_rms_error": round(_rms_error(network, test_obs, test_actions), 5)}
+        )
+    return network, {
+        "n_states": len(train_obs) + len(test_obs),
+        "n_held_out": len(test_obs),
+        "train_rms_error": round(_rms_error(network, train_obs, train_actions), 5),
+        "held_out_rms_error": rounds[-1]["held_out_rms_error"],
+        "rounds": rounds,
+    }
+
+
 def clone_prior(
     controller: Callable[[np.ndarray], Any],
     env_id: str,
@@ -177,27 +224,11 @@ def clone_prior(
     space = env.action_space
     if not isinstance(space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
         raise ValueError(f"clone-prior needs Box observation and action spaces, {env_id!r} has {env.action_space}")
-    rng = np.random.default_rng(seed)
-    obs, actions = collect_states(env, controller, n_states, noise_std, rng, seed=seed)
-    n_test = max(1, round(held_out * len(obs)))
-    order = rng.permutation(len(obs))
-    test_obs, test_actions = obs[order[:n_test]], actions[order[:n_test]]
-    train_obs, train_actions = obs[order[n_test:]], actions[order[n_test:]]
-    th.manual_seed(seed)
-    sizes = [int(np.prod(env.observation_space.shape)), *[int(n) for n in net_arch], int(np.prod(space.shape))]
-    network = PriorActor("deterministic", sizes)
-    _fit(network, train_obs, train_actions, epochs, batch_size, learning_rate, seed)
-    rounds = [{"states": len(train_obs), "held_out_rms_error": round(_rms_error(network, test_obs, test_actions), 5)}]
-    for round_index in range(dagger_rounds):
-        clone = _CloneController(network, space)
-        new_obs, new_actions = collect_states(
-            env, controller, n_states, noise_std, rng, actor=clone, seed=seed + 100_000 * (round_index + 1)
-        )
-        train_obs, train_actions = np.concatenate([train_obs, new_obs]), np.concatenate([train_actions, new_actions])
-        _fit(network, train_obs, train_actions, epochs, batch_size, learning_rate, seed + round_index + 1)
-        rounds.append(
-            {"states": len(train_obs), "held_out_rms_error": round(_rms_error(network, test_obs, test_actions), 5)}
-        )
+    with one_torch_thread():  # the same weights from the same command on any machine
+        network, fit = _clone(
+            env, controller, net_arch, n_states, noise_std, dagger_rounds, held_out, epochs, batch_size,
+            learning_rate, seed,
+        )  # fmt: skip
     env.close()
     state = {key: value.detach().clone() for key, value in network.state_dict().items()}
     scores: dict[str, dict[str, float]] = {}
@@ -234,12 +265,9 @@ def clone_prior(
             "batch_size": batch_size,
             "learning_rate": learning_rate,
             "seed": seed,
+            "torch_threads": 1,
         },
-        "n_states": len(train_obs) + len(test_obs),
-        "n_held_out": len(test_obs),
-        "train_rms_error": round(_rms_error(network, train_obs, train_actions), 5),
-        "held_out_rms_error": rounds[-1]["held_out_rms_error"],
-        "rounds": rounds,
+        **fit,
         "evaluation": {
             "env": env_id,
             "n_episodes": n_eval_episodes,
