@@ -8,7 +8,7 @@ TORCH_PIN ?= torch==2.13.0
 # Elsewhere on Linux use TORCH_INDEX=https://download.pytorch.org/whl/cpu, or PyPI's default build is CUDA.
 TORCH_INDEX ?=
 
-.PHONY: setup run test lint format typecheck pytest docs slow results fig2 fig3 fig2-td3 fig2-strong fig4 fig4-all clean
+.PHONY: setup run test lint format typecheck pytest docs slow results fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere fig4 fig4-all clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -44,8 +44,9 @@ test: lint typecheck docs pytest
 
 # The paper's experiments at the CPU budget (resumable: rerun to continue), then their small result files
 # into results/ for committing. fig2-td3 (not in the paper): fig2's reference and λ = 0.1 arms with KRegTD3;
-# fig2-strong: fig2's transfer with the strong original-mass prior and a pre-registered analysis.
-fig2 fig3 fig2-td3 fig2-strong: setup
+# fig2-strong: fig2's transfer with the strong original-mass prior and a pre-registered analysis;
+# priors-from-anywhere: the heuristic walker as prior knowledge, three ways (docs/priors.md).
+fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere: setup
 	$(BIN)/sb3-kreg sweep $@ --jobs 2
 	$(BIN)/python scripts/collect_results.py runs/$@-cpu results/$@-cpu
 
@@ -66,7 +67,8 @@ fig4-all: setup
 # Every figure and table of docs/results.md, from the committed result files alone (finished runs only; the
 # second report uses a 0.5 threshold, which a CPU budget can reach, beside the paper's).
 results: setup
-	for root in results/fig2-cpu results/fig3-cpu results/fig2-td3-cpu results/fig2-strong-cpu; do \
+	for root in results/fig2-cpu results/fig3-cpu results/fig2-td3-cpu results/fig2-strong-cpu \
+		results/priors-from-anywhere-cpu; do \
 		if [ -d $$root ]; then \
 			$(BIN)/sb3-kreg plot $$root --finished && $(BIN)/sb3-kreg report $$root --finished && \
 			$(BIN)/sb3-kreg report $$root --finished --threshold 0.5 --output $$root/report-threshold-0.5.md; \

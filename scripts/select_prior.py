@@ -11,13 +11,17 @@ upward; rescoring on many other episodes removes that bias before the pick.
         --env sb3_kreg/BipedalWalkerHalfMass-v0 --episodes 30 --out results/priors/half-mass-candidates.csv
 
 Then ship the first row with ``sb3-kreg export-prior <model> --name <name> --output sb3_kreg/priors``.
+A candidate may also be a prior file pair ``<name>.pth``/``.json`` (``sb3-kreg clone-prior`` writes one): its
+actor, of the sidecar's ``net_arch``, is scored as a DDPG actor.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 
@@ -28,10 +32,22 @@ from sb3_kreg.runner import load_model
 FIELDS = ["model", "env", "episodes", "eval_seed", "score_mean", "score_min", "score_max", "return_mean", "length_mean"]
 
 
+def _policy(path: Path, env_id: str) -> Any:
+    """A model zip loaded, or a prior file's actor in a DDPG model (its sidecar gives the layer sizes)."""
+    if path.suffix != ".pth":
+        return load_model(path)
+    from sb3_kreg import KRegDDPG
+
+    net_arch = json.loads(path.with_suffix(".json").read_text())["net_arch"]
+    return KRegDDPG(
+        "MlpPolicy", env_id, prior=str(path), init_from_prior=True, kreg_coef=0.0, policy_kwargs={"net_arch": net_arch}
+    )
+
+
 def score_candidates(models: list[Path], env_id: str, episodes: int, eval_seed: int) -> list[dict[str, object]]:
     """Score each model on the same episodes, with the walker's score.
 
-    :param models: the candidate model zips
+    :param models: the candidate model zips (or prior files, ``.pth`` with their sidecar)
     :param env_id: the task the prior must solve
     :param episodes: evaluation episodes per model
     :param eval_seed: seed of the first episode
@@ -39,7 +55,7 @@ def score_candidates(models: list[Path], env_id: str, episodes: int, eval_seed: 
     """
     rows = []
     for path in models:
-        model = load_model(path)
+        model = _policy(path, env_id)
         env = gym.make(env_id)
         try:
             with one_torch_thread():
@@ -56,7 +72,7 @@ def score_candidates(models: list[Path], env_id: str, episodes: int, eval_seed: 
 def main() -> None:
     """Score the candidates and write the CSV."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("models", nargs="+", type=Path, help="candidate model zips")
+    parser.add_argument("models", nargs="+", type=Path, help="candidate model zips or .pth prior files")
     parser.add_argument("--env", required=True, help="the task the prior must solve")
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--eval-seed", type=int, default=2_000_000, help="seed of the first episode")

@@ -191,8 +191,9 @@ def test_check_prior_fits_casts_dtype(source_model):
 def test_shipped_priors_load_by_name_and_fit_the_walker():
     from sb3_kreg import shipped_priors
 
-    assert {"walker-original-mass", "walker-half-mass"} <= set(shipped_priors())
-    for name in ("walker-original-mass", "walker-half-mass"):
+    names = ("walker-original-mass", "walker-half-mass", "walker-original-mass-strong", "walker-heuristic-clone")
+    assert set(names) <= set(shipped_priors())
+    for name in names:
         prior = load_prior(name)
         record = json.loads((prior_module_dir() / f"{name}.json").read_text())
         assert prior.sha256 == record["sha256"]
@@ -456,7 +457,7 @@ def test_shipped_sidecars_record_the_walker_spaces():
     from sb3_kreg.common.prior import SpaceSummary
 
     env = gym.make("sb3_kreg/BipedalWalkerMass-v0")
-    for name in ("walker-original-mass", "walker-half-mass"):
+    for name in ("walker-original-mass", "walker-half-mass", "walker-original-mass-strong", "walker-heuristic-clone"):
         prior = load_prior(name)
         for recorded, space in (
             (prior.observation_space, env.observation_space),
