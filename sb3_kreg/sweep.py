@@ -283,7 +283,7 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
 
     Runs share a population when they have the same algorithm (KRegDDPG or KRegTD3), env and hyperparameters
     except those a member keeps for itself (:data:`MEMBER_KEYS`; the seed too); any other run (``exact=True``,
-    another algorithm) is a group of its own, trained by ``train``.
+    another algorithm, an action-space prior: ``kreg_space="actions"``) is a group of its own, trained by ``train``.
 
     :param runs: the runs, in the order to train them.
     :param size: the most runs in one population.
@@ -292,7 +292,7 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
     groups: dict[str, list[list[SweepRun]]] = {}
     for run in runs:
         hp = run.spec.hyperparams
-        if run.spec.algo not in POPULATION_ALGOS or hp.get("exact"):
+        if run.spec.algo not in POPULATION_ALGOS or hp.get("exact") or hp.get("kreg_space", "weights") != "weights":
             key = f"alone:{run.name}"
         else:
             shared = {k: v for k, v in hp.items() if k not in MEMBER_KEYS}

@@ -303,5 +303,16 @@ def test_population_groups_split_by_shared_settings_and_size(tmp_path):
 
     members = [run(0), run(1, prior=str(prior), kreg_coef=0.5), run(2, prior=str(prior), init_from_prior=True)]
     other_gamma, exact = run(3, gamma=0.9), run(4, exact=True)
-    groups = population_groups([*members, other_gamma, exact, run(5)], size=3)
-    assert [[r.seed for r in group] for group in groups] == [[0, 1, 2], [5], [3], [4]]
+    actions = run(6, prior=str(prior), kreg_space="actions")
+    groups = population_groups([*members, other_gamma, exact, run(5), actions], size=3)
+    assert [[r.seed for r in group] for group in groups] == [[0, 1, 2], [5], [3], [4], [6]]
+
+
+def test_population_refuses_an_action_space_member():
+    """A population regularizes in weight space only: an action-space member is refused, not trained at λ = 0."""
+    from sb3_kreg.population.core import Population
+
+    weights = _member(seed=1)
+    actions = _member(seed=2, kreg_space="actions")
+    with pytest.raises(ValueError, match="member 1 has kreg_space='actions'"):
+        Population([weights, actions])

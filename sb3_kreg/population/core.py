@@ -186,6 +186,12 @@ class Population:
             raise ValueError("a population runs the fast step: its members cannot have exact=True")
         if settings["shapes"] is None:
             raise ValueError("a population needs SB3's default MLP actor and critic (MlpPolicy, Box observations)")
+        for index, member in enumerate(self.members):
+            if member.kreg_space != "weights":
+                raise ValueError(
+                    f"member {index} has kreg_space={member.kreg_space!r}: a population regularizes in weight space "
+                    "only; train action-space runs on their own (sb3-kreg train, or sweep's local backend)"
+                )
         for index, member in enumerate(self.members[1:], start=1):
             other = shared_settings(member)
             differing = sorted(key for key in settings if settings[key] != other[key])
