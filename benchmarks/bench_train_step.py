@@ -4,8 +4,9 @@ Three measurements, each in a few minutes on a 2-core CPU:
 
 ``throughput`` (default)
     Stock ``DDPG``, ``KRegDDPG`` with its defaults (λ = 0.1, a random prior of the same architecture),
-    the same with λ = 0, with ``precision="bf16"``, and with ``exact=True``, stock ``TD3`` and ``KRegTD3``
-    with its defaults (``--only`` picks variants by substring), all on BipedalWalker-v3 with
+    the same with λ = 0, with ``precision="bf16"``, with ``step="exact"``, and with the fast step's autograd
+    path instead of its hand-written MLP kernels, stock ``TD3`` and ``KRegTD3`` with its defaults
+    (``--only`` picks variants by substring), all on BipedalWalker-v3 with
     rl-zoo3's DDPG hyperparameters ([400, 300], batch 256, train_freq 1, gradient_steps 1) at one torch
     thread. After each model's learning-starts phase the variants take turns in chunks of env steps
     (A B C … A B C …), so a slow period of the shared machine hits all of them alike; it prints the median
@@ -46,6 +47,7 @@ from stable_baselines3.common.noise import NormalActionNoise  # noqa: E402
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm  # noqa: E402
 
 from sb3_kreg import KRegDDPG, KRegTD3  # noqa: E402
+from sb3_kreg.fast.step import FastStep  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -71,6 +73,12 @@ def random_prior(env_id: str, net_arch: list[int], seed: int) -> dict[str, th.Te
     return DDPG("MlpPolicy", env_id, policy_kwargs={"net_arch": net_arch}, seed=seed).policy.actor.state_dict()
 
 
+def without_kernels(model: KRegDDPG) -> KRegDDPG:
+    """The model with the fast step's autograd path instead of its hand-written MLP kernels."""
+    model._fast_step = FastStep(model, kernels=False)
+    return model
+
+
 def make_variants(env_id: str, learning_starts: int, seed: int) -> dict[str, Callable[[], OffPolicyAlgorithm]]:
     """The models of the throughput benchmark, by name (built lazily, each with its own env)."""
     kwargs = {**ZOO_WALKER, "learning_starts": learning_starts, "seed": seed}
@@ -86,8 +94,11 @@ def make_variants(env_id: str, learning_starts: int, seed: int) -> dict[str, Cal
         "KRegDDPG bf16 (λ=0.1)": lambda: KRegDDPG(
             "MlpPolicy", env_id, prior=prior, precision="bf16", action_noise=_walker_noise(), **kwargs
         ),
-        "KRegDDPG exact=True (λ=0.1)": lambda: KRegDDPG(
-            "MlpPolicy", env_id, prior=prior, exact=True, action_noise=_walker_noise(), **kwargs
+        'KRegDDPG step="exact" (λ=0.1)': lambda: KRegDDPG(
+            "MlpPolicy", env_id, prior=prior, step="exact", action_noise=_walker_noise(), **kwargs
+        ),
+        "KRegDDPG autograd fast step (λ=0.1)": lambda: without_kernels(
+            KRegDDPG("MlpPolicy", env_id, prior=prior, action_noise=_walker_noise(), **kwargs)
         ),
         "stock TD3": lambda: TD3("MlpPolicy", env_id, action_noise=_walker_noise(), **kwargs),
         "KRegTD3 default (λ=0.1)": lambda: KRegTD3(
@@ -176,6 +187,7 @@ def throughput(args: argparse.Namespace) -> None:
     pairs = [
         ("KRegDDPG default (λ=0.1)", "KRegDDPG λ=0", "regularizer cost (λ=0.1 vs λ=0)"),
         ("KRegDDPG bf16 (λ=0.1)", "KRegDDPG default (λ=0.1)", "bf16 vs float32"),
+        ("KRegDDPG default (λ=0.1)", "KRegDDPG autograd fast step (λ=0.1)", "MLP kernels vs the autograd fast step"),
         ("KRegTD3 default (λ=0.1)", "stock TD3", "KRegTD3 vs stock TD3"),
         ("KRegTD3 default (λ=0.1)", "KRegDDPG default (λ=0.1)", "KRegTD3 vs KRegDDPG"),
     ]

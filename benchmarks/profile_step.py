@@ -31,7 +31,7 @@ import torch as th
 from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_kreg import KRegDDPG
-from sb3_kreg.common.fast import flush_denormals
+from sb3_kreg.fast.ops import flush_denormals
 
 
 def profile(steps: int) -> None:
@@ -77,7 +77,7 @@ def _model() -> KRegDDPG:
 def _updates(model: KRegDDPG, n: int) -> None:
     for _ in range(n):
         model._n_updates += 1
-        model._kernel_update(256, 0.1)
+        model._fast_step._kernel_update(256, 0.1)  # type: ignore[union-attr]
 
 
 def trace(updates: int) -> None:

@@ -867,6 +867,13 @@ def _check_ranges(out: Mapping[str, Any], where: Callable[[str], str]) -> None:
     policy_kwargs = out.get("policy_kwargs")
     if isinstance(policy_kwargs, dict) and "net_arch" in policy_kwargs:
         _check_net_arch(policy_kwargs["net_arch"], f"{where('policy_kwargs')}: net_arch")
+    if "step" in out:
+        from sb3_kreg.common.kreg_mixin import STEPS
+
+        if out["step"] not in STEPS:
+            raise ConfigError(f"{where('step')}: expected one of {', '.join(map(repr, STEPS))}, got {out['step']!r}")
+        if out["step"] == "exact" and out.get("exact") is False:
+            raise ConfigError(f"{where('exact')}: exact: false contradicts step: exact (exact is deprecated: drop it)")
 
 
 # --- the resolved config of one run -------------------------------------------------------------------

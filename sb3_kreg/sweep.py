@@ -282,7 +282,7 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
     """Split runs into populations of at most ``size`` runs that can share a process.
 
     Runs share a population when they have the same algorithm (KRegDDPG or KRegTD3), env and hyperparameters
-    except those a member keeps for itself (:data:`MEMBER_KEYS`; the seed too); any other run (``exact=True``,
+    except those a member keeps for itself (:data:`MEMBER_KEYS`; the seed too); any other run (``step: exact``,
     another algorithm) is a group of its own, trained by ``train``.
 
     :param runs: the runs, in the order to train them.
@@ -292,7 +292,7 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
     groups: dict[str, list[list[SweepRun]]] = {}
     for run in runs:
         hp = run.spec.hyperparams
-        if run.spec.algo not in POPULATION_ALGOS or hp.get("exact"):
+        if run.spec.algo not in POPULATION_ALGOS or hp.get("step") == "exact" or hp.get("exact"):
             key = f"alone:{run.name}"
         else:
             shared = {k: v for k, v in hp.items() if k not in MEMBER_KEYS}

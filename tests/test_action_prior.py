@@ -36,9 +36,10 @@ def _controller(obs_batch):
 
 
 @pytest.mark.parametrize(
-    ("algo", "exact"), [(KRegDDPG, True), (KRegDDPG, False), (KRegTD3, False), (KRegSAC, True), (KRegSAC, False)]
+    ("algo", "step"),
+    [(KRegDDPG, "exact"), (KRegDDPG, "fast"), (KRegTD3, "fast"), (KRegSAC, "exact"), (KRegSAC, "fast")],
 )
-def test_action_coef_pulls_a_small_actor_to_a_big_prior_and_zero_does_not(big_prior, algo, exact):
+def test_action_coef_pulls_a_small_actor_to_a_big_prior_and_zero_does_not(big_prior, algo, step):
     gaps = {}
     for coef in (0.0, 10.0):
         model = algo(
@@ -48,7 +49,7 @@ def test_action_coef_pulls_a_small_actor_to_a_big_prior_and_zero_does_not(big_pr
             prior=big_prior,
             kreg_space="actions",
             kreg_coef=coef,
-            exact=exact,
+            step=step,
             seed=0,
             **TINY,
         )
@@ -91,8 +92,8 @@ def _spaces():
     return env.observation_space, env.action_space
 
 
-@pytest.mark.parametrize("exact", [True, False])
-def test_save_load_continue_with_a_network_action_prior(tmp_path, big_prior, exact):
+@pytest.mark.parametrize("step", ["exact", "fast"])
+def test_save_load_continue_with_a_network_action_prior(tmp_path, big_prior, step):
     model = KRegSAC(
         "MlpPolicy",
         "Pendulum-v1",
@@ -100,7 +101,7 @@ def test_save_load_continue_with_a_network_action_prior(tmp_path, big_prior, exa
         prior=big_prior,
         kreg_space="actions",
         kreg_coef=1.0,
-        exact=exact,
+        step=step,
         seed=0,
         **TINY,
     ).learn(150)

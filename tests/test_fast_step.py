@@ -1,9 +1,13 @@
-"""The fast training step of KRegDDPG: same update as the stock step, exact mode, bf16, NaN checks.
+"""The fast training step of KRegDDPG: same update as the stock step, the exact step, bf16, NaN checks, fallbacks.
 
 No timings here: benchmarks/bench_train_step.py measures speed; these tests check correctness only.
 """
 
 import copy
+import io
+import json
+import warnings
+import zipfile
 
 import gymnasium as gym
 import numpy as np
@@ -18,7 +22,10 @@ from torch.nn import functional as F
 
 from sb3_kreg import KRegDDPG
 from sb3_kreg.common.errors import NonFiniteError
-from sb3_kreg.common.fast import FusedAdamStepper, MLPKernel, sample_plain_replay, soft_update_
+from sb3_kreg.fast import adam, ops
+from sb3_kreg.fast.adam import FusedAdamStepper
+from sb3_kreg.fast.kernels import MLPKernel
+from sb3_kreg.fast.ops import _denormals_flushed, flush_denormals, sample_plain_replay, soft_update_
 
 NET = {"net_arch": [16, 16]}
 TINY = {"learning_starts": 100, "batch_size": 32, "seed": 3}
@@ -38,7 +45,7 @@ def _copy_state(source, target):
     target.policy.load_state_dict(source.policy.state_dict())
     for name in ("actor", "critic"):
         getattr(target, name).optimizer.load_state_dict(copy.deepcopy(getattr(source, name).optimizer.state_dict()))
-    target._set_optimizer_kernels()  # load_state_dict restores the source's kernel choice
+    target._choose_adam_kernels()  # load_state_dict restores the source's kernel choice
     target.replay_buffer = copy.deepcopy(source.replay_buffer)
     target._n_updates, target.num_timesteps = source._n_updates, source.num_timesteps
     target._current_progress_remaining = source._current_progress_remaining
@@ -68,9 +75,9 @@ def test_fast_update_matches_stock_update(prior_model, policy_kwargs, kernels, c
     if prior is None and kreg_coef > 0:
         prior = DDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=policy_kwargs, seed=11)
     kwargs = {"policy_kwargs": policy_kwargs, "critic_loss": critic_loss, "kreg_coef": kreg_coef, "prior": prior}
-    reference = KRegDDPG("MlpPolicy", "Pendulum-v1", exact=True, action_noise=_noise(), **kwargs, **TINY)
+    reference = KRegDDPG("MlpPolicy", "Pendulum-v1", step="exact", action_noise=_noise(), **kwargs, **TINY)
     fast = KRegDDPG("MlpPolicy", "Pendulum-v1", **kwargs, **TINY)
-    assert (fast._kernels is not None) == kernels
+    assert reference._fast_step is None and (fast._fast_step.networks is not None) == kernels
     assert fast.actor.optimizer.param_groups[0]["fused"] and not reference.actor.optimizer.param_groups[0]["fused"]
     reference.learn(150)  # some updates, so the Adam moments are not zero
     _copy_state(reference, fast)
@@ -90,14 +97,14 @@ def test_fast_training_tracks_stock_training_for_a_while(prior_model, kreg_coef)
     and without the regularizer's pull toward a prior)."""
     models = []
     prior = prior_model if kreg_coef else None
-    for exact in (True, False):
+    for step in ("exact", "fast"):
         model = KRegDDPG(
             "MlpPolicy",
             "Pendulum-v1",
             policy_kwargs=NET,
             kreg_coef=kreg_coef,
             prior=prior,
-            exact=exact,
+            step=step,
             action_noise=_noise(),
             **TINY,
         )
@@ -109,7 +116,7 @@ def test_exact_with_kreg_coef_zero_and_mse_is_stock_ddpg_bitwise():
     kwargs = {"policy_kwargs": NET, **TINY, "seed": 7}
     stock = DDPG("MlpPolicy", "Pendulum-v1", action_noise=_noise(), **kwargs).learn(400)
     ours = KRegDDPG(
-        "MlpPolicy", "Pendulum-v1", kreg_coef=0.0, critic_loss="mse", exact=True, action_noise=_noise(), **kwargs
+        "MlpPolicy", "Pendulum-v1", kreg_coef=0.0, critic_loss="mse", step="exact", action_noise=_noise(), **kwargs
     ).learn(400)
     for (name, a), (_, b) in zip(stock.policy.state_dict().items(), ours.policy.state_dict().items(), strict=True):
         assert th.equal(a, b), name
@@ -202,13 +209,16 @@ def test_soft_update_matches_polyak():
         th.testing.assert_close(a, b)
 
 
-def test_save_load_keeps_exact_and_precision(prior_model, tmp_path):
+def test_save_load_keeps_step_and_precision(prior_model, tmp_path):
     model = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, prior=prior_model, precision="bf16", **TINY)
     model.learn(150)
     model.save(tmp_path / "fast.zip")
+    with zipfile.ZipFile(tmp_path / "fast.zip") as archive:
+        data = json.loads(archive.read("data"))
+    assert data["step"] == "fast" and "exact" not in data and "_fast_step" not in data
     loaded = KRegDDPG.load(tmp_path / "fast.zip", env=gym.make("Pendulum-v1"))
-    assert (loaded.exact, loaded.precision) == (False, "bf16")
-    assert loaded.actor.optimizer.param_groups[0]["fused"] and loaded._kernels is not None
+    assert (loaded.step, loaded.precision) == ("fast", "bf16")
+    assert loaded.actor.optimizer.param_groups[0]["fused"] and loaded._fast_step.networks is not None
     obs = np.random.default_rng(0).uniform(-1, 1, size=(8, 3)).astype(np.float32)
     assert np.array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
     before = [p.detach().clone() for p in loaded.actor.parameters()]
@@ -216,12 +226,50 @@ def test_save_load_keeps_exact_and_precision(prior_model, tmp_path):
     assert any(not th.equal(a, b) for a, b in zip(before, loaded.actor.parameters(), strict=True))
 
     # A fast model loaded as exact runs the stock optimizer again, and the other way round.
-    as_exact = KRegDDPG.load(tmp_path / "fast.zip", custom_objects={"exact": True, "precision": "float32"})
-    assert as_exact.exact and not as_exact.actor.optimizer.param_groups[0]["fused"] and as_exact._kernels is None
+    as_exact = KRegDDPG.load(tmp_path / "fast.zip", step="exact", precision="float32")
+    assert as_exact.step == "exact" and as_exact.exact and as_exact._fast_step is None
+    assert not as_exact.actor.optimizer.param_groups[0]["fused"]
     as_exact.save(tmp_path / "exact.zip")
-    assert KRegDDPG.load(tmp_path / "exact.zip", custom_objects={"exact": False}).actor.optimizer.param_groups[0][
-        "fused"
-    ]
+    as_fast = KRegDDPG.load(tmp_path / "exact.zip", custom_objects={"step": "fast"})
+    assert as_fast._fast_step is not None and as_fast.actor.optimizer.param_groups[0]["fused"]
+    with pytest.raises(ValueError, match="'quick'"):
+        KRegDDPG.load(tmp_path / "exact.zip", step="quick")
+
+
+def _as_saved_before_step(path, exact):
+    """The zip as this package saved it before ``step``: ``exact`` in its data instead."""
+    with zipfile.ZipFile(path) as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(entries["data"])
+    del data["step"]
+    data["exact"] = exact
+    entries["data"] = json.dumps(data).encode()
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w") as archive:
+        for name, content in entries.items():
+            archive.writestr(name, content)
+    path.write_bytes(buffer.getvalue())
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_a_zip_saved_with_exact_loads_with_its_step(prior_model, tmp_path, exact):
+    model = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, prior=prior_model, **TINY).learn(120)
+    model.save(tmp_path / "old.zip")
+    _as_saved_before_step(tmp_path / "old.zip", exact)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # the user asked for nothing deprecated
+        loaded = KRegDDPG.load(tmp_path / "old.zip", env=gym.make("Pendulum-v1"))
+    assert loaded.step == ("exact" if exact else "fast") and (loaded._fast_step is None) == exact
+    assert "exact" not in vars(loaded)
+    loaded.learn(20, reset_num_timesteps=False)
+    loaded.save(tmp_path / "again.zip")
+    with zipfile.ZipFile(tmp_path / "again.zip") as archive:
+        data = json.loads(archive.read("data"))
+    assert data["step"] == loaded.step and "exact" not in data
+    # What the caller asks for on load wins over the zip's exact.
+    assert KRegDDPG.load(tmp_path / "old.zip", step="fast").step == "fast"
+    with pytest.warns(DeprecationWarning, match="step='exact'"):
+        assert KRegDDPG.load(tmp_path / "old.zip", custom_objects={"exact": True}).step == "exact"
 
 
 def test_bf16_runs_and_follows_the_float32_update(prior_model):
@@ -257,7 +305,7 @@ def _poison_prior(model):
     model.kreg.prior_tensors[0].fill_(float("inf"))
 
 
-@pytest.mark.parametrize("exact", [False, True])
+@pytest.mark.parametrize("step", ["fast", "exact"])
 @pytest.mark.parametrize(
     ("poison", "quantity", "unchanged"),
     [
@@ -266,8 +314,8 @@ def _poison_prior(model):
         (_poison_prior, "kreg loss", ("actor", "actor_target", "critic_target")),
     ],
 )
-def test_non_finite_loss_raises_before_the_step(prior_model, exact, poison, quantity, unchanged):
-    model = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, prior=prior_model, exact=exact, **TINY)
+def test_non_finite_loss_raises_before_the_step(prior_model, step, poison, quantity, unchanged):
+    model = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, prior=prior_model, step=step, **TINY)
     model.learn(150)
     poison(model)
     before = {name: copy.deepcopy(getattr(model, name).state_dict()) for name in unchanged}
@@ -285,31 +333,96 @@ def test_non_finite_loss_raises_before_the_step(prior_model, exact, poison, quan
 @pytest.mark.parametrize(
     ("kwargs", "error", "match"),
     [
+        ({"step": "quick"}, ValueError, "step must be one of .*'quick'"),
+        ({"step": True}, ValueError, "step must be one of"),
         ({"exact": 1}, TypeError, "exact"),
         ({"precision": "fp16"}, ValueError, "'fp16'"),
+        ({"step": "exact", "precision": "bf16"}, ValueError, "bf16"),
         ({"exact": True, "precision": "bf16"}, ValueError, "bf16"),
+        ({"step": "exact", "exact": False}, ValueError, "contradict"),
     ],
 )
 def test_bad_fast_step_arguments_are_named(kwargs, error, match):
-    with pytest.raises(error, match=match):
-        KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, **kwargs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        with pytest.raises(error, match=match):
+            KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, **kwargs)
+
+
+@pytest.mark.parametrize(("exact", "step"), [(True, "exact"), (False, "fast")])
+def test_exact_is_a_deprecated_alias_of_step(exact, step):
+    with pytest.warns(DeprecationWarning, match=f"step={step!r}") as record:
+        model = KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, exact=exact, **TINY)
+    assert record[0].filename == __file__  # the warning points at the caller
+    assert model.step == step and model.exact is exact
+    with pytest.warns(DeprecationWarning):  # both given, consistently
+        assert KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, step=step, exact=exact, **TINY).step == step
+
+
+def test_the_exact_step_sets_up_nothing_of_the_fast_step(monkeypatch):
+    import sb3_kreg.common.kreg_base as kreg_base
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the fast step was set up")
+
+    monkeypatch.setattr(kreg_base, "FastStep", refuse)
+    model = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, kreg_coef=0.0, step="exact", **TINY)
+    assert model._fast_step is None and model._kernels is None
+    model.learn(120)
+    with pytest.raises(AssertionError, match="fast step"):
+        KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, kreg_coef=0.0, **TINY)
+
+
+@pytest.fixture
+def without_private_ops(monkeypatch):
+    """A torch whose private ops of the fast step are missing (each raises); the probes run again."""
+
+    def missing(*args, **kwargs):
+        raise RuntimeError("not in this torch")
+
+    for name in ("_foreach_lerp_", "_foreach_copy_", "_foreach_add_", "_foreach_sub", "_foreach_norm", "_fused_adam_"):
+        monkeypatch.setattr(th, name, missing)
+    monkeypatch.setattr(th.ops.aten, "tanh_backward", missing)
+    monkeypatch.setattr(th.ops.aten, "threshold_backward", missing)
+    ops._probe.cache_clear()
+    adam._fused_adam_works.cache_clear()
+    yield
+    ops._probe.cache_clear()
+    adam._fused_adam_works.cache_clear()
+
+
+@pytest.mark.parametrize("kreg_coef", [0.0, 0.5])
+def test_without_private_torch_ops_the_fast_step_uses_public_ones(prior_model, without_private_ops, kreg_coef):
+    kwargs = {"policy_kwargs": NET, "kreg_coef": kreg_coef, "prior": prior_model, "action_noise": _noise(), **TINY}
+    reference = KRegDDPG("MlpPolicy", "Pendulum-v1", step="exact", **kwargs)
+    fast = KRegDDPG("MlpPolicy", "Pendulum-v1", **kwargs)
+    assert not fast._fast_step.private_ops and fast._fast_step.networks is None
+    assert not fast.actor.optimizer.param_groups[0]["fused"]  # this torch's fused Adam fails too
+    reference.learn(150)
+    _copy_state(reference, fast)
+    for _ in range(3):
+        state = np.random.get_state()
+        reference.train(1, TINY["batch_size"])
+        np.random.set_state(state)
+        fast.train(1, TINY["batch_size"])
+        _assert_same_state(reference, fast)
+    fast.learn(50, reset_num_timesteps=False)  # acting, rollouts and updates: no private op is called
 
 
 def test_denormals_are_flushed_only_inside_the_fast_step():
-    from sb3_kreg.common.fast import _denormals_flushed, flush_denormals
-
     seen = []
     model = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, kreg_coef=0.0, **TINY)
-    original = model._kernel_update
-    model._kernel_update = lambda *args: (seen.append(_denormals_flushed()), original(*args))[1]
+    original = model._fast_step._kernel_update
+    model._fast_step._kernel_update = lambda *args: (seen.append(_denormals_flushed()), original(*args))[1]
     model.learn(110)
     assert seen and all(seen) and not _denormals_flushed()
     with flush_denormals(), flush_denormals():  # nested: the outer state is kept
         assert _denormals_flushed()
     assert not _denormals_flushed()
-    exact = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, kreg_coef=0.0, exact=True, **TINY)
-    original_exact = exact._exact_update
-    exact._exact_update = lambda *args: (seen.append(_denormals_flushed()), original_exact(*args))[1]
+    exact = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, kreg_coef=0.0, step="exact", **TINY)
+    optimizer = exact.critic.optimizer
+    original_step = optimizer.step
+    optimizer.step = lambda *args: (seen.append(_denormals_flushed()), original_step(*args))[1]
     seen.clear()
     exact.learn(110)
     assert seen and not any(seen)

@@ -32,7 +32,7 @@ def test_exact_kreg_coef_zero_mse_matches_stock_ddpg_exactly():
     stock = DDPG("MlpPolicy", "Pendulum-v1", **kwargs)
     stock.learn(400)
     kwargs["action_noise"] = NormalActionNoise(np.zeros(1), 0.1 * np.ones(1))
-    ours = KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, critic_loss="mse", exact=True, **kwargs)
+    ours = KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, critic_loss="mse", step="exact", **kwargs)
     ours.learn(400)
     for (name, a), (_, b) in zip(stock.policy.state_dict().items(), ours.policy.state_dict().items(), strict=True):
         assert th.equal(a, b), name

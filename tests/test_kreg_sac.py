@@ -27,7 +27,7 @@ def sac_prior():
 
 def test_exact_kreg_coef_zero_mse_matches_stock_sac_exactly():
     stock = SAC("MlpPolicy", "Pendulum-v1", seed=7, **{**TINY, "policy_kwargs": dict(NET)}).learn(300)
-    ours = KRegSAC("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, critic_loss="mse", exact=True, seed=7, **TINY)
+    ours = KRegSAC("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, critic_loss="mse", step="exact", seed=7, **TINY)
     ours.learn(300)
     for (name, a), (_, b) in zip(stock.policy.state_dict().items(), ours.policy.state_dict().items(), strict=True):
         assert th.equal(a, b), name
@@ -36,16 +36,16 @@ def test_exact_kreg_coef_zero_mse_matches_stock_sac_exactly():
 
 def test_huber_changes_training_from_stock_sac():
     stock = SAC("MlpPolicy", "Pendulum-v1", seed=7, **{**TINY, "policy_kwargs": dict(NET)}).learn(300)
-    ours = KRegSAC("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, exact=True, seed=7, **TINY).learn(300)
+    ours = KRegSAC("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, step="exact", seed=7, **TINY).learn(300)
     assert not th.equal(_actor_vector(stock), _actor_vector(ours))
 
 
-@pytest.mark.parametrize("exact", [True, False])
-def test_large_coef_pulls_sac_actor_to_prior_and_zero_does_not(sac_prior, exact):
+@pytest.mark.parametrize("step", ["exact", "fast"])
+def test_large_coef_pulls_sac_actor_to_prior_and_zero_does_not(sac_prior, step):
     distances = {}
     for coef in (0.0, 100.0):
         model = KRegSAC(
-            "MlpPolicy", "Pendulum-v1", prior=sac_prior, kreg_coef=coef, learning_rate=1e-2, seed=0, exact=exact, **TINY
+            "MlpPolicy", "Pendulum-v1", prior=sac_prior, kreg_coef=coef, learning_rate=1e-2, seed=0, step=step, **TINY
         )
         start = (_actor_vector(model) - _prior_vector(model)).norm().item()
         model.learn(500)

@@ -46,7 +46,7 @@ def test_is_td3_with_its_defaults_and_kregddpg_stays_a_ddpg():
     model = KRegTD3("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, **TINY)
     assert isinstance(model, TD3) and isinstance(model, KRegBase) and not isinstance(model, DDPG)
     assert (model.policy_delay, model.target_policy_noise, model.target_noise_clip) == (2, 0.2, 0.5)
-    assert len(model.critic.q_networks) == 2 and model._kernels is not None
+    assert len(model.critic.q_networks) == 2 and model._fast_step.networks is not None
     ddpg = KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, **TINY)
     assert isinstance(ddpg, DDPG) and isinstance(ddpg, KRegBase)
     assert (ddpg.policy_delay, ddpg.target_noise_clip, len(ddpg.critic.q_networks)) == (1, 0.0, 1)
@@ -65,7 +65,7 @@ def test_the_callers_policy_kwargs_are_not_changed():
 def test_exact_with_kreg_coef_zero_and_mse_is_stock_td3_bitwise():
     stock = TD3("MlpPolicy", "Pendulum-v1", action_noise=_noise(), **{**TINY, "policy_kwargs": dict(NET)}).learn(400)
     ours = KRegTD3(
-        "MlpPolicy", "Pendulum-v1", kreg_coef=0.0, critic_loss="mse", exact=True, action_noise=_noise(), **TINY
+        "MlpPolicy", "Pendulum-v1", kreg_coef=0.0, critic_loss="mse", step="exact", action_noise=_noise(), **TINY
     ).learn(400)
     for (name, a), (_, b) in zip(stock.policy.state_dict().items(), ours.policy.state_dict().items(), strict=True):
         assert th.equal(a, b), name
@@ -75,7 +75,7 @@ def _copy_state(source, target):
     target.policy.load_state_dict(source.policy.state_dict())
     for name in ("actor", "critic"):
         getattr(target, name).optimizer.load_state_dict(copy.deepcopy(getattr(source, name).optimizer.state_dict()))
-    target._set_optimizer_kernels()
+    target._choose_adam_kernels()
     target.replay_buffer = copy.deepcopy(source.replay_buffer)
     target._n_updates, target.num_timesteps = source._n_updates, source.num_timesteps
     target._current_progress_remaining = source._current_progress_remaining
@@ -107,9 +107,9 @@ def test_fast_update_matches_exact_update_with_twin_critics_and_delay(
     prior = prior_model if policy_kwargs is NET else TD3("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(policy_kwargs))
     kwargs = {"policy_kwargs": policy_kwargs, "critic_loss": critic_loss, "kreg_coef": kreg_coef, "prior": prior}
     tiny = {k: v for k, v in TINY.items() if k != "policy_kwargs"}
-    reference = KRegTD3("MlpPolicy", "Pendulum-v1", exact=True, action_noise=_noise(), **kwargs, **tiny)
+    reference = KRegTD3("MlpPolicy", "Pendulum-v1", step="exact", action_noise=_noise(), **kwargs, **tiny)
     fast = KRegTD3("MlpPolicy", "Pendulum-v1", **kwargs, **tiny)
-    assert (fast._kernels is not None) == kernels
+    assert (fast._fast_step.networks is not None) == kernels
     reference.learn(150)
     _make_target_critics_cross(reference, tiny["batch_size"])
     _copy_state(reference, fast)

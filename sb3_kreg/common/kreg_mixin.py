@@ -13,6 +13,7 @@ import io
 import json
 import math
 import pathlib
+import warnings
 import zipfile
 from collections.abc import Iterable
 from typing import Any, ClassVar, TypeVar
@@ -34,8 +35,11 @@ from sb3_kreg.common.regularizer import (
     evaluate_kreg_coef,
     make_kreg_coef_schedule,
 )
+from sb3_kreg.fast.adam import set_adam_kernel_
 
 CRITIC_LOSSES = ("huber", "mse")
+#: The training steps: ``"fast"`` (the default) computes ``"exact"``'s update, SB3's own, with less work.
+STEPS = ("fast", "exact")
 PRECISIONS = ("float32", "bf16")
 #: Where the regularizer acts: on the actor's weights (the paper's) or on its actions.
 KREG_SPACES = ("weights", "actions")
@@ -50,6 +54,46 @@ ACTION_PRIOR_ENTRY = "kreg_action_prior.pt"
 SelfKRegMixin = TypeVar("SelfKRegMixin", bound="KRegMixin")
 
 
+def resolve_step(step: object, exact: object = None, stacklevel: int = 2) -> str:
+    """
+    The training step from ``step`` and the deprecated ``exact``.
+
+    :param step: ``"fast"`` or ``"exact"``
+    :param exact: None (not given), or a bool: True for ``"exact"``, False for ``"fast"`` (deprecated)
+    :param stacklevel: where the deprecation warning points, counted from this function
+    :return: ``"fast"`` or ``"exact"``
+    :raises ValueError: for another ``step``, or ``step="exact"`` with ``exact=False``
+    :raises TypeError: for an ``exact`` that is not a bool
+    """
+    if not isinstance(step, str) or step not in STEPS:
+        raise ValueError(f"step must be one of {STEPS}, got {step!r}")
+    if exact is None:
+        return step
+    if not isinstance(exact, bool):
+        raise TypeError(f"exact must be a bool, got {exact!r}")
+    warnings.warn(
+        f"exact={exact} is deprecated: pass step={'exact' if exact else 'fast'!r} instead",
+        DeprecationWarning,
+        stacklevel=stacklevel + 1,
+    )
+    if step == "exact" and not exact:
+        raise ValueError("step='exact' and exact=False contradict each other: pass step only")
+    return "exact" if exact else step
+
+
+def check_step(step: object, precision: object) -> None:
+    """
+    Refuse a step that cannot run.
+
+    :param step: ``"fast"`` or ``"exact"``
+    :param precision: ``"float32"`` or ``"bf16"`` (only the fast step has bf16)
+    """
+    if not isinstance(step, str) or step not in STEPS:
+        raise ValueError(f"step must be one of {STEPS}, got {step!r}")
+    if step == "exact" and precision != "float32":
+        raise ValueError(f"step='exact' runs SB3's float32 step; it cannot use precision={precision!r}")
+
+
 class KRegMixin(OffPolicyAlgorithm):
     """
     The prior and the regularizer's arguments, for a KReg algorithm placed before its SB3 parent.
@@ -61,6 +105,32 @@ class KRegMixin(OffPolicyAlgorithm):
     #: The class's name in :data:`~sb3_kreg.ALGOS`, saved with the model as ``kreg_algo``.
     algo_name: ClassVar[str]
     actor: Any
+    critic: Any
+    #: ``"fast"`` or ``"exact"`` (see :data:`STEPS`).
+    step: str
+
+    @property
+    def exact(self) -> bool:
+        """Whether the model runs SB3's own step (``step == "exact"``); deprecated as an argument."""
+        return self.step == "exact"
+
+    def _settle_step(self) -> None:
+        """In ``_setup_model``: take the step of a zip saved with ``exact`` (before ``step``), and check it."""
+        saved_exact = self.__dict__.pop("exact", None)  # load() put the zip's entry here
+        if saved_exact is not None:
+            self.step = "exact" if saved_exact else "fast"
+        check_step(self.step, getattr(self, "precision", "float32"))
+
+    def _choose_adam_kernels(self) -> None:
+        """
+        Fused Adam for ``step="fast"``, PyTorch's default (stock SB3's) for ``"exact"``, unless
+        ``optimizer_kwargs`` chose a kernel. Called once the optimizers exist, and again after an optimizer's
+        state was loaded (which restores the kernel choice it was saved with).
+        """
+        optimizer_kwargs = self.policy.optimizer_kwargs
+        if "fused" not in optimizer_kwargs and "foreach" not in optimizer_kwargs:
+            for optimizer in (self.actor.optimizer, self.critic.optimizer):
+                set_adam_kernel_(optimizer, fused=self.step == "fast")
 
     def _init_kreg(
         self,
@@ -69,7 +139,8 @@ class KRegMixin(OffPolicyAlgorithm):
         critic_loss: str,
         huber_delta: float,
         init_from_prior: bool,
-        exact: bool,
+        step: str,
+        exact: bool | None,
         precision: str,
         kreg_space: str = "weights",
     ) -> None:
@@ -82,12 +153,10 @@ class KRegMixin(OffPolicyAlgorithm):
             raise TypeError(f"init_from_prior must be a bool, got {init_from_prior!r}")
         if init_from_prior and prior is None:
             raise ValueError("init_from_prior=True needs a prior")
-        if not isinstance(exact, bool):
-            raise TypeError(f"exact must be a bool, got {exact!r}")
+        step = resolve_step(step, exact, stacklevel=3)
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        if exact and precision != "float32":
-            raise ValueError(f"exact=True runs SB3's float32 step; it cannot use precision={precision!r}")
+        check_step(step, precision)
         if kreg_space not in KREG_SPACES:
             raise ValueError(f"kreg_space must be one of {KREG_SPACES}, got {kreg_space!r}")
         if init_from_prior and kreg_space == "actions":
@@ -104,7 +173,7 @@ class KRegMixin(OffPolicyAlgorithm):
         self.critic_loss = critic_loss
         self.huber_delta = float(huber_delta)
         self.init_from_prior = init_from_prior
-        self.exact = exact
+        self.step = step
         self.precision = precision
         self.kreg_space = kreg_space
         self.kreg: KnowledgeRegularizer | None = None
@@ -159,6 +228,33 @@ class KRegMixin(OffPolicyAlgorithm):
 
     def _copy_actor_to_target(self) -> None:
         """After ``init_from_prior``: the target actor (if the algorithm has one) starts at θᴷ too."""
+
+    def _kreg_penalty(
+        self, observations: th.Tensor, actions: th.Tensor, kreg_coef: float
+    ) -> tuple[th.Tensor | None, float | None, float | None]:
+        """
+        The regularizer's term of the actor's loss, in autograd (the exact steps): Eq. (5)'s ``λ Σ(θ − θᴷ)²``
+        (``kreg_space="weights"``) or ``λ · E_s ‖π_θ(s) − πᴷ(s)‖²`` (``"actions"``).
+
+        :param observations: the replay batch's observations
+        :param actions: the actor's (deterministic) actions for them, differentiable
+        :param kreg_coef: λ
+        :return: the penalty to add to the actor's loss (None when λ = 0: only logged), its value and the
+            distance to the prior; all None without a prior
+        """
+        if self.action_prior is not None:
+            return self._action_penalty(observations, actions, kreg_coef)
+        if self.kreg is None:
+            return None, None, None
+        params = list(self.actor.parameters())
+        if kreg_coef > 0:
+            penalty, distance = self.kreg(params, kreg_coef)
+        else:
+            with th.no_grad():
+                penalty, distance = self.kreg(params, 0.0)
+        value = penalty.item()
+        self._check_finite("kreg loss", value)
+        return (penalty if kreg_coef > 0 else None), value, distance.item()
 
     def _check_finite(self, quantity: str, value: float) -> None:
         """Raise :class:`NonFiniteError` for a NaN or infinite loss: called before the optimizer step."""
@@ -217,10 +313,7 @@ class KRegMixin(OffPolicyAlgorithm):
             self._set_theta_k(theta_k)
         if action_saved is not None:
             self._set_action_prior_weights(action_saved, "the loaded parameters")
-        self._after_set_parameters()
-
-    def _after_set_parameters(self) -> None:
-        """Hook: what the subclass re-derives after an optimizer state was loaded."""
+        self._choose_adam_kernels()
 
     def _set_theta_k(self, theta_k: dict[str, th.Tensor]) -> None:
         """Copy a saved θᴷ (by actor parameter name) into the regularizer."""
@@ -316,6 +409,14 @@ class KRegMixin(OffPolicyAlgorithm):
         """
         prior = kwargs.pop("prior", None)
         data, theta_k, action_saved = read_kreg_entries(path, device)
+        custom_objects = dict(custom_objects or {})
+        given = {name: kwargs.pop(name, custom_objects.pop(name, None)) for name in ("step", "exact")}
+        if given["step"] is not None or given["exact"] is not None:
+            # step (or the deprecated exact) given to load: it replaces what the zip says. exact=None clears
+            # the entry of a zip saved with exact (see _settle_step).
+            step = given["step"] if given["step"] is not None else "fast"
+            kwargs["step"] = resolve_step(step, given["exact"], stacklevel=2)
+            kwargs["exact"] = None
         if "kreg_algo" not in data:
             # Saved by stock SB3: a model without a prior, trained with SB3's MSE critic loss.
             kwargs.setdefault("critic_loss", "mse")

@@ -6,7 +6,7 @@ from stable_baselines3.common.policies import ContinuousCritic
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.td3.policies import Actor, TD3Policy
 
-from sb3_kreg.common.fast import is_mode_free
+from sb3_kreg.fast.ops import is_mode_free
 
 __all__ = ["MlpPolicy"]
 

@@ -16,6 +16,8 @@ import numpy as np
 import torch as th
 from torch import nn
 
+from sb3_kreg.fast.ops import private_ops_work
+
 #: ``kreg_coef`` as the user gives it: a constant λ or a schedule ``f(progress_remaining) -> λ``
 #: (``progress_remaining`` goes from 1 to 0 over ``learn()``, as in SB3's learning-rate schedules).
 KRegCoef = float | Callable[[float], float]
@@ -170,7 +172,7 @@ class KnowledgeRegularizer(nn.Module):
         """
         if len(params) != len(self.param_names):
             raise ValueError(f"Expected {len(self.param_names)} parameters, got {len(params)}")
-        diffs = th._foreach_sub(params, self.prior_tensors)
+        diffs = [param - theta_k for param, theta_k in zip(params, self.prior_tensors, strict=True)]
         return th.stack([diff.square().sum() for diff in diffs]).sum()
 
     @th.no_grad()
@@ -181,7 +183,8 @@ class KnowledgeRegularizer(nn.Module):
         The same gradient as ``forward(params, coef)[0].backward()`` (up to rounding), in three
         multi-tensor ops instead of an autograd graph of about twenty nodes: the fast training step
         calls it right after the actor's backward pass. With ``coef == 0`` only the
-        distance is computed (for logging).
+        distance is computed (for logging). Per tensor where the multi-tensor ops do not work
+        (:func:`~sb3_kreg.fast.ops.private_ops_work`).
 
         A population of networks stacked along a leading member axis (θ and θᴷ of shape ``[K, ...]``) passes
         one λ per member as a tensor of shape ``[K]``: each member then gets its own ``2λₖ · (θₖ − θₖᴷ)`` and
@@ -193,7 +196,11 @@ class KnowledgeRegularizer(nn.Module):
         """
         if len(params) != len(self.param_names):
             raise ValueError(f"Expected {len(self.param_names)} parameters, got {len(params)}")
-        diffs = th._foreach_sub(params, self.prior_tensors)
+        foreach = private_ops_work(params[0].device)
+        if foreach:
+            diffs = list(th._foreach_sub(params, self.prior_tensors))
+        else:
+            diffs = [param - theta_k for param, theta_k in zip(params, self.prior_tensors, strict=True)]
         if isinstance(coef, th.Tensor):
             norms = [th.linalg.vector_norm(diff, dim=tuple(range(1, diff.dim()))) for diff in diffs]
             distance = th.linalg.vector_norm(th.stack(norms), dim=0)
@@ -204,14 +211,19 @@ class KnowledgeRegularizer(nn.Module):
                 else:
                     param.grad.addcmul_(diff, scale)
             return distance
-        distance = th.linalg.vector_norm(th.stack(th._foreach_norm(diffs)))
+        norms = list(th._foreach_norm(diffs)) if foreach else [th.linalg.vector_norm(diff) for diff in diffs]
+        distance = th.linalg.vector_norm(th.stack(norms))
         if coef != 0:
             grads = []
             for param in params:
                 if param.grad is None:  # a parameter the loss did not reach: its gradient is the penalty's alone
                     param.grad = th.zeros_like(param)
                 grads.append(param.grad)
-            th._foreach_add_(grads, diffs, alpha=2.0 * coef)
+            if foreach:
+                th._foreach_add_(grads, diffs, alpha=2.0 * coef)
+            else:
+                for grad, diff in zip(grads, diffs, strict=True):
+                    grad.add_(diff, alpha=2.0 * coef)
         return distance
 
     def forward(self, params: list[th.Tensor], coef: float) -> tuple[th.Tensor, th.Tensor]:

@@ -15,9 +15,9 @@ from stable_baselines3.sac.policies import SACPolicy
 from torch.nn import functional as F
 
 from sb3_kreg.common.action_prior import ActionPriorSource
-from sb3_kreg.common.fast import flush_denormals, set_adam_kernel_, soft_update_
 from sb3_kreg.common.kreg_mixin import KRegMixin
 from sb3_kreg.common.regularizer import KRegCoef, evaluate_kreg_coef, huber_loss
+from sb3_kreg.fast.ops import clear_grads, flush_denormals, soft_update_
 
 SelfKRegSAC = TypeVar("SelfKRegSAC", bound="KRegSAC")
 
@@ -74,10 +74,12 @@ class KRegSAC(KRegMixin, SAC):
     :param critic_loss: ``"huber"`` (the paper's bounded-gradient loss) or ``"mse"`` (SB3's SAC)
     :param huber_delta: σ, the bound of the Huber loss: quadratic for ``|δ| <= σ``, linear outside
     :param init_from_prior: start the actor at θᴷ (weight space only)
-    :param exact: run SB3's SAC update op for op: with ``kreg_coef=0`` and ``critic_loss="mse"`` training
-        is then bitwise identical to stock SAC. The default (False) computes the same update up to
-        floating-point reassociation with fused Adam, one-pass Polyak updates, no critic weight gradients
-        in the actor's backward pass, and the weight-space penalty's gradient added without autograd
+    :param step: the training step: ``"exact"`` runs SB3's SAC update op for op (with ``kreg_coef=0`` and
+        ``critic_loss="mse"`` training is then bitwise identical to stock SAC); ``"fast"`` (the default)
+        computes the same update up to floating-point reassociation with fused Adam, one-pass Polyak updates,
+        no critic weight gradients in the actor's backward pass, and the weight-space penalty's gradient added
+        without autograd
+    :param exact: deprecated: ``exact=True`` is ``step="exact"``, ``exact=False`` is ``step="fast"``
     :param kreg_space: ``"weights"`` (``λ · Σ(θ − θᴷ)²``, the paper's) or ``"actions"``
         (``λ · E_s ‖π_θ(s) − πᴷ(s)‖²`` on replay states); see ``docs/priors.md``
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
@@ -119,7 +121,8 @@ class KRegSAC(KRegMixin, SAC):
         critic_loss: str = "huber",
         huber_delta: float = 1.0,
         init_from_prior: bool = False,
-        exact: bool = False,
+        step: str = "fast",
+        exact: bool | None = None,
         kreg_space: str = "weights",
         _init_setup_model: bool = True,
     ) -> None:
@@ -159,25 +162,15 @@ class KRegSAC(KRegMixin, SAC):
             or target_update_interval < 1
         ):
             raise ValueError(f"target_update_interval must be an int >= 1, got {target_update_interval!r}")
-        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, exact, "float32", kreg_space)
+        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, step, exact, "float32", kreg_space)
         if _init_setup_model:
             self._setup_model()
 
     def _setup_model(self) -> None:
+        self._settle_step()
         super()._setup_model()
         self._setup_prior()
-        self._actor_params: list[th.Tensor] = list(self.actor.parameters())
-        self._critic_params: list[th.Tensor] = list(self.critic.parameters())
-        self._critic_target_params: list[th.Tensor] = list(self.critic_target.parameters())
-        self._after_set_parameters()
-
-    def _after_set_parameters(self) -> None:
-        # Fused Adam for the fast step, PyTorch's default for exact=True (unless optimizer_kwargs chose); chosen
-        # again after an optimizer's state (and with it its saved kernel choice) was loaded.
-        optimizer_kwargs = self.policy.optimizer_kwargs
-        if "fused" not in optimizer_kwargs and "foreach" not in optimizer_kwargs:
-            for optimizer in (self.actor.optimizer, self.critic.optimizer):
-                set_adam_kernel_(optimizer, fused=not self.exact)
+        self._choose_adam_kernels()
 
     def _critic_loss(self, current_q_values: tuple[th.Tensor, ...], target_q: th.Tensor) -> th.Tensor:
         """The critics' loss: SAC's ``0.5 · Σ MSE``, or ``Σ Huber`` (whose quadratic part is the same ½δ²)."""
@@ -198,7 +191,8 @@ class KRegSAC(KRegMixin, SAC):
 
         ent_coef_losses, ent_coefs, actor_losses, critic_losses = [], [], [], []
         kreg_losses, distances = [], []
-        with flush_denormals(not self.exact and self.device.type == "cpu"):
+        # The fast step flushes subnormal floats on CPU (Adam's decaying moments, see flush_denormals).
+        with flush_denormals(self.step == "fast" and self.device.type == "cpu"):
             for gradient_step in range(gradient_steps):
                 losses = self._update(gradient_step, batch_size, kreg_coef)
                 ent_coef_value, ent_coef_loss_value, critic_loss_value, actor_loss_value, kreg_loss, distance = losses
@@ -224,7 +218,7 @@ class KRegSAC(KRegMixin, SAC):
         self, gradient_step: int, batch_size: int, kreg_coef: float
     ) -> tuple[float, float | None, float, float, float | None, float | None]:
         """
-        One gradient update: α, the critics, the actor (with the regularizer), the targets. With ``exact=True``
+        One gradient update: α, the critics, the actor (with the regularizer), the targets. With ``step="exact"``
         the ops are SB3's SAC's, in its order, so that λ = 0 with the MSE loss trains bitwise as stock SAC.
 
         :return: α, α's loss (None if α is fixed), the critic loss, the actor loss, the regularizer's loss and
@@ -265,14 +259,15 @@ class KRegSAC(KRegMixin, SAC):
             next_q_values = next_q_values - ent_coef * next_log_prob.reshape(-1, 1)
             target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
 
+        exact = self.step == "exact"
         current_q_values = self.critic(replay_data.observations, replay_data.actions)
         critic_loss = self._critic_loss(current_q_values, target_q_values)
         critic_loss_value = critic_loss.item()
         self._check_finite("critic loss", critic_loss_value)
-        if self.exact:
+        if exact:
             self.critic.optimizer.zero_grad()
         else:
-            _clear_grads(self._critic_params)
+            clear_grads(list(self.critic.parameters()))
         critic_loss.backward()
         self.critic.optimizer.step()
 
@@ -282,45 +277,34 @@ class KRegSAC(KRegMixin, SAC):
         actor_loss = (ent_coef * log_prob - min_qf_pi).mean()
         actor_loss_value = actor_loss.item()
         self._check_finite("actor loss", actor_loss_value)
-        loss = actor_loss
-        kreg_loss_value = distance_value = None
-        if self.action_prior is not None:
-            # λ · E_s ‖tanh(μ_θ(s)) − πᴷ(s)‖²: on the deterministic action, the one SAC acts with at test time.
-            penalty, kreg_loss_value, distance_value = self._action_penalty(
-                replay_data.observations, th.tanh(mean_actions), kreg_coef
-            )
-            if penalty is not None:
-                loss = actor_loss + penalty
-        if self.kreg is not None and self.exact:
-            # Eq. (5) of the paper, J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², in the same gradient step.
-            if kreg_coef > 0:
-                kreg_loss, distance = self.kreg(self._actor_params, kreg_coef)
-                loss = actor_loss + kreg_loss
-            else:
-                with th.no_grad():
-                    kreg_loss, distance = self.kreg(self._actor_params, 0.0)
-            kreg_loss_value, distance_value = kreg_loss.item(), distance.item()
-            self._check_finite("kreg loss", kreg_loss_value)
+        # The regularizer; an action-space prior acts on the deterministic action tanh(μ_θ(s)), the one SAC acts
+        # with at test time. The fast step adds the weight-space penalty's gradient after the backward pass.
+        regularizer = self._kreg_penalty if exact else self._action_penalty
+        penalty, kreg_loss_value, distance_value = regularizer(
+            replay_data.observations, th.tanh(mean_actions), kreg_coef
+        )
+        loss = actor_loss if penalty is None else actor_loss + penalty
 
-        if self.exact:
+        if exact:
             self.actor.optimizer.zero_grad()
             loss.backward()
         else:
-            _clear_grads(self._actor_params)
+            actor_params = list(self.actor.parameters())
+            clear_grads(actor_params)
             # Gradients for the actor's parameters only (stock SAC also computes the critics', then drops them).
-            loss.backward(inputs=self._actor_params)
+            loss.backward(inputs=actor_params)
             if self.kreg is not None:
-                # The penalty's gradient 2λ(θ − θᴷ), added to the actor's without an autograd graph.
-                distance_value = self.kreg.add_penalty_grad_(self._actor_params, kreg_coef).item()
+                # Eq. (5)'s penalty gradient 2λ(θ − θᴷ), added to the actor's without an autograd graph.
+                distance_value = self.kreg.add_penalty_grad_(actor_params, kreg_coef).item()
                 kreg_loss_value = kreg_coef * distance_value**2
                 self._check_finite("kreg loss", kreg_loss_value)
         self.actor.optimizer.step()
 
         if gradient_step % self.target_update_interval == 0:
-            if self.exact:
+            if exact:
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
             else:
-                soft_update_(self._critic_target_params, self._critic_params, self.tau)
+                soft_update_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau)
             # Batch-norm running statistics: copied to the targets, not averaged.
             polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
         return ent_coef_value, ent_coef_loss_value, critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
@@ -344,16 +328,4 @@ class KRegSAC(KRegMixin, SAC):
         )
 
     def _excluded_save_params(self) -> list[str]:
-        return [
-            *super()._excluded_save_params(),
-            *self._kreg_excluded_save_params(),
-            "_actor_params",
-            "_critic_params",
-            "_critic_target_params",
-        ]
-
-
-def _clear_grads(params: list[th.Tensor]) -> None:
-    """``optimizer.zero_grad(set_to_none=True)`` without the optimizer's per-call profiling hooks."""
-    for param in params:
-        param.grad = None
+        return [*super()._excluded_save_params(), *self._kreg_excluded_save_params()]

@@ -65,16 +65,17 @@ class KRegTD3(KRegBase):
     :param huber_delta: σ, the bound of the Huber loss: quadratic for ``|δ| <= σ``, linear outside
     :param init_from_prior: start the actor and target actor at θᴷ (naive fine-tuning); the paper
         starts from random weights, which is the default
-    :param exact: run SB3's own training step and action selection, op for op: with ``kreg_coef=0`` and
-        ``critic_loss="mse"`` training is then bitwise identical to stock TD3. The default (False) runs
-        the fast step, which computes the same update up to floating-point reassociation with
-        less work: fused Adam, a one-pass Polyak update, no critic weight gradients in the actor update, no
-        zero target-noise draw, no per-step mode switch, lean replay sampling and action selection, and,
-        for SB3's plain MLP actor and critic, forward and backward passes written out without autograd.
-        See ``docs/performance.md``
+    :param step: the training step: ``"fast"`` (the default) computes the update of ``"exact"`` up to
+        floating-point reassociation with less work (fused Adam, a one-pass Polyak update, no critic weight
+        gradients in the actor update, no zero target-noise draw, no per-step mode switch, lean replay
+        sampling and action selection, and, for SB3's plain MLP actor and critic, forward and backward passes
+        written out without autograd); ``"exact"`` runs SB3's own training step and action selection, op for
+        op: with ``kreg_coef=0`` and ``critic_loss="mse"`` training is then bitwise identical to stock
+        TD3. See ``docs/performance.md``
+    :param exact: deprecated: ``exact=True`` is ``step="exact"``, ``exact=False`` is ``step="fast"``
     :param precision: ``"float32"`` or ``"bf16"``: run the networks' matrix work in bfloat16 (CPU or CUDA;
         weights, gradients, Adam and the losses stay float32), about 3× cheaper on CPUs with AMX. Opt-in:
-        see ``docs/performance.md`` for its effect on learning. Not available with ``exact=True``
+        see ``docs/performance.md`` for its effect on learning. Not available with ``step="exact"``
     :param kreg_space: where the regularizer acts: ``"weights"`` (the paper's ``λ · Σ(θ − θᴷ)²``; the prior
         must have the actor's architecture) or ``"actions"`` (``λ · E_s ‖π_θ(s) − πᴷ(s)‖²`` over the replay
         batch, in the normalised action space; the prior may be any policy with the same spaces: a prior file
@@ -116,7 +117,8 @@ class KRegTD3(KRegBase):
         critic_loss: str = "huber",
         huber_delta: float = 1.0,
         init_from_prior: bool = False,
-        exact: bool = False,
+        step: str = "fast",
+        exact: bool | None = None,
         precision: str = "float32",
         kreg_space: str = "weights",
         _init_setup_model: bool = True,
@@ -155,7 +157,7 @@ class KRegTD3(KRegBase):
         for name, value in (("target_policy_noise", target_policy_noise), ("target_noise_clip", target_noise_clip)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
                 raise ValueError(f"{name} must be a float >= 0, got {value!r}")
-        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, exact, precision, kreg_space)
+        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, step, exact, precision, kreg_space)
         if _init_setup_model:
             self._setup_model()
 

@@ -31,9 +31,11 @@ import torch as th
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
 from sb3_kreg.common.errors import NonFiniteError
-from sb3_kreg.common.fast import FusedAdamStepper, MLPKernel, flush_denormals, sample_plain_replay, soft_update_
-from sb3_kreg.common.kreg_base import KRegBase, _Kernels
+from sb3_kreg.common.kreg_base import KRegBase
 from sb3_kreg.common.regularizer import KnowledgeRegularizer, evaluate_kreg_coef
+from sb3_kreg.fast.adam import FusedAdamStepper
+from sb3_kreg.fast.kernels import MLPKernel, MLPNetworks
+from sb3_kreg.fast.ops import flush_denormals, sample_plain_replay, soft_update_
 
 __all__ = ["Population", "PopulationUpdate", "StackedMLP", "shared_settings", "stack_batches", "stacked", "unstacked"]
 
@@ -108,7 +110,7 @@ def unstacked(tensor: th.Tensor, index: int) -> th.Tensor:
 
 class StackedMLP:
     """
-    K plain MLPs of one shape (:class:`~sb3_kreg.common.fast.MLPKernel` layouts), their weights stacked.
+    K plain MLPs of one shape (:class:`~sb3_kreg.fast.kernels.MLPKernel` layouts), their weights stacked.
 
     Weights have shape ``[K, in, out]`` and biases ``[K, out]`` (see :func:`stacked`); the input ``[K, B, in]``.
     Autograd computes the backward pass, over the batched products.
@@ -187,7 +189,7 @@ class Population:
 
     The models must share :func:`shared_settings` (algorithm, network shapes, hyperparameters, device) and
     their update count; each keeps its own seed, replay buffer, prior, λ schedule, initialisation and action
-    noise. Only SB3's default MLP networks qualify (the layout :class:`~sb3_kreg.common.fast.MLPKernel`
+    noise. Only SB3's default MLP networks qualify (the layout :class:`~sb3_kreg.fast.kernels.MLPKernel`
     covers), run with the fast step (``exact=False``).
 
     :param members: the models; their current networks and Adam states are copied in
@@ -220,7 +222,7 @@ class Population:
 
     # --- stacking -----------------------------------------------------------------------------------------
 
-    def _build(self, kernels: list[_Kernels]) -> None:
+    def _build(self, kernels: list[MLPNetworks]) -> None:
         self.actor = StackedMLP([kernel.actor for kernel in kernels])
         self.actor_target = StackedMLP([kernel.actor_target for kernel in kernels])
         n_critics = len(kernels[0].critics)
@@ -272,7 +274,7 @@ class Population:
             self.optimizers[net] = optimizer
             self._steppers[net] = FusedAdamStepper(optimizer)
 
-    def _all_nets(self, kernels: _Kernels) -> list[tuple[StackedMLP, MLPKernel]]:
+    def _all_nets(self, kernels: MLPNetworks) -> list[tuple[StackedMLP, MLPKernel]]:
         pairs = [(self.actor, kernels.actor), (self.actor_target, kernels.actor_target)]
         pairs += list(zip(self.critics, kernels.critics, strict=True))
         pairs += list(zip(self.critic_targets, kernels.critic_targets, strict=True))
