@@ -426,3 +426,25 @@ def test_denormals_are_flushed_only_inside_the_fast_step():
     seen.clear()
     exact.learn(110)
     assert seen and not any(seen)
+
+
+def test_the_hyperparameter_key_step_is_checked_and_a_step_exact_run_trains_alone(tmp_path):
+    from _tiny import PENDULUM
+    from _tiny import TINY as TINY_CONFIG
+
+    from sb3_kreg.config import ConfigError, check_hyperparams, make_spec
+    from sb3_kreg.sweep import SweepRun, population_groups
+
+    assert check_hyperparams("kreg_ddpg", {**TINY_CONFIG, "step": "exact"}, PENDULUM)["step"] == "exact"
+    assert check_hyperparams("kreg_td3", {**TINY_CONFIG, "exact": True}, PENDULUM)["exact"] is True  # deprecated
+    with pytest.raises(ConfigError, match=r"step: expected one of 'fast', 'exact', got 'quick'"):
+        check_hyperparams("kreg_sac", {**TINY_CONFIG, "step": "quick"}, PENDULUM)
+    with pytest.raises(ConfigError, match="contradicts step: exact"):
+        check_hyperparams("kreg_ddpg", {**TINY_CONFIG, "step": "exact", "exact": False}, PENDULUM)
+
+    def run(seed, **overrides):
+        spec = make_spec("kreg_ddpg", PENDULUM, seed, [("tiny", {**TINY_CONFIG, **overrides})])
+        return SweepRun(f"arm-{seed}", seed, spec, tmp_path / str(seed))
+
+    groups = population_groups([run(0), run(1, step="exact"), run(2), run(3, exact=True)], size=4)
+    assert [[r.seed for r in group] for group in groups] == [[0, 2], [1], [3]]

@@ -404,7 +404,8 @@ class KRegMixin(OffPolicyAlgorithm):
         :param custom_objects: Dictionary of objects to replace upon loading
         :param print_system_info: Whether to print system info from the saved model
         :param force_reset: Force call to ``reset()`` before training
-        :param kwargs: extra arguments to change the model when loading (``prior=``: an action-space prior)
+        :param kwargs: extra arguments to change the model when loading (``prior=``: an action-space prior;
+            ``step=``: the training step to run instead of the saved one)
         :return: new model instance with loaded parameters
         """
         prior = kwargs.pop("prior", None)
