@@ -27,6 +27,7 @@ from stable_baselines3.td3.policies import Actor, TD3Policy
 from torch.nn import functional as F
 
 from sb3_kreg.common.action_prior import ActionPrior
+from sb3_kreg.common.policies import MlpPolicy
 from sb3_kreg.common.regularizer import KnowledgeRegularizer, action_penalty_grad, evaluate_kreg_coef
 from sb3_kreg.fast.adam import FusedAdamStepper
 from sb3_kreg.fast.kernels import MLPNetworks
@@ -143,7 +144,7 @@ class FastStep:
         # The policy's output cannot depend on train/eval mode (no batch norm, dropout, ...): then the mode
         # switch SB3 does before every update (it walks all submodules) is skipped.
         self.mode_free = is_mode_free(
-            model.policy, containers=(type(model.policy), TD3Policy, Actor, ContinuousCritic, FlattenExtractor)
+            model.policy, containers=(MlpPolicy, TD3Policy, Actor, ContinuousCritic, FlattenExtractor)
         )
         self.networks: MLPNetworks | None = None
         if kernels and self.private_ops:
