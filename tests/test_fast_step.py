@@ -373,22 +373,26 @@ def test_the_exact_step_sets_up_nothing_of_the_fast_step(monkeypatch):
         KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, kreg_coef=0.0, **TINY)
 
 
-@pytest.fixture
-def without_private_ops(monkeypatch):
-    """A torch whose private ops of the fast step are missing (each raises); the probes run again."""
+@pytest.fixture(params=["all", "adam"])
+def without_private_ops(request, monkeypatch):
+    """A torch whose private ops of the fast step are missing (each raises): all of them, or only fused Adam
+    (as on CPU before torch 2.4). The probes run again, before and after."""
 
     def missing(*args, **kwargs):
         raise RuntimeError("not in this torch")
 
-    for name in ("_foreach_lerp_", "_foreach_copy_", "_foreach_add_", "_foreach_sub", "_foreach_norm", "_fused_adam_"):
-        monkeypatch.setattr(th, name, missing)
-    monkeypatch.setattr(th.ops.aten, "tanh_backward", missing)
-    monkeypatch.setattr(th.ops.aten, "threshold_backward", missing)
-    ops._probe.cache_clear()
-    adam._fused_adam_works.cache_clear()
-    yield
-    ops._probe.cache_clear()
-    adam._fused_adam_works.cache_clear()
+    monkeypatch.setattr(th, "_fused_adam_", missing)
+    if request.param == "all":
+        for name in ("_foreach_lerp_", "_foreach_copy_", "_foreach_add_", "_foreach_sub", "_foreach_norm"):
+            monkeypatch.setattr(th, name, missing)
+        monkeypatch.setattr(th.ops.aten, "tanh_backward", missing)
+        monkeypatch.setattr(th.ops.aten, "threshold_backward", missing)
+    probes = (ops._probe, adam._fused_adam_works, adam._direct_call_works)
+    for probe in probes:
+        probe.cache_clear()
+    yield request.param
+    for probe in probes:
+        probe.cache_clear()
 
 
 @pytest.mark.parametrize("kreg_coef", [0.0, 0.5])
@@ -396,8 +400,11 @@ def test_without_private_torch_ops_the_fast_step_uses_public_ones(prior_model, w
     kwargs = {"policy_kwargs": NET, "kreg_coef": kreg_coef, "prior": prior_model, "action_noise": _noise(), **TINY}
     reference = KRegDDPG("MlpPolicy", "Pendulum-v1", step="exact", **kwargs)
     fast = KRegDDPG("MlpPolicy", "Pendulum-v1", **kwargs)
-    assert not fast._fast_step.private_ops and fast._fast_step.networks is None
-    assert not fast.actor.optimizer.param_groups[0]["fused"]  # this torch's fused Adam fails too
+    # Without fused Adam the optimizers keep PyTorch's default kernel; the other ops are probed on their own.
+    assert not fast.actor.optimizer.param_groups[0]["fused"]
+    assert not adam.fused_adam_works("cpu") and not adam._direct_call_works("cpu")
+    private = without_private_ops == "adam"
+    assert fast._fast_step.private_ops is private and (fast._fast_step.networks is not None) is private
     reference.learn(150)
     _copy_state(reference, fast)
     for _ in range(3):
@@ -406,7 +413,7 @@ def test_without_private_torch_ops_the_fast_step_uses_public_ones(prior_model, w
         np.random.set_state(state)
         fast.train(1, TINY["batch_size"])
         _assert_same_state(reference, fast)
-    fast.learn(50, reset_num_timesteps=False)  # acting, rollouts and updates: no private op is called
+    fast.learn(50, reset_num_timesteps=False)  # acting, rollouts and updates: no missing op is called
 
 
 def test_denormals_are_flushed_only_inside_the_fast_step():

@@ -11,25 +11,48 @@ import functools
 
 import torch as th
 
-from sb3_kreg.fast.ops import private_ops_work
-
 __all__ = ["FusedAdamStepper", "fused_adam_works", "set_adam_kernel_"]
 
 
 @functools.cache
 def _fused_adam_works(device_type: str) -> bool:
     try:
-        param = th.zeros(2, device=device_type, requires_grad=True)
-        param.grad = th.ones_like(param)
+        param = th.tensor([0.5, -1.0, 2.0], device=device_type, requires_grad=True)
+        param.grad = th.tensor([0.1, -0.2, 0.3], device=device_type)
+        reference = param.detach().clone().requires_grad_()
+        reference.grad = param.grad.clone()
         th.optim.Adam([param], lr=0.1, fused=True).step()
-        return bool(th.isfinite(param).all())
+        th.optim.Adam([reference], lr=0.1, foreach=False).step()
+        return bool(th.allclose(param.detach().cpu(), reference.detach().cpu(), rtol=1e-5, atol=1e-6))
     except Exception:  # no fused kernel for this device (CPU before torch 2.4, ...)
+        return False
+
+
+@functools.cache
+def _direct_call_works(device_type: str) -> bool:
+    """``torch._fused_adam_`` called as :class:`FusedAdamStepper` calls it, against ``th.optim.Adam``'s step."""
+    try:
+        device = th.device(device_type)
+        param = th.tensor([0.5, -1.0, 2.0], device=device)
+        grad = th.tensor([0.1, -0.2, 0.3], device=device)
+        exp_avg, exp_avg_sq, steps = th.zeros_like(param), th.zeros_like(param), [th.zeros((), device=device)]
+        reference = param.clone().requires_grad_()
+        reference.grad = grad.clone()
+        th._foreach_add_(steps, 1)
+        th._fused_adam_(
+            [param], [grad], [exp_avg], [exp_avg_sq], [], steps, amsgrad=False, lr=0.1, beta1=0.9, beta2=0.999,
+            weight_decay=0.0, eps=1e-8, maximize=False,
+        )  # fmt: skip
+        th.optim.Adam([reference], lr=0.1, foreach=False).step()
+        return bool(th.allclose(param.cpu(), reference.detach().cpu(), rtol=1e-5, atol=1e-6))
+    except Exception:  # a missing op, another signature, no kernel for this device
         return False
 
 
 def fused_adam_works(device: th.device | str) -> bool:
     """
-    Whether ``th.optim.Adam(..., fused=True)`` can step parameters on ``device`` (tried once per device type).
+    Whether ``th.optim.Adam(..., fused=True)`` steps parameters on ``device`` as the default Adam does (tried
+    once per device type).
 
     :param device: the parameters' device
     """
@@ -85,8 +108,8 @@ class FusedAdamStepper:
     new state entry) the lists are collected again.
 
     Anything the direct call does not cover (several parameter groups, AMSGrad, AdamW-style decay, a tensor
-    learning rate, a missing gradient, a non-fused optimizer, a torch whose private ops differ: see
-    :func:`~sb3_kreg.fast.ops.private_ops_work`) goes through ``optimizer.step()``.
+    learning rate, a missing gradient, a non-fused optimizer, a torch whose ``_fused_adam_`` is missing or
+    differs, probed once per device) goes through ``optimizer.step()``.
 
     :param optimizer: the optimizer
     """
@@ -159,7 +182,7 @@ class FusedAdamStepper:
         first = params[0]
         if any(param.dtype != first.dtype or param.device != first.device for param in params):
             return
-        if not private_ops_work(first.device):
+        if not _direct_call_works(first.device.type):
             return
         self._params = params
         self._first_state = states[0]

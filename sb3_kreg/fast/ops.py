@@ -9,10 +9,11 @@ Each computes what its stock Stable-Baselines3 counterpart computes, up to float
   NumPy random stream as SB3's;
 - :func:`flush_denormals`: treat subnormal floats as zero on CPU for the duration of a training step.
 
-Some of the fast step's kernels are private torch functions (``torch._foreach_*``, ``torch._fused_adam_``,
-``torch.ops.aten.*_backward``), stable for years but not promised. :func:`private_ops_work` runs each once on
-a few numbers and compares it with public ops; where one is missing or computes something else, the fast
-step uses public ops only (the same update, somewhat slower).
+Some of the fast step's kernels are private torch functions (``torch._foreach_*``,
+``torch.ops.aten.*_backward``; Adam's ``torch._fused_adam_`` is probed in :mod:`sb3_kreg.fast.adam`), stable for
+years but not promised. :func:`private_ops_work` runs each once on a few numbers and compares it with public
+ops; where one is missing or computes something else, the fast step uses public ops only (the same update,
+somewhat slower).
 """
 
 from __future__ import annotations
@@ -92,17 +93,6 @@ def _run_private_ops(device: th.device) -> bool:
     out = g.clone()
     th.ops.aten.threshold_backward.grad_input(out, x, 0, grad_input=out)
     checks.append(close(out, g * (x > 0)))
-    # One Adam step called directly, against th.optim.Adam's own.
-    param, reference = x.clone(), x.clone().requires_grad_()
-    exp_avg, exp_avg_sq, step = th.zeros_like(x), th.zeros_like(x), [th.zeros((), device=device)]
-    th._foreach_add_(step, 1)
-    th._fused_adam_(
-        [param], [g], [exp_avg], [exp_avg_sq], [], step, amsgrad=False, lr=0.1, beta1=0.9, beta2=0.999,
-        weight_decay=0.0, eps=1e-8, maximize=False,
-    )  # fmt: skip
-    reference.grad = g.clone()
-    th.optim.Adam([reference], lr=0.1).step()
-    checks.append(close(param, reference.detach()))
     return all(checks)
 
 
@@ -116,7 +106,8 @@ def _probe(device_type: str) -> bool:
 
 def private_ops_work(device: th.device | str) -> bool:
     """
-    Whether every private torch op of the fast step exists on ``device`` and computes what it should.
+    Whether the private multi-tensor and backward ops of the fast step exist on ``device`` and compute what they
+    should (Adam's: :func:`~sb3_kreg.fast.adam.fused_adam_works`).
 
     Probed once per device type (on a few numbers, against public ops); any error counts as "no".
 
