@@ -17,7 +17,7 @@ from stable_baselines3 import DDPG
 
 from sb3_kreg import KRegDDPG, KRegTD3
 from sb3_kreg.cli import main
-from sb3_kreg.common.fast import sample_plain_replay
+from sb3_kreg.fast.ops import sample_plain_replay
 from sb3_kreg.population import Population
 from sb3_kreg.population.core import stack_batches
 from sb3_kreg.runner import latest_checkpoint
@@ -174,7 +174,7 @@ def test_members_must_share_shapes_and_hyperparameters():
     with pytest.raises(ValueError, match="gamma"):
         Population([_member(steps=0), _member(steps=0, gamma=0.9)])
     with pytest.raises(ValueError, match="exact"):
-        Population([KRegDDPG("MlpPolicy", "Pendulum-v1", exact=True, kreg_coef=0.0, **TINY)])
+        Population([KRegDDPG("MlpPolicy", "Pendulum-v1", step="exact", kreg_coef=0.0, **TINY)])
 
 
 # --- the trainer: run folders, resume, faults ---------------------------------------------------------
@@ -302,7 +302,7 @@ def test_population_groups_split_by_shared_settings_and_size(tmp_path):
         return SweepRun(f"arm-{len(overrides)}", seed, spec, tmp_path / str(seed))
 
     members = [run(0), run(1, prior=str(prior), kreg_coef=0.5), run(2, prior=str(prior), init_from_prior=True)]
-    other_gamma, exact = run(3, gamma=0.9), run(4, exact=True)
+    other_gamma, exact = run(3, gamma=0.9), run(4, step="exact")
     actions = run(6, prior=str(prior), kreg_space="actions")
     groups = population_groups([*members, other_gamma, exact, run(5), actions], size=3)
     assert [[r.seed for r in group] for group in groups] == [[0, 1, 2], [5], [3], [4], [6]]

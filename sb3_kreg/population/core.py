@@ -38,9 +38,11 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch.nn import functional as F
 
 from sb3_kreg.common.errors import NonFiniteError
-from sb3_kreg.common.fast import FusedAdamStepper, MLPKernel, flush_denormals, sample_plain_replay, soft_update_
-from sb3_kreg.common.kreg_base import KRegBase, _Kernels
+from sb3_kreg.common.kreg_base import KRegBase
 from sb3_kreg.common.regularizer import evaluate_kreg_coef
+from sb3_kreg.fast.adam import FusedAdamStepper
+from sb3_kreg.fast.kernels import MLPKernel, MLPNetworks
+from sb3_kreg.fast.ops import flush_denormals, sample_plain_replay, soft_update_
 from sb3_kreg.population.stacked import StackedMLP, Workspace, ones_column_buffer
 
 __all__ = ["Population", "PopulationUpdate", "StackedMLP", "shared_settings", "stack_batches", "stacked", "unstacked"]
@@ -171,7 +173,7 @@ class Population:
     The models must share :func:`shared_settings` (algorithm, network shapes, hyperparameters, device) and
     their update count; each keeps its own seed, replay buffer, prior, λ schedule, initialisation and action
     noise. Only SB3's default MLP networks on Box observations with plain replay buffers qualify (the layout
-    :class:`~sb3_kreg.common.fast.MLPKernel` covers), run with the fast step (``exact=False``).
+    :class:`~sb3_kreg.fast.kernels.MLPKernel` covers), run with the fast step (``step="fast"``).
 
     :param members: the models; their current networks and Adam states are copied in
     """
@@ -183,7 +185,7 @@ class Population:
         first = self.members[0]
         settings = shared_settings(first)
         if settings["exact"]:
-            raise ValueError("a population runs the fast step: its members cannot have exact=True")
+            raise ValueError("a population runs the fast step: its members cannot have step='exact'")
         if settings["shapes"] is None:
             raise ValueError("a population needs SB3's default MLP actor and critic (MlpPolicy, Box observations)")
         for index, member in enumerate(self.members):
@@ -215,7 +217,7 @@ class Population:
 
     # --- stacking -----------------------------------------------------------------------------------------
 
-    def _build(self, kernels: list[_Kernels]) -> None:
+    def _build(self, kernels: list[MLPNetworks]) -> None:
         def stack(nets: list[MLPKernel]) -> StackedMLP:
             return StackedMLP.of([net.parameters for net in nets], nets[0].activation, nets[0].squash)
 
@@ -466,7 +468,7 @@ class Population:
     def _draw(self) -> None:
         """
         :meth:`sample` without the copies: each member's batch (the same indices from the same NumPy random
-        stream as :func:`~sb3_kreg.common.fast.sample_plain_replay`) gathered straight into the staged arrays.
+        stream as :func:`~sb3_kreg.fast.ops.sample_plain_replay`) gathered straight into the staged arrays.
         """
         staged = self._staged
         batch_size = self.batch_size

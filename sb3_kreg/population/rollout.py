@@ -72,7 +72,7 @@ def collect_population_rollouts(
     steps, episodes = [0] * count, [0] * count
     continuing = [True] * count
     for member, callback in zip(members, callbacks, strict=True):
-        if not member._mode_free:
+        if member._fast_step is None or not member._fast_step.mode_free:
             member.policy.set_training_mode(False)
         callback.on_rollout_start()
     active = [index for index, member in enumerate(members) if _collecting(member, 0, 0)]
