@@ -51,7 +51,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from filelock import FileLock, Timeout
 
-from sb3_kreg.common.atomic import atomic_write, atomic_write_folder, atomic_write_text, fsync_dir, write_synced
+from sb3_kreg.common.atomic import (
+    atomic_write,
+    atomic_write_folder,
+    atomic_write_text,
+    fsync_dir,
+    remove_folder,
+    write_synced,
+)
 from sb3_kreg.config import ConfigError
 
 if TYPE_CHECKING:
@@ -453,7 +460,8 @@ def _read_checkpoint(path: Path) -> Checkpoint:
 def latest_checkpoint(run_dir: Path) -> Checkpoint | None:
     """The newest checkpoint of a run folder, ``None`` if there is none.
 
-    Temporary folders of a checkpoint being written (``.epoch-*``) are ignored. A damaged newest checkpoint
+    Temporary folders of a checkpoint being written or removed (``.epoch-*``) are ignored, and a checkpoint
+    removed while it is read (a training process replaced it) is looked for again. A damaged newest checkpoint
     is never taken for "no checkpoint" (which would start the run afresh and delete its training).
 
     :param run_dir: the run folder.
@@ -463,13 +471,18 @@ def latest_checkpoint(run_dir: Path) -> Checkpoint | None:
     folder = run_dir / CHECKPOINTS
     if not folder.is_dir():
         return None
-    paths = sorted(path for path in folder.glob("epoch-*") if path.is_dir())
-    if not paths:
-        return None
-    try:
-        return _read_checkpoint(paths[-1])
-    except ValueError as error:
-        problem = str(error)
+    problem = ""
+    for _ in range(10):
+        paths = sorted(path for path in folder.glob("epoch-*") if path.is_dir())
+        if not paths:
+            return None
+        try:
+            return _read_checkpoint(paths[-1])
+        except ValueError as error:
+            problem = str(error)
+        if paths[-1].is_dir():
+            break
+        # Removed while we read it (a newer checkpoint replaced it, as training goes on): look again.
     earlier = None
     for path in reversed(paths[:-1]):
         with contextlib.suppress(ValueError):
@@ -525,7 +538,7 @@ def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int, train_time
     # Only now that the new checkpoint is complete do the older ones go.
     for old in folder.glob("epoch-*"):
         if old.name < final.name:
-            shutil.rmtree(old, ignore_errors=True)
+            remove_folder(old)
     return Checkpoint(final, epoch, int(model.num_timesteps), size, train_time_s)
 
 
@@ -540,8 +553,10 @@ def clean_checkpoints(run_dir: Path, keep: Checkpoint | None) -> None:
         return
     for path in folder.iterdir():
         if keep is None or path != keep.path:
-            if path.is_dir():
-                shutil.rmtree(path, ignore_errors=True)
+            if path.is_dir() and path.name.startswith("."):
+                shutil.rmtree(path, ignore_errors=True)  # a temporary or half-removed folder: nobody reads it
+            elif path.is_dir():
+                remove_folder(path)
             else:
                 path.unlink(missing_ok=True)
 

@@ -277,3 +277,51 @@ def test_the_runner_re_exports_what_moved():
     for name in ("PreparedRun", "check_buffer_memory", "check_same_spec", "make_env", "prepare_run"):
         assert getattr(runner, name) is getattr(preparation, name), name
     assert runner.EXIT_BUSY == exit_codes.EXIT_BUSY == 75
+
+
+def test_remove_folder_never_leaves_a_half_deleted_checkpoint(tmp_path, monkeypatch):
+    """A folder is renamed to a hidden name before it is deleted: a kill during the deletion leaves no
+    ``epoch-*`` folder with files missing (which a reader would call damaged)."""
+    import shutil
+
+    from sb3_kreg.common.atomic import remove_folder
+
+    folder = tmp_path / "checkpoints" / "epoch-000001"
+    folder.mkdir(parents=True)
+    (folder / "model.zip").write_bytes(b"x")
+    (folder / "state.json").write_text("{}")
+
+    def killed_midway(path, ignore_errors=False):
+        (Path(path) / "model.zip").unlink()
+        raise KeyboardInterrupt  # the process dies with the folder half deleted
+
+    monkeypatch.setattr(shutil, "rmtree", killed_midway)
+    with pytest.raises(KeyboardInterrupt):
+        remove_folder(folder)
+    assert not folder.exists()
+    assert list((tmp_path / "checkpoints").glob("epoch-*")) == []
+    remove_folder(tmp_path / "no-such-folder")  # nothing to do
+
+
+def test_latest_checkpoint_looks_again_when_the_newest_is_replaced_while_read(tmp_path, monkeypatch):
+    """A reader that lists the checkpoints while training replaces the newest one finds the new one instead of
+    calling the removed one damaged."""
+    checkpoints = tmp_path / "checkpoints"
+    for epoch in (1, 2):
+        path = checkpoints / f"epoch-{epoch:06d}"
+        path.mkdir(parents=True)
+    read = run_folder._read_checkpoint
+    calls = []
+
+    def racing(path):
+        calls.append(path.name)
+        if path.name == "epoch-000002" and len(calls) == 1:
+            path.rename(checkpoints / ".epoch-000002.trash-1")  # training replaced it meanwhile
+            (checkpoints / "epoch-000003").mkdir()
+            raise ValueError("its model.zip is missing or empty")
+        return run_folder.Checkpoint(path, int(path.name.split("-")[1]), 0, 0, None)
+
+    monkeypatch.setattr(run_folder, "_read_checkpoint", racing)
+    assert run_folder.latest_checkpoint(tmp_path).epoch == 3
+    assert calls == ["epoch-000002", "epoch-000003"]
+    monkeypatch.setattr(run_folder, "_read_checkpoint", read)

@@ -27,7 +27,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write", "atomic_write_folder", "atomic_write_text", "fsync_dir", "temporary_name", "write_synced"]
+__all__ = [
+    "atomic_write",
+    "atomic_write_folder",
+    "atomic_write_text",
+    "fsync_dir",
+    "remove_folder",
+    "temporary_name",
+    "write_synced",
+]
 
 
 def temporary_name(path: Path) -> Path:
@@ -98,6 +106,24 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write(path, lambda file: file.write(data))
 
 
+def remove_folder(path: str | os.PathLike) -> None:
+    """Delete a folder so that no one ever sees it half deleted: it is first renamed to a hidden name next to
+    it (one atomic step), then removed. A process killed in between leaves only that hidden folder.
+
+    :param path: the folder (nothing happens if it does not exist).
+    """
+    import shutil
+
+    target = Path(path)
+    if not target.exists():
+        return
+    trash = target.with_name(f".{target.name}.trash-{os.getpid()}")
+    if trash.exists():
+        shutil.rmtree(trash, ignore_errors=True)
+    os.replace(target, trash)
+    shutil.rmtree(trash, ignore_errors=True)
+
+
 def atomic_write_folder(path: str | os.PathLike, fill: Callable[[Path], object]) -> None:
     """Write the folder ``path`` atomically: ``fill(folder)`` writes its files (with :func:`write_synced`) into a
     temporary folder next to it, which then replaces ``path``.
@@ -118,8 +144,7 @@ def atomic_write_folder(path: str | os.PathLike, fill: Callable[[Path], object])
     try:
         fill(tmp)
         fsync_dir(tmp)
-        if target.exists():
-            shutil.rmtree(target)
+        remove_folder(target)
         os.replace(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
