@@ -143,6 +143,25 @@ def _read_scores(run_dir: Path) -> ScoreCurves | None:
     return as_score_curves({key: scores.column(key) for key in ("score_mean", "score_min", "score_max")})
 
 
+def _add_run(arm: ArmResults, run_dir: Path, finished_only: bool) -> None:
+    """Add a run folder's curves, value estimates, epochs before learning and finished state to ``arm`` (an
+    unfinished run is left out with ``finished_only``; a run without an epoch adds no curves)."""
+    finished = (run_dir / DONE).is_file()
+    if finished_only and not finished:
+        return
+    curves = _read_scores(run_dir)
+    if curves is not None:
+        arm.runs[run_dir.name] = curves
+        estimates = _read_value_estimates(run_dir)
+        if estimates is not None:
+            arm.value_estimates[run_dir.name] = estimates
+        skip = _pre_learning_epochs(run_dir)
+        if skip is not None:
+            arm.pre_learning_epochs[run_dir.name] = skip
+    if finished:
+        arm.finished.append(run_dir.name)
+
+
 def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
     """Read a sweep folder (with its ``sweep.yml``), a folder of ``<arm>/seed-<k>`` runs, or one run folder.
 
@@ -160,14 +179,7 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
     arms: list[ArmResults] = []
     if (root / SCORES).is_file():  # a single run folder
         arm = ArmResults(root.name, f"{root.parent.name}/{root.name}")
-        curves = _read_scores(root) if not finished_only or (root / DONE).is_file() else None
-        if curves is not None:
-            arm.runs[root.name] = curves
-            skip = _pre_learning_epochs(root)
-            if skip is not None:
-                arm.pre_learning_epochs[root.name] = skip
-        if (root / DONE).is_file():
-            arm.finished.append(root.name)
+        _add_run(arm, root, finished_only)
         arms.append(arm)
     else:
         names = list(record.get("arms") or {}) or sorted(
@@ -177,19 +189,7 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
             entry = (record.get("arms") or {}).get(name) or {}
             arm = ArmResults(name, str(entry.get("label", name)), paper=dict(entry.get("paper") or {}))
             for run_dir in sorted((root / name).glob("seed-*"), key=lambda p: int(p.name.split("-")[-1])):
-                if finished_only and not (run_dir / DONE).is_file():
-                    continue
-                curves = _read_scores(run_dir)
-                if curves is not None:
-                    arm.runs[run_dir.name] = curves
-                    estimates = _read_value_estimates(run_dir)
-                    if estimates is not None:
-                        arm.value_estimates[run_dir.name] = estimates
-                    skip = _pre_learning_epochs(run_dir)
-                    if skip is not None:
-                        arm.pre_learning_epochs[run_dir.name] = skip
-                if (run_dir / DONE).is_file():
-                    arm.finished.append(run_dir.name)
+                _add_run(arm, run_dir, finished_only)
             arms.append(arm)
     robustness = root / ROBUSTNESS_CSV
     if not any(arm.runs for arm in arms) and not robustness.is_file():  # a robustness.csv alone is a result too
