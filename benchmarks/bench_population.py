@@ -1,7 +1,8 @@
 """Per-member training speed of a population against stock SB3 DDPG, measured as interleaved ratios.
 
 Stock ``DDPG`` (one model, one env) and populations of K ``KRegDDPG`` members (each with its own env, seed,
-replay buffer and random prior, λ = 0.1, Huber loss) in float32 and bf16, on BipedalWalker-v3 with
+replay buffer and random prior, λ = 0.1, Huber loss) in float32 and bf16, with the eager and the compiled
+update (``Population(compiled=True)``; compiling is done before the timing), on BipedalWalker-v3 with
 rl-zoo3's DDPG settings ([400, 300], batch 256, train_freq 1, gradient_steps 1) and one torch thread.
 A population's step is the trainer's (:func:`~sb3_kreg.population.trainer.population_step`): every
 member's rollout step (one batched forward of the members' actors, then each member's noise, env step and
@@ -85,7 +86,7 @@ class Stock:
 class PopulationVariant:
     """K KRegDDPG members trained by one population, step by step as the trainer does."""
 
-    def __init__(self, k: int, precision: str, learning_starts: int, buffer_size: int) -> None:
+    def __init__(self, k: int, precision: str, learning_starts: int, buffer_size: int, compiled: bool) -> None:
         prior = DDPG("MlpPolicy", ENV, policy_kwargs=ZOO_WALKER["policy_kwargs"], seed=10_000).actor.state_dict()
         self.models = []
         for seed in range(k):
@@ -108,9 +109,9 @@ class PopulationVariant:
             _, callback = model._setup_learn(10**9, _NoCallback(), reset_num_timesteps=False)
             callback.on_training_start(locals(), globals())
             self.callbacks.append(callback)
-        self.population = Population(self.models)
+        self.population = Population(self.models, compiled=compiled)
         self.members = k
-        self.run(0.0)  # the first updates (state allocation)
+        self.run(0.0)  # the first updates (state allocation; compiling)
 
     def run(self, seconds: float) -> tuple[int, float, float]:
         steps, start = 0, time.perf_counter()
@@ -142,7 +143,7 @@ class PopulationVariant:
                 tensors += [t for t in state.values() if th.is_tensor(t)]
         # θᴷ, and the update's buffers: bf16 copies and gradients, activations, the batch.
         tensors += [t for t in vars(population).values() if th.is_tensor(t)]
-        tensors += population._critic_casts
+        tensors += population._critic_casts + list(population._own_casts.values())
         for workspace in (population._actor_ws, population._critic_ws):
             tensors += workspace.products + workspace.hidden + workspace.input_grads + workspace.grads
         stacked = sum(t.numel() * t.element_size() for t in tensors)
@@ -165,6 +166,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", nargs="+", type=int, default=[1, 2, 4, 8, 16, 32], help="population sizes K")
     parser.add_argument("--precisions", nargs="+", default=["float32", "bf16"], choices=["float32", "bf16"])
+    parser.add_argument(
+        "--updates",
+        nargs="+",
+        default=["eager", "compiled"],
+        choices=["eager", "compiled"],
+        help="the populations' update: eager, compiled (Population(compiled=True)) or both (default)",
+    )
     parser.add_argument("--rounds", type=int, default=3, help="rounds of turns (default 3)")
     parser.add_argument("--seconds", type=float, default=6.0, help="seconds per turn (default 6)")
     parser.add_argument("--learning-starts", type=int, default=1000, help="random steps per model first")
@@ -176,10 +184,15 @@ def main() -> None:
     print(f"{platform.processor() or platform.machine()}, torch {th.__version__}, {os.cpu_count()} CPUs")
     print(f"load average before: {os.getloadavg()[0]:.2f}")
     variants: dict[str, Any] = {"stock DDPG": Stock(args.learning_starts, args.buffer_size)}
-    for precision in args.precisions:
-        for k in args.sizes:
-            variants[f"{precision} K={k}"] = PopulationVariant(k, precision, args.learning_starts, args.buffer_size)
-            print(f"built {precision} K={k}", flush=True)
+    for update in args.updates:
+        for precision in args.precisions:
+            for k in args.sizes:
+                name = f"{precision} K={k}" + (" compiled" if update == "compiled" else "")
+                started = time.perf_counter()
+                variants[name] = PopulationVariant(
+                    k, precision, args.learning_starts, args.buffer_size, compiled=update == "compiled"
+                )
+                print(f"built {name} ({time.perf_counter() - started:.0f} s)", flush=True)
     names = list(variants)
     ratios: dict[str, list[float]] = {name: [] for name in names}
     speeds: dict[str, list[float]] = {name: [] for name in names}

@@ -265,6 +265,11 @@ def _build_parser() -> argparse.ArgumentParser:
         default=None,
         help=f"runs per population (--backend population; default {DEFAULT_POPULATION_SIZE})",
     )
+    sweep.add_argument(
+        "--compile",
+        action="store_true",
+        help="compile each population's update (--backend population; faster, a few seconds of compiling)",
+    )
     sweep.add_argument("--address", help="Ray cluster address (default: start a local Ray instance)")
     sweep.add_argument("--arms", nargs="+", help="run only these arms (any arm of the experiment)")
     sweep.add_argument("--seeds", nargs="+", type=int, help="run these seeds instead of the preset's")
@@ -277,6 +282,7 @@ def _build_parser() -> argparse.ArgumentParser:
     population.add_argument("--names", nargs="+", help="one name per run for the progress lines")
     population.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     population.add_argument("--quiet", action="store_true", help="no progress lines")
+    population.add_argument("--compile", action="store_true", help="compile the population's update")
 
     plot = commands.add_parser("plot", help="figures of a sweep folder (or a run folder)")
     plot.add_argument("root", help="the sweep folder")
@@ -706,6 +712,7 @@ def _sweep(args: argparse.Namespace) -> int:
         seeds=args.seeds,
         echo=lambda line: print(line, flush=True),
         population_size=population_size or DEFAULT_POPULATION_SIZE,
+        compiled=args.compile,
     )
 
 
@@ -737,7 +744,7 @@ def _train_population(args: argparse.Namespace) -> int:
         names = args.names or [str(run_dir) for run_dir in run_dirs]
         if echo is not None:
             echo(f"[population] {len(prepared)} runs of {specs[0].algo} on {specs[0].env}: {', '.join(names)}")
-        results = train_population(prepared, names=names, echo=echo, locks=locks)
+        results = train_population(prepared, names=names, echo=echo, locks=locks, compiled=args.compile)
     except RunBusyError as error:
         print(f"sb3-kreg train-population: error: {error}", file=sys.stderr)
         return EXIT_BUSY

@@ -273,9 +273,10 @@ class _LogRelay:
         self.offsets[path] = offset + complete
 
 
-def _population_argv(runs: Sequence[SweepRun]) -> list[str]:
+def _population_argv(runs: Sequence[SweepRun], compiled: bool = False) -> list[str]:
     names = [run.name for run in runs]
-    return ["train-population", *(str(run.run_dir) for run in runs), "--names", *names, "--threads", "1"]
+    argv = ["train-population", *(str(run.run_dir) for run in runs), "--names", *names, "--threads", "1"]
+    return [*argv, "--compile"] if compiled else argv
 
 
 def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun]]:
@@ -283,7 +284,8 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
 
     Runs share a population when they have the same algorithm (KRegDDPG or KRegTD3), env and hyperparameters
     except those a member keeps for itself (:data:`MEMBER_KEYS`; the seed too); any other run (``step: exact``,
-    another algorithm, an action-space prior: ``kreg_space="actions"``) is a group of its own, trained by ``train``.
+    another algorithm, an action-space prior: ``kreg_space="actions"``, an optimizer other than plain Adam) is a
+    group of its own, trained by ``train``.
 
     :param runs: the runs, in the order to train them.
     :param size: the most runs in one population.
@@ -297,6 +299,7 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
             or hp.get("step") == "exact"
             or hp.get("exact")
             or hp.get("kreg_space", "weights") != "weights"
+            or not _plain_adam(hp.get("policy_kwargs"))
         ):
             key = f"alone:{run.name}"
         else:
@@ -309,9 +312,24 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
     return [chunk for chunks in groups.values() for chunk in chunks]
 
 
-def _run_local(runs: Sequence[SweepRun], jobs: int, echo: Echo, population_size: int | None = None) -> list[_Outcome]:
+def _plain_adam(policy_kwargs: object) -> bool:
+    """Whether ``policy_kwargs`` leave the optimizer the plain Adam a population implements."""
+    if not isinstance(policy_kwargs, dict):
+        return True
+    optimizer_class = policy_kwargs.get("optimizer_class")
+    name = str(getattr(optimizer_class, "__name__", optimizer_class)).split(".")[-1]
+    if optimizer_class is not None and name != "Adam":
+        return False
+    options = policy_kwargs.get("optimizer_kwargs") or {}
+    return not any(options.get(key) for key in ("amsgrad", "maximize", "weight_decay", "decoupled_weight_decay"))
+
+
+def _run_local(
+    runs: Sequence[SweepRun], jobs: int, echo: Echo, population_size: int | None = None, compiled: bool = False
+) -> list[_Outcome]:
     """Train the runs in local processes, ``jobs`` at a time: one run per process, or with ``population_size``
-    one population of up to that many runs per process (whose log is its first run's ``train.log``)."""
+    one population of up to that many runs per process (whose log is its first run's ``train.log``), its
+    update compiled with ``compiled``."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     pending = [[run] for run in runs] if population_size is None else population_groups(runs, population_size)
     active: dict[subprocess.Popen, tuple[list[SweepRun], Any]] = {}
@@ -332,7 +350,7 @@ def _run_local(runs: Sequence[SweepRun], jobs: int, echo: Echo, population_size:
                     continue
                 log_path = relay.start(group[0])
                 log = open(log_path, "ab")  # noqa: SIM115 - the run's output, closed when it ends
-                argv = _train_argv(group[0]) if population_size is None else _population_argv(group)
+                argv = _train_argv(group[0]) if population_size is None else _population_argv(group, compiled)
                 proc = subprocess.Popen(
                     [sys.executable, "-m", "sb3_kreg", *argv],
                     stdout=log,
@@ -483,6 +501,7 @@ def run_sweep(
     seeds: Sequence[int] | None = None,
     echo: Echo = print,
     population_size: int = DEFAULT_POPULATION_SIZE,
+    compiled: bool = False,
 ) -> int:
     """Validate, write the sweep folder, train every unfinished run, then score robustness if asked.
 
@@ -496,6 +515,8 @@ def run_sweep(
     :param seeds: the seeds (default: the preset's).
     :param echo: where progress lines go.
     :param population_size: the most runs in one population (``population`` backend).
+    :param compiled: compile the populations' updates (``population`` backend; see
+        :class:`~sb3_kreg.population.Population`).
     :return: 0 when every run finished or is being trained by another process (a second sweep of the same
         folder shares the runs with the first: it skips those the first is training), 1 if a run failed.
     """
@@ -505,6 +526,8 @@ def run_sweep(
         raise ConfigError(f"--population-size: expected an int >= 1, got {population_size!r}")
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ConfigError(f"--jobs: expected an int >= 1, got {jobs!r}")
+    if compiled and backend != "population":
+        raise ConfigError(f"--compile needs --backend population, got --backend {backend}")
     preset_name = experiment.preset(preset).name
     runs = plan_sweep(experiment, preset_name, root, arms, seeds)
     write_sweep_files(experiment, preset_name, root, runs)
@@ -516,7 +539,7 @@ def run_sweep(
     if backend == "ray":
         outcomes = _run_ray(todo, jobs, address, echo)
     else:
-        outcomes = _run_local(todo, jobs, echo, population_size if backend == "population" else None)
+        outcomes = _run_local(todo, jobs, echo, population_size if backend == "population" else None, compiled)
     failed = [outcome for outcome in outcomes if outcome.exit_code not in (0, EXIT_BUSY)]
     busy = [outcome.run.name for outcome in outcomes if outcome.exit_code == EXIT_BUSY]
     if failed:

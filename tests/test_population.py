@@ -304,8 +304,10 @@ def test_population_groups_split_by_shared_settings_and_size(tmp_path):
     members = [run(0), run(1, prior=str(prior), kreg_coef=0.5), run(2, prior=str(prior), init_from_prior=True)]
     other_gamma, exact = run(3, gamma=0.9), run(4, step="exact")
     actions = run(6, prior=str(prior), kreg_space="actions")
-    groups = population_groups([*members, other_gamma, exact, run(5), actions], size=3)
-    assert [[r.seed for r in group] for group in groups] == [[0, 1, 2], [5], [3], [4], [6]]
+    amsgrad = run(7, policy_kwargs={"net_arch": [8], "optimizer_kwargs": {"amsgrad": True}})
+    rmsprop = run(8, policy_kwargs={"net_arch": [8], "optimizer_class": "th.optim.RMSprop"})
+    groups = population_groups([*members, other_gamma, exact, run(5), actions, amsgrad, rmsprop], size=3)
+    assert [[r.seed for r in group] for group in groups] == [[0, 1, 2], [5], [3], [4], [6], [7], [8]]
 
 
 def test_population_refuses_an_action_space_member():

@@ -44,8 +44,12 @@ from sb3_kreg.fast.adam import FusedAdamStepper
 from sb3_kreg.fast.kernels import MLPKernel, MLPNetworks
 from sb3_kreg.fast.ops import flush_denormals, sample_plain_replay, soft_update_
 from sb3_kreg.population.stacked import StackedMLP, Workspace, ones_column_buffer
+from sb3_kreg.population.tail import AdamSettings, TailKernels
 
 __all__ = ["Population", "PopulationUpdate", "StackedMLP", "shared_settings", "stack_batches", "stacked", "unstacked"]
+
+#: bf16 populations pad their layers' rows and columns to a multiple of this (64 bytes of bfloat16).
+BF16_ALIGN = 32
 
 #: Settings all members of a population must share (the batched update runs one of each).
 SHARED_ATTRIBUTES = (
@@ -176,13 +180,19 @@ class Population:
     :class:`~sb3_kreg.fast.kernels.MLPKernel` covers), run with the fast step (``step="fast"``).
 
     :param members: the models; their current networks and Adam states are copied in
+    :param compiled: run the elementwise end of each network's update (the bf16 gradient's cast, the
+        regularizer, Adam, the Polyak update, the bf16 copies) as one compiled function
+        (:mod:`~sb3_kreg.population.tail`); the same math up to rounding, faster, a few seconds of compiling
+        per population size
     """
 
-    def __init__(self, members: Sequence[KRegBase]) -> None:
+    def __init__(self, members: Sequence[KRegBase], compiled: bool = False) -> None:
         if not members:
             raise ValueError("a population needs at least one member")
         self.members = list(members)
         first = self.members[0]
+        for net in ("actor", "critic"):
+            AdamSettings(getattr(first, net).optimizer)  # shared (shared_settings below): checked for member 0
         settings = shared_settings(first)
         if settings["exact"]:
             raise ValueError("a population runs the fast step: its members cannot have step='exact'")
@@ -213,13 +223,21 @@ class Population:
         self.actors_written_back = True
         kernels = [member._kernels for member in self.members]
         assert all(kernel is not None for kernel in kernels)  # checked by shared_settings (shapes)
+        #: Whether the elementwise end of the update runs compiled (see ``compiled`` above).
+        self.compiled = compiled
+        self._tails: dict[str, TailKernels] | None = None
         self._build([kernel for kernel in kernels if kernel is not None])
+        if compiled:
+            self._tails = {net: TailKernels(optimizer, first.tau) for net, optimizer in self.optimizers.items()}
 
     # --- stacking -----------------------------------------------------------------------------------------
 
     def _build(self, kernels: list[MLPNetworks]) -> None:
+        # bf16: rows and columns padded to whole 64-byte rows for the matrix units (see stacked.py).
+        align = 1 if self.dtype is None else BF16_ALIGN
+
         def stack(nets: list[MLPKernel]) -> StackedMLP:
-            return StackedMLP.of([net.parameters for net in nets], nets[0].activation, nets[0].squash)
+            return StackedMLP.of([net.parameters for net in nets], nets[0].activation, nets[0].squash, align)
 
         self.actor = stack([kernel.actor for kernel in kernels])
         self.actor_target = stack([kernel.actor_target for kernel in kernels])
@@ -292,10 +310,11 @@ class Population:
         self._obs_dim = self.actor.layout.shapes[0][0]
         self._action_dim = self.actor.layout.shapes[-1][1]
         width = self._obs_dim + self._action_dim
-        self._obs_in = ones_column_buffer(k, batch, self._obs_dim, matrix, device)
-        self._next_obs_in = ones_column_buffer(k, batch, self._obs_dim, matrix, device)
-        self._critic_in = ones_column_buffer(k, batch, width, matrix, device)
-        self._next_critic_in = ones_column_buffer(k, batch, width, matrix, device)
+        obs_columns, critic_columns = self.actor.layout.blocks[0][0], self.critics[0].layout.blocks[0][0]
+        self._obs_in = ones_column_buffer(k, batch, self._obs_dim, matrix, device, obs_columns)
+        self._next_obs_in = ones_column_buffer(k, batch, self._obs_dim, matrix, device, obs_columns)
+        self._critic_in = ones_column_buffer(k, batch, width, matrix, device, critic_columns)
+        self._next_critic_in = ones_column_buffer(k, batch, width, matrix, device, critic_columns)
         # The batch as sampled (float32), before its copy into the input buffers.
         self._staged = {
             "observations": np.zeros((k, batch, self._obs_dim), dtype=np.float32),
@@ -323,6 +342,15 @@ class Population:
             self._actor_grad = self.actor.layout.zeros(self.dtype, device)
             self._critic_grad = self.critics[0].layout.zeros(self.dtype, device)
         self._diff = self.actor.layout.zeros(th.float32, device) if self.prior is not None else None
+        # The compiled update writes every network's bf16 copy as it steps it: one copy per network, made
+        # current here at the first update (and again after the population changes).
+        self._own_casts: dict[str, th.Tensor] = {}
+        self._casts_current = False
+        if self.dtype is not None and self.compiled:
+            self._own_casts["actor"] = self.actor.layout.zeros(self.dtype, device)
+            self._own_casts["actor_target"] = self.actor.layout.zeros(self.dtype, device)
+            for index, target in enumerate(self.critic_targets):
+                self._own_casts[f"critic_target_{index}"] = target.layout.zeros(self.dtype, device)
 
     @th.no_grad()
     def member_tensors(self, index: int) -> list[th.Tensor]:
@@ -452,7 +480,8 @@ class Population:
         n = observations.shape[1]
         if n not in self._act_buffers:
             layout = self.actor.layout
-            inputs = ones_column_buffer(len(self.members), n, self._obs_dim, th.float32, self.device)
+            columns = layout.blocks[0][0]
+            inputs = ones_column_buffer(len(self.members), n, self._obs_dim, th.float32, self.device, columns)
             self._act_buffers[n] = (inputs, Workspace(layout, n, th.float32, self.device))
         inputs, workspace = self._act_buffers[n]
         inputs[..., : self._obs_dim].copy_(observations)
@@ -586,6 +615,30 @@ class Population:
         self._critic_cast_keys[index] = key
         return critic.weights(self._critic_casts[index])
 
+    def _cast(self, name: str, net: StackedMLP) -> list[th.Tensor]:
+        """A network's layers for a pass: its compiled update's bf16 copy (bf16), or the float32 layers."""
+        return net.parameters if self.dtype is None else net.layout.views(self._own_casts[name])
+
+    def _make_casts_current(self) -> None:
+        """The compiled update's bf16 copies of the actor, the actor target and the critic targets, made anew."""
+        if self.dtype is None or self._casts_current:
+            return
+        self.actor.weights(self._own_casts["actor"])
+        self.actor_target.weights(self._own_casts["actor_target"])
+        for index, target in enumerate(self.critic_targets):
+            target.weights(self._own_casts[f"critic_target_{index}"])
+        self._casts_current = True
+
+    def _adam_state(self, net: str, param: th.Tensor) -> dict[str, Any]:
+        """The optimizer's state of ``param`` (created as ``th.optim.Adam`` creates it, if it has none)."""
+        optimizer = self.optimizers[net]
+        state = optimizer.state[param]
+        if not state:
+            state["step"] = th.tensor(0.0, dtype=th.float32, device=param.device)
+            state["exp_avg"] = th.zeros_like(param, memory_format=th.preserve_format)
+            state["exp_avg_sq"] = th.zeros_like(param, memory_format=th.preserve_format)
+        return state
+
     @th.no_grad()
     def _update(self, kreg_coefs: th.Tensor) -> PopulationUpdate:
         """One update from the batch in the input buffers (:meth:`_draw` or :meth:`_load`)."""
@@ -594,11 +647,19 @@ class Population:
         self.non_finite = []
         self.actors_written_back = False
         obs, width = self._obs_dim, self._obs_dim + self._action_dim
+        tails = self._tails
+        if tails is not None:
+            self._make_casts_current()
+        # TD3 moves the targets with the actor, every policy_delay updates; DDPG at every update.
+        actor_turn = self.n_updates % first.policy_delay == 0
 
         # The TD target, from the target networks. The target actor writes its actions into the target
         # critic's input.
         next_actions = self._next_critic_in[..., obs:width]
-        weights = self.actor_target.weights(self._actor_cast)
+        if tails is not None:
+            weights = self._cast("actor_target", self.actor_target)
+        else:
+            weights = self.actor_target.weights(self._actor_cast)
         self.actor_target.forward(self._next_obs_in, weights, self._actor_ws, out=next_actions)
         if first.target_noise_clip > 0:
             # TD3's target policy smoothing (DDPG's clip is 0: its noise is exactly 0 and not drawn).
@@ -606,13 +667,18 @@ class Population:
             noise = noise.clamp_(-first.target_noise_clip, first.target_noise_clip)
             next_actions.copy_((next_actions + noise).clamp_(-1, 1))
         next_q: th.Tensor | None = None
-        for target in self.critic_targets:
-            q = target.forward(self._next_critic_in, target.weights(self._critic_cast), self._critic_ws).float()
+        for index, target in enumerate(self.critic_targets):
+            if tails is not None:
+                weights = self._cast(f"critic_target_{index}", target)
+            else:
+                weights = target.weights(self._critic_cast)
+            q = target.forward(self._next_critic_in, weights, self._critic_ws).float()
             next_q = q if next_q is None else th.minimum(next_q, q)  # TD3: the smaller of its two critics
         assert next_q is not None
         target_q = self._rewards + (1 - self._dones) * first.gamma * next_q
 
-        # Each critic: forward, the loss's gradient, backward into its gradient (bf16: cast into the float32 .grad).
+        # Each critic: forward, the loss's gradient, backward into its gradient (bf16: cast into the float32
+        # .grad), then (compiled) its Adam step with its target's Polyak update and bf16 copies.
         critic_loss: th.Tensor | None = None
         for index, critic in enumerate(self.critics):
             weights = self._critic_weights(index)
@@ -622,22 +688,38 @@ class Population:
             assert grad is not None
             grads = critic.layout.views(grad)
             critic.backward(grad_q.to(current_q.dtype), current_q, self._critic_in, weights, self._critic_ws, grads)
-            if self._critic_grad is not None:
+            if tails is not None:
+                target = self.critic_targets[index]
+                tails["critic"].step(
+                    critic.layout,
+                    critic.flat,
+                    grad,
+                    self._adam_state("critic", critic.flat),
+                    self.optimizers["critic"].param_groups[0]["lr"],
+                    cast=self._critic_casts[index] if self.dtype is not None else None,
+                    target=target.flat if actor_turn else None,
+                    target_cast=self._own_casts.get(f"critic_target_{index}") if actor_turn else None,
+                )
+            elif self._critic_grad is not None:
                 critic.flat.grad.copy_(self._critic_grad)  # type: ignore[union-attr]
             critic_loss = loss if critic_loss is None else critic_loss + loss
         assert critic_loss is not None
         critic_loss_values = critic_loss.tolist()
         self._note_non_finite("critic loss", critic_loss_values)
-        self._steppers["critic"].step()
+        if tails is None:
+            self._steppers["critic"].step()
         self._critic_steps += 1
+        if tails is not None and self.dtype is not None:
+            for index, critic in enumerate(self.critics):  # the bf16 copies just written are current
+                self._critic_cast_keys[index] = (critic.flat._version, self._critic_steps)
         result = PopulationUpdate(critic_loss_values)
-        if self.n_updates % first.policy_delay != 0:
+        if not actor_turn:
             return result
 
         # Eq. (4): J(θ) = E[−Q₁(s, π_θ(s))], through the critic as just updated. The actor writes π(s) into the
         # critic's input (the batch's actions there are not needed any more).
         actor, q1 = self.actor, self.critics[0]
-        actor_weights = actor.weights(self._actor_cast)
+        actor_weights = self._cast("actor", actor) if tails is not None else actor.weights(self._actor_cast)
         pi = self._critic_in[..., obs:width]
         actor.forward(self._obs_in, actor_weights, self._actor_ws, out=pi)
         q1_weights = self._critic_weights(0)
@@ -654,22 +736,40 @@ class Population:
         )
         result.actor_loss = actor_loss.tolist()
         self._note_non_finite("actor loss", result.actor_loss)
-        if self.prior is not None:
+        distance: th.Tensor | None = None
+        if tails is not None:
+            # Eq. (5) inside the compiled step: the penalty's gradient 2λₖ(θₖ − θₖᴷ) joins the actor's.
+            distance = tails["actor"].step(
+                actor.layout,
+                actor.flat,
+                grad,
+                self._adam_state("actor", actor.flat),
+                self.optimizers["actor"].param_groups[0]["lr"],
+                cast=self._own_casts.get("actor"),
+                target=self.actor_target.flat,
+                target_cast=self._own_casts.get("actor_target"),
+                prior=self.prior,
+                kreg_coefs=kreg_coefs if self.prior is not None else None,
+            )
+        elif self.prior is not None:
             # Eq. (5): J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², each member with its own λ and θᴷ: the penalty's gradient
             # 2λₖ(θₖ − θₖᴷ) joins the actor's.
-            distances = self._add_penalty_grad(kreg_coefs).tolist()
+            distance = self._add_penalty_grad(kreg_coefs)
+        elif self._actor_grad is not None:
+            actor.flat.grad.copy_(self._actor_grad)
+        if distance is not None:
+            distances = distance.tolist()
             coefs = kreg_coefs.tolist()
             result.prior_distance = [d if has else None for d, has in zip(distances, self._with_prior, strict=True)]
             result.kreg_loss = [
                 c * d**2 if has else None for c, d, has in zip(coefs, distances, self._with_prior, strict=True)
             ]
             self._note_non_finite("kreg loss", [v if v is not None else 0.0 for v in result.kreg_loss])
-        elif self._actor_grad is not None:
-            actor.flat.grad.copy_(self._actor_grad)
-        self._steppers["actor"].step()
-        targets = [net.flat for net in [*self.critic_targets, self.actor_target]]
-        sources = [net.flat for net in [*self.critics, self.actor]]
-        soft_update_(targets, sources, first.tau)
+        if tails is None:
+            self._steppers["actor"].step()
+            targets = [net.flat for net in [*self.critic_targets, self.actor_target]]
+            sources = [net.flat for net in [*self.critics, self.actor]]
+            soft_update_(targets, sources, first.tau)
         return result
 
     def _add_penalty_grad(self, kreg_coefs: th.Tensor) -> th.Tensor:

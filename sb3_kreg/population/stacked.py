@@ -13,6 +13,13 @@ kernels need (on strided operands they run several times slower), and the produc
 whole. The unit's gradient is set to zero in the backward pass, so Adam, the Polyak update and the
 regularizer (whose θᴷ holds the same constants) never move it; :meth:`StackedLayout.member` leaves it out.
 
+With ``align`` > 1 each layer's rows and a hidden layer's columns are padded to a multiple of ``align``
+with dead units (weights and bias 0, so their activation is 0 and, with zero rows in the next layer, so is
+every gradient that reaches them: they stay exactly 0 through Adam, the Polyak update and the regularizer).
+Measured on one core (bf16, K = 16, BipedalWalker's [400, 300] networks at batch 256), the update's
+products take about 0.8 times as long with rows and columns a multiple of 32 (whole 64-byte rows of
+bfloat16 for the matrix units) as with the networks' own 401 × 301.
+
 All layers of a network live in one flat tensor, layer after layer (member-major inside each layer), so each
 layer is a contiguous view (a strided one would make the products copy it) and the elementwise passes of an
 update (Adam, the Polyak update, the bf16 casts, the regularizer's ``θ − θᴷ``) are one kernel per network.
@@ -38,16 +45,27 @@ class StackedLayout:
 
     :param shapes: ``(in, out)`` of each layer (the networks' own sizes)
     :param k: the number of members
+    :param align: pad each layer's rows and each hidden layer's columns to a multiple of this (1: no padding)
     """
 
-    def __init__(self, shapes: Sequence[tuple[int, int]], k: int) -> None:
+    def __init__(self, shapes: Sequence[tuple[int, int]], k: int, align: int = 1) -> None:
         if k < 1:
             raise ValueError(f"a stacked layout needs at least one member, got k={k}")
+        if isinstance(align, bool) or not isinstance(align, int) or align < 1:
+            raise ValueError(f"align must be an int >= 1, got {align!r}")
         self.shapes = [(int(n_in), int(n_out)) for n_in, n_out in shapes]
         self.k = k
+        self.align = align
         last = len(self.shapes) - 1
-        #: ``(rows, columns)`` of each layer's tensor: the bias row, and a hidden layer's constant unit.
-        self.blocks = [(n_in + 1, n_out + (index < last)) for index, (n_in, n_out) in enumerate(self.shapes)]
+
+        def padded(n: int) -> int:
+            return -(-n // align) * align
+
+        #: ``(rows, columns)`` of each layer's tensor: the bias row, a hidden layer's constant unit, padding.
+        self.blocks = [
+            (padded(n_in + 1), padded(n_out + 1) if index < last else n_out)
+            for index, (n_in, n_out) in enumerate(self.shapes)
+        ]
         self.offsets: list[int] = []
         offset = 0
         for rows, columns in self.blocks:
@@ -109,7 +127,7 @@ class StackedLayout:
 
     def select(self, flat: th.Tensor, keep: th.Tensor) -> tuple[StackedLayout, th.Tensor]:
         """The members at ``keep`` (a 1-D index tensor), in that order: their layout and flat tensor."""
-        layout = StackedLayout(self.shapes, len(keep))
+        layout = StackedLayout(self.shapes, len(keep), self.align)
         selected = th.zeros(layout.numel, dtype=flat.dtype, device=flat.device)
         for source, target in zip(self.views(flat.detach()), layout.views(selected), strict=True):
             th.index_select(source, 0, keep, out=target)
@@ -141,9 +159,18 @@ class Workspace:
         self.grads = [buffer(columns) for _, columns in layout.blocks[:-1]]
 
 
-def ones_column_buffer(k: int, batch: int, width: int, dtype: th.dtype, device: th.device | str = "cpu") -> th.Tensor:
-    """A ``[k, batch, width + 1]`` input buffer for a stacked network: ``width`` columns to fill, then ones."""
-    buffer = th.zeros(k, batch, width + 1, dtype=dtype, device=device)
+def ones_column_buffer(
+    k: int, batch: int, width: int, dtype: th.dtype, device: th.device | str = "cpu", columns: int | None = None
+) -> th.Tensor:
+    """
+    An input buffer for a stacked network: ``width`` columns to fill, then ones, then zeros.
+
+    :param columns: all its columns (its first layer's rows; default ``width + 1``)
+    """
+    columns = width + 1 if columns is None else columns
+    if columns <= width:
+        raise ValueError(f"an input buffer of {width} columns and ones needs more than {width} columns, got {columns}")
+    buffer = th.zeros(k, batch, columns, dtype=dtype, device=device)
     buffer[..., width] = 1.0
     return buffer
 
@@ -172,17 +199,18 @@ class StackedMLP:
         self.parameters: list[th.Tensor] = layout.views(flat)
 
     @classmethod
-    def of(cls, members: Sequence[Sequence[th.Tensor]], activation: str, squash: bool) -> StackedMLP:
+    def of(cls, members: Sequence[Sequence[th.Tensor]], activation: str, squash: bool, align: int = 1) -> StackedMLP:
         """
         Stack members' networks.
 
         :param members: per member its parameters in ``nn.Linear`` layout (weight, bias of each layer)
         :param activation: ``"relu"`` or ``"tanh"``
         :param squash: whether a tanh follows the last layer
+        :param align: see :class:`StackedLayout`
         """
         first = members[0]
         shapes = [(first[index].shape[1], first[index].shape[0]) for index in range(0, len(first), 2)]
-        layout = StackedLayout(shapes, len(members))
+        layout = StackedLayout(shapes, len(members), align)
         return cls(layout, layout.pack(members), activation, squash)
 
     def weights(self, into: th.Tensor | None = None) -> list[th.Tensor]:
@@ -201,7 +229,7 @@ class StackedMLP:
         """
         The K networks' outputs.
 
-        :param x: the inputs, ``[K, B, in + 1]`` with ones in the last column, in the weights' dtype
+        :param x: the inputs, ``[K, B, rows]`` (:func:`ones_column_buffer`), in the weights' dtype
         :param weights: from :meth:`weights`
         :param workspace: where the activations go (kept for :meth:`backward`)
         :param out: where the output goes (e.g. a view of another network's input buffer); None: the
@@ -217,7 +245,7 @@ class StackedMLP:
                     th.clamp_min(product, 0, out=hidden)  # the constant unit: relu(1) = 1
                 else:
                     th.tanh(product, out=hidden)
-                    hidden[..., -1] = 1.0
+                    hidden[..., self.layout.shapes[index][1]] = 1.0  # the constant unit
                 x = hidden
             elif self.squash:
                 return th.tanh(product, out=product) if out is None else out.copy_(th.tanh(product))
@@ -247,8 +275,8 @@ class StackedMLP:
         :param workspace: the forward pass's workspace
         :param grads: where each layer's gradient goes (its layout's views, e.g. of a flat gradient); None: no
             parameter gradients (as for the critic in the actor's update)
-        :param input_grad: return the gradient w.r.t. ``x`` (``[K, B, in + 1]``; its last column is that of the
-            ones, to be ignored)
+        :param input_grad: return the gradient w.r.t. ``x`` (``[K, B, rows]``; the columns of the ones and the
+            padding are to be ignored)
         """
         if self.squash:
             grad = th.ops.aten.tanh_backward(grad, output)
@@ -264,7 +292,7 @@ class StackedMLP:
                 th.ops.aten.threshold_backward.grad_input(full, layer_input, 0, grad_input=masked)
             else:
                 th.ops.aten.tanh_backward.grad_input(full, layer_input, grad_input=masked)
-            masked[..., -1] = 0.0  # the constant unit does not train
+            masked[..., self.layout.shapes[index - 1][1]] = 0.0  # the constant unit does not train
             grad = masked
         raise AssertionError("unreachable")  # pragma: no cover
 

@@ -65,6 +65,7 @@ def train_population(
     names: Sequence[str] | None = None,
     echo: Callable[[str], None] | None = print,
     locks: Sequence[RunLock] | None = None,
+    compiled: bool = False,
 ) -> list[RunResult]:
     """
     Train (or resume) runs as one population, each to the end of its budget.
@@ -80,6 +81,7 @@ def train_population(
     :param echo: where progress lines go (``None``: nowhere)
     :param locks: the runs' locks, if the caller took them before :func:`~sb3_kreg.runner.prepare_run` read the
         checkpoints (released here); ``None``: taken here
+    :param compiled: compile the population's update (:class:`~sb3_kreg.population.core.Population`)
     :return: one result per run, in order
     :raises RunBusyError: if another process trains one of the runs (none is started then)
     """
@@ -104,7 +106,7 @@ def train_population(
             if member.result is None:
                 _setup_learn(member, echo)
         try:
-            _train(members, say)
+            _train(members, say, compiled)
         except KeyboardInterrupt:
             for member in members:
                 if member.result is None:
@@ -137,7 +139,7 @@ def _setup_learn(member: _Member, echo: Callable[[str], None] | None) -> None:
     member.start = time.perf_counter()
 
 
-def _train(members: list[_Member], say: Callable[[str], None]) -> None:
+def _train(members: list[_Member], say: Callable[[str], None], compiled: bool = False) -> None:
     population: Population | None = None
     while True:
         active = [member for member in members if member.result is None]
@@ -154,7 +156,7 @@ def _train(members: list[_Member], say: Callable[[str], None]) -> None:
         if population is None or population.members != models:
             if population is not None:
                 population.write_back()
-            population = Population(models)
+            population = Population(models, compiled=compiled)
         for index, member in enumerate(group):
             if member.needs_write_back():
                 population.write_back([index])
