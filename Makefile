@@ -8,7 +8,7 @@ TORCH_PIN ?= torch==2.13.0
 # Elsewhere on Linux use TORCH_INDEX=https://download.pytorch.org/whl/cpu, or PyPI's default build is CUDA.
 TORCH_INDEX ?=
 
-.PHONY: setup run test lint format typecheck pytest docs slow results fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere fig4 fig4-all clean
+.PHONY: setup run test lint format typecheck pytest docs slow results fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere fig2-population fig2-population-float32 fig4 fig4-all clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -50,6 +50,15 @@ fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere: setup
 	$(BIN)/sb3-kreg sweep $@ --jobs 2
 	$(BIN)/python scripts/collect_results.py runs/$@-cpu results/$@-cpu
 
+# Fig. 2's reference and λ = 0.1 arms trained as populations (bf16; float32 with the compiled update), to
+# compare with the single runs of fig2-cpu (docs/results.md, "Population training").
+fig2-population: setup
+	$(BIN)/sb3-kreg sweep $@ --backend population --population-size 5 --jobs 2
+	$(BIN)/python scripts/collect_results.py runs/$@-cpu results/$@-cpu
+fig2-population-float32: setup
+	$(BIN)/sb3-kreg sweep $@ --backend population --population-size 5 --jobs 2 --compile
+	$(BIN)/python scripts/collect_results.py runs/$@-cpu results/$@-cpu
+
 # Fig. 4 at the CPU budget scores Fig. 2's reference and λ = 0.1 runs (the fig4 experiment's cpu preset would
 # train the very same runs), so it trains only those two arms of the Fig. 2 sweep, then its robustness curve.
 fig4: setup
@@ -68,7 +77,7 @@ fig4-all: setup
 # second report uses a 0.5 threshold, which a CPU budget can reach, beside the paper's).
 results: setup
 	for root in results/fig2-cpu results/fig3-cpu results/fig2-td3-cpu results/fig2-strong-cpu \
-		results/priors-from-anywhere-cpu; do \
+		results/priors-from-anywhere-cpu results/fig2-population-cpu results/fig2-population-float32-cpu; do \
 		if [ -d $$root ]; then \
 			$(BIN)/sb3-kreg plot $$root --finished && $(BIN)/sb3-kreg report $$root --finished && \
 			$(BIN)/sb3-kreg report $$root --finished --threshold 0.5 --output $$root/report-threshold-0.5.md; \
@@ -79,6 +88,12 @@ results: setup
 		"fig3-cpu kreg-0.1 reference" "fig3-cpu demonstrations kreg-0.1"; do \
 		set -- $$pair; \
 		$(BIN)/python scripts/compare_arms.py results/$$1 $$2 $$3 --finished --output results/$$1/compare-$$2-$$3.md; \
+	done
+	for root in results/fig2-population-cpu results/fig2-population-float32-cpu; do \
+		if [ -d $$root ]; then \
+			$(BIN)/python scripts/compare_sweeps.py $$root results/fig2-cpu --arms reference kreg-0.1 --margin 0.10 \
+				--output $$root/compare-fig2-cpu.md; \
+		fi; \
 	done
 	$(BIN)/python scripts/interval_widths.py results/fig2-cpu results/fig3-cpu --output results/interval-widths.md
 	$(BIN)/python scripts/plot_probe.py

@@ -155,3 +155,18 @@ def test_sweep_with_compile_trains_complete_run_folders(tmp_path, capsys):
         assert (run_dir / "done").is_file()
         assert [row["timesteps"] for row in score_rows(run_dir)] == ["200", "400", "600"]
         assert KRegDDPG.load(run_dir / "final_model.zip")._n_updates == 500
+
+
+def test_tail_follows_a_changing_lambda(monkeypatch):
+    """λ that changes between updates (a schedule) changes the compiled update's pull as it changes the eager one's."""
+    monkeypatch.setattr(TailKernels, "_failed", True)  # the tail's math, uncompiled: this checks its λ, fast
+    _, eager, compiled = _pair(KRegDDPG)
+    for step, coefs in enumerate(([0.5, 0.0, 0.05], [2.0, 0.0, 0.0], [0.5, 0.0, 0.05])):
+        batches = [_batch_for(model, 10 * step + index) for index, model in enumerate(eager.members)]
+        want = eager.update(stack_batches(batches), th.tensor(coefs))
+        got = compiled.update(stack_batches(batches), th.tensor(coefs))
+        assert got.kreg_loss[0] == pytest.approx(want.kreg_loss[0], rel=1e-5)
+        for index in range(3):
+            pairs = zip(_member_state(compiled, index), _member_state(eager, index), strict=True)
+            for got_tensor, want_tensor in pairs:
+                th.testing.assert_close(got_tensor, want_tensor, rtol=1e-5, atol=1e-6)

@@ -70,7 +70,7 @@ def network_tail(
     target: th.Tensor | None,
     target_cast: th.Tensor | None,
     prior: th.Tensor | None,
-    kreg_coefs: th.Tensor | None,
+    scale: th.Tensor | None,
     beta1: float,
     beta2: float,
     eps: float,
@@ -90,7 +90,7 @@ def network_tail(
     :param target: the target network's flat parameters, Polyak-updated toward the new ones (None: not now)
     :param target_cast: where the updated target's bf16 copy goes (None: none)
     :param prior: θᴷ in the same layout; with it the regularizer's gradient ``2λₖ(θₖ − θₖᴷ)`` joins ``grad``
-    :param kreg_coefs: λ per member, ``[K]`` (with ``prior``)
+    :param scale: ``2λₖ`` at each value of the layout (with ``prior``; :meth:`TailKernels.penalty_scale`)
     :param beta1: Adam's β₁
     :param beta2: Adam's β₂
     :param eps: Adam's ε
@@ -101,13 +101,9 @@ def network_tail(
     """
     g = grad.float()
     distance = None
-    if prior is not None and kreg_coefs is not None:
+    if prior is not None and scale is not None:
         diff = param - prior
-        scale = (2.0 * kreg_coefs).view(k, 1)
-        pieces = [scale.expand(k, n).reshape(-1) for _, n in layers]
-        end = layers[-1][0] + k * layers[-1][1]
-        pieces.append(th.zeros(param.numel() - end, dtype=param.dtype, device=param.device))
-        g = g + diff * th.cat(pieces)
+        g = g + diff * scale
         squares = [diff[offset : offset + k * n].view(k, n).square().sum(dim=1) for offset, n in layers]
         distance = th.stack(squares).sum(dim=0).sqrt()
     step_size, bias_correction2_sqrt = scalars[0], scalars[1]
@@ -149,6 +145,26 @@ class TailKernels:
     def __init__(self, optimizer: th.optim.Optimizer, tau: float) -> None:
         self.adam = AdamSettings(optimizer)
         self.tau = float(tau)
+        self._scale_key: tuple[Any, ...] | None = None
+        self._scale: th.Tensor | None = None
+
+    def penalty_scale(self, layout: StackedLayout, kreg_coefs: th.Tensor) -> th.Tensor:
+        """
+        ``2λₖ`` at every value of ``layout`` (0 in the padding at its end), made again only when λ changes:
+        a precomputed factor keeps the compiled loop free of per-value member lookups.
+
+        :param layout: the actor's layout
+        :param kreg_coefs: λ per member, ``[K]``
+        """
+        key = (layout.numel, layout.k, tuple(layout.offsets), str(kreg_coefs.device), *kreg_coefs.tolist())
+        if self._scale is None or self._scale_key != key:
+            scale = th.zeros(layout.numel, dtype=th.float32, device=kreg_coefs.device)
+            for offset, (rows, columns) in zip(layout.offsets, layout.blocks, strict=True):
+                size = rows * columns
+                block = scale[offset : offset + layout.k * size].view(layout.k, size)
+                block.copy_((2.0 * kreg_coefs.float()).view(layout.k, 1).expand(layout.k, size))
+            self._scale_key, self._scale = key, scale
+        return self._scale
 
     @classmethod
     def _function(cls) -> Callable[..., th.Tensor | None]:
@@ -187,7 +203,8 @@ class TailKernels:
         """
         scalars = self.scalars(state, lr, self.adam).to(param.device)
         moments = (state["exp_avg"], state["exp_avg_sq"])
-        args = (param, grad, *moments, scalars, cast, target, target_cast, prior, kreg_coefs)
+        scale = self.penalty_scale(layout, kreg_coefs) if prior is not None and kreg_coefs is not None else None
+        args = (param, grad, *moments, scalars, cast, target, target_cast, prior, scale)
         blocks = zip(layout.offsets, layout.blocks, strict=True)
         layers = tuple((offset, rows * columns) for offset, (rows, columns) in blocks)
         constants = (self.adam.beta1, self.adam.beta2, self.adam.eps, self.tau, layout.k, layers)
