@@ -94,7 +94,7 @@ def test_compiled_member_writes_back_and_trains_on_alone():
 
 
 def test_compiling_failure_falls_back_to_the_eager_math(monkeypatch):
-    """Where compiling fails, the population warns once and goes on with the same math, uncompiled."""
+    """Where compiling fails, the population warns once, finishes that update uncompiled, then updates eagerly."""
 
     def broken(*args, **kwargs):
         raise RuntimeError("no C++ compiler")
@@ -107,7 +107,8 @@ def test_compiling_failure_falls_back_to_the_eager_math(monkeypatch):
         _compare(eager, compiled, updates=2, rtol=1e-5, atol=1e-6)
     messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
     assert len(messages) == 1 and "no C++ compiler" in messages[0]
-    assert TailKernels._failed
+    assert TailKernels.failed() and compiled._tails is None  # the eager update from then on
+    _compare(eager, compiled, updates=2, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize(("option", "value"), [("amsgrad", True), ("weight_decay", 1e-4), ("maximize", True)])

@@ -770,6 +770,8 @@ class Population:
             targets = [net.flat for net in [*self.critic_targets, self.actor_target]]
             sources = [net.flat for net in [*self.critics, self.actor]]
             soft_update_(targets, sources, first.tau)
+        elif TailKernels.failed():
+            self._tails = None  # compiling failed (warned): the eager update from the next update on
         return result
 
     def _add_penalty_grad(self, kreg_coefs: th.Tensor) -> th.Tensor:

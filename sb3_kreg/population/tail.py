@@ -11,7 +11,8 @@ The math is PyTorch's: Adam as ``torch.optim.Adam`` (no AMSGrad, no weight decay
 Polyak update as ``lerp``, the regularizer's gradient as the eager step adds it; the results equal the eager
 update's up to floating-point rounding (``tests/test_population_compiled.py``). Compiling takes a few seconds
 per network, update kind and population size, and needs a C++ compiler where it runs (CPU) or Triton (CUDA);
-where compiling fails the population says so once and goes on with the eager update.
+where compiling fails the population says so once, finishes that update with this function uncompiled and
+goes on with the eager update.
 """
 
 from __future__ import annotations
@@ -165,6 +166,11 @@ class TailKernels:
                 block.copy_((2.0 * kreg_coefs.float()).view(layout.k, 1).expand(layout.k, size))
             self._scale_key, self._scale = key, scale
         return self._scale
+
+    @classmethod
+    def failed(cls) -> bool:
+        """Whether compiling failed in this process (the tail then runs uncompiled)."""
+        return cls._failed
 
     @classmethod
     def _function(cls) -> Callable[..., th.Tensor | None]:
