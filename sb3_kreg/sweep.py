@@ -303,7 +303,8 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
         ):
             key = f"alone:{run.name}"
         else:
-            shared = {k: v for k, v in hp.items() if k not in MEMBER_KEYS}
+            # A key written out at its default groups as the key left out (`step: fast`, `precision: float32`).
+            shared = {k: v for k, v in hp.items() if k not in MEMBER_KEYS and SHARED_DEFAULTS.get(k, _NO_DEFAULT) != v}
             key = yaml.safe_dump([run.spec.algo, run.spec.env, shared], sort_keys=True)
         chunks = groups.setdefault(key, [[]])
         if len(chunks[-1]) >= size:
@@ -396,6 +397,9 @@ def _run_local(
 POPULATION_ALGOS = ("kreg_ddpg", "kreg_td3")
 #: Hyperparameters that members of one population may set each for itself (besides the seed).
 MEMBER_KEYS = ("kreg_coef", "prior", "init_from_prior", "demonstrations", "demonstrator", "n_timesteps", "eval_seed")
+#: Hyperparameters that group the same written out at these values as left out.
+SHARED_DEFAULTS: dict[str, Any] = {"step": "fast", "exact": False, "precision": "float32", "kreg_space": "weights"}
+_NO_DEFAULT = object()
 #: Runs per population by default (benchmarks/bench_population.py: the best K for bf16 on a 2-core CPU).
 DEFAULT_POPULATION_SIZE = 16
 

@@ -306,8 +306,9 @@ def test_population_groups_split_by_shared_settings_and_size(tmp_path):
     actions = run(6, prior=str(prior), kreg_space="actions")
     amsgrad = run(7, policy_kwargs={"net_arch": [8], "optimizer_kwargs": {"amsgrad": True}})
     rmsprop = run(8, policy_kwargs={"net_arch": [8], "optimizer_class": "th.optim.RMSprop"})
-    groups = population_groups([*members, other_gamma, exact, run(5), actions, amsgrad, rmsprop], size=3)
-    assert [[r.seed for r in group] for group in groups] == [[0, 1, 2], [5], [3], [4], [6], [7], [8]]
+    at_defaults = [run(9, step="fast"), run(10, precision="float32")]  # written out, as if left out
+    groups = population_groups([*members, other_gamma, exact, run(5), actions, amsgrad, rmsprop, *at_defaults], 3)
+    assert [[r.seed for r in group] for group in groups] == [[0, 1, 2], [5, 9, 10], [3], [4], [6], [7], [8]]
 
 
 def test_population_refuses_an_action_space_member():
@@ -318,3 +319,14 @@ def test_population_refuses_an_action_space_member():
     actions = _member(seed=2, kreg_space="actions")
     with pytest.raises(ValueError, match="member 1 has kreg_space='actions'"):
         Population([weights, actions])
+
+
+def test_population_names_missing_private_ops(monkeypatch):
+    """Without torch's private ops the fast step has no written-out passes: the population says that, not 'MLP'."""
+    from sb3_kreg.fast import ops
+
+    monkeypatch.setattr(ops, "_probe", lambda device_type: False)
+    model = _member(seed=1, steps=0)
+    assert model._fast_step is not None and not model._fast_step.private_ops
+    with pytest.raises(ValueError, match="needs torch's private ops .* train these runs on their own"):
+        Population([model])

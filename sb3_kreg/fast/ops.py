@@ -31,6 +31,7 @@ from torch import nn
 __all__ = [
     "MODE_FREE_MODULES",
     "clear_grads",
+    "copy_all_",
     "flush_denormals",
     "is_mode_free",
     "private_ops_work",
@@ -181,6 +182,11 @@ def soft_update_(targets: Sequence[th.Tensor], sources: Sequence[th.Tensor], tau
         th._foreach_copy_(list(targets), list(sources))
     else:
         th._foreach_lerp_(list(targets), list(sources), tau)
+
+
+def copy_all_(targets: Sequence[th.Tensor], sources: Sequence[th.Tensor]) -> None:
+    """``target.copy_(source)`` for every pair: one multi-tensor call where the private ops work, else one by one."""
+    soft_update_(targets, sources, 1.0)
 
 
 def clear_grads(params: Sequence[th.Tensor]) -> None:

@@ -42,7 +42,7 @@ from sb3_kreg.common.kreg_base import KRegBase
 from sb3_kreg.common.regularizer import evaluate_kreg_coef
 from sb3_kreg.fast.adam import FusedAdamStepper
 from sb3_kreg.fast.kernels import MLPKernel, MLPNetworks
-from sb3_kreg.fast.ops import flush_denormals, sample_plain_replay, soft_update_
+from sb3_kreg.fast.ops import copy_all_, flush_denormals, sample_plain_replay, soft_update_
 from sb3_kreg.population.stacked import StackedMLP, Workspace, ones_column_buffer
 from sb3_kreg.population.tail import AdamSettings, TailKernels
 
@@ -197,6 +197,11 @@ class Population:
         if settings["exact"]:
             raise ValueError("a population runs the fast step: its members cannot have step='exact'")
         if settings["shapes"] is None:
+            if first._fast_step is not None and not first._fast_step.private_ops:
+                raise ValueError(
+                    "a population needs torch's private ops (torch._foreach_*, torch.ops.aten.*_backward), which "
+                    "this torch lacks (model._fast_step.private_ops is False); train these runs on their own"
+                )
             raise ValueError("a population needs SB3's default MLP actor and critic (MlpPolicy, Box observations)")
         for index, member in enumerate(self.members):
             if member.kreg_space != "weights":
@@ -386,7 +391,7 @@ class Population:
             pairs += list(zip(self.critics, kernels.critics, strict=True))
             pairs += list(zip(self.critic_targets, kernels.critic_targets, strict=True))
             for mlp, kernel in pairs:
-                th._foreach_copy_(kernel.parameters, mlp.layout.member(mlp.flat, index))
+                copy_all_(kernel.parameters, mlp.layout.member(mlp.flat, index))
             for net, mlps in self._trained().items():
                 optimizer = self.optimizers[net]
                 network = getattr(member, net)
@@ -423,7 +428,7 @@ class Population:
             targets += kernels.actor.parameters
             sources += self.actor.layout.member(self.actor.flat, index)
             member._n_updates = self.n_updates
-        th._foreach_copy_(targets, sources)
+        copy_all_(targets, sources)
         self.actors_written_back = True
 
     def remove(self, index: int) -> KRegBase:
