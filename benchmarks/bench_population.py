@@ -210,7 +210,7 @@ def main() -> None:
         line = " | ".join(f"{name} {results[name]:.1f}" for name in names)
         print(f"round {round_index + 1}: {line}", flush=True)
     print(f"load average after: {os.getloadavg()[0]:.2f}")
-    print("\n| variant | per-member env steps/s (median) | ratio to stock [min–max] | ms/member-step in update |")
+    print("\n| variant | env steps/s, all members (median) | ratio to stock [min–max] | ms/member-step in update |")
     print("| --- | --- | --- | --- |")
     for name in names:
         low, high = min(ratios[name]), max(ratios[name])
