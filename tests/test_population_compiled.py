@@ -171,3 +171,31 @@ def test_tail_follows_a_changing_lambda(monkeypatch):
             pairs = zip(_member_state(compiled, index), _member_state(eager, index), strict=True)
             for got_tensor, want_tensor in pairs:
                 th.testing.assert_close(got_tensor, want_tensor, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow  # about a minute (two processes compile); the eager path's kill test runs by default
+def test_sigkill_then_resume_compiled(tmp_path):
+    """A compiled population killed mid-epoch resumes every member from its last checkpoint, compiled again."""
+    import json
+    import subprocess
+
+    from _tiny import score_rows, sigkill_when
+    from test_population import _plan, _population_argv
+
+    from sb3_kreg.runner import latest_checkpoint
+
+    run_dirs = _plan(tmp_path, 2, n_timesteps=2400)
+
+    def ready() -> bool:
+        checkpoints = [latest_checkpoint(run_dir) for run_dir in run_dirs]
+        return all(checkpoint is not None and checkpoint.epoch >= 3 for checkpoint in checkpoints)
+
+    sigkill_when([*_population_argv(run_dirs), "--compile"], tmp_path / "log.txt", ready)
+    assert not any((run_dir / "done").exists() for run_dir in run_dirs)
+    result = subprocess.run([*_population_argv(run_dirs), "--compile"], capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "compiling the population's update failed" not in result.stderr
+    for run_dir in run_dirs:
+        assert [int(row["epoch"]) for row in score_rows(run_dir)] == list(range(1, 13))
+        done = json.loads((run_dir / "done").read_text())
+        assert done["num_timesteps"] == 2400 and done["replay_buffer_size"] == 2400
