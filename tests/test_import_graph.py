@@ -74,3 +74,17 @@ def test_no_import_cycles():
 
 def test_the_cycle_finder_finds_a_cycle():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_imports_where_warnings_are_errors():
+    """`python -W error -c "import sb3_kreg"` works (Box2D's SWIG import warning used to crash the interpreter)."""
+    import subprocess
+    import sys
+
+    result = subprocess.run(
+        [sys.executable, "-W", "error", "-c", "import sb3_kreg, sb3_kreg.envs; print('imported')"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0 and "imported" in result.stdout, (result.returncode, result.stderr[-2000:])

@@ -18,13 +18,20 @@ Example:
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
-import Box2D
+# Box2D's SWIG module warns on import ("builtin type SwigPyPacked has no __module__ attribute"); where warnings
+# are errors (python -W error, pytest's filterwarnings = error) that warning raised inside its init crashes
+# the interpreter (a segfault). Only that warning is silenced, only for this import.
+with warnings.catch_warnings():
+    warnings.filterwarnings("ignore", message="builtin type [Ss]wig", category=DeprecationWarning)
+    import Box2D
+    from gymnasium.envs.box2d import bipedal_walker as _bw
+    from gymnasium.envs.box2d.bipedal_walker import BipedalWalker
+
 import gymnasium as gym
 import numpy as np
-from gymnasium.envs.box2d import bipedal_walker as _bw
-from gymnasium.envs.box2d.bipedal_walker import BipedalWalker
 from gymnasium.utils import EzPickle
 
 from sb3_kreg.envs.mass import check_mass_scale
