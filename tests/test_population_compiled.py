@@ -69,7 +69,7 @@ def test_uncompiled_tail_is_the_eager_update(algo, monkeypatch):
     assert results, "no actor update was compared"
 
 
-@pytest.mark.parametrize(("algo", "precision"), [(KRegDDPG, "bf16"), (KRegTD3, "float32")])
+@pytest.mark.parametrize(("algo", "precision"), [(KRegDDPG, "bf16"), (KRegTD3, "float32"), (KRegTD3, "bf16")])
 def test_compiled_update_is_the_eager_update(algo, precision):
     """Compiled, the update makes the eager update's steps (to rounding), bf16 copies and TD3's delays included."""
     _, eager, compiled = _pair(algo, precision=precision)
