@@ -1,0 +1,49 @@
+experiment: fig2-strong
+experiment_file: /work/main/sb3_kreg/experiments/fig2-strong.yml
+description: Fig. 2's transfer (half-mass walker, λ = 0.1) with a strong original-mass
+  prior, pre-registered endpoints and staged seeds, to decide whether the knowledge
+  regularizer learns faster than from scratch.
+preset: cpu
+threshold: 0.9
+reference: reference
+arms:
+  reference:
+    label: reference
+  kreg-0.1:
+    label: λ = 0.1
+  fine-tune:
+    label: fine-tune
+seeds:
+- 0
+- 1
+- 2
+- 3
+- 4
+- 5
+- 6
+- 7
+- 8
+- 9
+epoch_steps: 5000
+robustness: null
+analysis:
+  registered: '2026-12-16'
+  primary: mean_score
+  secondary:
+  - asymptotic
+  - min_asymptotic
+  comparisons:
+  - kreg-0.1
+  - fine-tune
+  test: permutation+welch
+  order: fixed
+  alpha: 0.05
+  stages:
+  - 10
+  - 20
+  - 50
+  notes: 'Initial performance counts only the epochs after learning_starts. kreg-0.01
+    is exploratory (not in the family). A verdict is worded no stronger than the Holm-adjusted
+    p and the t-interval allow.
+
+    '
