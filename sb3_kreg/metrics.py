@@ -11,7 +11,8 @@ mean, minimum and maximum score over the evaluation episodes of each epoch (:cla
 - :func:`aggregate_runs`: the paper's aggregation, the epoch-wise average of each curve over repetitions.
 - :func:`t_ci` and :func:`welch_test`: Student t intervals of an arm's mean and Welch's interval and test of
   the difference of two arms (they keep their coverage with few runs, where a percentile bootstrap interval,
-  :func:`bootstrap_ci`, is too narrow); :func:`holm`: Holm's adjustment of a family of p-values.
+  :func:`bootstrap_ci`, is too narrow); :func:`holm`: Holm's adjustment of a family of p-values, and
+  :func:`holm_fixed_sequence`: Holm across comparisons with a fixed testing order of endpoints within each.
 - :func:`interquartile_mean`: a robust average over repetitions.
 - :func:`transfer_metrics`: all of the above for a set of runs (:class:`TransferMetrics`).
 - :func:`runs_needed`: how many runs per arm a difference of a given size needs, from the spread of runs.
@@ -58,6 +59,7 @@ __all__ = [
     "bootstrap_diff_ci",
     "fraction_count",
     "holm",
+    "holm_fixed_sequence",
     "initial_performance",
     "interquartile_mean",
     "minimum_asymptotic_performance",
@@ -573,6 +575,71 @@ def holm(p_values: Sequence[float] | np.ndarray) -> np.ndarray:
     scaled = np.minimum(1.0, np.maximum.accumulate(p[order] * (p.size - np.arange(p.size))))
     adjusted = np.empty_like(p)
     adjusted[order] = scaled
+    return adjusted
+
+
+def holm_fixed_sequence(p_values: Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
+    """Adjusted p-values of several comparisons, each testing its endpoints in a fixed order: Holm across the
+    comparisons, a fixed sequence within each (it controls the family-wise error rate over all the tests).
+
+    Row ``j`` holds comparison ``j``'s p-values in testing order (primary first). The procedure is the
+    graphical one of Bretz et al. (2009): each comparison starts with ``α / m`` on its first endpoint; an
+    endpoint that holds passes its level to the comparison's next endpoint, and the last endpoint of a
+    comparison passes it on, in equal shares, to the comparisons still testing. With one endpoint per
+    comparison it is Holm's adjustment; with one comparison, the fixed sequence (``max`` of the p-values up to
+    each endpoint). A test holds at level ``α`` when its adjusted p-value is at most ``α``; an endpoint is
+    never adjusted below the ones before it in its comparison.
+
+    >>> holm_fixed_sequence([[0.01, 0.03], [0.02, 0.5]]).round(3).tolist()
+    [[0.02, 0.06], [0.04, 0.5]]
+
+    (Holm on the first column alone would give 0.02 and 0.02: the first comparison's level goes to its own
+    second endpoint before it can go to the other comparison.)
+
+    :param p_values: an ``m × r`` array: ``m`` comparisons, ``r`` endpoints each in testing order.
+    :return: the adjusted p-values, of the same shape.
+    """
+    p = np.asarray(p_values, dtype=np.float64)
+    if p.ndim != 2:
+        raise ValueError(f"p_values must be an m × r array (comparisons × endpoints), got shape {p.shape}")
+    if p.size and (not np.all(np.isfinite(p)) or p.min() < 0 or p.max() > 1):
+        raise ValueError(f"p-values must be in [0, 1], got {p!r}")
+    m, r = p.shape
+    nodes = [(j, k) for j in range(m) for k in range(r)]
+    weight = {node: (1.0 / m if node[1] == 0 else 0.0) for node in nodes}
+    edges: dict[tuple[tuple[int, int], tuple[int, int]], float] = {}
+    for j, k in nodes:
+        if k + 1 < r:
+            edges[(j, k), (j, k + 1)] = 1.0
+        elif m > 1:
+            for i in range(m):
+                if i != j:
+                    edges[(j, k), (i, 0)] = 1.0 / (m - 1)
+    adjusted = np.ones_like(p)
+    remaining, floor = list(nodes), 0.0
+    while remaining:
+        candidates = [node for node in remaining if weight[node] > 0]
+        if not candidates:
+            break  # the rest keep 1: no level ever reaches them
+        node = min(candidates, key=lambda n: p[n] / weight[n])
+        floor = max(floor, min(1.0, p[node] / weight[node]))
+        adjusted[node] = floor
+        remaining.remove(node)
+        # Bretz et al.'s update: the rejected node's level and edges go to the nodes it pointed to.
+        for other in remaining:
+            weight[other] += weight[node] * edges.get((node, other), 0.0)
+        updated = {}
+        for a in remaining:
+            for b in remaining:
+                if a == b:
+                    continue
+                through = edges.get((a, node), 0.0) * edges.get((node, b), 0.0)
+                loop = edges.get((a, node), 0.0) * edges.get((node, a), 0.0)
+                value = (edges.get((a, b), 0.0) + through) / (1.0 - loop) if loop < 1.0 else 0.0
+                if value:
+                    updated[a, b] = value
+        edges = updated
+        weight.pop(node)
     return adjusted
 
 

@@ -2,7 +2,8 @@
 
 - :func:`report_markdown`: a table of the transfer metrics with t intervals, Welch intervals of the differences
   to the reference, permutation p-values and their Holm adjustment within the report's family of tests; the
-  primary endpoint, the paper's numbers beside ours, per-run rows and the robustness table.
+  primary endpoint (or the experiment's pre-registered analysis, :mod:`sb3_kreg.analysis`), the paper's
+  numbers beside ours, per-run rows and the robustness table.
 - :func:`compare_arms_markdown`: a direct comparison of two arms (e.g. two values of λ).
 - :func:`robustness_markdown`: Fig. 4 as a table, with the differences of arms of several policies.
 """
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sb3_kreg.analysis import registered_analysis, registered_markdown
 from sb3_kreg.metrics import (
     TransferMetrics,
     WelchResult,
@@ -382,8 +384,9 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     (last quarter of the epochs), each with a 95 % t interval over runs and its difference Δ to the
     reference arm with Welch's 95 % t interval, the permutation p-value and its Holm adjustment within the
     table's family of tests. The primary endpoint (asymptotic Δ) has its own family and the runs per arm it
-    would need. When the sweep recorded the paper's numbers (the arms' ``paper`` in the experiment file), a
-    section puts them beside ours.
+    would need; a sweep with a pre-registered analysis gets that analysis instead (:mod:`sb3_kreg.analysis`).
+    When the sweep recorded the paper's numbers (the arms' ``paper`` in the experiment file), a section puts
+    them beside ours.
 
     :param results: from :func:`~sb3_kreg.results.load_results`.
     :param figures: figure files to link (relative to the report's folder when possible).
@@ -457,7 +460,11 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     unfinished = [arm.label for arm in results.arms if len(arm.finished) < len(arm.runs)]
     if unfinished:
         lines += ["", f"Not finished yet (partial curves): {', '.join(unfinished)}."]
-    lines += _primary_lines(results, common, primary)
+    registered = registered_analysis(results)
+    if registered is None:
+        lines += _primary_lines(results, common, primary)
+    else:  # the experiment fixed its own primary endpoint, tests and looks before the first run
+        lines += registered_markdown(registered, {arm.name: arm.label for arm in results.arms})
     lines += _paper_lines(results, metrics, common, deltas)
     with_values = any(arm.value_estimates for arm in results.arms)
     lines += [

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from sb3_kreg.config import ConfigError
 from sb3_kreg.metrics import ScoreCurves, TransferMetrics, as_score_curves, transfer_metrics
 from sb3_kreg.run_folder import CONFIG, DONE, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, read_scores
 from sb3_kreg.training_log import TRAINING_LOG
@@ -92,6 +93,9 @@ class SweepResults:
     :param arms: the arms, in the experiment's order.
     :param epoch_steps: training steps per epoch.
     :param robustness_csv: ``robustness.csv``, if present.
+    :param analysis: the experiment's pre-registered analysis, as ``sweep.yml`` records it (``None``: none;
+        :mod:`sb3_kreg.analysis` carries it out).
+    :param seeds: the sweep's seeds, as ``sweep.yml`` records them (empty: not recorded).
     """
 
     root: Path
@@ -101,6 +105,8 @@ class SweepResults:
     arms: list[ArmResults]
     epoch_steps: int | None = None
     robustness_csv: Path | None = None
+    analysis: dict[str, Any] | None = None
+    seeds: tuple[int, ...] = ()
 
     @property
     def initial_skip(self) -> int:
@@ -213,7 +219,18 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
         arms=arms,
         epoch_steps=record.get("epoch_steps"),
         robustness_csv=robustness if robustness.is_file() else None,
+        analysis=record.get("analysis") or None,
+        seeds=_recorded_seeds(record.get("seeds"), root / SWEEP_FILE),
     )
+
+
+def _recorded_seeds(value: Any, path: Path) -> tuple[int, ...]:
+    """The seeds a ``sweep.yml`` records (none: empty)."""
+    if value is None:
+        return ()
+    if not isinstance(value, list) or any(isinstance(seed, bool) or not isinstance(seed, int) for seed in value):
+        raise ConfigError(f"{str(path)!r}: seeds: expected a list of ints, got {value!r}")
+    return tuple(value)
 
 
 def read_robustness_csv(path: str | Path) -> dict[str, list[tuple[float, float, float, float]]]:

@@ -126,10 +126,18 @@ def sigkill_when(argv: list[str], log_path: Path, ready: Any, timeout: float = 6
                 proc.kill()
 
 
-def fake_sweep(root: Path, arms: dict[str, list[list[float]]], paper: Any = None, learning_starts: Any = None) -> None:
+def fake_sweep(
+    root: Path,
+    arms: dict[str, list[list[float]]],
+    paper: Any = None,
+    learning_starts: Any = None,
+    analysis: Any = None,
+    seeds: Any = None,
+) -> None:
     """A sweep folder with hand-written score curves: ``arms`` maps arm -> list of per-run mean curves;
     ``paper`` maps arm -> the paper's numbers recorded for it; ``learning_starts``: steps before learning
-    starts, recorded in each run's ``config.yml`` (epochs of 10 steps; none: no ``config.yml``)."""
+    starts, recorded in each run's ``config.yml`` (epochs of 10 steps; none: no ``config.yml``);
+    ``analysis`` and ``seeds``: a pre-registered analysis and the seeds, recorded in ``sweep.yml``."""
     root.mkdir()
     record = {
         "experiment": "fake",
@@ -137,6 +145,8 @@ def fake_sweep(root: Path, arms: dict[str, list[list[float]]], paper: Any = None
         "reference": "reference",
         "epoch_steps": 10,
         "arms": {a: {"label": a, **({"paper": paper[a]} if paper and a in paper else {})} for a in arms},
+        **({"analysis": analysis} if analysis is not None else {}),
+        **({"seeds": seeds} if seeds is not None else {}),
     }
     (root / "sweep.yml").write_text(yaml.safe_dump(record))
     for arm, runs in arms.items():

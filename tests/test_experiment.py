@@ -143,7 +143,7 @@ def test_preregistered_analysis_is_validated_and_recorded(tmp_path):
 
     prior = write_pendulum_prior(tmp_path)
     experiment = load_experiment(write_tiny_experiment(tmp_path, prior, analysis=ANALYSIS))
-    assert experiment.analysis == {**ANALYSIS, "test": "permutation+welch", "alpha": 0.05}
+    assert experiment.analysis == {**ANALYSIS, "test": "permutation+welch", "alpha": 0.05, "order": "fixed"}
     root = tmp_path / "sweep"
     write_sweep_files(experiment, "cpu", root, plan_sweep(experiment, "cpu", root))
     assert yaml.safe_load((root / "sweep.yml").read_text())["analysis"]["primary"] == "mean_score"
@@ -153,6 +153,8 @@ def test_preregistered_analysis_is_validated_and_recorded(tmp_path):
         "stages": ([20, 10], "expected increasing runs per arm"),
         "registered": ("yesterday", "expected a date YYYY-MM-DD"),
         "alpha": (0.9, "expected a number in (0, 0.5]"),
+        "order": ("adaptive", "order: expected one of ['fixed'], got 'adaptive'"),
+        "secondary": ("asymptotic", "secondary: expected a list of metrics in testing order"),
     }
     for key, (value, message) in bad.items():
         path = write_tiny_experiment(tmp_path, prior, analysis={**ANALYSIS, key: value})

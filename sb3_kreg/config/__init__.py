@@ -28,6 +28,7 @@ from pathlib import Path
 from sb3_kreg.config.experiment import (
     ANALYSIS_KEYS,
     ANALYSIS_METRICS,
+    ANALYSIS_ORDERS,
     ANALYSIS_TESTS,
     ARM_RESERVED_KEYS,
     EXPERIMENT_KEYS,
@@ -82,6 +83,7 @@ __all__ = [
     "ALLOWED_CLASSES",
     "ANALYSIS_KEYS",
     "ANALYSIS_METRICS",
+    "ANALYSIS_ORDERS",
     "ANALYSIS_TESTS",
     "ARM_RESERVED_KEYS",
     "CALLBACK_KEYS",

@@ -31,9 +31,11 @@ from sb3_kreg.config.values import (
 __all__ = [
     "ANALYSIS_KEYS",
     "ANALYSIS_METRICS",
+    "ANALYSIS_ORDERS",
     "EXPERIMENTS_DIR",
     "Experiment",
     "Preset",
+    "check_analysis",
     "load_experiment",
     "resolve_experiment_path",
 ]
@@ -83,6 +85,8 @@ ANALYSIS_METRICS = ("mean_score", "asymptotic", "min_asymptotic", "initial", "ti
 #: Keys of an experiment's ``analysis`` section.
 ANALYSIS_KEYS = ("registered", "primary", "secondary", "comparisons", "test", "order", "alpha", "stages", "notes")
 ANALYSIS_TESTS = ("permutation", "permutation+welch")
+#: How an analysis orders its endpoints: ``fixed``, each endpoint tested only when the ones before it hold.
+ANALYSIS_ORDERS = ("fixed",)
 PRESET_KEYS = ("description", "seeds", "hyperparams", "arms", "robustness")
 ARM_RESERVED_KEYS = ("algo", "env", "label", "paper")
 PAPER_KEYS = (
@@ -392,12 +396,20 @@ def load_experiment(name: str | os.PathLike) -> Experiment:
         presets=presets,
         arms=arms,
         robustness=robustness,
-        analysis=_check_analysis(data.get("analysis"), f"{where}: analysis", list(arms), reference),
+        analysis=check_analysis(data.get("analysis"), f"{where}: analysis", list(arms), reference),
     )
 
 
-def _check_analysis(section: Any, where: str, arms: Sequence[str], reference: str | None) -> dict[str, Any] | None:
-    """Validate a pre-registered analysis (see :class:`Experiment`)."""
+def check_analysis(section: Any, where: str, arms: Sequence[str], reference: str | None) -> dict[str, Any] | None:
+    """Validate a pre-registered analysis (see :class:`Experiment`; :mod:`sb3_kreg.analysis` carries it out).
+
+    :param section: the ``analysis`` mapping (``None``: none).
+    :param where: what to name in an error (the file and section).
+    :param arms: the experiment's arms.
+    :param reference: its reference arm.
+    :return: the analysis with its defaults filled in, or ``None``.
+    :raises ConfigError: on a missing key, an unknown metric, arm, test or order, or a bad level or stage.
+    """
     if section is None:
         return None
     data = as_mapping(section, where)
@@ -410,12 +422,22 @@ def _check_analysis(section: Any, where: str, arms: Sequence[str], reference: st
     if not re.fullmatch(r"\d{4}-\d{2}-\d{2}", str(data["registered"])):
         raise ConfigError(f"{where}: registered: expected a date YYYY-MM-DD, got {data['registered']!r}")
     data["registered"] = str(data["registered"])
-    metrics = [data["primary"], *(data.get("secondary") or [])]
+    secondary = data.get("secondary") or []
+    if not isinstance(secondary, list):
+        raise ConfigError(f"{where}: secondary: expected a list of metrics in testing order, got {secondary!r}")
+    metrics = [data["primary"], *secondary]
     for metric in metrics:
-        if metric not in ANALYSIS_METRICS:
+        if not isinstance(metric, str) or metric not in ANALYSIS_METRICS:
             raise ConfigError(f"{where}: unknown metric {metric!r}{suggest(str(metric), ANALYSIS_METRICS)}")
+    if len(set(metrics)) < len(metrics):
+        raise ConfigError(f"{where}: a metric is tested twice in primary + secondary {metrics!r}")
+    data["secondary"] = secondary
+    order = data.get("order", "fixed")
+    if order not in ANALYSIS_ORDERS:
+        raise ConfigError(f"{where}: order: expected one of {list(ANALYSIS_ORDERS)}, got {order!r}")
+    data["order"] = order
     comparisons = data["comparisons"]
-    if not isinstance(comparisons, list) or not comparisons:
+    if not isinstance(comparisons, list) or not comparisons or len(set(map(str, comparisons))) < len(comparisons):
         raise ConfigError(f"{where}: comparisons: expected a list of arms, got {comparisons!r}")
     for arm in comparisons:
         if arm not in arms or arm == reference:

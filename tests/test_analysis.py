@@ -1,0 +1,160 @@
+"""The pre-registered analysis: Holm across comparisons with a fixed sequence of endpoints within each, the
+registered looks, and its section of ``sb3-kreg report``."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+from _tiny import fake_sweep
+
+from sb3_kreg.analysis import registered_analysis
+from sb3_kreg.cli import main
+from sb3_kreg.metrics import holm, holm_fixed_sequence
+from sb3_kreg.results import load_results
+
+ALL_ABOVE = 2 / 252  # 5 runs against 5, every run of one arm above every run of the other
+
+
+def test_holm_fixed_sequence_is_holm_with_one_endpoint_and_a_fixed_sequence_with_one_comparison():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        p = rng.random(int(rng.integers(1, 6))) ** 3
+        np.testing.assert_allclose(holm_fixed_sequence(p[:, None]).ravel(), holm(p))
+        np.testing.assert_allclose(holm_fixed_sequence(p[None, :]).ravel(), np.maximum.accumulate(p))
+    # The first comparison's level goes to its own second endpoint before the other comparison gets it.
+    np.testing.assert_allclose(holm_fixed_sequence([[0.01, 0.03], [0.02, 0.5]]), [[0.02, 0.06], [0.04, 0.5]])
+    adjusted = holm_fixed_sequence(rng.random((3, 4)))
+    assert np.all(np.diff(adjusted, axis=1) >= 0)  # never below an endpoint before it
+    with pytest.raises(ValueError, match="m × r array"):
+        holm_fixed_sequence([0.1, 0.2])
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        holm_fixed_sequence([[0.1, 1.5]])
+
+
+def test_holm_fixed_sequence_keeps_the_family_wise_error_rate():
+    """Simulated p-values: at α = 0.05 no more false rejections than α allows, also where one comparison's
+    primary is a true effect and its secondary is not (where Holm on the primaries with each secondary then
+    tested at α would reject a true null about twice as often: 1 − 0.95² ≈ 0.098)."""
+    rng = np.random.default_rng(1)
+    n, alpha = 4000, 0.05
+    tolerance = 3 * np.sqrt(alpha * (1 - alpha) / n)
+    global_null = sum(bool((holm_fixed_sequence(rng.random((3, 2))) <= alpha).any()) for _ in range(n)) / n
+    assert global_null <= alpha + tolerance
+    errors = 0
+    for _ in range(n):
+        p = rng.random((2, 2))
+        p[0, 0] = 1e-6  # comparison 0's primary: a real difference; everything else: none
+        rejected = holm_fixed_sequence(p) <= alpha
+        errors += bool(rejected[0, 1] or rejected[1].any())
+    assert errors / n <= alpha + tolerance
+
+
+def _analysis(**overrides):
+    return {
+        "registered": "2026-12-16",
+        "primary": "mean_score",
+        "secondary": ["asymptotic"],
+        "comparisons": ["good", "same"],
+        **overrides,
+    }
+
+
+def _runs(level, n=5, epochs=8):
+    return [[level + 0.01 * i] * epochs for i in range(n)]
+
+
+def test_registered_analysis_at_its_look(tmp_path, capsys):
+    root = tmp_path / "sweep"
+    fake_sweep(
+        root,
+        {"reference": _runs(0.1), "good": _runs(0.5), "same": _runs(0.1)},
+        analysis=_analysis(stages=[5, 10]),
+    )
+    analysis = registered_analysis(load_results(root))
+    assert analysis is not None and analysis.stage == 5 and analysis.next_stage == 10 and analysis.n_epochs == 8
+    tests = {(t.arm, t.metric): t for t in analysis.tests}
+    good = tests["good", "mean_score"]
+    assert good.diff == pytest.approx(0.4) and good.p_value == pytest.approx(ALL_ABOVE)
+    # 2 comparisons: the primary at α/2; once it holds, its level passes to the asymptotic endpoint.
+    assert good.adjusted == pytest.approx(2 * ALL_ABOVE) and good.holds
+    assert tests["good", "asymptotic"].adjusted == pytest.approx(2 * ALL_ABOVE) and tests["good", "asymptotic"].holds
+    same = tests["same", "mean_score"]
+    assert same.p_value == 1.0 and not same.holds and not tests["same", "asymptotic"].tested
+    assert analysis.needed["good"] == 2 and analysis.needed["same"] is None  # no difference: nothing to need
+    assert main(["report", str(root)]) == 0
+    text = (root / "report.md").read_text()
+    assert "## Pre-registered analysis" in text and "## Primary endpoint: asymptotic performance" not in text
+    assert "Look at **5 runs per arm**" in text and "the next registered look is at 10" in text
+    rows = [line for line in text.split("## Pre-registered analysis")[1].splitlines() if line.startswith("| good |")]
+    assert rows[0].startswith("| good | mean score | 5 / 5 | 0.520 [") and rows[0].endswith(
+        "| 0.008 | 0.02 | higher than the reference |"
+    )
+    section = text.split("## Pre-registered analysis")[1]
+    same_rows = [line for line in section.splitlines() if line.startswith("| same | ")]
+    assert "| 1.00 | 1.00 | not shown |" in same_rows[0]
+    assert same_rows[1].endswith("| not tested (mean score not shown) |")
+
+
+def test_no_test_before_the_first_look_and_the_runs_a_look_uses(tmp_path):
+    early = tmp_path / "early"
+    fake_sweep(early, {"reference": _runs(0.1, 4), "good": _runs(0.5, 4), "same": _runs(0.1, 4)}, analysis=_analysis())
+    (early / "good" / "seed-3" / "done").unlink()
+    records = yaml.safe_load((early / "sweep.yml").read_text())
+    (early / "sweep.yml").write_text(yaml.safe_dump({**records, "seeds": [0, 1, 2, 3, 4]}))
+    analysis = registered_analysis(load_results(early))
+    assert analysis is not None and analysis.stage is None and analysis.tests == () and analysis.next_stage == 5
+    assert analysis.finished == {"reference": 4, "good": 3, "same": 4}
+    assert main(["report", str(early)]) == 0
+    assert "No registered look yet: the first is at 5 finished runs per arm" in (early / "report.md").read_text()
+    # A look at 5 uses each arm's first 5 finished runs by seed: an unfinished seed is skipped, a sixth left out.
+    root = tmp_path / "sweep"
+    reference = [*_runs(0.1, 5), [0.9] * 8]
+    fake_sweep(root, {"reference": reference, "good": _runs(0.5, 6), "same": _runs(0.1, 6)}, analysis=_analysis())
+    (root / "reference" / "seed-1" / "done").unlink()
+    analysis = registered_analysis(load_results(root))  # no stages, no recorded seeds: at the finished runs
+    assert analysis is not None and analysis.stage == 5
+    test = next(t for t in analysis.tests if t.arm == "good" and t.metric == "mean_score")
+    assert test.reference_mean == pytest.approx(np.mean([0.10, 0.12, 0.13, 0.14, 0.9]))
+
+
+def test_registered_endpoints_time_to_threshold_and_initial(tmp_path):
+    root = tmp_path / "sweep"
+    # 2 epochs before learning starts score the untrained policy, 0 in every arm; then a constant per run.
+    fast = [[0.0, 0.0] + [0.91 + 0.01 * i] * 6 for i in range(5)]
+    slow = [[0.0, 0.0] + [0.1 + 0.01 * i] * 6 for i in range(5)]
+    analysis = {"registered": "2026-12-16", "primary": "time_to_threshold", "secondary": ["initial"]}
+    fake_sweep(
+        root, {"reference": slow, "fast": fast}, learning_starts=20, analysis={**analysis, "comparisons": ["fast"]}
+    )
+    result = registered_analysis(load_results(root))
+    assert result is not None
+    ttt, initial = result.tests
+    # Every fast run reaches 0.9 at epoch 3, no reference run within 8 epochs (counted as 9): 3 − 9.
+    assert ttt.diff == pytest.approx(-6) and ttt.holds
+    assert initial.diff == pytest.approx(0.81) and initial.holds  # the untrained epochs left out
+    assert main(["report", str(root)]) == 0
+    assert "| time to threshold | 5 / 5 | 3.000 [" in (root / "report.md").read_text()
+    assert "earlier than the reference" in (root / "report.md").read_text()
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        ({"analysis": _analysis(primary="area")}, "analysis: unknown metric 'area'"),
+        ({"analysis": "primary: mean_score"}, "analysis"),
+        ({"analysis": _analysis(comparisons=["good", "good"])}, "comparisons"),
+        ({"analysis": _analysis(secondary=["mean_score"])}, "tested twice"),
+        ({"analysis": _analysis(order="adaptive")}, "order: expected one of ['fixed'], got 'adaptive'"),
+        ({"seeds": "0-4"}, "seeds: expected a list of ints, got '0-4'"),
+    ],
+)
+def test_a_damaged_recorded_analysis_is_one_clear_error(tmp_path, capsys, edit, message):
+    root = tmp_path / "sweep"
+    fake_sweep(root, {"reference": _runs(0.1), "good": _runs(0.5), "same": _runs(0.1)}, analysis=_analysis())
+    record = yaml.safe_load((root / "sweep.yml").read_text())
+    (root / "sweep.yml").write_text(yaml.safe_dump({**record, **edit}))
+    assert main(["report", str(root)]) == 2
+    error = capsys.readouterr().err
+    assert message in error and "sweep.yml" in error and "Traceback" not in error
+    assert not (root / "report.md").exists()
