@@ -6,13 +6,20 @@ before the first run, carried out on the sweep's finished runs at a registered l
   stands before its first look (no test then: the design fixes when to look).
 - :func:`registered_markdown`: the same as a section of ``sb3-kreg report``.
 
-The procedure: each comparison (an arm against the reference) tests its endpoints in the registered order,
-primary first, each only when the ones before it hold; the two-sided permutation test of the difference of
-the arm means decides (exact over every split of the runs up to :data:`REGISTERED_SPLITS` splits, else that
-many random ones), Welch's 95 % t interval stands beside it; the p-values are adjusted by Holm's procedure
-across the comparisons with a fixed sequence within each (:func:`~sb3_kreg.metrics.holm_fixed_sequence`),
-which keeps the family-wise error rate at ``alpha`` over all the tests. A look at ``n`` runs per arm uses
-each arm's first ``n`` finished runs by seed.
+The procedure:
+
+- **Looks.** The analysis's ``stages`` (runs per arm), else one look at the preset's number of seeds (read
+  from the sweep's copy of the experiment file). A look at ``n`` uses the sweep's ``n`` smallest seeds, and
+  waits until every arm of the family has finished each of them (a later seed never stands in for an
+  unfinished one: how fast a run finishes can depend on how it learns). Its runs must have the same epochs.
+- **Level.** Each of the ``L`` registered looks is tested at ``alpha / L`` (Bonferroni over the looks), so
+  the family-wise error rate stays at ``alpha`` over every look and test, whichever look the study stops at.
+- **Tests.** Each comparison (an arm against the reference) tests its endpoints in the registered order,
+  primary first, each only when the ones before it hold; the two-sided permutation test of the difference
+  of the arm means decides (exact over every split of the runs up to :data:`REGISTERED_SPLITS` splits, else
+  that many random ones), Welch's 95 % t interval stands beside it; the p-values are adjusted by Holm's
+  procedure across the comparisons with a fixed sequence within each
+  (:func:`~sb3_kreg.metrics.holm_fixed_sequence`).
 """
 
 from __future__ import annotations
@@ -21,10 +28,10 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+import yaml
 
 from sb3_kreg.config.experiment import check_analysis
 from sb3_kreg.metrics import (
-    ScoreCurves,
     TransferMetrics,
     WelchResult,
     holm_fixed_sequence,
@@ -35,6 +42,7 @@ from sb3_kreg.metrics import (
     welch_test,
 )
 from sb3_kreg.results import ArmResults, SweepResults
+from sb3_kreg.run_folder import EXPERIMENT_COPY, SWEEP_FILE
 
 __all__ = [
     "METRIC_LABELS",
@@ -72,7 +80,7 @@ class EndpointTest:
     :param p_value: the two-sided permutation p-value.
     :param adjusted: the p-value adjusted over the whole family (:func:`~sb3_kreg.metrics.holm_fixed_sequence`).
     :param tested: whether every endpoint before it in its comparison holds (else it is not tested).
-    :param holds: whether it is tested and its adjusted p-value is at most the analysis's ``alpha``.
+    :param holds: whether it is tested and its adjusted p-value is at most the look's level.
     """
 
     arm: str
@@ -104,16 +112,19 @@ class RegisteredAnalysis:
     :param primary: the primary endpoint; ``secondary``: the others, in testing order.
     :param comparisons: the compared arms, each against ``reference``.
     :param reference: the reference arm.
-    :param alpha: the family-wise level.
-    :param stages: the registered looks, in runs per arm (empty: none registered).
-    :param looks: the looks in effect: ``stages``, else one at the sweep's number of seeds (empty: the sweep
-        records no seeds, and the one look is at the finished runs every arm of the family has).
+    :param alpha: the family-wise level over all looks and tests.
+    :param stages: the registered stages, in runs per arm (empty: none registered).
+    :param looks: the looks in effect, in runs per arm: ``stages``, else one at the preset's number of seeds
+        (empty: neither is known, and nothing is ever tested).
     :param finished: finished runs per arm of the family (the reference included).
     :param stage: the runs per arm of the look carried out (``None``: before the first look, nothing tested).
+    :param seeds: the seeds of the look carried out.
     :param n_epochs: the epochs of the runs in the look.
-    :param tests: the tests, comparison by comparison, each in testing order (empty before the first look).
+    :param tests: the tests, comparison by comparison, each in testing order (empty: nothing tested).
     :param needed: per comparison, the runs per arm its observed primary Δ would need at the spread of the
-        look's runs (two-sided 5 %, 80 % power; ``None``: no difference or no spread).
+        look's runs (two-sided at the primary's first level, ``level / len(comparisons)``, 80 % power;
+        ``None``: no difference or no spread).
+    :param problem: why a reached look is not tested (its runs' epochs differ), ``None`` otherwise.
     :param notes: the analysis's registered notes.
     """
 
@@ -127,10 +138,17 @@ class RegisteredAnalysis:
     looks: tuple[int, ...]
     finished: dict[str, int]
     stage: int | None
+    seeds: tuple[int, ...]
     n_epochs: int
     tests: tuple[EndpointTest, ...]
     needed: dict[str, int | None]
+    problem: str | None
     notes: str
+
+    @property
+    def level(self) -> float:
+        """The family-wise level of each look, ``alpha / len(looks)`` (Bonferroni over the looks)."""
+        return self.alpha / max(1, len(self.looks))
 
     @property
     def endpoints(self) -> tuple[str, ...]:
@@ -149,11 +167,26 @@ def _seed(run: str) -> int:
     return int(run.rsplit("-", 1)[-1])
 
 
-def _look_runs(arm: ArmResults | None, n: int | None = None) -> list[str]:
-    """An arm's first ``n`` finished runs with scores, by seed (default: all of them)."""
-    if arm is None:
-        return []
-    return sorted((run for run in arm.finished if run in arm.runs), key=_seed)[:n]
+def _finished_seeds(arm: ArmResults | None) -> set[int]:
+    """The seeds of an arm's finished runs that have scores."""
+    return set() if arm is None else {_seed(run) for run in arm.finished if run in arm.runs}
+
+
+def _preset_seeds(results: SweepResults) -> int | None:
+    """The number of seeds of the sweep's preset, from its copy of the experiment file (``None``: unknown)."""
+    path = results.root / EXPERIMENT_COPY
+    if results.preset is None or not path.is_file():
+        return None
+    try:
+        presets = (yaml.safe_load(path.read_text()) or {}).get("presets") or {}
+        seeds = (presets.get(results.preset) or {}).get("seeds")
+    except (yaml.YAMLError, AttributeError):
+        return None
+    if isinstance(seeds, bool):
+        return None
+    if isinstance(seeds, int):
+        return seeds
+    return len(seeds) if isinstance(seeds, list) and seeds else None
 
 
 def _per_run(metrics: TransferMetrics, metric: str, n_epochs: int) -> np.ndarray:
@@ -164,69 +197,67 @@ def _per_run(metrics: TransferMetrics, metric: str, n_epochs: int) -> np.ndarray
 
 
 def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
-    """Carry out a sweep's pre-registered analysis at the latest registered look its finished runs allow.
-
-    The looks are the analysis's ``stages`` (runs per arm); without stages, the one look is at the sweep's
-    number of seeds (or, when ``sweep.yml`` records none, at the finished runs every arm of the family has).
-    A look at ``n`` needs ``n`` finished runs in every arm of the family and uses each arm's first ``n`` by
-    seed, all cut to the epochs they have in common.
+    """Carry out a sweep's pre-registered analysis at the latest registered look its finished runs allow
+    (the procedure: this module's docstring).
 
     :param results: from :func:`~sb3_kreg.results.load_results`.
     :return: the analysis, ``None`` when the sweep has no registered analysis.
-    :raises ~sb3_kreg.config.ConfigError: when the recorded analysis is not a valid one for this sweep.
+    :raises ~sb3_kreg.config.ConfigError: when the recorded analysis is not a valid one.
     """
     if results.analysis is None:
         return None
-    where = f"{results.root / 'sweep.yml'}: analysis"
+    raw = dict(results.analysis) if isinstance(results.analysis, dict) else results.analysis
+    names = [arm.name for arm in results.arms]
+    if isinstance(raw, dict) and isinstance(raw.get("comparisons"), list):
+        # an arm the sweep did not run (``--arms``) is a comparison with no runs yet, not a bad analysis
+        names += [str(arm) for arm in raw["comparisons"] if arm not in names]
     analysis: dict[str, Any] = (
-        check_analysis(
-            dict(results.analysis) if isinstance(results.analysis, dict) else results.analysis,
-            where,
-            [arm.name for arm in results.arms],
-            results.reference,
-        )
-        or {}
+        check_analysis(raw, f"{results.root / SWEEP_FILE}: analysis", names, results.reference) or {}
     )
     reference = str(results.reference)
     comparisons = tuple(str(arm) for arm in analysis["comparisons"])
     endpoints = (str(analysis["primary"]), *(str(m) for m in analysis["secondary"]))
-    alpha = float(analysis["alpha"])
     by_name = {arm.name: arm for arm in results.arms}
     family = (reference, *comparisons)
-    finished = {name: len(_look_runs(by_name.get(name))) for name in family}
+    done = {name: _finished_seeds(by_name.get(name)) for name in family}
     stages = tuple(int(n) for n in analysis.get("stages") or ())
-    looks = stages or ((len(results.seeds),) if results.seeds else ())
-    reached = [n for n in looks or (min(finished.values()),) if 2 <= n <= min(finished.values())]
+    preset_seeds = _preset_seeds(results)
+    looks = stages or ((preset_seeds,) if preset_seeds else ())
+    known = sorted(set(results.seeds) or {seed for seeds in done.values() for seed in seeds})
+    reached = [n for n in looks if n <= len(known) and all(set(known[:n]) <= seeds for seeds in done.values())]
     before_look = RegisteredAnalysis(
         registered=str(analysis["registered"]),
         primary=endpoints[0],
         secondary=endpoints[1:],
         comparisons=comparisons,
         reference=reference,
-        alpha=alpha,
+        alpha=float(analysis["alpha"]),
         stages=stages,
         looks=looks,
-        finished=finished,
+        finished={name: len(seeds) for name, seeds in done.items()},
         stage=None,
+        seeds=(),
         n_epochs=0,
         tests=(),
         needed={},
+        problem=None,
         notes=str(analysis.get("notes") or "").strip(),
     )
     if not reached:
         return before_look
     stage = max(reached)
-    curves = {name: [by_name[name].runs[run] for run in _look_runs(by_name[name], stage)] for name in family}
-    n_epochs = min(c.n_epochs for runs in curves.values() for c in runs)
-    skip = min(results.initial_skip, n_epochs - 1)
-    metrics = {
-        name: transfer_metrics(
-            [ScoreCurves(c.mean[:n_epochs], c.min[:n_epochs], c.max[:n_epochs]) for c in runs],
-            results.threshold,
-            initial_skip=skip,
+    seeds = tuple(known[:stage])
+    curves = {name: [by_name[name].runs[f"seed-{seed}"] for seed in seeds] for name in family}
+    epochs = sorted({c.n_epochs for runs in curves.values() for c in runs})
+    if len(epochs) > 1:
+        problem = (
+            f"the look's runs have {epochs[0]} to {epochs[-1]} epochs (finished runs of different budgets): "
+            "nothing is tested until they are rerun or left out"
         )
-        for name, runs in curves.items()
-    }
+        return replace(before_look, stage=stage, seeds=seeds, n_epochs=epochs[0], problem=problem)
+    n_epochs = epochs[0]
+    skip = min(results.initial_skip, n_epochs - 1)
+    metrics = {name: transfer_metrics(runs, results.threshold, initial_skip=skip) for name, runs in curves.items()}
     values = {(name, metric): _per_run(metrics[name], metric, n_epochs) for name in family for metric in endpoints}
     p_values = np.array(
         [
@@ -238,12 +269,13 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
         ]
     )
     adjusted = holm_fixed_sequence(p_values)
+    level = before_look.level
     tests = []
     for i, arm in enumerate(comparisons):
         held = True
         for k, metric in enumerate(endpoints):
             ours, theirs = values[arm, metric], values[reference, metric]
-            holds = held and adjusted[i, k] <= alpha
+            holds = held and adjusted[i, k] <= level
             tests.append(
                 EndpointTest(
                     arm=arm,
@@ -268,24 +300,28 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
         ours, theirs = values[arm, endpoints[0]], values[reference, endpoints[0]]
         effect = float(ours.mean() - theirs.mean())
         spread = float(np.var(ours, ddof=1) + np.var(theirs, ddof=1))
-        needed[arm] = runs_needed(ours, theirs, effect) if effect and spread else None
-    return replace(before_look, stage=stage, n_epochs=n_epochs, tests=tuple(tests), needed=needed)
+        confidence = 1.0 - level / len(comparisons)
+        needed[arm] = runs_needed(ours, theirs, effect, confidence) if effect and spread else None
+    return replace(before_look, stage=stage, seeds=seeds, n_epochs=n_epochs, tests=tuple(tests), needed=needed)
 
 
 def _p(value: float) -> str:
-    """A p-value as a cell: two decimals, one significant digit below 0.01."""
-    return f"{value:.2f}" if value >= 0.01 else f"{value:.1g}"
+    """A p-value as a cell: three decimals (a level such as 0.0167 is near), one significant digit below 0.001."""
+    return f"{value:.3f}" if value >= 0.001 else f"{value:.1g}"
 
 
 def _verdict(test: EndpointTest, before: str) -> str:
-    """A test's verdict, worded no stronger than its adjusted p-value."""
+    """A test's verdict, worded no stronger than its adjusted p-value and its Welch interval."""
     if not test.tested:
         return f"not tested ({before} not shown)"
     if not test.holds:
         return "not shown"
     if test.metric == "time_to_threshold":
-        return "earlier than the reference" if test.diff < 0 else "later than the reference"
-    return "higher than the reference" if test.diff > 0 else "lower than the reference"
+        text = "earlier than the reference" if test.diff < 0 else "later than the reference"
+    else:
+        text = "higher than the reference" if test.diff > 0 else "lower than the reference"
+    low, high = test.welch.ci
+    return text if low > 0 or high < 0 else f"{text} (permutation test; the Welch interval includes 0)"
 
 
 def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | None = None) -> list[str]:
@@ -306,11 +342,13 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
     )
     n_tests = len(analysis.comparisons) * len(endpoints)
     if analysis.stages:
-        looks = ", ".join(map(str, analysis.stages))
+        looks = f"at {', '.join(map(str, analysis.stages))} runs per arm"
     elif analysis.looks:
-        looks = f"one, at the sweep's {analysis.looks[0]} seeds"
+        looks = f"one, at the preset's {analysis.looks[0]} seeds"
     else:
-        looks = "none (one look, at the finished runs)"
+        looks = "none known (no stages, and no preset's seeds in the sweep's experiment copy): nothing is tested"
+    n_looks = max(1, len(analysis.looks))
+    level = f"{analysis.level:.4g}" + (f" (α = {analysis.alpha:g} / {n_looks} looks)" if n_looks > 1 else "")
     lines = [
         "",
         "## Pre-registered analysis",
@@ -318,13 +356,15 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
         f"Fixed on {analysis.registered}, before the first run (the experiment file's `analysis`, recorded in "
         f"`sweep.yml`). Primary endpoint: {order}. Comparisons: "
         + ", ".join(name(arm) for arm in analysis.comparisons)
-        + f", each against {name(analysis.reference)}. Test: the two-sided permutation test of the difference "
-        f"of the arm means (exact over every split of the runs up to {REGISTERED_SPLITS:,} splits, else "
-        f"{REGISTERED_SPLITS:,} random ones) decides; Welch's 95 % t interval and p stand beside it. Adjusted p: "
-        f"Holm across the {len(analysis.comparisons)} comparisons with each comparison's endpoints in this fixed "
-        "order (Bretz et al.'s graphical procedure: an endpoint that holds passes its level to the next one, the "
-        f"last to the other comparisons), which keeps the family-wise error rate at {analysis.alpha:g} over all "
-        f"{n_tests} tests. Registered looks (runs per arm): {looks}.",
+        + f", each against {name(analysis.reference)}. Registered looks: {looks}; a look at n uses the sweep's "
+        "n smallest seeds once every arm has finished them. Test: the two-sided permutation test of the "
+        f"difference of the arm means (exact over every split of the runs up to {REGISTERED_SPLITS:,} splits, "
+        f"else {REGISTERED_SPLITS:,} random ones) decides; Welch's 95 % t interval and p stand beside it. "
+        f"Adjusted p: Holm across the {len(analysis.comparisons)} comparisons with each comparison's endpoints in "
+        "this fixed order (Bretz et al.'s graphical procedure: an endpoint that holds passes its level to the "
+        f"next one, the last to the other comparisons); a test holds when its adjusted p is at most {level}, "
+        f"which keeps the family-wise error rate at {analysis.alpha:g} over all {n_tests} tests"
+        + (" and every look." if n_looks > 1 else "."),
         "",
     ]
     finished = ", ".join(f"{name(arm)} {n}" for arm, n in analysis.finished.items())
@@ -334,17 +374,21 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
             f"No registered look yet{f': the first is at {first} finished runs per arm' if first else ''}. "
             f"Finished so far: {finished}. Nothing is tested before it: the design fixes when to look.",
         ]
+    elif analysis.problem is not None:
+        lines += [f"Look at {analysis.stage} runs per arm (finished: {finished}): {analysis.problem}."]
     else:
         after = analysis.next_stage
+        first_seed, last_seed = analysis.seeds[0], analysis.seeds[-1]
         lines += [
-            f"Look at **{analysis.stage} runs per arm** (finished: {finished}): each arm's first "
-            f"{analysis.stage} finished runs by seed, {analysis.n_epochs} epochs"
+            f"Look at **{analysis.stage} runs per arm** (seeds {first_seed}–{last_seed}; finished: {finished}), "
+            f"{analysis.n_epochs} epochs"
             + (f"; the next registered look is at {after}." if after else "; the last registered look."),
             "",
             "| comparison | endpoint | runs (arm / reference) | arm [95 % t] | reference [95 % t] | "
             "Δ [95 % Welch] | Welch p | permutation p | adjusted p | verdict |",
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
+        primary = {test.arm: test for test in analysis.tests if test.metric == analysis.primary}
         for test in analysis.tests:
             k = analysis.endpoints.index(test.metric)
             before = endpoints[k - 1] if k else ""
@@ -356,11 +400,20 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
                 f"{test.diff:+.3f} [{low:+.3f}, {high:+.3f}] | {_p(test.welch.p_value)} | {_p(test.p_value)} | "
                 f"{_p(test.adjusted)} | {_verdict(test, before)} |"
             )
-        needed = ", ".join(f"{name(arm)} {'—' if n is None else n}" for arm, n in analysis.needed.items())
+
+        def needed(arm: str) -> str:
+            n = analysis.needed.get(arm)
+            if n is not None:
+                return str(n)
+            return "— (no difference)" if primary[arm].diff == 0 else "— (no spread)"
+
+        first_level = analysis.level / len(analysis.comparisons)
         lines += [
             "",
-            f"Runs per arm the observed {endpoints[0]} Δ would need (two-sided 5 %, 80 % power, at the spread of "
-            f'these runs; an order of magnitude): {needed}. "Not shown" is no evidence of no difference.',
+            f"Runs per arm the observed {endpoints[0]} Δ would need (two-sided at {first_level:.4g}, the primary's "
+            "first level, 80 % power, at the spread of these runs; an order of magnitude): "
+            + ", ".join(f"{name(arm)} {needed(arm)}" for arm in analysis.comparisons)
+            + '. "Not shown" is no evidence of no difference.',
         ]
     if analysis.notes:
         lines += ["", f"Registered notes: {analysis.notes}"]

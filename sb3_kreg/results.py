@@ -96,6 +96,7 @@ class SweepResults:
     :param analysis: the experiment's pre-registered analysis, as ``sweep.yml`` records it (``None``: none;
         :mod:`sb3_kreg.analysis` carries it out).
     :param seeds: the sweep's seeds, as ``sweep.yml`` records them (empty: not recorded).
+    :param preset: the experiment's preset the sweep ran (``None``: not recorded).
     """
 
     root: Path
@@ -107,6 +108,7 @@ class SweepResults:
     robustness_csv: Path | None = None
     analysis: dict[str, Any] | None = None
     seeds: tuple[int, ...] = ()
+    preset: str | None = None
 
     @property
     def initial_skip(self) -> int:
@@ -221,6 +223,7 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
         robustness_csv=robustness if robustness.is_file() else None,
         analysis=record.get("analysis") or None,
         seeds=_recorded_seeds(record.get("seeds"), root / SWEEP_FILE),
+        preset=str(record["preset"]) if record.get("preset") else None,
     )
 
 

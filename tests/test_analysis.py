@@ -3,6 +3,8 @@ registered looks, and its section of ``sb3-kreg report``."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import yaml
@@ -50,6 +52,57 @@ def test_holm_fixed_sequence_keeps_the_family_wise_error_rate():
     assert errors / n <= alpha + tolerance
 
 
+def _closed_test(p, alpha):
+    """Brute force: the closed test of Bonferroni-weighted intersections for the same graph (comparisons ×
+    chains), each intersection's weights found by removing the hypotheses outside it one at a time."""
+    m, r = p.shape
+    nodes = [(j, k) for j in range(m) for k in range(r)]
+    rejected = set()
+    for i in nodes:
+        holds = True
+        for size in range(1, len(nodes) + 1):
+            for subset in itertools.combinations(nodes, size):
+                if i not in subset:
+                    continue
+                weight = {n: (1 / m if n[1] == 0 else 0.0) for n in nodes}
+                edge = {}
+                for j, k in nodes:
+                    if k + 1 < r:
+                        edge[(j, k), (j, k + 1)] = 1.0
+                    elif m > 1:
+                        edge.update({((j, k), (o, 0)): 1 / (m - 1) for o in range(m) if o != j})
+                alive = list(nodes)
+                for gone in [n for n in nodes if n not in subset]:
+                    alive.remove(gone)
+                    for n in alive:
+                        weight[n] += weight[gone] * edge.get((gone, n), 0.0)
+                    new = {}
+                    for x in alive:
+                        for y in alive:
+                            if x != y:
+                                loop = edge.get((x, gone), 0) * edge.get((gone, x), 0)
+                                through = edge.get((x, gone), 0) * edge.get((gone, y), 0)
+                                new[x, y] = (edge.get((x, y), 0) + through) / (1 - loop) if loop < 1 else 0.0
+                    edge = new
+                if not any(p[n] <= weight[n] * alpha for n in subset):
+                    holds = False
+                    break
+            if not holds:
+                break
+        if holds:
+            rejected.add(i)
+    return rejected
+
+
+def test_holm_fixed_sequence_agrees_with_the_closed_test():
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        p = rng.random((3, 2)) ** 4
+        adjusted = holm_fixed_sequence(p)
+        for alpha in (0.01, 0.05, 0.2):
+            assert {tuple(int(x) for x in n) for n in np.argwhere(adjusted <= alpha)} == _closed_test(p, alpha)
+
+
 def _analysis(**overrides):
     return {
         "registered": "2026-12-16",
@@ -76,7 +129,8 @@ def test_registered_analysis_at_its_look(tmp_path, capsys):
     tests = {(t.arm, t.metric): t for t in analysis.tests}
     good = tests["good", "mean_score"]
     assert good.diff == pytest.approx(0.4) and good.p_value == pytest.approx(ALL_ABOVE)
-    # 2 comparisons: the primary at α/2; once it holds, its level passes to the asymptotic endpoint.
+    # 2 looks, each at 0.05 / 2; 2 comparisons: the primary at α/2; once it holds, its level passes on.
+    assert analysis.level == pytest.approx(0.025) and analysis.seeds == (0, 1, 2, 3, 4)
     assert good.adjusted == pytest.approx(2 * ALL_ABOVE) and good.holds
     assert tests["good", "asymptotic"].adjusted == pytest.approx(2 * ALL_ABOVE) and tests["good", "asymptotic"].holds
     same = tests["same", "mean_score"]
@@ -85,37 +139,92 @@ def test_registered_analysis_at_its_look(tmp_path, capsys):
     assert main(["report", str(root)]) == 0
     text = (root / "report.md").read_text()
     assert "## Pre-registered analysis" in text and "## Primary endpoint: asymptotic performance" not in text
-    assert "Look at **5 runs per arm**" in text and "the next registered look is at 10" in text
+    assert "Look at **5 runs per arm** (seeds 0–4" in text and "the next registered look is at 10" in text
+    assert "at most 0.025 (α = 0.05 / 2 looks)" in text
     rows = [line for line in text.split("## Pre-registered analysis")[1].splitlines() if line.startswith("| good |")]
     assert rows[0].startswith("| good | mean score | 5 / 5 | 0.520 [") and rows[0].endswith(
-        "| 0.008 | 0.02 | higher than the reference |"
+        "| 0.008 | 0.016 | higher than the reference |"
     )
     section = text.split("## Pre-registered analysis")[1]
     same_rows = [line for line in section.splitlines() if line.startswith("| same | ")]
-    assert "| 1.00 | 1.00 | not shown |" in same_rows[0]
+    assert "| 1.000 | 1.000 | not shown |" in same_rows[0]
+    assert "same — (no difference)" in section
     assert same_rows[1].endswith("| not tested (mean score not shown) |")
 
 
-def test_no_test_before_the_first_look_and_the_runs_a_look_uses(tmp_path):
+def _with_preset(root, seeds):
+    """Record the preset in sweep.yml and its seeds in the sweep's copy of the experiment file."""
+    record = yaml.safe_load((root / "sweep.yml").read_text())
+    (root / "sweep.yml").write_text(yaml.safe_dump({**record, "preset": "cpu"}))
+    (root / "experiment.yml").write_text(yaml.safe_dump({"presets": {"cpu": {"seeds": seeds}}}))
+
+
+def test_no_test_before_the_first_look(tmp_path):
     early = tmp_path / "early"
     fake_sweep(early, {"reference": _runs(0.1, 4), "good": _runs(0.5, 4), "same": _runs(0.1, 4)}, analysis=_analysis())
     (early / "good" / "seed-3" / "done").unlink()
-    records = yaml.safe_load((early / "sweep.yml").read_text())
-    (early / "sweep.yml").write_text(yaml.safe_dump({**records, "seeds": [0, 1, 2, 3, 4]}))
+    analysis = registered_analysis(load_results(early))  # no stages and no preset: no look is known
+    assert analysis is not None and analysis.looks == () and analysis.stage is None and analysis.tests == ()
+    assert main(["report", str(early)]) == 0
+    assert "nothing is tested" in (early / "report.md").read_text()
+    _with_preset(early, 5)  # one look, at the preset's 5 seeds
     analysis = registered_analysis(load_results(early))
-    assert analysis is not None and analysis.stage is None and analysis.tests == () and analysis.next_stage == 5
+    assert analysis is not None and analysis.stage is None and analysis.next_stage == 5 and analysis.level == 0.05
     assert analysis.finished == {"reference": 4, "good": 3, "same": 4}
     assert main(["report", str(early)]) == 0
     assert "No registered look yet: the first is at 5 finished runs per arm" in (early / "report.md").read_text()
-    # A look at 5 uses each arm's first 5 finished runs by seed: an unfinished seed is skipped, a sixth left out.
+
+
+def test_a_look_waits_for_its_seeds_and_uses_no_others(tmp_path):
     root = tmp_path / "sweep"
     reference = [*_runs(0.1, 5), [0.9] * 8]
     fake_sweep(root, {"reference": reference, "good": _runs(0.5, 6), "same": _runs(0.1, 6)}, analysis=_analysis())
-    (root / "reference" / "seed-1" / "done").unlink()
-    analysis = registered_analysis(load_results(root))  # no stages, no recorded seeds: at the finished runs
-    assert analysis is not None and analysis.stage == 5
+    _with_preset(root, 5)
+    (root / "reference" / "seed-1" / "done").unlink()  # seed 1 still training: seed 5 does not stand in
+    analysis = registered_analysis(load_results(root))
+    assert analysis is not None and analysis.stage is None and analysis.finished["reference"] == 5
+    (root / "reference" / "seed-1" / "done").write_text("")
+    analysis = registered_analysis(load_results(root))
+    assert analysis is not None and analysis.stage == 5 and analysis.seeds == (0, 1, 2, 3, 4)
     test = next(t for t in analysis.tests if t.arm == "good" and t.metric == "mean_score")
-    assert test.reference_mean == pytest.approx(np.mean([0.10, 0.12, 0.13, 0.14, 0.9]))
+    assert test.reference_mean == pytest.approx(0.12)  # seeds 0-4: the sixth run (0.9) is left out
+    # Of two reached stages the later one is the look.
+    staged = tmp_path / "staged"
+    arms = {"reference": _runs(0.1, 5), "good": _runs(0.5, 5), "same": _runs(0.1, 5)}
+    fake_sweep(staged, arms, analysis=_analysis(stages=[3, 5, 8]))
+    analysis = registered_analysis(load_results(staged))
+    assert analysis is not None and analysis.stage == 5 and analysis.next_stage == 8
+    assert analysis.level == pytest.approx(0.05 / 3)
+
+
+def test_a_look_with_unequal_epochs_or_a_missing_arm_tests_nothing(tmp_path):
+    root = tmp_path / "sweep"
+    reference = [*_runs(0.1, 4), [0.1, 0.1]]  # a finished run of another budget
+    fake_sweep(root, {"reference": reference, "good": _runs(0.5), "same": _runs(0.1)}, analysis=_analysis(stages=[5]))
+    analysis = registered_analysis(load_results(root))
+    assert analysis is not None and analysis.stage == 5 and analysis.tests == ()
+    assert analysis.problem is not None and "2 to 8 epochs" in analysis.problem
+    assert main(["report", str(root)]) == 0 and "nothing is tested until" in (root / "report.md").read_text()
+    # A comparison the sweep did not run (--arms): no runs yet, not a broken analysis.
+    partial = tmp_path / "partial"
+    fake_sweep(partial, {"reference": _runs(0.1), "good": _runs(0.5)}, analysis=_analysis(stages=[5]))
+    analysis = registered_analysis(load_results(partial))
+    assert analysis is not None and analysis.finished["same"] == 0 and analysis.stage is None
+    assert main(["report", str(partial)]) == 0
+
+
+def test_a_verdict_is_no_stronger_than_its_welch_interval(tmp_path):
+    root = tmp_path / "sweep"
+    skewed = [[0.2] * 8] * 4 + [[0.9] * 8]  # every run above every reference run, one run carries the mean
+    analysis = _analysis(comparisons=["skewed"], secondary=[], stages=[5])
+    fake_sweep(root, {"reference": _runs(0.1), "skewed": skewed}, analysis=analysis)
+    result = registered_analysis(load_results(root))
+    assert result is not None
+    (test,) = result.tests
+    assert test.p_value == pytest.approx(ALL_ABOVE) and test.holds and test.welch.ci[0] < 0
+    assert main(["report", str(root)]) == 0
+    text = (root / "report.md").read_text()
+    assert "higher than the reference (permutation test; the Welch interval includes 0)" in text
 
 
 def test_registered_endpoints_time_to_threshold_and_initial(tmp_path):
@@ -123,26 +232,30 @@ def test_registered_endpoints_time_to_threshold_and_initial(tmp_path):
     # 2 epochs before learning starts score the untrained policy, 0 in every arm; then a constant per run.
     fast = [[0.0, 0.0] + [0.91 + 0.01 * i] * 6 for i in range(5)]
     slow = [[0.0, 0.0] + [0.1 + 0.01 * i] * 6 for i in range(5)]
-    analysis = {"registered": "2026-12-16", "primary": "time_to_threshold", "secondary": ["initial"]}
-    fake_sweep(
-        root, {"reference": slow, "fast": fast}, learning_starts=20, analysis={**analysis, "comparisons": ["fast"]}
-    )
+    analysis = {"registered": "2026-12-16", "primary": "time_to_threshold", "secondary": ["initial"], "stages": [5]}
+    arms = {"reference": slow, "fast": fast, "late": [[0.0, 0.0, 0.1, 0.1, 0.9, 0.9, 0.9, 0.9]] * 5}
+    fake_sweep(root, arms, learning_starts=20, analysis={**analysis, "comparisons": ["fast", "late"]})
     result = registered_analysis(load_results(root))
     assert result is not None
-    ttt, initial = result.tests
+    ttt, initial, late, _ = result.tests
     # Every fast run reaches 0.9 at epoch 3, no reference run within 8 epochs (counted as 9): 3 − 9.
     assert ttt.diff == pytest.approx(-6) and ttt.holds
     assert initial.diff == pytest.approx(0.81) and initial.holds  # the untrained epochs left out
     assert main(["report", str(root)]) == 0
     assert "| time to threshold | 5 / 5 | 3.000 [" in (root / "report.md").read_text()
     assert "earlier than the reference" in (root / "report.md").read_text()
+    # "late" reaches 0.9 at epoch 5, after "fast" (epoch 3): against it, later.
+    slower = tmp_path / "slower"
+    fake_sweep(slower, {"reference": fast, "late": arms["late"]}, analysis={**analysis, "comparisons": ["late"]})
+    assert main(["report", str(slower)]) == 0 and "later than the reference" in (slower / "report.md").read_text()
+    assert late.diff == pytest.approx(5 - 9)
 
 
 @pytest.mark.parametrize(
     ("edit", "message"),
     [
         ({"analysis": _analysis(primary="area")}, "analysis: unknown metric 'area'"),
-        ({"analysis": "primary: mean_score"}, "analysis"),
+        ({"analysis": "primary: mean_score"}, "analysis: expected a mapping of key: value, got str"),
         ({"analysis": _analysis(comparisons=["good", "good"])}, "comparisons"),
         ({"analysis": _analysis(secondary=["mean_score"])}, "tested twice"),
         ({"analysis": _analysis(order="adaptive")}, "order: expected one of ['fixed'], got 'adaptive'"),
