@@ -553,6 +553,16 @@ def welch_test(
     return WelchResult(diff, (diff - half, diff + half), p_value, df)
 
 
+def _p_values(p_values: Any, ndim: int, expected: str) -> np.ndarray:
+    """p-values as a float array of ``ndim`` dimensions, each in [0, 1]."""
+    p = np.asarray(p_values, dtype=np.float64)
+    if p.ndim != ndim:
+        raise ValueError(f"p_values must be {expected}, got shape {p.shape}")
+    if p.size and (not np.all(np.isfinite(p)) or p.min() < 0 or p.max() > 1):
+        raise ValueError(f"p-values must be in [0, 1], got {p!r}")
+    return p
+
+
 def holm(p_values: Sequence[float] | np.ndarray) -> np.ndarray:
     """Holm's step-down adjustment of a family of p-values (it controls the family-wise error rate).
 
@@ -566,11 +576,7 @@ def holm(p_values: Sequence[float] | np.ndarray) -> np.ndarray:
     :param p_values: the family's p-values, in any order.
     :return: the adjusted p-values, in the same order.
     """
-    p = np.asarray(p_values, dtype=np.float64)
-    if p.ndim != 1:
-        raise ValueError(f"p_values must be one-dimensional, got shape {p.shape}")
-    if p.size and (not np.all(np.isfinite(p)) or p.min() < 0 or p.max() > 1):
-        raise ValueError(f"p-values must be in [0, 1], got {p!r}")
+    p = _p_values(p_values, 1, "one-dimensional")
     order = np.argsort(p, kind="stable")
     scaled = np.minimum(1.0, np.maximum.accumulate(p[order] * (p.size - np.arange(p.size))))
     adjusted = np.empty_like(p)
@@ -599,11 +605,7 @@ def holm_fixed_sequence(p_values: Sequence[Sequence[float]] | np.ndarray) -> np.
     :param p_values: an ``m × r`` array: ``m`` comparisons, ``r`` endpoints each in testing order.
     :return: the adjusted p-values, of the same shape.
     """
-    p = np.asarray(p_values, dtype=np.float64)
-    if p.ndim != 2:
-        raise ValueError(f"p_values must be an m × r array (comparisons × endpoints), got shape {p.shape}")
-    if p.size and (not np.all(np.isfinite(p)) or p.min() < 0 or p.max() > 1):
-        raise ValueError(f"p-values must be in [0, 1], got {p!r}")
+    p = _p_values(p_values, 2, "an m × r array (comparisons × endpoints)")
     m, r = p.shape
     nodes = [(j, k) for j in range(m) for k in range(r)]
     weight = {node: (1.0 / m if node[1] == 0 else 0.0) for node in nodes}
