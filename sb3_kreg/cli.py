@@ -167,7 +167,8 @@ def _add_config_args(parser: argparse.ArgumentParser) -> None:
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sb3-kreg",
-        description="Knowledge-regularized DDPG and TD3 (Gottwald et al., 'Learning to Walk with Prior Knowledge').",
+        description="Knowledge-regularized DDPG, TD3 and SAC (Gottwald et al., 'Learning to Walk with Prior "
+        "Knowledge').",
     )
     from sb3_kreg import __version__
 
@@ -176,7 +177,8 @@ def _build_parser() -> argparse.ArgumentParser:
     # Listed for the help only: main() hands `zoo ...` to sb3_kreg.zoo before parsing (rl-zoo3 parses the rest).
     commands.add_parser(
         "zoo",
-        help="run an rl-zoo3 script with kreg_ddpg and kreg_td3 registered: zoo train|enjoy|record_video|... ARGS",
+        help="run an rl-zoo3 script with kreg_ddpg, kreg_td3 and kreg_sac registered: "
+        "zoo train|enjoy|record_video|... ARGS",
         add_help=False,
     )
 
