@@ -1,0 +1,33 @@
+# sb3-kreg run config, as resolved. Resume or redo with: sb3-kreg train --run_dir <this folder>
+algo: kreg_ddpg
+env: sb3_kreg/BipedalWalkerOriginalMass-v0
+seed: 4
+hyperparams:
+  buffer_size: 130000
+  critic_loss: huber
+  demonstrations: 0
+  env_kwargs: {}
+  epoch_steps: 5000
+  eval_seed: 1000000
+  gamma: 0.99
+  gradient_steps: 1
+  huber_delta: 1.0
+  kreg_coef: 0.1
+  learning_rate: 0.001
+  learning_starts: 10000
+  n_eval_episodes: 10
+  n_timesteps: 120000
+  noise_std: 0.1
+  noise_type: normal
+  policy: MlpPolicy
+  policy_kwargs:
+    net_arch: [400, 300]
+  prior: walker-heuristic-clone
+  score: bipedal
+  score_kwargs: {}
+  train_freq: 1
+prior_sha256: bb6abcf082b8c7cd3929bcd820cba599b0a0cbf718abe1f46629a9a44a9f1ccb
+origin: {hyperparams_file: /work/main/sb3_kreg/hyperparams/kreg_ddpg.yml, experiment: priors-from-anywhere,
+  experiment_file: /work/main/sb3_kreg/experiments/priors-from-anywhere.yml, preset: cpu,
+  arm: kreg-weights-clone}
+sb3_kreg_version: 0.1.0
