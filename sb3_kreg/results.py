@@ -17,9 +17,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from sb3_kreg.config import ConfigError
+from sb3_kreg.config.experiment import check_paper
+from sb3_kreg.config.values import as_mapping, load_yaml, non_empty_str
 from sb3_kreg.metrics import ScoreCurves, TransferMetrics, as_score_curves, transfer_metrics
 from sb3_kreg.run_folder import CONFIG, DONE, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, read_scores
 from sb3_kreg.training_log import TRAINING_LOG
@@ -122,8 +123,14 @@ def _read_value_estimates(run_dir: Path) -> np.ndarray | None:
     path = run_dir / TRAINING_LOG
     if not path.is_file():
         return None
-    with open(path, newline="") as file:
-        return np.array([float(row["q_estimate"] or "nan") for row in csv.DictReader(file)], dtype=np.float64)
+    try:
+        with open(path, newline="", encoding="utf-8") as file:
+            rows = list(csv.DictReader(file))
+        return np.array([float(row.get("q_estimate") or "nan") for row in rows], dtype=np.float64)
+    except (UnicodeDecodeError, ValueError, TypeError, csv.Error) as error:
+        raise ConfigError(
+            f"{str(path)!r}: expected a training log with a numeric q_estimate column ({error})"
+        ) from None
 
 
 def _pre_learning_epochs(run_dir: Path) -> int | None:
@@ -131,7 +138,10 @@ def _pre_learning_epochs(run_dir: Path) -> int | None:
     path = run_dir / CONFIG
     if not path.is_file():
         return None
-    hyperparams = (yaml.safe_load(path.read_text()) or {}).get("hyperparams") or {}
+    config = as_mapping(load_yaml(path), repr(str(path)))
+    hyperparams = config.get("hyperparams")
+    if not isinstance(hyperparams, dict):
+        return None
     starts, epoch_steps = hyperparams.get("learning_starts"), hyperparams.get("epoch_steps")
     if not isinstance(starts, int) or not isinstance(epoch_steps, int) or epoch_steps < 1:
         return None
@@ -183,7 +193,7 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
         raise FileNotFoundError(f"{str(root)!r} is not a folder")
     record: dict[str, Any] = {}
     if (root / SWEEP_FILE).is_file():
-        record = yaml.safe_load((root / SWEEP_FILE).read_text()) or {}
+        record = _read_record(root / SWEEP_FILE)
     arms: list[ArmResults] = []
     if (root / SCORES).is_file():  # a single run folder
         arm = ArmResults(root.name, f"{root.parent.name}/{root.name}")
@@ -191,12 +201,12 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
         arms.append(arm)
     else:
         names = list(record.get("arms") or {}) or sorted(
-            p.name for p in root.iterdir() if p.is_dir() and any(p.glob(f"seed-*/{SCORES}"))
+            p.name for p in root.iterdir() if p.is_dir() and any((run / SCORES).is_file() for run in _seed_folders(p))
         )
         for name in names:
             entry = (record.get("arms") or {}).get(name) or {}
             arm = ArmResults(name, str(entry.get("label", name)), paper=dict(entry.get("paper") or {}))
-            for run_dir in sorted((root / name).glob("seed-*"), key=lambda p: int(p.name.split("-")[-1])):
+            for run_dir in _seed_folders(root / name):
                 _add_run(arm, run_dir, finished_only)
             arms.append(arm)
     robustness = root / ROBUSTNESS_CSV
@@ -216,24 +226,66 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
     return SweepResults(
         root=root,
         title=title,
-        threshold=float(record.get("threshold", 0.9)),
+        threshold=record.get("threshold", 0.9),
         reference=record.get("reference"),
         arms=arms,
         epoch_steps=record.get("epoch_steps"),
         robustness_csv=robustness if robustness.is_file() else None,
         analysis=record.get("analysis") or None,
-        seeds=_recorded_seeds(record.get("seeds"), root / SWEEP_FILE),
+        seeds=tuple(record.get("seeds") or ()),
         preset=str(record["preset"]) if record.get("preset") else None,
     )
 
 
-def _recorded_seeds(value: Any, path: Path) -> tuple[int, ...]:
-    """The seeds a ``sweep.yml`` records (none: empty)."""
-    if value is None:
-        return ()
-    if not isinstance(value, list) or any(isinstance(seed, bool) or not isinstance(seed, int) for seed in value):
-        raise ConfigError(f"{str(path)!r}: seeds: expected a list of ints, got {value!r}")
-    return tuple(value)
+_SEED_FOLDER = re.compile(r"seed-(\d+)")
+
+
+def _seed_folders(arm_dir: Path) -> list[Path]:
+    """An arm folder's ``seed-<k>`` run folders by seed (other entries, e.g. ``seed-old``, are not runs)."""
+    if not arm_dir.is_dir():
+        return []
+    runs = [(int(match[1]), p) for p in arm_dir.iterdir() if p.is_dir() and (match := _SEED_FOLDER.fullmatch(p.name))]
+    return [p for _, p in sorted(runs)]
+
+
+def _read_record(path: Path) -> dict[str, Any]:
+    """A ``sweep.yml``, its fields checked (keys it does not know are kept, not refused).
+
+    :raises ConfigError: naming the file, the field and what was expected, for a field of the wrong type.
+    """
+    where = str(path)
+    record = as_mapping(load_yaml(path), f"{where!r}")
+    for key in ("experiment", "preset", "reference"):
+        if record.get(key) is not None:
+            non_empty_str(record[key], f"{where!r}: {key}")
+    threshold = record.get("threshold", 0.9)
+    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 < threshold <= 1:
+        raise ConfigError(f"{where!r}: threshold: expected a score in (0, 1], got {threshold!r}")
+    record["threshold"] = float(threshold)
+    epoch_steps = record.get("epoch_steps")
+    if epoch_steps is not None and (
+        isinstance(epoch_steps, bool) or not isinstance(epoch_steps, int) or epoch_steps < 1
+    ):
+        raise ConfigError(f"{where!r}: epoch_steps: expected an int >= 1, got {epoch_steps!r}")
+    seeds = record.get("seeds")
+    if seeds is not None and (
+        not isinstance(seeds, list) or any(isinstance(seed, bool) or not isinstance(seed, int) for seed in seeds)
+    ):
+        raise ConfigError(f"{where!r}: seeds: expected a list of ints, got {seeds!r}")
+    arms = as_mapping(record.get("arms"), f"{where!r}: arms")
+    for name, entry in arms.items():
+        if "/" in name or name in ("", ".", ".."):
+            raise ConfigError(f"{where!r}: arms: {name!r} is not an arm folder's name")
+        entry = as_mapping(entry, f"{where!r}: arms: {name}")
+        if entry.get("label") is not None:
+            entry["label"] = str(entry["label"])
+        if entry.get("paper") is not None:
+            check_paper(entry["paper"], f"{where!r}: arms: {name}: paper")
+        arms[name] = entry
+    record["arms"] = arms
+    if record.get("reference") is not None and arms and record["reference"] not in arms:
+        raise ConfigError(f"{where!r}: reference: {record['reference']!r} is not one of its arms {list(arms)}")
+    return dict(record)
 
 
 def read_robustness_csv(path: str | Path) -> dict[str, list[tuple[float, float, float, float]]]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import yaml
 from _tiny import fake_sweep
 
 from sb3_kreg.cli import main
@@ -232,3 +233,55 @@ def test_report_and_plot_value_estimates(tmp_path, capsys):
     fake_sweep(bare, {"reference": [[0.1, 0.1]]})
     assert main(["plot", str(bare)]) == 0 and not (bare / "figures" / "value_estimates.png").exists()
     assert main(["report", str(bare)]) == 0 and "value estimate" not in (bare / "report.md").read_text()
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda root: _edit_record(root, threshold="high"), "threshold: expected a score in (0, 1], got 'high'"),
+        (lambda root: _edit_record(root, threshold=1.5), "threshold: expected a score in (0, 1], got 1.5"),
+        (lambda root: _edit_record(root, epoch_steps="5k"), "epoch_steps: expected an int >= 1, got '5k'"),
+        (lambda root: _edit_record(root, arms=["reference", "kreg"]), "arms: expected a mapping"),
+        (lambda root: _edit_record(root, arms={"../x": {}}), "'../x' is not an arm folder's name"),
+        (lambda root: _edit_record(root, reference="scratch"), "reference: 'scratch' is not one of its arms"),
+        (lambda root: _edit_record(root, experiment=["fake"]), "experiment: expected a non-empty string"),
+        (
+            lambda root: _edit_record(root, arms={"reference": {}, "kreg": {"paper": {"asymptotic": "high"}}}),
+            "arms: kreg: paper: asymptotic: expected a number in [0, 1], got 'high'",
+        ),
+        (lambda root: (root / "sweep.yml").write_text("arms: [unclosed\n"), "sweep.yml"),
+        (lambda root: (root / "sweep.yml").write_text("- a list\n"), "expected a mapping"),
+        (
+            lambda root: (root / "kreg" / "seed-0" / "config.yml").write_text("hyperparams: {\n"),
+            "config.yml",
+        ),
+        (
+            lambda root: (root / "kreg" / "seed-0" / "training.csv").write_text("timesteps,q_estimate\n10,lots\n"),
+            "training.csv': expected a training log with a numeric q_estimate column",
+        ),
+    ],
+)
+def test_a_damaged_sweep_folder_is_one_clear_error(tmp_path, capsys, damage, message):
+    root = tmp_path / "sweep"
+    fake_sweep(root, {"reference": [[0.1, 0.2]] * 2, "kreg": [[0.3, 0.5]] * 2}, learning_starts=0)
+    damage(root)
+    for command in (["report", str(root)], ["plot", str(root)]):
+        assert main(command) == 2
+        error = capsys.readouterr().err
+        assert message in error and "Traceback" not in error, error
+    assert not (root / "report.md").exists() and not (root / "figures").exists()
+
+
+def _edit_record(root: Path, **fields: object) -> None:
+    record = yaml.safe_load((root / "sweep.yml").read_text())
+    (root / "sweep.yml").write_text(yaml.safe_dump({**record, **fields}))
+
+
+def test_stray_seed_folders_are_not_runs(tmp_path):
+    root = tmp_path / "sweep"
+    fake_sweep(root, {"reference": [[0.1, 0.2]] * 2, "kreg": [[0.3, 0.5]] * 2})
+    (root / "kreg" / "seed-old").mkdir()
+    (root / "kreg" / "seed-old" / "scores.csv").write_text("garbage")
+    (root / "kreg" / "seed-10").mkdir()
+    assert main(["report", str(root)]) == 0
+    assert "seed-old" not in (root / "report.md").read_text()

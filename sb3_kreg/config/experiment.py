@@ -36,6 +36,7 @@ __all__ = [
     "Experiment",
     "Preset",
     "check_analysis",
+    "check_paper",
     "load_experiment",
     "resolve_experiment_path",
 ]
@@ -257,8 +258,8 @@ def _seeds(value: Any, where: str) -> tuple[int, ...]:
     raise ConfigError(f"{where}: expected a number of seeds >= 1 or a list of distinct ints >= 0, got {value!r}")
 
 
-def _check_paper(section: Any, where: str) -> dict[str, Any]:
-    """An arm's ``paper`` mapping, checked (see :data:`PAPER_KEYS`)."""
+def check_paper(section: Any, where: str) -> dict[str, Any]:
+    """An arm's ``paper`` mapping, checked (see :data:`PAPER_KEYS`); ``where`` names it in the error."""
     section = as_mapping(section, where)
     check_keys(section, PAPER_KEYS, where)
     for key in ("figure", "claim"):
@@ -345,7 +346,7 @@ def load_experiment(name: str | os.PathLike) -> Experiment:
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", arm):
             raise ConfigError(f"{where}: arms: arm name {arm!r} must be a folder name (letters, digits, . _ -)")
         if "paper" in arms[arm]:
-            arms[arm]["paper"] = _check_paper(arms[arm]["paper"], f"{where}: arms: {arm}: paper")
+            arms[arm]["paper"] = check_paper(arms[arm]["paper"], f"{where}: arms: {arm}: paper")
     presets_data = as_mapping(data["presets"], f"{where}: presets")
     if not presets_data:
         raise ConfigError(f"{where}: presets is empty")
