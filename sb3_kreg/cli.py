@@ -23,9 +23,12 @@ dashed spellings (``--kreg-coef``) work too.
 from __future__ import annotations
 
 import argparse
+import collections
+import contextlib
 import dataclasses
 import hashlib
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -51,6 +54,7 @@ from sb3_kreg.evaluation import (
     mass_scaled_env,
 )
 from sb3_kreg.exit_codes import (
+    EXIT_BROKEN_PIPE,
     EXIT_BUSY,
     EXIT_CONFIG,
     EXIT_FAILED,
@@ -682,19 +686,19 @@ def _robustness(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    import os
-
-    from sb3_kreg.sweep import DEFAULT_POPULATION_SIZE, plan_sweep, run_sweep
+    from sb3_kreg.sweep import DEFAULT_POPULATION_SIZE, SWEEP_STATES, plan_sweep, run_sweep
 
     experiment = load_experiment(args.experiment)
     preset = experiment.preset(args.preset).name
     root = Path(args.root) if args.root else DEFAULT_ROOT / f"{experiment.name}-{preset}"
     if args.list:
-        runs = plan_sweep(experiment, preset, root, args.arms, args.seeds)
-        print(f"{experiment.name} (preset {preset}) in {root}: {len(runs)} runs")
-        for run in runs:
-            hp = run.spec.hyperparams
-            print(f"  {run.name:<28} {run.status():<8} {hp['n_timesteps']} steps, kreg_coef {hp.get('kreg_coef')}")
+        runs = plan_sweep(experiment, preset, root, args.arms, args.seeds, build=False)
+        lines = [(run.name, run.describe()) for run in runs]
+        states = collections.Counter(line.split(" ", 1)[0] for _, line in lines)
+        summary = ", ".join(f"{states[state]} {state}" for state in SWEEP_STATES if states[state])
+        print(f"{experiment.name} (preset {preset}) in {root}: {len(runs)} runs ({summary})")
+        for name, line in lines:
+            print(f"  {name:<28} {line}")
         return 0
     jobs = args.jobs
     if jobs is None:
@@ -935,6 +939,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as error:
         print(f"sb3-kreg {args.command}: error: {error}", file=sys.stderr)
         return EXIT_CONFIG
+    except BrokenPipeError:
+        # The reader closed our stdout (``| head``): stop quietly; point stdout at devnull so that the
+        # interpreter's final flush does not fail again.
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
     except OSError as error:
         print(f"sb3-kreg {args.command}: error: {_os_error(error)}", file=sys.stderr)
         return EXIT_IO

@@ -11,12 +11,14 @@ status  meaning
 74      a file cannot be written or read (disk full, read-only folder): ``EX_IOERR``
 75      the run is busy: another process trains it (``EX_TEMPFAIL``)
 130     interrupted (Ctrl-C); the run resumes from its last checkpoint
+141     the reader of its output went away (``sb3-kreg ... | head``), as a shell reports SIGPIPE
 ======  ==============================================================================
 """
 
 from __future__ import annotations
 
 __all__ = [
+    "EXIT_BROKEN_PIPE",
     "EXIT_BUSY",
     "EXIT_CONFIG",
     "EXIT_FAILED",
@@ -34,6 +36,7 @@ EXIT_NON_FINITE = 3
 EXIT_IO = 74
 EXIT_BUSY = 75
 EXIT_INTERRUPTED = 130
+EXIT_BROKEN_PIPE = 141
 
 _BY_STATUS = {
     "finished": EXIT_OK,

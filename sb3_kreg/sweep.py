@@ -52,6 +52,7 @@ from sb3_kreg.run_folder import (
     EXPERIMENT_COPY,
     SWEEP_FILE,
     TRAIN_LOG,
+    DamagedCheckpointError,
     RunBusyError,
     RunLock,
     is_finished,
@@ -60,7 +61,10 @@ from sb3_kreg.run_folder import (
 )
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
-__all__ = ["SWEEP_FILE", "SweepRun", "plan_sweep", "run_sweep", "write_sweep_files"]
+__all__ = ["SWEEP_FILE", "SWEEP_STATES", "SweepRun", "plan_sweep", "run_sweep", "write_sweep_files"]
+
+#: The states ``sweep --list`` shows a run in (:meth:`SweepRun.describe`).
+SWEEP_STATES = ("done", "running", "partial", "pending", "damaged")
 
 
 Echo = Callable[[str], None]
@@ -87,10 +91,30 @@ class SweepRun:
         return f"{self.arm}/seed-{self.seed}"
 
     def status(self) -> str:
-        """``done``, ``partial`` (has a checkpoint) or ``pending``."""
+        """``done``, ``running`` (another process holds its lock), ``partial`` (has a checkpoint) or ``pending``.
+
+        :raises DamagedCheckpointError: if its newest checkpoint is damaged.
+        """
         if is_finished(self.run_dir):
             return "done"
+        if self.run_dir.is_dir() and RunLock(self.run_dir).held_elsewhere():
+            return "running"
         return "partial" if latest_checkpoint(self.run_dir) is not None else "pending"
+
+    def describe(self) -> str:
+        """One line for ``sweep --list``: the status, the epochs checkpointed of the run's epochs, its steps and
+        λ; a damaged checkpoint is named, not raised."""
+        hp = self.spec.hyperparams
+        steps, epoch_steps = int(hp["n_timesteps"]), int(hp.get("epoch_steps") or hp["n_timesteps"])
+        try:
+            status = self.status()
+            checkpoint = None if status == "done" else latest_checkpoint(self.run_dir)
+        except DamagedCheckpointError as error:
+            status, checkpoint = f"damaged ({error})", None
+        if checkpoint is not None and not checkpoint.replay_buffer.is_file():  # unfinished, yet dropped
+            status = f"damaged (checkpoint {checkpoint.path} has no replay buffer: the run cannot be resumed)"
+        epochs = f", epoch {checkpoint.epoch}/{-(-steps // epoch_steps)}" if checkpoint is not None else ""
+        return f"{status:<8} {steps} steps, kreg_coef {hp.get('kreg_coef')}{epochs}"
 
 
 def plan_sweep(
@@ -99,17 +123,21 @@ def plan_sweep(
     root: Path,
     arms: Sequence[str] | None = None,
     seeds: Sequence[int] | None = None,
+    build: bool = True,
 ) -> list[SweepRun]:
     """Expand an experiment into its runs and validate every one of them; nothing is written.
 
     Each run's config is checked, the folder of a started run must hold the same config, and one model
-    per arm is built (with its envs, prior and score) to catch what only the constructor checks.
+    per arm is built (with its envs, prior and score, from its first unfinished run's checkpoint if it has
+    one) to catch what only the constructor checks.
 
     :param experiment: the experiment.
     :param preset: the preset's name (``None``: the experiment's default).
     :param root: the sweep folder.
     :param arms: the arms to run (default: the preset's); any arm of the experiment may be named.
     :param seeds: the seeds (default: the preset's).
+    :param build: whether to build one model per arm (``sweep --list`` does not: it shows a run it cannot
+        resume as damaged, and trains nothing).
     :raises ConfigError: on the first problem.
     """
     chosen = experiment.preset(preset)
@@ -128,7 +156,7 @@ def plan_sweep(
             run = SweepRun(arm, seed, spec, root / arm / f"seed-{seed}")
             check_same_spec(spec, run.run_dir, replace_plan=True)
             runs.append(run)
-    for arm in arm_names:
+    for arm in arm_names if build else ():
         pending = [run for run in runs if run.arm == arm and not is_finished(run.run_dir)]
         if pending:
             prepared = prepare_run(pending[0].spec, pending[0].run_dir, replace_plan=True)

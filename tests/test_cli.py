@@ -188,3 +188,16 @@ def test_exit_statuses():
     assert codes == {"finished": 0, "interrupted": 130}
     with pytest.raises(ValueError, match="status: expected one of .* got 'exploded'"):
         exit_codes.result_exit_code("exploded")
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly():
+    # As `sb3-kreg sweep fig2 --list | head -1`: the reader's end is closed before the command writes.
+    process = subprocess.Popen(
+        [sys.executable, "-m", "sb3_kreg", "sweep", "fig2", "--list", "--root", "/nonexistent/fig2-cpu"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert process.stdout is not None and process.stderr is not None
+    process.stdout.close()
+    assert process.wait(timeout=300) == 141
+    assert process.stderr.read().decode() == ""

@@ -74,6 +74,35 @@ def test_sweep_local_then_plot_and_report(tmp_path, capsys):
     row = next(line for line in report.split("## Beside the paper")[1].splitlines() if line.startswith("| λ = 0.1 |"))
     assert row.startswith("| λ = 0.1 | Fig. 2c | 148 (at 0.9) / ") and row.split(" | ")[2].endswith(" (at 0.3)")
 
+    # --list tells a run being trained, a started one and a damaged one apart, with the epochs checkpointed
+    # (a finished run's checkpoint has no replay buffer: one is put back to make it a started run).
+    for arm in ("reference", "kreg"):
+        (root / arm / "seed-0" / "done").unlink()
+        checkpoint = latest_checkpoint(root / arm / "seed-0")
+        assert checkpoint is not None
+        checkpoint.replay_buffer.write_bytes(b"")
+    lock = RunLock(root / "reference" / "seed-0")  # another open file: flock conflicts as with another process
+    lock.acquire()
+    try:
+        assert main(["sweep", str(experiment), "--root", str(root), "--list"]) == 0
+        lines = dict(line.split(maxsplit=1) for line in capsys.readouterr().out.splitlines() if "/seed-" in line)
+        assert lines["reference/seed-0"].startswith("running ") and lines["reference/seed-0"].endswith("epoch 3/3")
+        assert lines["kreg/seed-0"].startswith("partial ") and lines["kreg/seed-0"].endswith("epoch 3/3")
+    finally:
+        lock.release()
+    checkpoint = latest_checkpoint(root / "kreg" / "seed-0")
+    assert checkpoint is not None
+    (checkpoint.path / "state.json").write_text("garbage")
+    checkpoint = latest_checkpoint(root / "reference" / "seed-0")
+    assert checkpoint is not None
+    checkpoint.replay_buffer.unlink()
+    assert main(["sweep", str(experiment), "--root", str(root), "--list"]) == 0
+    out = capsys.readouterr().out
+    assert "(2 damaged)" in out.splitlines()[0], out
+    lines = dict(line.split(maxsplit=1) for line in out.splitlines() if "/seed-" in line)
+    assert lines["kreg/seed-0"].startswith("damaged (") and "epoch-" in lines["kreg/seed-0"]
+    assert "has no replay buffer" in lines["reference/seed-0"]
+
 
 def test_sweep_killed_mid_way_resumes(tmp_path):
     # 6 epochs a run, so that the run in progress is still running when the sweep is killed
