@@ -12,6 +12,16 @@ def _one_thread():
     th.set_num_threads(threads)
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _sb3_log_folder(tmp_path_factory):
+    """SB3 makes a folder in the system's temp dir for each model logging to stdout only; keep them in
+    pytest's temp dir (``SB3_LOGDIR``, which subprocesses inherit)."""
+    folder = tmp_path_factory.mktemp("sb3-logs")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("SB3_LOGDIR", str(folder))
+        yield
+
+
 @pytest.fixture
 def shipped_walker_priors(tmp_path, monkeypatch):
     """The walker priors as if shipped: tiny ones in a temporary folder (the real ones may not be installed)."""
