@@ -102,19 +102,24 @@ class SweepRun:
         return "partial" if latest_checkpoint(self.run_dir) is not None else "pending"
 
     def describe(self) -> str:
-        """One line for ``sweep --list``: the status, the epochs checkpointed of the run's epochs, its steps and
-        λ; a damaged checkpoint is named, not raised."""
+        """One line for ``sweep --list``: the state (one of :data:`SWEEP_STATES`), its steps and λ, the epochs
+        checkpointed of the run's epochs; for a damaged run, why (it is named, not raised)."""
         hp = self.spec.hyperparams
         steps, epoch_steps = int(hp["n_timesteps"]), int(hp.get("epoch_steps") or hp["n_timesteps"])
-        try:
-            status = self.status()
-            checkpoint = None if status == "done" else latest_checkpoint(self.run_dir)
-        except DamagedCheckpointError as error:
-            status, checkpoint = f"damaged ({error})", None
-        if checkpoint is not None and not checkpoint.replay_buffer.is_file():  # unfinished, yet dropped
-            status = f"damaged (checkpoint {checkpoint.path} has no replay buffer: the run cannot be resumed)"
+        checkpoint, problem = None, ""
+        if self.run_dir.exists() and not self.run_dir.is_dir():
+            status, problem = "damaged", f"{str(self.run_dir)!r} is not a folder"
+        else:
+            try:
+                status = self.status()
+                checkpoint = None if status == "done" else latest_checkpoint(self.run_dir)
+            except DamagedCheckpointError as error:
+                status, problem = "damaged", str(error)
+            if checkpoint is not None and not checkpoint.replay_buffer.is_file():  # unfinished, yet dropped
+                status, problem = "damaged", f"checkpoint {checkpoint.path} has no replay buffer: it cannot resume"
         epochs = f", epoch {checkpoint.epoch}/{-(-steps // epoch_steps)}" if checkpoint is not None else ""
-        return f"{status:<8} {steps} steps, kreg_coef {hp.get('kreg_coef')}{epochs}"
+        line = f"{status:<8} {steps} steps, kreg_coef {hp.get('kreg_coef')}{epochs}"
+        return f"{line}: {problem}" if problem else line
 
 
 def plan_sweep(

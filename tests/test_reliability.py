@@ -259,7 +259,7 @@ def test_yaml_bombs_and_binary_files_are_one_error(tmp_path):
         duplicate: "duplicate key 'gamma' at line 3 (first at line 1)",
     }
     for path, message in expected.items():
-        with pytest.raises(ConfigError, match="") as info:
+        with pytest.raises(ConfigError) as info:
             load_yaml(path)
         assert message in str(info.value) and str(path) in str(info.value), str(info.value)
     with pytest.raises(ConfigError, match="cannot read"):

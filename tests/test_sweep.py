@@ -100,8 +100,13 @@ def test_sweep_local_then_plot_and_report(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "(2 damaged)" in out.splitlines()[0], out
     lines = dict(line.split(maxsplit=1) for line in out.splitlines() if "/seed-" in line)
-    assert lines["kreg/seed-0"].startswith("damaged (") and "epoch-" in lines["kreg/seed-0"]
+    assert lines["kreg/seed-0"].startswith("damaged ") and "epoch-" in lines["kreg/seed-0"]
     assert "has no replay buffer" in lines["reference/seed-0"]
+    (root / "kreg" / "seed-1").write_text("")
+    assert main(["sweep", str(experiment), "--root", str(root), "--seeds", "0", "1", "--list"]) == 0
+    out = capsys.readouterr().out
+    assert "(1 pending, 3 damaged)" in out.splitlines()[0], out
+    assert out.rstrip().endswith("kreg/seed-1' is not a folder")
 
 
 def test_sweep_killed_mid_way_resumes(tmp_path):
