@@ -686,19 +686,29 @@ def _robustness(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from sb3_kreg.sweep import DEFAULT_POPULATION_SIZE, SWEEP_STATES, plan_sweep, run_sweep
+    from sb3_kreg.sweep import DEFAULT_POPULATION_SIZE, SWEEP_STATES, plan_sweep, remaining_hours, run_sweep
 
     experiment = load_experiment(args.experiment)
     preset = experiment.preset(args.preset).name
     root = Path(args.root) if args.root else DEFAULT_ROOT / f"{experiment.name}-{preset}"
     if args.list:
         runs = plan_sweep(experiment, preset, root, args.arms, args.seeds, build=False)
-        lines = [(run.name, run.describe()) for run in runs]
-        states = collections.Counter(line.split(" ", 1)[0] for _, line in lines)
-        summary = ", ".join(f"{states[state]} {state}" for state in SWEEP_STATES if states[state])
+        states = [run.inspect() for run in runs]
+        counts = collections.Counter(state.status for state in states)
+        summary = ", ".join(f"{counts[status]} {status}" for status in SWEEP_STATES if counts[status])
         print(f"{experiment.name} (preset {preset}) in {root}: {len(runs)} runs ({summary})")
-        for name, line in lines:
-            print(f"  {name:<28} {line}")
+        for run, state in zip(runs, states, strict=True):
+            print(f"  {run.name:<28} {run.describe(state)}")
+        hours = remaining_hours(runs, states)
+        if hours is not None and len(hours[0]) < len(runs):
+            finished, left = hours
+            jobs = args.jobs or os.cpu_count() or 1
+            print(
+                f"The {len(finished)} finished runs trained {min(finished):.1f}–{max(finished):.1f} h each (mean "
+                f"{sum(finished) / len(finished):.1f} h, wall time); at that mean the other "
+                f"{len(runs) - counts['done']} need about {left:.0f} run-hours, {left / jobs:.1f} h with {jobs} "
+                "at a time."
+            )
         return 0
     jobs = args.jobs
     if jobs is None:

@@ -52,6 +52,7 @@ from sb3_kreg.run_folder import (
     EXPERIMENT_COPY,
     SWEEP_FILE,
     TRAIN_LOG,
+    Checkpoint,
     DamagedCheckpointError,
     RunBusyError,
     RunLock,
@@ -101,25 +102,79 @@ class SweepRun:
             return "running"
         return "partial" if latest_checkpoint(self.run_dir) is not None else "pending"
 
-    def describe(self) -> str:
-        """One line for ``sweep --list``: the state (one of :data:`SWEEP_STATES`), its steps and λ, the epochs
-        checkpointed of the run's epochs; for a damaged run, why (it is named, not raised)."""
+    @property
+    def n_epochs(self) -> int:
+        """The run's epochs (its steps over ``epoch_steps``, rounded up)."""
         hp = self.spec.hyperparams
-        steps, epoch_steps = int(hp["n_timesteps"]), int(hp.get("epoch_steps") or hp["n_timesteps"])
-        checkpoint, problem = None, ""
+        steps = int(hp["n_timesteps"])
+        return -(-steps // int(hp.get("epoch_steps") or steps))
+
+    def inspect(self) -> RunState:
+        """The run's state for ``sweep --list``; a damaged run is described, not raised."""
         if self.run_dir.exists() and not self.run_dir.is_dir():
-            status, problem = "damaged", f"{str(self.run_dir)!r} is not a folder"
-        else:
-            try:
-                status = self.status()
-                checkpoint = None if status == "done" else latest_checkpoint(self.run_dir)
-            except DamagedCheckpointError as error:
-                status, problem = "damaged", str(error)
-            if checkpoint is not None and not checkpoint.replay_buffer.is_file():  # unfinished, yet dropped
-                status, problem = "damaged", f"checkpoint {checkpoint.path} has no replay buffer: it cannot resume"
-        epochs = f", epoch {checkpoint.epoch}/{-(-steps // epoch_steps)}" if checkpoint is not None else ""
-        line = f"{status:<8} {steps} steps, kreg_coef {hp.get('kreg_coef')}{epochs}"
-        return f"{line}: {problem}" if problem else line
+            return RunState("damaged", problem=f"{str(self.run_dir)!r} is not a folder")
+        try:
+            status = self.status()
+            checkpoint = latest_checkpoint(self.run_dir)
+        except DamagedCheckpointError as error:
+            return RunState("damaged", problem=str(error))
+        if status != "done" and checkpoint is not None and not checkpoint.replay_buffer.is_file():
+            problem = f"checkpoint {checkpoint.path} has no replay buffer: it cannot resume"  # unfinished, yet dropped
+            return RunState("damaged", checkpoint, problem)
+        return RunState(status, checkpoint)
+
+    def describe(self, state: RunState | None = None) -> str:
+        """One line for ``sweep --list``: the state, the run's steps and λ, the epochs checkpointed of its epochs
+        (unfinished runs), and for a damaged run why.
+
+        :param state: its state (default: :meth:`inspect`).
+        """
+        state = self.inspect() if state is None else state
+        hp = self.spec.hyperparams
+        line = f"{state.status:<8} {hp['n_timesteps']} steps, kreg_coef {hp.get('kreg_coef')}"
+        if state.checkpoint is not None and state.status != "done":
+            line += f", epoch {state.checkpoint.epoch}/{self.n_epochs}"
+        return f"{line}: {state.problem}" if state.problem else line
+
+
+@dataclass(frozen=True)
+class RunState:
+    """What ``sweep --list`` shows of a run.
+
+    :param status: one of :data:`SWEEP_STATES`.
+    :param checkpoint: its newest checkpoint (``None``: none, or damaged).
+    :param problem: why it is damaged (empty otherwise).
+    """
+
+    status: str
+    checkpoint: Checkpoint | None = None
+    problem: str = ""
+
+
+def remaining_hours(runs: Sequence[SweepRun], states: Sequence[RunState]) -> tuple[list[float], float] | None:
+    """The training hours of the finished runs, and an estimate of the hours the unfinished ones need.
+
+    Each finished run's hours are its processes' wall time while training (``train_time_s`` of its last
+    checkpoint, resumes included). An unfinished run needs their mean times the share of its epochs not yet
+    checkpointed. ``None`` when no finished run records its time.
+
+    :param runs: the sweep's runs.
+    :param states: their states (:meth:`SweepRun.inspect`), in the same order.
+    """
+    finished = [
+        state.checkpoint.train_time_s / 3600
+        for state in states
+        if state.status == "done" and state.checkpoint is not None and state.checkpoint.train_time_s is not None
+    ]
+    if not finished:
+        return None
+    per_run = sum(finished) / len(finished)
+    left = 0.0
+    for run, state in zip(runs, states, strict=True):
+        if state.status != "done":
+            done_epochs = state.checkpoint.epoch if state.checkpoint is not None else 0
+            left += per_run * max(0.0, 1 - done_epochs / run.n_epochs)
+    return finished, left
 
 
 def plan_sweep(

@@ -280,3 +280,26 @@ def test_sweep_runs_seed_major(tmp_path, capsys):
     assert main(["sweep", str(experiment), "--root", str(root), "--seeds", "0", "1", "--list"]) == 0
     listed = [line.split()[0] for line in capsys.readouterr().out.splitlines() if "/seed-" in line]
     assert listed == ["reference/seed-0", "kreg/seed-0", "reference/seed-1", "kreg/seed-1"]
+
+
+def test_remaining_hours_scales_the_finished_runs_mean_by_the_epochs_left():
+    from types import SimpleNamespace
+
+    from sb3_kreg.run_folder import Checkpoint
+    from sb3_kreg.sweep import RunState, remaining_hours
+
+    def checkpoint(epoch, seconds):
+        return Checkpoint(Path("c"), epoch, epoch * 10, 0, seconds)
+
+    runs = [SimpleNamespace(n_epochs=10)] * 5
+    states = [
+        RunState("done", checkpoint(10, 3600.0)),
+        RunState("done", checkpoint(10, 3 * 3600.0)),
+        RunState("running", checkpoint(5, 3600.0)),  # half its epochs left: 0.5 × the 2 h mean
+        RunState("pending"),  # all of them: 2 h
+        RunState("damaged", problem="garbled"),  # counted as not started: 2 h
+    ]
+    finished, left = remaining_hours(runs, states)
+    assert finished == [1.0, 3.0] and left == pytest.approx(5.0)
+    no_time = [RunState("done", checkpoint(10, None)), *states[2:]]  # a finished run that recorded no time
+    assert remaining_hours(runs[:4], no_time) is None
