@@ -277,7 +277,8 @@ def _read_record(path: Path) -> dict[str, Any]:
         if "/" in name or name in ("", ".", ".."):
             raise ConfigError(f"{where!r}: arms: {name!r} is not an arm folder's name")
         entry = as_mapping(entry, f"{where!r}: arms: {name}")
-        if entry.get("label") is not None:
+        entry = {key: value for key, value in entry.items() if not (key == "label" and value is None)}
+        if "label" in entry:
             entry["label"] = str(entry["label"])
         if entry.get("paper") is not None:
             check_paper(entry["paper"], f"{where!r}: arms: {name}: paper")
