@@ -692,6 +692,8 @@ def _sweep(args: argparse.Namespace) -> int:
     preset = experiment.preset(args.preset).name
     root = Path(args.root) if args.root else DEFAULT_ROOT / f"{experiment.name}-{preset}"
     if args.list:
+        if args.jobs is not None and args.jobs < 1:  # what run_sweep checks when it runs them
+            raise ConfigError(f"--jobs: expected an int >= 1, got {args.jobs!r}")
         runs = plan_sweep(experiment, preset, root, args.arms, args.seeds, build=False)
         states = [run.inspect() for run in runs]
         counts = collections.Counter(state.status for state in states)
@@ -700,13 +702,14 @@ def _sweep(args: argparse.Namespace) -> int:
         for run, state in zip(runs, states, strict=True):
             print(f"  {run.name:<28} {run.describe(state)}")
         hours = remaining_hours(runs, states)
-        if hours is not None and len(hours[0]) < len(runs):
-            finished, left = hours
+        if hours is not None and counts["done"] < len(runs):
+            timed, left = hours
             jobs = args.jobs or os.cpu_count() or 1
+            timed_runs = f"{len(timed)} finished run" + ("s" if len(timed) > 1 else "")
             print(
-                f"The {len(finished)} finished runs trained {min(finished):.1f}–{max(finished):.1f} h each (mean "
-                f"{sum(finished) / len(finished):.1f} h, wall time); at that mean the other "
-                f"{len(runs) - counts['done']} need about {left:.0f} run-hours, {left / jobs:.1f} h with {jobs} "
+                f"Estimate: the {timed_runs} with a recorded time trained {min(timed):.1f}–{max(timed):.1f} h each "
+                f"(mean {sum(timed) / len(timed):.1f} h, wall time); at that mean the other "
+                f"{len(runs) - counts['done']} need about {left:.1f} run-hours, {left / jobs:.1f} h with {jobs} "
                 "at a time."
             )
         return 0
@@ -945,7 +948,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"sb3-kreg {args.command}: error: {error}", file=sys.stderr)
         return EXIT_CONFIG
     try:
-        return COMMANDS[args.command](args)
+        status = COMMANDS[args.command](args)
+        sys.stdout.flush()  # here, so that a reader gone away is seen (buffered output is written at exit)
+        return status
     except ConfigError as error:
         print(f"sb3-kreg {args.command}: error: {error}", file=sys.stderr)
         return EXIT_CONFIG
@@ -953,7 +958,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # The reader closed our stdout (``| head``): stop quietly; point stdout at devnull so that the
         # interpreter's final flush does not fail again.
         with contextlib.suppress(OSError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
         return EXIT_BROKEN_PIPE
     except OSError as error:
         print(f"sb3-kreg {args.command}: error: {_os_error(error)}", file=sys.stderr)

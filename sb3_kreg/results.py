@@ -22,7 +22,7 @@ from sb3_kreg.config import ConfigError
 from sb3_kreg.config.experiment import check_paper
 from sb3_kreg.config.values import as_mapping, load_yaml, non_empty_str
 from sb3_kreg.metrics import ScoreCurves, TransferMetrics, as_score_curves, transfer_metrics
-from sb3_kreg.run_folder import CONFIG, DONE, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, read_scores
+from sb3_kreg.run_folder import CONFIG, DONE, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, ScoresError, read_scores
 from sb3_kreg.training_log import TRAINING_LOG
 
 __all__ = [
@@ -158,6 +158,14 @@ def _read_scores(run_dir: Path) -> ScoreCurves | None:
     scores = read_scores(run_dir)
     if not scores.rows:
         return None
+    for key in ("score_mean", "score_min", "score_max"):
+        values = scores.column(key)
+        if not np.all(np.isfinite(values)):
+            epoch = int(np.flatnonzero(~np.isfinite(values))[0]) + 1
+            raise ScoresError(
+                f"{run_dir / SCORES}: {key} is {values[epoch - 1]} at epoch {epoch}, expected a finite score: "
+                "a run stopped on a non-finite value is not finished (leave it out with --finished)"
+            )
     return as_score_curves({key: scores.column(key) for key in ("score_mean", "score_min", "score_max")})
 
 
@@ -187,6 +195,8 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
     :param finished_only: leave out runs that are not finished (by default they count, cut to the epochs
         every run of their arm has).
     :raises FileNotFoundError: when it holds no runs.
+    :raises ConfigError: naming the file and what is wrong, for a damaged ``sweep.yml``, run ``config.yml``,
+        ``scores.csv`` or ``training.csv``.
     """
     root = Path(root)
     if not root.is_dir():
@@ -210,6 +220,8 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
                 _add_run(arm, run_dir, finished_only)
             arms.append(arm)
     robustness = root / ROBUSTNESS_CSV
+    if robustness.is_file():
+        read_robustness_csv(robustness)  # checked here, so that nothing is drawn or written from a damaged one
     if not any(arm.runs for arm in arms) and not robustness.is_file():  # a robustness.csv alone is a result too
         if finished_only:
             raise FileNotFoundError(
@@ -237,11 +249,12 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
     )
 
 
-_SEED_FOLDER = re.compile(r"seed-(\d+)")
+_SEED_FOLDER = re.compile(r"seed-(0|[1-9][0-9]*)")  # as the sweep names them: no leading zeros
 
 
 def _seed_folders(arm_dir: Path) -> list[Path]:
-    """An arm folder's ``seed-<k>`` run folders by seed (other entries, e.g. ``seed-old``, are not runs)."""
+    """An arm folder's ``seed-<k>`` run folders by seed (other entries, e.g. ``seed-old`` or ``seed-03``, are
+    not runs)."""
     if not arm_dir.is_dir():
         return []
     runs = [(int(match[1]), p) for p in arm_dir.iterdir() if p.is_dir() and (match := _SEED_FOLDER.fullmatch(p.name))]
@@ -277,15 +290,13 @@ def _read_record(path: Path) -> dict[str, Any]:
         if "/" in name or name in ("", ".", ".."):
             raise ConfigError(f"{where!r}: arms: {name!r} is not an arm folder's name")
         entry = as_mapping(entry, f"{where!r}: arms: {name}")
-        entry = {key: value for key, value in entry.items() if not (key == "label" and value is None)}
+        entry = {key: value for key, value in entry.items() if not (key == "label" and value in (None, ""))}
         if "label" in entry:
             entry["label"] = str(entry["label"])
         if entry.get("paper") is not None:
             check_paper(entry["paper"], f"{where!r}: arms: {name}: paper")
         arms[name] = entry
     record["arms"] = arms
-    if record.get("reference") is not None and arms and record["reference"] not in arms:
-        raise ConfigError(f"{where!r}: reference: {record['reference']!r} is not one of its arms {list(arms)}")
     return dict(record)
 
 
@@ -293,13 +304,25 @@ def read_robustness_csv(path: str | Path) -> dict[str, list[tuple[float, float, 
     """Robustness rows by label: ``(mass_scale, score_mean, score_min, score_max)``, sorted by mass.
 
     :param path: a ``robustness.csv``.
+    :raises ConfigError: naming the file and line, for one that is not a robustness CSV.
     """
     series: dict[str, list[tuple[float, float, float, float]]] = {}
-    with open(path, newline="") as file:
-        for row in csv.DictReader(file):
-            series.setdefault(row["label"], []).append(
-                (float(row["mass_scale"]), float(row["score_mean"]), float(row["score_min"]), float(row["score_max"]))
-            )
+    columns = ("mass_scale", "score_mean", "score_min", "score_max")
+    line = 0
+    try:
+        with open(path, newline="", encoding="utf-8") as file:
+            reader = csv.DictReader(file)
+            for row in reader:
+                line = reader.line_num
+                mass, mean, low, high = (float(row[key]) for key in columns)
+                if not isinstance(row["label"], str) or not np.all(np.isfinite([mass, mean, low, high])):
+                    raise ValueError(f"expected a label and finite numbers, got {dict(row)!r}")
+                series.setdefault(row["label"], []).append((mass, mean, low, high))
+    except (UnicodeDecodeError, csv.Error, KeyError, TypeError, ValueError) as error:
+        where = f", line {line}" if line else ""
+        raise ConfigError(
+            f"{str(path)!r}{where}: not a robustness CSV (columns label, {', '.join(columns)}): {error!r}"
+        ) from None
     return {label: sorted(points) for label, points in series.items()}
 
 

@@ -617,6 +617,28 @@ class RunLock:
         """Whether this object holds the lock."""
         return bool(self._lock.is_locked)
 
+    def locked_now(self) -> bool | None:
+        """Whether some process holds the lock, read from the kernel's lock table without touching the lock
+        (Linux ``/proc/locks``), so that a process about to take it is never refused because of the look.
+        ``None`` where the table cannot be read (other systems): unknown. A lock file that does not exist is
+        not held.
+        """
+        try:
+            stat = self.path.stat()
+        except FileNotFoundError:
+            return False
+        except OSError:
+            return None
+        try:
+            table = Path("/proc/locks").read_text()
+        except OSError:
+            return None
+        device = f"{os.major(stat.st_dev):02x}:{os.minor(stat.st_dev):02x}:{stat.st_ino}"
+        return any(
+            len(fields) > 5 and fields[1] == "FLOCK" and fields[5] == device
+            for fields in (line.split() for line in table.splitlines())
+        )
+
     def held_elsewhere(self) -> bool:
         """Whether another process holds the lock now (checked by taking and releasing it; the folder must exist)."""
         if self.held:

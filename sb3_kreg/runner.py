@@ -476,13 +476,17 @@ def stopped_run(
     return RunResult("non_finite", run_dir, _epochs(run_dir), int(model.num_timesteps), message)
 
 
-def finish_run(prepared: PreparedRun, epoch_end: EpochEnd, name: str, start: float) -> RunResult:
+def finish_run(
+    prepared: PreparedRun, epoch_end: EpochEnd, name: str, start: float, population: int | None = None
+) -> RunResult:
     """Write a trained run's final model and ``done`` marker, and drop its replay buffer.
 
     :param prepared: the run, trained to the end of its budget.
     :param epoch_end: its epoch callback (for the training time).
     :param name: the run's name in the message.
     :param start: ``time.perf_counter()`` when this process started training it.
+    :param population: the number of runs this process trained together with it (``None``: it trained alone);
+        recorded as ``population`` in ``done``, since their times are the whole process's.
     """
     run_dir, model = prepared.run_dir, prepared.model
     atomic_write(run_dir / FINAL_MODEL, model.save)
@@ -497,6 +501,7 @@ def finish_run(prepared: PreparedRun, epoch_end: EpochEnd, name: str, start: flo
         "wall_time_s": round(time.perf_counter() - start, 1),  # this process only
         "train_time_s": None if (train_time := epoch_end.train_time_s()) is None else round(train_time, 1),
         "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        **({"population": population} if population is not None else {}),
     }
     mark_finished(run_dir, done)
     drop_replay_buffers(run_dir)  # the run is finished: its replay buffer is no longer needed

@@ -26,6 +26,8 @@ Backends:
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import signal
 import subprocess
@@ -49,13 +51,14 @@ from sb3_kreg.robustness import sweep_robustness
 from sb3_kreg.robustness import write_robustness_csv as write_robustness_csv
 from sb3_kreg.run_folder import (
     CONFIG,
+    DONE,
     EXPERIMENT_COPY,
     SWEEP_FILE,
     TRAIN_LOG,
     Checkpoint,
-    DamagedCheckpointError,
     RunBusyError,
     RunLock,
+    check_run_folder,
     is_finished,
     latest_checkpoint,
     run_started,
@@ -92,35 +95,40 @@ class SweepRun:
         return f"{self.arm}/seed-{self.seed}"
 
     def status(self) -> str:
-        """``done``, ``running`` (another process holds its lock), ``partial`` (has a checkpoint) or ``pending``.
+        """``done``, ``running`` (a process holds its lock), ``partial`` (has a checkpoint) or ``pending``.
+
+        Whether it is running is read without taking its lock (:meth:`RunLock.locked_now`); where that cannot
+        be read, a run being trained shows as ``partial`` or ``pending``.
 
         :raises DamagedCheckpointError: if its newest checkpoint is damaged.
         """
         if is_finished(self.run_dir):
             return "done"
-        if self.run_dir.is_dir() and RunLock(self.run_dir).held_elsewhere():
+        if self.run_dir.is_dir() and RunLock(self.run_dir).locked_now():
             return "running"
         return "partial" if latest_checkpoint(self.run_dir) is not None else "pending"
 
     @property
     def n_epochs(self) -> int:
-        """The run's epochs (its steps over ``epoch_steps``, rounded up)."""
+        """The run's epochs: its steps over ``epoch_steps`` (default: one epoch), rounded up."""
         hp = self.spec.hyperparams
         steps = int(hp["n_timesteps"])
         return -(-steps // int(hp.get("epoch_steps") or steps))
 
     def inspect(self) -> RunState:
-        """The run's state for ``sweep --list``; a damaged run is described, not raised."""
-        if self.run_dir.exists() and not self.run_dir.is_dir():
-            return RunState("damaged", problem=f"{str(self.run_dir)!r} is not a folder")
+        """The run's state for ``sweep --list``. A run that the sweep would refuse or could not resume (a
+        damaged checkpoint, a folder that is not a run's, one that cannot be read) is ``damaged``, with why."""
         try:
+            check_run_folder(self.run_dir)
+            if is_finished(self.run_dir):
+                return RunState("done", train_hours=_finished_hours(self.run_dir))
             status = self.status()
             checkpoint = latest_checkpoint(self.run_dir)
-        except DamagedCheckpointError as error:
+        except (ConfigError, OSError) as error:
             return RunState("damaged", problem=str(error))
-        if status != "done" and checkpoint is not None and not checkpoint.replay_buffer.is_file():
-            problem = f"checkpoint {checkpoint.path} has no replay buffer: it cannot resume"  # unfinished, yet dropped
-            return RunState("damaged", checkpoint, problem)
+        if status == "partial" and checkpoint is not None and not checkpoint.replay_buffer.is_file():
+            problem = f"checkpoint {checkpoint.path} has no replay buffer: it cannot resume"
+            return RunState("damaged", problem=problem)
         return RunState(status, checkpoint)
 
     def describe(self, state: RunState | None = None) -> str:
@@ -132,7 +140,7 @@ class SweepRun:
         state = self.inspect() if state is None else state
         hp = self.spec.hyperparams
         line = f"{state.status:<8} {hp['n_timesteps']} steps, kreg_coef {hp.get('kreg_coef')}"
-        if state.checkpoint is not None and state.status != "done":
+        if state.checkpoint is not None:
             line += f", epoch {state.checkpoint.epoch}/{self.n_epochs}"
         return f"{line}: {state.problem}" if state.problem else line
 
@@ -142,30 +150,47 @@ class RunState:
     """What ``sweep --list`` shows of a run.
 
     :param status: one of :data:`SWEEP_STATES`.
-    :param checkpoint: its newest checkpoint (``None``: none, or damaged).
+    :param checkpoint: an unfinished run's newest checkpoint (``None``: none, or the run is done or damaged).
     :param problem: why it is damaged (empty otherwise).
+    :param train_hours: a finished run's training time in hours, as its ``done`` record has it (``None``: not
+        recorded, or the run was trained in a population, whose members record the population's time).
     """
 
     status: str
     checkpoint: Checkpoint | None = None
     problem: str = ""
+    train_hours: float | None = None
+
+
+def _finished_hours(run_dir: Path) -> float | None:
+    """A finished run's ``train_time_s`` in hours (``None``: unreadable, not recorded, or a population's)."""
+    try:
+        record = json.loads((run_dir / DONE).read_text(encoding="utf-8"))
+        with open(run_dir / TRAIN_LOG, encoding="utf-8", errors="replace") as log:
+            first_line = log.readline()
+    except (OSError, ValueError):
+        return None
+    # A population member records the population's time (runs finished before ``population`` was recorded
+    # are told by their log's first line, which names the population).
+    if not isinstance(record, dict) or "population" in record or first_line.startswith("[population] "):
+        return None
+    seconds = record.get("train_time_s")
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not math.isfinite(seconds) or seconds < 0:
+        return None
+    return float(seconds) / 3600
 
 
 def remaining_hours(runs: Sequence[SweepRun], states: Sequence[RunState]) -> tuple[list[float], float] | None:
     """The training hours of the finished runs, and an estimate of the hours the unfinished ones need.
 
-    Each finished run's hours are its processes' wall time while training (``train_time_s`` of its last
-    checkpoint, resumes included). An unfinished run needs their mean times the share of its epochs not yet
-    checkpointed. ``None`` when no finished run records its time.
+    A finished run's hours are its processes' wall time while training (resumes included). An unfinished run
+    needs their mean times the share of its epochs not yet checkpointed (a damaged run: all of them). ``None``
+    when no finished run records its own time.
 
     :param runs: the sweep's runs.
     :param states: their states (:meth:`SweepRun.inspect`), in the same order.
     """
-    finished = [
-        state.checkpoint.train_time_s / 3600
-        for state in states
-        if state.status == "done" and state.checkpoint is not None and state.checkpoint.train_time_s is not None
-    ]
+    finished = [state.train_hours for state in states if state.status == "done" and state.train_hours is not None]
     if not finished:
         return None
     per_run = sum(finished) / len(finished)

@@ -261,6 +261,7 @@ def test_sigkill_then_resume_with_a_new_member(tmp_path):
         assert [int(row["timesteps"]) for row in rows] == list(range(200, 2401, 200))
         done = json.loads((run_dir / "done").read_text())
         assert done["num_timesteps"] == 2400 and done["replay_buffer_size"] == 2400
+        assert done["population"] == 3  # its training time is the population's
 
 
 def test_non_finite_member_stops_alone(tmp_path, monkeypatch):

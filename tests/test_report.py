@@ -243,21 +243,31 @@ def test_report_and_plot_value_estimates(tmp_path, capsys):
         (lambda root: _edit_record(root, epoch_steps="5k"), "epoch_steps: expected an int >= 1, got '5k'"),
         (lambda root: _edit_record(root, arms=["reference", "kreg"]), "arms: expected a mapping"),
         (lambda root: _edit_record(root, arms={"../x": {}}), "'../x' is not an arm folder's name"),
-        (lambda root: _edit_record(root, reference="scratch"), "reference: 'scratch' is not one of its arms"),
+        (lambda root: _edit_record(root, reference=["reference"]), "reference: expected a non-empty string"),
         (lambda root: _edit_record(root, experiment=["fake"]), "experiment: expected a non-empty string"),
         (
             lambda root: _edit_record(root, arms={"reference": {}, "kreg": {"paper": {"asymptotic": "high"}}}),
             "arms: kreg: paper: asymptotic: expected a number in [0, 1], got 'high'",
         ),
-        (lambda root: (root / "sweep.yml").write_text("arms: [unclosed\n"), "sweep.yml"),
+        (lambda root: (root / "sweep.yml").write_text("arms: [unclosed\n"), "sweep.yml: invalid YAML at line 2"),
         (lambda root: (root / "sweep.yml").write_text("- a list\n"), "expected a mapping"),
         (
             lambda root: (root / "kreg" / "seed-0" / "config.yml").write_text("hyperparams: {\n"),
-            "config.yml",
+            "seed-0/config.yml: invalid YAML at line 2",
         ),
         (
             lambda root: (root / "kreg" / "seed-0" / "training.csv").write_text("timesteps,q_estimate\n10,lots\n"),
             "training.csv': expected a training log with a numeric q_estimate column",
+        ),
+        (
+            lambda root: (root / "kreg" / "seed-1" / "scores.csv").write_text(
+                "epoch,timesteps,score_mean,score_min,score_max\n1,10,0.3,0.2,0.4\n2,20,nan,0.4,0.6\n"
+            ),
+            "seed-1/scores.csv: score_mean is nan at epoch 2, expected a finite score",
+        ),
+        (
+            lambda root: (root / "robustness.csv").write_bytes(b"label,mass_scale\nx,heavy\n"),
+            "robustness.csv', line 2: not a robustness CSV",
         ),
     ],
 )
@@ -280,8 +290,21 @@ def _edit_record(root: Path, **fields: object) -> None:
 def test_stray_seed_folders_are_not_runs(tmp_path):
     root = tmp_path / "sweep"
     fake_sweep(root, {"reference": [[0.1, 0.2]] * 2, "kreg": [[0.3, 0.5]] * 2})
-    (root / "kreg" / "seed-old").mkdir()
-    (root / "kreg" / "seed-old" / "scores.csv").write_text("garbage")
-    (root / "kreg" / "seed-10").mkdir()
+    for stray in ("seed-old", "seed-01", "seed-٣"):  # not as a sweep names its runs
+        (root / "kreg" / stray).mkdir()
+        (root / "kreg" / stray / "scores.csv").write_text("garbage")
+    (root / "kreg" / "seed-10").mkdir()  # a run without an epoch yet
     assert main(["report", str(root)]) == 0
-    assert "seed-old" not in (root / "report.md").read_text()
+    text = (root / "report.md").read_text()
+    assert "| kreg | 2 (2) |" in text and "seed-old" not in text and "seed-01" not in text
+
+
+def test_a_sweep_without_its_reference_arm_or_labels_is_reported(tmp_path):
+    # A sweep of some arms only (`sweep --arms kreg`) records the experiment's reference, but not its runs.
+    root = tmp_path / "sweep"
+    fake_sweep(root, {"kreg": [[0.3, 0.5]] * 2})
+    record = yaml.safe_load((root / "sweep.yml").read_text())
+    record["arms"]["kreg"]["label"] = ""
+    (root / "sweep.yml").write_text(yaml.safe_dump(record))
+    assert main(["report", str(root)]) == 0
+    assert "| kreg | 2 (2) |" in (root / "report.md").read_text()  # an empty label: the arm's folder name

@@ -76,17 +76,25 @@ def test_sweep_local_then_plot_and_report(tmp_path, capsys):
 
     # --list tells a run being trained, a started one and a damaged one apart, with the epochs checkpointed
     # (a finished run's checkpoint has no replay buffer: one is put back to make it a started run).
-    for arm in ("reference", "kreg"):
+    for arm in ("kreg", "reference"):
         (root / arm / "seed-0" / "done").unlink()
         checkpoint = latest_checkpoint(root / arm / "seed-0")
         assert checkpoint is not None
         checkpoint.replay_buffer.write_bytes(b"")
+        if arm == "kreg":  # the finished reference run's training time estimates what the other needs
+            assert main(["sweep", str(experiment), "--root", str(root), "--list", "--jobs", "2"]) == 0
+            estimate = capsys.readouterr().out.splitlines()[-1]
+            assert estimate.startswith("Estimate: the 1 finished run with a recorded time trained ")
+            assert "the other 1 need about 0.0 run-hours, 0.0 h with 2 at a time" in estimate  # all epochs done
     lock = RunLock(root / "reference" / "seed-0")  # another open file: flock conflicts as with another process
     lock.acquire()
     try:
-        assert main(["sweep", str(experiment), "--root", str(root), "--list"]) == 0
+        with pytest.MonkeyPatch.context() as patch:  # --list never takes a lock: a train starting is not refused
+            patch.setattr(RunLock, "acquire", lambda self: pytest.fail("--list took a run's lock"))
+            assert main(["sweep", str(experiment), "--root", str(root), "--list"]) == 0
         lines = dict(line.split(maxsplit=1) for line in capsys.readouterr().out.splitlines() if "/seed-" in line)
-        assert lines["reference/seed-0"].startswith("running ") and lines["reference/seed-0"].endswith("epoch 3/3")
+        running = "running " if Path("/proc/locks").is_file() else "partial "  # unknown without the lock table
+        assert lines["reference/seed-0"].startswith(running) and lines["reference/seed-0"].endswith("epoch 3/3")
         assert lines["kreg/seed-0"].startswith("partial ") and lines["kreg/seed-0"].endswith("epoch 3/3")
     finally:
         lock.release()
@@ -106,7 +114,7 @@ def test_sweep_local_then_plot_and_report(tmp_path, capsys):
     assert main(["sweep", str(experiment), "--root", str(root), "--seeds", "0", "1", "--list"]) == 0
     out = capsys.readouterr().out
     assert "(1 pending, 3 damaged)" in out.splitlines()[0], out
-    assert out.rstrip().endswith("kreg/seed-1' is not a folder")
+    assert out.rstrip().endswith("kreg/seed-1' exists but is not a folder")
 
 
 def test_sweep_killed_mid_way_resumes(tmp_path):
@@ -288,18 +296,18 @@ def test_remaining_hours_scales_the_finished_runs_mean_by_the_epochs_left():
     from sb3_kreg.run_folder import Checkpoint
     from sb3_kreg.sweep import RunState, remaining_hours
 
-    def checkpoint(epoch, seconds):
-        return Checkpoint(Path("c"), epoch, epoch * 10, 0, seconds)
+    def checkpoint(epoch):
+        return Checkpoint(Path("c"), epoch, epoch * 10, 0, 3600.0)
 
-    runs = [SimpleNamespace(n_epochs=10)] * 5
+    runs = [SimpleNamespace(n_epochs=10)] * 6
     states = [
-        RunState("done", checkpoint(10, 3600.0)),
-        RunState("done", checkpoint(10, 3 * 3600.0)),
-        RunState("running", checkpoint(5, 3600.0)),  # half its epochs left: 0.5 × the 2 h mean
+        RunState("done", train_hours=1.0),
+        RunState("done", train_hours=3.0),
+        RunState("done"),  # no time of its own (a population member): not in the mean, nothing left to do
+        RunState("running", checkpoint(5)),  # half its epochs left: 0.5 × the 2 h mean
         RunState("pending"),  # all of them: 2 h
         RunState("damaged", problem="garbled"),  # counted as not started: 2 h
     ]
     finished, left = remaining_hours(runs, states)
     assert finished == [1.0, 3.0] and left == pytest.approx(5.0)
-    no_time = [RunState("done", checkpoint(10, None)), *states[2:]]  # a finished run that recorded no time
-    assert remaining_hours(runs[:4], no_time) is None
+    assert remaining_hours(runs[:4], [RunState("done"), *states[3:]]) is None  # no finished run with a time

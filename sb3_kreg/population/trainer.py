@@ -145,7 +145,7 @@ def _train(members: list[_Member], say: Callable[[str], None], compiled: bool = 
         active = [member for member in members if member.result is None]
         for member in active:
             if member.model.num_timesteps >= member.total:
-                _finish(member, population)
+                _finish(member, population, len(members))
         active = [member for member in active if member.result is None]
         if not active:
             return
@@ -224,8 +224,9 @@ def population_step(
     return continuing, update
 
 
-def _finish(member: _Member, population: Population | None) -> None:
-    """Write the member's model back, end its training (last checkpoint) and write its final model."""
+def _finish(member: _Member, population: Population | None, n_members: int) -> None:
+    """Write the member's model back, end its training (last checkpoint) and write its final model; its
+    ``done`` record names the ``n_members`` runs trained together (their time is the process's)."""
     model = member.model
     if population is not None and model in population.members:
         index = population.members.index(model)
@@ -233,7 +234,7 @@ def _finish(member: _Member, population: Population | None) -> None:
         population.remove(index)
     assert member.callback is not None and member.epoch_end is not None
     member.callback.on_training_end()
-    member.result = finish_run(member.prepared, member.epoch_end, member.name, member.start)
+    member.result = finish_run(member.prepared, member.epoch_end, member.name, member.start, n_members)
     if member.epoch_end.echo is not None:
         member.epoch_end.echo(member.result.message)
 
