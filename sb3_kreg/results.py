@@ -22,7 +22,16 @@ from sb3_kreg.config import ConfigError
 from sb3_kreg.config.experiment import check_paper
 from sb3_kreg.config.values import as_mapping, load_yaml, non_empty_str
 from sb3_kreg.metrics import ScoreCurves, TransferMetrics, as_score_curves, transfer_metrics
-from sb3_kreg.run_folder import CONFIG, DONE, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, ScoresError, read_scores
+from sb3_kreg.run_folder import (
+    CONFIG,
+    DONE,
+    ROBUSTNESS_CSV,
+    SCORES,
+    SWEEP_FILE,
+    ScoresError,
+    read_scores,
+    seed_folders,
+)
 from sb3_kreg.training_log import TRAINING_LOG
 
 __all__ = [
@@ -211,12 +220,12 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
         arms.append(arm)
     else:
         names = list(record.get("arms") or {}) or sorted(
-            p.name for p in root.iterdir() if p.is_dir() and any((run / SCORES).is_file() for run in _seed_folders(p))
+            p.name for p in root.iterdir() if p.is_dir() and any((run / SCORES).is_file() for run in seed_folders(p))
         )
         for name in names:
             entry = (record.get("arms") or {}).get(name) or {}
             arm = ArmResults(name, str(entry.get("label", name)), paper=dict(entry.get("paper") or {}))
-            for run_dir in _seed_folders(root / name):
+            for run_dir in seed_folders(root / name):
                 _add_run(arm, run_dir, finished_only)
             arms.append(arm)
     robustness = root / ROBUSTNESS_CSV
@@ -247,18 +256,6 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
         seeds=tuple(record.get("seeds") or ()),
         preset=str(record["preset"]) if record.get("preset") else None,
     )
-
-
-_SEED_FOLDER = re.compile(r"seed-(0|[1-9][0-9]*)")  # as the sweep names them: no leading zeros
-
-
-def _seed_folders(arm_dir: Path) -> list[Path]:
-    """An arm folder's ``seed-<k>`` run folders by seed (other entries, e.g. ``seed-old`` or ``seed-03``, are
-    not runs)."""
-    if not arm_dir.is_dir():
-        return []
-    runs = [(int(match[1]), p) for p in arm_dir.iterdir() if p.is_dir() and (match := _SEED_FOLDER.fullmatch(p.name))]
-    return [p for _, p in sorted(runs)]
 
 
 def _read_record(path: Path) -> dict[str, Any]:

@@ -21,7 +21,7 @@ from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.config import ConfigError
 from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, ROBUSTNESS_MASS_SCALES
 from sb3_kreg.models import read_run_config
-from sb3_kreg.run_folder import FINAL_MODEL, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, is_finished
+from sb3_kreg.run_folder import FINAL_MODEL, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, is_finished, seed_folders
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
 __all__ = ["robustness_rows", "sweep_robustness", "write_robustness_csv"]
@@ -179,7 +179,7 @@ def sweep_robustness(root: Path, echo: Echo | None = print, jobs: int = 1) -> Pa
     rule = settings.get("select", "asymptotic")
     chosen = []
     for arm in settings["arms"]:
-        finished = [path for path in sorted((root / arm).glob("seed-*")) if is_finished(path)]
+        finished = [path for path in seed_folders(root / arm) if is_finished(path)]
         if not finished:
             if echo is not None:
                 echo(f"[robustness] arm {arm!r} has no finished run yet: skipped")

@@ -41,6 +41,7 @@ import csv
 import io
 import json
 import os
+import re
 import shutil
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -101,6 +102,7 @@ __all__ = [
     "promote_best",
     "read_scores",
     "run_started",
+    "seed_folders",
     "truncate_scores",
     "write_best_candidate",
     "write_checkpoint",
@@ -151,6 +153,21 @@ class ScoresError(ConfigError):
 
 
 # --- finished, started, foreign -----------------------------------------------------------------------
+
+
+_SEED_FOLDER = re.compile(r"seed-(0|[1-9][0-9]*)")  # as a sweep names its runs: no leading zeros
+
+
+def seed_folders(arm_dir: Path) -> list[Path]:
+    """A sweep arm folder's ``seed-<k>`` run folders, by seed (other entries, e.g. ``seed-old`` or ``seed-03``,
+    are not runs).
+
+    :param arm_dir: ``<sweep>/<arm>`` (none: no runs).
+    """
+    if not arm_dir.is_dir():
+        return []
+    runs = [(int(match[1]), p) for p in arm_dir.iterdir() if p.is_dir() and (match := _SEED_FOLDER.fullmatch(p.name))]
+    return [p for _, p in sorted(runs)]
 
 
 def is_finished(run_dir: Path) -> bool:
