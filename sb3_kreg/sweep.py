@@ -122,8 +122,9 @@ class SweepRun:
             check_run_folder(self.run_dir)
             if is_finished(self.run_dir):
                 return RunState("done", train_hours=_finished_hours(self.run_dir))
-            status = self.status()
-            checkpoint = latest_checkpoint(self.run_dir)
+            checkpoint = latest_checkpoint(self.run_dir)  # read once: status() would read it again
+            running = self.run_dir.is_dir() and RunLock(self.run_dir).locked_now()
+            status = "running" if running else "partial" if checkpoint is not None else "pending"
         except (ConfigError, OSError) as error:
             return RunState("damaged", problem=str(error))
         if status == "partial" and checkpoint is not None and not checkpoint.replay_buffer.is_file():
