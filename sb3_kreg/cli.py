@@ -703,12 +703,12 @@ def _sweep(args: argparse.Namespace) -> int:
             print(f"  {run.name:<28} {run.describe(state)}")
         hours = remaining_hours(runs, states)
         if hours is not None and counts["done"] < len(runs):
-            timed, left = hours
+            timed, per_run, left = hours
             jobs = args.jobs or os.cpu_count() or 1
             timed_runs = f"{len(timed)} finished run" + ("s" if len(timed) > 1 else "")
             print(
                 f"Estimate: the {timed_runs} with a recorded time trained {min(timed):.1f}–{max(timed):.1f} h each "
-                f"(mean {sum(timed) / len(timed):.1f} h, wall time); at that mean the other "
+                f"(median {per_run:.1f} h, wall time); at that median the other "
                 f"{len(runs) - counts['done']} need about {left:.1f} run-hours, {left / jobs:.1f} h with {jobs} "
                 "at a time."
             )

@@ -30,6 +30,7 @@ import json
 import math
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -181,12 +182,14 @@ def _finished_hours(run_dir: Path) -> float | None:
     return float(seconds) / 3600
 
 
-def remaining_hours(runs: Sequence[SweepRun], states: Sequence[RunState]) -> tuple[list[float], float] | None:
-    """The training hours of the finished runs, and an estimate of the hours the unfinished ones need.
+def remaining_hours(runs: Sequence[SweepRun], states: Sequence[RunState]) -> tuple[list[float], float, float] | None:
+    """The training hours of the finished runs, their median, and an estimate of the hours the unfinished ones
+    need.
 
     A finished run's hours are its processes' wall time while training (resumes included). An unfinished run
-    needs their mean times the share of its epochs not yet checkpointed (a damaged run: all of them). ``None``
-    when no finished run records its own time.
+    needs their median times the share of its epochs not yet checkpointed (a damaged run: all of them): the
+    median, since a few runs trained on a busier machine would pull a mean up. ``None`` when no finished run
+    records its own time.
 
     :param runs: the sweep's runs.
     :param states: their states (:meth:`SweepRun.inspect`), in the same order.
@@ -194,13 +197,13 @@ def remaining_hours(runs: Sequence[SweepRun], states: Sequence[RunState]) -> tup
     finished = [state.train_hours for state in states if state.status == "done" and state.train_hours is not None]
     if not finished:
         return None
-    per_run = sum(finished) / len(finished)
+    per_run = statistics.median(finished)
     left = 0.0
     for run, state in zip(runs, states, strict=True):
         if state.status != "done":
             done_epochs = state.checkpoint.epoch if state.checkpoint is not None else 0
             left += per_run * max(0.0, 1 - done_epochs / run.n_epochs)
-    return finished, left
+    return finished, per_run, left
 
 
 def plan_sweep(

@@ -290,7 +290,7 @@ def test_sweep_runs_seed_major(tmp_path, capsys):
     assert listed == ["reference/seed-0", "kreg/seed-0", "reference/seed-1", "kreg/seed-1"]
 
 
-def test_remaining_hours_scales_the_finished_runs_mean_by_the_epochs_left():
+def test_remaining_hours_scales_the_finished_runs_median_by_the_epochs_left():
     from types import SimpleNamespace
 
     from sb3_kreg.run_folder import Checkpoint
@@ -299,15 +299,16 @@ def test_remaining_hours_scales_the_finished_runs_mean_by_the_epochs_left():
     def checkpoint(epoch):
         return Checkpoint(Path("c"), epoch, epoch * 10, 0, 3600.0)
 
-    runs = [SimpleNamespace(n_epochs=10)] * 6
+    runs = [SimpleNamespace(n_epochs=10)] * 7
     states = [
         RunState("done", train_hours=1.0),
-        RunState("done", train_hours=3.0),
-        RunState("done"),  # no time of its own (a population member): not in the mean, nothing left to do
-        RunState("running", checkpoint(5)),  # half its epochs left: 0.5 × the 2 h mean
+        RunState("done", train_hours=2.0),
+        RunState("done", train_hours=6.0),  # on a busier machine: moves a mean (3 h), not the median (2 h)
+        RunState("done"),  # no time of its own (a population member): not in the median, nothing left to do
+        RunState("running", checkpoint(5)),  # half its epochs left: 0.5 × the 2 h median
         RunState("pending"),  # all of them: 2 h
         RunState("damaged", problem="garbled"),  # counted as not started: 2 h
     ]
-    finished, left = remaining_hours(runs, states)
-    assert finished == [1.0, 3.0] and left == pytest.approx(5.0)
-    assert remaining_hours(runs[:4], [RunState("done"), *states[3:]]) is None  # no finished run with a time
+    finished, per_run, left = remaining_hours(runs, states)
+    assert finished == [1.0, 2.0, 6.0] and per_run == 2.0 and left == pytest.approx(5.0)
+    assert remaining_hours(runs[:5], [RunState("done"), *states[4:]]) is None  # no finished run with a time
