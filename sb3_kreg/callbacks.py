@@ -98,7 +98,7 @@ class ScoreCallback(BaseCallback):
     :param n_eval_episodes: evaluation episodes per epoch (the paper: 10).
     :param eval_seed: seed of the first evaluation episode.
     :param score: score name or ``"module:attribute"`` path, see :func:`sb3_kreg.evaluation.make_score`
-        (``"bipedal"`` or ``"normalized_return"``).
+        (``"bipedal"``, ``"normalized_return"`` or ``"success"``).
     :param score_kwargs: keyword arguments of the score, e.g. ``{"low": -1600, "high": -150}``.
     :param run_dir: folder of ``scores.csv``; defaults to the model logger's folder (under rl-zoo3: the
         TensorBoard run folder of ``-tb DIR``, else SB3's default, ``$SB3_LOGDIR`` or a temporary folder), which

@@ -53,6 +53,7 @@ from sb3_kreg.evaluation import (
     default_score,
     mass_scaled_env,
 )
+from sb3_kreg.evaluation_defaults import takes_mass_scale
 from sb3_kreg.exit_codes import (
     EXIT_BROKEN_PIPE,
     EXIT_BUSY,
@@ -242,8 +243,7 @@ def _build_parser() -> argparse.ArgumentParser:
         *_flag("mass_scales"),
         nargs="+",
         type=float,
-        default=list(PRIOR_MASS_SCALES),
-        help="masses to score it on (1.0 0.5)",
+        help="masses to score it on (default for walkers and pendulums: 1.0 0.5; other envs: none, scored as they are)",
     )
     export.add_argument(*_flag("train_command"), help="the command that trained it, for the record")
     export.add_argument(
@@ -837,6 +837,16 @@ def _export_prior(args: argparse.Namespace) -> int:
         raise ConfigError(f"model {args.model!r} does not exist")
     settings = _eval_settings(args, model_path)
     env_id = mass_scaled_env(settings["env"])
+    env_kwargs: dict[str, Any] = {}
+    mass_scales = args.mass_scales
+    if not takes_mass_scale(env_id):  # scored as the run's env is, with its kwargs
+        if mass_scales is not None:
+            raise ConfigError(f"--mass_scales: env {env_id!r} has no mass_scale kwarg; leave --mass_scales out")
+        env_id, env_kwargs, mass_scales = settings["env"], settings["env_kwargs"], []
+    elif mass_scales is None:
+        mass_scales = list(PRIOR_MASS_SCALES)
+    elif any(scale <= 0 for scale in mass_scales):
+        raise ConfigError(f"--mass_scales: expected numbers > 0, got {mass_scales}")
     provenance: dict[str, object] = {"source_model": str(model_path)}
     if args.train_command:
         provenance["train_command"] = args.train_command
@@ -858,7 +868,8 @@ def _export_prior(args: argparse.Namespace) -> int:
             args.name,
             args.output,
             env_id,
-            mass_scales=args.mass_scales,
+            mass_scales=mass_scales,
+            env_kwargs=env_kwargs,
             n_episodes=args.n_eval_episodes,
             eval_seed=settings["eval_seed"],
             score=settings["score"],
@@ -867,10 +878,11 @@ def _export_prior(args: argparse.Namespace) -> int:
         )
     except (ValueError, TypeError) as error:
         raise ConfigError(str(error)) from None
-    scores = json.loads(meta.read_text())["scores_by_mass_scale"]
-    for mass_scale, summary in scores.items():
+    record = json.loads(meta.read_text())
+    by_scale = record.get("scores_by_mass_scale") or {settings["env"]: record["scores"]}
+    for where, summary in by_scale.items():
         print(
-            f"mass_scale {mass_scale}: score {summary['score_mean']:.3f} "
+            f"{'mass_scale ' if 'scores_by_mass_scale' in record else ''}{where}: score {summary['score_mean']:.3f} "
             f"[{summary['score_min']:.3f}, {summary['score_max']:.3f}] over {args.n_eval_episodes} episodes"
         )
     print(f"wrote {weights} and {meta}")

@@ -3,7 +3,8 @@
 - :class:`EpisodeSummary`: what a score function sees of one finished episode.
 - :class:`BipedalScore`: the walker's score, the mean of a distance and a reward sub-score, in [0, 1].
 - :class:`NormalizedReturnScore`: the return mapped linearly from ``[low, high]`` onto [0, 1], for other envs.
-- :func:`make_score`: a score function from a name (``"bipedal"``, ``"normalized_return"``), a
+- :class:`SuccessScore`: 1 for an episode that ends with ``info["is_success"]``, for goal-conditioned envs.
+- :func:`make_score`: a score function from a name (``"bipedal"``, ``"normalized_return"``, ``"success"``), a
   ``"module:attribute"`` path, or a callable.
 - :func:`evaluate_score`: run episodes of a model, policy or controller on a plain Gymnasium env and score them.
 - :func:`robustness_curve`: the paper's Fig. 4, the score of one policy across walker mass scales.
@@ -55,6 +56,7 @@ __all__ = [
     "NormalizedReturnScore",
     "RobustnessPoint",
     "ScoreFn",
+    "SuccessScore",
     "evaluate_score",
     "make_score",
     "one_torch_thread",
@@ -172,8 +174,42 @@ class NormalizedReturnScore:
         return f"NormalizedReturnScore(low={self.low!r}, high={self.high!r})"
 
 
+class SuccessScore:
+    """Score for goal-conditioned envs: 1 for an episode whose last step reports ``info["is_success"]`` true,
+    else 0, so the mean over the evaluation episodes is the success rate (Gymnasium-Robotics' goal envs and
+    SB3's ``BitFlippingEnv`` report it).
+
+    :param key: the ``info`` key that holds the success flag.
+    """
+
+    def __init__(self, key: str = "is_success"):
+        if not isinstance(key, str) or not key:
+            raise ValueError(f"key must be a non-empty string, got {key!r}")
+        self.key = key
+
+    def __call__(self, episode: EpisodeSummary) -> dict[str, float]:
+        """:param episode: a finished episode.
+        :return: ``score`` (0 or 1).
+        :raises ValueError: if the last step's ``info`` has no ``key``.
+        """
+        if self.key not in episode.final_info:
+            raise ValueError(
+                f"the success score reads info[{self.key!r}] at an episode's last step, and this env's info has "
+                f"only {sorted(map(str, episode.final_info))}: use a goal-conditioned env, or score "
+                "'normalized_return'"
+            )
+        return {"score": 1.0 if bool(np.asarray(episode.final_info[self.key]).any()) else 0.0}
+
+    def __repr__(self) -> str:
+        return f"SuccessScore(key={self.key!r})"
+
+
 #: Score functions by name, as configs and :class:`~sb3_kreg.callbacks.ScoreCallback` name them.
-SCORES: dict[str, Callable[..., ScoreFn]] = {"bipedal": BipedalScore, "normalized_return": NormalizedReturnScore}
+SCORES: dict[str, Callable[..., ScoreFn]] = {
+    "bipedal": BipedalScore,
+    "normalized_return": NormalizedReturnScore,
+    "success": SuccessScore,
+}
 
 
 def make_score(score: str | ScoreFn = "bipedal", score_kwargs: Mapping[str, Any] | None = None) -> ScoreFn:

@@ -18,6 +18,7 @@ __all__ = [
     "default_demonstrator",
     "default_score",
     "mass_scaled_env",
+    "takes_mass_scale",
 ]
 
 #: Seed of the first evaluation episode unless a config says otherwise; far from the small seeds training
@@ -87,3 +88,26 @@ def mass_scaled_env(env_id: str) -> str:
     """
     defaults = _env_defaults(env_id)
     return env_id if defaults is None or defaults.mass_env is None else defaults.mass_env
+
+
+def takes_mass_scale(env_id: str) -> bool:
+    """Whether the registered env ``env_id`` has a ``mass_scale`` kwarg (its registration sets one, or its
+    entry point names one), so that its policies can be scored across masses.
+
+    :param env_id: a registered Gymnasium id.
+    """
+    import inspect
+
+    import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
+
+    spec = gym.spec(env_id)
+    if "mass_scale" in spec.kwargs:
+        return True
+    if spec.entry_point is None:
+        return False
+    creator = spec.entry_point if callable(spec.entry_point) else load_env_creator(spec.entry_point)
+    try:
+        return "mass_scale" in inspect.signature(creator).parameters
+    except (TypeError, ValueError):  # a builtin or C callable without a signature
+        return False

@@ -38,20 +38,23 @@ def export_prior(
     score: str = "bipedal",
     score_kwargs: dict[str, Any] | None = None,
     provenance: dict[str, Any] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> tuple[Path, Path]:
     """
-    Write ``<output>/<name>.pth`` and ``<output>/<name>.json``, scoring the policy on each mass scale.
+    Write ``<output>/<name>.pth`` and ``<output>/<name>.json``, scoring the policy on each mass scale (the
+    sidecar's ``scores_by_mass_scale``), or, with no mass scales, once on the env as it is (``scores``).
 
-    :param model: a trained DDPG, TD3, KRegDDPG or KRegTD3 model
+    :param model: a trained DDPG, TD3, SAC or KReg model
     :param name: the prior's name (file stem; ``prior=<name>`` once it is in ``sb3_kreg/priors/``)
     :param output: the folder to write into
-    :param env_id: the env to score it on, with a ``mass_scale`` kwarg
-    :param mass_scales: the masses to score it on
+    :param env_id: the env to score it on, with a ``mass_scale`` kwarg when ``mass_scales`` are given
+    :param mass_scales: the masses to score it on; empty for an env without masses
     :param n_episodes: evaluation episodes per mass (episode ``i`` seeded ``eval_seed + i``)
     :param eval_seed: seed of the first evaluation episode
     :param score: the score function's name
     :param score_kwargs: its arguments
     :param provenance: anything else to record (command, run config, selection)
+    :param env_kwargs: the env's other kwargs (e.g. a goal env's); each mass scale is set over them
     :return: the two paths
     """
     if not name or "/" in name or name.startswith("."):
@@ -60,9 +63,9 @@ def export_prior(
     if not isinstance(actor, th.nn.Module):
         raise TypeError(f"{type(model).__name__} has no deterministic actor to export")
     state = {key: value.detach().cpu().clone() for key, value in actor.state_dict().items()}
-    scores: dict[str, dict[str, float]] = {}
-    for mass_scale in mass_scales:
-        env = gym.make(env_id, mass_scale=mass_scale)
+
+    def score_on(kwargs: dict[str, Any]) -> dict[str, float]:
+        env = gym.make(env_id, **kwargs)
         try:
             with one_torch_thread():  # as `train` evaluates: the walker is chaotic under reassociation
                 summary = evaluate_score(
@@ -70,7 +73,16 @@ def export_prior(
                 ).summary()
         finally:
             env.close()
-        scores[str(mass_scale)] = {key: round(value, 4) for key, value in summary.items()}
+        return {key: round(value, 4) for key, value in summary.items()}
+
+    base = dict(env_kwargs or {})
+    scored: dict[str, Any]
+    if mass_scales:
+        scored = {
+            "scores_by_mass_scale": {str(scale): score_on({**base, "mass_scale": scale}) for scale in mass_scales}
+        }
+    else:
+        scored = {"scores": score_on(base)}
     record = {
         "name": name,
         "sha256": tensor_hash(state),
@@ -83,9 +95,10 @@ def export_prior(
             "n_episodes": n_episodes,
             "eval_seed": eval_seed,
             "score": score,
+            **({"env_kwargs": base} if base else {}),
             "torch_threads": 1,
         },
-        "scores_by_mass_scale": scores,
+        **scored,
         "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         **(provenance or {}),
     }

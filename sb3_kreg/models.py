@@ -92,7 +92,8 @@ def load_model(path: str | os.PathLike, algo: str | None = None, env: Any = None
 
     :param path: the model zip.
     :param algo: its algorithm (default: :func:`detect_algo`).
-    :param env: an env to attach (for training), or ``None`` for prediction.
+    :param env: an env to attach (for training), or ``None`` for prediction (a model trained with SB3's
+        ``HerReplayBuffer``, which needs an env, then gets a plain replay buffer).
     """
     model_path = Path(path)
     if not model_path.is_file():
@@ -103,6 +104,14 @@ def load_model(path: str | os.PathLike, algo: str | None = None, env: Any = None
     config = read_run_config(model_path)
     resupply = controller_prior(config["hyperparams"]) if config is not None else {}
     try:
-        return cls.load(model_path, env=env, device="cpu", **resupply)
+        try:
+            return cls.load(model_path, env=env, device="cpu", **resupply)
+        except AssertionError as error:
+            if env is not None or "HerReplayBuffer" not in str(error):
+                raise
+            # SB3 builds a HerReplayBuffer only with an env; for prediction the model needs no replay buffer of
+            # that kind, so it gets the plain one its observation space calls for.
+            no_her: dict[str, Any] = {"replay_buffer_class": None, "replay_buffer_kwargs": {}}
+            return cls.load(model_path, env=None, device="cpu", custom_objects=no_her, **resupply)
     except (zipfile.BadZipFile, KeyError, ValueError) as error:  # not a zip, a zip without SB3's members, …
         raise ConfigError(f"{str(path)!r} could not be loaded as a {cls.__name__} model ({error})") from None

@@ -24,6 +24,7 @@ re-exported here.
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -385,7 +386,11 @@ def start_run(
     if checkpoint is not None:
         # Read before anything changes: a damaged buffer stops the resume with the folder as it was.
         try:
-            model.load_replay_buffer(checkpoint.replay_buffer)  # type: ignore[attr-defined]
+            with warnings.catch_warnings():
+                # HerReplayBuffer ends the episode the checkpoint cut, and says so: right here, since the
+                # resumed run starts a new episode.
+                warnings.filterwarnings("ignore", "The last trajectory in the replay buffer will be truncated")
+                model.load_replay_buffer(checkpoint.replay_buffer)  # type: ignore[attr-defined]
         except Exception as error:  # truncated, garbled or missing: pickle and numpy raise many kinds
             raise DamagedCheckpointError(
                 f"checkpoint {checkpoint.path} cannot be resumed: its replay buffer "

@@ -401,7 +401,8 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
 
     Runs share a population when they have the same algorithm (KRegDDPG or KRegTD3), env and hyperparameters
     except those a member keeps for itself (:data:`MEMBER_KEYS`; the seed too); any other run (``step: exact``,
-    another algorithm, an action-space prior: ``kreg_space="actions"``, an optimizer other than plain Adam) is a
+    another algorithm, an action-space prior: ``kreg_space="actions"``, an optimizer other than plain Adam, a
+    policy other than ``MlpPolicy``, a replay buffer other than SB3's plain one, e.g. ``HerReplayBuffer``) is a
     group of its own, trained by ``train``.
 
     :param runs: the runs, in the order to train them.
@@ -417,6 +418,9 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
             or hp.get("exact")
             or hp.get("kreg_space", "weights") != "weights"
             or not _plain_adam(hp.get("policy_kwargs"))
+            or hp.get("policy", "MlpPolicy") != "MlpPolicy"
+            or hp.get("replay_buffer_class") not in (None, "ReplayBuffer")
+            or hp.get("optimize_memory_usage")
         ):
             key = f"alone:{run.name}"
         else:

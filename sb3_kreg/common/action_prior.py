@@ -332,11 +332,17 @@ def load_action_prior(
     :param action_space: the model's action space (a Box)
     :param device: where the prior's network runs
     :raises TypeError: for a source of an unsupported type, or a callable returning non-numeric actions
-    :raises ValueError: naming the prior, for mismatched spaces or wrongly shaped or non-finite actions, or a
-        controller path whose module is not trusted
+    :raises ValueError: naming the prior, for mismatched spaces or wrongly shaped or non-finite actions, a
+        controller path whose module is not trusted, or a space that is not a Box
     """
     if not isinstance(action_space, spaces.Box):
         raise ValueError(f"kreg_space='actions' needs a Box action space, got {action_space}")
+    if not isinstance(observation_space, spaces.Box):
+        raise ValueError(
+            f"kreg_space='actions' needs a Box observation space (πᴷ acts on batches of flat observations), got "
+            f"{type(observation_space).__name__}; for Dict observations (goal-conditioned tasks) use the weight-space "
+            "regularizer, kreg_space='weights'"
+        )
     named = controller_name(source) if isinstance(source, str) else None
     if isinstance(source, ActionPrior):
         prior = source

@@ -731,11 +731,12 @@ def space_records(observation_space: spaces.Space, action_space: spaces.Space) -
 
     :param observation_space: the observation space the prior was trained on
     :param action_space: its action space
-    :return: ``observation_shape``, ``action_shape``, ``observation_space`` and ``action_space``
+    :return: ``observation_shape``, ``action_shape`` (``None`` for a space without one, e.g. a ``Dict``),
+        ``observation_space`` and ``action_space``
     """
     return {
-        "observation_shape": list(observation_space.shape or ()),
-        "action_shape": list(action_space.shape or ()),
+        "observation_shape": None if observation_space.shape is None else list(observation_space.shape),
+        "action_shape": None if action_space.shape is None else list(action_space.shape),
         "observation_space": SpaceSummary.of(observation_space).to_record(),
         "action_space": SpaceSummary.of(action_space).to_record(),
     }

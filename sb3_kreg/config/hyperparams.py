@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from sb3_kreg.config.values import (
+    REPLAY_BUFFER_CLASSES,
     ConfigError,
     as_dict,
     as_mapping,
@@ -223,6 +224,17 @@ def check_env_id(env_id: Any, where: str = "env") -> str:
     return env_id
 
 
+def _check_replay_buffer_class(value: Any, where: str) -> str | None:
+    """A replay buffer's name from :data:`REPLAY_BUFFER_CLASSES` (kept as the name; built by ``model_kwargs``)."""
+    if value is None or (isinstance(value, str) and value in REPLAY_BUFFER_CLASSES):
+        return value
+    shown = f"{type(value).__name__} {value!r}"
+    raise ConfigError(
+        f"{where}: expected one of {sorted(REPLAY_BUFFER_CLASSES)} or null, got {shown}"
+        f"{suggest(value, list(REPLAY_BUFFER_CLASSES)) if isinstance(value, str) else ''}"
+    )
+
+
 def _check_prior(value: Any, where: str) -> str | None:
     from sb3_kreg.common.prior import SHIPPED_PRIORS_DIR, shipped_priors
 
@@ -400,6 +412,8 @@ def check_hyperparams(
             out[key] = RUN_KEYS[key](value, where(key))
         elif key == "prior":
             out[key] = _check_prior(value, where(key))
+        elif key == "replay_buffer_class":
+            out[key] = _check_replay_buffer_class(value, where(key))
         else:
             out[key] = check_value(value, hints[key], where(key))
     for key, default in RUN_DEFAULTS.items():

@@ -24,10 +24,12 @@ import yaml
 
 from sb3_kreg.config.hyperparams import ALGOS, RUN_KEYS, algo_class, check_env_id, check_hyperparams, flatten_callbacks
 from sb3_kreg.config.values import (
+    REPLAY_BUFFER_CLASSES,
     ConfigError,
     as_dict,
     as_mapping,
     check_keys,
+    import_object,
     load_yaml,
     resolve_classes,
     resolve_schedule,
@@ -236,7 +238,8 @@ def make_spec(
 
 def model_kwargs(spec: RunSpec, n_actions: int) -> dict[str, Any]:
     """The constructor arguments of a spec: its constructor keys, with ``action_noise`` built from
-    ``noise_type``/``noise_std``, ``"lin_<x>"`` schedules, class names and ``train_freq`` tuples resolved.
+    ``noise_type``/``noise_std``, ``"lin_<x>"`` schedules, class names (in ``policy_kwargs`` and
+    ``replay_buffer_class``) and ``train_freq`` tuples resolved.
 
     :param spec: the spec.
     :param n_actions: the action dimension (for the noise).
@@ -249,6 +252,8 @@ def model_kwargs(spec: RunSpec, n_actions: int) -> dict[str, Any]:
             kwargs[key] = resolve_schedule(kwargs[key])
     if "policy_kwargs" in kwargs:
         kwargs["policy_kwargs"] = resolve_classes(kwargs["policy_kwargs"])
+    if isinstance(kwargs.get("replay_buffer_class"), str):
+        kwargs["replay_buffer_class"] = import_object(REPLAY_BUFFER_CLASSES[kwargs["replay_buffer_class"]])
     if isinstance(kwargs.get("train_freq"), list):
         kwargs["train_freq"] = tuple(kwargs["train_freq"])
     noise_type = spec.hyperparams.get("noise_type")

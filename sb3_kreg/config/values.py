@@ -32,6 +32,7 @@ from sb3_kreg.safe_yaml import YamlError, load_yaml_file, load_yaml_text
 
 __all__ = [
     "ALLOWED_CLASSES",
+    "REPLAY_BUFFER_CLASSES",
     "ConfigError",
     "LinearSchedule",
     "as_dict",
@@ -65,6 +66,13 @@ ALLOWED_CLASSES: dict[str, str] = {
     **{f"th.optim.{name}": f"torch.optim:{name}" for name in ("Adam", "AdamW", "SGD", "RMSprop")},
 }
 _CLASS_KEYS = ("activation_fn", "optimizer_class")
+
+#: The replay buffers ``replay_buffer_class`` may name, by rl-zoo3's spelling (SB3's own classes only).
+REPLAY_BUFFER_CLASSES: dict[str, str] = {
+    "ReplayBuffer": "stable_baselines3.common.buffers:ReplayBuffer",
+    "DictReplayBuffer": "stable_baselines3.common.buffers:DictReplayBuffer",
+    "HerReplayBuffer": "stable_baselines3.her.her_replay_buffer:HerReplayBuffer",
+}
 
 
 def _canonical_class_name(dotted: str) -> str | None:

@@ -1,0 +1,288 @@
+"""Goal-conditioned tasks: Dict observations (MultiInputPolicy) and SB3's HerReplayBuffer, for every algorithm
+(the pull toward θᴷ, the fast step, save and load), the config's replay_buffer_class, the success score, and a
+run of ``sb3-kreg train`` that is interrupted, resumed and then serves as the prior of the next.
+
+The env is SB3's own goal env, ``BitFlippingEnv`` with continuous actions (4 bits, 4 steps per episode).
+"""
+
+import json
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+import yaml
+from _tiny import PENDULUM, TINY, score_rows
+from stable_baselines3 import DDPG, SAC, TD3, HerReplayBuffer
+from stable_baselines3.common.envs import BitFlippingEnv
+
+from sb3_kreg import KRegDDPG, KRegSAC, KRegTD3
+from sb3_kreg.cli import main
+from sb3_kreg.config import ConfigError, make_spec, model_kwargs
+from sb3_kreg.evaluation import EpisodeSummary, SuccessScore, evaluate_score
+from sb3_kreg.models import load_model
+from sb3_kreg.sweep import population_groups
+
+ENV_ID = "sb3_kreg_test/BitFlipping-v0"
+ENV_KWARGS = {"n_bits": 4, "continuous": True, "max_steps": 4}
+if ENV_ID not in gym.registry:
+    gym.register(ENV_ID, entry_point="stable_baselines3.common.envs:BitFlippingEnv", kwargs=ENV_KWARGS)
+
+NET = {"net_arch": [16, 16]}
+ALGOS = [(KRegDDPG, DDPG), (KRegTD3, TD3), (KRegSAC, SAC)]
+
+
+def _tiny():
+    """Fresh keyword arguments (SB3 writes into the policy_kwargs dict it is given)."""
+    return {
+        "policy_kwargs": dict(NET),
+        "learning_starts": 40,
+        "batch_size": 32,
+        "buffer_size": 1000,  # HER's sampling scans the whole buffer
+        "replay_buffer_class": HerReplayBuffer,
+        "replay_buffer_kwargs": {"n_sampled_goal": 2},
+    }
+
+
+def _env():
+    return BitFlippingEnv(**ENV_KWARGS)
+
+
+def _actor_vector(model):
+    return th.cat([p.detach().flatten() for p in model.actor.parameters()])
+
+
+def _prior_vector(model):
+    return th.cat([t.flatten() for t in model.kreg.prior_tensors])
+
+
+@pytest.mark.parametrize("step", ["exact", "fast"])
+@pytest.mark.parametrize(("ours", "stock"), ALGOS, ids=["kreg_ddpg", "kreg_td3", "kreg_sac"])
+def test_her_with_a_large_coef_pulls_the_actor_to_a_dict_observation_prior(ours, stock, step):
+    prior = stock("MultiInputPolicy", _env(), policy_kwargs=dict(NET), seed=11)
+    distances = {}
+    for coef in (0.0, 100.0):
+        model = ours(
+            "MultiInputPolicy", _env(), prior=prior, kreg_coef=coef, learning_rate=1e-2, step=step, seed=0, **_tiny()
+        )
+        assert isinstance(model.replay_buffer, HerReplayBuffer)
+        start = (_actor_vector(model) - _prior_vector(model)).norm().item()
+        model.learn(300)
+        end = (_actor_vector(model) - _prior_vector(model)).norm().item()
+        distances[coef] = (start, end)
+        assert model.logger.name_to_value["train/prior_distance"] == pytest.approx(end, rel=0.2, abs=0.01 * start)
+    start, end = distances[100.0]
+    assert end < 0.1 * start
+    start, end = distances[0.0]
+    assert end > 0.5 * start
+
+
+@pytest.mark.parametrize(("ours", "stock"), ALGOS, ids=["kreg_ddpg", "kreg_td3", "kreg_sac"])
+def test_fast_step_tracks_the_exact_step_on_dict_observations(ours, stock):
+    """Same seed, env and HER batches: the fast step's update is the exact step's up to rounding."""
+    prior = stock("MultiInputPolicy", _env(), policy_kwargs=dict(NET), seed=11)
+    models = [
+        ours("MultiInputPolicy", _env(), prior=prior, kreg_coef=0.1, step=step, seed=5, **_tiny()).learn(120)
+        for step in ("exact", "fast")
+    ]
+    exact, fast = (model.policy.state_dict() for model in models)
+    assert models[0]._n_updates == models[1]._n_updates > 0
+    for name in exact:
+        th.testing.assert_close(fast[name], exact[name], rtol=1e-4, atol=1e-5, msg=lambda m, name=name: f"{name}: {m}")
+
+
+def test_kreg_ddpg_with_her_learns_to_reach_the_goal():
+    """From about 1 episode in 8 (the start states that are their own goal) to nearly all, in 700 steps."""
+    model = KRegDDPG(
+        "MultiInputPolicy",
+        _env(),
+        policy_kwargs={"net_arch": [32, 32]},
+        learning_starts=100,
+        batch_size=64,
+        buffer_size=3000,
+        learning_rate=3e-3,
+        replay_buffer_class=HerReplayBuffer,
+        replay_buffer_kwargs={"n_sampled_goal": 4},
+        seed=0,
+    )
+    before = evaluate_score(model, _env(), n_episodes=50, score_fn="success").summary()["score_mean"]
+    model.learn(700)
+    after = evaluate_score(model, _env(), n_episodes=50, score_fn="success").summary()["score_mean"]
+    assert before < 0.3 and after > 0.8, (before, after)
+
+
+@pytest.mark.filterwarnings("ignore:The last trajectory in the replay buffer will be truncated")
+@pytest.mark.parametrize("ours", [KRegDDPG, KRegTD3, KRegSAC])
+def test_save_and_load_with_her_keeps_theta_k_and_goes_on_learning(ours, tmp_path):
+    prior = ours("MultiInputPolicy", _env(), kreg_coef=0.0, seed=11, **_tiny()).learn(60)
+    model = ours("MultiInputPolicy", _env(), prior=prior, kreg_coef=0.5, seed=0, **_tiny()).learn(80)
+    model.save(tmp_path / "model.zip")
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+    loaded = ours.load(tmp_path / "model.zip", env=_env())
+    loaded.load_replay_buffer(tmp_path / "buffer.pkl")  # HER needs the env again: load sets it
+    assert loaded.kreg_coef == 0.5
+    assert th.equal(_prior_vector(loaded), _prior_vector(model))
+    assert loaded.replay_buffer.size() == model.replay_buffer.size() > 0
+    updates = loaded._n_updates
+    loaded.learn(40, reset_num_timesteps=False)
+    assert loaded._n_updates > updates
+
+
+def test_success_score_is_the_last_steps_is_success_flag_and_names_a_missing_one():
+    score = SuccessScore()
+    assert score(EpisodeSummary(-1.0, 3, final_info={"is_success": True})) == {"score": 1.0}
+    assert score(EpisodeSummary(-4.0, 4, final_info={"is_success": np.array(False)})) == {"score": 0.0}
+    with pytest.raises(ValueError, match=r"info\['is_success'\].*only \['TimeLimit.truncated'\]"):
+        score(EpisodeSummary(-4.0, 4, final_info={"TimeLimit.truncated": True}))
+    with pytest.raises(ValueError, match="key must be a non-empty string"):
+        SuccessScore(key="")
+
+
+def test_success_score_of_an_evaluation_is_the_success_rate():
+    class DoNothing:
+        def __call__(self, obs):
+            return -np.ones(4, dtype=np.float32)
+
+    solved = evaluate_score(_FlipTheBits(), _env(), n_episodes=6, score_fn="success")
+    assert solved.scores.tolist() == [1.0] * 6
+    unsolved = evaluate_score(DoNothing(), _env(), n_episodes=6, score_fn="success")
+    # An episode whose start state is already its goal counts as a success; the rest fail.
+    assert 0.0 <= unsolved.summary()["score_mean"] < 1.0 and 0.0 in unsolved.scores
+
+
+GOAL_ENTRY = {
+    "policy": "MultiInputPolicy",
+    "n_timesteps": 300,
+    "learning_starts": 50,
+    "batch_size": 32,
+    "buffer_size": 1000,
+    "policy_kwargs": {"net_arch": [16, 16]},
+    "replay_buffer_class": "HerReplayBuffer",
+    "replay_buffer_kwargs": {"n_sampled_goal": 2, "goal_selection_strategy": "future"},
+    "epoch_steps": 100,
+    "n_eval_episodes": 4,
+    "score": "success",
+    "kreg_coef": 0.0,
+}
+
+
+def _write_hyperparams(folder):
+    """GOAL_ENTRY as a hyperparameter file, in rl-zoo3's spelling (literals as strings)."""
+    entry = {
+        **GOAL_ENTRY,
+        "policy_kwargs": "dict(net_arch=[16, 16])",
+        "replay_buffer_kwargs": "dict(n_sampled_goal=2, goal_selection_strategy='future')",
+    }
+    path = folder / "goal.yml"
+    path.write_text(yaml.safe_dump({ENV_ID: entry}))
+    return path
+
+
+def _spec(**overrides):
+    return make_spec("kreg_ddpg", ENV_ID, 0, [("test", {**GOAL_ENTRY, **overrides})])
+
+
+def test_config_names_the_replay_buffer_class_as_rl_zoo3_does():
+    spec = _spec()
+    assert spec.hyperparams["replay_buffer_class"] == "HerReplayBuffer"  # plain data in config.yml
+    assert model_kwargs(spec, n_actions=4)["replay_buffer_class"] is HerReplayBuffer
+    assert "replay_buffer_class" not in model_kwargs(_spec(replay_buffer_class=None), n_actions=4) or (
+        model_kwargs(_spec(replay_buffer_class=None), n_actions=4)["replay_buffer_class"] is None
+    )
+    for bad, expected in [
+        ("HerReplayBufer", "got str 'HerReplayBufer'; did you mean 'HerReplayBuffer'"),
+        (3, "got int 3"),
+        ("os:system", "got str 'os:system'"),  # a config imports nothing
+    ]:
+        with pytest.raises(ConfigError, match=rf"replay_buffer_class: expected one of \[.*\] or null, {expected}"):
+            _spec(replay_buffer_class=bad)
+
+
+def test_train_interrupt_resume_then_use_the_run_as_a_prior(tmp_path, capsys, monkeypatch):
+    hyperparams = str(_write_hyperparams(tmp_path))
+    source, target = tmp_path / "source", tmp_path / "target"
+    original = KRegDDPG.train
+
+    def interrupted(self, gradient_steps, batch_size=100):
+        if self.num_timesteps == 150:
+            raise KeyboardInterrupt
+        return original(self, gradient_steps, batch_size)
+
+    monkeypatch.setattr(KRegDDPG, "train", interrupted)
+    argv = ["train", "--env", ENV_ID, "--hyperparams", hyperparams, "--prior", "null", "--run_dir", str(source)]
+    assert main([*argv, "--quiet"]) == 130
+    monkeypatch.setattr(KRegDDPG, "train", original)
+    capsys.readouterr()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", "The last trajectory")  # HER's warning on the cut episode: not shown
+        assert main(argv) == 0
+    assert "resuming after epoch 1 (step 100, replay buffer 100 transitions)" in capsys.readouterr().out
+    rows = score_rows(source)
+    assert [row["timesteps"] for row in rows] == ["100", "200", "300"]
+    assert all(float(row["score_mean"]) in (0.0, 0.25, 0.5, 0.75, 1.0) for row in rows)  # 4 episodes: 0/1 each
+
+    prior = source / "final_model.zip"
+    argv = ["train", "--env", ENV_ID, "--hyperparams", hyperparams, "--prior", str(prior), "--kreg_coef", "0.1"]
+    assert main([*argv, "--run_dir", str(target), "--quiet"]) == 0
+    model = KRegDDPG.load(target / "final_model.zip", env=_env())
+    source_actor = load_model(prior).actor.state_dict()  # no env: for prediction, without HER's buffer
+    for name, tensor in model.kreg.prior_state_dict().items():
+        assert th.equal(tensor, source_actor[name]), name
+    assert json.loads((target / "done").read_text())["num_timesteps"] == 300
+    assert model.kreg_coef == 0.1 and isinstance(model.replay_buffer, HerReplayBuffer)
+
+    capsys.readouterr()
+    assert main(["evaluate", str(target / "final_model.zip"), "--n_eval_episodes", "4"]) == 0
+    assert "score" in capsys.readouterr().out
+    exported = ["export-prior", str(target / "final_model.zip"), "--name", "goal-prior", "--output", str(tmp_path)]
+    assert main([*exported, "--n_eval_episodes", "4"]) == 0
+    record = json.loads((tmp_path / "goal-prior.json").read_text())  # no masses: scored on the env as it is
+    assert "scores_by_mass_scale" not in record and 0.0 <= record["scores"]["score_mean"] <= 1.0
+    assert record["observation_shape"] is None and record["observation_space"]["kind"] == "Dict"
+    capsys.readouterr()
+    assert main([*exported, "--mass_scales", "1.0"]) == 2
+    assert "--mass_scales: env 'sb3_kreg_test/BitFlipping-v0' has no mass_scale kwarg" in capsys.readouterr().err
+    again = KRegDDPG("MultiInputPolicy", _env(), prior=tmp_path / "goal-prior.pth", **_tiny())  # a .pth prior
+    for name, tensor in again.kreg.prior_state_dict().items():
+        assert th.equal(tensor, model.actor.state_dict()[name]), name
+
+
+def test_her_runs_train_alone_in_a_population_sweep():
+    from types import SimpleNamespace
+
+    plain = make_spec("kreg_ddpg", PENDULUM, 0, [("test", TINY)])
+    goal = _spec()
+    runs = [SimpleNamespace(name=f"{i}", spec=spec) for i, spec in enumerate([plain, plain, goal, goal])]
+    groups = population_groups(runs, size=4)
+    assert [[run.name for run in group] for group in groups] == [["0", "1"], ["2"], ["3"]]
+
+
+class _FlipTheBits:
+    """A demonstrator that solves BitFlipping: flip (action > 0) every bit that differs from the goal."""
+
+    def reset(self):
+        pass
+
+    def __call__(self, obs):
+        return np.where(obs["observation"] != obs["desired_goal"], 1.0, -1.0).astype(np.float32)
+
+
+def test_demonstrations_fill_a_her_buffer_by_episodes():
+    from sb3_kreg.demonstrations import fill_model_replay_buffer
+
+    model = KRegDDPG("MultiInputPolicy", _env(), **_tiny())
+    fill_model_replay_buffer(model, _env(), _FlipTheBits(), 40, seed=0)
+    buffer = model.replay_buffer
+    assert buffer.size() == 40
+    lengths = buffer.ep_length[: buffer.size(), 0]
+    assert (lengths > 0).all() and (lengths <= ENV_KWARGS["max_steps"]).all()  # HER knows each episode's length
+    updates = model._n_updates
+    model.learn(60)
+    assert model._n_updates > updates
+
+
+def test_the_action_space_regularizer_refuses_dict_observations_by_name():
+    prior = DDPG("MultiInputPolicy", _env(), policy_kwargs=dict(NET), seed=1)
+    with pytest.raises(ValueError, match="kreg_space='actions' needs a Box observation space.*got Dict.*'weights'"):
+        KRegDDPG("MultiInputPolicy", _env(), prior=prior, kreg_space="actions", kreg_coef=1.0, **_tiny())
