@@ -45,7 +45,12 @@ def test_ddpg_has_no_regularizer_keys():
         ("buffer_size", 1.5, r"buffer_size: expected int, got float 1.5"),
         ("init_from_prior", "yes", r"init_from_prior: expected bool"),
         ("policy_kwargs", [400, 300], r"policy_kwargs: expected a mapping or null"),
-        ("replay_buffer_class", "ReplayBuffer", r"replay_buffer_class: expected a class"),
+        (
+            "replay_buffer_class",
+            "my_module:MyBuffer",
+            r"replay_buffer_class: expected one of \['DictReplayBuffer', 'HerReplayBuffer', 'ReplayBuffer'\] or null, "
+            r"got str 'my_module:MyBuffer'",
+        ),
         ("n_timesteps", -5, r"n_timesteps: expected an int >= 1"),
         ("noise_type", "gaussian", r"noise_type: expected one of \['normal', 'ornstein-uhlenbeck'\]"),
         ("train_freq", [1, 2, 3], r"train_freq: expected int or a list \[int, str\]"),
