@@ -243,7 +243,7 @@ def _build_parser() -> argparse.ArgumentParser:
         *_flag("mass_scales"),
         nargs="+",
         type=float,
-        help="masses to score it on (default for walkers and pendulums: 1.0 0.5; other envs: none, scored as they are)",
+        help="masses to score it on (default 1.0 0.5 for envs with a mass_scale kwarg; others are scored as they are)",
     )
     export.add_argument(*_flag("train_command"), help="the command that trained it, for the record")
     export.add_argument(
@@ -653,6 +653,12 @@ def _robustness(args: argparse.Namespace) -> int:
     if any(scale <= 0 for scale in args.mass_scales):
         raise ConfigError(f"--mass_scales: expected numbers > 0, got {args.mass_scales}")
     settings = [_eval_settings(args, path) for path in paths]
+    for setting in settings:
+        if not takes_mass_scale(mass_scaled_env(setting["env"])):
+            raise ConfigError(
+                f"robustness scores models across masses, and env {setting['env']!r} has no mass_scale kwarg "
+                "(register one with a mass_scale kwarg, e.g. with sb3_kreg.envs.RescaleMass)"
+            )
     labels = args.labels or [_model_label(path) for path in paths]
     first = settings[0]
     env_kwargs = dict(first["env_kwargs"])
@@ -837,7 +843,7 @@ def _export_prior(args: argparse.Namespace) -> int:
         raise ConfigError(f"model {args.model!r} does not exist")
     settings = _eval_settings(args, model_path)
     env_id = mass_scaled_env(settings["env"])
-    env_kwargs: dict[str, Any] = {}
+    env_kwargs = {key: value for key, value in settings["env_kwargs"].items() if key != "mass_scale"}
     mass_scales = args.mass_scales
     if not takes_mass_scale(env_id):  # scored as the run's env is, with its kwargs
         if mass_scales is not None:

@@ -57,6 +57,7 @@ __all__ = [
     "RobustnessPoint",
     "ScoreFn",
     "SuccessScore",
+    "episode_final_x",
     "evaluate_score",
     "make_score",
     "one_torch_thread",
@@ -275,7 +276,13 @@ class EvaluationResult:
         return out
 
 
-def _final_x(env: gym.Env, info: Mapping[str, Any]) -> float | None:
+def episode_final_x(env: gym.Env, info: Mapping[str, Any]) -> float | None:
+    """The walker's hull x after the last step (from ``info["hull_x"]`` or the env's hull), ``None`` for other
+    envs: the :attr:`EpisodeSummary.final_x` of an episode of ``env``.
+
+    :param env: the env, before it is reset.
+    :param info: the last step's ``info``.
+    """
     if "hull_x" in info:
         return float(info["hull_x"])
     hull = getattr(env.unwrapped, "hull", None)  # plain BipedalWalker-v3: the bodies live until the next reset
@@ -342,7 +349,7 @@ def evaluate_score(
         summary = EpisodeSummary(
             episode_return=episode_return,
             length=length,
-            final_x=_final_x(env, info),
+            final_x=episode_final_x(env, info),
             terminated=bool(terminated),
             truncated=bool(truncated),
             final_info=info,

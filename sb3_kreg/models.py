@@ -110,8 +110,9 @@ def load_model(path: str | os.PathLike, algo: str | None = None, env: Any = None
             if env is not None or "HerReplayBuffer" not in str(error):
                 raise
             # SB3 builds a HerReplayBuffer only with an env; for prediction the model needs no replay buffer of
-            # that kind, so it gets the plain one its observation space calls for.
-            no_her: dict[str, Any] = {"replay_buffer_class": None, "replay_buffer_kwargs": {}}
+            # that kind, so it gets the smallest plain one its observation space calls for (saved again, it
+            # would no longer name HER).
+            no_her: dict[str, Any] = {"replay_buffer_class": None, "replay_buffer_kwargs": {}, "buffer_size": 1}
             return cls.load(model_path, env=None, device="cpu", custom_objects=no_her, **resupply)
     except (zipfile.BadZipFile, KeyError, ValueError) as error:  # not a zip, a zip without SB3's members, …
         raise ConfigError(f"{str(path)!r} could not be loaded as a {cls.__name__} model ({error})") from None

@@ -1,7 +1,8 @@
 """A run validated and built, with nothing written: its envs, model (fresh, or loaded from its latest
 checkpoint), callbacks, demonstrator and score (:func:`prepare_run`), and the checks behind it: the folder's
-config (:func:`check_same_spec`), the replay buffer's memory (:func:`check_buffer_memory`), envs that fail when
-they run (:func:`make_env`). :mod:`sb3_kreg.runner` trains what :func:`prepare_run` returns.
+config (:func:`check_same_spec`), the replay buffer's memory (:func:`check_buffer_memory`) and kind
+(:func:`check_replay_buffer`), envs that fail when they run (:func:`make_env`), a score that cannot score the
+eval env's episodes (:func:`check_score`). :mod:`sb3_kreg.runner` trains what :func:`prepare_run` returns.
 """
 
 from __future__ import annotations
@@ -33,7 +34,21 @@ from sb3_kreg.run_folder import (
     run_started,
 )
 
-__all__ = ["PreparedRun", "check_buffer_memory", "check_same_spec", "make_env", "prepare_run"]
+__all__ = [
+    "PreparedRun",
+    "check_buffer_memory",
+    "check_replay_buffer",
+    "check_same_spec",
+    "check_score",
+    "make_env",
+    "prepare_run",
+]
+
+#: The observation keys of a goal env, which ``HerReplayBuffer`` relabels.
+GOAL_KEYS = ("observation", "achieved_goal", "desired_goal")
+#: ``HerReplayBuffer``'s own keyword arguments (SB3 sets ``env`` and the buffer's sizes itself).
+HER_KWARGS = ("n_sampled_goal", "goal_selection_strategy", "copy_info_dict")
+HER_STRATEGIES = ("future", "final", "episode")
 
 
 def make_env(env_id: str, kwargs: dict[str, Any], what: str, check: bool = False) -> gym.Env:
@@ -96,6 +111,95 @@ def check_buffer_memory(spec: RunSpec, env: gym.Env | VecEnv) -> None:
             f"buffer_size: {size} transitions of {spec.env!r} need {needed / 2**30:.1f} GiB of memory for the "
             f"replay buffer, but {available / 2**30:.1f} GiB is available: lower buffer_size"
         )
+
+
+def check_replay_buffer(spec: RunSpec, env: gym.Env | VecEnv) -> None:
+    """Refuse a ``replay_buffer_class`` that does not fit the env, and ``HerReplayBuffer`` settings SB3 would
+    only fail on when it samples: each with one error naming the setting and what was expected.
+
+    :param spec: the run's config.
+    :param env: its training env.
+    :raises ConfigError: on the first problem.
+    """
+    from gymnasium import spaces
+
+    hp = spec.hyperparams
+    name = hp.get("replay_buffer_class")
+    obs_space = env.observation_space
+    is_dict = isinstance(obs_space, spaces.Dict)
+    kind = type(obs_space).__name__
+    if name == "ReplayBuffer" and is_dict:
+        raise ConfigError(
+            f"replay_buffer_class: ReplayBuffer stores Box observations, and {spec.env!r} has Dict observations: "
+            "name DictReplayBuffer or HerReplayBuffer, or leave it out"
+        )
+    if name == "DictReplayBuffer" and not is_dict:
+        raise ConfigError(
+            f"replay_buffer_class: DictReplayBuffer stores Dict observations, and {spec.env!r} has {kind} "
+            "observations: name ReplayBuffer, or leave it out"
+        )
+    if name != "HerReplayBuffer":
+        return
+    keys = list(obs_space.spaces) if isinstance(obs_space, spaces.Dict) else []
+    if not is_dict or any(key not in keys for key in GOAL_KEYS):
+        has = f"Dict observations with the keys {keys}" if is_dict else f"{kind} observations"
+        raise ConfigError(
+            f"replay_buffer_class: HerReplayBuffer needs a goal env, whose Dict observations have the keys "
+            f"{list(GOAL_KEYS)} (and a compute_reward method); {spec.env!r} has {has}"
+        )
+    her_kwargs = hp.get("replay_buffer_kwargs") or {}
+    for key in her_kwargs:
+        if key not in HER_KWARGS:
+            raise ConfigError(
+                f"replay_buffer_kwargs: unknown HerReplayBuffer argument {key!r} (expected some of {list(HER_KWARGS)})"
+            )
+    n_goals = her_kwargs.get("n_sampled_goal", 4)
+    if isinstance(n_goals, bool) or not isinstance(n_goals, int) or n_goals < 1:
+        raise ConfigError(f"replay_buffer_kwargs: n_sampled_goal: expected an int >= 1, got {n_goals!r}")
+    strategy = her_kwargs.get("goal_selection_strategy", "future")
+    if strategy not in HER_STRATEGIES:
+        raise ConfigError(
+            f"replay_buffer_kwargs: goal_selection_strategy: expected one of {list(HER_STRATEGIES)}, got {strategy!r}"
+        )
+    copy_info = her_kwargs.get("copy_info_dict", False)
+    if not isinstance(copy_info, bool):
+        raise ConfigError(f"replay_buffer_kwargs: copy_info_dict: expected a bool, got {copy_info!r}")
+    if hp.get("optimize_memory_usage"):
+        raise ConfigError("optimize_memory_usage: HerReplayBuffer does not support it; leave it out")
+    first_env = env.envs[0] if isinstance(env, DummyVecEnv) else env
+    episode_steps = getattr(getattr(first_env, "spec", None), "max_episode_steps", None)
+    learning_starts = hp.get("learning_starts", 100)
+    if isinstance(learning_starts, int) and learning_starts < (episode_steps or 1):
+        longest = f" ({spec.env!r} ends an episode after at most {episode_steps} steps)" if episode_steps else ""
+        raise ConfigError(
+            f"learning_starts: HerReplayBuffer samples only finished episodes, so training must start after the "
+            f"longest one{longest}, got learning_starts {learning_starts}"
+        )
+
+
+def check_score(spec: RunSpec) -> None:
+    """Refuse a score that cannot score the evaluation env's episodes: the score is called once on a one-step
+    episode of that env (e.g. ``success`` on an env whose ``info`` has no ``is_success``).
+
+    :param spec: the run's config.
+    :raises ConfigError: naming the score, the env and what it raised.
+    """
+    from sb3_kreg.evaluation import EpisodeSummary, episode_final_x, make_score
+
+    hp = spec.hyperparams
+    env = make_env(spec.env, _eval_env_kwargs(spec), "evaluation env")
+    try:
+        score = make_score(hp["score"], hp["score_kwargs"])
+        env.reset(seed=0)
+        _, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        episode = EpisodeSummary(float(reward), 1, episode_final_x(env, info), terminated, truncated, info)
+        score(episode)
+    except Exception as error:  # a score of the user's may raise anything; the config is what is wrong
+        raise ConfigError(
+            f"score: {hp['score']!r} cannot score an episode of {spec.env!r} ({type(error).__name__}: {error})"
+        ) from None
+    finally:
+        env.close()
 
 
 def _eval_env_kwargs(spec: RunSpec) -> dict[str, Any]:
@@ -229,6 +333,8 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
     env = _make_training_env(spec)
     make_env(spec.env, _eval_env_kwargs(spec), "evaluation env", check=True).close()
     try:
+        check_score(spec)
+        check_replay_buffer(spec, env)
         check_buffer_memory(spec, env)
         checkpoint = latest_checkpoint(run_dir) if not is_finished(run_dir) else None
     except ConfigError:

@@ -6,6 +6,7 @@ The env is SB3's own goal env, ``BitFlippingEnv`` with continuous actions (4 bit
 """
 
 import json
+import re
 import warnings
 
 import gymnasium as gym
@@ -13,15 +14,17 @@ import numpy as np
 import pytest
 import torch as th
 import yaml
-from _tiny import PENDULUM, TINY, score_rows
+from _tiny import PENDULUM, TINY, score_rows, write_tiny_hyperparams
 from stable_baselines3 import DDPG, SAC, TD3, HerReplayBuffer
 from stable_baselines3.common.envs import BitFlippingEnv
+from stable_baselines3.common.save_util import load_from_pkl
 
 from sb3_kreg import KRegDDPG, KRegSAC, KRegTD3
 from sb3_kreg.cli import main
 from sb3_kreg.config import ConfigError, make_spec, model_kwargs
 from sb3_kreg.evaluation import EpisodeSummary, SuccessScore, evaluate_score
 from sb3_kreg.models import load_model
+from sb3_kreg.run_folder import latest_checkpoint
 from sb3_kreg.sweep import population_groups
 
 ENV_ID = "sb3_kreg_test/BitFlipping-v0"
@@ -93,7 +96,9 @@ def test_fast_step_tracks_the_exact_step_on_dict_observations(ours, stock):
 
 
 def test_kreg_ddpg_with_her_learns_to_reach_the_goal():
-    """From about 1 episode in 8 (the start states that are their own goal) to nearly all, in 700 steps."""
+    """From about 1 episode in 8 (the start states that are their own goal) to nearly all, in 700 steps. Four
+    bits are easy enough to learn without HER too: this checks learning through the HER path, and
+    :func:`test_every_update_samples_through_her` that the updates see HER's relabelled goals."""
     model = KRegDDPG(
         "MultiInputPolicy",
         _env(),
@@ -110,6 +115,22 @@ def test_kreg_ddpg_with_her_learns_to_reach_the_goal():
     model.learn(700)
     after = evaluate_score(model, _env(), n_episodes=50, score_fn="success").summary()["score_mean"]
     assert before < 0.3 and after > 0.8, (before, after)
+
+
+@pytest.mark.parametrize("step", ["exact", "fast"])
+@pytest.mark.parametrize("ours", [KRegDDPG, KRegTD3, KRegSAC])
+def test_every_update_samples_through_her(ours, step, monkeypatch):
+    """The fast step samples a plain ReplayBuffer itself; a HER buffer must be sampled by HER, which relabels."""
+    calls = []
+    original = HerReplayBuffer.sample
+
+    def counted(self, batch_size, env=None):
+        calls.append(batch_size)
+        return original(self, batch_size, env)
+
+    monkeypatch.setattr(HerReplayBuffer, "sample", counted)
+    model = ours("MultiInputPolicy", _env(), kreg_coef=0.0, step=step, seed=0, **_tiny()).learn(80)
+    assert model._n_updates > 0 and len(calls) >= model._n_updates and set(calls) == {32}
 
 
 @pytest.mark.filterwarnings("ignore:The last trajectory in the replay buffer will be truncated")
@@ -211,15 +232,19 @@ def test_train_interrupt_resume_then_use_the_run_as_a_prior(tmp_path, capsys, mo
 
     monkeypatch.setattr(KRegDDPG, "train", interrupted)
     argv = ["train", "--env", ENV_ID, "--hyperparams", hyperparams, "--prior", "null", "--run_dir", str(source)]
+    argv += ["--set", "epoch_steps=102", "n_timesteps=306"]  # the checkpoint after step 102 cuts an episode
     assert main([*argv, "--quiet"]) == 130
     monkeypatch.setattr(KRegDDPG, "train", original)
+    checkpoint = latest_checkpoint(source)
+    saved = load_from_pkl(checkpoint.replay_buffer)
+    assert (saved._current_ep_start != saved.pos).any()  # HER would warn that it truncates the episode
     capsys.readouterr()
     with warnings.catch_warnings():
         warnings.filterwarnings("error", "The last trajectory")  # HER's warning on the cut episode: not shown
         assert main(argv) == 0
-    assert "resuming after epoch 1 (step 100, replay buffer 100 transitions)" in capsys.readouterr().out
+    assert "resuming after epoch 1 (step 102, replay buffer 102 transitions)" in capsys.readouterr().out
     rows = score_rows(source)
-    assert [row["timesteps"] for row in rows] == ["100", "200", "300"]
+    assert [row["timesteps"] for row in rows] == ["102", "204", "306"]
     assert all(float(row["score_mean"]) in (0.0, 0.25, 0.5, 0.75, 1.0) for row in rows)  # 4 episodes: 0/1 each
 
     prior = source / "final_model.zip"
@@ -284,5 +309,76 @@ def test_demonstrations_fill_a_her_buffer_by_episodes():
 
 def test_the_action_space_regularizer_refuses_dict_observations_by_name():
     prior = DDPG("MultiInputPolicy", _env(), policy_kwargs=dict(NET), seed=1)
-    with pytest.raises(ValueError, match="kreg_space='actions' needs a Box observation space.*got Dict.*'weights'"):
+    with pytest.raises(ValueError, match="kreg_space='actions' does not take Dict observations.*kreg_space='weights'"):
         KRegDDPG("MultiInputPolicy", _env(), prior=prior, kreg_space="actions", kreg_coef=1.0, **_tiny())
+
+
+def _goal_env_without_achieved_goal():
+    return gym.wrappers.FilterObservation(BitFlippingEnv(**ENV_KWARGS), ["observation", "desired_goal"])
+
+
+NO_GOAL_ID = "sb3_kreg_test/BitFlippingNoAchievedGoal-v0"
+if NO_GOAL_ID not in gym.registry:
+    gym.register(NO_GOAL_ID, entry_point=_goal_env_without_achieved_goal)
+
+
+@pytest.mark.parametrize(
+    ("env", "settings", "message"),
+    [
+        (
+            PENDULUM,
+            ["score=success"],
+            r"score: 'success' cannot score an episode of 'sb3_kreg/PendulumMass-v0' \(ValueError: the success score "
+            r"reads info\['is_success'\]",
+        ),
+        (ENV_ID, ["learning_starts=0"], r"learning_starts: HerReplayBuffer samples only finished episodes.*got "),
+        (ENV_ID, ["replay_buffer_kwargs=dict(n_sampled_goal=0)"], r"n_sampled_goal: expected an int >= 1, got 0"),
+        (
+            ENV_ID,
+            ["replay_buffer_kwargs=dict(goal_selection_strategy='bogus')"],
+            r"goal_selection_strategy: expected one of \['future', 'final', 'episode'\], got 'bogus'",
+        ),
+        (ENV_ID, ["replay_buffer_kwargs=dict(n_goals=2)"], r"unknown HerReplayBuffer argument 'n_goals'"),
+        (ENV_ID, ["optimize_memory_usage=true"], r"optimize_memory_usage: HerReplayBuffer does not support it"),
+        (ENV_ID, ["replay_buffer_class=ReplayBuffer"], r"ReplayBuffer stores Box observations.*Dict observations"),
+        (PENDULUM, ["replay_buffer_class=DictReplayBuffer"], r"DictReplayBuffer stores Dict observations.*has Box"),
+        (PENDULUM, ["replay_buffer_class=HerReplayBuffer"], r"HerReplayBuffer needs a goal env.*has Box observations"),
+        (
+            NO_GOAL_ID,
+            [],
+            r"HerReplayBuffer needs a goal env.*has Dict observations with the keys \['desired_goal', 'observation'\]",
+        ),
+    ],
+    ids=[
+        "success-without-is_success",
+        "learning_starts-0",
+        "n_sampled_goal-0",
+        "strategy",
+        "unknown-her-kwarg",
+        "optimize_memory_usage",
+        "replaybuffer-on-dict",
+        "dictreplaybuffer-on-box",
+        "her-on-box",
+        "her-on-dict-without-goals",
+    ],
+)
+def test_settings_sb3_would_fail_on_later_are_refused_before_anything_is_written(
+    tmp_path, capsys, env, settings, message
+):
+    if env == PENDULUM:
+        scores = {"score": "success", "score_kwargs": {}} if "score=success" in settings else {}
+        hyperparams = write_tiny_hyperparams(tmp_path, **scores)
+        settings = [setting for setting in settings if setting != "score=success"]
+    else:
+        hyperparams = _write_hyperparams(tmp_path)
+        yaml_text = yaml.safe_load(hyperparams.read_text())
+        hyperparams.write_text(yaml.safe_dump({env: yaml_text[ENV_ID]}))
+    run_dir = tmp_path / "run"
+    argv = ["train", "--env", env, "--hyperparams", str(hyperparams), "--prior", "null", "--run_dir", str(run_dir)]
+    if settings:
+        argv += ["--set", *settings]
+    for extra in (["--dry_run"], []):
+        assert main([*argv, *extra]) == 2
+        err = capsys.readouterr().err
+        assert re.search(message, err), err
+        assert "Traceback" not in err and not run_dir.exists()

@@ -333,15 +333,14 @@ def load_action_prior(
     :param device: where the prior's network runs
     :raises TypeError: for a source of an unsupported type, or a callable returning non-numeric actions
     :raises ValueError: naming the prior, for mismatched spaces or wrongly shaped or non-finite actions, a
-        controller path whose module is not trusted, or a space that is not a Box
+        controller path whose module is not trusted, an action space that is not a Box, or Dict observations
     """
     if not isinstance(action_space, spaces.Box):
         raise ValueError(f"kreg_space='actions' needs a Box action space, got {action_space}")
-    if not isinstance(observation_space, spaces.Box):
+    if isinstance(observation_space, spaces.Dict):
         raise ValueError(
-            f"kreg_space='actions' needs a Box observation space (πᴷ acts on batches of flat observations), got "
-            f"{type(observation_space).__name__}; for Dict observations (goal-conditioned tasks) use the weight-space "
-            "regularizer, kreg_space='weights'"
+            "kreg_space='actions' does not take Dict observations (πᴷ acts on batches of array observations); for "
+            "goal-conditioned tasks use the weight-space regularizer, kreg_space='weights'"
         )
     named = controller_name(source) if isinstance(source, str) else None
     if isinstance(source, ActionPrior):

@@ -563,6 +563,8 @@ def _sidecar_spaces(meta: Mapping[str, Any], where: str) -> tuple[SpaceSummary |
         shape = None if shape_field is None else _parse_shape(shape_field, f"{where}: {label}_shape")
         if meta.get(f"{label}_space") is not None:
             summary = SpaceSummary.from_record(meta[f"{label}_space"], f"{where}: {label}_space")
+            if shape == () and summary.shape is None:  # a Dict space, as earlier versions of space_records wrote it
+                shape = None
             if shape is not None and shape != summary.shape:
                 raise ValueError(
                     f"{where}: {label}_shape {list(shape)} disagrees with {label}_space's shape {summary.shape}"
