@@ -98,13 +98,23 @@ def check_buffer_memory(spec: RunSpec, env: gym.Env | VecEnv) -> None:
     :param env: its env (for the sizes of an observation and an action).
     :raises ConfigError: saying how much the buffer needs and how much is available.
     """
+    from gymnasium import spaces
+
     size = spec.hyperparams.get("buffer_size", 1_000_000)
     obs_space, action_space = env.observation_space, env.action_space
-    if not isinstance(size, int) or obs_space.shape is None or action_space.shape is None:
+    # A Dict observation is stored key by key (HerReplayBuffer also keeps two int64 episode indices).
+    parts = list(obs_space.spaces.values()) if isinstance(obs_space, spaces.Dict) else [obs_space]
+    shapes = [part.shape for part in parts]
+    if not isinstance(size, int) or None in shapes or action_space.shape is None:
         return
-    obs_bytes = int(np.prod(obs_space.shape)) * np.dtype(obs_space.dtype or np.float32).itemsize
+    obs_bytes = 0
+    for part, shape in zip(parts, shapes, strict=True):
+        assert shape is not None
+        obs_bytes += int(np.prod(shape)) * np.dtype(part.dtype or np.float32).itemsize
     action_bytes = int(np.prod(action_space.shape)) * np.dtype(action_space.dtype or np.float32).itemsize
-    needed = size * (2 * obs_bytes + action_bytes + 3 * 4)  # obs, next obs, action, reward, done, timeout
+    episode_bytes = 16 if spec.hyperparams.get("replay_buffer_class") == "HerReplayBuffer" else 0
+    # obs, next obs, action, reward, done, timeout
+    needed = size * (2 * obs_bytes + action_bytes + 3 * 4 + episode_bytes)
     available = _available_memory()
     if available is not None and needed > available:
         raise ConfigError(

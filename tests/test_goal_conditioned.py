@@ -343,6 +343,7 @@ if NO_GOAL_ID not in gym.registry:
         (ENV_ID, ["replay_buffer_class=ReplayBuffer"], r"ReplayBuffer stores Box observations.*Dict observations"),
         (PENDULUM, ["replay_buffer_class=DictReplayBuffer"], r"DictReplayBuffer stores Dict observations.*has Box"),
         (PENDULUM, ["replay_buffer_class=HerReplayBuffer"], r"HerReplayBuffer needs a goal env.*has Box observations"),
+        (ENV_ID, ["buffer_size=1000000000000"], r"buffer_size: 1000000000000 transitions of .* GiB of memory"),
         (
             NO_GOAL_ID,
             [],
@@ -359,6 +360,7 @@ if NO_GOAL_ID not in gym.registry:
         "replaybuffer-on-dict",
         "dictreplaybuffer-on-box",
         "her-on-box",
+        "dict-buffer-memory",
         "her-on-dict-without-goals",
     ],
 )
