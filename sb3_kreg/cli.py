@@ -40,6 +40,7 @@ from sb3_kreg.config import (
     ConfigError,
     RunSpec,
     check_env_id,
+    check_gym_packages,
     load_experiment,
     load_hyperparams,
     make_spec,
@@ -65,7 +66,7 @@ from sb3_kreg.exit_codes import (
     EXIT_OK,
     result_exit_code,
 )
-from sb3_kreg.registry import trust_modules
+from sb3_kreg.registry import import_gym_packages, trust_modules
 from sb3_kreg.run_folder import (
     BEST,
     BEST_MODEL,
@@ -327,6 +328,15 @@ def _build_parser() -> argparse.ArgumentParser:
     clone.add_argument(*_flag("n_eval_episodes"), type=int, default=10, help="episodes per mass (default 10)")
     clone.add_argument("--score", default="bipedal", help="score name (default bipedal)")
     clone.add_argument(*_flag("score_kwargs"), nargs="+", metavar="KEY=VALUE", help="score kwargs")
+    for command in (train, evaluate, robustness, export, sweep, clone, population):
+        command.add_argument(
+            *_flag("gym_packages"),
+            nargs="+",
+            default=[],
+            metavar="PACKAGE",
+            help="import these packages first, to register their envs (e.g. gymnasium_robotics); a run records "
+            "them, and its resume needs them named again",
+        )
     for command in (train, evaluate, robustness, export, sweep, clone):
         command.add_argument(
             *_flag("trust_module"),
@@ -410,7 +420,7 @@ def _from_experiment(
     root: Path,
     run_dir: Path | None,
 ) -> tuple[RunSpec, Path]:
-    experiment = load_experiment(name)
+    experiment = load_experiment(name, args.gym_packages)
     if arm is None:
         raise ConfigError(f"--experiment {experiment.name} needs --arm (arms: {list(experiment.arms)})")
     if args.algo or args.env or args.hyperparams:
@@ -438,6 +448,7 @@ def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]
             stored.seed if args.seed is None else args.seed,
             [(args.config, stored.hyperparams), cli],
             {**stored.origin, "config": args.config},
+            [*stored.gym_packages, *args.gym_packages],
         )
     elif args.experiment or args.arm or args.preset:
         if not args.experiment:
@@ -451,7 +462,14 @@ def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]
         file = resolve_hyperparams_path(algo, args.hyperparams)
         entry = load_hyperparams(file, args.env)
         seed = 0 if args.seed is None else args.seed
-        spec = make_spec(algo, args.env, seed, [(f"{file} ({args.env})", entry), cli], {"hyperparams_file": str(file)})
+        spec = make_spec(
+            algo,
+            args.env,
+            seed,
+            [(f"{file} ({args.env})", entry), cli],
+            {"hyperparams_file": str(file)},
+            args.gym_packages,
+        )
         if run_dir is None:
             run_dir = root / args.env.replace("/", "_") / f"{algo}-{_short_hash(spec)}" / f"seed-{seed}"
     elif run_dir is not None and (run_dir / CONFIG).is_file():
@@ -472,6 +490,7 @@ def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]
                 stored.seed if args.seed is None else args.seed,
                 [(str(config), stored.hyperparams), cli],
                 stored.origin,
+                stored.gym_packages,
             )
     else:
         main_job = (
@@ -542,6 +561,10 @@ def _eval_settings(args: argparse.Namespace, model: Path) -> dict[str, Any]:
     env = args.env or (config["env"] if config is not None else None)
     if env is None:
         raise ConfigError(f"--env is needed: {str(model)!r} is not in a run folder with a config.yml")
+    gym_packages = check_gym_packages(
+        config.get("gym_packages") if config is not None and args.env is None else None,
+        f"{str(model)!r}'s run config.yml: gym_packages",
+    )
     check_env_id(env, "--env")
     env_kwargs = dict(hp.get("env_kwargs", {})) if args.env is None else {}
     env_kwargs.update(_assignments(args.env_kwargs, "--env_kwargs"))
@@ -566,6 +589,7 @@ def _eval_settings(args: argparse.Namespace, model: Path) -> dict[str, Any]:
     return {
         "algo": args.algo or (config.get("algo") if config is not None else None),
         "env": env,
+        "gym_packages": [*gym_packages, *args.gym_packages],
         "env_kwargs": env_kwargs,
         "score": score,
         "score_kwargs": score_kwargs,
@@ -676,6 +700,7 @@ def _robustness(args: argparse.Namespace) -> int:
         algo=args.algo,
         echo=print,
         jobs=args.jobs,
+        gym_packages=first["gym_packages"],
     )
     output = Path(args.output)
     output.mkdir(parents=True, exist_ok=True)
@@ -694,7 +719,7 @@ def _robustness(args: argparse.Namespace) -> int:
 def _sweep(args: argparse.Namespace) -> int:
     from sb3_kreg.sweep import DEFAULT_POPULATION_SIZE, SWEEP_STATES, plan_sweep, remaining_hours, run_sweep
 
-    experiment = load_experiment(args.experiment)
+    experiment = load_experiment(args.experiment, args.gym_packages)
     preset = experiment.preset(args.preset).name
     root = Path(args.root) if args.root else DEFAULT_ROOT / f"{experiment.name}-{preset}"
     if args.list:
@@ -962,7 +987,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_CONFIG
     try:
         trust_modules(getattr(args, "trust_modules", []))
-    except ValueError as error:
+        trust_modules(getattr(args, "gym_packages", []), "--gym_packages")  # typed by the user: trusted
+        import_gym_packages(getattr(args, "gym_packages", []), "--gym_packages")
+    except (ValueError, ImportError) as error:
         print(f"sb3-kreg {args.command}: error: {error}", file=sys.stderr)
         return EXIT_CONFIG
     try:

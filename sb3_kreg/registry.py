@@ -15,6 +15,10 @@ registered in :data:`CONTROLLERS` (``bipedal-heuristic``) or a trusted ``"module
 one as a ``demonstrator``, as an action-space ``prior`` (:func:`controller_name`, :func:`make_controller`) and
 ``sb3-kreg clone-prior`` takes one.
 
+A config's ``gym_packages`` (packages imported to register their envs, as rl-zoo3's ``--gym-packages``) are
+imported only when trusted the same way (:func:`import_gym_packages`); ``--gym_packages NAME`` on the command
+line trusts and imports them.
+
 Trusted modules are also handed to child processes (a sweep's local runs) through the environment
 variable :data:`TRUST_ENV`.
 """
@@ -35,6 +39,7 @@ __all__ = [
     "check_registered",
     "controller_name",
     "import_callback",
+    "import_gym_packages",
     "import_registered",
     "make_controller",
     "trust_modules",
@@ -74,16 +79,17 @@ def trusted_modules() -> tuple[str, ...]:
     return tuple(sorted({name.strip() for name in raw.split(",") if _valid_module(name.strip())}))
 
 
-def trust_modules(names: Iterable[str]) -> None:
+def trust_modules(names: Iterable[str], where: str = "--trust-module") -> None:
     """Trust more top-level modules for this process and the processes it starts.
 
     :param names: module names, e.g. ``["my_scores"]``; a dotted name trusts its top-level package.
+    :param where: how to name them in errors.
     :raises ValueError: for a name that is not a Python module name.
     """
     names = list(names)
     for name in names:
         if not isinstance(name, str) or not _valid_module(name):
-            raise ValueError(f"--trust-module: expected a Python module name, got {name!r}")
+            raise ValueError(f"{where}: expected a Python module name, got {name!r}")
     tops = set(trusted_modules()) | {name.split(".")[0] for name in names}
     os.environ[TRUST_ENV] = ",".join(sorted(tops))
 
@@ -190,3 +196,40 @@ def make_controller(value: str, what: str = "controller") -> Any:
     if not callable(controller):
         raise TypeError(f"{what} {value!r} is not a controller (a callable obs -> action): {type(controller).__name__}")
     return controller
+
+
+def import_gym_packages(names: Iterable[Any], where: str = "gym_packages") -> tuple[str, ...]:
+    """Import the packages that register a config's envs (rl-zoo3's ``--gym-packages``), each only once its
+    top-level module is trusted (:func:`trust_modules`; ``--gym_packages`` on the command line trusts them).
+
+    :param names: module names, e.g. ``["gymnasium_robotics"]``.
+    :param where: how to name them in errors.
+    :return: the names, in order, without repeats.
+    :raises ValueError: for a name that is not a module name, or an untrusted one (nothing is imported then).
+    :raises ImportError: if a trusted package cannot be imported.
+    """
+    if isinstance(names, str):
+        raise ValueError(f"{where}: expected a list of Python module names, got the string {names!r}")
+    checked: list[str] = []
+    for name in names:
+        if not isinstance(name, str) or not _valid_module(name):
+            raise ValueError(f"{where}: expected a Python module name such as 'gymnasium_robotics', got {name!r}")
+        if name not in checked:
+            checked.append(name)
+    untrusted = [name for name in checked if name.split(".")[0] not in trusted_modules()]
+    if untrusted:
+        flags = " ".join(untrusted)
+        raise ValueError(
+            f"{where}: {untrusted} would be imported to register envs, and importing a package runs its code: a "
+            f"config may name packages that the command line trusts; pass --gym_packages {flags} (or "
+            f"--trust-module {flags})"
+        )
+    for name in checked:
+        try:
+            importlib.import_module(name)
+        except Exception as error:  # an import can fail any way its code can
+            raise ImportError(
+                f"{where}: cannot import {name!r} ({type(error).__name__}: {error}); install the package that "
+                "registers the env"
+            ) from None
+    return tuple(checked)

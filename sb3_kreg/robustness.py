@@ -62,11 +62,15 @@ def _robustness_points(
     env_kwargs: dict[str, Any],
     score: str,
     score_kwargs: dict[str, Any],
+    gym_packages: Sequence[str] = (),
 ) -> list[dict[str, Any]]:
     """One model's robustness curve as CSV fields (a worker of :func:`robustness_rows`), with one torch thread
     (:func:`~sb3_kreg.evaluation.one_torch_thread`, as sweeps train and evaluate)."""
     from sb3_kreg import evaluation
+    from sb3_kreg.config.hyperparams import check_gym_packages
     from sb3_kreg.models import load_model
+
+    check_gym_packages(list(gym_packages))  # a worker process registers the env again (trust is inherited)
 
     with evaluation.one_torch_thread():
         points = evaluation.robustness_curve(
@@ -94,6 +98,7 @@ def robustness_rows(
     algo: str | None = None,
     echo: Echo | None = None,
     jobs: int = 1,
+    gym_packages: Sequence[str] = (),
 ) -> list[dict[str, Any]]:
     """Score models across mass scales (:func:`sb3_kreg.evaluation.robustness_curve`), every model on the
     same episodes (seeds) at every scale.
@@ -110,6 +115,7 @@ def robustness_rows(
     :param echo: where progress lines go.
     :param jobs: models scored at once, each in its own process (1: in this process). Every model is scored
         with one torch thread, so the rows are the same, in the same order, whatever the number.
+    :param gym_packages: the packages that register ``env_id`` (imported again by each worker process).
     :return: the CSV rows, model by model in the order given.
     """
     if jobs < 1:
@@ -121,7 +127,7 @@ def robustness_rows(
             f"{label!r}: " + ", ".join(str(p) for name, p in models if name == label) for label in repeated
         )
         raise ConfigError(f"robustness: every model needs its own label; repeated: {clashes}")
-    settings = (mass_scales, n_eval_episodes, eval_seed, env_id, env_kwargs, score, score_kwargs)
+    settings = (mass_scales, n_eval_episodes, eval_seed, env_id, env_kwargs, score, score_kwargs, tuple(gym_packages))
     results: dict[int, list[dict[str, Any]]] = {}
 
     def done(index: int, points: list[dict[str, Any]]) -> None:
@@ -209,6 +215,7 @@ def sweep_robustness(root: Path, echo: Echo | None = print, jobs: int = 1) -> Pa
         hp.get("score_kwargs", {}),
         echo=echo,
         jobs=jobs,
+        gym_packages=first.get("gym_packages") or (),
     )
     path = root / ROBUSTNESS_CSV
     write_robustness_csv(path, rows)

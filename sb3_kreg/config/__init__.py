@@ -55,6 +55,7 @@ from sb3_kreg.config.hyperparams import (
     UNSUPPORTED_KEYS,
     algo_class,
     check_env_id,
+    check_gym_packages,
     check_hyperparams,
     flatten_callbacks,
 )
@@ -110,6 +111,7 @@ __all__ = [
     "RunSpec",
     "algo_class",
     "check_env_id",
+    "check_gym_packages",
     "check_hyperparams",
     "flatten_callbacks",
     "load_experiment",

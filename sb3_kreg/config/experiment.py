@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sb3_kreg.config.hyperparams import algo_class, check_env_id
+from sb3_kreg.config.hyperparams import algo_class, check_env_id, check_gym_packages
 from sb3_kreg.config.spec import RunSpec, load_hyperparams, make_spec, resolve_hyperparams_path
 from sb3_kreg.config.values import (
     ConfigError,
@@ -70,6 +70,7 @@ EXPERIMENT_KEYS = (
     "description",
     "algo",
     "env",
+    "gym_packages",
     "hyperparams_file",
     "hyperparams",
     "threshold",
@@ -107,7 +108,8 @@ SELECT_RULES = ("asymptotic", "min_asymptotic", "all")
 class Experiment:
     """An experiment file: arms (variants of one setup) × seeds, under a preset budget.
 
-    Top-level keys: ``name``, ``description``, ``algo`` (default ``kreg_ddpg``), ``env``, ``hyperparams_file``
+    Top-level keys: ``name``, ``description``, ``algo`` (default ``kreg_ddpg``), ``env``, ``gym_packages``
+    (packages that register the env, imported once trusted: ``--gym_packages``), ``hyperparams_file``
     (default: the shipped ``<algo>.yml``), ``hyperparams`` (applied to every arm), ``threshold`` (for
     time-to-threshold), ``reference`` (the arm other arms are compared with), ``default_preset``,
     ``presets`` (``{name: {seeds, hyperparams, arms, robustness, description}}``), ``arms``
@@ -139,6 +141,7 @@ class Experiment:
     arms: dict[str, dict[str, Any]]
     robustness: dict[str, Any] | None
     analysis: dict[str, Any] | None = None
+    gym_packages: tuple[str, ...] = ()
 
     def preset(self, name: str | None) -> Preset:
         """A preset by name (``None``: :attr:`default_preset`).
@@ -207,7 +210,7 @@ class Experiment:
             "preset": chosen.name,
             "arm": arm,
         }
-        return make_spec(algo, env, seed, layers, origin)
+        return make_spec(algo, env, seed, layers, origin, self.gym_packages)
 
     def runs(self, preset: str | None = None) -> list[tuple[str, int, RunSpec]]:
         """Every run of a preset, arm by arm: ``(arm, seed, spec)``. Validates all of them.
@@ -316,11 +319,13 @@ def _check_robustness(section: Any, where: str, arms: Sequence[str]) -> dict[str
     return section
 
 
-def load_experiment(name: str | os.PathLike) -> Experiment:
+def load_experiment(name: str | os.PathLike, gym_packages: Sequence[str] = ()) -> Experiment:
     """Read and check an experiment file (a path or a shipped name). Every run's spec is validated by
     :meth:`Experiment.runs`.
 
     :param name: a path, or ``fig2``, ``fig3``, ``fig4``.
+    :param gym_packages: packages to import beside the file's ``gym_packages`` (the command line's), recorded
+        with them in every run's spec.
     :raises ConfigError: on the first bad key or value.
     """
     path = resolve_experiment_path(name)
@@ -332,6 +337,9 @@ def load_experiment(name: str | os.PathLike) -> Experiment:
             raise ConfigError(f"{where}: {key} is missing")
     algo = data.get("algo", "kreg_ddpg")
     algo_class(algo)
+    gym_packages = check_gym_packages(
+        [*check_gym_packages(data.get("gym_packages"), f"{where}: gym_packages"), *gym_packages], "--gym_packages"
+    )
     env = check_env_id(data["env"], f"{where}: env")
     hyperparams_file = None
     if data.get("hyperparams_file") is not None:
@@ -398,6 +406,7 @@ def load_experiment(name: str | os.PathLike) -> Experiment:
         arms=arms,
         robustness=robustness,
         analysis=check_analysis(data.get("analysis"), f"{where}: analysis", list(arms), reference),
+        gym_packages=gym_packages,
     )
 
 

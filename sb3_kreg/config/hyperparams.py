@@ -63,6 +63,7 @@ __all__ = [
     "UNSUPPORTED_KEYS",
     "algo_class",
     "check_env_id",
+    "check_gym_packages",
     "check_hyperparams",
     "flatten_callbacks",
 ]
@@ -220,8 +221,32 @@ def check_env_id(env_id: Any, where: str = "env") -> str:
     if env_id not in gym.registry:
         matches = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.5)
         hint = f"; did you mean {' or '.join(repr(m) for m in matches)}?" if matches else ""
-        raise ConfigError(f"{where}: unknown env id {env_id!r}{hint}")
+        raise ConfigError(
+            f"{where}: unknown env id {env_id!r}{hint} (an env of another package is registered when that package "
+            "is imported: --gym_packages PACKAGE)"
+        )
     return env_id
+
+
+def check_gym_packages(value: Any, where: str = "gym_packages") -> tuple[str, ...]:
+    """Import the packages a config names to register its envs (:func:`sb3_kreg.registry.import_gym_packages`:
+    only trusted ones).
+
+    :param value: a list of module names (``None``: none).
+    :param where: how to name it in errors.
+    :return: the names, without repeats.
+    :raises ConfigError: for a bad or untrusted name (nothing is imported then), or one that cannot be imported.
+    """
+    from sb3_kreg.registry import import_gym_packages
+
+    if value is None:
+        return ()
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"{where}: expected a list of Python module names, got {type(value).__name__} {value!r}")
+    try:
+        return import_gym_packages(value, where)
+    except (ValueError, ImportError) as error:
+        raise ConfigError(str(error)) from None
 
 
 def _check_replay_buffer_class(value: Any, where: str) -> str | None:

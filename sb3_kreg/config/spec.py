@@ -22,7 +22,15 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sb3_kreg.config.hyperparams import ALGOS, RUN_KEYS, algo_class, check_env_id, check_hyperparams, flatten_callbacks
+from sb3_kreg.config.hyperparams import (
+    ALGOS,
+    RUN_KEYS,
+    algo_class,
+    check_env_id,
+    check_gym_packages,
+    check_hyperparams,
+    flatten_callbacks,
+)
 from sb3_kreg.config.values import (
     REPLAY_BUFFER_CLASSES,
     ConfigError,
@@ -60,6 +68,8 @@ class RunSpec:
     :param hyperparams: validated hyperparameters (:func:`~sb3_kreg.config.hyperparams.check_hyperparams`).
     :param prior_sha256: hash of θᴷ when a prior is set (a changed prior file makes a different run).
     :param origin: where the spec came from (files, experiment, preset, arm); not part of the identity.
+    :param gym_packages: packages imported to register :attr:`env` (rl-zoo3's ``--gym-packages``); a resume
+        imports them again, once the command line trusts them.
     """
 
     algo: str
@@ -68,16 +78,21 @@ class RunSpec:
     hyperparams: dict[str, Any]
     prior_sha256: str | None = None
     origin: dict[str, Any] = field(default_factory=dict, compare=False)
+    gym_packages: tuple[str, ...] = ()
 
     def identity(self) -> dict[str, Any]:
-        """What makes two runs the same: everything but :attr:`origin`."""
-        return {
+        """What makes two runs the same: everything but :attr:`origin` (``gym_packages`` only when set, so
+        the identity of a run without them is what it always was)."""
+        identity = {
             "algo": self.algo,
             "env": self.env,
             "seed": self.seed,
             "hyperparams": self.hyperparams,
             "prior_sha256": self.prior_sha256,
         }
+        if self.gym_packages:
+            identity["gym_packages"] = list(self.gym_packages)
+        return identity
 
     def differences(self, other: RunSpec) -> list[str]:
         """Human-readable differences of the identities, ``"key: mine != theirs"``.
@@ -86,7 +101,7 @@ class RunSpec:
         """
         mine, theirs = self.identity(), other.identity()
         out = []
-        for key in mine:
+        for key in {**mine, **theirs}:
             if key == "hyperparams":
                 names = sorted(set(mine[key]) | set(theirs[key]))
                 unset = "(unset)"
@@ -97,8 +112,8 @@ class RunSpec:
                     for name in names
                     if name not in mine[key] or name not in theirs[key] or mine[key][name] != theirs[key][name]
                 ]
-            elif mine[key] != theirs[key]:
-                out.append(f"{key}: {mine[key]!r} != {theirs[key]!r}")
+            elif mine.get(key) != theirs.get(key):
+                out.append(f"{key}: {mine.get(key, '(unset)')!r} != {theirs.get(key, '(unset)')!r}")
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -120,12 +135,17 @@ class RunSpec:
         :param where: the file, for errors.
         """
         data = as_mapping(data, where)
-        check_keys(data, ["algo", "env", "seed", "hyperparams", "prior_sha256", "origin", "sb3_kreg_version"], where)
+        keys = ["algo", "env", "seed", "hyperparams", "prior_sha256", "origin", "sb3_kreg_version", "gym_packages"]
+        check_keys(data, keys, where)
         for key in ("algo", "env", "seed", "hyperparams"):
             if key not in data:
                 raise ConfigError(f"{where}: {key} is missing")
         spec = make_spec(
-            data["algo"], data["env"], data["seed"], [(where, as_mapping(data["hyperparams"], f"{where}: hyperparams"))]
+            data["algo"],
+            data["env"],
+            data["seed"],
+            [(where, as_mapping(data["hyperparams"], f"{where}: hyperparams"))],
+            gym_packages=check_gym_packages(data.get("gym_packages"), f"{where}: gym_packages"),
         )
         if data.get("prior_sha256") != spec.prior_sha256:
             raise ConfigError(
@@ -133,7 +153,13 @@ class RunSpec:
                 f"{spec.prior_sha256} now)"
             )
         return RunSpec(
-            spec.algo, spec.env, spec.seed, spec.hyperparams, spec.prior_sha256, dict(data.get("origin") or {})
+            spec.algo,
+            spec.env,
+            spec.seed,
+            spec.hyperparams,
+            spec.prior_sha256,
+            dict(data.get("origin") or {}),
+            spec.gym_packages,
         )
 
     @classmethod
@@ -200,6 +226,7 @@ def make_spec(
     seed: Any,
     layers: Sequence[tuple[str, Mapping[str, Any]]],
     origin: Mapping[str, Any] | None = None,
+    gym_packages: Sequence[str] = (),
 ) -> RunSpec:
     """Merge layers of hyperparameters (later layers win) and validate them into a :class:`RunSpec`.
 
@@ -213,11 +240,13 @@ def make_spec(
     :param seed: seed.
     :param layers: ``(source, mapping)`` pairs, e.g. the file entry, then the experiment, the arm, the CLI.
     :param origin: provenance stored with the spec.
+    :param gym_packages: packages to import (trusted ones only) before ``env`` is looked up, recorded in the spec.
     :raises ConfigError: on the first bad value, naming its source.
     """
     if not isinstance(algo, str):
         raise ConfigError(f"algo: expected one of {sorted(ALGOS)}, got {algo!r}")
     algo_class(algo)
+    packages = check_gym_packages(gym_packages)
     env = check_env_id(env)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"seed: expected an int >= 0, got {seed!r}")
@@ -230,7 +259,8 @@ def make_spec(
             merged[key] = copy.deepcopy(value)
             sources[key] = source
     hyperparams = check_hyperparams(algo, merged, env, sources)
-    return RunSpec(algo, env, seed, hyperparams, _prior_sha(hyperparams, sources.get("prior", "")), dict(origin or {}))
+    prior_sha = _prior_sha(hyperparams, sources.get("prior", ""))
+    return RunSpec(algo, env, seed, hyperparams, prior_sha, dict(origin or {}), packages)
 
 
 # --- from a spec to constructor arguments -----------------------------------------------------------

@@ -1,0 +1,211 @@
+"""Envs of other packages: ``--gym_packages`` imports the package that registers them, a run records it, and
+a config may name one only when the command line trusts it (importing a package runs its code)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+import yaml
+from _tiny import TINY
+
+from sb3_kreg.cli import main
+from sb3_kreg.config import ConfigError, RunSpec, load_experiment, make_spec
+from sb3_kreg.registry import TRUST_ENV
+
+EXIT_CONFIG = 2
+
+
+class Package:
+    """A package on ``sys.path`` (and ``PYTHONPATH``) that registers ``<name>/PendulumMass-v0`` on import and
+    leaves a marker file, so that a test sees whether it was imported."""
+
+    def __init__(self, folder: Path) -> None:
+        self.name = f"kreg_pkg_{uuid.uuid4().hex[:10]}"
+        self.env = f"{self.name}/PendulumMass-v0"
+        self.marker = folder / f"{self.name}.imported"
+        (folder / f"{self.name}.py").write_text(
+            "import pathlib\n"
+            "import gymnasium as gym\n"
+            f"pathlib.Path({str(self.marker)!r}).touch()\n"
+            f"gym.register(id={self.env!r}, entry_point='sb3_kreg.envs.mass:PendulumMassEnv', "
+            "kwargs={'mass_scale': 1.0}, max_episode_steps=200)\n"
+        )
+
+    @property
+    def imported(self) -> bool:
+        return self.marker.exists()
+
+
+@pytest.fixture
+def package(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Package:
+    folder = tmp_path / "site"
+    folder.mkdir()
+    monkeypatch.syspath_prepend(str(folder))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(folder), os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.setenv(TRUST_ENV, "")  # trust_modules() writes here; monkeypatch restores it
+    return Package(folder)
+
+
+def _hyperparams(folder: Path, env: str) -> Path:
+    path = folder / "tiny.yml"
+    path.write_text(yaml.safe_dump({env: {**TINY, "n_timesteps": 400}}))
+    return path
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    """``sb3-kreg`` in a fresh interpreter: nothing imported or trusted beforehand."""
+    env = {key: value for key, value in os.environ.items() if key != TRUST_ENV}
+    return subprocess.run(
+        [sys.executable, "-m", "sb3_kreg", *args], capture_output=True, text=True, env=env, timeout=300
+    )
+
+
+def test_a_config_naming_an_untrusted_package_is_refused_without_importing_it(package: Package) -> None:
+    with pytest.raises(ConfigError, match=rf"\[{package.name!r}\].*--gym_packages {package.name}"):
+        make_spec("kreg_ddpg", package.env, 0, [], gym_packages=[package.name])
+    assert not package.imported and package.name not in sys.modules
+
+
+@pytest.mark.parametrize(
+    ("value", "shown"),
+    [("os; rm -rf /", "'os; rm -rf /'"), ("../evil", "'../evil'"), ("", "''"), (3, "3"), ("pkg:attr", "'pkg:attr'")],
+)
+def test_bad_package_names_are_one_error_naming_them(value: object, shown: str) -> None:
+    with pytest.raises(ConfigError, match=rf"gym_packages: expected a Python module name.*got {re.escape(shown)}"):
+        make_spec("kreg_ddpg", "Pendulum-v1", 0, [], gym_packages=[value])  # type: ignore[list-item]
+
+
+def test_a_string_is_not_a_list_of_packages(tmp_path: Path) -> None:
+    config = tmp_path / "config.yml"
+    stored = {"algo": "kreg_ddpg", "env": "Pendulum-v1", "seed": 0, "hyperparams": {}, "gym_packages": "abc"}
+    config.write_text(yaml.safe_dump(stored))
+    with pytest.raises(ConfigError, match=r"config.yml: gym_packages: expected a list of Python module names, got str"):
+        RunSpec.from_file(config)
+
+
+def test_a_missing_package_is_one_error(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train", "--env", "Pendulum-v1", "--gym_packages", "no_such_kreg_package", "--dry_run"]) == EXIT_CONFIG
+    err = capsys.readouterr().err
+    assert "--gym_packages: cannot import 'no_such_kreg_package' (ModuleNotFoundError" in err
+    assert err.count("error:") == 1
+
+
+def test_an_unknown_env_id_points_to_gym_packages(package: Package, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train", "--env", package.env, "--dry_run"]) == EXIT_CONFIG
+    err = capsys.readouterr().err
+    assert f"unknown env id {package.env!r}" in err and "--gym_packages PACKAGE" in err
+    assert not package.imported
+
+
+def test_identity_of_a_run_without_packages_is_unchanged(package: Package) -> None:
+    plain = make_spec("kreg_ddpg", "Pendulum-v1", 0, [("test", TINY)])
+    assert "gym_packages" not in plain.identity() and "gym_packages" not in plain.to_dict()
+    from sb3_kreg.registry import trust_modules
+
+    trust_modules([package.name])
+    with_package = make_spec("kreg_ddpg", "Pendulum-v1", 0, [("test", TINY)], gym_packages=[package.name, package.name])
+    assert with_package.gym_packages == (package.name,)
+    assert with_package.identity()["gym_packages"] == [package.name]
+    assert with_package.differences(plain) == [f"gym_packages: [{package.name!r}] != '(unset)'"]
+    assert plain.differences(with_package) == [f"gym_packages: '(unset)' != [{package.name!r}]"]
+
+
+def test_train_records_the_package_and_every_later_command_needs_it_named(package: Package, tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    hyperparams = _hyperparams(tmp_path, package.env)
+    train = ["train", "--env", package.env, "--hyperparams", str(hyperparams), "--run_dir", str(run_dir), "--quiet"]
+    assert main([*train, "--gym_packages", package.name]) == 0
+    config = yaml.safe_load((run_dir / "config.yml").read_text())
+    assert config["gym_packages"] == [package.name]
+    assert config["env"] == package.env
+    assert len((run_dir / "scores.csv").read_text().splitlines()) == 1 + 2  # a header and two epochs
+
+    package.marker.unlink()
+    for command in (
+        ["train", "--run_dir", str(run_dir)],
+        ["evaluate", str(run_dir / "final_model.zip"), "--n_eval_episodes", "1"],
+        ["export-prior", str(run_dir / "final_model.zip"), "--name", "p", "--output", str(tmp_path / "out")],
+    ):
+        refused = _cli(*command)
+        assert refused.returncode == EXIT_CONFIG, refused.stderr
+        assert "would be imported to register envs" in refused.stderr
+        assert f"pass --gym_packages {package.name}" in refused.stderr
+        assert not package.imported, command
+    assert not (tmp_path / "out").exists()
+
+    resumed = _cli("train", "--run_dir", str(run_dir), "--gym_packages", package.name)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "already finished" in resumed.stdout
+    evaluated = _cli(
+        "evaluate", str(run_dir / "final_model.zip"), "--n_eval_episodes", "1", "--json", "--gym_packages", package.name
+    )
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert f'"env": "{package.env}"' in evaluated.stdout
+
+
+def test_robustness_workers_register_the_env_again(package: Package, tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    hyperparams = _hyperparams(tmp_path, package.env)
+    common = ["--hyperparams", str(hyperparams), "--quiet", "--gym_packages", package.name, "-n", "200"]
+    assert main(["train", "--env", package.env, "--run_dir", str(run_dir), *common]) == 0
+    assert main(["train", "--env", package.env, "--run_dir", str(tmp_path / "run2"), "--seed", "1", *common]) == 0
+    done = _cli(
+        "robustness",
+        str(run_dir / "final_model.zip"),
+        str(tmp_path / "run2" / "final_model.zip"),
+        "--labels",
+        "a",
+        "b",
+        "--mass_scales",
+        "0.5",
+        "1.0",
+        "--n_eval_episodes",
+        "1",
+        "--jobs",
+        "2",
+        "--output",
+        str(tmp_path / "robustness"),
+        "--gym_packages",
+        package.name,
+    )
+    assert done.returncode == 0, done.stderr
+    rows = (tmp_path / "robustness" / "robustness.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 2
+
+
+def test_a_sweep_records_the_package_and_its_runs_train_in_child_processes(package: Package, tmp_path: Path) -> None:
+    hyperparams = _hyperparams(tmp_path, package.env)
+    experiment = tmp_path / "pkg.yml"
+    experiment.write_text(
+        yaml.safe_dump(
+            {
+                "name": "pkg",
+                "env": package.env,
+                "gym_packages": [package.name],
+                "hyperparams_file": str(hyperparams),
+                "hyperparams": {"n_timesteps": 200},
+                "presets": {"cpu": {"seeds": 1}},
+                "arms": {"reference": {"kreg_coef": 0.0}},
+            }
+        )
+    )
+    refused = _cli("sweep", str(experiment), "--list")
+    assert refused.returncode == EXIT_CONFIG and f"pass --gym_packages {package.name}" in refused.stderr
+    assert not package.imported
+
+    from sb3_kreg.registry import trust_modules
+
+    trust_modules([package.name])
+    assert load_experiment(experiment).gym_packages == (package.name,)
+    root = tmp_path / "sweep"
+    done = _cli("sweep", str(experiment), "--root", str(root), "--jobs", "1", "--gym_packages", package.name)
+    assert done.returncode == 0, done.stdout + done.stderr
+    config = yaml.safe_load((root / "reference" / "seed-0" / "config.yml").read_text())
+    assert config["gym_packages"] == [package.name]
+    assert (root / "reference" / "seed-0" / "done").exists()
