@@ -187,17 +187,20 @@ def check_replay_buffer(spec: RunSpec, env: gym.Env | VecEnv) -> None:
         )
 
 
-def check_score(spec: RunSpec) -> None:
+def check_score(spec: RunSpec, env: gym.Env | None = None) -> None:
     """Refuse a score that cannot score the evaluation env's episodes: the score is called once on a one-step
     episode of that env (e.g. ``success`` on an env whose ``info`` has no ``is_success``).
 
     :param spec: the run's config.
+    :param env: the evaluation env, if made already (it is reset; the caller closes it); ``None``: made here.
     :raises ConfigError: naming the score, the env and what it raised.
     """
     from sb3_kreg.evaluation import EpisodeSummary, episode_final_x, make_score
 
     hp = spec.hyperparams
-    env = make_env(spec.env, _eval_env_kwargs(spec), "evaluation env")
+    owned = env is None
+    if env is None:
+        env = make_env(spec.env, _eval_env_kwargs(spec), "evaluation env")
     try:
         score = make_score(hp["score"], hp["score_kwargs"])
         env.reset(seed=0)
@@ -209,7 +212,8 @@ def check_score(spec: RunSpec) -> None:
             f"score: {hp['score']!r} cannot score an episode of {spec.env!r} ({type(error).__name__}: {error})"
         ) from None
     finally:
-        env.close()
+        if owned:
+            env.close()
 
 
 def _eval_env_kwargs(spec: RunSpec) -> dict[str, Any]:
@@ -341,9 +345,12 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
     check_same_spec(spec, run_dir, replace_plan)
     extra_callbacks = _make_extra_callbacks(spec)
     env = _make_training_env(spec)
-    make_env(spec.env, _eval_env_kwargs(spec), "evaluation env", check=True).close()
     try:
-        check_score(spec)
+        eval_env = make_env(spec.env, _eval_env_kwargs(spec), "evaluation env", check=True)
+        try:
+            check_score(spec, eval_env)
+        finally:
+            eval_env.close()
         check_replay_buffer(spec, env)
         check_buffer_memory(spec, env)
         checkpoint = latest_checkpoint(run_dir) if not is_finished(run_dir) else None
