@@ -307,10 +307,86 @@ def test_demonstrations_fill_a_her_buffer_by_episodes():
     assert model._n_updates > updates
 
 
-def test_the_action_space_regularizer_refuses_dict_observations_by_name():
-    prior = DDPG("MultiInputPolicy", _env(), policy_kwargs=dict(NET), seed=1)
-    with pytest.raises(ValueError, match="kreg_space='actions' does not take Dict observations.*kreg_space='weights'"):
-        KRegDDPG("MultiInputPolicy", _env(), prior=prior, kreg_space="actions", kreg_coef=1.0, **_tiny())
+def _sampled_observations(n=64, seed=3):
+    """Goal observations as the env makes them: random bits and goals, the achieved goal being the bits."""
+    space = _env().observation_space
+    space.seed(seed)
+    samples = [space.sample() for _ in range(n)]
+    for sample in samples:
+        sample["achieved_goal"] = sample["observation"]
+    return {key: th.as_tensor(np.stack([sample[key] for sample in samples]), dtype=th.float32) for key in space.spaces}
+
+
+def _action_gap(model, prior_actions):
+    """Mean squared distance of the actor's actions to πᴷ's on fixed sampled goal observations."""
+    with th.no_grad():
+        actions = model.actor(_sampled_observations())
+    return float(((actions - prior_actions) ** 2).mean())
+
+
+@pytest.mark.parametrize("step", ["exact", "fast"])
+def test_the_action_space_regularizer_pulls_a_her_actor_toward_a_goal_controller(step):
+    """πᴷ is a controller of one goal observation (a dict), called state by state on HER's relabelled batches;
+    the gap is measured where the regularizer acts, on states of the replay buffer."""
+    from sb3_kreg.common.action_prior import PerState
+
+    gaps = {}
+    for coef in (0.0, 100.0):
+        kwargs = {"prior": PerState(_FlipTheBits()), "kreg_space": "actions", "kreg_coef": coef, "learning_rate": 0.01}
+        fresh = KRegDDPG("MultiInputPolicy", _env(), step=step, seed=0, **kwargs, **_tiny())
+        model = KRegDDPG("MultiInputPolicy", _env(), step=step, seed=0, **kwargs, **_tiny()).learn(300)
+        batch = model.replay_buffer.sample(256).observations
+        target = model.action_prior(batch)
+        with th.no_grad():
+            gaps[coef] = tuple(float(((m.actor(batch) - target) ** 2).mean()) for m in (fresh, model))
+    start, end = gaps[100.0]
+    assert end < 0.1 * start, gaps
+    assert gaps[0.0][1] > 3 * end, gaps
+
+
+def test_a_dict_observation_network_is_an_action_prior_saved_with_the_model(tmp_path):
+    """An SB3 MultiInputPolicy actor (CombinedExtractor of flattened keys) becomes a network πᴷ: pulled toward,
+    saved as weights with the model, and loaded back."""
+    prior = DDPG("MultiInputPolicy", _env(), policy_kwargs=dict(NET), seed=11)
+    with th.no_grad():
+        target = prior.actor(_sampled_observations())
+    model = KRegDDPG(
+        "MultiInputPolicy", _env(), prior=prior, kreg_space="actions", kreg_coef=100.0, learning_rate=1e-2, **_tiny()
+    )
+    assert model.action_prior.saveable
+    th.testing.assert_close(model.action_prior(_sampled_observations()), target)
+    start = _action_gap(model, target)
+    model.learn(300)
+    assert _action_gap(model, target) < 0.1 * start
+    model.save(tmp_path / "model.zip")
+    loaded = KRegDDPG.load(tmp_path / "model.zip", env=_env())
+    assert loaded.action_prior.observation_keys == tuple(_env().observation_space.spaces)
+    th.testing.assert_close(loaded.action_prior(_sampled_observations()), target)
+    loaded.learn(50)
+
+
+def test_a_pth_action_prior_must_take_the_observations_flattened_size(tmp_path):
+    prior = DDPG("MultiInputPolicy", _env(), policy_kwargs=dict(NET), seed=11)
+    path = tmp_path / "goal-prior.pth"
+    th.save(prior.actor.state_dict(), path)
+    model = KRegDDPG("MultiInputPolicy", _env(), prior=str(path), kreg_space="actions", kreg_coef=1.0, **_tiny())
+    with th.no_grad():
+        th.testing.assert_close(model.action_prior(_sampled_observations()), prior.actor(_sampled_observations()))
+    wider = BitFlippingEnv(**{**ENV_KWARGS, "n_bits": 5})
+    with pytest.raises(
+        ValueError, match=r"takes observations of 12 values, but the model's observation space .* to 15"
+    ):
+        KRegDDPG("MultiInputPolicy", wider, prior=str(path), kreg_space="actions", kreg_coef=1.0, **_tiny())
+
+
+def test_a_network_action_prior_refuses_observations_it_cannot_flatten():
+    from gymnasium import spaces
+
+    from sb3_kreg.common.action_prior import PriorActor, load_action_prior
+
+    observations = spaces.Dict({"goal": spaces.Discrete(3), "position": spaces.Box(-1, 1, (2,))})
+    with pytest.raises(ValueError, match="needs Box or MultiBinary observations"):
+        load_action_prior(PriorActor("deterministic", [5, 2]), observations, spaces.Box(-1, 1, (2,)))
 
 
 def _goal_env_without_achieved_goal():

@@ -133,14 +133,17 @@ class PriorActor(nn.Module):
 
     @classmethod
     def from_module(cls, actor: nn.Module) -> PriorActor | None:
-        """A copy of an SB3 TD3-family or SAC actor with flattened Box features, or None for any other module."""
-        from stable_baselines3.common.torch_layers import FlattenExtractor
+        """A copy of an SB3 TD3-family or SAC actor with flattened features (``FlattenExtractor``, or a
+        ``CombinedExtractor`` that flattens every key), or None for any other module."""
+        from stable_baselines3.common.torch_layers import CombinedExtractor, FlattenExtractor
         from stable_baselines3.sac.policies import Actor as SACActor
         from stable_baselines3.td3.policies import Actor as TD3Actor
 
-        if type(actor) not in (TD3Actor, SACActor) or type(getattr(actor, "features_extractor", None)) not in (
-            FlattenExtractor,
-        ):
+        extractor = getattr(actor, "features_extractor", None)
+        flattens = type(extractor) is FlattenExtractor or (
+            type(extractor) is CombinedExtractor and all(type(m) is nn.Flatten for m in extractor.extractors.values())
+        )
+        if type(actor) not in (TD3Actor, SACActor) or not flattens:
             return None
         if getattr(actor, "use_sde", False):
             return None
@@ -170,8 +173,13 @@ class PerState:
     def __init__(self, controller: Callable[[np.ndarray], Any]) -> None:
         self.controller = controller
 
-    def __call__(self, obs_batch: np.ndarray) -> np.ndarray:
-        return np.stack([np.asarray(self.controller(obs), dtype=np.float32) for obs in obs_batch])
+    def __call__(self, obs_batch: np.ndarray | Mapping[str, np.ndarray]) -> np.ndarray:
+        if isinstance(obs_batch, Mapping):  # Dict observations: the controller gets one dict per state
+            size = len(next(iter(obs_batch.values())))
+            states: Any = [{key: value[i] for key, value in obs_batch.items()} for i in range(size)]
+        else:
+            states = obs_batch
+        return np.stack([np.asarray(self.controller(obs), dtype=np.float32) for obs in states])
 
     def __repr__(self) -> str:
         return f"PerState({type(self.controller).__name__})"
@@ -183,6 +191,10 @@ class ActionPrior:
 
     Build it with :func:`load_action_prior`. What πᴷ returns is checked at every call: a numeric array or
     tensor of shape ``(B, *action_shape)`` with finite values, else one error naming the prior.
+
+    With Dict observations (goal-conditioned tasks) a network sees the keys flattened and concatenated in the
+    observation space's order, as SB3's ``CombinedExtractor`` of ``MultiInputPolicy`` does, and a callable
+    gets a dict of arrays (a :class:`PerState` controller one dict per state).
 
     :param source: what to name the prior in messages and in the saved model
     :param network: a :class:`PriorActor` (saved with the model as weights), or None
@@ -207,6 +219,8 @@ class ActionPrior:
         self.function = function
         self.env_units = env_units
         self.action_shape = tuple(action_space.shape)
+        #: The observation keys in the order a network concatenates them (``None``: array observations).
+        self.observation_keys: tuple[str, ...] | None = None
         self._low = th.as_tensor(action_space.low, dtype=th.float32)
         self._high = th.as_tensor(action_space.high, dtype=th.float32)
 
@@ -228,20 +242,61 @@ class ActionPrior:
         self._low, self._high = self._low.to(device), self._high.to(device)
         return self
 
-    @th.no_grad()
-    def __call__(self, observations: th.Tensor) -> th.Tensor:
+    def fit(self, observation_space: spaces.Space) -> ActionPrior:
+        """Check that the network takes the model's observations (flattened), and record a Dict space's keys.
+
+        :param observation_space: the model's observation space
+        :raises ValueError: if the network's input size is not the observations' flattened size
         """
-        :param observations: a batch of observations as the replay buffer gives them
+        if isinstance(observation_space, spaces.Dict):
+            self.observation_keys = tuple(observation_space.spaces)
+        if self.network is not None:
+            parts: list[spaces.Space] = (
+                list(observation_space.spaces.values())
+                if isinstance(observation_space, spaces.Dict)
+                else [observation_space]
+            )
+            if not all(isinstance(part, (spaces.Box, spaces.MultiBinary)) for part in parts):
+                raise ValueError(
+                    f"Action prior {self.source!r} is a network of flattened observations, which needs Box or "
+                    f"MultiBinary observations (or a Dict of them), got {observation_space}; pass a callable "
+                    "obs_batch -> action_batch instead"
+                )
+            size = spaces.flatdim(observation_space)
+            if self.network.sizes[0] != size:
+                raise ValueError(
+                    f"Action prior {self.source!r} takes observations of {self.network.sizes[0]} values, but the "
+                    f"model's observation space {observation_space} flattens to {size}"
+                )
+        return self
+
+    @th.no_grad()
+    def __call__(self, observations: th.Tensor | Mapping[str, th.Tensor]) -> th.Tensor:
+        """
+        :param observations: a batch of observations as the replay buffer gives them (a dict of tensors for
+            Dict observations)
         :return: ``πᴷ(s)`` in [-1, 1], float32, shape ``(B, *action_shape)``, on the observations' device
         """
-        batch = observations.shape[0]
         where = f"Action prior {self.source!r}"
+        if isinstance(observations, Mapping):
+            keys = self.observation_keys or tuple(observations)
+            parts = [observations[key] for key in keys]
+            batch, device = parts[0].shape[0], parts[0].device
+        else:
+            batch, device = observations.shape[0], observations.device
         if self.network is not None:
-            actions = self.network(observations.float().flatten(1))
+            if isinstance(observations, Mapping):
+                features = th.cat([part.float().flatten(1) for part in parts], dim=1)
+            else:
+                features = observations.float().flatten(1)
+            actions = self.network(features)
         else:
             assert self.function is not None
-            raw = self.function(observations.detach().cpu().numpy())
-            actions = _as_action_tensor(raw, where).to(observations.device)
+            if isinstance(observations, Mapping):
+                raw = self.function({key: part.detach().cpu().numpy() for key, part in zip(keys, parts, strict=True)})
+            else:
+                raw = self.function(observations.detach().cpu().numpy())
+            actions = _as_action_tensor(raw, where).to(device)
         expected = (batch, *self.action_shape)
         if tuple(actions.shape) != expected:
             if actions.numel() == batch * int(np.prod(self.action_shape)) and actions.dim() == 1 and batch == 1:
@@ -304,9 +359,11 @@ def _from_policy(policy: BasePolicy, source: str, action_space: spaces.Box) -> A
     if network is not None:
         return ActionPrior(source, action_space, network=network)
 
-    def predict(obs: np.ndarray) -> th.Tensor:
+    def predict(obs: np.ndarray | dict[str, np.ndarray]) -> th.Tensor:
+        from stable_baselines3.common.utils import obs_as_tensor
+
         with th.no_grad():
-            return policy._predict(th.as_tensor(obs, device=policy.device), deterministic=True)
+            return policy._predict(obs_as_tensor(obs, policy.device), deterministic=True)
 
     # A squashing policy (SAC, TD3) predicts in [-1, 1]; others (PPO, A2C) in the env's units.
     return ActionPrior(source, action_space, function=predict, env_units=not policy.squash_output)
@@ -332,16 +389,12 @@ def load_action_prior(
     :param action_space: the model's action space (a Box)
     :param device: where the prior's network runs
     :raises TypeError: for a source of an unsupported type, or a callable returning non-numeric actions
-    :raises ValueError: naming the prior, for mismatched spaces or wrongly shaped or non-finite actions, a
-        controller path whose module is not trusted, an action space that is not a Box, or Dict observations
+    :raises ValueError: naming the prior, for mismatched spaces, a network whose input size is not the
+        observations' flattened size, wrongly shaped or non-finite actions, a controller path whose module is
+        not trusted, or an action space that is not a Box
     """
     if not isinstance(action_space, spaces.Box):
         raise ValueError(f"kreg_space='actions' needs a Box action space, got {action_space}")
-    if isinstance(observation_space, spaces.Dict):
-        raise ValueError(
-            "kreg_space='actions' does not take Dict observations (πᴷ acts on batches of array observations); for "
-            "goal-conditioned tasks use the weight-space regularizer, kreg_space='weights'"
-        )
     named = controller_name(source) if isinstance(source, str) else None
     if isinstance(source, ActionPrior):
         prior = source
@@ -380,10 +433,20 @@ def load_action_prior(
             "prior (kreg_space='actions') must be a prior file, an SB3 model, policy or actor, a state dict or a "
             f"callable obs_batch -> action_batch, got {type(source).__name__}"
         )
-    prior.to(th.device(device) if isinstance(device, str) else device)
-    samples = np.stack([observation_space.sample() for _ in range(2)]).astype(np.float32)
-    prior(th.as_tensor(samples, device=device))
+    prior.fit(observation_space).to(th.device(device) if isinstance(device, str) else device)
+    prior(_sample_batch(observation_space, 2, device))
     return prior
+
+
+def _sample_batch(observation_space: spaces.Space, size: int, device: th.device | str) -> Any:
+    """``size`` sampled observations as the replay buffer gives them: a float tensor, or a dict of them."""
+    samples = [observation_space.sample() for _ in range(size)]
+    if isinstance(observation_space, spaces.Dict):
+        return {
+            key: th.as_tensor(np.stack([sample[key] for sample in samples]).astype(np.float32), device=device)
+            for key in observation_space.spaces
+        }
+    return th.as_tensor(np.stack(samples).astype(np.float32), device=device)
 
 
 def _callable_name(function: object) -> str:
