@@ -54,7 +54,7 @@ from sb3_kreg.evaluation import (
     default_score,
     mass_scaled_env,
 )
-from sb3_kreg.evaluation_defaults import takes_mass_scale
+from sb3_kreg.evaluation_defaults import mass_scale_advice, takes_mass_scale
 from sb3_kreg.exit_codes import (
     EXIT_BROKEN_PIPE,
     EXIT_BUSY,
@@ -681,7 +681,7 @@ def _robustness(args: argparse.Namespace) -> int:
         if not takes_mass_scale(mass_scaled_env(setting["env"])):
             raise ConfigError(
                 f"robustness scores models across masses, and env {setting['env']!r} has no mass_scale kwarg "
-                "(register one with a mass_scale kwarg, e.g. with sb3_kreg.envs.RescaleMass)"
+                f"({mass_scale_advice(mass_scaled_env(setting['env']))})"
             )
     labels = args.labels or [_model_label(path) for path in paths]
     first = settings[0]
@@ -872,7 +872,10 @@ def _export_prior(args: argparse.Namespace) -> int:
     mass_scales = args.mass_scales
     if not takes_mass_scale(env_id):  # scored as the run's env is, with its kwargs
         if mass_scales is not None:
-            raise ConfigError(f"--mass_scales: env {env_id!r} has no mass_scale kwarg; leave --mass_scales out")
+            raise ConfigError(
+                f"--mass_scales: env {env_id!r} has no mass_scale kwarg; leave --mass_scales out, or "
+                f"{mass_scale_advice(env_id)}"
+            )
         env_id, env_kwargs, mass_scales = settings["env"], settings["env_kwargs"], []
     elif mass_scales is None:
         mass_scales = list(PRIOR_MASS_SCALES)

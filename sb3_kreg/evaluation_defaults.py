@@ -17,6 +17,7 @@ __all__ = [
     "EnvDefaults",
     "default_demonstrator",
     "default_score",
+    "mass_scale_advice",
     "mass_scaled_env",
     "takes_mass_scale",
 ]
@@ -88,6 +89,30 @@ def mass_scaled_env(env_id: str) -> str:
     """
     defaults = _env_defaults(env_id)
     return env_id if defaults is None or defaults.mass_env is None else defaults.mass_env
+
+
+def mass_scale_advice(env_id: str) -> str:
+    """How to give ``env_id`` a ``mass_scale`` kwarg that :func:`takes_mass_scale` sees, for error messages.
+
+    :param env_id: a registered Gymnasium id.
+    """
+    import inspect
+
+    import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
+
+    spec = gym.spec(env_id)
+    try:
+        creator = spec.entry_point if callable(spec.entry_point) else load_env_creator(str(spec.entry_point))
+        parameters = inspect.signature(creator).parameters.values()
+    except (TypeError, ValueError, ImportError, AttributeError):
+        parameters = ()  # type: ignore[assignment]
+    if any(parameter.kind is inspect.Parameter.VAR_KEYWORD for parameter in parameters):
+        return (
+            "its entry point takes **kwargs, so its signature cannot say whether it uses mass_scale: register it "
+            "with the kwarg's default, gym.register(..., kwargs={'mass_scale': 1.0})"
+        )
+    return "register one with a mass_scale kwarg, e.g. with sb3_kreg.envs.RescaleMass"
 
 
 def takes_mass_scale(env_id: str) -> bool:

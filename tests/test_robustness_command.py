@@ -116,3 +116,30 @@ def test_robustness_of_several_runs_is_grouped_by_arm(tmp_path, capsys):
     assert "| 0.5 | 0.70 [0.60, 0.80] | 0.70 [0.50, 0.90] |" in table  # mean of 2 policies; 1 policy's episodes
     assert "| 1.5 | 0.30 [0.20, 0.40] | 0.10 [0.00, 0.20] |" in table
     assert main(["plot", str(root)]) == 0 and (root / "figures" / "robustness.png").stat().st_size > 0
+
+
+def _make_pendulum(**kwargs):
+    import gymnasium as gym
+
+    return gym.make("Pendulum-v1", **kwargs)
+
+
+def test_an_env_whose_entry_point_takes_any_kwargs_is_told_how_to_register_mass_scale(tmp_path, capsys):
+    """A ``**kwargs`` entry point cannot say whether it uses mass_scale; registering the kwarg's default can."""
+    import gymnasium as gym
+
+    from sb3_kreg.evaluation_defaults import mass_scale_advice, takes_mass_scale
+
+    for env_id, kwargs in (("sb3_kreg_test/AnyKwargs-v0", {}), ("sb3_kreg_test/AnyKwargsMass-v0", {"mass_scale": 1.0})):
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point=_make_pendulum, kwargs=kwargs)
+    assert not takes_mass_scale("sb3_kreg_test/AnyKwargs-v0")
+    assert "kwargs={'mass_scale': 1.0}" in mass_scale_advice("sb3_kreg_test/AnyKwargs-v0")
+    assert takes_mass_scale("sb3_kreg_test/AnyKwargsMass-v0")
+    assert "RescaleMass" in mass_scale_advice("Pendulum-v1")
+    model = tmp_path / "model.zip"
+    model.write_bytes(b"not read: the env is refused first")
+    score = ["--score", "normalized_return", "--score_kwargs", "low=-1600", "high=-150"]
+    assert main(["robustness", str(model), "--env", "sb3_kreg_test/AnyKwargs-v0", *score]) == 2
+    err = capsys.readouterr().err
+    assert "has no mass_scale kwarg (its entry point takes **kwargs" in err
