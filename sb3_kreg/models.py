@@ -86,6 +86,22 @@ def controller_prior(hyperparams: Any) -> dict[str, Any]:
     return {"prior": named} if named is not None else {}
 
 
+def _trained_with_her(model_path: Path, config: dict[str, Any] | None) -> bool:
+    """Whether a model zip was saved with SB3's ``HerReplayBuffer``: from its run's ``config.yml``, else from
+    the readable fields SB3 writes beside a class in the zip's JSON (nothing is unpickled)."""
+    import zipfile
+
+    if config is not None and isinstance(config.get("hyperparams"), dict):
+        return config["hyperparams"].get("replay_buffer_class") == "HerReplayBuffer"
+    try:
+        with zipfile.ZipFile(model_path) as archive:
+            data = json.loads(archive.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return False  # the loader says what is wrong with the file
+    entry = data.get("replay_buffer_class") if isinstance(data, dict) else None
+    return isinstance(entry, dict) and entry.get("__module__") == "stable_baselines3.her.her_replay_buffer"
+
+
 def load_model(path: str | os.PathLike, algo: str | None = None, env: Any = None) -> BaseAlgorithm:
     """Load a saved model (our own files: SB3's loader unpickles them). A model of a run folder trained with a
     controller as its prior (``prior: bipedal-heuristic``) gets it again from the run's ``config.yml``.
@@ -103,16 +119,19 @@ def load_model(path: str | os.PathLike, algo: str | None = None, env: Any = None
     cls = algo_class(algo or detect_algo(model_path))
     config = read_run_config(model_path)
     resupply = controller_prior(config["hyperparams"]) if config is not None else {}
+    # SB3 builds a HerReplayBuffer only with an env; for prediction the model needs no replay buffer of that
+    # kind, so it gets the smallest plain one its observation space calls for (saved again, it would no longer
+    # name HER). Known from the run's config or the zip's readable JSON; a subclass of HerReplayBuffer of
+    # another module shows only as SB3's assertion, caught below.
+    no_her: dict[str, Any] = {"replay_buffer_class": None, "replay_buffer_kwargs": {}, "buffer_size": 1}
     try:
+        if env is None and _trained_with_her(model_path, config):
+            return cls.load(model_path, env=None, device="cpu", custom_objects=no_her, **resupply)
         try:
             return cls.load(model_path, env=env, device="cpu", **resupply)
         except AssertionError as error:
             if env is not None or "HerReplayBuffer" not in str(error):
                 raise
-            # SB3 builds a HerReplayBuffer only with an env; for prediction the model needs no replay buffer of
-            # that kind, so it gets the smallest plain one its observation space calls for (saved again, it
-            # would no longer name HER).
-            no_her: dict[str, Any] = {"replay_buffer_class": None, "replay_buffer_kwargs": {}, "buffer_size": 1}
             return cls.load(model_path, env=None, device="cpu", custom_objects=no_her, **resupply)
     except (zipfile.BadZipFile, KeyError, ValueError) as error:  # not a zip, a zip without SB3's members, …
         raise ConfigError(f"{str(path)!r} could not be loaded as a {cls.__name__} model ({error})") from None

@@ -460,3 +460,21 @@ def test_settings_sb3_would_fail_on_later_are_refused_before_anything_is_written
         err = capsys.readouterr().err
         assert re.search(message, err), err
         assert "Traceback" not in err and not run_dir.exists()
+
+
+def test_a_her_model_outside_a_run_folder_loads_for_prediction_in_one_try(tmp_path, monkeypatch):
+    """Known from the zip's readable JSON (nothing unpickled), not from SB3's assertion after a failed load."""
+    model = KRegDDPG("MultiInputPolicy", _env(), **_tiny())
+    model.save(tmp_path / "her.zip")
+    calls = []
+    original = KRegDDPG.load.__func__
+
+    def counting_load(cls, path, *args, **kwargs):
+        calls.append(kwargs.get("custom_objects"))
+        return original(cls, path, *args, **kwargs)
+
+    monkeypatch.setattr(KRegDDPG, "load", classmethod(counting_load))
+    loaded = load_model(tmp_path / "her.zip")
+    assert len(calls) == 1 and calls[0]["replay_buffer_class"] is None
+    obs = _env().reset(seed=0)[0]
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
