@@ -38,6 +38,7 @@ from sb3_kreg.config import (
     ALGOS,
     EXPERIMENTS_DIR,
     ConfigError,
+    GymPackageError,
     RunSpec,
     check_env_id,
     check_gym_packages,
@@ -337,7 +338,7 @@ def _build_parser() -> argparse.ArgumentParser:
             help="import these packages first, to register their envs (e.g. gymnasium_robotics); a run records "
             "them, and its resume needs them named again",
         )
-    for command in (train, evaluate, robustness, export, sweep, clone):
+    for command in (train, evaluate, robustness, export, sweep, clone, population):
         command.add_argument(
             *_flag("trust_module"),
             dest="trust_modules",
@@ -477,7 +478,7 @@ def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]
         try:
             stored = RunSpec.from_file(config)
         except ConfigError as error:
-            if run_started(run_dir):
+            if run_started(run_dir) or isinstance(error, GymPackageError):
                 raise
             raise ConfigError(
                 f"{error}. This run has not started: its config.yml is a sweep's plan; rerun the sweep to replace it"

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_kreg.common.atomic import atomic_write_text
-from sb3_kreg.config import ConfigError
+from sb3_kreg.config import ConfigError, check_gym_packages
 from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, ROBUSTNESS_MASS_SCALES
 from sb3_kreg.models import read_run_config
 from sb3_kreg.run_folder import FINAL_MODEL, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, is_finished, seed_folders
@@ -67,7 +67,6 @@ def _robustness_points(
     """One model's robustness curve as CSV fields (a worker of :func:`robustness_rows`), with one torch thread
     (:func:`~sb3_kreg.evaluation.one_torch_thread`, as sweeps train and evaluate)."""
     from sb3_kreg import evaluation
-    from sb3_kreg.config.hyperparams import check_gym_packages
     from sb3_kreg.models import load_model
 
     check_gym_packages(list(gym_packages))  # a worker process registers the env again (trust is inherited)
@@ -215,7 +214,7 @@ def sweep_robustness(root: Path, echo: Echo | None = print, jobs: int = 1) -> Pa
         hp.get("score_kwargs", {}),
         echo=echo,
         jobs=jobs,
-        gym_packages=first.get("gym_packages") or (),
+        gym_packages=check_gym_packages(first.get("gym_packages"), f"{chosen[0][1].parent}: gym_packages"),
     )
     path = root / ROBUSTNESS_CSV
     write_robustness_csv(path, rows)

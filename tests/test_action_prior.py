@@ -184,3 +184,36 @@ def test_bipedal_heuristic_as_a_per_state_prior():
     prior = load_action_prior(PerState(BipedalHeuristic()), env.observation_space, env.action_space)
     actions = prior(th.as_tensor(np.stack([env.observation_space.sample() for _ in range(3)])))
     assert actions.shape == (3, 4) and bool((actions.abs() <= 1).all())
+
+
+class _PixelEnv(gym.Env):
+    """Image observations (uint8 pixels), which an SB3 policy scales to [0, 1] before its network."""
+
+    observation_space = gym.spaces.Box(0, 255, (3, 8, 8), dtype=np.uint8)
+    action_space = gym.spaces.Box(-1, 1, (2,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def test_a_prior_of_image_observations_acts_with_the_policys_own_scaling(tmp_path):
+    from stable_baselines3 import DDPG
+
+    from sb3_kreg.common.action_prior import load_action_prior
+
+    env = _PixelEnv()
+    prior = DDPG("MlpPolicy", env, policy_kwargs={"net_arch": [16]}, seed=0)
+    env.observation_space.seed(0)
+    pixels = th.as_tensor(np.stack([env.observation_space.sample() for _ in range(8)])).float()
+    action_prior = load_action_prior(prior, env.observation_space, env.action_space)
+    assert not action_prior.saveable  # SB3's predict, which divides by 255
+    with th.no_grad():
+        th.testing.assert_close(action_prior(pixels), prior.actor(pixels))
+    path = tmp_path / "pixels.pth"
+    th.save(prior.actor.state_dict(), path)
+    with pytest.raises(ValueError, match="holds images, which an SB3 policy scales to"):
+        load_action_prior(str(path), env.observation_space, env.action_space)

@@ -478,3 +478,71 @@ def test_a_her_model_outside_a_run_folder_loads_for_prediction_in_one_try(tmp_pa
     assert len(calls) == 1 and calls[0]["replay_buffer_class"] is None
     obs = _env().reset(seed=0)[0]
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+
+
+class _TwoKeyEnv(gym.Env):
+    """A Dict-observation env whose space lists its keys in the order given (an OrderedDict keeps it)."""
+
+    def __init__(self, order=("a", "b"), sizes=None):
+        from collections import OrderedDict
+
+        sizes = sizes or {"a": 2, "b": 3}
+        self.observation_space = gym.spaces.Dict(
+            OrderedDict((key, gym.spaces.Box(-1, 1, (sizes[key],), dtype=np.float32)) for key in order)
+        )
+        self.action_space = gym.spaces.Box(-1, 1, (2,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+def _two_key_batch(space, n=16):
+    space.seed(0)
+    samples = [space.sample() for _ in range(n)]
+    return {key: th.as_tensor(np.stack([s[key] for s in samples])) for key in space.spaces}
+
+
+def test_a_dict_network_prior_concatenates_its_keys_in_its_own_order_and_keeps_it_when_saved(tmp_path):
+    from sb3_kreg.common.action_prior import load_action_prior
+
+    prior = DDPG("MultiInputPolicy", _TwoKeyEnv(order=("b", "a")), policy_kwargs=dict(NET), seed=2)
+    env = _TwoKeyEnv(order=("a", "b"))
+    batch = _two_key_batch(env.observation_space)
+    with th.no_grad():
+        expected = prior.actor(batch)
+    action_prior = load_action_prior(prior, env.observation_space, env.action_space)
+    assert action_prior.saveable and action_prior.observation_keys == ("b", "a")
+    th.testing.assert_close(action_prior(batch), expected)
+
+    model = KRegDDPG("MultiInputPolicy", env, prior=prior, kreg_space="actions", kreg_coef=1.0, learning_starts=10)
+    model.save(tmp_path / "model.zip")
+    loaded = KRegDDPG.load(tmp_path / "model.zip", env=env)
+    assert loaded.action_prior.observation_keys == ("b", "a")
+    th.testing.assert_close(loaded.action_prior(batch), expected)
+
+
+def test_a_dict_prior_of_other_keys_is_refused_naming_both_spaces():
+    from sb3_kreg.common.action_prior import load_action_prior
+
+    prior = DDPG("MultiInputPolicy", _TwoKeyEnv(order=("x", "y"), sizes={"x": 4, "y": 1}), policy_kwargs=dict(NET))
+    env = _TwoKeyEnv()
+    with pytest.raises(ValueError, match="a Dict prior needs the same keys, each of the same shape"):
+        load_action_prior(prior, env.observation_space, env.action_space)
+
+
+def test_a_multi_input_prior_with_a_discrete_key_acts_through_its_own_predict():
+    """SB3 one-hot encodes a Discrete key, which a flattened network would not: the policy's predict is used."""
+    from sb3_kreg.common.action_prior import load_action_prior
+
+    env = BitFlippingEnv(**ENV_KWARGS, discrete_obs_space=True)
+    prior = DDPG("MultiInputPolicy", env, policy_kwargs=dict(NET), seed=4)
+    action_prior = load_action_prior(prior, env.observation_space, env.action_space)
+    assert not action_prior.saveable
+    batch = {key: th.as_tensor([[3], [7], [12]]) for key in env.observation_space.spaces}
+    with th.no_grad():
+        expected = prior.actor(batch)
+    th.testing.assert_close(action_prior(batch), expected)

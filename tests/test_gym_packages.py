@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 import sys
 import uuid
@@ -209,3 +210,27 @@ def test_a_sweep_records_the_package_and_its_runs_train_in_child_processes(packa
     config = yaml.safe_load((root / "reference" / "seed-0" / "config.yml").read_text())
     assert config["gym_packages"] == [package.name]
     assert (root / "reference" / "seed-0" / "done").exists()
+
+
+def test_the_identity_does_not_depend_on_the_order_packages_are_named_in(package: Package) -> None:
+    from sb3_kreg.registry import trust_modules
+
+    trust_modules([package.name, "json"])
+    layers = [("test", TINY)]
+    one = make_spec("kreg_ddpg", "Pendulum-v1", 0, layers, gym_packages=[package.name, "json"])
+    other = make_spec("kreg_ddpg", "Pendulum-v1", 0, layers, gym_packages=["json", package.name])
+    assert one.identity() == other.identity() and one.differences(other) == []
+
+
+def test_an_untrusted_package_in_a_planned_run_is_not_blamed_on_the_plan(package: Package, tmp_path: Path) -> None:
+    """A run folder with only its config.yml (a sweep's plan, or a run cut before its first epoch)."""
+    run_dir = tmp_path / "run"
+    hyperparams = _hyperparams(tmp_path, package.env)
+    train = ["train", "--env", package.env, "--hyperparams", str(hyperparams), "--run_dir", str(run_dir)]
+    assert main([*train, "--gym_packages", package.name, "--quiet", "-n", "200"]) == 0
+    for path in run_dir.iterdir():  # keep only the config: a run that has not started
+        if path.name != "config.yml":
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+    refused = _cli("train", "--run_dir", str(run_dir), "--dry_run")
+    assert refused.returncode == EXIT_CONFIG
+    assert f"pass --gym_packages {package.name}" in refused.stderr and "sweep's plan" not in refused.stderr

@@ -24,6 +24,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import get_obs_shape, is_image_space
 from torch import nn
 
 from sb3_kreg.common.prior import Prior, SpaceSummary, _actor_state_from_policy_state, load_prior
@@ -145,6 +146,13 @@ class PriorActor(nn.Module):
         )
         if type(actor) not in (TD3Actor, SACActor) or not flattens:
             return None
+        space = getattr(actor, "observation_space", None)
+        parts = list(space.spaces.values()) if isinstance(space, spaces.Dict) else [space]
+        if not all(
+            isinstance(part, (spaces.Box, spaces.MultiBinary)) and not is_image_space(part, check_channels=False)
+            for part in parts
+        ):
+            return None  # SB3 one-hot encodes discrete parts and scales images: its own predict does that
         if getattr(actor, "use_sde", False):
             return None
         body = actor.mu if type(actor) is TD3Actor else actor.latent_pi
@@ -242,14 +250,32 @@ class ActionPrior:
         self._low, self._high = self._low.to(device), self._high.to(device)
         return self
 
-    def fit(self, observation_space: spaces.Space) -> ActionPrior:
-        """Check that the network takes the model's observations (flattened), and record a Dict space's keys.
+    def fit(self, observation_space: spaces.Space, prior_space: spaces.Space | None = None) -> ActionPrior:
+        """Check that the network takes the model's observations (flattened), and record a Dict space's keys
+        in the order the prior concatenates them.
 
         :param observation_space: the model's observation space
-        :raises ValueError: if the network's input size is not the observations' flattened size
+        :param prior_space: the prior's own observation space, when known (an SB3 model or policy): a Dict
+            must have the model's keys, each of the same shape
+        :raises ValueError: if the network's input size is not the observations' flattened size, a network
+            would see image observations (SB3 scales them first), or the prior's Dict keys differ
         """
         if isinstance(observation_space, spaces.Dict):
-            self.observation_keys = tuple(observation_space.spaces)
+            keys = tuple(observation_space.spaces)
+            if prior_space is not None:
+                shapes = {key: part.shape for key, part in observation_space.spaces.items()}
+                if (
+                    not isinstance(prior_space, spaces.Dict)
+                    or {key: part.shape for key, part in prior_space.spaces.items()} != shapes
+                ):
+                    raise ValueError(
+                        f"Action prior {self.source!r} was trained for observation space {prior_space}, but the "
+                        f"model's is {observation_space}: a Dict prior needs the same keys, each of the same shape"
+                    )
+                keys = tuple(prior_space.spaces)  # the prior's network concatenates them in its own order
+            elif self.observation_keys is not None and sorted(self.observation_keys) == sorted(keys):
+                keys = self.observation_keys  # as recorded (a prior saved with its model)
+            self.observation_keys = keys
         if self.network is not None:
             parts: list[spaces.Space] = (
                 list(observation_space.spaces.values())
@@ -259,8 +285,13 @@ class ActionPrior:
             if not all(isinstance(part, (spaces.Box, spaces.MultiBinary)) for part in parts):
                 raise ValueError(
                     f"Action prior {self.source!r} is a network of flattened observations, which needs Box or "
-                    f"MultiBinary observations (or a Dict of them), got {observation_space}; pass a callable "
-                    "obs_batch -> action_batch instead"
+                    f"MultiBinary observations (or a Dict of them), got {observation_space}; pass the SB3 model "
+                    "or a callable obs_batch -> action_batch instead"
+                )
+            if any(is_image_space(part, check_channels=False) for part in parts):
+                raise ValueError(
+                    f"Action prior {self.source!r} is a network of flattened observations, but {observation_space} "
+                    "holds images, which an SB3 policy scales to [0, 1] first: pass the SB3 model or policy instead"
                 )
             size = spaces.flatdim(observation_space)
             if self.network.sizes[0] != size:
@@ -396,6 +427,7 @@ def load_action_prior(
     if not isinstance(action_space, spaces.Box):
         raise ValueError(f"kreg_space='actions' needs a Box action space, got {action_space}")
     named = controller_name(source) if isinstance(source, str) else None
+    prior_space: spaces.Space | None = None  # the prior's own observation space, where it has one
     if isinstance(source, ActionPrior):
         prior = source
     elif named is not None:
@@ -418,6 +450,7 @@ def load_action_prior(
             action_space,
         )
         prior = _from_policy(policy, name, action_space)
+        prior_space = policy.observation_space
     elif isinstance(source, nn.Module):
         module_network = PriorActor.from_module(source)
         if module_network is None:
@@ -426,6 +459,7 @@ def load_action_prior(
                 "Box observations; pass the SB3 model or policy, or a callable obs_batch -> action_batch"
             )
         prior = ActionPrior(type(source).__name__, action_space, network=module_network)
+        prior_space = getattr(source, "observation_space", None)
     elif callable(source):
         prior = ActionPrior(_callable_name(source), action_space, function=source)
     else:
@@ -433,7 +467,7 @@ def load_action_prior(
             "prior (kreg_space='actions') must be a prior file, an SB3 model, policy or actor, a state dict or a "
             f"callable obs_batch -> action_batch, got {type(source).__name__}"
         )
-    prior.fit(observation_space).to(th.device(device) if isinstance(device, str) else device)
+    prior.fit(observation_space, prior_space).to(th.device(device) if isinstance(device, str) else device)
     prior(_sample_batch(observation_space, 2, device))
     return prior
 
@@ -441,12 +475,14 @@ def load_action_prior(
 def _sample_batch(observation_space: spaces.Space, size: int, device: th.device | str) -> Any:
     """``size`` sampled observations as the replay buffer gives them: a float tensor, or a dict of them."""
     samples = [observation_space.sample() for _ in range(size)]
+
+    def batch(values: list[Any], space: spaces.Space) -> th.Tensor:
+        array = np.asarray(values, dtype=np.float32).reshape((size, *get_obs_shape(space)))
+        return th.as_tensor(array, device=device)
+
     if isinstance(observation_space, spaces.Dict):
-        return {
-            key: th.as_tensor(np.stack([sample[key] for sample in samples]).astype(np.float32), device=device)
-            for key in observation_space.spaces
-        }
-    return th.as_tensor(np.stack(samples).astype(np.float32), device=device)
+        return {key: batch([sample[key] for sample in samples], part) for key, part in observation_space.spaces.items()}
+    return batch(samples, observation_space)
 
 
 def _callable_name(function: object) -> str:

@@ -15,7 +15,7 @@ import math
 import pathlib
 import warnings
 import zipfile
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from typing import Any, ClassVar, TypeVar
 
 import torch as th
@@ -49,7 +49,8 @@ DEFAULT_KREG_COEF = 0.1
 #: The zip entry that holds θᴷ (by actor parameter name). Not a ``.pth`` file: stock SB3 loads every ``.pth``
 #: entry of a zip into an attribute of that name, and ignores other entries, so stock SB3 opens our zips.
 THETA_K_ENTRY = "kreg_theta_k.pt"
-#: The zip entry of an action-space prior saved as weights: ``{"spec": PriorActor.spec, "state": weights}``.
+#: The zip entry of an action-space prior saved as weights: ``{"spec": PriorActor.spec, "state": weights}``,
+#: and for Dict observations ``"observation_keys"``, in the order its network concatenates them.
 ACTION_PRIOR_ENTRY = "kreg_action_prior.pt"
 
 SelfKRegMixin = TypeVar("SelfKRegMixin", bound="KRegMixin")
@@ -328,12 +329,11 @@ class KRegMixin(OffPolicyAlgorithm):
         """Rebuild a saved action-space prior network."""
         network = prior_actor_from_saved(saved, f"{where}: {ACTION_PRIOR_ENTRY}")
         source = self.prior_info["source"] if self.prior_info else "saved action prior"
-        self.action_prior = load_action_prior(
-            ActionPrior(source, self.action_space, network=network),  # type: ignore[arg-type]  # a Box (checked)
-            self.observation_space,
-            self.action_space,
-            self.device,
-        )
+        prior = ActionPrior(source, self.action_space, network=network)  # type: ignore[arg-type]  # a Box (checked)
+        keys = saved.get("observation_keys") if isinstance(saved, Mapping) else None
+        if isinstance(keys, list) and all(isinstance(key, str) for key in keys):
+            prior.observation_keys = tuple(keys)
+        self.action_prior = load_action_prior(prior, self.observation_space, self.action_space, self.device)
 
     def _stock_policy_class(self) -> type[nn.Module] | None:
         """Hook: the SB3 class to save this model's policy class as (None: as it is)."""
@@ -369,10 +369,13 @@ class KRegMixin(OffPolicyAlgorithm):
             entries[THETA_K_ENTRY] = {name: t.detach().cpu() for name, t in self.kreg.prior_state_dict().items()}
         if self.action_prior is not None and self.action_prior.network is not None:
             network = self.action_prior.network
-            entries[ACTION_PRIOR_ENTRY] = {
+            saved: dict[str, object] = {
                 "spec": network.spec,
                 "state": {name: t.detach().cpu() for name, t in network.state_dict().items()},
             }
+            if self.action_prior.observation_keys is not None:  # the order its network concatenates them in
+                saved["observation_keys"] = list(self.action_prior.observation_keys)
+            entries[ACTION_PRIOR_ENTRY] = saved
         for name, value in entries.items():
             with zipfile.ZipFile(buffer, mode="a") as archive, archive.open(name, mode="w") as entry:
                 th.save(value, entry)

@@ -61,6 +61,7 @@ __all__ = [
     "RUN_DEFAULTS",
     "RUN_KEYS",
     "UNSUPPORTED_KEYS",
+    "GymPackageError",
     "algo_class",
     "check_env_id",
     "check_gym_packages",
@@ -228,6 +229,10 @@ def check_env_id(env_id: Any, where: str = "env") -> str:
     return env_id
 
 
+class GymPackageError(ConfigError):
+    """A config's ``gym_packages`` that cannot be imported: a bad name, an untrusted or a failing package."""
+
+
 def check_gym_packages(value: Any, where: str = "gym_packages") -> tuple[str, ...]:
     """Import the packages a config names to register its envs (:func:`sb3_kreg.registry.import_gym_packages`:
     only trusted ones).
@@ -235,18 +240,19 @@ def check_gym_packages(value: Any, where: str = "gym_packages") -> tuple[str, ..
     :param value: a list of module names (``None``: none).
     :param where: how to name it in errors.
     :return: the names, without repeats.
-    :raises ConfigError: for a bad or untrusted name (nothing is imported then), or one that cannot be imported.
+    :raises GymPackageError: for a bad or untrusted name (nothing is imported then), or one that cannot be
+        imported.
     """
     from sb3_kreg.registry import import_gym_packages
 
     if value is None:
         return ()
     if not isinstance(value, (list, tuple)):
-        raise ConfigError(f"{where}: expected a list of Python module names, got {type(value).__name__} {value!r}")
+        raise GymPackageError(f"{where}: expected a list of Python module names, got {type(value).__name__} {value!r}")
     try:
         return import_gym_packages(value, where)
     except (ValueError, ImportError) as error:
-        raise ConfigError(str(error)) from None
+        raise GymPackageError(str(error)) from None
 
 
 def _check_replay_buffer_class(value: Any, where: str) -> str | None:

@@ -82,7 +82,7 @@ class RunSpec:
 
     def identity(self) -> dict[str, Any]:
         """What makes two runs the same: everything but :attr:`origin` (``gym_packages`` only when set, so
-        the identity of a run without them is what it always was)."""
+        the identity of a run without them is what it always was, and sorted)."""
         identity = {
             "algo": self.algo,
             "env": self.env,
@@ -91,7 +91,7 @@ class RunSpec:
             "prior_sha256": self.prior_sha256,
         }
         if self.gym_packages:
-            identity["gym_packages"] = list(self.gym_packages)
+            identity["gym_packages"] = sorted(self.gym_packages)  # the same run whatever order they were named in
         return identity
 
     def differences(self, other: RunSpec) -> list[str]:
