@@ -546,3 +546,14 @@ def test_a_multi_input_prior_with_a_discrete_key_acts_through_its_own_predict():
     with th.no_grad():
         expected = prior.actor(batch)
     th.testing.assert_close(action_prior(batch), expected)
+
+
+def test_a_batch_without_a_key_of_the_prior_is_one_error_naming_it():
+    from sb3_kreg.common.action_prior import load_action_prior
+
+    env = _TwoKeyEnv()
+    prior = load_action_prior(lambda obs: obs["a"], env.observation_space, env.action_space)
+    with pytest.raises(
+        ValueError, match=r"Action prior .* takes observations with the keys \['a', 'b'\], got a batch without \['b'\]"
+    ):
+        prior({"a": th.zeros(4, 2)})

@@ -311,6 +311,11 @@ class ActionPrior:
         where = f"Action prior {self.source!r}"
         if isinstance(observations, Mapping):
             keys = self.observation_keys or tuple(observations)
+            missing = [key for key in keys if key not in observations]
+            if missing:
+                raise ValueError(
+                    f"{where} takes observations with the keys {list(keys)}, got a batch without {missing}"
+                )
             parts = [observations[key] for key in keys]
             batch, device = parts[0].shape[0], parts[0].device
         else:
