@@ -66,3 +66,15 @@ def test_own_env_sweep(tmp_path, script):
     for label in ("reference", "λ = 1", "λ = 0.1", "λ = 0.01"):
         assert f"| {label} |" in report
     assert (tmp_path / "sweep" / "figures" / "scores.png").is_file()
+
+
+def test_goal_controller_prior(tmp_path):
+    import json
+
+    out = _run("goal_controller_prior.py", tmp_path)
+    record = json.loads((tmp_path / "success.json").read_text())
+    success = record["success"]
+    assert set(success) == {"HER from scratch (λ = 0)", "HER + controller prior (λ = 1)"}
+    assert all(0.0 <= value <= 1.0 for values in success.values() for value in values)
+    assert success["HER + controller prior (λ = 1)"][0] >= 0.9  # the pull toward a solving controller
+    assert "success" in out
