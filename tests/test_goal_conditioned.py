@@ -557,3 +557,25 @@ def test_a_batch_without_a_key_of_the_prior_is_one_error_naming_it():
         ValueError, match=r"Action prior .* takes observations with the keys \['a', 'b'\], got a batch without \['b'\]"
     ):
         prior({"a": th.zeros(4, 2)})
+
+
+def test_a_saved_dict_action_prior_with_foreign_keys_is_refused_on_load(tmp_path):
+    import io
+    import zipfile
+
+    env = _TwoKeyEnv()
+    prior = DDPG("MultiInputPolicy", _TwoKeyEnv(order=("b", "a")), policy_kwargs=dict(NET), seed=2)
+    model = KRegDDPG("MultiInputPolicy", env, prior=prior, kreg_space="actions", kreg_coef=1.0, learning_starts=10)
+    model.save(tmp_path / "model.zip")
+    with zipfile.ZipFile(tmp_path / "model.zip") as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    saved = th.load(io.BytesIO(members["kreg_action_prior.pt"]), weights_only=True)
+    saved["observation_keys"] = ["b", "x"]
+    buffer = io.BytesIO()
+    th.save(saved, buffer)
+    members["kreg_action_prior.pt"] = buffer.getvalue()
+    with zipfile.ZipFile(tmp_path / "tampered.zip", "w") as archive:
+        for name, data in members.items():
+            archive.writestr(name, data)
+    with pytest.raises(ValueError, match=r"observation_keys \['b', 'x'\] are not the keys of the model's"):
+        KRegDDPG.load(tmp_path / "tampered.zip", env=env)

@@ -331,8 +331,14 @@ class KRegMixin(OffPolicyAlgorithm):
         source = self.prior_info["source"] if self.prior_info else "saved action prior"
         prior = ActionPrior(source, self.action_space, network=network)  # type: ignore[arg-type]  # a Box (checked)
         keys = saved.get("observation_keys") if isinstance(saved, Mapping) else None
-        if isinstance(keys, list) and all(isinstance(key, str) for key in keys):
-            prior.observation_keys = tuple(keys)
+        if keys is not None:
+            own = list(getattr(self.observation_space, "spaces", None) or [])
+            if not isinstance(keys, list) or sorted(map(str, keys)) != sorted(own) or len(keys) != len(own):
+                raise ValueError(
+                    f"{where}: {ACTION_PRIOR_ENTRY}: observation_keys {keys!r} are not the keys of the model's "
+                    f"observation space {own}"
+                )
+            prior.observation_keys = tuple(str(key) for key in keys)
         self.action_prior = load_action_prior(prior, self.observation_space, self.action_space, self.device)
 
     def _stock_policy_class(self) -> type[nn.Module] | None:
