@@ -104,8 +104,11 @@ def mass_scale_advice(env_id: str) -> str:
     spec = gym.spec(env_id)
     try:
         creator = spec.entry_point if callable(spec.entry_point) else load_env_creator(str(spec.entry_point))
+    except (ImportError, AttributeError, gym.error.Error) as error:
+        return f"its entry point {spec.entry_point!r} cannot be loaded ({type(error).__name__}: {error})"
+    try:
         parameters = inspect.signature(creator).parameters.values()
-    except (TypeError, ValueError, ImportError, AttributeError):
+    except (TypeError, ValueError):
         parameters = ()  # type: ignore[assignment]
     if any(parameter.kind is inspect.Parameter.VAR_KEYWORD for parameter in parameters):
         return (
@@ -131,8 +134,10 @@ def takes_mass_scale(env_id: str) -> bool:
         return True
     if spec.entry_point is None:
         return False
-    creator = spec.entry_point if callable(spec.entry_point) else load_env_creator(spec.entry_point)
     try:
+        creator = spec.entry_point if callable(spec.entry_point) else load_env_creator(spec.entry_point)
         return "mass_scale" in inspect.signature(creator).parameters
     except (TypeError, ValueError):  # a builtin or C callable without a signature
+        return False
+    except (ImportError, AttributeError, gym.error.Error):  # cannot be loaded: mass_scale_advice says why
         return False

@@ -65,7 +65,7 @@ def make_env(env_id: str, kwargs: dict[str, Any], what: str, check: bool = False
 
     try:
         env = gym.make(env_id, **kwargs)
-    except (TypeError, ValueError, gym.error.Error) as error:
+    except (TypeError, ValueError, ImportError, AttributeError, gym.error.Error) as error:  # its entry point, too
         raise ConfigError(f"{what}: cannot make {env_id!r} with env_kwargs {kwargs}: {error}") from None
     if check:
         try:

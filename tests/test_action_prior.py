@@ -217,3 +217,20 @@ def test_a_prior_of_image_observations_acts_with_the_policys_own_scaling(tmp_pat
     th.save(prior.actor.state_dict(), path)
     with pytest.raises(ValueError, match="holds images, which an SB3 policy scales to"):
         load_action_prior(str(path), env.observation_space, env.action_space)
+
+
+def test_an_sb3_actor_given_alone_is_a_network_prior_saved_with_the_model(tmp_path):
+    from stable_baselines3 import TD3
+
+    from sb3_kreg import KRegTD3
+
+    source = TD3("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [16]}, seed=0)
+    model = KRegTD3(
+        "MlpPolicy", "Pendulum-v1", prior=source.actor, kreg_space="actions", policy_kwargs={"net_arch": [8]}
+    )
+    assert model.action_prior.saveable
+    model.save(tmp_path / "model.zip")
+    loaded = KRegTD3.load(tmp_path / "model.zip")  # no prior passed: its weights were saved
+    obs = th.as_tensor(np.stack([source.observation_space.sample() for _ in range(4)]))
+    with th.no_grad():
+        th.testing.assert_close(loaded.action_prior(obs), source.actor(obs))

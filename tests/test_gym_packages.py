@@ -220,6 +220,8 @@ def test_the_identity_does_not_depend_on_the_order_packages_are_named_in(package
     one = make_spec("kreg_ddpg", "Pendulum-v1", 0, layers, gym_packages=[package.name, "json"])
     other = make_spec("kreg_ddpg", "Pendulum-v1", 0, layers, gym_packages=["json", package.name])
     assert one.identity() == other.identity() and one.differences(other) == []
+    assert one.to_dict()["gym_packages"] == [package.name, "json"]  # recorded, and imported, as named
+    assert other.to_dict()["gym_packages"] == ["json", package.name]
 
 
 def test_an_untrusted_package_in_a_planned_run_is_not_blamed_on_the_plan(package: Package, tmp_path: Path) -> None:

@@ -143,3 +143,17 @@ def test_an_env_whose_entry_point_takes_any_kwargs_is_told_how_to_register_mass_
     assert main(["robustness", str(model), "--env", "sb3_kreg_test/AnyKwargs-v0", *score]) == 2
     err = capsys.readouterr().err
     assert "has no mass_scale kwarg (its entry point takes **kwargs" in err
+
+
+def test_an_env_whose_entry_point_cannot_be_imported_is_one_error(tmp_path, capsys):
+    import gymnasium as gym
+
+    if "sb3_kreg_test/Unimportable-v0" not in gym.registry:
+        gym.register("sb3_kreg_test/Unimportable-v0", entry_point="no_such_module_kreg:Env")
+    model = tmp_path / "model.zip"
+    model.write_bytes(b"not read: the env is refused first")
+    score = ["--score", "normalized_return", "--score_kwargs", "low=-1600", "high=-150"]
+    assert main(["robustness", str(model), "--env", "sb3_kreg_test/Unimportable-v0", *score]) == 2
+    err = capsys.readouterr().err
+    assert "its entry point 'no_such_module_kreg:Env' cannot be loaded (ModuleNotFoundError" in err
+    assert "Traceback" not in err

@@ -390,8 +390,11 @@ def _check_spaces(
 
 
 def _from_policy(policy: BasePolicy, source: str, action_space: spaces.Box) -> ActionPrior:
-    actor = getattr(policy, "actor", None)
-    network = PriorActor.from_module(actor) if isinstance(actor, nn.Module) else None
+    # SB3's TD3-family and SAC actors are policies themselves: such an actor is the network
+    actor = PriorActor.from_module(policy)
+    if actor is None and isinstance(getattr(policy, "actor", None), nn.Module):
+        actor = PriorActor.from_module(policy.actor)  # type: ignore[arg-type]
+    network = actor
     if network is not None:
         return ActionPrior(source, action_space, network=network)
 

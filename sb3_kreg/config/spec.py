@@ -120,7 +120,10 @@ class RunSpec:
         """The spec as plain data, the content of a run's ``config.yml``."""
         from sb3_kreg import __version__
 
-        return {**self.identity(), "origin": self.origin, "sb3_kreg_version": __version__}
+        data = {**self.identity(), "origin": self.origin, "sb3_kreg_version": __version__}
+        if self.gym_packages:
+            data["gym_packages"] = list(self.gym_packages)  # imported in the order they were named
+        return data
 
     def to_yaml(self) -> str:
         """The spec as YAML (``config.yml``)."""
