@@ -324,10 +324,13 @@ def _build_parser() -> argparse.ArgumentParser:
     clone.add_argument(*_flag("batch_size"), type=int, default=256, help="fit minibatch size (default 256)")
     clone.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     clone.add_argument(
-        *_flag("mass_scales"), nargs="+", type=float, default=list(PRIOR_MASS_SCALES), help="masses to score on"
+        *_flag("mass_scales"),
+        nargs="+",
+        type=float,
+        help="masses to score on (default 0.5 to 2.0; an env without a mass_scale kwarg is scored once)",
     )
     clone.add_argument(*_flag("n_eval_episodes"), type=int, default=10, help="episodes per mass (default 10)")
-    clone.add_argument("--score", default="bipedal", help="score name (default bipedal)")
+    clone.add_argument("--score", help="score name (default: the env's, bipedal for walkers; e.g. success)")
     clone.add_argument(*_flag("score_kwargs"), nargs="+", metavar="KEY=VALUE", help="score kwargs")
     for command in (train, evaluate, robustness, export, sweep, clone, population):
         command.add_argument(
@@ -954,8 +957,10 @@ def _clone_prior(args: argparse.Namespace) -> int:
     except (ValueError, TypeError, ImportError) as error:
         raise ConfigError(str(error)) from None
     print(f"held-out RMS action error {record['held_out_rms_error']} on {record['n_held_out']} states")
-    for mass_scale, summary in record["scores_by_mass_scale"].items():
+    for mass_scale, summary in record.get("scores_by_mass_scale", {}).items():
         print(f"mass {mass_scale}: score {summary.get('score_mean')}")
+    if "scores" in record:
+        print(f"{args.env}: score {record['scores'].get('score_mean')}")
     print(f"wrote {weights} and {meta}")
     return 0
 

@@ -25,26 +25,57 @@ from sb3_kreg.common.action_prior import PriorActor
 from sb3_kreg.common.prior import space_records
 from sb3_kreg.common.regularizer import tensor_hash
 from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, PRIOR_MASS_SCALES, evaluate_score, one_torch_thread
+from sb3_kreg.evaluation_defaults import default_score, takes_mass_scale
 from sb3_kreg.export import write_prior_files
 
-__all__ = ["CloneResult", "clone_prior", "collect_states"]
+__all__ = ["CloneResult", "clone_prior", "collect_states", "flatten_observation"]
 
 CloneResult = dict[str, Any]
+
+
+def flatten_observation(obs: Any, space: gym.Space) -> np.ndarray:
+    """One observation as the actor's input: flattened, and for a Dict its keys' values concatenated in the
+    space's order, as SB3's ``CombinedExtractor`` of ``MultiInputPolicy`` does for Box and MultiBinary keys.
+
+    :param obs: the observation.
+    :param space: its space.
+    """
+    if isinstance(space, gym.spaces.Dict):
+        return np.concatenate([np.asarray(obs[key], dtype=np.float32).reshape(-1) for key in space.spaces])
+    return np.asarray(obs, dtype=np.float32).reshape(-1)
 
 
 class _CloneController:
     """The clone as a :class:`~sb3_kreg.demonstrations.Controller`: its action in the env's units."""
 
-    def __init__(self, network: PriorActor, action_space: gym.spaces.Box) -> None:
-        self.network, self.low, self.high = network, action_space.low, action_space.high
+    def __init__(self, network: PriorActor, observation_space: gym.Space, action_space: gym.spaces.Box) -> None:
+        self.network, self.observation_space = network, observation_space
+        self.low, self.high = action_space.low, action_space.high
 
     def reset(self) -> None:
         """Stateless."""
 
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
+    def __call__(self, obs: Any) -> np.ndarray:
+        features = flatten_observation(obs, self.observation_space)
         with th.no_grad():
-            scaled = self.network(th.as_tensor(obs, dtype=th.float32).reshape(1, -1))[0].numpy()
+            scaled = self.network(th.as_tensor(features).reshape(1, -1))[0].numpy()
         return (self.low + 0.5 * (scaled + 1.0) * (self.high - self.low)).astype(np.float32)
+
+
+def _check_observation_space(space: gym.Space, env_id: str) -> None:
+    """A clone is an MLP of the flattened observation: Box or MultiBinary observations, or a Dict of them,
+    without images (which an SB3 policy would scale first)."""
+    from stable_baselines3.common.preprocessing import is_image_space
+
+    parts = list(space.spaces.values()) if isinstance(space, gym.spaces.Dict) else [space]
+    if not all(
+        isinstance(part, (gym.spaces.Box, gym.spaces.MultiBinary)) and not is_image_space(part, check_channels=False)
+        for part in parts
+    ):
+        raise ValueError(
+            f"clone-prior needs Box or MultiBinary observations (or a Dict of them, as goal envs have) without "
+            f"images, {env_id!r} has {space}"
+        )
 
 
 def _normalise(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
@@ -70,7 +101,8 @@ def collect_states(
     :param rng: the noise's generator
     :param actor: who acts (DAgger): None for the controller itself; the controller still sees every state
     :param seed: seed of the first episode
-    :return: observations ``(n, obs_dim)`` and the controller's actions in [-1, 1] ``(n, action_dim)``
+    :return: observations ``(n, obs_dim)`` (flattened: :func:`flatten_observation`) and the controller's actions
+        in [-1, 1] ``(n, action_dim)``
     """
     space = env.action_space
     assert isinstance(space, gym.spaces.Box)
@@ -85,7 +117,7 @@ def collect_states(
         done = False
         while not done and len(observations) < n_states:
             label = np.asarray(controller(obs), dtype=np.float64).reshape(space.shape)
-            observations.append(np.asarray(obs, dtype=np.float32).reshape(-1))
+            observations.append(flatten_observation(obs, env.observation_space))
             actions.append(_normalise(label, space))
             act = label if actor is None else actor(obs)
             noise = rng.normal(0.0, noise_std, size=space.shape) * 0.5 * (space.high - space.low)
@@ -133,7 +165,7 @@ def _clone(
 ) -> tuple[PriorActor, dict[str, Any]]:
     """Collect, split, fit and run the DAgger rounds (see :func:`clone_prior`): the clone and its fit's record."""
     space = env.action_space
-    assert isinstance(space, gym.spaces.Box) and env.observation_space.shape is not None
+    assert isinstance(space, gym.spaces.Box)
     rng = np.random.default_rng(seed)
     obs, actions = collect_states(env, controller, n_states, noise_std, rng, seed=seed)
     n_test = max(1, round(held_out * len(obs)))
@@ -141,12 +173,12 @@ def _clone(
     test_obs, test_actions = obs[order[:n_test]], actions[order[:n_test]]
     train_obs, train_actions = obs[order[n_test:]], actions[order[n_test:]]
     th.manual_seed(seed)
-    sizes = [int(np.prod(env.observation_space.shape)), *[int(n) for n in net_arch], int(np.prod(space.shape))]
+    sizes = [gym.spaces.flatdim(env.observation_space), *[int(n) for n in net_arch], int(np.prod(space.shape))]
     network = PriorActor("deterministic", sizes)
     _fit(network, train_obs, train_actions, epochs, batch_size, learning_rate, seed)
     rounds = [{"states": len(train_obs), "held_out_rms_error": round(_rms_error(network, test_obs, test_actions), 5)}]
     for round_index in range(dagger_rounds):
-        clone = _CloneController(network, space)
+        clone = _CloneController(network, env.observation_space, space)
         new_obs, new_actions = collect_states(
             env, controller, n_states, noise_std, rng, actor=clone, seed=seed + 100_000 * (round_index + 1)
         )
@@ -179,9 +211,9 @@ def clone_prior(
     learning_rate: float = 1e-3,
     seed: int = 0,
     env_kwargs: dict[str, Any] | None = None,
-    mass_scales: Sequence[float] = PRIOR_MASS_SCALES,
+    mass_scales: Sequence[float] | None = None,
     n_eval_episodes: int = 10,
-    score: str = "bipedal",
+    score: str | None = None,
     score_kwargs: dict[str, Any] | None = None,
     provenance: dict[str, Any] | None = None,
 ) -> tuple[Path, Path, CloneResult]:
@@ -202,9 +234,12 @@ def clone_prior(
     :param learning_rate: Adam's learning rate for the fit
     :param seed: seed of the noise, the episodes and the fit
     :param env_kwargs: kwargs of the collection env
-    :param mass_scales: masses to score the clone on (``mass_scale`` env kwarg); empty: no scoring
+    :param mass_scales: masses to score the clone on (``mass_scale`` env kwarg; default: the prior masses,
+        0.5 to 2.0); empty: no scoring. An env without a ``mass_scale`` kwarg (a goal env, say) is scored once,
+        as it is, into the record's ``scores``
     :param n_eval_episodes: evaluation episodes per mass
-    :param score: score function name (see :func:`~sb3_kreg.evaluation.evaluate_score`)
+    :param score: score function name (see :func:`~sb3_kreg.evaluation.evaluate_score`; default: the env's,
+        ``bipedal`` for walkers)
     :param score_kwargs: its arguments
     :param provenance: anything else to record (the command)
     :return: the two paths and the record written to the sidecar
@@ -220,10 +255,23 @@ def clone_prior(
         raise ValueError(f"dagger_rounds must be an int >= 0, got {dagger_rounds!r}")
     if not (isinstance(noise_std, (int, float)) and math.isfinite(noise_std) and noise_std >= 0):
         raise ValueError(f"noise_std must be a float >= 0, got {noise_std!r}")
+    score = score if score is not None else default_score(env_id)
+    if score is None:
+        raise ValueError(f"score: {env_id!r} has no default score; name one (e.g. success for a goal env)")
+    with_masses = takes_mass_scale(env_id)
+    if mass_scales is not None and mass_scales and not with_masses:
+        raise ValueError(f"mass_scales: env {env_id!r} has no mass_scale kwarg; leave mass_scales out")
+    # (key in the record, env kwargs) of each evaluation: by mass, or once on the env as it is
+    evaluations: list[tuple[str | None, dict[str, Any]]] = (
+        [(str(scale), {"mass_scale": scale}) for scale in (PRIOR_MASS_SCALES if mass_scales is None else mass_scales)]
+        if with_masses or mass_scales is not None
+        else [(None, {})]
+    )
     env = gym.make(env_id, **(env_kwargs or {}))
     space = env.action_space
-    if not isinstance(space, gym.spaces.Box) or not isinstance(env.observation_space, gym.spaces.Box):
-        raise ValueError(f"clone-prior needs Box observation and action spaces, {env_id!r} has {env.action_space}")
+    if not isinstance(space, gym.spaces.Box):
+        raise ValueError(f"clone-prior needs a Box action space, {env_id!r} has {space}")
+    _check_observation_space(env.observation_space, env_id)
     with one_torch_thread():  # the same weights from the same command on any machine
         network, fit = _clone(
             env, controller, net_arch, n_states, noise_std, dagger_rounds, held_out, epochs, batch_size,
@@ -232,12 +280,13 @@ def clone_prior(
     env.close()
     state = {key: value.detach().clone() for key, value in network.state_dict().items()}
     scores: dict[str, dict[str, float]] = {}
-    for mass_scale in mass_scales:
-        eval_env = gym.make(env_id, **{**(env_kwargs or {}), "mass_scale": mass_scale})
+    once: dict[str, float] | None = None
+    for key, kwargs in evaluations:
+        eval_env = gym.make(env_id, **{**(env_kwargs or {}), **kwargs})
         try:
             with one_torch_thread():  # as export-prior scores: the walker is chaotic under reassociation
                 summary = evaluate_score(
-                    _CloneController(network, space),
+                    _CloneController(network, env.observation_space, space),
                     eval_env,
                     n_episodes=n_eval_episodes,
                     seed=DEFAULT_EVAL_SEED,
@@ -246,7 +295,11 @@ def clone_prior(
                 ).summary()
         finally:
             eval_env.close()
-        scores[str(mass_scale)] = {key: round(value, 4) for key, value in summary.items()}
+        rounded = {name: round(value, 4) for name, value in summary.items()}
+        if key is None:
+            once = rounded
+        else:
+            scores[key] = rounded
     record: CloneResult = {
         "name": name,
         "sha256": tensor_hash(state),
@@ -275,7 +328,7 @@ def clone_prior(
             "score": score,
             "torch_threads": 1,
         },
-        "scores_by_mass_scale": scores,
+        **({"scores": once} if once is not None else {"scores_by_mass_scale": scores}),
         "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         **(provenance or {}),
     }

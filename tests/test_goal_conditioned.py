@@ -579,3 +579,26 @@ def test_a_saved_dict_action_prior_with_foreign_keys_is_refused_on_load(tmp_path
             archive.writestr(name, data)
     with pytest.raises(ValueError, match=r"observation_keys \['b', 'x'\] are not the keys of the model's"):
         KRegDDPG.load(tmp_path / "tampered.zip", env=env)
+
+
+def test_a_goal_controller_cloned_into_a_network_is_a_weight_space_prior_that_succeeds(tmp_path):
+    """clone-prior on Dict observations: the clone takes the keys flattened as MultiInputPolicy does, is scored
+    once (a goal env has no masses), and as θᴷ copied into a KRegDDPG actor it reaches the goal."""
+    from sb3_kreg.clone import clone_prior
+
+    weights, meta, record = clone_prior(
+        _FlipTheBits(), ENV_ID, "goal-clone", tmp_path, net_arch=[32, 32], n_states=3000, epochs=40, score="success"
+    )
+    assert "scores_by_mass_scale" not in record and record["scores"]["score_mean"] > 0.9
+    assert json.loads(meta.read_text())["scores"] == record["scores"]
+    model = KRegDDPG(
+        "MultiInputPolicy", _env(), prior=str(weights), init_from_prior=True, kreg_coef=0.1,
+        **{**_tiny(), "policy_kwargs": {"net_arch": [32, 32]}},
+    )  # fmt: skip
+    assert evaluate_score(model, _env(), n_episodes=50, score_fn="success").summary()["score_mean"] > 0.9
+    with pytest.raises(ValueError, match="has no mass_scale kwarg; leave mass_scales out"):
+        clone_prior(
+            _FlipTheBits(), ENV_ID, "again", tmp_path, n_states=10, epochs=1, score="success", mass_scales=[1.0]
+        )
+    with pytest.raises(ValueError, match="has no default score; name one"):
+        clone_prior(_FlipTheBits(), ENV_ID, "again", tmp_path, n_states=10, epochs=1)
