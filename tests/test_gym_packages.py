@@ -3,6 +3,7 @@ a config may name one only when the command line trusts it (importing a package 
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -236,3 +237,73 @@ def test_an_untrusted_package_in_a_planned_run_is_not_blamed_on_the_plan(package
     refused = _cli("train", "--run_dir", str(run_dir), "--dry_run")
     assert refused.returncode == EXIT_CONFIG
     assert f"pass --gym_packages {package.name}" in refused.stderr and "sweep's plan" not in refused.stderr
+
+
+GOAL_PACKAGE = """
+import numpy as np
+import gymnasium as gym
+
+gym.register(id={env!r}, entry_point="stable_baselines3.common.envs:BitFlippingEnv",
+             kwargs={{"n_bits": 4, "continuous": True, "max_steps": 4}})
+
+
+class FlipTheBits:
+    def __call__(self, obs):
+        return np.where(obs["observation"] != obs["desired_goal"], 1.0, -1.0).astype(np.float32)
+"""
+
+
+def test_a_goal_env_and_its_controller_from_ones_own_package_train_through_the_cli(tmp_path, monkeypatch):
+    """What a robotics user runs: their package registers a goal env and holds a scripted controller; the
+    controller is cloned into a prior file, and a HER run with the action-space pull toward the controller
+    trains and is evaluated, all through ``sb3-kreg``."""
+    folder = tmp_path / "site"
+    folder.mkdir()
+    name = f"kreg_goal_{uuid.uuid4().hex[:8]}"
+    env = f"{name}/BitFlipping-v0"
+    (folder / f"{name}.py").write_text(GOAL_PACKAGE.format(env=env))
+    monkeypatch.syspath_prepend(str(folder))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(folder), os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.setenv(TRUST_ENV, "")
+    hyperparams = tmp_path / "goal.yml"
+    hyperparams.write_text(
+        yaml.safe_dump(
+            {
+                env: {
+                    "policy": "MultiInputPolicy",
+                    "n_timesteps": 400,
+                    "learning_starts": 50,
+                    "batch_size": 32,
+                    "buffer_size": 1000,
+                    "learning_rate": 0.01,
+                    "policy_kwargs": "dict(net_arch=[16, 16])",
+                    "replay_buffer_class": "HerReplayBuffer",
+                    "replay_buffer_kwargs": "dict(n_sampled_goal=2, goal_selection_strategy='future')",
+                    "epoch_steps": 200,
+                    "n_eval_episodes": 20,
+                    "score": "success",
+                    "kreg_space": "actions",
+                    "kreg_coef": 1.0,
+                    "prior": f"{name}:FlipTheBits",
+                }
+            }
+        )
+    )
+    trust = ["--gym_packages", name, "--trust-module", name]
+    clone = ["clone-prior", f"{name}:FlipTheBits", "--env", env, "--name", "flip", "--output", str(tmp_path)]
+    settings = ["--n_states", "500", "--epochs", "5", "--net_arch", "16", "16", "--score", "success"]
+    assert main([*clone, *settings, *trust]) == 0
+    record = json.loads((tmp_path / "flip.json").read_text())
+    assert record["env"] == env and record["n_states"] == 500 and set(record["scores"]) >= {"score_mean"}
+
+    run_dir = tmp_path / "run"
+    train = ["train", "--env", env, "--hyperparams", str(hyperparams), "--run_dir", str(run_dir), "--quiet", *trust]
+    assert main(train) == 0
+    config = yaml.safe_load((run_dir / "config.yml").read_text())
+    assert config["gym_packages"] == [name] and config["hyperparams"]["prior"] == f"{name}:FlipTheBits"
+    rows = (run_dir / "scores.csv").read_text().splitlines()
+    final_success = float(rows[-1].split(",")[2])
+    assert final_success >= 0.8, rows  # pulled toward a controller that solves the task
+    evaluated = _cli("evaluate", str(run_dir / "final_model.zip"), "--n_eval_episodes", "5", "--json", *trust)
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert json.loads(evaluated.stdout)["env"] == env
