@@ -327,7 +327,7 @@ def _build_parser() -> argparse.ArgumentParser:
         *_flag("mass_scales"),
         nargs="+",
         type=float,
-        help="masses to score on (default 0.5 to 2.0; an env without a mass_scale kwarg is scored once)",
+        help="masses to score on (default 1.0 and 0.5; an env without a mass_scale kwarg is scored once)",
     )
     clone.add_argument(*_flag("n_eval_episodes"), type=int, default=10, help="episodes per mass (default 10)")
     clone.add_argument("--score", help="score name (default: the env's, bipedal for walkers; e.g. success)")

@@ -235,7 +235,7 @@ def clone_prior(
     :param seed: seed of the noise, the episodes and the fit
     :param env_kwargs: kwargs of the collection env
     :param mass_scales: masses to score the clone on (``mass_scale`` env kwarg; default: the prior masses,
-        0.5 to 2.0); empty: no scoring. An env without a ``mass_scale`` kwarg (a goal env, say) is scored once,
+        1.0 and 0.5); empty: no scoring. An env without a ``mass_scale`` kwarg (a goal env, say) is scored once,
         as it is, into the record's ``scores``
     :param n_eval_episodes: evaluation episodes per mass
     :param score: score function name (see :func:`~sb3_kreg.evaluation.evaluate_score`; default: the env's,
