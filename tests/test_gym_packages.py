@@ -181,7 +181,10 @@ def test_robustness_workers_register_the_env_again(package: Package, tmp_path: P
     assert len(rows) == 1 + 2 * 2
 
 
-def test_a_sweep_records_the_package_and_its_runs_train_in_child_processes(package: Package, tmp_path: Path) -> None:
+@pytest.mark.parametrize("backend", ["local", "population"])
+def test_a_sweep_records_the_package_and_its_runs_train_in_child_processes(
+    package: Package, tmp_path: Path, backend: str
+) -> None:
     hyperparams = _hyperparams(tmp_path, package.env)
     experiment = tmp_path / "pkg.yml"
     experiment.write_text(
@@ -192,7 +195,7 @@ def test_a_sweep_records_the_package_and_its_runs_train_in_child_processes(packa
                 "gym_packages": [package.name],
                 "hyperparams_file": str(hyperparams),
                 "hyperparams": {"n_timesteps": 200},
-                "presets": {"cpu": {"seeds": 1}},
+                "presets": {"cpu": {"seeds": 2}},
                 "arms": {"reference": {"kreg_coef": 0.0}},
             }
         )
@@ -206,11 +209,15 @@ def test_a_sweep_records_the_package_and_its_runs_train_in_child_processes(packa
     trust_modules([package.name])
     assert load_experiment(experiment).gym_packages == (package.name,)
     root = tmp_path / "sweep"
-    done = _cli("sweep", str(experiment), "--root", str(root), "--jobs", "1", "--gym_packages", package.name)
+    sweep = ["sweep", str(experiment), "--root", str(root), "--jobs", "1", "--backend", backend]
+    done = _cli(*sweep, "--gym_packages", package.name)
     assert done.returncode == 0, done.stdout + done.stderr
-    config = yaml.safe_load((root / "reference" / "seed-0" / "config.yml").read_text())
-    assert config["gym_packages"] == [package.name]
-    assert (root / "reference" / "seed-0" / "done").exists()
+    if backend == "population":
+        assert "started a population of 2" in done.stdout
+    for seed in (0, 1):
+        config = yaml.safe_load((root / "reference" / f"seed-{seed}" / "config.yml").read_text())
+        assert config["gym_packages"] == [package.name]
+        assert (root / "reference" / f"seed-{seed}" / "done").exists()
 
 
 def test_the_identity_does_not_depend_on_the_order_packages_are_named_in(package: Package) -> None:
