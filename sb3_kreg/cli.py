@@ -932,6 +932,7 @@ def _clone_prior(args: argparse.Namespace) -> int:
     from sb3_kreg.config import DEMONSTRATORS
     from sb3_kreg.registry import import_registered
 
+    check_env_id(args.env, "--env")
     name = args.controller if ":" in args.controller else args.controller.replace("-", "_")
     try:
         factory = import_registered(name, DEMONSTRATORS, "controller")

@@ -25,7 +25,7 @@ from sb3_kreg.common.action_prior import PriorActor
 from sb3_kreg.common.prior import space_records
 from sb3_kreg.common.regularizer import tensor_hash
 from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, PRIOR_MASS_SCALES, evaluate_score, one_torch_thread
-from sb3_kreg.evaluation_defaults import default_score, takes_mass_scale
+from sb3_kreg.evaluation_defaults import default_score, takes_any_kwargs, takes_mass_scale
 from sb3_kreg.export import write_prior_files
 
 __all__ = ["CloneResult", "clone_prior", "collect_states", "flatten_observation"]
@@ -259,7 +259,7 @@ def clone_prior(
     if score is None:
         raise ValueError(f"score: {env_id!r} has no default score; name one (e.g. success for a goal env)")
     with_masses = takes_mass_scale(env_id)
-    if mass_scales is not None and mass_scales and not with_masses:
+    if mass_scales and not with_masses and not takes_any_kwargs(env_id):  # a **kwargs entry point may take it
         raise ValueError(f"mass_scales: env {env_id!r} has no mass_scale kwarg; leave mass_scales out")
     # (key in the record, env kwargs) of each evaluation: by mass, or once on the env as it is
     evaluations: list[tuple[str | None, dict[str, Any]]] = (

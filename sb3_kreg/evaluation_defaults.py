@@ -19,6 +19,7 @@ __all__ = [
     "default_score",
     "mass_scale_advice",
     "mass_scaled_env",
+    "takes_any_kwargs",
     "takes_mass_scale",
 ]
 
@@ -96,6 +97,29 @@ def mass_scale_advice(env_id: str) -> str:
 
     :param env_id: a registered Gymnasium id.
     """
+    import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
+
+    spec = gym.spec(env_id)
+    if not callable(spec.entry_point):
+        try:
+            load_env_creator(str(spec.entry_point))
+        except (ImportError, AttributeError, gym.error.Error) as error:
+            return f"its entry point {spec.entry_point!r} cannot be loaded ({type(error).__name__}: {error})"
+    if takes_any_kwargs(env_id):
+        return (
+            "its entry point takes **kwargs, so its signature cannot say whether it uses mass_scale: register it "
+            "with the kwarg's default, gym.register(..., kwargs={'mass_scale': 1.0})"
+        )
+    return "register one with a mass_scale kwarg, e.g. with sb3_kreg.envs.RescaleMass"
+
+
+def takes_any_kwargs(env_id: str) -> bool:
+    """Whether the registered env ``env_id``'s entry point takes ``**kwargs`` (so that its signature cannot say
+    whether it uses ``mass_scale``).
+
+    :param env_id: a registered Gymnasium id.
+    """
     import inspect
 
     import gymnasium as gym
@@ -104,18 +128,10 @@ def mass_scale_advice(env_id: str) -> str:
     spec = gym.spec(env_id)
     try:
         creator = spec.entry_point if callable(spec.entry_point) else load_env_creator(str(spec.entry_point))
-    except (ImportError, AttributeError, gym.error.Error) as error:
-        return f"its entry point {spec.entry_point!r} cannot be loaded ({type(error).__name__}: {error})"
-    try:
         parameters = inspect.signature(creator).parameters.values()
-    except (TypeError, ValueError):
-        parameters = ()  # type: ignore[assignment]
-    if any(parameter.kind is inspect.Parameter.VAR_KEYWORD for parameter in parameters):
-        return (
-            "its entry point takes **kwargs, so its signature cannot say whether it uses mass_scale: register it "
-            "with the kwarg's default, gym.register(..., kwargs={'mass_scale': 1.0})"
-        )
-    return "register one with a mass_scale kwarg, e.g. with sb3_kreg.envs.RescaleMass"
+    except (TypeError, ValueError, ImportError, AttributeError, gym.error.Error):
+        return False
+    return any(parameter.kind is inspect.Parameter.VAR_KEYWORD for parameter in parameters)
 
 
 def takes_mass_scale(env_id: str) -> bool:

@@ -97,7 +97,7 @@ def _clone_row(variant: str, seed: int, n_states: int, rounds: int, epochs: int,
         ON_CLONE_STATES,
         0.0,
         np.random.default_rng(seed),
-        actor=_CloneController(network, env.action_space),  # type: ignore[arg-type]
+        actor=_CloneController(network, env.observation_space, env.action_space),  # type: ignore[arg-type]
         seed=500_000 + 1000 * seed,
     )
     env.close()

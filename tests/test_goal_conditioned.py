@@ -530,7 +530,7 @@ def test_a_dict_prior_of_other_keys_is_refused_naming_both_spaces():
 
     prior = DDPG("MultiInputPolicy", _TwoKeyEnv(order=("x", "y"), sizes={"x": 4, "y": 1}), policy_kwargs=dict(NET))
     env = _TwoKeyEnv()
-    with pytest.raises(ValueError, match="a Dict prior needs the same keys, each of the same shape"):
+    with pytest.raises(ValueError, match=r"the keys differ: \['x', 'y'\] in the prior, \['a', 'b'\] in the model"):
         load_action_prior(prior, env.observation_space, env.action_space)
 
 
@@ -602,3 +602,56 @@ def test_a_goal_controller_cloned_into_a_network_is_a_weight_space_prior_that_su
         )
     with pytest.raises(ValueError, match="has no default score; name one"):
         clone_prior(_FlipTheBits(), ENV_ID, "again", tmp_path, n_states=10, epochs=1)
+
+
+def test_a_goal_prior_file_records_its_keys_and_a_model_with_other_keys_is_refused(tmp_path):
+    """The sidecar records a Dict's keys in order with each key's space; θᴷ fits only a model whose actor
+    concatenates the same keys in the same order (a size that merely matches is not enough)."""
+    from sb3_kreg.clone import clone_prior
+
+    weights, meta, record = clone_prior(
+        _FlipTheBits(), ENV_ID, "goal", tmp_path, net_arch=[16], n_states=50, epochs=1, score="success"
+    )
+    keys = [entry["key"] for entry in record["observation_space"]["keys"]]
+    assert keys == ["achieved_goal", "desired_goal", "observation"]
+    assert json.loads(meta.read_text())["observation_space"]["keys"][0]["shape"] == [4]
+    net = {"net_arch": [16]}
+    KRegDDPG("MultiInputPolicy", _env(), prior=str(weights), **{**_tiny(), "policy_kwargs": net})  # fits
+    same_size = _TwoKeyEnv(sizes={"a": 6, "b": 6})
+    with pytest.raises(ValueError, match=r"the keys differ: \['achieved_goal', 'desired_goal', 'observation'\]"):
+        KRegDDPG("MultiInputPolicy", same_size, prior=str(weights), policy_kwargs=net, learning_starts=10)
+    reordered = _TwoKeyEnv(order=("b", "a"))
+    other = DDPG("MultiInputPolicy", _TwoKeyEnv(order=("a", "b")), policy_kwargs=net, seed=0)
+    path = tmp_path / "ab.pth"
+    th.save(other.actor.state_dict(), path)
+    from sb3_kreg.common.prior import space_records
+
+    meta_ab = tmp_path / "ab.json"
+    meta_ab.write_text(json.dumps(space_records(_TwoKeyEnv().observation_space, _TwoKeyEnv().action_space)))
+    with pytest.raises(ValueError, match=r"the keys differ: \['a', 'b'\] in the prior, \['b', 'a'\] in the model"):
+        KRegDDPG("MultiInputPolicy", reordered, prior=str(path), policy_kwargs=net, learning_starts=10)
+    # the action-space pull feeds a prior by key: the same file, in its own order, on the reordered model
+    model = KRegDDPG(
+        "MultiInputPolicy", reordered, prior=str(path), kreg_space="actions", policy_kwargs=net, learning_starts=10
+    )
+    assert model.action_prior.observation_keys == ("a", "b")
+    batch = _two_key_batch(reordered.observation_space)
+    with th.no_grad():
+        th.testing.assert_close(model.action_prior(batch), other.actor(batch))
+
+
+def test_a_malformed_keys_record_in_a_sidecar_is_one_error_naming_the_field():
+    from sb3_kreg.common.prior import SpaceSummary
+
+    for keys, message in (
+        ("abc", r"space.keys is 'abc', expected a list"),
+        ([{"key": 3, "kind": "Box", "shape": [2]}], r"space.keys\[0\].key is 3, expected the key's name"),
+        ([{"key": "a", "kind": "Box", "shape": "x"}], r"space.keys\[0\].shape"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            SpaceSummary.from_record({"kind": "Dict", "shape": None, "keys": keys}, "space")
+    nested: dict = {"kind": "Dict", "shape": None}
+    for _ in range(6):
+        nested = {"kind": "Dict", "shape": None, "keys": [{"key": "k", **nested}]}
+    with pytest.raises(ValueError, match="expected a list of at most 64 spaces"):
+        SpaceSummary.from_record(nested, "space")

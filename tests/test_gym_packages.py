@@ -98,8 +98,11 @@ def test_a_missing_package_is_one_error(capsys: pytest.CaptureFixture[str]) -> N
     assert err.count("error:") == 1
 
 
-def test_an_unknown_env_id_points_to_gym_packages(package: Package, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["train", "--env", package.env, "--dry_run"]) == EXIT_CONFIG
+@pytest.mark.parametrize("command", [["train", "--dry_run"], ["clone-prior", "bipedal-heuristic", "--name", "x"]])
+def test_an_unknown_env_id_points_to_gym_packages(
+    package: Package, capsys: pytest.CaptureFixture[str], command: list[str]
+) -> None:
+    assert main([*command, "--env", package.env]) == EXIT_CONFIG
     err = capsys.readouterr().err
     assert f"unknown env id {package.env!r}" in err and "--gym_packages PACKAGE" in err
     assert not package.imported

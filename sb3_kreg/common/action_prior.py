@@ -380,8 +380,8 @@ def _check_spaces(
     action_space: spaces.Space,
 ) -> None:
     for label, theirs, space in (("observation", prior_obs, observation_space), ("action", prior_act, action_space)):
-        mine = SpaceSummary.of(space)
-        difference = theirs.difference(mine) if theirs is not None else None
+        mine = SpaceSummary.of(space).unordered()  # fed by key: a Dict's order is the prior's own (fit)
+        difference = theirs.unordered().difference(mine) if theirs is not None else None
         if difference is not None:
             raise ValueError(
                 f"Action prior {source!r} was trained for {label} space {theirs}, but the model's {label} space "
@@ -447,6 +447,9 @@ def load_action_prior(
         _check_spaces(loaded.source, loaded.observation_space, loaded.action_space, observation_space, action_space)
         network = PriorActor.from_state(loaded.actor_state, where=f"Action prior {loaded.source!r}")
         prior = ActionPrior(loaded.source, action_space, network=network)
+        recorded = loaded.observation_space.keys if loaded.observation_space is not None else None
+        if recorded is not None:  # a sidecar that records a Dict's keys: its network's order
+            prior.observation_keys = tuple(key for key, _ in recorded)
     elif isinstance(source, (BaseAlgorithm, BasePolicy)):
         policy = source.policy if isinstance(source, BaseAlgorithm) else source
         name = f"{type(source).__name__} {'model' if isinstance(source, BaseAlgorithm) else 'policy'}"

@@ -11,6 +11,7 @@ floating-point tensors, and every defect is reported as a :class:`ValueError` na
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -61,6 +62,8 @@ PRIOR_DTYPES = (th.float16, th.float32, th.float64)
 
 _OVERHEAD_BYTES = _MiB  # pickle, zip headers and alignment in a torch.save file, beyond its tensors
 _MAX_DIMS = 32
+_MAX_KEYS = 64  # keys of a Dict space a sidecar may record
+_MAX_DEPTH = 4  # Dict spaces nested in a sidecar's record
 _READ_CHUNK = _MiB
 
 
@@ -75,12 +78,14 @@ def _human(n_bytes: int) -> str:
 
 @dataclass(frozen=True)
 class SpaceSummary:
-    """What can be read about a space without unpickling it: its kind, shape and bounds."""
+    """What can be read about a space without unpickling it: its kind, shape and bounds, and for a Dict its
+    keys, in order, each summarised so (an actor concatenates them in that order)."""
 
     kind: str
     shape: tuple[int, ...] | None
     low: np.ndarray | None = None
     high: np.ndarray | None = None
+    keys: tuple[tuple[str, SpaceSummary], ...] | None = None
 
     @classmethod
     def of(cls, space: spaces.Space) -> SpaceSummary:
@@ -92,6 +97,8 @@ class SpaceSummary:
                 np.asarray(space.low, dtype=np.float64),
                 np.asarray(space.high, dtype=np.float64),
             )
+        if isinstance(space, spaces.Dict):
+            return cls("Dict", None, keys=tuple((str(key), cls.of(part)) for key, part in space.spaces.items()))
         return cls(type(space).__name__, tuple(space.shape) if space.shape is not None else None)
 
     @classmethod
@@ -118,15 +125,18 @@ class SpaceSummary:
         if self.low is not None and self.high is not None:
             record["low"] = [_bound_to_json(value) for value in self.low.reshape(-1).tolist()]
             record["high"] = [_bound_to_json(value) for value in self.high.reshape(-1).tolist()]
+        if self.keys is not None:
+            record["keys"] = [{"key": key, **part.to_record()} for key, part in self.keys]
         return record
 
     @classmethod
-    def from_record(cls, record: object, where: str) -> SpaceSummary:
+    def from_record(cls, record: object, where: str, depth: int = 0) -> SpaceSummary:
         """
         Read the form :meth:`to_record` writes.
 
         :param record: the parsed JSON value
         :param where: what to name in errors (the file and the field)
+        :param depth: how deep in a Dict's keys this record is (nesting is bounded)
         :raises ValueError: naming the field that is malformed
         """
         if not isinstance(record, Mapping):
@@ -135,9 +145,21 @@ class SpaceSummary:
         if not isinstance(kind, str) or not 0 < len(kind) <= 64:
             raise ValueError(f"{where}.kind is {_short(kind)}, expected a space class name such as 'Box'")
         shape = None if record.get("shape") is None else _parse_shape(record.get("shape"), f"{where}.shape")
+        keys = None
+        if record.get("keys") is not None:  # a Dict's keys (sidecars written before they were recorded have none)
+            entries = record["keys"]
+            if not isinstance(entries, list) or len(entries) > _MAX_KEYS or depth >= _MAX_DEPTH:
+                raise ValueError(f"{where}.keys is {_short(entries)}, expected a list of at most {_MAX_KEYS} spaces")
+            parsed = []
+            for index, entry in enumerate(entries):
+                name = entry.get("key") if isinstance(entry, Mapping) else None
+                if not isinstance(name, str) or not 0 < len(name) <= 64:
+                    raise ValueError(f"{where}.keys[{index}].key is {_short(name)}, expected the key's name")
+                parsed.append((name, cls.from_record(entry, f"{where}.keys[{index}]", depth + 1)))
+            keys = tuple(parsed)
         low_high = record.get("low"), record.get("high")
         if low_high == (None, None):
-            return cls(kind, shape)
+            return cls(kind, shape, keys=keys)
         if shape is None or None in low_high:
             raise ValueError(f"{where}: bounds need a shape and both 'low' and 'high'")
         low = _parse_bounds(low_high[0], shape, f"{where}.low")
@@ -154,6 +176,14 @@ class SpaceSummary:
             return f"the kind differs: {self.kind} in the prior, {other.kind} in the model"
         if self.shape != other.shape:
             return f"the shape differs: {self.shape} in the prior, {other.shape} in the model"
+        if self.keys is not None and other.keys is not None:  # compared where both are known
+            mine_names, their_names = [key for key, _ in self.keys], [key for key, _ in other.keys]
+            if mine_names != their_names:
+                return f"the keys differ: {mine_names} in the prior, {their_names} in the model"
+            for (key, mine_part), (_, their_part) in zip(self.keys, other.keys, strict=True):
+                difference = mine_part.difference(their_part)
+                if difference is not None:
+                    return f"key {key!r}: {difference}"
         for label, mine, theirs in (("low", self.low, other.low), ("high", self.high, other.high)):
             if mine is None or theirs is None:
                 continue
@@ -169,11 +199,20 @@ class SpaceSummary:
                 )
         return None
 
+    def unordered(self) -> SpaceSummary:
+        """This summary with a Dict's keys sorted by name: for comparisons where the order does not matter
+        (an action-space prior is fed by key)."""
+        if self.keys is None:
+            return self
+        return dataclasses.replace(self, keys=tuple(sorted(self.keys, key=lambda item: item[0])))
+
     def matches(self, other: SpaceSummary) -> bool:
         """Same kind and shape, and the same bounds where both are known."""
         return self.difference(other) is None
 
     def __str__(self) -> str:
+        if self.keys is not None:
+            return f"{self.kind}({', '.join(f'{key}: {part}' for key, part in self.keys)})"
         text = f"{self.kind}(shape={self.shape}"
         if self.low is not None and self.high is not None and self.low.size <= 8:
             text += f", low={np.array2string(self.low)}, high={np.array2string(self.high)}"
