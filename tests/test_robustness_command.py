@@ -124,6 +124,14 @@ def _make_pendulum(**kwargs):
     return gym.make("Pendulum-v1", **kwargs)
 
 
+def _robustness_error(tmp_path, env_id, capsys):
+    """``robustness`` of a placeholder model on ``env_id``: its exit status and error output."""
+    model = tmp_path / "model.zip"
+    model.write_bytes(b"not read: the env is refused first")
+    score = ["--score", "normalized_return", "--score_kwargs", "low=-1600", "high=-150"]
+    return main(["robustness", str(model), "--env", env_id, *score]), capsys.readouterr().err
+
+
 def test_an_env_whose_entry_point_takes_any_kwargs_is_told_how_to_register_mass_scale(tmp_path, capsys):
     """A ``**kwargs`` entry point cannot say whether it uses mass_scale; registering the kwarg's default can."""
     import gymnasium as gym
@@ -137,12 +145,8 @@ def test_an_env_whose_entry_point_takes_any_kwargs_is_told_how_to_register_mass_
     assert "kwargs={'mass_scale': 1.0}" in mass_scale_advice("sb3_kreg_test/AnyKwargs-v0")
     assert takes_mass_scale("sb3_kreg_test/AnyKwargsMass-v0")
     assert "RescaleMass" in mass_scale_advice("Pendulum-v1")
-    model = tmp_path / "model.zip"
-    model.write_bytes(b"not read: the env is refused first")
-    score = ["--score", "normalized_return", "--score_kwargs", "low=-1600", "high=-150"]
-    assert main(["robustness", str(model), "--env", "sb3_kreg_test/AnyKwargs-v0", *score]) == 2
-    err = capsys.readouterr().err
-    assert "has no mass_scale kwarg (its entry point takes **kwargs" in err
+    status, err = _robustness_error(tmp_path, "sb3_kreg_test/AnyKwargs-v0", capsys)
+    assert status == 2 and "has no mass_scale kwarg (its entry point takes **kwargs" in err
 
 
 def test_an_env_whose_entry_point_cannot_be_imported_is_one_error(tmp_path, capsys):
@@ -150,10 +154,7 @@ def test_an_env_whose_entry_point_cannot_be_imported_is_one_error(tmp_path, caps
 
     if "sb3_kreg_test/Unimportable-v0" not in gym.registry:
         gym.register("sb3_kreg_test/Unimportable-v0", entry_point="no_such_module_kreg:Env")
-    model = tmp_path / "model.zip"
-    model.write_bytes(b"not read: the env is refused first")
-    score = ["--score", "normalized_return", "--score_kwargs", "low=-1600", "high=-150"]
-    assert main(["robustness", str(model), "--env", "sb3_kreg_test/Unimportable-v0", *score]) == 2
-    err = capsys.readouterr().err
+    status, err = _robustness_error(tmp_path, "sb3_kreg_test/Unimportable-v0", capsys)
+    assert status == 2
     assert "its entry point 'no_such_module_kreg:Env' cannot be loaded (ModuleNotFoundError" in err
     assert "Traceback" not in err
