@@ -234,3 +234,29 @@ def test_an_sb3_actor_given_alone_is_a_network_prior_saved_with_the_model(tmp_pa
     obs = th.as_tensor(np.stack([source.observation_space.sample() for _ in range(4)]))
     with th.no_grad():
         th.testing.assert_close(loaded.action_prior(obs), source.actor(obs))
+
+
+def test_a_saved_image_network_prior_is_refused_on_load_saying_how_to_resupply_it(tmp_path, monkeypatch):
+    """Such a model could be saved before networks of image observations were refused (they skip SB3's
+    scaling); loading it names the problem and the way out, ``load(path, prior=...)``."""
+    from stable_baselines3 import DDPG
+
+    from sb3_kreg import KRegDDPG
+    from sb3_kreg.common import action_prior as module
+
+    env = _PixelEnv()
+    source = DDPG("MlpPolicy", env, policy_kwargs={"net_arch": [16]}, seed=0)
+    path = tmp_path / "pixels.pth"
+    th.save(source.actor.state_dict(), path)
+    real_fit = module.ActionPrior.fit
+    with monkeypatch.context() as patch:  # as the model was saved before the refusal existed
+        patch.setattr(module.ActionPrior, "fit", lambda self, space, prior_space=None: self)
+        model = KRegDDPG("MlpPolicy", env, prior=str(path), kreg_space="actions", policy_kwargs={"net_arch": [16]})
+        model.save(tmp_path / "old.zip")
+    assert module.ActionPrior.fit is real_fit
+    with pytest.raises(
+        ValueError, match=r"saved action prior cannot be used .*holds images.*load\(path, prior=\.\.\.\)"
+    ):
+        KRegDDPG.load(tmp_path / "old.zip", env=env)
+    loaded = KRegDDPG.load(tmp_path / "old.zip", env=env, prior=source)  # the way out
+    assert not loaded.action_prior.saveable

@@ -339,7 +339,13 @@ class KRegMixin(OffPolicyAlgorithm):
                     f"observation space {own}"
                 )
             prior.observation_keys = tuple(str(key) for key in keys)
-        self.action_prior = load_action_prior(prior, self.observation_space, self.action_space, self.device)
+        try:
+            self.action_prior = load_action_prior(prior, self.observation_space, self.action_space, self.device)
+        except ValueError as error:  # e.g. a network of image observations saved before such were refused
+            raise ValueError(
+                f"{where}: the saved action prior cannot be used ({error}); re-supply it, "
+                f"{type(self).__name__}.load(path, prior=...)"
+            ) from None
 
     def _stock_policy_class(self) -> type[nn.Module] | None:
         """Hook: the SB3 class to save this model's policy class as (None: as it is)."""
