@@ -577,7 +577,7 @@ def test_a_saved_dict_action_prior_with_foreign_keys_is_refused_on_load(tmp_path
     with zipfile.ZipFile(tmp_path / "tampered.zip", "w") as archive:
         for name, data in members.items():
             archive.writestr(name, data)
-    with pytest.raises(ValueError, match=r"observation_keys \['b', 'x'\] are not the keys of the model's"):
+    with pytest.raises(ValueError, match=r"takes the observation keys \['b', 'x'\], but the model's are \['a', 'b'\]"):
         KRegDDPG.load(tmp_path / "tampered.zip", env=env)
 
 

@@ -250,31 +250,23 @@ class ActionPrior:
         self._low, self._high = self._low.to(device), self._high.to(device)
         return self
 
-    def fit(self, observation_space: spaces.Space, prior_space: spaces.Space | None = None) -> ActionPrior:
-        """Check that the network takes the model's observations (flattened), and record a Dict space's keys
-        in the order the prior concatenates them.
+    def fit(self, observation_space: spaces.Space) -> ActionPrior:
+        """Check that the network takes the model's observations (flattened), and settle a Dict space's key
+        order: the prior's own (:attr:`observation_keys`, from its record or its SB3 space), else the model's.
 
         :param observation_space: the model's observation space
-        :param prior_space: the prior's own observation space, when known (an SB3 model or policy): a Dict
-            must have the model's keys, each of the same shape
         :raises ValueError: if the network's input size is not the observations' flattened size, a network
-            would see image observations (SB3 scales them first), or the prior's Dict keys differ
+            would see image observations (SB3 scales them first), or the prior's keys are not the model's
         """
         if isinstance(observation_space, spaces.Dict):
             keys = tuple(observation_space.spaces)
-            if prior_space is not None:
-                shapes = {key: part.shape for key, part in observation_space.spaces.items()}
-                if (
-                    not isinstance(prior_space, spaces.Dict)
-                    or {key: part.shape for key, part in prior_space.spaces.items()} != shapes
-                ):
+            if self.observation_keys is not None:
+                if sorted(self.observation_keys) != sorted(keys):
                     raise ValueError(
-                        f"Action prior {self.source!r} was trained for observation space {prior_space}, but the "
-                        f"model's is {observation_space}: a Dict prior needs the same keys, each of the same shape"
+                        f"Action prior {self.source!r} takes the observation keys {list(self.observation_keys)}, "
+                        f"but the model's are {list(keys)}"
                     )
-                keys = tuple(prior_space.spaces)  # the prior's network concatenates them in its own order
-            elif self.observation_keys is not None and sorted(self.observation_keys) == sorted(keys):
-                keys = self.observation_keys  # as recorded (a prior saved with its model)
+                keys = self.observation_keys
             self.observation_keys = keys
         if self.network is not None:
             parts: list[spaces.Space] = (
@@ -435,7 +427,6 @@ def load_action_prior(
     if not isinstance(action_space, spaces.Box):
         raise ValueError(f"kreg_space='actions' needs a Box action space, got {action_space}")
     named = controller_name(source) if isinstance(source, str) else None
-    prior_space: spaces.Space | None = None  # the prior's own observation space, where it has one
     if isinstance(source, ActionPrior):
         prior = source
     elif named is not None:
@@ -461,7 +452,8 @@ def load_action_prior(
             action_space,
         )
         prior = _from_policy(policy, name, action_space)
-        prior_space = policy.observation_space
+        if isinstance(policy.observation_space, spaces.Dict):  # its network concatenates them in this order
+            prior.observation_keys = tuple(policy.observation_space.spaces)
     elif isinstance(source, nn.Module):
         module_network = PriorActor.from_module(source)
         if module_network is None:
@@ -470,7 +462,6 @@ def load_action_prior(
                 "Box observations; pass the SB3 model or policy, or a callable obs_batch -> action_batch"
             )
         prior = ActionPrior(type(source).__name__, action_space, network=module_network)
-        prior_space = getattr(source, "observation_space", None)
     elif callable(source):
         prior = ActionPrior(_callable_name(source), action_space, function=source)
     else:
@@ -478,7 +469,7 @@ def load_action_prior(
             "prior (kreg_space='actions') must be a prior file, an SB3 model, policy or actor, a state dict or a "
             f"callable obs_batch -> action_batch, got {type(source).__name__}"
         )
-    prior.fit(observation_space, prior_space).to(th.device(device) if isinstance(device, str) else device)
+    prior.fit(observation_space).to(th.device(device) if isinstance(device, str) else device)
     prior(_sample_batch(observation_space, 2, device))
     return prior
 

@@ -331,14 +331,10 @@ class KRegMixin(OffPolicyAlgorithm):
         source = self.prior_info["source"] if self.prior_info else "saved action prior"
         prior = ActionPrior(source, self.action_space, network=network)  # type: ignore[arg-type]  # a Box (checked)
         keys = saved.get("observation_keys") if isinstance(saved, Mapping) else None
-        if keys is not None:
-            own = list(getattr(self.observation_space, "spaces", None) or [])
-            if not isinstance(keys, list) or sorted(map(str, keys)) != sorted(own) or len(keys) != len(own):
-                raise ValueError(
-                    f"{where}: {ACTION_PRIOR_ENTRY}: observation_keys {keys!r} are not the keys of the model's "
-                    f"observation space {own}"
-                )
-            prior.observation_keys = tuple(str(key) for key in keys)
+        if keys is not None:  # checked against the model's keys by load_action_prior (ActionPrior.fit)
+            if not isinstance(keys, list) or not all(isinstance(key, str) for key in keys):
+                raise ValueError(f"{where}: {ACTION_PRIOR_ENTRY}: observation_keys {keys!r} is not a list of keys")
+            prior.observation_keys = tuple(keys)
         try:
             self.action_prior = load_action_prior(prior, self.observation_space, self.action_space, self.device)
         except ValueError as error:  # e.g. a network of image observations saved before such were refused
