@@ -8,6 +8,7 @@ same values; :mod:`sb3_kreg.evaluation` re-exports them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 __all__ = [
     "DEFAULT_EVAL_SEED",
@@ -92,20 +93,35 @@ def mass_scaled_env(env_id: str) -> str:
     return env_id if defaults is None or defaults.mass_env is None else defaults.mass_env
 
 
+def _entry_point_parameters(env_id: str) -> tuple[dict[str, Any] | None, str | None]:
+    """The parameters of ``env_id``'s entry point by name (``None`` where it has no readable signature), and
+    why it cannot be loaded (``None`` when it can)."""
+    import inspect
+
+    import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
+
+    entry_point = gym.spec(env_id).entry_point
+    if entry_point is None:
+        return None, None
+    try:
+        creator = entry_point if callable(entry_point) else load_env_creator(str(entry_point))
+    except (ImportError, AttributeError, gym.error.Error) as error:
+        return None, f"its entry point {entry_point!r} cannot be loaded ({type(error).__name__}: {error})"
+    try:
+        return dict(inspect.signature(creator).parameters), None
+    except (TypeError, ValueError):  # a builtin or C callable without a signature
+        return None, None
+
+
 def mass_scale_advice(env_id: str) -> str:
     """How to give ``env_id`` a ``mass_scale`` kwarg that :func:`takes_mass_scale` sees, for error messages.
 
     :param env_id: a registered Gymnasium id.
     """
-    import gymnasium as gym
-    from gymnasium.envs.registration import load_env_creator
-
-    spec = gym.spec(env_id)
-    if not callable(spec.entry_point):
-        try:
-            load_env_creator(str(spec.entry_point))
-        except (ImportError, AttributeError, gym.error.Error) as error:
-            return f"its entry point {spec.entry_point!r} cannot be loaded ({type(error).__name__}: {error})"
+    _, cannot_load = _entry_point_parameters(env_id)
+    if cannot_load is not None:
+        return cannot_load
     if takes_any_kwargs(env_id):
         return (
             "its entry point takes **kwargs, so its signature cannot say whether it uses mass_scale: register it "
@@ -122,38 +138,20 @@ def takes_any_kwargs(env_id: str) -> bool:
     """
     import inspect
 
-    import gymnasium as gym
-    from gymnasium.envs.registration import load_env_creator
-
-    spec = gym.spec(env_id)
-    try:
-        creator = spec.entry_point if callable(spec.entry_point) else load_env_creator(str(spec.entry_point))
-        parameters = inspect.signature(creator).parameters.values()
-    except (TypeError, ValueError, ImportError, AttributeError, gym.error.Error):
-        return False
-    return any(parameter.kind is inspect.Parameter.VAR_KEYWORD for parameter in parameters)
+    parameters, _ = _entry_point_parameters(env_id)
+    return any(parameter.kind is inspect.Parameter.VAR_KEYWORD for parameter in (parameters or {}).values())
 
 
 def takes_mass_scale(env_id: str) -> bool:
     """Whether the registered env ``env_id`` has a ``mass_scale`` kwarg (its registration sets one, or its
-    entry point names one), so that its policies can be scored across masses.
+    entry point names one), so that its policies can be scored across masses. An entry point that cannot be
+    loaded has none (:func:`mass_scale_advice` says why).
 
     :param env_id: a registered Gymnasium id.
     """
-    import inspect
-
     import gymnasium as gym
-    from gymnasium.envs.registration import load_env_creator
 
-    spec = gym.spec(env_id)
-    if "mass_scale" in spec.kwargs:
+    if "mass_scale" in gym.spec(env_id).kwargs:
         return True
-    if spec.entry_point is None:
-        return False
-    try:
-        creator = spec.entry_point if callable(spec.entry_point) else load_env_creator(spec.entry_point)
-        return "mass_scale" in inspect.signature(creator).parameters
-    except (TypeError, ValueError):  # a builtin or C callable without a signature
-        return False
-    except (ImportError, AttributeError, gym.error.Error):  # cannot be loaded: mass_scale_advice says why
-        return False
+    parameters, _ = _entry_point_parameters(env_id)
+    return parameters is not None and "mass_scale" in parameters
