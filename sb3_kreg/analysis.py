@@ -49,6 +49,7 @@ __all__ = [
     "REGISTERED_SPLITS",
     "EndpointTest",
     "RegisteredAnalysis",
+    "RunsNeeded",
     "registered_analysis",
     "registered_markdown",
 ]
@@ -104,6 +105,30 @@ class EndpointTest:
         return self.mean - self.reference_mean
 
 
+#: The paper's stated differences (an arm's ``paper`` keys) by the endpoint they are about.
+PAPER_DELTAS = {"asymptotic": "asymptotic_delta", "min_asymptotic": "min_asymptotic_delta"}
+
+
+@dataclass(frozen=True)
+class RunsNeeded:
+    """The runs per arm one difference on one endpoint would need at the spread of a look's runs.
+
+    :param arm: the compared arm.
+    :param metric: the endpoint.
+    :param effect: the difference (arm − reference).
+    :param source: where the difference comes from: ``"observed"`` (the look's Δ) or ``"paper"`` (the arm's
+        ``paper`` record, e.g. ``asymptotic_delta``).
+    :param runs: the runs per arm (:func:`~sb3_kreg.metrics.runs_needed`, two-sided at the comparison's first
+        level, ``level / len(comparisons)``, with 80 % power); ``None``: no difference or no spread.
+    """
+
+    arm: str
+    metric: str
+    effect: float
+    source: str
+    runs: int | None
+
+
 @dataclass(frozen=True)
 class RegisteredAnalysis:
     """A sweep's pre-registered analysis at one look (or before the first).
@@ -121,9 +146,9 @@ class RegisteredAnalysis:
     :param seeds: the seeds of the look carried out.
     :param n_epochs: the epochs of the runs in the look.
     :param tests: the tests, comparison by comparison, each in testing order (empty: nothing tested).
-    :param needed: per comparison, the runs per arm its observed primary Δ would need at the spread of the
-        look's runs (two-sided at the primary's first level, ``level / len(comparisons)``, 80 % power;
-        ``None``: no difference or no spread).
+    :param needed: per comparison and endpoint, the runs per arm its observed Δ would need at the spread of
+        the look's runs, then the paper's Δ where the arm's ``paper`` record states one (:class:`RunsNeeded`,
+        comparison by comparison, endpoints in testing order).
     :param problem: why a reached look is not tested (its runs' epochs differ), ``None`` otherwise.
     :param notes: the analysis's registered notes.
     """
@@ -141,7 +166,7 @@ class RegisteredAnalysis:
     seeds: tuple[int, ...]
     n_epochs: int
     tests: tuple[EndpointTest, ...]
-    needed: dict[str, int | None]
+    needed: tuple[RunsNeeded, ...]
     problem: str | None
     notes: str
 
@@ -239,7 +264,7 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
         seeds=(),
         n_epochs=0,
         tests=(),
-        needed={},
+        needed=(),
         problem=None,
         notes=str(analysis.get("notes") or "").strip(),
     )
@@ -295,14 +320,25 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
                 )
             )
             held = bool(holds)
-    needed: dict[str, int | None] = {}
-    for arm in comparisons:
-        ours, theirs = values[arm, endpoints[0]], values[reference, endpoints[0]]
-        effect = float(ours.mean() - theirs.mean())
+    confidence = 1.0 - level / len(comparisons)
+
+    def runs(arm: str, metric: str, effect: float, source: str) -> RunsNeeded:
+        ours, theirs = values[arm, metric], values[reference, metric]
         spread = float(np.var(ours, ddof=1) + np.var(theirs, ddof=1))
-        confidence = 1.0 - level / len(comparisons)
-        needed[arm] = runs_needed(ours, theirs, effect, confidence) if effect and spread else None
-    return replace(before_look, stage=stage, seeds=seeds, n_epochs=n_epochs, tests=tuple(tests), needed=needed)
+        n = runs_needed(ours, theirs, effect, confidence) if effect and spread else None
+        return RunsNeeded(arm=arm, metric=metric, effect=effect, source=source, runs=n)
+
+    needed = []
+    for arm in comparisons:
+        for metric in endpoints:
+            needed.append(
+                runs(arm, metric, float(values[arm, metric].mean() - values[reference, metric].mean()), "observed")
+            )
+        paper = by_name[arm].paper
+        for metric, key in PAPER_DELTAS.items():
+            if metric in endpoints and key in paper:
+                needed.append(runs(arm, metric, float(paper[key]), "paper"))
+    return replace(before_look, stage=stage, seeds=seeds, n_epochs=n_epochs, tests=tuple(tests), needed=tuple(needed))
 
 
 def _p(value: float) -> str:
@@ -388,7 +424,6 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
             "Δ [95 % Welch] | Welch p | permutation p | adjusted p | verdict |",
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
-        primary = {test.arm: test for test in analysis.tests if test.metric == analysis.primary}
         for test in analysis.tests:
             k = analysis.endpoints.index(test.metric)
             before = endpoints[k - 1] if k else ""
@@ -401,20 +436,26 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
                 f"{_p(test.adjusted)} | {_verdict(test, before)} |"
             )
 
-        def needed(arm: str) -> str:
-            n = analysis.needed.get(arm)
-            if n is not None:
-                return str(n)
-            return "— (no difference)" if primary[arm].diff == 0 else "— (no spread)"
-
         first_level = analysis.level / len(analysis.comparisons)
         lines += [
             "",
-            f"Runs per arm the observed {endpoints[0]} Δ would need (two-sided at {first_level:.4g}, the primary's "
-            "first level, 80 % power, at the spread of these runs; an order of magnitude): "
-            + ", ".join(f"{name(arm)} {needed(arm)}" for arm in analysis.comparisons)
-            + '. "Not shown" is no evidence of no difference.',
+            f"Runs per arm each Δ would need (two-sided at {first_level:.4g}, a comparison's first level, with "
+            '80 % power, at the spread of these runs; an order of magnitude). "Not shown" is no evidence of no '
+            "difference.",
+            "",
+            "| comparison | endpoint | Δ | from | runs per arm needed |",
+            "| --- | --- | --- | --- | --- |",
         ]
+        label = {test.arm: test.label for test in analysis.tests}
+        for row in analysis.needed:
+            if row.runs is not None:
+                runs = str(row.runs)
+            else:
+                runs = "— (no difference)" if row.effect == 0 else "— (no spread)"
+            lines.append(
+                f"| {label.get(row.arm, name(row.arm))} | {METRIC_LABELS[row.metric]} | {row.effect:+.3f} | "
+                f"{'observed' if row.source == 'observed' else 'the paper'} | {runs} |"
+            )
     if analysis.notes:
         lines += ["", f"Registered notes: {analysis.notes}"]
     return lines

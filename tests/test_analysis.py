@@ -122,6 +122,7 @@ def test_registered_analysis_at_its_look(tmp_path, capsys):
     fake_sweep(
         root,
         {"reference": _runs(0.1), "good": _runs(0.5), "same": _runs(0.1)},
+        paper={"good": {"figure": "Fig. 2c", "asymptotic_delta": 0.01, "min_asymptotic_delta": 0.29}},
         analysis=_analysis(stages=[5, 10]),
     )
     analysis = registered_analysis(load_results(root))
@@ -135,7 +136,20 @@ def test_registered_analysis_at_its_look(tmp_path, capsys):
     assert tests["good", "asymptotic"].adjusted == pytest.approx(2 * ALL_ABOVE) and tests["good", "asymptotic"].holds
     same = tests["same", "mean_score"]
     assert same.p_value == 1.0 and not same.holds and not tests["same", "asymptotic"].tested
-    assert analysis.needed["good"] == 2 and analysis.needed["same"] is None  # no difference: nothing to need
+    # Runs per arm needed, at the comparisons' first level (0.025 / 2) with 80 % power: each endpoint's observed
+    # Δ, then the paper's Δ of an endpoint in the chain (min. asymptotic is not, so its +0.29 is left out).
+    needed = {(n.arm, n.metric, n.source): (n.effect, n.runs) for n in analysis.needed}
+    assert list(needed) == [
+        ("good", "mean_score", "observed"),
+        ("good", "asymptotic", "observed"),
+        ("good", "asymptotic", "paper"),
+        ("same", "mean_score", "observed"),
+        ("same", "asymptotic", "observed"),
+    ]
+    assert needed["good", "mean_score", "observed"] == (pytest.approx(0.4), 2)
+    # (2.498 + 0.842)² × (2 × 0.00025) / 0.01² + 2.498² / 4 = 55.76 + 1.56 = 57.3
+    assert needed["good", "asymptotic", "paper"] == (0.01, 58)
+    assert needed["same", "mean_score", "observed"] == (0.0, None)  # no difference: nothing to need
     assert main(["report", str(root)]) == 0
     text = (root / "report.md").read_text()
     assert "## Pre-registered analysis" in text and "## Primary endpoint: asymptotic performance" not in text
@@ -148,7 +162,8 @@ def test_registered_analysis_at_its_look(tmp_path, capsys):
     section = text.split("## Pre-registered analysis")[1]
     same_rows = [line for line in section.splitlines() if line.startswith("| same | ")]
     assert "| 1.000 | 1.000 | not shown |" in same_rows[0]
-    assert "same — (no difference)" in section
+    assert "| same | mean score | +0.000 | observed | — (no difference) |" in section
+    assert "| good | asymptotic | +0.010 | the paper | 58 |" in section
     assert same_rows[1].endswith("| not tested (mean score not shown) |")
 
 
