@@ -24,10 +24,14 @@ analysis:
   order: fixed                 # fixed-sequence testing within a comparison: primary first
   alpha: 0.05
   stages: [10, 20, 50]         # report at 10 runs per arm, continue to 20, then up to 50 if the interim
-                               # spread says the asymptote needs it
+                               # spread says the asymptote needs it (the third look's rule: notes)
   notes: >
     Initial performance counts only the epochs after learning_starts. kreg-0.01 is exploratory (not in the
     family). A verdict is worded no stronger than the Holm-adjusted p and the t-interval allow.
+    The third look (added 2026-12-17, before the first look): at the 20-run look, the report's runs per arm
+    that the paper's asymptotic Δ for λ = 0.1 (+0.13) would need at the look's spread decides it; 20 or
+    fewer: no third look; otherwise that number rounded up to a multiple of 10, at least 30 and at most 50,
+    which replaces 50 in stages (still three looks, each at alpha / 3).
 presets:
   cpu:
     description: >
@@ -43,10 +47,18 @@ presets:
 arms:
   reference:
     label: reference
+    paper: {figure: Fig. 2a, threshold: 0.9, time_to_threshold: never, claim: never exceeds 0.9}
     prior: null
     kreg_coef: 0.0
   kreg-0.1:
     label: λ = 0.1
+    paper:
+      figure: Fig. 2c
+      threshold: 0.9
+      time_to_threshold: 148
+      asymptotic_delta: 0.13
+      min_asymptotic_delta: 0.29
+      claim: the best λ; average minimum score ≈ 0.95 around epoch 370
     kreg_coef: 0.1
   fine-tune:
     label: fine-tune
