@@ -80,6 +80,11 @@ class ScoreCallback(BaseCallback):
     timestep 0: epochs end at multiples of ``epoch_steps`` (the first one after the callback starts).
     Pass ``epoch_episodes`` to count training episodes instead.
 
+    **Epoch 0.** Before the first step of a fresh run (``initial_eval=True``, the default) the initial policy is
+    scored too, with the same episodes and seeds, as epoch 0: the prior's own score when training starts from
+    it (``init_from_prior``, ``residual``), the reference for a run's retention of it. Epoch 0 is not an epoch
+    of the paper's metrics (:meth:`sb3_kreg.run_folder.Scores.initial` reads it apart).
+
     **Resuming.** When ``scores.csv`` already exists, numbering goes on after its last epoch, and rows
     already there are kept. Each row is written by replacing the file atomically, so after a crash a row
     is either fully present or absent. To continue a run's timeline, resume with
@@ -105,6 +110,7 @@ class ScoreCallback(BaseCallback):
         changes on every ``learn()`` with ``reset_num_timesteps=True``: give it explicitly to resume.
     :param csv_name: name of the CSV file.
     :param deterministic: whether the policy acts deterministically during evaluation.
+    :param initial_eval: score the initial policy as epoch 0 when a run starts with no epoch recorded.
     :param verbose: 1 prints a line per epoch.
     """
 
@@ -121,6 +127,7 @@ class ScoreCallback(BaseCallback):
         run_dir: str | None = None,
         csv_name: str = SCORES,
         deterministic: bool = True,
+        initial_eval: bool = True,
         verbose: int = 0,
     ):
         super().__init__(verbose=verbose)
@@ -152,6 +159,9 @@ class ScoreCallback(BaseCallback):
         self.run_dir = run_dir
         self.csv_name = csv_name
         self.deterministic = deterministic
+        if not isinstance(initial_eval, bool):
+            raise TypeError(f"initial_eval must be a bool, got {initial_eval!r}")
+        self.initial_eval = initial_eval
 
         self.csv_path: Path | None = None
         self.epoch = 0
@@ -188,6 +198,8 @@ class ScoreCallback(BaseCallback):
         if self.epoch_steps is not None:
             self._next_epoch_at = (timesteps // self.epoch_steps + 1) * self.epoch_steps
         self._episodes_in_epoch = 0
+        if self.initial_eval and not self._rows and timesteps == 0:
+            self._score(0)
         if self._rows and self._header is not None and "timesteps" in self._header:
             last = int(self._rows[-1][self._header.index("timesteps")])
             if timesteps < last:
@@ -224,6 +236,10 @@ class ScoreCallback(BaseCallback):
 
         :return: the recorded values (``epoch``, ``timesteps``, ``score_mean``, ...).
         """
+        return self._score(self.epoch + 1)
+
+    def _score(self, epoch: int) -> dict[str, float]:
+        """Score the current policy as ``epoch`` (0: the initial evaluation) and append its row."""
         if self._eval_env is None or self.csv_path is None:
             raise RuntimeError("ScoreCallback is not initialized: pass it to model.learn()")
         result = evaluate_score(
@@ -237,13 +253,13 @@ class ScoreCallback(BaseCallback):
         summary = result.summary()
         if not all(math.isfinite(value) for key, value in summary.items() if key.startswith("score")):
             raise FloatingPointError(
-                f"epoch {self.epoch + 1} could not be scored: score_mean is {summary.get('score_mean')} (episode "
+                f"epoch {epoch} could not be scored: score_mean is {summary.get('score_mean')} (episode "
                 f"returns {[round(float(r), 3) for r in result.returns]}): the evaluation env "
                 f"{self.eval_env_id!r} returned a non-finite reward, or the score function a non-finite value; "
                 "the epoch was not recorded"
             )
-        self.epoch += 1
-        values: dict[str, float] = {"epoch": self.epoch, "timesteps": self.num_timesteps, **summary}
+        self.epoch = epoch
+        values: dict[str, float] = {"epoch": epoch, "timesteps": self.num_timesteps, **summary}
         for key, value in values.items():
             if key != "timesteps":
                 self.logger.record(f"eval/{key}", value)

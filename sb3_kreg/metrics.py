@@ -157,7 +157,7 @@ def read_score_csv(path: str | Path) -> ScoreCurves:
     scores = read_scores(path)
     if not scores.path.is_file():
         raise FileNotFoundError(errno.ENOENT, os.strerror(errno.ENOENT), str(scores.path))
-    if not scores.rows:
+    if not len(scores):
         raise ValueError(f"{scores.path} has no epochs")
     return as_score_curves({key: scores.column(key) for key in ("score_mean", "score_min", "score_max")})
 

@@ -165,7 +165,7 @@ def _read_scores(run_dir: Path) -> ScoreCurves | None:
     if not (run_dir / SCORES).is_file():
         return None
     scores = read_scores(run_dir)
-    if not scores.rows:
+    if not len(scores):
         return None
     for key in ("score_mean", "score_min", "score_max"):
         values = scores.column(key)

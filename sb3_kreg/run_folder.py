@@ -245,9 +245,13 @@ class Scores:
     """A run's ``scores.csv``: its header and rows, as written (numbers as text, so that rows written back
     are byte for byte the same).
 
+    The row of epoch 0, when there is one, is the evaluation of the initial policy before any update (the
+    prior's score when training starts from it): :meth:`initial` reads it, and the epochs, ``len()`` and
+    :meth:`column` leave it out, so that the paper's metrics count trained epochs only.
+
     :param path: the file.
     :param header: its columns (``epoch``, ``timesteps``, ``score_mean``, ...); empty when it has none.
-    :param rows: one tuple of fields per epoch.
+    :param rows: one tuple of fields per row, as written (epoch 0's included).
     """
 
     path: Path
@@ -255,7 +259,20 @@ class Scores:
     rows: tuple[tuple[str, ...], ...] = ()
 
     def __len__(self) -> int:
-        return len(self.rows)
+        """The number of epochs (epoch 0, the initial evaluation, not counted)."""
+        return len(self.epoch_rows)
+
+    @property
+    def epoch_rows(self) -> tuple[tuple[str, ...], ...]:
+        """The rows of epochs 1, 2, ...: without the initial evaluation."""
+        return tuple(row for row in self.rows if int(row[0]) != 0)
+
+    def initial(self) -> dict[str, float] | None:
+        """The initial evaluation (epoch 0) as numbers by column, ``None`` when the run recorded none."""
+        for row in self.rows:
+            if int(row[0]) == 0:
+                return {key: float(value) for key, value in zip(self.header, row, strict=True)}
+        return None
 
     @property
     def last_epoch(self) -> int:
@@ -263,7 +280,7 @@ class Scores:
         return int(self.rows[-1][0]) if self.rows else 0
 
     def column(self, name: str) -> np.ndarray:
-        """One column as floats, epoch 1 first.
+        """One column as floats, epoch 1 first (the initial evaluation left out: see :meth:`initial`).
 
         :param name: the column, e.g. ``"score_mean"``.
         :raises ScoresError: if the file has no such column.
@@ -271,7 +288,7 @@ class Scores:
         if name not in self.header:
             raise ScoresError(f"{self.path} has no column {name!r} (its columns: {', '.join(self.header) or 'none'})")
         index = self.header.index(name)
-        return np.array([float(row[index]) for row in self.rows], dtype=np.float64)
+        return np.array([float(row[index]) for row in self.epoch_rows], dtype=np.float64)
 
     def last(self) -> dict[str, float]:
         """The last row as numbers by column (empty before the first epoch)."""

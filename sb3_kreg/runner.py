@@ -193,6 +193,10 @@ class EpochEnd(BaseCallback):
         self._start_time = time.perf_counter()
         self._speed = SpeedEstimate(getattr(self.model, "learning_starts", 0), self.n_timesteps)
         self._speed.update(self.num_timesteps, self._start_time)
+        if self.score_callback.epoch == 0 and read_scores(self.run_dir).initial() is not None:
+            # The initial policy (epoch 0, the prior's when training starts from it) competes for the best model
+            # too: a run never hands back a policy that scored lower than the one it started from.
+            self._keep_best(0)
 
     def _on_step(self) -> bool:
         self._bar.update(self.num_timesteps)

@@ -42,6 +42,7 @@ from typing import Any
 import yaml
 
 from sb3_kreg.common.atomic import atomic_write_text
+from sb3_kreg.common.keep_prior import KEEP_PRIOR_KEYS
 from sb3_kreg.config import ConfigError, Experiment, RunSpec
 from sb3_kreg.exit_codes import EXIT_BUSY, EXIT_CONFIG, EXIT_FAILED
 from sb3_kreg.preparation import check_same_spec, prepare_run
@@ -402,8 +403,8 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
     Runs share a population when they have the same algorithm (KRegDDPG or KRegTD3), env and hyperparameters
     except those a member keeps for itself (:data:`MEMBER_KEYS`; the seed too); any other run (``step: exact``,
     another algorithm, an action-space prior: ``kreg_space="actions"``, an optimizer other than plain Adam, a
-    policy other than ``MlpPolicy``, a replay buffer other than SB3's plain one, e.g. ``HerReplayBuffer``) is a
-    group of its own, trained by ``train``.
+    policy other than ``MlpPolicy``, a replay buffer other than SB3's plain one, e.g. ``HerReplayBuffer``, one of
+    the keep-the-prior options, e.g. ``prior_steps``) is a group of its own, trained by ``train``.
 
     :param runs: the runs, in the order to train them.
     :param size: the most runs in one population.
@@ -421,6 +422,7 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
             or hp.get("policy", "MlpPolicy") != "MlpPolicy"
             or hp.get("replay_buffer_class") not in (None, "ReplayBuffer")
             or hp.get("optimize_memory_usage")
+            or any(hp.get(key) not in (None, 0, False) for key in KEEP_PRIOR_KEYS)
         ):
             key = f"alone:{run.name}"
         else:

@@ -77,7 +77,8 @@ class KRegBase(KRegMixin, TD3):
         super()._setup_model()
         self._setup_prior()
         self._choose_adam_kernels()
-        self._fast_step = FastStep(self) if self.step == "fast" else None
+        # A residual actor's output passes through its forward hook, which the written-out kernels would skip.
+        self._fast_step = FastStep(self, kernels=not self.residual) if self.step == "fast" else None
 
     def _copy_actor_to_target(self) -> None:
         self.actor_target.load_state_dict(self.actor.state_dict())
@@ -142,6 +143,12 @@ class KRegBase(KRegMixin, TD3):
             if self._n_updates % self.policy_delay != 0:  # TD3's delayed actor update (DDPG: every update)
                 losses.append((critic_loss_value, None, None, None))
                 continue
+            if self._in_critic_warmup(self._n_updates):
+                # The critic warm-up: the critic's target follows it; the actor, its target and its optimizer stay.
+                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
+                losses.append((critic_loss_value, None, None, None))
+                continue
             # Eq. (4): J(θ) = E[−Q₁(s, π_θ(s))]
             actions_pi = self.actor(replay_data.observations)
             actor_loss = -self.critic.q1_forward(replay_data.observations, actions_pi).mean()
@@ -183,7 +190,7 @@ class KRegBase(KRegMixin, TD3):
     ) -> tuple[np.ndarray, np.ndarray]:
         if (
             self._fast_step is None
-            or self.num_timesteps < learning_starts
+            or self.num_timesteps < max(learning_starts, self.prior_steps)
             or not isinstance(self.observation_space, spaces.Box)
         ):
             return super()._sample_action(learning_starts, action_noise, n_envs)

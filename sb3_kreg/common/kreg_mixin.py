@@ -19,7 +19,6 @@ from collections.abc import Iterable, Mapping
 from typing import Any, ClassVar, TypeVar
 
 import torch as th
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import load_from_zip_file, open_path
 from stable_baselines3.common.type_aliases import GymEnv, TensorDict
 from stable_baselines3.common.utils import get_device
@@ -27,6 +26,7 @@ from torch import nn
 
 from sb3_kreg.common.action_prior import ActionPrior, load_action_prior, prior_actor_from_saved
 from sb3_kreg.common.errors import NonFiniteError
+from sb3_kreg.common.keep_prior import KeepPriorMixin
 from sb3_kreg.common.prior import check_prior_fits, load_prior
 from sb3_kreg.common.regularizer import (
     KnowledgeRegularizer,
@@ -96,7 +96,7 @@ def check_step(step: object, precision: object) -> None:
         raise ValueError(f"step='exact' runs SB3's float32 step; it cannot use precision={precision!r}")
 
 
-class KRegMixin(OffPolicyAlgorithm):
+class KRegMixin(KeepPriorMixin):
     """
     The prior and the regularizer's arguments, for a KReg algorithm placed before its SB3 parent.
 
@@ -161,11 +161,6 @@ class KRegMixin(OffPolicyAlgorithm):
         check_step(step, precision)
         if kreg_space not in KREG_SPACES:
             raise ValueError(f"kreg_space must be one of {KREG_SPACES}, got {kreg_space!r}")
-        if init_from_prior and kreg_space == "actions":
-            raise ValueError(
-                "init_from_prior=True copies θᴷ into the actor, which needs kreg_space='weights' (an action-space "
-                "prior may have any architecture)"
-            )
         self.kreg_algo = self.algo_name
         if kreg_coef is None:
             # SB3's drop-in: ``KRegDDPG("MlpPolicy", env)`` is DDPG with the Huber critic; a prior turns λ on.
@@ -199,6 +194,8 @@ class KRegMixin(OffPolicyAlgorithm):
         self.kreg_space = kreg_space
         self.action_prior = getattr(self, "action_prior", None)
         if kreg_space == "actions":
+            if self._prior_source is not None and self.init_from_prior:
+                self._init_actor_from(self._prior_source)
             if self._prior_source is not None:
                 self.action_prior = load_action_prior(
                     self._prior_source, self.observation_space, self.action_space, self.device
@@ -211,10 +208,7 @@ class KRegMixin(OffPolicyAlgorithm):
             self.kreg = KnowledgeRegularizer(theta_k, list(theta_k)).to(self.device)
             self._prior_source = None
             if self.init_from_prior:
-                with th.no_grad():
-                    for name, param in self.actor.named_parameters():
-                        param.copy_(theta_k[name])
-                self._copy_actor_to_target()
+                self._copy_into_actor(theta_k)
         elif self.prior_info is not None:
             # Loading a saved model: θᴷ is copied in from its state dict right after this.
             self.kreg = KnowledgeRegularizer.like(self.actor).to(self.device)
@@ -227,6 +221,25 @@ class KRegMixin(OffPolicyAlgorithm):
             raise ValueError(
                 f"kreg_coef={self.kreg_coef!r} needs a prior: pass prior=... or kreg_coef=0 to train without one"
             )
+        self._setup_keep_prior()
+
+    def _copy_into_actor(self, theta_k: Mapping[str, th.Tensor]) -> None:
+        """``init_from_prior``: the actor (and its target, if the algorithm has one) start at θᴷ."""
+        with th.no_grad():
+            for name, param in self.actor.named_parameters():
+                param.copy_(theta_k[name])
+        self._copy_actor_to_target()
+
+    def _init_actor_from(self, source: Any) -> None:
+        """``init_from_prior`` with an action-space prior: copy its weights, which must fit the actor."""
+        try:
+            theta_k = check_prior_fits(load_prior(source), self.actor, self.observation_space, self.action_space)
+        except (ValueError, TypeError) as error:
+            raise ValueError(
+                "init_from_prior=True with kreg_space='actions' copies the prior's weights into the actor, so the "
+                f"prior must be an actor of the same architecture: {error}"
+            ) from None
+        self._copy_into_actor(theta_k)
 
     def _copy_actor_to_target(self) -> None:
         """After ``init_from_prior``: the target actor (if the algorithm has one) starts at θᴷ too."""
@@ -466,7 +479,7 @@ class KRegMixin(OffPolicyAlgorithm):
 
     def _kreg_excluded_save_params(self) -> list[str]:
         # θᴷ and πᴷ: their own zip entries (see save). The schedule: rebuilt from kreg_coef in _setup_model.
-        return ["kreg", "kreg_coef_schedule", "_prior_source", "action_prior"]
+        return ["kreg", "kreg_coef_schedule", "_prior_source", "action_prior", *self._keep_prior_excluded_save_params()]
 
 
 def read_kreg_entries(

@@ -519,7 +519,7 @@ def check_hyperparams(
             f"regularizer needs θᴷ, a file of the actor's architecture: sb3-kreg clone-prior {named} --name ... "
             "writes one)"
         )
-    for key in ("learning_rate", "kreg_coef"):
+    for key in ("learning_rate", "actor_learning_rate", "kreg_coef"):
         if isinstance(out.get(key), (int, float)) and not math.isfinite(out[key]):
             raise ConfigError(f"{where(key)}: expected a finite number, got {out[key]!r}")
     _check_ranges(out, where)
@@ -554,6 +554,10 @@ def _check_ranges(out: Mapping[str, Any], where: Callable[[str], str]) -> None:
         "tau": (lambda v: 0 < v <= 1, "a float in (0, 1]"),
         "huber_delta": (lambda v: v > 0, "a finite float > 0"),
         "learning_rate": (lambda v: v > 0, "a finite float > 0"),
+        "actor_learning_rate": (lambda v: v > 0, "a finite float > 0"),
+        "prior_steps": (lambda v: v >= 0, "an int >= 0"),
+        "critic_warmup_steps": (lambda v: v >= 0, "an int >= 0"),
+        "prior_noise": (lambda v: v >= 0, "a finite float >= 0"),
         "gradient_steps": (lambda v: v >= 1 or v == -1, "an int >= 1, or -1 (as many as env steps)"),
         "policy_delay": (lambda v: v >= 1, "an int >= 1"),
         "target_policy_noise": (lambda v: v >= 0, "a finite float >= 0"),

@@ -107,6 +107,7 @@ class TD3Model(Protocol):
     def kreg_coef_schedule(self) -> Any: ...
     def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None: ...
     def _check_finite(self, quantity: str, value: float) -> None: ...
+    def _in_critic_warmup(self, update: int) -> bool: ...
     def _critic_loss(self, current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor: ...
     def _action_penalty(
         self, observations: th.Tensor, actions: th.Tensor, kreg_coef: float
@@ -139,7 +140,8 @@ class FastStep:
         self.actor_params: list[th.Tensor] = list(model.actor.parameters())
         self.critic_params: list[th.Tensor] = list(model.critic.parameters())
         # Both Polyak updates in one multi-tensor pass (targets, then their sources, in the same order).
-        self.target_params = [*model.critic_target.parameters(), *model.actor_target.parameters()]
+        self.critic_target_params: list[th.Tensor] = list(model.critic_target.parameters())
+        self.target_params = [*self.critic_target_params, *model.actor_target.parameters()]
         self.source_params = [*self.critic_params, *self.actor_params]
         # The policy's output cannot depend on train/eval mode (no batch norm, dropout, ...): then the mode
         # switch SB3 does before every update (it walks all submodules) is skipped.
@@ -214,6 +216,8 @@ class FastStep:
 
         if model._n_updates % model.policy_delay != 0:
             return critic_loss_value, None, None, None
+        if model._in_critic_warmup(model._n_updates):
+            return self._finish_critic_warmup(critic_loss_value)
         # Eq. (4): J(θ) = E[−Q₁(s, π_θ(s))]. A new autocast region: the critic's bf16 weight copies cached by
         # the first one are stale after its optimizer step.
         with self._autocast():
@@ -237,6 +241,13 @@ class FastStep:
         soft_update_(model.critic_batch_norm_stats_target, model.critic_batch_norm_stats, 1.0)
         soft_update_(model.actor_batch_norm_stats_target, model.actor_batch_norm_stats, 1.0)
         return critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
+
+    def _finish_critic_warmup(self, critic_loss_value: float) -> Losses:
+        """An update of the critic warm-up: the critic's target follows it; the actor and its target stay."""
+        model = self.model
+        soft_update_(self.critic_target_params, self.critic_params, model.tau)
+        soft_update_(model.critic_batch_norm_stats_target, model.critic_batch_norm_stats, 1.0)
+        return critic_loss_value, None, None, None
 
     def _finish_actor_update(self, kreg_coef: float) -> tuple[float | None, float | None]:
         """Add the regularizer's gradient to the actor's, step the actor, Polyak-update both targets.
@@ -318,6 +329,8 @@ class FastStep:
 
         if model._n_updates % model.policy_delay != 0:
             return critic_loss_value, None, None, None
+        if model._in_critic_warmup(model._n_updates):
+            return self._finish_critic_warmup(critic_loss_value)
         # Eq. (4): J(θ) = E[−Q₁(s, π_θ(s))], through the critic as just updated. Its weights are read again: in
         # float32 they are views of the updated parameters, in bf16 fresh copies of them.
         actor, q1 = networks.actor, networks.critics[0]

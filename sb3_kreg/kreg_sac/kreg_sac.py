@@ -82,6 +82,18 @@ class KRegSAC(KRegMixin, SAC):
     :param exact: deprecated: ``exact=True`` is ``step="exact"``, ``exact=False`` is ``step="fast"``
     :param kreg_space: ``"weights"`` (``λ · Σ(θ − θᴷ)²``, the paper's) or ``"actions"``
         (``λ · E_s ‖π_θ(s) − πᴷ(s)‖²`` on replay states); see ``docs/priors.md``
+    :param prior_steps: for the first N environment steps the prior acts instead of SB3's uniform random
+        warm-up and of the learning actor, so that the replay buffer starts with the prior's behaviour: a
+        weight-space prior samples its own squashed Gaussian (SAC's exploration) unless ``prior_noise`` or
+        ``action_noise`` is given, which is then added to its deterministic action; an action-space prior's
+        action gets that noise. 0 (the default): SB3's warm-up. See ``docs/finetuning.md``
+    :param prior_noise: the std of the Gaussian noise on the prior's actions during ``prior_steps``, in the
+        normalised action space [-1, 1] (``None``: the algorithm's ``action_noise``)
+    :param critic_warmup_steps: the first M gradient steps update only the critic (and its target); the actor,
+        its target and the actor's optimizer state stay exactly as they were
+    :param actor_learning_rate: the actor's own learning rate, a float or a schedule (``None``: ``learning_rate``)
+    :param residual: not available for SAC (its actor is a squashed Gaussian): ``True`` is refused; use
+        KRegDDPG or KRegTD3
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     """
 
@@ -124,6 +136,11 @@ class KRegSAC(KRegMixin, SAC):
         step: str = "fast",
         exact: bool | None = None,
         kreg_space: str = "weights",
+        prior_steps: int = 0,
+        prior_noise: float | None = None,
+        critic_warmup_steps: int = 0,
+        actor_learning_rate: float | Schedule | None = None,
+        residual: bool = False,
         _init_setup_model: bool = True,
     ) -> None:
         super().__init__(
@@ -163,14 +180,31 @@ class KRegSAC(KRegMixin, SAC):
         ):
             raise ValueError(f"target_update_interval must be an int >= 1, got {target_update_interval!r}")
         self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, step, exact, "float32", kreg_space)
+        self._init_keep_prior(
+            prior,
+            kreg_space,
+            init_from_prior,
+            prior_steps,
+            prior_noise,
+            critic_warmup_steps,
+            actor_learning_rate,
+            residual,
+        )
         if _init_setup_model:
             self._setup_model()
+
+    #: SAC's actor is a squashed Gaussian: no residual on the prior's action (see KeepPriorMixin).
+    supports_residual: ClassVar[bool] = False
 
     def _setup_model(self) -> None:
         self._settle_step()
         super()._setup_model()
         self._setup_prior()
         self._choose_adam_kernels()
+
+    def _prior_action_of(self, actor: th.nn.Module, obs: Any, stochastic: bool) -> th.Tensor:
+        # SAC's actor samples its squashed Gaussian unless deterministic.
+        return actor(obs, deterministic=not stochastic)
 
     def _critic_loss(self, current_q_values: tuple[th.Tensor, ...], target_q: th.Tensor) -> th.Tensor:
         """The critics' loss: SAC's ``0.5 · Σ MSE``, or ``Σ Huber`` (whose quadratic part is the same ½δ²)."""
@@ -200,7 +234,8 @@ class KRegSAC(KRegMixin, SAC):
                 if ent_coef_loss_value is not None:
                     ent_coef_losses.append(ent_coef_loss_value)
                 critic_losses.append(critic_loss_value)
-                actor_losses.append(actor_loss_value)
+                if actor_loss_value is not None:  # None in the critic warm-up
+                    actor_losses.append(actor_loss_value)
                 if kreg_loss is not None and distance is not None:
                     kreg_losses.append(kreg_loss)
                     distances.append(distance)
@@ -208,7 +243,8 @@ class KRegSAC(KRegMixin, SAC):
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/ent_coef", np.mean(ent_coefs))
-        self.logger.record("train/actor_loss", np.mean(actor_losses))
+        if actor_losses:
+            self.logger.record("train/actor_loss", np.mean(actor_losses))
         self.logger.record("train/critic_loss", np.mean(critic_losses))
         if ent_coef_losses:
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
@@ -216,12 +252,13 @@ class KRegSAC(KRegMixin, SAC):
 
     def _update(
         self, gradient_step: int, batch_size: int, kreg_coef: float
-    ) -> tuple[float, float | None, float, float, float | None, float | None]:
+    ) -> tuple[float, float | None, float, float | None, float | None, float | None]:
         """
         One gradient update: α, the critics, the actor (with the regularizer), the targets. With ``step="exact"``
         the ops are SB3's SAC's, in its order, so that λ = 0 with the MSE loss trains bitwise as stock SAC.
 
-        :return: α, α's loss (None if α is fixed), the critic loss, the actor loss, the regularizer's loss and
+        :return: α, α's loss (None if α is fixed or in the critic warm-up), the critic loss, the actor loss (None in
+            the critic warm-up), the regularizer's loss and
             the distance to the prior (both None without a prior)
         """
         replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
@@ -245,7 +282,9 @@ class KRegSAC(KRegMixin, SAC):
             ent_coef = self.ent_coef_tensor
         ent_coef_value = ent_coef.item()
         ent_coef_loss_value = None
-        if ent_coef_loss is not None and self.ent_coef_optimizer is not None:
+        # The critic warm-up updates only the critics and their targets: α and the actor stay.
+        warmup = self._in_critic_warmup(self._n_updates + gradient_step + 1)
+        if ent_coef_loss is not None and self.ent_coef_optimizer is not None and not warmup:
             ent_coef_loss_value = ent_coef_loss.item()
             self.ent_coef_optimizer.zero_grad()
             ent_coef_loss.backward()
@@ -270,6 +309,10 @@ class KRegSAC(KRegMixin, SAC):
             clear_grads(list(self.critic.parameters()))
         critic_loss.backward()
         self.critic.optimizer.step()
+
+        if warmup:
+            self._update_sac_targets(gradient_step, exact)
+            return ent_coef_value, None, critic_loss_value, None, None, None
 
         # J(θ) = E[α log π_θ(a|s) − min_j Q_j(s, a)], a ~ π_θ(·|s)
         q_values_pi = th.cat(self.critic(replay_data.observations, actions_pi), dim=1)
@@ -299,7 +342,11 @@ class KRegSAC(KRegMixin, SAC):
                 kreg_loss_value = kreg_coef * distance_value**2
                 self._check_finite("kreg loss", kreg_loss_value)
         self.actor.optimizer.step()
+        self._update_sac_targets(gradient_step, exact)
+        return ent_coef_value, ent_coef_loss_value, critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
 
+    def _update_sac_targets(self, gradient_step: int, exact: bool) -> None:
+        """The critics' Polyak update, every ``target_update_interval`` gradient steps."""
         if gradient_step % self.target_update_interval == 0:
             if exact:
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
@@ -307,7 +354,6 @@ class KRegSAC(KRegMixin, SAC):
                 soft_update_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau)
             # Batch-norm running statistics: copied to the targets, not averaged.
             polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
-        return ent_coef_value, ent_coef_loss_value, critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
 
     def learn(
         self: SelfKRegSAC,

@@ -81,6 +81,17 @@ class KRegTD3(KRegBase):
         batch, in the normalised action space; the prior may be any policy with the same spaces: a prior file
         of any layer sizes, an SB3 model or policy of any algorithm, or a callable ``obs_batch -> action_batch``
         in the env's units). See ``docs/priors.md``
+    :param prior_steps: for the first N environment steps the prior acts (with ``prior_noise``, else the
+        exploration noise) instead of SB3's uniform random warm-up and of the learning actor, so that the replay
+        buffer starts with the prior's behaviour; 0 (the default): SB3's warm-up. See ``docs/finetuning.md``
+    :param prior_noise: the std of the Gaussian noise on the prior's actions during ``prior_steps``, in the
+        normalised action space [-1, 1] (``None``: the algorithm's ``action_noise``)
+    :param critic_warmup_steps: the first M gradient steps update only the critic (and its target); the actor,
+        its target and the actor's optimizer state stay exactly as they were
+    :param actor_learning_rate: the actor's own learning rate, a float or a schedule (``None``: ``learning_rate``)
+    :param residual: make the actor the prior's action plus a learned residual that starts at exactly zero,
+        ``clip(πᴷ(s) + tanh(f_θ(s)), -1, 1)`` in the normalised action space (``f_θ``: the actor's network, its
+        last layer zeroed); λ then pulls the residual toward zero. Needs ``kreg_space="actions"``
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     """
 
@@ -121,6 +132,11 @@ class KRegTD3(KRegBase):
         exact: bool | None = None,
         precision: str = "float32",
         kreg_space: str = "weights",
+        prior_steps: int = 0,
+        prior_noise: float | None = None,
+        critic_warmup_steps: int = 0,
+        actor_learning_rate: float | Schedule | None = None,
+        residual: bool = False,
         _init_setup_model: bool = True,
     ) -> None:
         super().__init__(
@@ -158,6 +174,16 @@ class KRegTD3(KRegBase):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
                 raise ValueError(f"{name} must be a float >= 0, got {value!r}")
         self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, step, exact, precision, kreg_space)
+        self._init_keep_prior(
+            prior,
+            kreg_space,
+            init_from_prior,
+            prior_steps,
+            prior_noise,
+            critic_warmup_steps,
+            actor_learning_rate,
+            residual,
+        )
         if _init_setup_model:
             self._setup_model()
 

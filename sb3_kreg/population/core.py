@@ -38,6 +38,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch.nn import functional as F
 
 from sb3_kreg.common.errors import NonFiniteError
+from sb3_kreg.common.keep_prior import KEEP_PRIOR_KEYS
 from sb3_kreg.common.kreg_base import KRegBase
 from sb3_kreg.common.regularizer import evaluate_kreg_coef
 from sb3_kreg.fast.adam import FusedAdamStepper
@@ -204,6 +205,12 @@ class Population:
                 )
             raise ValueError("a population needs SB3's default MLP actor and critic (MlpPolicy, Box observations)")
         for index, member in enumerate(self.members):
+            options = [key for key in KEEP_PRIOR_KEYS if getattr(member, key, None) not in (None, 0, False)]
+            if options:
+                raise ValueError(
+                    f"member {index} sets {', '.join(options)}: a population trains without the keep-the-prior "
+                    "options; train these runs on their own (sb3-kreg train, or sweep's local backend)"
+                )
             if member.kreg_space != "weights":
                 raise ValueError(
                     f"member {index} has kreg_space={member.kreg_space!r}: a population regularizes in weight space "
