@@ -829,6 +829,7 @@ def _load_results(args: argparse.Namespace) -> SweepResults:
 
 
 def _plot(args: argparse.Namespace) -> int:
+    from sb3_kreg.figures import plot_retention
     from sb3_kreg.plotting import plot_robustness, plot_scores, plot_value_estimates
 
     results = _load_results(args)
@@ -836,6 +837,8 @@ def _plot(args: argparse.Namespace) -> int:
     written = [plot_scores(results, output / f"scores.{args.format}")] if results.arms else []
     if any(arm.value_estimates for arm in results.arms):
         written.append(plot_value_estimates(results, output / f"value_estimates.{args.format}"))
+    if any(arm.retention for arm in results.arms):
+        written.append(plot_retention(results, output / f"retention.{args.format}"))
     if results.robustness_csv is not None:
         written.append(
             plot_robustness(

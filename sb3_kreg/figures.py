@@ -139,6 +139,48 @@ def plot_value_estimates(results: SweepResults, path: str | Path) -> Path:
     return _save_figure(plt, figure, path)
 
 
+def plot_retention(results: SweepResults, path: str | Path) -> Path:
+    """Draw one panel per arm whose runs start from their prior: the mean over runs of the epoch-mean score
+    with its 95 % t band, epoch 0 (the prior, before any update) included, the runs' mean prior score as a
+    line and the first epoch that follows an actor update; save it.
+
+    :param results: from :func:`~sb3_kreg.results.load_results`.
+    :param path: the image file (its suffix picks the format).
+    :return: the path.
+    :raises ValueError: when no run starts from its prior with an epoch-0 score.
+    """
+    from sb3_kreg.metrics import t_ci
+
+    arms = [arm for arm in results.arms if arm.retention]
+    if not arms:
+        raise ValueError(f"no run of {results.root} starts from its prior with an epoch-0 score")
+    plt = pyplot()
+    figure, panels, _ = _panel_grid(plt, results, len(arms), 3.0, "score")
+    for index, (arm, ax) in enumerate(zip(arms, panels, strict=True)):
+        names = [name for name in arm.runs if name in arm.retention]
+        n = min(arm.runs[name].n_epochs for name in names)
+        curves = np.array([[arm.retention[name].prior_score, *arm.runs[name].mean[:n]] for name in names])
+        epochs = np.arange(0, n + 1)
+        mean = curves.mean(axis=0)
+        if len(names) > 1:
+            bands = np.array([t_ci(curves[:, epoch]) for epoch in range(n + 1)])
+            ax.fill_between(epochs, bands[:, 0], bands[:, 1], color="tab:blue", alpha=0.25, linewidth=0, label="95 % t")
+        ax.plot(epochs, mean, color="tab:blue", linewidth=1.4, marker=".", label="mean over runs")
+        ax.axhline(curves[:, 0].mean(), color="black", linestyle="--", linewidth=1.0, label="prior score")
+        first = min(arm.retention[name].first_epoch for name in names)
+        ax.axvline(first, color="red", linestyle=":", linewidth=1.0, label="first epoch after an actor update")
+        ax.set_title(
+            f"({chr(ord('a') + index)}) {arm.label}  [{len(names)} run{'' if len(names) == 1 else 's'}]", fontsize=10
+        )
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    handles, labels = panels[0].get_legend_handles_labels()
+    figure.legend(handles, labels, loc="lower center", ncol=4, fontsize=8)
+    figure.suptitle(f"{results.title}: score per epoch from the prior (epoch 0)", fontsize=11)
+    figure.tight_layout(rect=(0, 0.06, 1, 0.95))
+    return _save_figure(plt, figure, path)
+
+
 def plot_robustness(csv_path: str | Path, path: str | Path, title: str = "robustness") -> Path:
     """Fig. 4: the average score over mass scales, error bars from the minimum to the maximum score.
 

@@ -28,6 +28,7 @@ from sb3_kreg.metrics import (
     welch_test,
 )
 from sb3_kreg.results import ArmResults, SweepResults, group_robustness, read_robustness_csv, robustness_arm
+from sb3_kreg.retention import retention_markdown
 
 __all__ = [
     "DELTA_METRICS",
@@ -466,6 +467,7 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     else:  # the experiment fixed its own primary endpoint, tests and looks before the first run
         lines += registered_markdown(registered, {arm.name: arm.label for arm in results.arms})
     lines += _paper_lines(results, metrics, common, deltas)
+    lines += retention_markdown([(arm.label, arm.retention) for arm in results.arms])
     with_values = any(arm.value_estimates for arm in results.arms)
     lines += [
         "",

@@ -22,6 +22,7 @@ from sb3_kreg.config import ConfigError
 from sb3_kreg.config.experiment import check_paper
 from sb3_kreg.config.values import as_mapping, load_yaml, non_empty_str
 from sb3_kreg.metrics import ScoreCurves, TransferMetrics, as_score_curves, transfer_metrics
+from sb3_kreg.retention import Retention, first_update_epoch, run_retention, starts_from_prior
 from sb3_kreg.run_folder import (
     CONFIG,
     DONE,
@@ -60,6 +61,8 @@ class ArmResults:
         ``training.csv``, NaN where an epoch logged none), for the runs that have one.
     :param pre_learning_epochs: by run, the epochs before learning starts (``learning_starts // epoch_steps``
         of the run's ``config.yml``), for the runs that have one.
+    :param retention: by run, how much of its prior it kept (:mod:`sb3_kreg.retention`), for the runs that start
+        from a prior and recorded its score as epoch 0.
     """
 
     name: str
@@ -69,6 +72,7 @@ class ArmResults:
     paper: dict[str, Any] = field(default_factory=dict)
     value_estimates: dict[str, np.ndarray] = field(default_factory=dict)
     pre_learning_epochs: dict[str, int] = field(default_factory=dict)
+    retention: dict[str, Retention] = field(default_factory=dict)
 
     @property
     def n_epochs(self) -> int:
@@ -159,6 +163,20 @@ def _pre_learning_epochs(run_dir: Path) -> int | None:
     return max(0, starts) // epoch_steps
 
 
+def _retention(run_dir: Path, curves: ScoreCurves) -> Retention | None:
+    """A run's retention of its prior, ``None`` unless it starts from a prior and recorded epoch 0."""
+    path = run_dir / CONFIG
+    initial = read_scores(run_dir).initial()
+    if initial is None or not path.is_file():
+        return None
+    config = as_mapping(load_yaml(path), repr(str(path)))
+    hyperparams, algo = config.get("hyperparams"), config.get("algo", "kreg_ddpg")
+    if not isinstance(hyperparams, dict) or not starts_from_prior(hyperparams):
+        return None
+    first = first_update_epoch(hyperparams, str(algo))
+    return None if first is None else run_retention(initial["score_mean"], curves.mean, first)
+
+
 def _read_scores(run_dir: Path) -> ScoreCurves | None:
     """A run's score curves, ``None`` before its first epoch; a damaged ``scores.csv`` raises
     :class:`~sb3_kreg.run_folder.ScoresError`."""
@@ -193,6 +211,9 @@ def _add_run(arm: ArmResults, run_dir: Path, finished_only: bool) -> None:
         skip = _pre_learning_epochs(run_dir)
         if skip is not None:
             arm.pre_learning_epochs[run_dir.name] = skip
+        retention = _retention(run_dir, curves)
+        if retention is not None:
+            arm.retention[run_dir.name] = retention
     if finished:
         arm.finished.append(run_dir.name)
 
