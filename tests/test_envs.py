@@ -55,6 +55,13 @@ def test_named_ids_have_the_papers_masses():
         assert env.spec.max_episode_steps == 1600
 
 
+def test_body_masses_before_the_first_reset_and_of_another_env_are_clear_errors():
+    with pytest.raises(RuntimeError, match=r"call env\.reset\(\) first"):
+        walker_body_masses(gym.make("sb3_kreg/BipedalWalkerMass-v0"))
+    with pytest.raises(TypeError, match="expected a BipedalWalker env, got PendulumEnv"):
+        walker_body_masses(gym.make("Pendulum-v1"))
+
+
 def test_scaled_mass_is_in_effect_at_the_first_physics_step(monkeypatch):
     # BipedalWalker.reset() runs one physics step through step(); record the hull mass each time it runs.
     default_hull = _default_masses()["hull"]

@@ -49,9 +49,14 @@ def _walker(env: gym.Env) -> BipedalWalker:
     base = env.unwrapped
     if not isinstance(base, BipedalWalker):
         raise TypeError(f"expected a BipedalWalker env, got {type(base).__name__}")
-    if base.hull is None:
-        raise RuntimeError("the walker has no bodies yet: call env.reset() first")
     return base
+
+
+def _walker_bodies(walker: BipedalWalker) -> list[Box2D.b2Body]:
+    # [hull, *legs], in the order of WALKER_BODY_NAMES; gymnasium types the hull as optional (None until reset).
+    if walker.hull is None:
+        raise RuntimeError("the walker has no bodies yet: call env.reset() first")
+    return [walker.hull, *walker.legs]
 
 
 def walker_body_masses(env: gym.Env) -> dict[str, float]:
@@ -61,8 +66,7 @@ def walker_body_masses(env: gym.Env) -> dict[str, float]:
         reset at least once.
     :return: mass per body, keyed by :data:`WALKER_BODY_NAMES`.
     """
-    walker = _walker(env)
-    bodies = [walker.hull, *walker.legs]
+    bodies = _walker_bodies(_walker(env))
     return {name: float(body.mass) for name, body in zip(WALKER_BODY_NAMES, bodies, strict=True)}
 
 
@@ -103,7 +107,7 @@ class BipedalWalkerMass(BipedalWalker):
         self._rescale_pending = False
         if self.mass_scale == 1.0:
             return
-        for body in [self.hull, *self.legs]:
+        for body in _walker_bodies(self):
             for fixture in body.fixtures:  # the body's own fixtures, not the shared fixture definitions
                 fixture.density = fixture.density * self.mass_scale
             body.ResetMassData()
