@@ -7,14 +7,19 @@ TORCH_PIN ?= torch==2.13.0
 # Where that wheel comes from: empty = pip's configuration (on this project's machines, a local CPU wheel).
 # Elsewhere on Linux use TORCH_INDEX=https://download.pytorch.org/whl/cpu, or PyPI's default build is CUDA.
 TORCH_INDEX ?=
+# The check tools (ruff, mypy, pytest, Sphinx, ...) at exact versions, so that `make test` gives the same verdict
+# on every machine; the runtime dependencies stay ranges (pyproject.toml). INSTALL_OPTS: pip's options for the
+# project's install.
+CHECK_TOOLS := constraints/check-tools.txt
+INSTALL_OPTS ?= -c $(CHECK_TOOLS)
 
 .PHONY: setup run test lint format typecheck pytest docs slow results fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere fig2-population fig2-population-float32 fig4 fig4-all clean
 
-$(BIN)/.installed: pyproject.toml
+$(BIN)/.installed: pyproject.toml $(CHECK_TOOLS)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX)) $(TORCH_PIN)
-	$(BIN)/python -m pip install -q -e ".[tests,docs]"
+	$(BIN)/python -m pip install -q $(INSTALL_OPTS) -e ".[tests,docs]"
 	touch $@
 
 setup: $(BIN)/.installed

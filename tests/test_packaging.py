@@ -1,5 +1,6 @@
 """The package metadata and the sdist: a licence, links, and every file the tests read."""
 
+import re
 import subprocess
 import sys
 import tarfile
@@ -41,6 +42,25 @@ def test_sdist_has_what_the_tests_read(tmp_path):
     with tarfile.open(tmp_path / result.stdout.strip().splitlines()[-1]) as sdist:
         names = {name.split("/", 1)[1] for name in sdist.getnames() if "/" in name}
     needed = ["LICENSE", "README.md", "pyproject.toml", "hyperparams/kreg_ddpg.yml", "sb3_kreg/version.txt"]
+    needed += ["Makefile", "constraints/check-tools.txt"]
     needed += [str(path.relative_to(ROOT)) for path in (ROOT / "tests").glob("*.py")]
     needed += [str(path.relative_to(ROOT)) for path in (ROOT / "examples").glob("*.py")]
     assert not [name for name in needed if name not in names]
+
+
+def _name(requirement: str) -> str:
+    match = re.match(r"[A-Za-z0-9._-]+", requirement)
+    assert match, requirement
+    return re.sub(r"[-_.]+", "-", match.group()).lower()
+
+
+def test_check_tools_are_pinned_and_runtime_dependencies_stay_ranges():
+    lines = [line.split("#")[0].strip() for line in (ROOT / "constraints" / "check-tools.txt").read_text().splitlines()]
+    pins = [line for line in lines if line]
+    assert all(re.fullmatch(r"[A-Za-z0-9._-]+==[0-9][0-9A-Za-z.]*", pin) for pin in pins), pins
+    pinned = {_name(pin) for pin in pins}
+    assert {"ruff", "mypy", "types-pyyaml", "pytest", "sphinx", "myst-parser", "sphinx-rtd-theme"} <= pinned
+    assert not pinned & {_name(dep) for dep in PROJECT["dependencies"]}
+    assert not [dep for dep in PROJECT["dependencies"] if "==" in dep]
+    makefile = (ROOT / "Makefile").read_text()
+    assert "CHECK_TOOLS := constraints/check-tools.txt" in makefile and "-c $(CHECK_TOOLS)" in makefile
