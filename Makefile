@@ -9,11 +9,12 @@ TORCH_PIN ?= torch==2.13.0
 TORCH_INDEX ?=
 # The check tools (ruff, mypy, pytest, Sphinx, ...) at exact versions, so that `make test` gives the same verdict
 # on every machine; the runtime dependencies stay ranges (pyproject.toml). INSTALL_OPTS: pip's options for the
-# project's install.
+# project's install. `make check-latest` drops the pins and upgrades everything in a venv of its own.
 CHECK_TOOLS := constraints/check-tools.txt
 INSTALL_OPTS ?= -c $(CHECK_TOOLS)
+LATEST_VENV ?= .venv-latest
 
-.PHONY: setup run test lint format typecheck pytest docs slow results fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere fig2-population fig2-population-float32 fig4 fig4-all clean
+.PHONY: setup run test check-latest lint format typecheck pytest docs slow results fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere fig2-population fig2-population-float32 fig4 fig4-all clean
 
 $(BIN)/.installed: pyproject.toml $(CHECK_TOOLS)
 	$(PYTHON) -m venv $(VENV)
@@ -46,6 +47,12 @@ docs: setup
 	$(BIN)/sphinx-build -W --keep-going -q -b html docs docs/_build/html
 
 test: lint typecheck docs pytest
+
+# `make test` in a fresh $(LATEST_VENV) with the newest release of every dependency and check tool (torch
+# pinned first as ever), to find a release that breaks the checks before it reaches the pins.
+check-latest:
+	rm -rf $(LATEST_VENV)
+	$(MAKE) test VENV=$(LATEST_VENV) INSTALL_OPTS="--upgrade --upgrade-strategy eager"
 
 # The paper's experiments at the CPU budget (resumable: rerun to continue), then their small result files
 # into results/ for committing. fig2-td3 (not in the paper): fig2's reference and λ = 0.1 arms with KRegTD3;
@@ -107,4 +114,4 @@ slow: setup
 	$(BIN)/python -m pytest -q -m slow
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache build *.egg-info
+	rm -rf $(VENV) $(LATEST_VENV) .pytest_cache .mypy_cache .ruff_cache build *.egg-info
