@@ -155,8 +155,9 @@ def test_score_callback_writes_csv_and_tensorboard_then_resumes(tmp_path):
     model = _tiny_ddpg(tmp_path)
     model.learn(300, callback=_callback(tmp_path, epoch_steps=100), tb_log_name="run")
     rows = _rows(tmp_path / "run" / "scores.csv")
-    assert [int(r["epoch"]) for r in rows] == [1, 2, 3]
-    assert [int(r["timesteps"]) for r in rows] == [100, 200, 300]
+    # Epoch 0: the initial policy, scored before the first step.
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3]
+    assert [int(r["timesteps"]) for r in rows] == [0, 100, 200, 300]
     for column in ("score_mean", "score_min", "score_max", "return_mean"):
         assert column in rows[0]
     for row in rows:
@@ -167,15 +168,15 @@ def test_score_callback_writes_csv_and_tensorboard_then_resumes(tmp_path):
     tags = events.Tags()["scalars"]
     for tag in ("eval/score_mean", "eval/score_min", "eval/score_max", "eval/return_mean", "eval/epoch"):
         assert tag in tags
-    assert [e.step for e in events.Scalars("eval/score_mean")] == [100, 200, 300]
+    assert [e.step for e in events.Scalars("eval/score_mean")] == [0, 100, 200, 300]
     assert [e.value for e in events.Scalars("eval/score_mean")] == pytest.approx([float(r["score_mean"]) for r in rows])
 
     # A resumed run continues the numbering and keeps the rows already written.
     model.learn(200, callback=_callback(tmp_path, epoch_steps=100), reset_num_timesteps=False, tb_log_name="run")
     resumed = _rows(tmp_path / "run" / "scores.csv")
-    assert [int(r["epoch"]) for r in resumed] == [1, 2, 3, 4, 5]
-    assert [int(r["timesteps"]) for r in resumed] == [100, 200, 300, 400, 500]
-    assert resumed[:3] == rows
+    assert [int(r["epoch"]) for r in resumed] == [0, 1, 2, 3, 4, 5]  # no second epoch 0 on resume
+    assert [int(r["timesteps"]) for r in resumed] == [0, 100, 200, 300, 400, 500]
+    assert resumed[:4] == rows
     assert not (tmp_path / "run" / "scores.csv.tmp").exists()
 
 
@@ -183,7 +184,16 @@ def test_score_callback_epochs_in_episodes(tmp_path):
     model = _tiny_ddpg(tmp_path)
     model.learn(400, callback=_callback(tmp_path, epoch_episodes=1))  # Pendulum episodes last 200 steps
     rows = _rows(tmp_path / "run" / "scores.csv")
-    assert [(int(r["epoch"]), int(r["timesteps"])) for r in rows] == [(1, 200), (2, 400)]
+    assert [(int(r["epoch"]), int(r["timesteps"])) for r in rows] == [(0, 0), (1, 200), (2, 400)]
+
+
+def test_score_callback_without_the_initial_evaluation(tmp_path):
+    model = _tiny_ddpg(tmp_path)
+    model.learn(200, callback=_callback(tmp_path, epoch_steps=100, initial_eval=False))
+    rows = _rows(tmp_path / "run" / "scores.csv")
+    assert [(int(r["epoch"]), int(r["timesteps"])) for r in rows] == [(1, 100), (2, 200)]
+    with pytest.raises(TypeError, match="initial_eval must be a bool, got 'yes'"):
+        _callback(tmp_path, initial_eval="yes")
 
 
 def test_score_callback_refuses_a_csv_with_other_columns(tmp_path):
