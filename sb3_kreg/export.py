@@ -59,6 +59,11 @@ def export_prior(
     """
     if not name or "/" in name or name.startswith("."):
         raise ValueError(f"name must be a plain file stem, got {name!r}")
+    if getattr(model, "residual", False) is True:
+        raise ValueError(
+            f"{type(model).__name__} was trained with residual=True: its actor's weights are a residual on its "
+            "prior, not a policy, so they cannot be exported as a prior file"
+        )
     actor = getattr(model.policy, "actor", None)
     if not isinstance(actor, th.nn.Module):
         raise TypeError(f"{type(model).__name__} has no deterministic actor to export")

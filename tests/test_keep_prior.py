@@ -299,3 +299,23 @@ def test_options_round_trip(tmp_path):
     assert (loaded.prior_steps, loaded.prior_noise, loaded.critic_warmup_steps) == (40, 0.2, 30)
     assert loaded.actor_learning_rate == pytest.approx(1e-4)
     assert loaded.residual is False
+
+
+def test_a_residual_model_is_no_prior_of_weights(tmp_path):
+    """Its actor's weights are only the residual: as θᴷ or as an exported prior they would be a wrong policy."""
+    from sb3_kreg.export import export_prior
+
+    model = _model(KRegDDPG, prior=_prior(KRegDDPG), kreg_space="actions", residual=True)
+    path = tmp_path / "residual.zip"
+    model.save(path)
+    for source in (path, model):
+        with pytest.raises(ValueError, match="trained with residual=True: its actor's weights are a residual"):
+            _model(KRegDDPG, prior=source, kreg_coef=0.1)
+    with pytest.raises(ValueError, match="residual=True: its actor's weights are a residual on its prior"):
+        export_prior(model, "residual", tmp_path, ENV, mass_scales=())
+    assert not list(tmp_path.glob("residual.pth"))
+    # As an action-space prior the loaded model acts as its whole policy, prior included.
+    follower = _model(KRegDDPG, prior=model, kreg_space="actions", kreg_coef=0.1)
+    obs = th.as_tensor(np.stack([model.observation_space.sample() for _ in range(8)]))
+    with th.no_grad():
+        np.testing.assert_allclose(follower.action_prior(obs).numpy(), model.actor(obs).numpy(), atol=1e-6)

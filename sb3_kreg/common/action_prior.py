@@ -146,6 +146,8 @@ class PriorActor(nn.Module):
         )
         if type(actor) not in (TD3Actor, SACActor) or not flattens:
             return None
+        if actor._forward_hooks:  # its output is not its network's alone (e.g. a residual on a prior)
+            return None
         space = getattr(actor, "observation_space", None)
         parts = list(space.spaces.values()) if isinstance(space, spaces.Dict) else [space]
         if not all(

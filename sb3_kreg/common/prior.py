@@ -572,6 +572,13 @@ def _space_fields(data: Mapping[str, Any], where: str) -> tuple[SpaceSummary | N
     return found[0], found[1]
 
 
+#: Why a model trained with ``residual=True`` is no prior of weights.
+RESIDUAL_NOT_A_PRIOR = (
+    "{where} was trained with residual=True: its actor's weights are a residual on its own prior, not a policy; "
+    "use it as an action-space prior (kreg_space='actions', prior=the loaded model) instead"
+)
+
+
 def _load_zip(archive: zipfile.ZipFile, where: str, name: str, max_actor_bytes: int) -> Prior:
     names = archive.namelist()
     policy_limit = POLICY_TO_ACTOR * max_actor_bytes
@@ -589,6 +596,8 @@ def _load_zip(archive: zipfile.ZipFile, where: str, name: str, max_actor_bytes: 
     observation_space = action_space = None
     if data_raw is not None:
         data = _parse_json(data_raw, f"{where}: its 'data' entry")
+        if isinstance(data, Mapping) and data.get("residual") is True:
+            raise ValueError(RESIDUAL_NOT_A_PRIOR.format(where=where))
         observation_space, action_space = _space_fields(data, where)
     actor_state = _actor_state_from_policy_state(state, f"{where}: policy.pth", max_actor_bytes)
     return Prior(actor_state, name, observation_space, action_space)
@@ -739,6 +748,8 @@ def load_prior(source: PriorSource, max_actor_bytes: int | None = None) -> Prior
             raise ValueError(f"max_actor_bytes must be a positive int, got {limit!r}")
         return _load_file(resolve_prior_path(source), limit)
     if isinstance(source, BaseAlgorithm):
+        if getattr(source, "residual", False) is True:
+            raise ValueError(RESIDUAL_NOT_A_PRIOR.format(where=f"this {type(source).__name__} model"))
         return _from_module(source.policy, f"{type(source).__name__} model")
     if isinstance(source, nn.Module):
         return _from_module(source, type(source).__name__)
