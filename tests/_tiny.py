@@ -94,10 +94,15 @@ def write_tiny_experiment(folder: Path, prior: Path | str, seeds: int = 1, **ext
     return path
 
 
-def score_rows(run_dir: Path) -> list[dict[str, str]]:
-    """The rows of a run's ``scores.csv``."""
+def all_score_rows(run_dir: Path) -> list[dict[str, str]]:
+    """Every row of a run's ``scores.csv``, epoch 0 (the initial policy's score) included."""
     with open(run_dir / "scores.csv", newline="") as file:
         return list(csv.DictReader(file))
+
+
+def score_rows(run_dir: Path) -> list[dict[str, str]]:
+    """The epochs of a run's ``scores.csv``: its rows from epoch 1 on (epoch 0 scores the initial policy)."""
+    return [row for row in all_score_rows(run_dir) if row["epoch"] != "0"]
 
 
 def files_under(folder: Path) -> list[Path]:

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from _tiny import score_rows, train_tiny, write_pendulum_prior
+from _tiny import all_score_rows, train_tiny, write_pendulum_prior
 
 from sb3_kreg.metrics import read_score_csv
 from sb3_kreg.report import report_markdown
@@ -53,7 +53,7 @@ def test_starts_from_prior():
 
 
 def test_every_run_records_epoch_0_apart_from_its_epochs(trained):
-    rows = score_rows(trained)
+    rows = all_score_rows(trained)
     assert [row["epoch"] for row in rows] == ["0", "1", "2", "3"]
     assert rows[0]["timesteps"] == "0"
     scores = read_scores(trained)
@@ -73,7 +73,7 @@ def test_the_best_model_counts_epoch_0(tmp_path):
         tmp_path, run_dir, "--prior", str(prior), "--set", "init_from_prior=true", "learning_starts=1000", "--quiet"
     )
     assert code == 0
-    rows = score_rows(run_dir)
+    rows = all_score_rows(run_dir)
     assert len({row["score_mean"] for row in rows}) == 1  # the same deterministic policy every epoch
     best = json.loads((run_dir / "best.json").read_text())
     assert best["epoch"] == 0 and best["num_timesteps"] == 0
@@ -93,7 +93,7 @@ def test_report_prints_retention_for_runs_from_their_prior(tmp_path):
     assert set(by_name["fine-tune"].retention) == {"seed-0"}
     assert by_name["scratch"].retention == {}  # random weights: its epoch 0 is not the prior's score
     retention = by_name["fine-tune"].retention["seed-0"]
-    rows = score_rows(arms / "fine-tune" / "seed-0")
+    rows = all_score_rows(arms / "fine-tune" / "seed-0")
     assert retention.prior_score == pytest.approx(float(rows[0]["score_mean"]))
     # learning_starts 100, epochs of 200 steps: the first update follows step 101, epoch 1 is scored after it
     assert retention.first_epoch == 1

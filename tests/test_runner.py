@@ -9,7 +9,15 @@ import sys
 
 import pytest
 import yaml
-from _tiny import PENDULUM, score_rows, sigkill_when, train_tiny, write_pendulum_prior, write_tiny_hyperparams
+from _tiny import (
+    PENDULUM,
+    all_score_rows,
+    score_rows,
+    sigkill_when,
+    train_tiny,
+    write_pendulum_prior,
+    write_tiny_hyperparams,
+)
 
 from sb3_kreg.cli import main
 from sb3_kreg.models import load_model
@@ -24,8 +32,8 @@ def test_train_writes_the_run_folder(trained):
     assert checkpoint is not None and checkpoint.epoch == 3 and checkpoint.num_timesteps == 600
     assert not checkpoint.replay_buffer.exists()  # dropped once the run is done
     # Epoch 0 is the initial policy, scored before the first step.
-    assert [row["epoch"] for row in score_rows(trained)] == ["0", "1", "2", "3"]
-    assert [row["timesteps"] for row in score_rows(trained)] == ["0", "200", "400", "600"]
+    assert [row["epoch"] for row in all_score_rows(trained)] == ["0", "1", "2", "3"]
+    assert [row["timesteps"] for row in all_score_rows(trained)] == ["0", "200", "400", "600"]
     config = yaml.safe_load((trained / "config.yml").read_text())
     assert config["hyperparams"]["env_kwargs"] == {"mass_scale": 0.5}
     assert config["hyperparams"]["policy_kwargs"] == {"net_arch": [16]}
@@ -116,7 +124,7 @@ def test_non_finite_stops_and_keeps_the_checkpoint(tmp_path, capsys, monkeypatch
     load_model(checkpoint.model)
     monkeypatch.setattr(KRegDDPG, "train", original)
     assert main(["train", "--resume", "--run_dir", str(run_dir), "--quiet"]) == 0  # the fixed run resumes
-    assert [row["epoch"] for row in score_rows(run_dir)] == ["0", "1", "2", "3"]
+    assert [row["epoch"] for row in all_score_rows(run_dir)] == ["0", "1", "2", "3"]
 
 
 def test_interrupted_run_resumes(tmp_path, capsys, monkeypatch):
@@ -138,7 +146,7 @@ def test_interrupted_run_resumes(tmp_path, capsys, monkeypatch):
     assert resumed_from is not None and resumed_from.train_time_s is not None and resumed_from.train_time_s > 0
     assert main(["train", "--run_dir", str(run_dir)]) == 0
     assert "resuming after epoch 1 (step 200, replay buffer 200 transitions)" in capsys.readouterr().out
-    assert [row["timesteps"] for row in score_rows(run_dir)] == ["0", "200", "400", "600"]
+    assert [row["timesteps"] for row in all_score_rows(run_dir)] == ["0", "200", "400", "600"]
     # wall_time_s: the resuming process only; train_time_s: both processes (up to the checkpoint resumed)
     done = json.loads((run_dir / "done").read_text())
     assert done["train_time_s"] == pytest.approx(done["wall_time_s"] + resumed_from.train_time_s, abs=0.15)
@@ -168,7 +176,7 @@ def test_sigkill_mid_run_resumes_without_duplicate_or_missing_epochs(tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
     assert f"resuming after epoch {checkpoint.epoch}" in result.stdout
     assert f"replay buffer {checkpoint.num_timesteps} transitions" in result.stdout
-    rows = score_rows(run_dir)
+    rows = all_score_rows(run_dir)
     assert [int(row["epoch"]) for row in rows] == list(range(0, 16))
     assert [int(row["timesteps"]) for row in rows] == list(range(0, 3001, 200))
     done = json.loads((run_dir / "done").read_text())
