@@ -10,7 +10,6 @@ and :class:`~sb3_kreg.KRegSAC` put it before their SB3 parent and write their ow
 from __future__ import annotations
 
 import io
-import json
 import math
 import pathlib
 import warnings
@@ -27,6 +26,7 @@ from torch import nn
 
 from sb3_kreg.common.action_prior import ActionPrior, load_action_prior, prior_actor_from_saved
 from sb3_kreg.common.errors import NonFiniteError
+from sb3_kreg.common.model_zip import ModelZip, read_model_zip
 from sb3_kreg.common.prior import check_prior_fits, load_prior
 from sb3_kreg.common.regularizer import (
     KnowledgeRegularizer,
@@ -302,9 +302,12 @@ class KRegMixin(OffPolicyAlgorithm):
         device: th.device | str = "auto",
     ) -> None:
         theta_k = action_saved = None
+        where = "the loaded parameters"
         if not isinstance(load_path_or_dict, dict):
-            _, theta_k, action_saved = read_kreg_entries(load_path_or_dict, device)
-            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+            zipped = read_model_zip(load_path_or_dict)  # every member capped, read once
+            where = zipped.where
+            _, theta_k, action_saved = read_kreg_entries(zipped, device)
+            _, params, _ = load_from_zip_file(zipped.as_file(), device=device, load_data=False)
             load_path_or_dict = params
         # Zips saved before θᴷ moved to its own entry hold it as the state dict "kreg".
         old_theta_k = load_path_or_dict.pop("kreg", None)
@@ -312,22 +315,55 @@ class KRegMixin(OffPolicyAlgorithm):
         if old_theta_k is not None and self.kreg is not None:
             self.kreg.load_state_dict(old_theta_k)  # type: ignore[arg-type]  # a state dict, as TensorDict holds
         if theta_k is not None:
-            self._set_theta_k(theta_k)
+            self._set_theta_k(theta_k, where)
         if action_saved is not None:
-            self._set_action_prior_weights(action_saved, "the loaded parameters")
+            self._set_action_prior_weights(action_saved, where)
         self._choose_adam_kernels()
 
-    def _set_theta_k(self, theta_k: dict[str, th.Tensor]) -> None:
-        """Copy a saved θᴷ (by actor parameter name) into the regularizer."""
+    def _set_theta_k(self, theta_k: Mapping[str, th.Tensor], where: str = "the loaded model") -> None:
+        """
+        Copy a saved θᴷ (by actor parameter name) into the regularizer.
+
+        :param theta_k: θᴷ, as :func:`read_kreg_entries` checked it (names to dense, finite float tensors)
+        :param where: what to name in errors (the file)
+        :raises ValueError: naming the member and the first parameter missing, extra or of another shape
+        """
         if self.kreg is None:
             self.kreg = KnowledgeRegularizer.like(self.actor).to(self.device)
+        entry = f"{where}: {THETA_K_ENTRY}"
+        params = dict(self.actor.named_parameters())
+        for name in self.kreg.param_names:
+            expected = tuple(params[name].shape)
+            if name not in theta_k:
+                raise ValueError(f"{entry} has no tensor for the actor's parameter {name!r} (shape {expected})")
+            if tuple(theta_k[name].shape) != expected:
+                raise ValueError(
+                    f"{entry}: parameter {name!r} has shape {tuple(theta_k[name].shape)}, expected the actor's "
+                    f"{expected}"
+                )
+        extra = [name for name in theta_k if name not in params]
+        if extra:
+            raise ValueError(f"{entry} has a tensor {extra[0]!r} for no parameter of the actor ({list(params)})")
         self.kreg.load_state_dict(
             {f"theta_k_{index}": theta_k[name] for index, name in enumerate(self.kreg.param_names)}
         )
 
     def _set_action_prior_weights(self, saved: object, where: str) -> None:
-        """Rebuild a saved action-space prior network."""
-        network = prior_actor_from_saved(saved, f"{where}: {ACTION_PRIOR_ENTRY}")
+        """
+        Rebuild a saved action-space prior network.
+
+        :param saved: what the member holds (read with ``weights_only``)
+        :param where: what to name in errors (the file)
+        :raises ValueError: naming the member, if it is not a network of the spaces of this model
+        """
+        entry = f"{where}: {ACTION_PRIOR_ENTRY}"
+        if not isinstance(saved, Mapping) or not isinstance(saved.get("state", {}), Mapping):
+            got = type(saved.get("state")).__name__ if isinstance(saved, Mapping) else type(saved).__name__
+            raise ValueError(f"{entry} holds a {got}, expected a mapping with 'spec' and a state dict 'state'")
+        try:
+            network = prior_actor_from_saved(saved, entry)
+        except (TypeError, KeyError, IndexError, RuntimeError) as error:  # a spec or state of other types/shapes
+            raise ValueError(f"{entry} is not a saved prior network ({type(error).__name__}: {error})") from None
         source = self.prior_info["source"] if self.prior_info else "saved action prior"
         prior = ActionPrior(source, self.action_space, network=network)  # type: ignore[arg-type]  # a Box (checked)
         keys = saved.get("observation_keys") if isinstance(saved, Mapping) else None
@@ -417,11 +453,14 @@ class KRegMixin(OffPolicyAlgorithm):
         :param print_system_info: Whether to print system info from the saved model
         :param force_reset: Force call to ``reset()`` before training
         :param kwargs: extra arguments to change the model when loading (``prior=``: an action-space prior;
-            ``step=``: the training step to run instead of the saved one)
+            ``step=``: the training step to run instead of the saved one; ``max_actor_bytes=``: the most bytes
+            of actor weights, from which every member's cap follows, as for ``prior=``)
         :return: new model instance with loaded parameters
         """
         prior = kwargs.pop("prior", None)
-        data, theta_k, action_saved = read_kreg_entries(path, device)
+        # Every member capped and read once; SB3's loader reads the copy, so it reads no more than that.
+        zipped = read_model_zip(path, kwargs.pop("max_actor_bytes", None))
+        data, theta_k, action_saved = read_kreg_entries(zipped, device)
         custom_objects = dict(custom_objects or {})
         given = {name: kwargs.pop(name, custom_objects.pop(name, None)) for name in ("step", "exact")}
         if given["step"] is not None or given["exact"] is not None:
@@ -440,7 +479,7 @@ class KRegMixin(OffPolicyAlgorithm):
                 f"kreg_space={kreg_space!r} (its θᴷ is saved with it)"
             )
         model = super().load(
-            path,
+            zipped.as_file(),
             env=env,
             device=device,
             custom_objects=custom_objects,
@@ -449,12 +488,12 @@ class KRegMixin(OffPolicyAlgorithm):
             **kwargs,
         )
         if theta_k is not None:
-            model._set_theta_k(theta_k)
+            model._set_theta_k(theta_k, zipped.where)
         if prior is not None:
             model.action_prior = load_action_prior(prior, model.observation_space, model.action_space, model.device)
             model.prior_info = model.action_prior.info
         elif action_saved is not None:
-            model._set_action_prior_weights(action_saved, repr(str(path)))
+            model._set_action_prior_weights(action_saved, zipped.where)
         elif kreg_space == "actions" and model.prior_info is not None:
             source = model.prior_info.get("source")
             again = repr(source) if controller_name(source) is not None else "..."  # a controller's name loads it
@@ -470,31 +509,41 @@ class KRegMixin(OffPolicyAlgorithm):
 
 
 def read_kreg_entries(
-    path: str | pathlib.Path | io.BufferedIOBase, device: th.device | str
+    path: str | pathlib.Path | io.BufferedIOBase | ModelZip, device: th.device | str
 ) -> tuple[dict[str, Any], dict[str, th.Tensor] | None, object | None]:
     """
-    A model zip's ``data`` (read as JSON: nothing is unpickled), its θᴷ entry and its action-prior entry.
+    A model zip's ``data`` (read as JSON: nothing is unpickled), its θᴷ entry and its action-prior entry, each
+    capped as ``prior=`` caps a prior file (:func:`~sb3_kreg.common.model_zip.read_model_zip`) and read with
+    ``weights_only=True``.
 
-    :param path: the zip, as SB3's ``load`` takes it (a file-like is read and rewound)
-    :param device: where to put the tensors
+    :param path: the zip, as SB3's ``load`` takes it (a file-like is read and rewound), or its members read
+    :param device: where to put θᴷ
+    :return: ``data``, θᴷ by actor parameter name (None without one) and what the action-prior entry holds
+    :raises ValueError: naming the file and the member that is damaged, too large or of the wrong type
     """
-    file = open_path(path, "r", verbose=0, suffix="zip")
-    position = file.tell()
-    found: dict[str, object] = {}
-    try:
-        with zipfile.ZipFile(file) as archive:
-            names = archive.namelist()
-            data = json.loads(archive.read("data")) if "data" in names else {}
-            for name in (THETA_K_ENTRY, ACTION_PRIOR_ENTRY):
-                if name in names:
-                    with archive.open(name) as entry:
-                        found[name] = th.load(
-                            io.BytesIO(entry.read()), map_location=get_device(device), weights_only=True
-                        )
-    finally:
-        if isinstance(path, (str, pathlib.Path)):
-            file.close()
-        else:
-            file.seek(position)
-    theta_k = found.get(THETA_K_ENTRY)
-    return data, theta_k, found.get(ACTION_PRIOR_ENTRY)  # type: ignore[return-value]
+    from sb3_kreg.common.prior import _actor_state_from_policy_state
+
+    zipped = path if isinstance(path, ModelZip) else read_model_zip(path)
+    data = zipped.data()
+    kreg_space = data.get("kreg_space", "weights")
+    if kreg_space not in KREG_SPACES:
+        raise ValueError(f"{zipped.where}: data.kreg_space is {kreg_space!r}, expected one of {KREG_SPACES}")
+    prior_info = data.get("prior_info")
+    if prior_info is not None and not (
+        isinstance(prior_info, dict) and all(isinstance(value, str) for value in prior_info.values())
+    ):
+        raise ValueError(
+            f"{zipped.where}: data.prior_info is {prior_info!r:.80}, expected null or an object of strings "
+            "('source', 'sha256')"
+        )
+    if not isinstance(data.get("kreg_algo", ""), str):
+        raise ValueError(f"{zipped.where}: data.kreg_algo is {data['kreg_algo']!r:.80}, expected an algorithm's name")
+    theta_k = None
+    saved = zipped.tensors(THETA_K_ENTRY)
+    if saved is not None:
+        where = f"{zipped.where}: {THETA_K_ENTRY}"
+        if not isinstance(saved, Mapping):
+            raise ValueError(f"{where} holds a {type(saved).__name__}, expected θᴷ: the actor's tensors by name")
+        state = _actor_state_from_policy_state(saved, where)
+        theta_k = {name: tensor.to(get_device(device)) for name, tensor in state.items()}
+    return data, theta_k, zipped.tensors(ACTION_PRIOR_ENTRY)

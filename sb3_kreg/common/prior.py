@@ -484,8 +484,8 @@ def _read_entry(archive: zipfile.ZipFile, name: str, limit: int, why: str, where
         )
     if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
         raise ValueError(
-            f"{where}: entry {name!r} uses compression method {info.compress_type}; a prior zip may use only "
-            "stored or deflated entries"
+            f"{where}: entry {name!r} uses compression method {info.compress_type}; only stored or deflated "
+            "entries are read"
         )
     chunks: list[bytes] = []
     total = 0
