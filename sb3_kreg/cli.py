@@ -356,6 +356,12 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def _add_eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(*_flag("algo"), choices=sorted(ALGOS), help="the models' algorithm (default: detected)")
+    parser.add_argument(
+        *_flag("trust_pickle"),
+        action="store_true",
+        help="open the model with SB3's full load(), which unpickles the zip's data: a zip can then run any code "
+        "on your machine; only for files you trust (default: opened without unpickling anything, for prediction)",
+    )
     parser.add_argument("--env", help="env id (default: the run's, from its config.yml)")
     parser.add_argument(*_flag("env_kwargs"), nargs="+", metavar="KEY=VALUE", help="env kwargs")
     parser.add_argument(*_flag("n_eval_episodes"), type=int, default=10, help="episodes (default 10)")
@@ -605,7 +611,6 @@ def _evaluate(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
     from sb3_kreg.evaluation import evaluate_score, one_torch_thread
-    from sb3_kreg.models import load_model
     from sb3_kreg.preparation import make_env
 
     model_path = Path(args.model)
@@ -614,9 +619,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     settings = _eval_settings(args, model_path)
     if args.mass_scale is not None:
         settings["env_kwargs"]["mass_scale"] = args.mass_scale
-    model = load_model(model_path, settings["algo"])
     env: gym.Env = make_env(settings["env"], settings["env_kwargs"], "--env")
     try:
+        model = _open_model(model_path, settings, args.trust_pickle, env)
         with one_torch_thread():  # as `train` evaluates by default, so best.json's scores reproduce
             result = evaluate_score(
                 model,
@@ -639,6 +644,27 @@ def _evaluate(args: argparse.Namespace) -> int:
             f"{settings['env_kwargs'] or ''}; return {summary['return_mean']:.1f}, length {summary['length_mean']:.0f}"
         )
     return 0
+
+
+def _open_model(model_path: Path, settings: dict[str, Any], trust_pickle: bool, env: Any = None) -> Any:
+    """The model a command names: opened without unpickling anything, on the spaces of ``env`` (default: an env
+    made from ``settings``), or with ``--trust-pickle`` by SB3's full ``load()``."""
+    from sb3_kreg.models import load_model
+    from sb3_kreg.preparation import make_env
+
+    if trust_pickle:
+        return load_model(model_path, settings["algo"], safe=False)
+    probe = env if env is not None else make_env(settings["env"], settings["env_kwargs"], "--env")
+    try:
+        return load_model(
+            model_path,
+            settings["algo"],
+            observation_space=probe.observation_space,
+            action_space=probe.action_space,
+        )
+    finally:
+        if env is None:
+            probe.close()
 
 
 def _model_label(path: Path) -> str:
@@ -705,6 +731,7 @@ def _robustness(args: argparse.Namespace) -> int:
         echo=print,
         jobs=args.jobs,
         gym_packages=first["gym_packages"],
+        safe=not args.trust_pickle,
     )
     output = Path(args.output)
     output.mkdir(parents=True, exist_ok=True)
@@ -865,7 +892,7 @@ def _report(args: argparse.Namespace) -> int:
 
 def _export_prior(args: argparse.Namespace) -> int:
     from sb3_kreg.export import export_prior
-    from sb3_kreg.models import load_model, read_run_config
+    from sb3_kreg.models import read_run_config
 
     model_path = Path(args.model)
     if not model_path.is_file():
@@ -899,7 +926,7 @@ def _export_prior(args: argparse.Namespace) -> int:
             "rule": "epoch with the highest score_mean (ties: score_min)",
             **json.loads(best.read_text()),
         }
-    model = load_model(model_path, settings["algo"])
+    model = _open_model(model_path, settings, args.trust_pickle)
     try:
         weights, meta = export_prior(
             model,

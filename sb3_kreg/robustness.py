@@ -63,17 +63,28 @@ def _robustness_points(
     score: str,
     score_kwargs: dict[str, Any],
     gym_packages: Sequence[str] = (),
+    safe: bool = True,
 ) -> list[dict[str, Any]]:
     """One model's robustness curve as CSV fields (a worker of :func:`robustness_rows`), with one torch thread
     (:func:`~sb3_kreg.evaluation.one_torch_thread`, as sweeps train and evaluate)."""
+    import gymnasium as gym
+
     from sb3_kreg import evaluation
     from sb3_kreg.models import load_model
 
     check_gym_packages(list(gym_packages))  # a worker process registers the env again (trust is inherited)
-
+    if safe:  # opened without unpickling, on the env's spaces
+        probe_kwargs: dict[str, Any] = {**env_kwargs, **({"mass_scale": mass_scales[0]} if mass_scales else {})}
+        probe = gym.make(env_id, **probe_kwargs)
+        try:
+            model = load_model(path, algo, observation_space=probe.observation_space, action_space=probe.action_space)
+        finally:
+            probe.close()
+    else:
+        model = load_model(path, algo, safe=False)
     with evaluation.one_torch_thread():
         points = evaluation.robustness_curve(
-            load_model(path, algo),
+            model,
             mass_scales,
             n_episodes=n_eval_episodes,
             seed=eval_seed,
@@ -98,6 +109,7 @@ def robustness_rows(
     echo: Echo | None = None,
     jobs: int = 1,
     gym_packages: Sequence[str] = (),
+    safe: bool = True,
 ) -> list[dict[str, Any]]:
     """Score models across mass scales (:func:`sb3_kreg.evaluation.robustness_curve`), every model on the
     same episodes (seeds) at every scale.
@@ -115,6 +127,8 @@ def robustness_rows(
     :param jobs: models scored at once, each in its own process (1: in this process). Every model is scored
         with one torch thread, so the rows are the same, in the same order, whatever the number.
     :param gym_packages: the packages that register ``env_id`` (imported again by each worker process).
+    :param safe: open the models without unpickling anything (the default); ``False``: with SB3's full
+        ``load()``, which runs whatever the zips' pickles hold (only for files you trust).
     :return: the CSV rows, model by model in the order given.
     """
     if jobs < 1:
@@ -126,7 +140,17 @@ def robustness_rows(
             f"{label!r}: " + ", ".join(str(p) for name, p in models if name == label) for label in repeated
         )
         raise ConfigError(f"robustness: every model needs its own label; repeated: {clashes}")
-    settings = (mass_scales, n_eval_episodes, eval_seed, env_id, env_kwargs, score, score_kwargs, tuple(gym_packages))
+    settings = (
+        mass_scales,
+        n_eval_episodes,
+        eval_seed,
+        env_id,
+        env_kwargs,
+        score,
+        score_kwargs,
+        tuple(gym_packages),
+        safe,
+    )
     results: dict[int, list[dict[str, Any]]] = {}
 
     def done(index: int, points: list[dict[str, Any]]) -> None:

@@ -35,7 +35,11 @@ FIELDS = ["model", "env", "episodes", "eval_seed", "score_mean", "score_min", "s
 def _policy(path: Path, env_id: str) -> Any:
     """A model zip loaded, or a prior file's actor in a DDPG model (its sidecar gives the layer sizes)."""
     if path.suffix != ".pth":
-        return load_model(path)
+        env = gym.make(env_id)
+        try:  # opened without unpickling, on the env's spaces
+            return load_model(path, observation_space=env.observation_space, action_space=env.action_space)
+        finally:
+            env.close()
     from sb3_kreg import KRegDDPG
 
     net_arch = json.loads(path.with_suffix(".json").read_text())["net_arch"]

@@ -46,8 +46,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     th.set_num_threads(1)
-    model = load_model(args.model, args.algo)
     env = gym.make(args.env)
+    model = load_model(args.model, args.algo, observation_space=env.observation_space, action_space=env.action_space)
     rows = []
     for episode in range(args.episodes):
         seed = args.eval_seed + episode

@@ -251,7 +251,8 @@ def test_train_interrupt_resume_then_use_the_run_as_a_prior(tmp_path, capsys, mo
     argv = ["train", "--env", ENV_ID, "--hyperparams", hyperparams, "--prior", str(prior), "--kreg_coef", "0.1"]
     assert main([*argv, "--run_dir", str(target), "--quiet"]) == 0
     model = KRegDDPG.load(target / "final_model.zip", env=_env())
-    source_actor = load_model(prior).actor.state_dict()  # no env: for prediction, without HER's buffer
+    spaces = {"observation_space": _env().observation_space, "action_space": _env().action_space}
+    source_actor = load_model(prior, **spaces).actor.state_dict()  # for prediction: no env, no HER buffer
     for name, tensor in model.kreg.prior_state_dict().items():
         assert th.equal(tensor, source_actor[name]), name
     assert json.loads((target / "done").read_text())["num_timesteps"] == 300
@@ -474,7 +475,7 @@ def test_a_her_model_outside_a_run_folder_loads_for_prediction_in_one_try(tmp_pa
         return original(cls, path, *args, **kwargs)
 
     monkeypatch.setattr(KRegDDPG, "load", classmethod(counting_load))
-    loaded = load_model(tmp_path / "her.zip")
+    loaded = load_model(tmp_path / "her.zip", safe=False)
     assert len(calls) == 1 and calls[0]["replay_buffer_class"] is None
     obs = _env().reset(seed=0)[0]
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])

@@ -87,7 +87,7 @@ def resumable(tmp_path_factory):
     hyperparams = str(write_tiny_hyperparams(tmp_path))
     assert main(["train", "--env", PENDULUM, "--hyperparams", hyperparams, "--run_dir", str(run_dir), "--quiet"]) == 0
     env = gym.make(PENDULUM)
-    model = load_model(run_dir / "final_model.zip", env=env)
+    model = load_model(run_dir / "final_model.zip", env=env, safe=False)  # our own file: trusted, for training
     model.replay_buffer.add(  # type: ignore[union-attr]
         *[env.observation_space.sample()[None]] * 2, env.action_space.sample()[None], [0.0], [False], [{}]
     )
