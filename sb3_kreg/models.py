@@ -45,9 +45,15 @@ def detect_algo(path: Path) -> str:
     if data.get("kreg_algo") == "kreg_sac":
         return "kreg_sac"
     if "policy_delay" not in data or "target_noise_clip" not in data:
+        stock_sac = "target_entropy" in data and "ent_coef" in data
         raise ConfigError(
             f"{str(path)!r} is not a model of SB3's TD3 family (expected DDPG, TD3, KRegDDPG or KRegTD3) nor a "
             "KRegSAC: its data has no policy_delay or target_noise_clip, nor kreg_algo 'kreg_sac'"
+            + (
+                "; it looks like a stock SAC, which opens as a KRegSAC without a prior: --algo kreg_sac"
+                if stock_sac
+                else ""
+            )
         )
     if data.get("kreg_algo") in ("kreg_ddpg", "kreg_td3"):  # saved since 0.1.0 (older zips: the heuristic below)
         return str(data["kreg_algo"])

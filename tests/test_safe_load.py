@@ -188,6 +188,8 @@ def test_what_cannot_be_rebuilt_without_unpickling_is_one_error_naming_it(zips, 
         load_model_safely(path, KRegDDPG)
     with pytest.raises(ValueError, match=r"policy of 'stable_baselines3\.sac\.policies', not one of KRegDDPG"):
         load_model_safely(zips["sac"], KRegDDPG)
+    with pytest.raises(ConfigError, match=r"looks like a stock SAC, which opens as a KRegSAC .*--algo kreg_sac"):
+        load_model(zips["sac"])
     other = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
     with pytest.raises(ValueError, match=r"observation space of shape \(3,\), but the env's has shape \(2,\)"):
         load_model_safely(zips["ddpg"], DDPG, other, gym.make("Pendulum-v1").action_space)
