@@ -319,3 +319,18 @@ def test_a_residual_model_is_no_prior_of_weights(tmp_path):
     obs = th.as_tensor(np.stack([model.observation_space.sample() for _ in range(8)]))
     with th.no_grad():
         np.testing.assert_allclose(follower.action_prior(obs).numpy(), model.actor(obs).numpy(), atol=1e-6)
+
+
+def test_a_residual_model_opens_safely_and_predicts_as_saved(tmp_path):
+    from sb3_kreg.safe_load import load_model_safely
+
+    model = _model(KRegTD3, prior=_prior(KRegTD3), kreg_space="actions", residual=True)
+    model.learn(80)
+    path = tmp_path / "residual.zip"
+    model.save(path)
+    observations = np.stack([model.observation_space.sample() for _ in range(16)])
+    opened = load_model_safely(path, KRegTD3)
+    assert opened.residual is True
+    np.testing.assert_allclose(
+        opened.predict(observations, deterministic=True)[0], model.predict(observations, deterministic=True)[0]
+    )

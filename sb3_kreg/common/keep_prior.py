@@ -160,7 +160,12 @@ class KeepPriorMixin(OffPolicyAlgorithm):
         if self.residual:
             zero_last_linear_(self.actor)
             self.actor_target.load_state_dict(self.actor.state_dict())
-            for actor in (self.actor, self.actor_target):
+            self._add_residual_hooks()
+
+    def _add_residual_hooks(self) -> None:
+        """Make the actor and its target (if any) residuals on ``action_prior`` (see :class:`ResidualActorHook`)."""
+        for actor in (self.actor, getattr(self, "actor_target", None)):
+            if actor is not None:
                 actor.register_forward_hook(ResidualActorHook(self))
 
     def _in_critic_warmup(self, update: int) -> bool:
