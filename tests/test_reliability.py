@@ -340,10 +340,15 @@ def test_walker_mass_the_physics_engine_cannot_hold_is_refused_before_writing(tm
     assert not run_dir.exists()
 
 
-def test_buffer_memory_error_says_how_much(tmp_path, capsys):
-    assert _train(tmp_path, tmp_path / "run", "--dry_run", buffer_size=10**12) == 2
+def test_buffer_memory_error_says_how_much(tmp_path, capsys, monkeypatch):
+    import sb3_kreg.preparation as preparation
+
+    monkeypatch.setattr(preparation, "_available_memory", lambda: 2**30)  # 1 GiB, whatever this machine has
+    assert _train(tmp_path, tmp_path / "run", "--dry_run", buffer_size=10**8) == 2
     line = _one_error_line(capsys)
-    assert "GiB of memory" in line and "lower buffer_size" in line
+    assert "GiB of memory" in line and "1.0 GiB is available" in line and "lower buffer_size" in line
+    assert _train(tmp_path, tmp_path / "run", "--dry_run", buffer_size=10**12) == 2  # past any sane size
+    assert "buffer_size: expected an int in [1, 100_000_000]" in _one_error_line(capsys)
 
 
 class _NaNReward(gym.Wrapper):
@@ -414,3 +419,62 @@ def test_prior_that_is_a_folder_or_fifo_is_named_not_missing(tmp_path, capsys):
         assert _train(tmp_path, tmp_path / "run", "--dry_run", "--prior", str(path)) == 2
         line = _one_error_line(capsys)
         assert kind in line and "does not exist" not in line
+
+
+# --- numeric ranges and devices -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"device": "float16"}, "device: expected a torch device, one of 'auto', 'cpu', 'cuda'"),
+        ({"device": "meta"}, "device: expected one of"),
+        ({"device": "cuda:99"}, "device: 'cuda:99'"),
+        ({"n_eval_episodes": 10**12}, "n_eval_episodes: expected an int in [1, 1000], got 1000000000000"),
+        ({"learning_rate": 2**63}, "learning_rate: expected a float in (0, 1], got 9.223372036854776e+18"),
+        ({"learning_rate": "lin_5.0"}, "learning_rate: the schedule's start: expected a float in (0, 1]"),
+        ({"n_timesteps": 10**12, "epoch_steps": 200}, "n_timesteps: expected an int in [1, 1_000_000_000]"),
+        ({"kreg_coef": 1e30}, "kreg_coef: expected a float in [0, 10_000]"),
+        ({"noise_std": 1e9}, "noise_std: expected a float in [0, 10]"),
+        ({"gradient_steps": 10**9}, "gradient_steps: expected an int in [1, 1000], or -1"),
+        ({"batch_size": 10**9}, "batch_size: expected an int in [1, 100_000]"),
+        ({"policy_kwargs": "dict(net_arch=[1000000])"}, "net_arch: layer size: expected an int in [1, 8192]"),
+        ({"eval_env_kwargs": {"max_episode_steps": 10**12}}, "max_episode_steps: expected an int in [1, 1_000_000]"),
+        ({"gamma": 10**400}, "gamma: expected float, got an int too large for a float"),
+    ],
+    ids=lambda value: "-".join(f"{k}={str(v)[:12]}" for k, v in value.items()) if isinstance(value, dict) else None,
+)
+def test_values_outside_their_sane_range_are_refused_by_dry_run(tmp_path, capsys, overrides, message):
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--dry_run", **overrides) == 2
+    line = _one_error_line(capsys)
+    assert message in line, line
+    assert not run_dir.exists()
+
+
+def test_a_seed_beyond_numpys_is_refused(tmp_path, capsys):
+    assert _train(tmp_path, tmp_path / "run", "--dry_run", "--seed", str(2**32)) == 2
+    assert "seed: expected an int in [0, 4_294_967_295], got 4294967296" in _one_error_line(capsys)
+
+
+def test_every_numeric_key_has_a_documented_range():
+    """Each int or float hyperparameter of every algorithm, and of the runner, has its range in the table,
+    and the reliability page lists every key of the table."""
+    import typing
+
+    from sb3_kreg.config import ALGOS, NUMERIC_RANGES, RESERVED_KEYS, RUN_KEYS, algo_class
+    from sb3_kreg.config.hyperparams import _constructor_hints
+
+    def numeric(hint: Any) -> bool:
+        return hint in (int, float) or any(numeric(arg) for arg in typing.get_args(hint))
+
+    missing = set()
+    for algo in ALGOS:
+        for key, hint in _constructor_hints(algo_class(algo)).items():
+            if key not in RESERVED_KEYS and numeric(hint) and key not in NUMERIC_RANGES:
+                missing.add(f"{algo}: {key}")
+    runner_numbers = ("n_timesteps", "n_envs", "noise_std", "epoch_steps", "n_eval_episodes", "eval_seed")
+    missing |= {key for key in (*runner_numbers, "demonstrations") if key not in NUMERIC_RANGES or key not in RUN_KEYS}
+    assert not missing, f"numeric keys without a range in NUMERIC_RANGES: {sorted(missing)}"
+    page = (Path(__file__).resolve().parent.parent / "docs" / "reliability.md").read_text()
+    assert [key for key in NUMERIC_RANGES if f"`{key}`" not in page] == []

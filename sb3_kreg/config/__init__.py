@@ -70,8 +70,10 @@ from sb3_kreg.config.spec import (
 )
 from sb3_kreg.config.values import (
     ALLOWED_CLASSES,
+    NUMERIC_RANGES,
     ConfigError,
     LinearSchedule,
+    Range,
     load_yaml,
     parse_assignment,
     parse_literal,
@@ -95,6 +97,7 @@ __all__ = [
     "EXPERIMENT_KEYS",
     "HYPERPARAMS_DIR",
     "NOISE_TYPES",
+    "NUMERIC_RANGES",
     "PACKAGE_DIR",
     "PAPER_KEYS",
     "PRESET_KEYS",
@@ -110,6 +113,7 @@ __all__ = [
     "GymPackageError",
     "LinearSchedule",
     "Preset",
+    "Range",
     "RunSpec",
     "algo_class",
     "check_env_id",

@@ -35,16 +35,22 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from sb3_kreg.config.values import (
+    MAX_EPISODE_STEPS_RANGE,
+    NET_ARCH_MAX_LAYERS,
+    NET_ARCH_RANGE,
+    NUMERIC_RANGES,
     REPLAY_BUFFER_CLASSES,
     ConfigError,
     as_dict,
     as_mapping,
+    check_range,
     check_value,
     import_object,
     non_empty_str,
     non_negative_int,
     optional_dict,
     positive_int,
+    schedule_start,
     suggest,
 )
 from sb3_kreg.evaluation_defaults import DEFAULT_EVAL_SEED, default_demonstrator, default_score
@@ -526,11 +532,6 @@ def check_hyperparams(
     return dict(sorted(out.items()))
 
 
-def _in_range(value: Any, ok: Callable[[float], bool], allowed: str, where: str) -> None:
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and not (math.isfinite(value) and ok(value)):
-        raise ConfigError(f"{where}: expected {allowed}, got {value!r}")
-
-
 def _check_net_arch(value: Any, where: str) -> None:
     layers = value if isinstance(value, list) else None
     if isinstance(value, dict):
@@ -539,39 +540,106 @@ def _check_net_arch(value: Any, where: str) -> None:
         return
     if layers is None:
         raise ConfigError(f"{where}: expected a list of layer sizes (ints >= 1) or a dict of them, got {value!r}")
+    if len(layers) > NET_ARCH_MAX_LAYERS:
+        raise ConfigError(f"{where}: expected at most {NET_ARCH_MAX_LAYERS} layers, got {len(layers)}")
     for size in layers:
         if isinstance(size, bool) or not isinstance(size, int) or size < 1:
             raise ConfigError(f"{where}: layer sizes must be ints >= 1, got {size!r} in {layers}")
+        check_range(size, NET_ARCH_RANGE, f"{where}: layer size")
+
+
+_DEVICES = ("auto", "cpu", "cuda", "cuda:<index>", "mps")
+
+
+def _check_device(value: Any, where: str) -> None:
+    """Refuse a torch device that torch cannot parse, or that this machine does not have."""
+    import torch as th
+
+    if isinstance(value, th.device):
+        value = str(value)
+    if value == "auto":
+        return
+    expected = f"one of {', '.join(map(repr, _DEVICES))}"
+    try:
+        device = th.device(value)
+    except (RuntimeError, TypeError, ValueError):
+        raise ConfigError(f"{where}: expected a torch device, {expected}, got {value!r}") from None
+    if device.type == "cpu":
+        return
+    if device.type == "cuda":
+        count = th.cuda.device_count() if th.cuda.is_available() else 0
+        if count == 0:
+            raise ConfigError(
+                f"{where}: {value!r} needs a CUDA GPU and this machine has none: use 'cpu', or 'auto' (a GPU where "
+                "there is one)"
+            )
+        if device.index is not None and device.index >= count:
+            raise ConfigError(
+                f"{where}: {value!r}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}"
+            )
+        return
+    if device.type == "mps":
+        if not (hasattr(th.backends, "mps") and th.backends.mps.is_available()):
+            raise ConfigError(f"{where}: {value!r} needs Apple's MPS and this machine has none: use 'cpu' or 'auto'")
+        return
+    raise ConfigError(f"{where}: expected {expected}, got {value!r} (a {device.type} device cannot train SB3 models)")
+
+
+def _check_auto(value: Any, key: str, where: str) -> None:
+    """SAC's ``ent_coef`` (``'auto'``, ``'auto_<initial value>'`` or a number) and ``target_entropy``
+    (``'auto'`` or a number)."""
+    if not isinstance(value, str):
+        check_range(value, NUMERIC_RANGES[key], where)
+        return
+    if value == "auto":
+        return
+    head, _, initial = value.partition("_")
+    if key == "ent_coef" and head == "auto" and initial:
+        try:
+            number = float(initial)
+        except ValueError:
+            number = math.nan
+        if NUMERIC_RANGES[key].contains(number):
+            return
+    shown = "'auto', 'auto_<initial value in (0, 100]>' or " if key == "ent_coef" else "'auto' or "
+    raise ConfigError(f"{where}: expected {shown}{NUMERIC_RANGES[key].describe()}, got {value!r}")
+
+
+def _check_episode_steps(kwargs: Any, where: str) -> None:
+    """``max_episode_steps`` of ``env_kwargs``/``eval_env_kwargs`` (``gym.make``'s argument): an episode that
+    never ends would stall the first evaluation."""
+    if isinstance(kwargs, dict) and "max_episode_steps" in kwargs:
+        steps = kwargs["max_episode_steps"]
+        if steps is not None:
+            if isinstance(steps, bool) or not isinstance(steps, int):
+                raise ConfigError(f"{where}: max_episode_steps: expected an int or null, got {steps!r}")
+            check_range(steps, MAX_EPISODE_STEPS_RANGE, f"{where}: max_episode_steps")
 
 
 def _check_ranges(out: Mapping[str, Any], where: Callable[[str], str]) -> None:
-    """Refuse values of the right type that cannot train (a batch of 0, a discount above 1, ...)."""
-    limits: dict[str, tuple[Callable[[float], bool], str]] = {
-        "batch_size": (lambda v: v >= 1, "an int >= 1"),
-        "buffer_size": (lambda v: v >= 1, "an int >= 1"),
-        "learning_starts": (lambda v: v >= 0, "an int >= 0"),
-        "gamma": (lambda v: 0 <= v <= 1, "a float in [0, 1]"),
-        "tau": (lambda v: 0 < v <= 1, "a float in (0, 1]"),
-        "huber_delta": (lambda v: v > 0, "a finite float > 0"),
-        "learning_rate": (lambda v: v > 0, "a finite float > 0"),
-        "actor_learning_rate": (lambda v: v > 0, "a finite float > 0"),
-        "prior_steps": (lambda v: v >= 0, "an int >= 0"),
-        "critic_warmup_steps": (lambda v: v >= 0, "an int >= 0"),
-        "prior_noise": (lambda v: v >= 0, "a finite float >= 0"),
-        "gradient_steps": (lambda v: v >= 1 or v == -1, "an int >= 1, or -1 (as many as env steps)"),
-        "policy_delay": (lambda v: v >= 1, "an int >= 1"),
-        "target_policy_noise": (lambda v: v >= 0, "a finite float >= 0"),
-        "target_noise_clip": (lambda v: v >= 0, "a finite float >= 0"),
-    }
-    for key, (ok, allowed) in limits.items():
+    """Refuse values of the right type that cannot train or would not finish (a batch of 0, a discount
+    above 1, an evaluation of 10¹² episodes: :data:`~sb3_kreg.config.values.NUMERIC_RANGES`)."""
+    for key, allowed in NUMERIC_RANGES.items():
+        if key not in out or key in ("ent_coef", "target_entropy"):
+            continue
+        value = out[key]
+        if key == "train_freq" and isinstance(value, list):
+            value = value[0]
+        start = schedule_start(value) if key in ("learning_rate", "actor_learning_rate", "kreg_coef") else None
+        if start is not None:
+            check_range(start, allowed, f"{where(key)}: the schedule's start")
+        for item in value if isinstance(value, list) else [value]:
+            check_range(item, allowed, where(key))
+    for key in ("ent_coef", "target_entropy"):
         if key in out:
-            _in_range(out[key], ok, allowed, where(key))
+            _check_auto(out[key], key, where(key))
+    if "device" in out:
+        _check_device(out["device"], where("device"))
+    for key in ("env_kwargs", "eval_env_kwargs"):
+        _check_episode_steps(out.get(key), where(key))
     train_freq = out.get("train_freq")
-    if train_freq is not None:
-        frequency = train_freq[0] if isinstance(train_freq, list) else train_freq
-        _in_range(frequency, lambda v: v >= 1, "a train frequency >= 1", where("train_freq"))
-        if isinstance(train_freq, list) and train_freq[1] not in ("step", "episode"):
-            raise ConfigError(f"{where('train_freq')}: the unit must be 'step' or 'episode', got {train_freq[1]!r}")
+    if isinstance(train_freq, list) and train_freq[1] not in ("step", "episode"):
+        raise ConfigError(f"{where('train_freq')}: the unit must be 'step' or 'episode', got {train_freq[1]!r}")
     policy_kwargs = out.get("policy_kwargs")
     if isinstance(policy_kwargs, dict) and "net_arch" in policy_kwargs:
         _check_net_arch(policy_kwargs["net_arch"], f"{where('policy_kwargs')}: net_arch")

@@ -33,10 +33,12 @@ from sb3_kreg.config.hyperparams import (
 )
 from sb3_kreg.config.values import (
     REPLAY_BUFFER_CLASSES,
+    SEED_RANGE,
     ConfigError,
     as_dict,
     as_mapping,
     check_keys,
+    check_range,
     import_object,
     load_yaml,
     resolve_classes,
@@ -253,6 +255,7 @@ def make_spec(
     env = check_env_id(env)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"seed: expected an int >= 0, got {seed!r}")
+    check_range(seed, SEED_RANGE, "seed")
     merged: dict[str, Any] = {}
     sources: dict[str, str] = {}
     for source, layer in layers:
