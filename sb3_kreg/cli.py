@@ -437,7 +437,7 @@ def _from_experiment(
 
 def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]:
     """The spec and run folder of ``train``; the third value names the main job when it is the default."""
-    from sb3_kreg.run_folder import run_started
+    from sb3_kreg.run_folder import check_run_folder, run_started
 
     overrides = _overrides(args)
     cli = ("command line", overrides)
@@ -477,6 +477,7 @@ def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]
         if run_dir is None:
             run_dir = root / args.env.replace("/", "_") / f"{algo}-{_short_hash(spec)}" / f"seed-{seed}"
     elif run_dir is not None and (run_dir / CONFIG).is_file():
+        check_run_folder(run_dir)  # a config.yml of the user's own is not a run to train
         config = run_dir / CONFIG
         try:
             stored = RunSpec.from_file(config)
@@ -775,7 +776,7 @@ def _train_population(args: argparse.Namespace) -> int:
 
     from sb3_kreg.population.trainer import train_population
     from sb3_kreg.preparation import prepare_run
-    from sb3_kreg.run_folder import RunLock
+    from sb3_kreg.run_folder import RunLock, check_run_folder
 
     if args.threads < 1:
         raise ConfigError(f"--threads: expected an int >= 1, got {args.threads}")
@@ -786,6 +787,7 @@ def _train_population(args: argparse.Namespace) -> int:
     for run_dir in run_dirs:
         if not (run_dir / CONFIG).is_file():
             raise ConfigError(f"run folder {str(run_dir)!r} has no {CONFIG} (plan it with sweep, or use train)")
+        check_run_folder(run_dir)
         specs.append(RunSpec.from_file(run_dir / CONFIG))
     th.set_num_threads(args.threads)
     # The locks come before the checkpoints are read, as for `train`.

@@ -2,8 +2,10 @@
 
 Run folder (``<run_dir>/``), written by :mod:`sb3_kreg.runner`:
 
+- ``.sb3-kreg-run`` (:data:`MARKER`): written first, when the folder becomes a run's (a ``train`` that starts
+  it, a sweep that plans it): the mark that the folder is ours (:func:`check_run_folder`).
 - ``config.yml`` (:data:`CONFIG`): the resolved :class:`~sb3_kreg.config.RunSpec`, written after validation,
-  before anything else.
+  before anything else but the marker.
 - ``scores.csv`` (:data:`SCORES`): one row per epoch, the paper's score (:class:`~sb3_kreg.callbacks.ScoreCallback`);
   read with :func:`read_scores`.
 - ``tb/<algo>_1/`` (:data:`TENSORBOARD`): TensorBoard events: SB3's ``train/*`` and ``rollout/*``, and
@@ -26,6 +28,11 @@ Run folder (``<run_dir>/``), written by :mod:`sb3_kreg.runner`:
 Sweep folder (``<root>/``), written by :mod:`sb3_kreg.sweep`: ``sweep.yml`` (:data:`SWEEP_FILE`),
 ``experiment.yml`` (:data:`EXPERIMENT_COPY`), ``<arm>/seed-<k>/`` run folders, ``robustness.csv``
 (:data:`ROBUSTNESS_CSV`), ``figures/`` (:data:`FIGURES`) and ``report.md`` (:data:`REPORT`).
+
+**Whose folder.** A folder is a run's when it holds the marker, or (a run written before the marker existed)
+when its ``config.yml`` is a run config this package wrote: a mapping of a spec's keys with
+``sb3_kreg_version``. Any other folder that is not empty is refused, untouched, and a fresh start deletes
+only what a run writes (its score files, models, checkpoints and SB3's TensorBoard event folders).
 
 **Checkpoints.** The model and replay buffer are written into ``checkpoints/.epoch-<k>.tmp-<pid>/`` (each file
 fsynced), which is then renamed to ``checkpoints/epoch-<k>/`` (:func:`~sb3_kreg.common.atomic.atomic_write_folder`);
@@ -77,8 +84,10 @@ __all__ = [
     "FIGURES",
     "FINAL_MODEL",
     "LOCK",
+    "MARKER",
     "REPORT",
     "ROBUSTNESS_CSV",
+    "RUN_FOLDER_NAMES",
     "SCORES",
     "SWEEP_FILE",
     "TENSORBOARD",
@@ -97,6 +106,7 @@ __all__ = [
     "clear_results",
     "drop_replay_buffers",
     "is_finished",
+    "is_run_folder",
     "latest_checkpoint",
     "mark_finished",
     "promote_best",
@@ -106,11 +116,16 @@ __all__ = [
     "truncate_scores",
     "write_best_candidate",
     "write_checkpoint",
+    "write_run_marker",
     "write_scores",
 ]
 
 # --- file names ---------------------------------------------------------------------------------------
 
+#: Written first into every run folder this package creates (JSON: its format and the package's version).
+MARKER = ".sb3-kreg-run"
+#: The marker's format.
+MARKER_FORMAT = 1
 CONFIG = "config.yml"
 SCORES = "scores.csv"
 DONE = "done"
@@ -137,7 +152,32 @@ FIGURES = "figures"
 REPORT = "report.md"
 
 #: What a run folder may hold before its ``config.yml`` exists (the lock, a sweep's log of a run it starts).
-_OWN_BEFORE_CONFIG = frozenset({LOCK, TRAIN_LOG})
+_OWN_BEFORE_CONFIG = frozenset({LOCK, TRAIN_LOG, MARKER})
+
+#: The names a run folder's own files and folders take (a callback may not write over them).
+RUN_FOLDER_NAMES = frozenset(
+    {
+        MARKER,
+        CONFIG,
+        SCORES,
+        DONE,
+        FINAL_MODEL,
+        BEST_MODEL,
+        BEST,
+        BEST_PENDING_MODEL,
+        BEST_PENDING,
+        CHECKPOINTS,
+        TENSORBOARD,
+        LOCK,
+        TRAIN_LOG,
+        TRAINING_LOG,
+    }
+)
+#: The keys of a run's ``config.yml`` (:meth:`~sb3_kreg.config.RunSpec.to_dict`), and those it always has.
+_SPEC_KEYS = frozenset(
+    {"algo", "env", "seed", "hyperparams", "prior_sha256", "origin", "sb3_kreg_version", "gym_packages"}
+)
+_SPEC_REQUIRED = ("algo", "env", "seed", "hyperparams", "sb3_kreg_version")
 
 
 class RunBusyError(RuntimeError):
@@ -194,21 +234,82 @@ def run_started(run_dir: Path) -> bool:
         return True  # a damaged checkpoint is still training to lose
 
 
+def _written_config(run_dir: Path) -> str | None:
+    """Why the folder's ``config.yml`` is not a run config this package wrote, ``None`` if it is one: a mapping
+    of :meth:`~sb3_kreg.config.RunSpec.to_dict`'s keys, ``sb3_kreg_version`` included (every version wrote it).
+    Its values are validated when it is read (:meth:`~sb3_kreg.config.RunSpec.from_file`)."""
+    from sb3_kreg.safe_yaml import YamlError, load_yaml_file
+
+    try:
+        data = load_yaml_file(run_dir / CONFIG)
+    except YamlError as error:
+        return f"it cannot be read ({error})"
+    if not isinstance(data, dict):
+        return f"it holds a {type(data).__name__}, not a run's mapping"
+    missing = [key for key in _SPEC_REQUIRED if key not in data]
+    if missing:
+        return f"it has no {', '.join(missing)}"
+    unknown = sorted(str(key) for key in data if key not in _SPEC_KEYS)
+    if unknown:
+        return f"it has keys a run config does not have ({', '.join(unknown)})"
+    return None
+
+
+def _marker_problem(run_dir: Path) -> str | None:
+    """Why the folder's marker is not ours, ``None`` if it is."""
+    path = run_dir / MARKER
+    if not path.is_file():
+        return f"{MARKER} is not a file"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        return f"{MARKER} cannot be read ({type(error).__name__}: {error})"
+    if not isinstance(data, dict) or not isinstance(data.get("format"), int):
+        return f"{MARKER} is not this package's marker (expected a JSON object with a 'format')"
+    return None
+
+
+def is_run_folder(run_dir: Path) -> bool:
+    """Whether a folder holds a run of this package: its marker, or a ``config.yml`` this package wrote (a
+    run from before the marker). A missing or empty folder holds none.
+
+    :param run_dir: the folder.
+    """
+    if (run_dir / MARKER).exists():
+        return _marker_problem(run_dir) is None
+    return (run_dir / CONFIG).is_file() and _written_config(run_dir) is None
+
+
 def check_run_folder(run_dir: Path) -> None:
     """Refuse a folder that exists and holds something other than a run of this package.
 
-    A run folder is new, empty, or has a ``config.yml``. Anything else (a folder of the user's own files) is
-    refused without touching it: a fresh start deletes ``tb/``, ``checkpoints/`` and the score files.
+    A run folder is new, empty (but for a lock or a sweep's log), or a run's (:func:`is_run_folder`). Anything
+    else (a folder of the user's own files, with a ``config.yml`` of their own or not) is refused without
+    touching it: a fresh start replaces ``config.yml`` and deletes the score files, ``checkpoints/`` and the
+    TensorBoard events.
 
     :param run_dir: the run folder.
-    :raises ConfigError: naming the folder and some of what it holds.
+    :raises ConfigError: naming the folder, why it is not a run's and some of what it holds.
     """
     if not run_dir.exists():
         return
     if not run_dir.is_dir():
         raise ConfigError(f"run folder {str(run_dir)!r} exists but is not a folder")
+    if (run_dir / MARKER).exists():
+        problem = _marker_problem(run_dir)
+        if problem is None:
+            return
+        raise ConfigError(
+            f"run folder {str(run_dir)!r}: {problem}; choose a new or empty folder; nothing in it was touched"
+        )
     if (run_dir / CONFIG).is_file():
-        return
+        problem = _written_config(run_dir)
+        if problem is None:
+            return
+        raise ConfigError(
+            f"run folder {str(run_dir)!r} holds a {CONFIG} that is not an sb3-kreg run's ({problem}; and no "
+            f"{MARKER}): choose a new or empty folder; nothing in it was touched"
+        )
     foreign = sorted(path.name for path in run_dir.iterdir() if path.name not in _OWN_BEFORE_CONFIG)
     if foreign:
         shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
@@ -218,14 +319,48 @@ def check_run_folder(run_dir: Path) -> None:
         )
 
 
+def write_run_marker(run_dir: Path) -> None:
+    """Mark a folder as a run's (atomically; an existing marker is kept): before its first ``config.yml``.
+
+    :param run_dir: the run folder (exists).
+    """
+    if (run_dir / MARKER).is_file():
+        return
+    from sb3_kreg import __version__
+
+    record = {"format": MARKER_FORMAT, "sb3_kreg_version": __version__}
+    atomic_write_text(run_dir / MARKER, json.dumps(record) + "\n")
+
+
+_EVENT_FOLDER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*_[0-9]+")  # SB3's <tb_log_name>_<k>
+
+
 def clear_results(run_dir: Path) -> None:
     """Delete what a fresh start replaces: the scores, final and best models and the TensorBoard events.
+
+    In ``tb/`` only SB3's event folders (``<algo>_<k>/`` holding nothing but ``events.out.tfevents.*`` files)
+    go: anything else there was not written by a run, and stays.
 
     :param run_dir: the run folder.
     """
     for stale in (SCORES, FINAL_MODEL, BEST_MODEL, BEST, BEST_PENDING_MODEL, BEST_PENDING):
         (run_dir / stale).unlink(missing_ok=True)
-    shutil.rmtree(run_dir / TENSORBOARD, ignore_errors=True)
+    tensorboard = run_dir / TENSORBOARD
+    if not tensorboard.is_dir():
+        return
+    for folder in tensorboard.iterdir():
+        if (
+            folder.is_dir()
+            and not folder.is_symlink()
+            and _EVENT_FOLDER.fullmatch(folder.name)
+            and all(
+                entry.is_file() and not entry.is_symlink() and entry.name.startswith("events.out.tfevents.")
+                for entry in folder.iterdir()
+            )
+        ):
+            shutil.rmtree(folder, ignore_errors=True)
+    with contextlib.suppress(OSError):
+        tensorboard.rmdir()  # only if nothing else is left in it
 
 
 def mark_finished(run_dir: Path, record: dict[str, Any]) -> None:
@@ -577,7 +712,8 @@ def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int, train_time
 
 
 def clean_checkpoints(run_dir: Path, keep: Checkpoint | None) -> None:
-    """Remove temporary checkpoint folders, and every checkpoint other than ``keep``.
+    """Remove temporary checkpoint folders, and every checkpoint other than ``keep`` (entries of ``checkpoints/``
+    whose names are not a checkpoint's stay).
 
     :param run_dir: the run folder.
     :param keep: the checkpoint to keep (``None``: remove them all).
@@ -586,6 +722,8 @@ def clean_checkpoints(run_dir: Path, keep: Checkpoint | None) -> None:
     if not folder.is_dir():
         return
     for path in folder.iterdir():
+        if not path.name.startswith(("epoch-", ".epoch-")):
+            continue  # not a checkpoint: a run never wrote it
         if keep is None or path != keep.path:
             if path.is_dir() and path.name.startswith("."):
                 shutil.rmtree(path, ignore_errors=True)  # a temporary or half-removed folder: nobody reads it

@@ -71,6 +71,7 @@ from sb3_kreg.run_folder import (
     truncate_scores,
     write_best_candidate,
     write_checkpoint,
+    write_run_marker,
 )
 
 __all__ = [
@@ -401,6 +402,7 @@ def start_run(
                 f"{checkpoint.replay_buffer.name} is damaged ({type(error).__name__}: {error}); nothing was "
                 "changed; restore it from a backup, or delete the run folder to start again"
             ) from None
+    write_run_marker(run_dir)  # a run from before the marker gets one on its first resume
     clean_checkpoints(run_dir, checkpoint)
     if checkpoint is None:
         clear_results(run_dir)

@@ -64,6 +64,7 @@ from sb3_kreg.run_folder import (
     is_finished,
     latest_checkpoint,
     run_started,
+    write_run_marker,
 )
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
@@ -244,6 +245,7 @@ def plan_sweep(
         for arm in arm_names:
             spec = experiment.spec(arm, seed, chosen.name)
             run = SweepRun(arm, seed, spec, root / arm / f"seed-{seed}")
+            check_run_folder(run.run_dir)  # a folder of the user's own is never planned over
             check_same_spec(spec, run.run_dir, replace_plan=True)
             runs.append(run)
     for arm in arm_names if build else ():
@@ -330,6 +332,7 @@ def _write_plan(run_dir: Path, text: str) -> None:
         return
     try:
         if not config.is_file() or not run_started(run_dir):
+            write_run_marker(run_dir)
             atomic_write_text(config, text)
     finally:
         lock.release()

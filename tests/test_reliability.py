@@ -478,3 +478,106 @@ def test_every_numeric_key_has_a_documented_range():
     assert not missing, f"numeric keys without a range in NUMERIC_RANGES: {sorted(missing)}"
     page = (Path(__file__).resolve().parent.parent / "docs" / "reliability.md").read_text()
     assert [key for key in NUMERIC_RANGES if f"`{key}`" not in page] == []
+
+
+# --- whose folder -------------------------------------------------------------------------------------
+
+
+def _user_folder_with_a_run_like_config(tmp_path: Path) -> Path:
+    """A folder of the user's own whose config.yml happens to use a run's keys, with TensorBoard logs beside it."""
+    folder = tmp_path / "my-project"
+    config = {"algo": "kreg_ddpg", "env": PENDULUM, "seed": 0, "hyperparams": {**TINY, "n_timesteps": 200}}
+    files = {
+        "config.yml": yaml.safe_dump(config),
+        "tb/run-1/events.out.tfevents.1": "my events",
+        "tb/notes.md": "my notes",
+        "notes.txt": "mine",
+    }
+    for name, text in files.items():
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_text(text)
+    return folder
+
+
+def test_a_user_folder_whose_config_uses_the_run_keys_is_not_a_run(tmp_path, capsys):
+    folder = _user_folder_with_a_run_like_config(tmp_path)
+    before = _snapshot(folder)
+    hyperparams = str(write_tiny_hyperparams(tmp_path))
+    commands = [
+        ["train", "--run_dir", str(folder), "--quiet"],
+        ["train", "--run_dir", str(folder), "--quiet", "--env", PENDULUM, "--hyperparams", hyperparams],
+        ["train", "--run_dir", str(folder), "--dry_run"],
+        ["train-population", str(folder), "--quiet"],
+    ]
+    for command in commands:
+        assert main(command) == 2, command
+        line = _one_error_line(capsys)
+        assert "holds a config.yml that is not an sb3-kreg run's (it has no sb3_kreg_version" in line, line
+        assert "nothing in it was touched" in line
+        assert _snapshot(folder) == before
+    assert not (folder / ".lock").exists() and not (folder / ".sb3-kreg-run").exists()
+
+
+def test_a_sweep_does_not_plan_over_a_user_folder(tmp_path, capsys):
+    from _tiny import write_pendulum_prior
+
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path))
+    root = tmp_path / "sweep"
+    folder = _user_folder_with_a_run_like_config(tmp_path)
+    (root / "reference").mkdir(parents=True)
+    folder.rename(root / "reference" / "seed-0")
+    before = _snapshot(root)
+    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference"]) == 2
+    assert "holds a config.yml that is not an sb3-kreg run's" in capsys.readouterr().err
+    assert _snapshot(root) == before
+
+
+def test_a_run_folder_written_before_the_marker_still_resumes(run_copy, tmp_path):
+    """A started run without the marker (its config.yml carries sb3_kreg_version) resumes, and is marked then."""
+    (run_copy / ".sb3-kreg-run").unlink(missing_ok=True)
+    assert main(["train", "--run_dir", str(run_copy), "--quiet", "--dry_run"]) == 0
+    assert not (run_copy / ".sb3-kreg-run").exists()  # a dry run writes nothing
+    assert main(["train", "--run_dir", str(run_copy), "--quiet"]) == 0
+    assert (run_copy / "done").is_file() and (run_copy / ".sb3-kreg-run").is_file()
+    # A planned run from before the marker: only the config.yml a sweep wrote.
+    planned = tmp_path / "planned"
+    planned.mkdir()
+    (planned / "config.yml").write_text((run_copy / "config.yml").read_text())
+    assert main(["train", "--run_dir", str(planned), "--quiet"]) == 0
+    assert (planned / "done").is_file()
+
+
+def test_a_fresh_start_deletes_only_what_a_run_wrote(tmp_path):
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--quiet", n_timesteps=200) == 0
+    assert json_marker(run_dir)["format"] == 1
+    for name in ("done", "scores.csv", "final_model.zip", "best_model.zip", "best.json"):
+        (run_dir / name).unlink(missing_ok=True)
+    import shutil
+
+    shutil.rmtree(run_dir / "checkpoints" / "epoch-000001")  # as a run that never finished its first epoch
+    (run_dir / "tb" / "mine").mkdir()
+    (run_dir / "tb" / "mine" / "notes.md").write_text("mine")
+    (run_dir / "tb" / "kreg_ddpg_1" / "my-plot.png").write_text("mine")  # in SB3's folder: not only events now
+    (run_dir / "checkpoints" / "README").write_text("mine")
+    assert _train(tmp_path, run_dir, "--quiet", n_timesteps=200) == 0
+    assert (run_dir / "tb" / "mine" / "notes.md").read_text() == "mine"
+    assert (run_dir / "tb" / "kreg_ddpg_1" / "my-plot.png").read_text() == "mine"
+    assert (run_dir / "checkpoints" / "README").read_text() == "mine"
+    assert (run_dir / "done").is_file()
+
+
+def test_a_folder_with_a_marker_that_is_not_ours_is_refused(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / ".sb3-kreg-run").write_text("not json")
+    (run_dir / "data.csv").write_text("mine")
+    assert _train(tmp_path, run_dir, "--quiet") == 2
+    assert ".sb3-kreg-run cannot be read" in _one_error_line(capsys)
+    assert sorted(path.name for path in run_dir.iterdir()) == [".sb3-kreg-run", "data.csv"]
+
+
+def json_marker(run_dir: Path) -> dict[str, Any]:
+    import json
+
+    return json.loads((run_dir / ".sb3-kreg-run").read_text())
