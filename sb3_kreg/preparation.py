@@ -20,11 +20,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_kreg.callbacks import ScoreCallback
-from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, algo_class, model_kwargs
+from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, algo_class, model_kwargs, sb3_callbacks_trusted
 from sb3_kreg.models import controller_prior
-from sb3_kreg.registry import import_callback, import_registered
+from sb3_kreg.registry import CALLBACKS, import_callback, import_registered
 from sb3_kreg.run_folder import (
     CONFIG,
+    RUN_FOLDER_NAMES,
     TENSORBOARD,
     Checkpoint,
     DamagedCheckpointError,
@@ -37,6 +38,7 @@ from sb3_kreg.run_folder import (
 __all__ = [
     "PreparedRun",
     "check_buffer_memory",
+    "check_callback_paths",
     "check_replay_buffer",
     "check_same_spec",
     "check_score",
@@ -238,18 +240,68 @@ def _make_training_env(spec: RunSpec) -> gym.Env | VecEnv:
     return DummyVecEnv([make] * n_envs)
 
 
-def _make_extra_callbacks(spec: RunSpec) -> list[BaseCallback]:
-    """The spec's ``callback`` entries other than the score and demonstrations (registered or trusted)."""
+def check_callback_paths(name: str, kwargs: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    """The arguments of a registered SB3 callback with its ``save_path`` inside the run folder: a relative path
+    is taken inside it, and a path outside it (or into the files of the run itself: ``checkpoints/``, ``tb/``,
+    ``scores.csv``, ...) is refused unless ``stable_baselines3`` is trusted (``--trust-module``).
+
+    :param name: the callback's dotted path (:data:`~sb3_kreg.registry.CALLBACKS`).
+    :param kwargs: its arguments, as the config gives them.
+    :param run_dir: the run folder (may not exist yet).
+    :return: the arguments to build it with.
+    :raises ConfigError: naming the path and the run folder.
+    """
+    if not isinstance(kwargs.get("save_path"), str):
+        return kwargs
+    given = kwargs["save_path"]
+    path = Path(given) if Path(given).is_absolute() else run_dir / given
+    if not sb3_callbacks_trusted():
+        folder = run_dir.resolve()
+        resolved = path.resolve()
+        inside = resolved == folder or folder in resolved.parents
+        parts = resolved.relative_to(folder).parts if inside else ()
+        if not inside:
+            raise ConfigError(
+                f"callback: {name}: save_path {given!r} is outside the run folder {str(run_dir)!r}: a config's "
+                "callbacks write into their run folder only (a relative save_path is taken inside it, e.g. "
+                "save_path: saves); --trust-module stable_baselines3 lets SB3's callbacks write anywhere"
+            )
+        if parts and parts[0] in RUN_FOLDER_NAMES:
+            raise ConfigError(
+                f"callback: {name}: save_path {given!r} is the run's own {parts[0]!r}, which the run writes itself: "
+                "choose another folder inside the run folder, e.g. save_path: saves"
+            )
+    return {**kwargs, "save_path": str(path)}
+
+
+def _make_extra_callbacks(spec: RunSpec, run_dir: Path) -> list[BaseCallback]:
+    """The spec's ``callback`` entries other than the score and demonstrations (registered or trusted): each
+    must name a class of SB3's :class:`BaseCallback`, checked before it is called."""
+    import inspect
+
     callbacks = []
     for entry in spec.hyperparams.get("callback") or []:
         ((name, kwargs),) = entry.items()
         try:
-            callback = import_callback(name)(**kwargs)
-        except (ImportError, ValueError, TypeError) as error:
+            factory = import_callback(name)
+        except (ImportError, ValueError) as error:
+            raise ConfigError(f"callback: {name}: {type(error).__name__}: {error}") from None
+        if not (isinstance(factory, type) and issubclass(factory, BaseCallback)):
+            what = f"the class {factory.__name__}" if isinstance(factory, type) else f"a {type(factory).__name__}"
+            raise ConfigError(
+                f"callback: {name} is {what}, not a subclass of SB3's BaseCallback: a callback entry names a "
+                "callback class, built with its arguments"
+            )
+        if name in CALLBACKS:
+            kwargs = check_callback_paths(name, kwargs, run_dir)
+        try:
+            inspect.signature(factory).bind(**kwargs)
+        except TypeError as error:
+            raise ConfigError(f"callback: {name} with {kwargs}: {error}") from None
+        try:
+            callbacks.append(factory(**kwargs))
+        except (ValueError, TypeError) as error:
             raise ConfigError(f"callback: {name} with {kwargs}: {type(error).__name__}: {error}") from None
-        if not isinstance(callback, BaseCallback):
-            raise ConfigError(f"callback: {name} is not an SB3 callback (BaseCallback), got {type(callback).__name__}")
-        callbacks.append(callback)
     return callbacks
 
 
@@ -343,7 +395,7 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
     """
     check_run_folder(run_dir)
     check_same_spec(spec, run_dir, replace_plan)
-    extra_callbacks = _make_extra_callbacks(spec)
+    extra_callbacks = _make_extra_callbacks(spec, run_dir)
     env = _make_training_env(spec)
     try:
         eval_env = make_env(spec.env, _eval_env_kwargs(spec), "evaluation env", check=True)

@@ -7,6 +7,7 @@ import importlib.util
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import pytest
@@ -160,19 +161,27 @@ def test_an_untrusted_callback_module_is_not_imported(monkeypatch, tmp_path):
     assert out.read_text() == str(TINY["n_timesteps"])
 
 
-def test_a_registered_sb3_callback_runs_in_the_runner(tmp_path):
+def test_a_registered_sb3_callback_runs_in_the_runner(tmp_path, monkeypatch):
+    """A relative save_path is inside the run folder; a path outside it needs stable_baselines3 trusted."""
+    monkeypatch.delenv(TRUST_ENV, raising=False)
     check_callback("stable_baselines3.common.callbacks.CheckpointCallback")
-    saves = tmp_path / "saves"
-    entry = {
-        **TINY_ENTRY,
-        "callback": [
-            *TINY_ENTRY["callback"],
-            {"stable_baselines3.common.callbacks.CheckpointCallback": {"save_freq": 300, "save_path": str(saves)}},
-        ],
-    }
-    spec = make_spec("kreg_ddpg", PENDULUM, 0, [("file", entry)])
-    assert train_run(prepare_run(spec, tmp_path / "run"), echo=None).status == "finished"
-    assert sorted(path.name for path in saves.iterdir()) == ["rl_model_300_steps.zip", "rl_model_600_steps.zip"]
+
+    def spec_saving_to(save_path: str) -> Any:
+        checkpoint = {
+            "stable_baselines3.common.callbacks.CheckpointCallback": {"save_freq": 300, "save_path": save_path}
+        }
+        entry = {**TINY_ENTRY, "callback": [*TINY_ENTRY["callback"], checkpoint]}
+        return make_spec("kreg_ddpg", PENDULUM, 0, [("file", entry)])
+
+    assert train_run(prepare_run(spec_saving_to("saves"), tmp_path / "run"), echo=None).status == "finished"
+    saved = sorted(path.name for path in (tmp_path / "run" / "saves").iterdir())
+    assert saved == ["rl_model_300_steps.zip", "rl_model_600_steps.zip"]
+    elsewhere = tmp_path / "saves"
+    with pytest.raises(ConfigError, match="is outside the run folder"):
+        prepare_run(spec_saving_to(str(elsewhere)), tmp_path / "other")
+    monkeypatch.setenv(TRUST_ENV, "stable_baselines3")
+    assert train_run(prepare_run(spec_saving_to(str(elsewhere)), tmp_path / "other"), echo=None).status == "finished"
+    assert len(list(elsewhere.iterdir())) == 2
 
 
 def test_every_shipped_experiment_run_is_the_run_its_committed_config_records():

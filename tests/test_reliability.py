@@ -421,6 +421,71 @@ def test_prior_that_is_a_folder_or_fifo_is_named_not_missing(tmp_path, capsys):
         assert kind in line and "does not exist" not in line
 
 
+# --- callbacks a config names -------------------------------------------------------------------------
+
+CHECKPOINT = "stable_baselines3.common.callbacks.CheckpointCallback"
+
+
+def test_a_trusted_callback_entry_must_name_a_callback_class_before_it_is_called(tmp_path, capsys, monkeypatch):
+    """A trusted module's entry that is a function or another class is refused without calling it, dry run too."""
+    ran = tmp_path / "ran"
+    (tmp_path / "my_factories.py").write_text(
+        "from stable_baselines3.common.callbacks import BaseCallback\n"
+        "class Quiet(BaseCallback):\n"
+        "    def _on_step(self):\n"
+        "        return True\n"
+        "def make(path):\n"
+        "    open(path, 'w').write('called')\n"
+        "    return Quiet()\n"
+        "class NotACallback:\n"
+        "    def __init__(self, path):\n"
+        "        open(path, 'w').write('called')\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    run_dir = tmp_path / "run"
+    trust = ("--trust-module", "my_factories")
+    for name in ("my_factories.make", "my_factories.NotACallback"):
+        callback = [{name: {"path": str(ran)}}]
+        assert _train(tmp_path, run_dir, "--dry_run", *trust, callback=callback) == 2
+        line = _one_error_line(capsys)
+        assert name in line and "not a subclass of SB3's BaseCallback" in line, line
+        assert not ran.exists() and not run_dir.exists()
+    callback = [{"my_factories.Quiet": {"verbose": 0}}]
+    assert _train(tmp_path, run_dir, "--dry_run", *trust, callback=callback) == 0  # a callback class is fine
+    assert _train(tmp_path, run_dir, "--dry_run", *trust, callback=[{"my_factories.Quiet": {"path": "x"}}]) == 2
+    assert "unexpected keyword argument 'path'" in _one_error_line(capsys)
+
+
+@pytest.mark.parametrize(
+    ("entry", "message"),
+    [
+        ({CHECKPOINT: {"save_freq": 0, "save_path": "saves"}}, "save_freq: expected an int in [1, "),
+        ({CHECKPOINT: {"save_freq": "ten", "save_path": "saves"}}, "save_freq: expected int, got str 'ten'"),
+        ({CHECKPOINT: {"save_freq": 100}}, "missing argument(s) ['save_path']"),
+        ({CHECKPOINT: {"save_freq": 100, "save_path": "saves", "every": 3}}, "every: unknown argument"),
+        ({CHECKPOINT: {"save_freq": 100, "save_path": "{outside}"}}, "is outside the run folder"),
+        ({CHECKPOINT: {"save_freq": 100, "save_path": "../outside"}}, "is outside the run folder"),
+        ({CHECKPOINT: {"save_freq": 100, "save_path": "checkpoints/epoch-999999"}}, "the run's own 'checkpoints'"),
+        ({CHECKPOINT: {"save_freq": 100, "save_path": "scores.csv"}}, "the run's own 'scores.csv'"),
+        ({CHECKPOINT: {"save_freq": 100, "save_path": "saves", "name_prefix": "../../x"}}, "not a plain file name"),
+        ({"stable_baselines3.common.callbacks.LogEveryNTimesteps": {"n_steps": 0}}, "n_steps: expected an int"),
+        ({"stable_baselines3.common.callbacks.StopTrainingOnMaxEpisodes": {"max_episodes": -1}}, "max_episodes"),
+        ({"stable_baselines3.common.callbacks.ProgressBarCallback": {"x": 1}}, "takes no arguments"),
+    ],
+    ids=lambda value: str(value)[:40] if isinstance(value, str) else None,
+)
+def test_registered_callback_arguments_are_checked_by_dry_run(tmp_path, capsys, entry, message):
+    """Arguments that would write outside the run folder, over its own files, or crash once it exists."""
+    outside = tmp_path / "outside"
+    entry = yaml.safe_load(yaml.safe_dump(entry).replace("'{outside}'", str(outside)))
+    run_dir = tmp_path / "run"
+    for mode in ("--dry_run", "--quiet"):
+        assert _train(tmp_path, run_dir, mode, n_timesteps=200, callback=[entry]) == 2
+        line = _one_error_line(capsys)
+        assert message in line, line
+        assert not run_dir.exists() and not outside.exists()
+
+
 # --- numeric ranges and devices -----------------------------------------------------------------------
 
 

@@ -44,6 +44,7 @@ from sb3_kreg.config.experiment import (
 )
 from sb3_kreg.config.hyperparams import (
     ALGOS,
+    CALLBACK_COUNTS,
     CALLBACK_KEYS,
     DEMONSTRATION_CALLBACK,
     DEMONSTRATORS,
@@ -59,6 +60,7 @@ from sb3_kreg.config.hyperparams import (
     check_gym_packages,
     check_hyperparams,
     flatten_callbacks,
+    sb3_callbacks_trusted,
 )
 from sb3_kreg.config.spec import (
     HYPERPARAMS_DIR,
@@ -90,6 +92,7 @@ __all__ = [
     "ANALYSIS_ORDERS",
     "ANALYSIS_TESTS",
     "ARM_RESERVED_KEYS",
+    "CALLBACK_COUNTS",
     "CALLBACK_KEYS",
     "DEMONSTRATION_CALLBACK",
     "DEMONSTRATORS",
@@ -129,4 +132,5 @@ __all__ = [
     "parse_literal",
     "resolve_experiment_path",
     "resolve_hyperparams_path",
+    "sb3_callbacks_trusted",
 ]

@@ -41,6 +41,7 @@ from sb3_kreg.config.values import (
     NUMERIC_RANGES,
     REPLAY_BUFFER_CLASSES,
     ConfigError,
+    Range,
     as_dict,
     as_mapping,
     check_range,
@@ -54,13 +55,22 @@ from sb3_kreg.config.values import (
     suggest,
 )
 from sb3_kreg.evaluation_defaults import DEFAULT_EVAL_SEED, default_demonstrator, default_score
-from sb3_kreg.registry import CALLBACKS, CONTROLLERS, check_callback, check_registered, controller_name
+from sb3_kreg.registry import (
+    CALLBACKS,
+    CONTROLLERS,
+    check_callback,
+    check_registered,
+    controller_name,
+    import_callback,
+    trusted_modules,
+)
 
 if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
 
 __all__ = [
     "ALGOS",
+    "CALLBACK_COUNTS",
     "CALLBACK_KEYS",
     "DEMONSTRATORS",
     "RESERVED_KEYS",
@@ -73,6 +83,7 @@ __all__ = [
     "check_gym_packages",
     "check_hyperparams",
     "flatten_callbacks",
+    "sb3_callbacks_trusted",
 ]
 
 #: Algorithms by the name configs and the CLI use: ``module:class``, imported on demand.
@@ -356,12 +367,60 @@ def _callback_entries(value: Any, where: str) -> list[tuple[str, dict[str, Any]]
     return entries
 
 
+#: The counts SB3's registered callbacks take: a 0 divides by zero once training starts, or stops it at once.
+CALLBACK_COUNTS: dict[str, Range] = {
+    "save_freq": Range(1, 1_000_000_000, integer=True),
+    "n_steps": Range(1, 1_000_000_000, integer=True),
+    "max_episodes": Range(1, 1_000_000_000, integer=True),
+    "verbose": Range(0, 2, integer=True),
+}
+
+
+def sb3_callbacks_trusted() -> bool:
+    """Whether ``stable_baselines3`` is a trusted module: then SB3's callbacks may write outside the run folder."""
+    return "stable_baselines3" in trusted_modules()
+
+
+def _check_registered_callback(name: str, kwargs: Mapping[str, Any], where: str) -> None:
+    """The arguments of a registered SB3 callback against its signature and type hints, its counts against
+    :data:`CALLBACK_COUNTS`, and ``name_prefix`` as a plain file name (its ``save_path`` needs the run
+    folder: :func:`sb3_kreg.preparation.check_callback_paths`)."""
+    import inspect
+
+    cls = import_callback(name)  # registered: SB3's own module
+    hints = _constructor_hints(cls)
+    for argument, value in kwargs.items():
+        at = f"{where}: {name}: {argument}"
+        if argument not in hints:
+            shown = sorted(hints) or "no arguments"
+            raise ConfigError(f"{at}: unknown argument{suggest(argument, list(hints))} ({name} takes {shown})")
+        check_value(value, hints[argument], at)
+        if argument in CALLBACK_COUNTS:
+            check_range(value, CALLBACK_COUNTS[argument], at)
+    parameters = inspect.signature(cls.__init__).parameters.values()
+    missing = [p.name for p in parameters if p.name in hints and p.default is p.empty and p.name not in kwargs]
+    if missing:
+        raise ConfigError(f"{where}: {name}: missing argument(s) {missing}")
+    prefix = kwargs.get("name_prefix")
+    if isinstance(prefix, str) and "\0" in prefix:
+        raise ConfigError(f"{where}: {name}: name_prefix {prefix!r} contains a NUL character")
+    separators = {"/", "\\", os.sep, os.altsep or "/"}
+    if isinstance(prefix, str) and any(sep in prefix for sep in separators) and not sb3_callbacks_trusted():
+        raise ConfigError(
+            f"{where}: {name}: name_prefix {prefix!r} is not a plain file name (no '/' or '\\'): the files go into "
+            "save_path, inside the run folder (--trust-module stable_baselines3 lifts this)"
+        )
+
+
 def _other_callbacks(value: Any, where: str) -> list[dict[str, dict[str, Any]]]:
-    """The ``callback`` key as stored: entries other than ours, each ``{path: kwargs}``."""
+    """The ``callback`` key as stored: entries other than ours, each ``{path: kwargs}``; the arguments of
+    registered ones are checked (:func:`_check_registered_callback`)."""
     entries = _callback_entries(value, where)
-    for name, _ in entries:
+    for name, kwargs in entries:
         if name in CALLBACK_KEYS:
             raise ConfigError(f"{where}: {name} is given as its flat keys here (e.g. epoch_steps), not as an entry")
+        if name in CALLBACKS:
+            _check_registered_callback(name, kwargs, where)
     return [{name: kwargs} for name, kwargs in entries]
 
 
