@@ -39,6 +39,8 @@ __all__ = [
     "PreparedRun",
     "check_buffer_memory",
     "check_callback_paths",
+    "check_demonstrator",
+    "check_policy",
     "check_replay_buffer",
     "check_same_spec",
     "check_score",
@@ -122,6 +124,22 @@ def check_buffer_memory(spec: RunSpec, env: gym.Env | VecEnv) -> None:
         raise ConfigError(
             f"buffer_size: {size} transitions of {spec.env!r} need {needed / 2**30:.1f} GiB of memory for the "
             f"replay buffer, but {available / 2**30:.1f} GiB is available: lower buffer_size"
+        )
+
+
+def check_policy(spec: RunSpec, env: gym.Env | VecEnv) -> None:
+    """Refuse ``MultiInputPolicy`` for an env without Dict observations (SB3 fails on it with an AttributeError).
+
+    :param spec: the run's config.
+    :param env: its training env.
+    :raises ConfigError: naming the policy and the observations.
+    """
+    from gymnasium import spaces
+
+    kind = type(env.observation_space).__name__
+    if spec.hyperparams["policy"] == "MultiInputPolicy" and not isinstance(env.observation_space, spaces.Dict):
+        raise ConfigError(
+            f"policy: MultiInputPolicy takes Dict observations, and {spec.env!r} has {kind} observations: use MlpPolicy"
         )
 
 
@@ -300,7 +318,7 @@ def _make_extra_callbacks(spec: RunSpec, run_dir: Path) -> list[BaseCallback]:
             raise ConfigError(f"callback: {name} with {kwargs}: {error}") from None
         try:
             callbacks.append(factory(**kwargs))
-        except (ValueError, TypeError) as error:
+        except (ValueError, TypeError, ImportError) as error:  # ProgressBarCallback without tqdm and rich
             raise ConfigError(f"callback: {name} with {kwargs}: {type(error).__name__}: {error}") from None
     return callbacks
 
@@ -326,6 +344,41 @@ def _make_demonstrator(name: str) -> Any:
     if not callable(controller):
         raise ConfigError(f"demonstrator {name!r} is not a controller (callable)")
     return controller
+
+
+def check_demonstrator(spec: RunSpec, demonstrator: Any) -> None:
+    """Refuse a demonstrator that cannot act in the run's env: it is asked for the action of the first
+    observation, which must have the action space's shape and be finite (a walker's controller on Pendulum's
+    three observations fails here, not after the run folder is written).
+
+    :param spec: the run's config.
+    :param demonstrator: the controller (reset again afterwards, when it can be).
+    :raises ConfigError: naming the demonstrator, the env and what went wrong.
+    """
+    name = spec.hyperparams.get("demonstrator")
+    env = make_env(spec.env, spec.hyperparams["env_kwargs"], "demonstration env")
+    try:
+        obs, _ = env.reset(seed=spec.seed)
+        reset = getattr(demonstrator, "reset", None)
+        if callable(reset):
+            reset()
+        action = np.asarray(demonstrator(obs), dtype=np.float64)
+    except Exception as error:  # a controller of the user's may raise anything; the config is what is wrong
+        raise ConfigError(
+            f"demonstrator {name!r} cannot act in {spec.env!r} ({type(error).__name__}: {error}): it is a "
+            "controller of another env"
+        ) from None
+    finally:
+        env.close()
+    expected = env.action_space.shape
+    if action.shape != expected or not np.all(np.isfinite(action)):
+        raise ConfigError(
+            f"demonstrator {name!r} gives actions of shape {action.shape} for {spec.env!r}, whose actions have "
+            f"shape {expected} (finite): it is a controller of another env"
+        )
+    reset = getattr(demonstrator, "reset", None)
+    if callable(reset):
+        reset()
 
 
 def _make_score_callback(spec: RunSpec, run_dir: Path) -> ScoreCallback:
@@ -403,6 +456,7 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
             check_score(spec, eval_env)
         finally:
             eval_env.close()
+        check_policy(spec, env)
         check_replay_buffer(spec, env)
         check_buffer_memory(spec, env)
         checkpoint = latest_checkpoint(run_dir) if not is_finished(run_dir) else None
@@ -432,6 +486,7 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
     demonstrator = None
     if spec.hyperparams["demonstrations"] > 0 and checkpoint is None:
         demonstrator = _make_demonstrator(spec.hyperparams["demonstrator"])
+        check_demonstrator(spec, demonstrator)
     return PreparedRun(
         spec, run_dir, env, model, checkpoint, _make_score_callback(spec, run_dir), demonstrator, extra_callbacks
     )

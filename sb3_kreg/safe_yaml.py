@@ -108,6 +108,8 @@ def load_yaml_text(text: str, where: str) -> Any:
         raise YamlError(f"{where}: invalid YAML{at}: {problem}") from None
     except RecursionError:
         raise YamlError(f"{where}: nested too deeply to read") from None
+    except (ValueError, OverflowError) as error:  # a value the constructor cannot build: a 5000-digit int, a bad date
+        raise YamlError(f"{where}: a value YAML cannot read ({type(error).__name__}: {str(error)[:200]})") from None
     try:
         _count_nodes(data)
     except YamlError as error:

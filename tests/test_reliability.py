@@ -517,6 +517,38 @@ def test_values_outside_their_sane_range_are_refused_by_dry_run(tmp_path, capsys
     assert not run_dir.exists()
 
 
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"noise_std": -(10**400)}, "noise_std: expected a float >= 0 or a list of them"),
+        ({"policy": "MultiInputPolicy"}, "policy: MultiInputPolicy takes Dict observations"),
+        ({"demonstrations": 50, "demonstrator": "bipedal_heuristic"}, "demonstrator 'bipedal_heuristic' cannot act"),
+        ({"n_envs": 2, "train_freq": [1, "episode"]}, "train_freq: train_freq [1, 'episode'] counts episodes"),
+    ],
+    ids=["huge-negative-noise", "multi-input-on-box", "walker-demonstrator-on-pendulum", "episodes-with-two-envs"],
+)
+def test_what_the_config_fuzzer_found_is_refused_before_writing(tmp_path, capsys, overrides, message):
+    """Configs that passed --dry_run and then failed (with a traceback, or after the folder existed)."""
+    run_dir = tmp_path / "run"
+    for mode in ("--dry_run", "--quiet"):
+        assert _train(tmp_path, run_dir, mode, **overrides) == 2
+        assert message in _one_error_line(capsys)
+        assert not run_dir.exists()
+
+
+def test_numbers_too_long_to_read_are_one_error(tmp_path, capsys):
+    digits = "1" * 5000  # more than Python converts from text
+    file = tmp_path / "long.yml"
+    file.write_text(write_tiny_hyperparams(tmp_path).read_text().replace("batch_size: 32", f"batch_size: {digits}"))
+    run_dir = tmp_path / "run"
+    args = ["train", "--env", PENDULUM, "--run_dir", str(run_dir), "--dry_run"]
+    assert main([*args, "--hyperparams", str(file)]) == 2
+    assert "a value YAML cannot read (ValueError: Exceeds the limit" in _one_error_line(capsys)
+    assert main([*args, "--hyperparams", str(write_tiny_hyperparams(tmp_path)), "--set", f"gamma={digits}"]) == 2
+    assert "--set gamma: cannot read" in _one_error_line(capsys)
+    assert not run_dir.exists()
+
+
 def test_a_seed_beyond_numpys_is_refused(tmp_path, capsys):
     assert _train(tmp_path, tmp_path / "run", "--dry_run", "--seed", str(2**32)) == 2
     assert "seed: expected an int in [0, 4_294_967_295], got 4294967296" in _one_error_line(capsys)

@@ -179,14 +179,20 @@ def _noise_type(value: Any, where: str) -> str | None:
     return value
 
 
+def _non_negative_float(value: Any) -> bool:
+    """Whether ``value`` is a finite number >= 0 that a float holds."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(value)) and value >= 0
+    except OverflowError:  # an int too large for a float
+        return False
+
+
 def _noise_std(value: Any, where: str) -> float | list[float]:
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0:
+    if _non_negative_float(value):
         return float(value)
-    if (
-        isinstance(value, list)
-        and value
-        and all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in value)
-    ):
+    if isinstance(value, list) and value and all(_non_negative_float(v) for v in value):
         return [float(v) for v in value]
     raise ConfigError(f"{where}: expected a float >= 0 or a list of them (one per action), got {value!r}")
 
@@ -528,6 +534,12 @@ def check_hyperparams(
         raise ConfigError(
             f"{where('n_envs')}: epoch_steps ({out['epoch_steps']}) is not a multiple of n_envs ({n_envs}): the "
             "envs step together, so every epoch must end after a whole number of steps of all of them"
+        )
+    train_freq = out.get("train_freq")
+    if n_envs > 1 and isinstance(train_freq, list) and train_freq[1:] == ["episode"]:
+        raise ConfigError(
+            f"{where('train_freq')}: train_freq {train_freq} counts episodes, which SB3 trains on with one env only, "
+            f"got n_envs {n_envs}: count steps ([{train_freq[0]}, step]) or use n_envs: 1"
         )
     if n_envs > 1 and out["demonstrations"] > 0:
         raise ConfigError(

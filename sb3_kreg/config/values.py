@@ -186,8 +186,11 @@ def parse_assignment(text: str, where: str = "--set") -> tuple[str, Any]:
     if raw.startswith("dict("):
         return key, parse_literal(raw, f"{where} {key}")
     if _NUMBER.match(raw):
-        number = float(raw)
-        return key, int(raw) if re.fullmatch(r"[+-]?\d+", raw) else number
+        try:
+            number = float(raw)
+            return key, int(raw) if re.fullmatch(r"[+-]?\d+", raw) else number
+        except ValueError as error:  # an int of more digits than Python converts
+            raise ConfigError(f"{where} {key}: cannot read {raw[:40]!r}... as a number ({error})") from None
     try:
         value = load_yaml_text(raw, f"{where} {key}") if raw else ""
     except YamlError as error:
