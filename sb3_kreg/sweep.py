@@ -245,7 +245,8 @@ def plan_sweep(
         for arm in arm_names:
             spec = experiment.spec(arm, seed, chosen.name)
             run = SweepRun(arm, seed, spec, root / arm / f"seed-{seed}")
-            check_run_folder(run.run_dir)  # a folder of the user's own is never planned over
+            if build:  # a folder of the user's own is never planned over (--list shows it as damaged)
+                check_run_folder(run.run_dir)
             check_same_spec(spec, run.run_dir, replace_plan=True)
             runs.append(run)
     for arm in arm_names if build else ():

@@ -627,6 +627,10 @@ def test_a_sweep_does_not_plan_over_a_user_folder(tmp_path, capsys):
     assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference"]) == 2
     assert "holds a config.yml that is not an sb3-kreg run's" in capsys.readouterr().err
     assert _snapshot(root) == before
+    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference", "--list"]) == 0
+    listed = [line for line in capsys.readouterr().out.splitlines() if "reference/seed-0" in line]
+    assert listed and "damaged" in listed[0] and "not an sb3-kreg run's" in listed[0], listed
+    assert _snapshot(root) == before
 
 
 def test_a_run_folder_written_before_the_marker_still_resumes(run_copy, tmp_path):
