@@ -419,7 +419,7 @@ if NO_GOAL_ID not in gym.registry:
         (ENV_ID, ["replay_buffer_class=ReplayBuffer"], r"ReplayBuffer stores Box observations.*Dict observations"),
         (PENDULUM, ["replay_buffer_class=DictReplayBuffer"], r"DictReplayBuffer stores Dict observations.*has Box"),
         (PENDULUM, ["replay_buffer_class=HerReplayBuffer"], r"HerReplayBuffer needs a goal env.*has Box observations"),
-        (ENV_ID, ["buffer_size=1000000000000"], r"buffer_size: 1000000000000 transitions of .* GiB of memory"),
+        (ENV_ID, ["buffer_size=100000000"], r"buffer_size: 100000000 transitions of .* GiB of memory"),
         (
             NO_GOAL_ID,
             [],
@@ -441,8 +441,12 @@ if NO_GOAL_ID not in gym.registry:
     ],
 )
 def test_settings_sb3_would_fail_on_later_are_refused_before_anything_is_written(
-    tmp_path, capsys, env, settings, message
+    tmp_path, capsys, monkeypatch, env, settings, message
 ):
+    if any(setting.startswith("buffer_size=") for setting in settings):
+        import sb3_kreg.preparation as preparation
+
+        monkeypatch.setattr(preparation, "_available_memory", lambda: 2**30)  # 1 GiB, whatever this machine has
     if env == PENDULUM:
         scores = {"score": "success", "score_kwargs": {}} if "score=success" in settings else {}
         hyperparams = write_tiny_hyperparams(tmp_path, **scores)
