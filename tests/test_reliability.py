@@ -340,10 +340,15 @@ def test_walker_mass_the_physics_engine_cannot_hold_is_refused_before_writing(tm
     assert not run_dir.exists()
 
 
-def test_buffer_memory_error_says_how_much(tmp_path, capsys):
-    assert _train(tmp_path, tmp_path / "run", "--dry_run", buffer_size=10**12) == 2
+def test_buffer_memory_error_says_how_much(tmp_path, capsys, monkeypatch):
+    import sb3_kreg.preparation as preparation
+
+    monkeypatch.setattr(preparation, "_available_memory", lambda: 2**30)  # 1 GiB, whatever this machine has
+    assert _train(tmp_path, tmp_path / "run", "--dry_run", buffer_size=10**8) == 2
     line = _one_error_line(capsys)
-    assert "GiB of memory" in line and "lower buffer_size" in line
+    assert "GiB of memory" in line and "1.0 GiB is available" in line and "lower buffer_size" in line
+    assert _train(tmp_path, tmp_path / "run", "--dry_run", buffer_size=10**12) == 2  # past any sane size
+    assert "buffer_size: expected an int in [1, 100_000_000]" in _one_error_line(capsys)
 
 
 class _NaNReward(gym.Wrapper):
@@ -414,3 +419,266 @@ def test_prior_that_is_a_folder_or_fifo_is_named_not_missing(tmp_path, capsys):
         assert _train(tmp_path, tmp_path / "run", "--dry_run", "--prior", str(path)) == 2
         line = _one_error_line(capsys)
         assert kind in line and "does not exist" not in line
+
+
+# --- callbacks a config names -------------------------------------------------------------------------
+
+CHECKPOINT = "stable_baselines3.common.callbacks.CheckpointCallback"
+
+
+def test_a_trusted_callback_entry_must_name_a_callback_class_before_it_is_called(tmp_path, capsys, monkeypatch):
+    """A trusted module's entry that is a function or another class is refused without calling it, dry run too."""
+    ran = tmp_path / "ran"
+    (tmp_path / "my_factories.py").write_text(
+        "from stable_baselines3.common.callbacks import BaseCallback\n"
+        "class Quiet(BaseCallback):\n"
+        "    def _on_step(self):\n"
+        "        return True\n"
+        "def make(path):\n"
+        "    open(path, 'w').write('called')\n"
+        "    return Quiet()\n"
+        "class NotACallback:\n"
+        "    def __init__(self, path):\n"
+        "        open(path, 'w').write('called')\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    run_dir = tmp_path / "run"
+    trust = ("--trust-module", "my_factories")
+    for name in ("my_factories.make", "my_factories.NotACallback"):
+        callback = [{name: {"path": str(ran)}}]
+        assert _train(tmp_path, run_dir, "--dry_run", *trust, callback=callback) == 2
+        line = _one_error_line(capsys)
+        assert name in line and "not a subclass of SB3's BaseCallback" in line, line
+        assert not ran.exists() and not run_dir.exists()
+    callback = [{"my_factories.Quiet": {"verbose": 0}}]
+    assert _train(tmp_path, run_dir, "--dry_run", *trust, callback=callback) == 0  # a callback class is fine
+    assert _train(tmp_path, run_dir, "--dry_run", *trust, callback=[{"my_factories.Quiet": {"path": "x"}}]) == 2
+    assert "unexpected keyword argument 'path'" in _one_error_line(capsys)
+
+
+@pytest.mark.parametrize(
+    ("entry", "message"),
+    [
+        ({CHECKPOINT: {"save_freq": 0, "save_path": "saves"}}, "save_freq: expected an int in [1, "),
+        ({CHECKPOINT: {"save_freq": "ten", "save_path": "saves"}}, "save_freq: expected int, got str 'ten'"),
+        ({CHECKPOINT: {"save_freq": 100}}, "missing argument(s) ['save_path']"),
+        ({CHECKPOINT: {"save_freq": 100, "save_path": "saves", "every": 3}}, "every: unknown argument"),
+        ({CHECKPOINT: {"save_freq": 100, "save_path": "{outside}"}}, "is outside the run folder"),
+        ({CHECKPOINT: {"save_freq": 100, "save_path": "../outside"}}, "is outside the run folder"),
+        ({CHECKPOINT: {"save_freq": 100, "save_path": "checkpoints/epoch-999999"}}, "the run's own 'checkpoints'"),
+        ({CHECKPOINT: {"save_freq": 100, "save_path": "scores.csv"}}, "the run's own 'scores.csv'"),
+        ({CHECKPOINT: {"save_freq": 100, "save_path": "saves", "name_prefix": "../../x"}}, "not a plain file name"),
+        ({"stable_baselines3.common.callbacks.LogEveryNTimesteps": {"n_steps": 0}}, "n_steps: expected an int"),
+        ({"stable_baselines3.common.callbacks.StopTrainingOnMaxEpisodes": {"max_episodes": -1}}, "max_episodes"),
+        ({"stable_baselines3.common.callbacks.ProgressBarCallback": {"x": 1}}, "takes no arguments"),
+    ],
+    ids=lambda value: str(value)[:40] if isinstance(value, str) else None,
+)
+def test_registered_callback_arguments_are_checked_by_dry_run(tmp_path, capsys, entry, message):
+    """Arguments that would write outside the run folder, over its own files, or crash once it exists."""
+    outside = tmp_path / "outside"
+    entry = yaml.safe_load(yaml.safe_dump(entry).replace("'{outside}'", str(outside)))
+    run_dir = tmp_path / "run"
+    for mode in ("--dry_run", "--quiet"):
+        assert _train(tmp_path, run_dir, mode, n_timesteps=200, callback=[entry]) == 2
+        line = _one_error_line(capsys)
+        assert message in line, line
+        assert not run_dir.exists() and not outside.exists()
+
+
+# --- numeric ranges and devices -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"device": "float16"}, "device: expected a torch device, one of 'auto', 'cpu', 'cuda'"),
+        ({"device": "meta"}, "device: expected one of"),
+        ({"device": "cuda:99"}, "device: 'cuda:99'"),
+        ({"n_eval_episodes": 10**12}, "n_eval_episodes: expected an int in [1, 1000], got 1000000000000"),
+        ({"learning_rate": 2**63}, "learning_rate: expected a float in (0, 1], got 9.223372036854776e+18"),
+        ({"learning_rate": "lin_5.0"}, "learning_rate: the schedule's start: expected a float in (0, 1]"),
+        ({"n_timesteps": 10**12, "epoch_steps": 200}, "n_timesteps: expected an int in [1, 1_000_000_000]"),
+        ({"kreg_coef": 1e30}, "kreg_coef: expected a float in [0, 10_000]"),
+        ({"noise_std": 1e9}, "noise_std: expected a float in [0, 10]"),
+        ({"gradient_steps": 10**9}, "gradient_steps: expected an int in [1, 1000], or -1"),
+        ({"batch_size": 10**9}, "batch_size: expected an int in [1, 100_000]"),
+        ({"policy_kwargs": "dict(net_arch=[1000000])"}, "net_arch: layer size: expected an int in [1, 8192]"),
+        ({"eval_env_kwargs": {"max_episode_steps": 10**12}}, "max_episode_steps: expected an int in [1, 1_000_000]"),
+        ({"gamma": 10**400}, "gamma: expected float, got an int too large for a float"),
+    ],
+    ids=lambda value: "-".join(f"{k}={str(v)[:12]}" for k, v in value.items()) if isinstance(value, dict) else None,
+)
+def test_values_outside_their_sane_range_are_refused_by_dry_run(tmp_path, capsys, overrides, message):
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--dry_run", **overrides) == 2
+    line = _one_error_line(capsys)
+    assert message in line, line
+    assert not run_dir.exists()
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"noise_std": -(10**400)}, "noise_std: expected a float >= 0 or a list of them"),
+        ({"policy": "MultiInputPolicy"}, "policy: MultiInputPolicy takes Dict observations"),
+        ({"demonstrations": 50, "demonstrator": "bipedal_heuristic"}, "demonstrator 'bipedal_heuristic' cannot act"),
+        ({"n_envs": 2, "train_freq": [1, "episode"]}, "train_freq: train_freq [1, 'episode'] counts episodes"),
+    ],
+    ids=["huge-negative-noise", "multi-input-on-box", "walker-demonstrator-on-pendulum", "episodes-with-two-envs"],
+)
+def test_what_the_config_fuzzer_found_is_refused_before_writing(tmp_path, capsys, overrides, message):
+    """Configs that passed --dry_run and then failed (with a traceback, or after the folder existed)."""
+    run_dir = tmp_path / "run"
+    for mode in ("--dry_run", "--quiet"):
+        assert _train(tmp_path, run_dir, mode, **overrides) == 2
+        assert message in _one_error_line(capsys)
+        assert not run_dir.exists()
+
+
+def test_numbers_too_long_to_read_are_one_error(tmp_path, capsys):
+    digits = "1" * 5000  # more than Python converts from text
+    file = tmp_path / "long.yml"
+    file.write_text(write_tiny_hyperparams(tmp_path).read_text().replace("batch_size: 32", f"batch_size: {digits}"))
+    run_dir = tmp_path / "run"
+    args = ["train", "--env", PENDULUM, "--run_dir", str(run_dir), "--dry_run"]
+    assert main([*args, "--hyperparams", str(file)]) == 2
+    assert "a value YAML cannot read (ValueError: Exceeds the limit" in _one_error_line(capsys)
+    assert main([*args, "--hyperparams", str(write_tiny_hyperparams(tmp_path)), "--set", f"gamma={digits}"]) == 2
+    assert "--set gamma: cannot read" in _one_error_line(capsys)
+    assert not run_dir.exists()
+
+
+def test_a_seed_beyond_numpys_is_refused(tmp_path, capsys):
+    assert _train(tmp_path, tmp_path / "run", "--dry_run", "--seed", str(2**32)) == 2
+    assert "seed: expected an int in [0, 4_294_967_295], got 4294967296" in _one_error_line(capsys)
+
+
+def test_every_numeric_key_has_a_documented_range():
+    """Each int or float hyperparameter of every algorithm, and of the runner, has its range in the table,
+    and the reliability page lists every key of the table."""
+    import typing
+
+    from sb3_kreg.config import ALGOS, NUMERIC_RANGES, RESERVED_KEYS, RUN_KEYS, algo_class
+    from sb3_kreg.config.hyperparams import _constructor_hints
+
+    def numeric(hint: Any) -> bool:
+        return hint in (int, float) or any(numeric(arg) for arg in typing.get_args(hint))
+
+    missing = set()
+    for algo in ALGOS:
+        for key, hint in _constructor_hints(algo_class(algo)).items():
+            if key not in RESERVED_KEYS and numeric(hint) and key not in NUMERIC_RANGES:
+                missing.add(f"{algo}: {key}")
+    runner_numbers = ("n_timesteps", "n_envs", "noise_std", "epoch_steps", "n_eval_episodes", "eval_seed")
+    missing |= {key for key in (*runner_numbers, "demonstrations") if key not in NUMERIC_RANGES or key not in RUN_KEYS}
+    assert not missing, f"numeric keys without a range in NUMERIC_RANGES: {sorted(missing)}"
+    page = (Path(__file__).resolve().parent.parent / "docs" / "reliability.md").read_text()
+    assert [key for key in NUMERIC_RANGES if f"`{key}`" not in page] == []
+
+
+# --- whose folder -------------------------------------------------------------------------------------
+
+
+def _user_folder_with_a_run_like_config(tmp_path: Path) -> Path:
+    """A folder of the user's own whose config.yml happens to use a run's keys, with TensorBoard logs beside it."""
+    folder = tmp_path / "my-project"
+    config = {"algo": "kreg_ddpg", "env": PENDULUM, "seed": 0, "hyperparams": {**TINY, "n_timesteps": 200}}
+    files = {
+        "config.yml": yaml.safe_dump(config),
+        "tb/run-1/events.out.tfevents.1": "my events",
+        "tb/notes.md": "my notes",
+        "notes.txt": "mine",
+    }
+    for name, text in files.items():
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_text(text)
+    return folder
+
+
+def test_a_user_folder_whose_config_uses_the_run_keys_is_not_a_run(tmp_path, capsys):
+    folder = _user_folder_with_a_run_like_config(tmp_path)
+    before = _snapshot(folder)
+    hyperparams = str(write_tiny_hyperparams(tmp_path))
+    commands = [
+        ["train", "--run_dir", str(folder), "--quiet"],
+        ["train", "--run_dir", str(folder), "--quiet", "--env", PENDULUM, "--hyperparams", hyperparams],
+        ["train", "--run_dir", str(folder), "--dry_run"],
+        ["train-population", str(folder), "--quiet"],
+    ]
+    for command in commands:
+        assert main(command) == 2, command
+        line = _one_error_line(capsys)
+        assert "holds a config.yml that is not an sb3-kreg run's (it has no sb3_kreg_version" in line, line
+        assert "nothing in it was touched" in line
+        assert _snapshot(folder) == before
+    assert not (folder / ".lock").exists() and not (folder / ".sb3-kreg-run").exists()
+
+
+def test_a_sweep_does_not_plan_over_a_user_folder(tmp_path, capsys):
+    from _tiny import write_pendulum_prior
+
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path))
+    root = tmp_path / "sweep"
+    folder = _user_folder_with_a_run_like_config(tmp_path)
+    (root / "reference").mkdir(parents=True)
+    folder.rename(root / "reference" / "seed-0")
+    before = _snapshot(root)
+    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference"]) == 2
+    assert "holds a config.yml that is not an sb3-kreg run's" in capsys.readouterr().err
+    assert _snapshot(root) == before
+    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference", "--list"]) == 0
+    listed = [line for line in capsys.readouterr().out.splitlines() if "reference/seed-0" in line]
+    assert listed and "damaged" in listed[0] and "not an sb3-kreg run's" in listed[0], listed
+    assert _snapshot(root) == before
+
+
+def test_a_run_folder_written_before_the_marker_still_resumes(run_copy, tmp_path):
+    """A started run without the marker (its config.yml carries sb3_kreg_version) resumes, and is marked then."""
+    (run_copy / ".sb3-kreg-run").unlink(missing_ok=True)
+    assert main(["train", "--run_dir", str(run_copy), "--quiet", "--dry_run"]) == 0
+    assert not (run_copy / ".sb3-kreg-run").exists()  # a dry run writes nothing
+    assert main(["train", "--run_dir", str(run_copy), "--quiet"]) == 0
+    assert (run_copy / "done").is_file() and (run_copy / ".sb3-kreg-run").is_file()
+    # A planned run from before the marker: only the config.yml a sweep wrote.
+    planned = tmp_path / "planned"
+    planned.mkdir()
+    (planned / "config.yml").write_text((run_copy / "config.yml").read_text())
+    assert main(["train", "--run_dir", str(planned), "--quiet"]) == 0
+    assert (planned / "done").is_file()
+
+
+def test_a_fresh_start_deletes_only_what_a_run_wrote(tmp_path):
+    run_dir = tmp_path / "run"
+    assert _train(tmp_path, run_dir, "--quiet", n_timesteps=200) == 0
+    assert json_marker(run_dir)["format"] == 1
+    for name in ("done", "scores.csv", "final_model.zip", "best_model.zip", "best.json"):
+        (run_dir / name).unlink(missing_ok=True)
+    import shutil
+
+    shutil.rmtree(run_dir / "checkpoints" / "epoch-000001")  # as a run that never finished its first epoch
+    (run_dir / "tb" / "mine").mkdir()
+    (run_dir / "tb" / "mine" / "notes.md").write_text("mine")
+    (run_dir / "tb" / "kreg_ddpg_1" / "my-plot.png").write_text("mine")  # in SB3's folder: not only events now
+    (run_dir / "checkpoints" / "README").write_text("mine")
+    assert _train(tmp_path, run_dir, "--quiet", n_timesteps=200) == 0
+    assert (run_dir / "tb" / "mine" / "notes.md").read_text() == "mine"
+    assert (run_dir / "tb" / "kreg_ddpg_1" / "my-plot.png").read_text() == "mine"
+    assert (run_dir / "checkpoints" / "README").read_text() == "mine"
+    assert (run_dir / "done").is_file()
+
+
+def test_a_folder_with_a_marker_that_is_not_ours_is_refused(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / ".sb3-kreg-run").write_text("not json")
+    (run_dir / "data.csv").write_text("mine")
+    assert _train(tmp_path, run_dir, "--quiet") == 2
+    assert ".sb3-kreg-run cannot be read" in _one_error_line(capsys)
+    assert sorted(path.name for path in run_dir.iterdir()) == [".sb3-kreg-run", "data.csv"]
+
+
+def json_marker(run_dir: Path) -> dict[str, Any]:
+    import json
+
+    return json.loads((run_dir / ".sb3-kreg-run").read_text())

@@ -44,6 +44,7 @@ from sb3_kreg.config.experiment import (
 )
 from sb3_kreg.config.hyperparams import (
     ALGOS,
+    CALLBACK_COUNTS,
     CALLBACK_KEYS,
     DEMONSTRATION_CALLBACK,
     DEMONSTRATORS,
@@ -59,6 +60,7 @@ from sb3_kreg.config.hyperparams import (
     check_gym_packages,
     check_hyperparams,
     flatten_callbacks,
+    sb3_callbacks_trusted,
 )
 from sb3_kreg.config.spec import (
     HYPERPARAMS_DIR,
@@ -70,8 +72,10 @@ from sb3_kreg.config.spec import (
 )
 from sb3_kreg.config.values import (
     ALLOWED_CLASSES,
+    NUMERIC_RANGES,
     ConfigError,
     LinearSchedule,
+    Range,
     load_yaml,
     parse_assignment,
     parse_literal,
@@ -88,6 +92,7 @@ __all__ = [
     "ANALYSIS_ORDERS",
     "ANALYSIS_TESTS",
     "ARM_RESERVED_KEYS",
+    "CALLBACK_COUNTS",
     "CALLBACK_KEYS",
     "DEMONSTRATION_CALLBACK",
     "DEMONSTRATORS",
@@ -95,6 +100,7 @@ __all__ = [
     "EXPERIMENT_KEYS",
     "HYPERPARAMS_DIR",
     "NOISE_TYPES",
+    "NUMERIC_RANGES",
     "PACKAGE_DIR",
     "PAPER_KEYS",
     "PRESET_KEYS",
@@ -110,6 +116,7 @@ __all__ = [
     "GymPackageError",
     "LinearSchedule",
     "Preset",
+    "Range",
     "RunSpec",
     "algo_class",
     "check_env_id",
@@ -125,4 +132,5 @@ __all__ = [
     "parse_literal",
     "resolve_experiment_path",
     "resolve_hyperparams_path",
+    "sb3_callbacks_trusted",
 ]

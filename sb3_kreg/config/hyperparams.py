@@ -35,26 +35,42 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from sb3_kreg.config.values import (
+    MAX_EPISODE_STEPS_RANGE,
+    NET_ARCH_MAX_LAYERS,
+    NET_ARCH_RANGE,
+    NUMERIC_RANGES,
     REPLAY_BUFFER_CLASSES,
     ConfigError,
+    Range,
     as_dict,
     as_mapping,
+    check_range,
     check_value,
     import_object,
     non_empty_str,
     non_negative_int,
     optional_dict,
     positive_int,
+    schedule_start,
     suggest,
 )
 from sb3_kreg.evaluation_defaults import DEFAULT_EVAL_SEED, default_demonstrator, default_score
-from sb3_kreg.registry import CALLBACKS, CONTROLLERS, check_callback, check_registered, controller_name
+from sb3_kreg.registry import (
+    CALLBACKS,
+    CONTROLLERS,
+    check_callback,
+    check_registered,
+    controller_name,
+    import_callback,
+    trusted_modules,
+)
 
 if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
 
 __all__ = [
     "ALGOS",
+    "CALLBACK_COUNTS",
     "CALLBACK_KEYS",
     "DEMONSTRATORS",
     "RESERVED_KEYS",
@@ -67,6 +83,7 @@ __all__ = [
     "check_gym_packages",
     "check_hyperparams",
     "flatten_callbacks",
+    "sb3_callbacks_trusted",
 ]
 
 #: Algorithms by the name configs and the CLI use: ``module:class``, imported on demand.
@@ -162,14 +179,20 @@ def _noise_type(value: Any, where: str) -> str | None:
     return value
 
 
+def _non_negative_float(value: Any) -> bool:
+    """Whether ``value`` is a finite number >= 0 that a float holds."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(value)) and value >= 0
+    except OverflowError:  # an int too large for a float
+        return False
+
+
 def _noise_std(value: Any, where: str) -> float | list[float]:
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value >= 0:
+    if _non_negative_float(value):
         return float(value)
-    if (
-        isinstance(value, list)
-        and value
-        and all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in value)
-    ):
+    if isinstance(value, list) and value and all(_non_negative_float(v) for v in value):
         return [float(v) for v in value]
     raise ConfigError(f"{where}: expected a float >= 0 or a list of them (one per action), got {value!r}")
 
@@ -350,12 +373,60 @@ def _callback_entries(value: Any, where: str) -> list[tuple[str, dict[str, Any]]
     return entries
 
 
+#: The counts SB3's registered callbacks take: a 0 divides by zero once training starts, or stops it at once.
+CALLBACK_COUNTS: dict[str, Range] = {
+    "save_freq": Range(1, 1_000_000_000, integer=True),
+    "n_steps": Range(1, 1_000_000_000, integer=True),
+    "max_episodes": Range(1, 1_000_000_000, integer=True),
+    "verbose": Range(0, 2, integer=True),
+}
+
+
+def sb3_callbacks_trusted() -> bool:
+    """Whether ``stable_baselines3`` is a trusted module: then SB3's callbacks may write outside the run folder."""
+    return "stable_baselines3" in trusted_modules()
+
+
+def _check_registered_callback(name: str, kwargs: Mapping[str, Any], where: str) -> None:
+    """The arguments of a registered SB3 callback against its signature and type hints, its counts against
+    :data:`CALLBACK_COUNTS`, and ``name_prefix`` as a plain file name (its ``save_path`` needs the run
+    folder: :func:`sb3_kreg.preparation.check_callback_paths`)."""
+    import inspect
+
+    cls = import_callback(name)  # registered: SB3's own module
+    hints = _constructor_hints(cls)
+    for argument, value in kwargs.items():
+        at = f"{where}: {name}: {argument}"
+        if argument not in hints:
+            shown = sorted(hints) or "no arguments"
+            raise ConfigError(f"{at}: unknown argument{suggest(argument, list(hints))} ({name} takes {shown})")
+        check_value(value, hints[argument], at)
+        if argument in CALLBACK_COUNTS:
+            check_range(value, CALLBACK_COUNTS[argument], at)
+    parameters = inspect.signature(cls.__init__).parameters.values()
+    missing = [p.name for p in parameters if p.name in hints and p.default is p.empty and p.name not in kwargs]
+    if missing:
+        raise ConfigError(f"{where}: {name}: missing argument(s) {missing}")
+    prefix = kwargs.get("name_prefix")
+    if isinstance(prefix, str) and "\0" in prefix:
+        raise ConfigError(f"{where}: {name}: name_prefix {prefix!r} contains a NUL character")
+    separators = {"/", "\\", os.sep, os.altsep or "/"}
+    if isinstance(prefix, str) and any(sep in prefix for sep in separators) and not sb3_callbacks_trusted():
+        raise ConfigError(
+            f"{where}: {name}: name_prefix {prefix!r} is not a plain file name (no '/' or '\\'): the files go into "
+            "save_path, inside the run folder (--trust-module stable_baselines3 lifts this)"
+        )
+
+
 def _other_callbacks(value: Any, where: str) -> list[dict[str, dict[str, Any]]]:
-    """The ``callback`` key as stored: entries other than ours, each ``{path: kwargs}``."""
+    """The ``callback`` key as stored: entries other than ours, each ``{path: kwargs}``; the arguments of
+    registered ones are checked (:func:`_check_registered_callback`)."""
     entries = _callback_entries(value, where)
-    for name, _ in entries:
+    for name, kwargs in entries:
         if name in CALLBACK_KEYS:
             raise ConfigError(f"{where}: {name} is given as its flat keys here (e.g. epoch_steps), not as an entry")
+        if name in CALLBACKS:
+            _check_registered_callback(name, kwargs, where)
     return [{name: kwargs} for name, kwargs in entries]
 
 
@@ -464,6 +535,12 @@ def check_hyperparams(
             f"{where('n_envs')}: epoch_steps ({out['epoch_steps']}) is not a multiple of n_envs ({n_envs}): the "
             "envs step together, so every epoch must end after a whole number of steps of all of them"
         )
+    train_freq = out.get("train_freq")
+    if n_envs > 1 and isinstance(train_freq, list) and train_freq[1:] == ["episode"]:
+        raise ConfigError(
+            f"{where('train_freq')}: train_freq {train_freq} counts episodes, which SB3 trains on with one env only, "
+            f"got n_envs {n_envs}: count steps ([{train_freq[0]}, step]) or use n_envs: 1"
+        )
     if n_envs > 1 and out["demonstrations"] > 0:
         raise ConfigError(
             f"{where('demonstrations')}: demonstrations need n_envs: 1 (the demonstrator fills a replay buffer of "
@@ -526,11 +603,6 @@ def check_hyperparams(
     return dict(sorted(out.items()))
 
 
-def _in_range(value: Any, ok: Callable[[float], bool], allowed: str, where: str) -> None:
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and not (math.isfinite(value) and ok(value)):
-        raise ConfigError(f"{where}: expected {allowed}, got {value!r}")
-
-
 def _check_net_arch(value: Any, where: str) -> None:
     layers = value if isinstance(value, list) else None
     if isinstance(value, dict):
@@ -539,39 +611,106 @@ def _check_net_arch(value: Any, where: str) -> None:
         return
     if layers is None:
         raise ConfigError(f"{where}: expected a list of layer sizes (ints >= 1) or a dict of them, got {value!r}")
+    if len(layers) > NET_ARCH_MAX_LAYERS:
+        raise ConfigError(f"{where}: expected at most {NET_ARCH_MAX_LAYERS} layers, got {len(layers)}")
     for size in layers:
         if isinstance(size, bool) or not isinstance(size, int) or size < 1:
             raise ConfigError(f"{where}: layer sizes must be ints >= 1, got {size!r} in {layers}")
+        check_range(size, NET_ARCH_RANGE, f"{where}: layer size")
+
+
+_DEVICES = ("auto", "cpu", "cuda", "cuda:<index>", "mps")
+
+
+def _check_device(value: Any, where: str) -> None:
+    """Refuse a torch device that torch cannot parse, or that this machine does not have."""
+    import torch as th
+
+    if isinstance(value, th.device):
+        value = str(value)
+    if value == "auto":
+        return
+    expected = f"one of {', '.join(map(repr, _DEVICES))}"
+    try:
+        device = th.device(value)
+    except (RuntimeError, TypeError, ValueError):
+        raise ConfigError(f"{where}: expected a torch device, {expected}, got {value!r}") from None
+    if device.type == "cpu":
+        return
+    if device.type == "cuda":
+        count = th.cuda.device_count() if th.cuda.is_available() else 0
+        if count == 0:
+            raise ConfigError(
+                f"{where}: {value!r} needs a CUDA GPU and this machine has none: use 'cpu', or 'auto' (a GPU where "
+                "there is one)"
+            )
+        if device.index is not None and device.index >= count:
+            raise ConfigError(
+                f"{where}: {value!r}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}"
+            )
+        return
+    if device.type == "mps":
+        if not (hasattr(th.backends, "mps") and th.backends.mps.is_available()):
+            raise ConfigError(f"{where}: {value!r} needs Apple's MPS and this machine has none: use 'cpu' or 'auto'")
+        return
+    raise ConfigError(f"{where}: expected {expected}, got {value!r} (a {device.type} device cannot train SB3 models)")
+
+
+def _check_auto(value: Any, key: str, where: str) -> None:
+    """SAC's ``ent_coef`` (``'auto'``, ``'auto_<initial value>'`` or a number) and ``target_entropy``
+    (``'auto'`` or a number)."""
+    if not isinstance(value, str):
+        check_range(value, NUMERIC_RANGES[key], where)
+        return
+    if value == "auto":
+        return
+    head, _, initial = value.partition("_")
+    if key == "ent_coef" and head == "auto" and initial:
+        try:
+            number = float(initial)
+        except ValueError:
+            number = math.nan
+        if NUMERIC_RANGES[key].contains(number):
+            return
+    shown = "'auto', 'auto_<initial value in (0, 100]>' or " if key == "ent_coef" else "'auto' or "
+    raise ConfigError(f"{where}: expected {shown}{NUMERIC_RANGES[key].describe()}, got {value!r}")
+
+
+def _check_episode_steps(kwargs: Any, where: str) -> None:
+    """``max_episode_steps`` of ``env_kwargs``/``eval_env_kwargs`` (``gym.make``'s argument): an episode that
+    never ends would stall the first evaluation."""
+    if isinstance(kwargs, dict) and "max_episode_steps" in kwargs:
+        steps = kwargs["max_episode_steps"]
+        if steps is not None:
+            if isinstance(steps, bool) or not isinstance(steps, int):
+                raise ConfigError(f"{where}: max_episode_steps: expected an int or null, got {steps!r}")
+            check_range(steps, MAX_EPISODE_STEPS_RANGE, f"{where}: max_episode_steps")
 
 
 def _check_ranges(out: Mapping[str, Any], where: Callable[[str], str]) -> None:
-    """Refuse values of the right type that cannot train (a batch of 0, a discount above 1, ...)."""
-    limits: dict[str, tuple[Callable[[float], bool], str]] = {
-        "batch_size": (lambda v: v >= 1, "an int >= 1"),
-        "buffer_size": (lambda v: v >= 1, "an int >= 1"),
-        "learning_starts": (lambda v: v >= 0, "an int >= 0"),
-        "gamma": (lambda v: 0 <= v <= 1, "a float in [0, 1]"),
-        "tau": (lambda v: 0 < v <= 1, "a float in (0, 1]"),
-        "huber_delta": (lambda v: v > 0, "a finite float > 0"),
-        "learning_rate": (lambda v: v > 0, "a finite float > 0"),
-        "actor_learning_rate": (lambda v: v > 0, "a finite float > 0"),
-        "prior_steps": (lambda v: v >= 0, "an int >= 0"),
-        "critic_warmup_steps": (lambda v: v >= 0, "an int >= 0"),
-        "prior_noise": (lambda v: v >= 0, "a finite float >= 0"),
-        "gradient_steps": (lambda v: v >= 1 or v == -1, "an int >= 1, or -1 (as many as env steps)"),
-        "policy_delay": (lambda v: v >= 1, "an int >= 1"),
-        "target_policy_noise": (lambda v: v >= 0, "a finite float >= 0"),
-        "target_noise_clip": (lambda v: v >= 0, "a finite float >= 0"),
-    }
-    for key, (ok, allowed) in limits.items():
+    """Refuse values of the right type that cannot train or would not finish (a batch of 0, a discount
+    above 1, an evaluation of 10¹² episodes: :data:`~sb3_kreg.config.values.NUMERIC_RANGES`)."""
+    for key, allowed in NUMERIC_RANGES.items():
+        if key not in out or key in ("ent_coef", "target_entropy"):
+            continue
+        value = out[key]
+        if key == "train_freq" and isinstance(value, list):
+            value = value[0]
+        start = schedule_start(value) if key in ("learning_rate", "actor_learning_rate", "kreg_coef") else None
+        if start is not None:
+            check_range(start, allowed, f"{where(key)}: the schedule's start")
+        for item in value if isinstance(value, list) else [value]:
+            check_range(item, allowed, where(key))
+    for key in ("ent_coef", "target_entropy"):
         if key in out:
-            _in_range(out[key], ok, allowed, where(key))
+            _check_auto(out[key], key, where(key))
+    if "device" in out:
+        _check_device(out["device"], where("device"))
+    for key in ("env_kwargs", "eval_env_kwargs"):
+        _check_episode_steps(out.get(key), where(key))
     train_freq = out.get("train_freq")
-    if train_freq is not None:
-        frequency = train_freq[0] if isinstance(train_freq, list) else train_freq
-        _in_range(frequency, lambda v: v >= 1, "a train frequency >= 1", where("train_freq"))
-        if isinstance(train_freq, list) and train_freq[1] not in ("step", "episode"):
-            raise ConfigError(f"{where('train_freq')}: the unit must be 'step' or 'episode', got {train_freq[1]!r}")
+    if isinstance(train_freq, list) and train_freq[1] not in ("step", "episode"):
+        raise ConfigError(f"{where('train_freq')}: the unit must be 'step' or 'episode', got {train_freq[1]!r}")
     policy_kwargs = out.get("policy_kwargs")
     if isinstance(policy_kwargs, dict) and "net_arch" in policy_kwargs:
         _check_net_arch(policy_kwargs["net_arch"], f"{where('policy_kwargs')}: net_arch")
