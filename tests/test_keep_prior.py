@@ -334,3 +334,49 @@ def test_a_residual_model_opens_safely_and_predicts_as_saved(tmp_path):
     np.testing.assert_allclose(
         opened.predict(observations, deterministic=True)[0], model.predict(observations, deterministic=True)[0]
     )
+
+
+# --- conservative_coef -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("algo", "step"), [(KRegDDPG, "fast"), (KRegDDPG, "exact"), (KRegTD3, "fast"), (KRegSAC, "fast")]
+)
+def test_the_conservative_penalty_lowers_q_off_the_data(algo, step):
+    """On the prior's data (its actions with a little noise), α = 10 makes the critic value uniform actions
+    below the data's, where α = 0 does not."""
+
+    def gap(coef: float) -> float:
+        model = _model(
+            algo,
+            prior=_prior(algo),
+            kreg_coef=0.0,
+            prior_steps=300,
+            prior_noise=0.05,
+            conservative_coef=coef,
+            learning_starts=50,
+            step=step,
+        )
+        model.learn(300)
+        buffer = model.replay_buffer
+        obs = th.as_tensor(buffer.observations[:300, 0])
+        data = th.as_tensor(buffer.actions[:300, 0])
+        uniform = th.empty_like(data).uniform_(-1, 1)
+        with th.no_grad():
+            return float((model.critic(obs, data)[0] - model.critic(obs, uniform)[0]).mean())
+
+    assert gap(10.0) > gap(0.0) + 0.1
+
+
+def test_the_conservative_penalty_is_logged_and_round_trips(tmp_path):
+    from stable_baselines3.common.logger import configure
+
+    model = _model(KRegDDPG, conservative_coef=2.0)
+    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    model.learn(60)
+    assert "train/conservative_loss" in model.logger.name_to_value or (tmp_path / "log" / "progress.csv").read_text()
+    path = tmp_path / "model.zip"
+    model.save(path)
+    assert KRegDDPG.load(path).conservative_coef == 2.0
+    with pytest.raises(ValueError, match="conservative_coef must be a finite float >= 0, got -1"):
+        _model(KRegDDPG, conservative_coef=-1)

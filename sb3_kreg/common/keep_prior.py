@@ -11,6 +11,9 @@ follow it. :class:`KeepPriorMixin` gives each algorithm the remedies, all off by
 - ``critic_warmup_steps``: the first M gradient steps update only the critic and its target; the actor, its
   target and the actor's optimizer state stay exactly as they were;
 - ``actor_learning_rate``: the actor's own step size (a float or a schedule; default: ``learning_rate``);
+- ``conservative_coef``: α of a conservative critic penalty (CQL-style): each critic's loss gains
+  ``α · E_s[½ (Q(s, π(s)) + Q(s, a_U)) − Q(s, a)]`` (``a_U`` uniform in the action bounds, ``a`` the replay
+  batch's action), so that the critic learns low values off the data's actions instead of extrapolating;
 - ``residual`` (the TD3 family): the actor is the prior's action plus a learned residual that starts at exactly
   zero, ``π(s) = clip(πᴷ(s) + tanh(f_θ(s)), -1, 1)`` in the normalised action space, where ``f_θ`` is SB3's actor
   network before its tanh with its last layer zeroed; λ then pulls the residual toward zero (it needs
@@ -35,7 +38,14 @@ from stable_baselines3.common.utils import FloatSchedule
 from torch import nn
 
 #: The keys of the options, as constructor arguments, YAML keys and ``--set`` keys.
-KEEP_PRIOR_KEYS = ("prior_steps", "prior_noise", "critic_warmup_steps", "actor_learning_rate", "residual")
+KEEP_PRIOR_KEYS = (
+    "prior_steps",
+    "prior_noise",
+    "critic_warmup_steps",
+    "actor_learning_rate",
+    "conservative_coef",
+    "residual",
+)
 
 
 def _count(name: str, value: object) -> int:
@@ -86,12 +96,14 @@ class KeepPriorMixin(OffPolicyAlgorithm):
 
     actor: Any
     actor_target: Any
+    critic: Any
     #: Whether the algorithm can make its actor a residual on the prior (its actor is deterministic).
     supports_residual: ClassVar[bool] = True
     prior_steps: int = 0
     prior_noise: float | None = None
     critic_warmup_steps: int = 0
     actor_learning_rate: float | Callable[[float], float] | None = None
+    conservative_coef: float = 0.0
     residual: bool = False
 
     def _init_keep_prior(
@@ -104,6 +116,7 @@ class KeepPriorMixin(OffPolicyAlgorithm):
         critic_warmup_steps: int,
         actor_learning_rate: float | Callable[[float], float] | None,
         residual: bool,
+        conservative_coef: float = 0.0,
     ) -> None:
         """Validate and set the options (see the subclasses' ``:param:`` entries)."""
         self.prior_steps = _count("prior_steps", prior_steps)
@@ -130,6 +143,13 @@ class KeepPriorMixin(OffPolicyAlgorithm):
                 raise ValueError(f"actor_learning_rate must be a finite float > 0, got {actor_learning_rate!r}")
             actor_learning_rate = float(actor_learning_rate)
         self.actor_learning_rate = actor_learning_rate
+        if (
+            isinstance(conservative_coef, bool)
+            or not isinstance(conservative_coef, (int, float))
+            or not (math.isfinite(conservative_coef) and conservative_coef >= 0)
+        ):
+            raise ValueError(f"conservative_coef must be a finite float >= 0, got {conservative_coef!r}")
+        self.conservative_coef = float(conservative_coef)
         if not isinstance(residual, bool):
             raise TypeError(f"residual must be a bool, got {residual!r}")
         if residual:
@@ -167,6 +187,28 @@ class KeepPriorMixin(OffPolicyAlgorithm):
         for actor in (self.actor, getattr(self, "actor_target", None)):
             if actor is not None:
                 actor.register_forward_hook(ResidualActorHook(self))
+
+    def _conservative_penalty(self, observations: Any, data_q_values: tuple[th.Tensor, ...]) -> th.Tensor | None:
+        """The conservative critic penalty of a replay batch (``conservative_coef``; None when it is 0).
+
+        :param observations: the batch's observations
+        :param data_q_values: each critic's ``Q(s, a)`` of the batch's actions, differentiable
+        :return: ``α · Σ_critics E_s[½ (Q(s, π(s)) + Q(s, a_U)) − Q(s, a)]``, to add to the critics' loss
+        """
+        if self.conservative_coef == 0.0:
+            return None
+        with th.no_grad():
+            policy_actions = self._actor_action(self.actor, observations, stochastic=True).float()
+            uniform_actions = th.empty_like(policy_actions).uniform_(-1.0, 1.0)
+        policy_q = self.critic(observations, policy_actions)
+        uniform_q = self.critic(observations, uniform_actions)
+        gaps = [
+            (0.5 * (q_pi.float() + q_u.float()) - q_data.float()).mean()
+            for q_pi, q_u, q_data in zip(policy_q, uniform_q, data_q_values, strict=True)
+        ]
+        penalty = self.conservative_coef * th.stack(gaps).sum()
+        self.logger.record("train/conservative_loss", penalty.item())
+        return penalty
 
     def _in_critic_warmup(self, update: int) -> bool:
         """Whether gradient step ``update`` (counted from 1 over the whole run) updates only the critic."""
@@ -226,10 +268,10 @@ class KeepPriorMixin(OffPolicyAlgorithm):
             return action_prior(obs)
         if self._prior_policy is None:
             self._prior_policy = self._make_prior_policy()
-        return self._prior_action_of(self._prior_policy, obs, stochastic)
+        return self._actor_action(self._prior_policy, obs, stochastic)
 
-    def _prior_action_of(self, actor: nn.Module, obs: Any, stochastic: bool) -> th.Tensor:
-        """A prior actor's action for ``obs`` (the TD3 family's actor is deterministic; SAC overrides this)."""
+    def _actor_action(self, actor: nn.Module, obs: Any, stochastic: bool) -> th.Tensor:
+        """An actor's action for ``obs`` (the TD3 family's actor is deterministic; SAC overrides this)."""
         return actor(obs)
 
     def _make_prior_policy(self) -> nn.Module:

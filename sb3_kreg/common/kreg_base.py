@@ -78,7 +78,9 @@ class KRegBase(KRegMixin, TD3):
         self._setup_prior()
         self._choose_adam_kernels()
         # A residual actor's output passes through its forward hook, which the written-out kernels would skip.
-        self._fast_step = FastStep(self, kernels=not self.residual) if self.step == "fast" else None
+        # (So would the conservative penalty's extra critic passes.)
+        kernels = not self.residual and self.conservative_coef == 0.0
+        self._fast_step = FastStep(self, kernels=kernels) if self.step == "fast" else None
 
     def _copy_actor_to_target(self) -> None:
         self.actor_target.load_state_dict(self.actor.state_dict())
@@ -136,6 +138,9 @@ class KRegBase(KRegMixin, TD3):
             assert isinstance(critic_loss, th.Tensor)
             critic_loss_value = critic_loss.item()
             self._check_finite("critic loss", critic_loss_value)
+            conservative = self._conservative_penalty(replay_data.observations, current_q_values)
+            if conservative is not None:
+                critic_loss = critic_loss + conservative
             self.critic.optimizer.zero_grad()
             critic_loss.backward()
             self.critic.optimizer.step()

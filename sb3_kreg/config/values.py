@@ -578,6 +578,7 @@ NUMERIC_RANGES: dict[str, Range] = {
     "prior_noise": Range(0, 10),
     "critic_warmup_steps": Range(0, _COUNT, integer=True),
     "actor_learning_rate": Range(0, 1, low_open=True),
+    "conservative_coef": Range(0, 10_000),
 }
 
 #: The range of a run's seed (``--seed``, an experiment's seeds): numpy's seeds.

@@ -108,6 +108,7 @@ class TD3Model(Protocol):
     def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None: ...
     def _check_finite(self, quantity: str, value: float) -> None: ...
     def _in_critic_warmup(self, update: int) -> bool: ...
+    def _conservative_penalty(self, observations: Any, data_q_values: tuple[th.Tensor, ...]) -> th.Tensor | None: ...
     def _critic_loss(self, current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor: ...
     def _action_penalty(
         self, observations: th.Tensor, actions: th.Tensor, kreg_coef: float
@@ -210,6 +211,9 @@ class FastStep:
         critic_loss = critic_losses[0] if len(critic_losses) == 1 else th.stack(critic_losses).sum()
         critic_loss_value = critic_loss.item()
         model._check_finite("critic loss", critic_loss_value)
+        conservative = model._conservative_penalty(replay_data.observations, current_q_values)
+        if conservative is not None:
+            critic_loss = critic_loss + conservative
         clear_grads(self.critic_params)
         critic_loss.backward()
         self.critic_stepper.step()

@@ -83,6 +83,9 @@ class KRegDDPG(KRegBase, DDPG):
     :param critic_warmup_steps: the first M gradient steps update only the critic (and its target); the actor,
         its target and the actor's optimizer state stay exactly as they were
     :param actor_learning_rate: the actor's own learning rate, a float or a schedule (``None``: ``learning_rate``)
+    :param conservative_coef: α of a conservative critic penalty (CQL-style): each critic's loss gains
+        ``α · E_s[½ (Q(s, π(s)) + Q(s, a_U)) − Q(s, a)]`` (``a_U`` uniform actions, ``a`` the batch's), so that the
+        critic learns low values off the data's actions instead of extrapolating; 0 (the default): none
     :param residual: make the actor the prior's action plus a learned residual that starts at exactly zero,
         ``clip(πᴷ(s) + tanh(f_θ(s)), -1, 1)`` in the normalised action space (``f_θ``: the actor's network, its
         last layer zeroed); λ then pulls the residual toward zero. Needs ``kreg_space="actions"``
@@ -126,6 +129,7 @@ class KRegDDPG(KRegBase, DDPG):
         prior_noise: float | None = None,
         critic_warmup_steps: int = 0,
         actor_learning_rate: float | Schedule | None = None,
+        conservative_coef: float = 0.0,
         residual: bool = False,
         _init_setup_model: bool = True,
     ) -> None:
@@ -164,6 +168,7 @@ class KRegDDPG(KRegBase, DDPG):
             critic_warmup_steps,
             actor_learning_rate,
             residual,
+            conservative_coef,
         )
         if _init_setup_model:
             self._setup_model()

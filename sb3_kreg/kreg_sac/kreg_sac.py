@@ -92,6 +92,9 @@ class KRegSAC(KRegMixin, SAC):
     :param critic_warmup_steps: the first M gradient steps update only the critic (and its target); the actor,
         its target and the actor's optimizer state stay exactly as they were
     :param actor_learning_rate: the actor's own learning rate, a float or a schedule (``None``: ``learning_rate``)
+    :param conservative_coef: α of a conservative critic penalty (CQL-style): each critic's loss gains
+        ``α · E_s[½ (Q(s, π(s)) + Q(s, a_U)) − Q(s, a)]`` (``a_U`` uniform actions, ``a`` the batch's), so that the
+        critic learns low values off the data's actions instead of extrapolating; 0 (the default): none
     :param residual: not available for SAC (its actor is a squashed Gaussian): ``True`` is refused; use
         KRegDDPG or KRegTD3
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
@@ -140,6 +143,7 @@ class KRegSAC(KRegMixin, SAC):
         prior_noise: float | None = None,
         critic_warmup_steps: int = 0,
         actor_learning_rate: float | Schedule | None = None,
+        conservative_coef: float = 0.0,
         residual: bool = False,
         _init_setup_model: bool = True,
     ) -> None:
@@ -189,6 +193,7 @@ class KRegSAC(KRegMixin, SAC):
             critic_warmup_steps,
             actor_learning_rate,
             residual,
+            conservative_coef,
         )
         if _init_setup_model:
             self._setup_model()
@@ -202,7 +207,7 @@ class KRegSAC(KRegMixin, SAC):
         self._setup_prior()
         self._choose_adam_kernels()
 
-    def _prior_action_of(self, actor: th.nn.Module, obs: Any, stochastic: bool) -> th.Tensor:
+    def _actor_action(self, actor: th.nn.Module, obs: Any, stochastic: bool) -> th.Tensor:
         # SAC's actor samples its squashed Gaussian unless deterministic.
         return actor(obs, deterministic=not stochastic)
 
@@ -303,6 +308,9 @@ class KRegSAC(KRegMixin, SAC):
         critic_loss = self._critic_loss(current_q_values, target_q_values)
         critic_loss_value = critic_loss.item()
         self._check_finite("critic loss", critic_loss_value)
+        conservative = self._conservative_penalty(replay_data.observations, current_q_values)
+        if conservative is not None:
+            critic_loss = critic_loss + conservative
         if exact:
             self.critic.optimizer.zero_grad()
         else:
