@@ -16,11 +16,12 @@ LATEST_VENV ?= .venv-latest
 
 .PHONY: setup run test check-latest lint format typecheck pytest docs slow results fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere fig2-population fig2-population-float32 fig4 fig4-all clean
 
+# The project's install names the torch pin again, so that no upgrade (check-latest's) replaces the CPU wheel.
 $(BIN)/.installed: pyproject.toml $(CHECK_TOOLS)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX)) $(TORCH_PIN)
-	$(BIN)/python -m pip install -q $(INSTALL_OPTS) -e ".[tests,docs]"
+	$(BIN)/python -m pip install -q $(INSTALL_OPTS) "$(TORCH_PIN)" -e ".[tests,docs]"
 	touch $@
 
 setup: $(BIN)/.installed
@@ -49,7 +50,7 @@ docs: setup
 test: lint typecheck docs pytest
 
 # `make test` in a fresh $(LATEST_VENV) with the newest release of every dependency and check tool (torch
-# pinned first as ever), to find a release that breaks the checks before it reaches the pins.
+# kept at its pin), to find a release that breaks the checks before it reaches the pins.
 check-latest:
 	rm -rf $(LATEST_VENV)
 	$(MAKE) test VENV=$(LATEST_VENV) INSTALL_OPTS="--upgrade --upgrade-strategy eager"

@@ -64,3 +64,4 @@ def test_check_tools_are_pinned_and_runtime_dependencies_stay_ranges():
     assert not [dep for dep in PROJECT["dependencies"] if "==" in dep]
     makefile = (ROOT / "Makefile").read_text()
     assert "CHECK_TOOLS := constraints/check-tools.txt" in makefile and "-c $(CHECK_TOOLS)" in makefile
+    assert '$(INSTALL_OPTS) "$(TORCH_PIN)" -e' in makefile  # check-latest's upgrade keeps torch at its pin
