@@ -27,7 +27,7 @@ def _run(script: str, out: Path) -> str:
 def test_quickstart(tmp_path):
     out = _run("quickstart.py", tmp_path)
     rows = list(csv.DictReader((tmp_path / "scores.csv").open()))
-    assert [row["epoch"] for row in rows] == ["1", "2"]
+    assert [row["epoch"] for row in rows] == ["0", "1", "2"]  # epoch 0: the initial policy
     assert all(0.0 <= float(row["score_mean"]) <= 1.0 for row in rows)
     assert (tmp_path / "quickstart.png").stat().st_size > 1000
     assert list((tmp_path / "tb").glob("*/events.out.tfevents.*"))

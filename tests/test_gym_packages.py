@@ -129,7 +129,8 @@ def test_train_records_the_package_and_every_later_command_needs_it_named(packag
     config = yaml.safe_load((run_dir / "config.yml").read_text())
     assert config["gym_packages"] == [package.name]
     assert config["env"] == package.env
-    assert len((run_dir / "scores.csv").read_text().splitlines()) == 1 + 2  # a header and two epochs
+    # a header, epoch 0 (the initial policy) and two epochs
+    assert len((run_dir / "scores.csv").read_text().splitlines()) == 1 + 1 + 2
 
     package.marker.unlink()
     for command in (
