@@ -40,6 +40,7 @@ from sb3_kreg.config.values import (
     NET_ARCH_RANGE,
     NUMERIC_RANGES,
     REPLAY_BUFFER_CLASSES,
+    SCHEDULE_KEYS,
     ConfigError,
     Range,
     as_dict,
@@ -596,7 +597,7 @@ def check_hyperparams(
             f"regularizer needs θᴷ, a file of the actor's architecture: sb3-kreg clone-prior {named} --name ... "
             "writes one)"
         )
-    for key in ("learning_rate", "actor_learning_rate", "kreg_coef"):
+    for key in SCHEDULE_KEYS:
         if isinstance(out.get(key), (int, float)) and not math.isfinite(out[key]):
             raise ConfigError(f"{where(key)}: expected a finite number, got {out[key]!r}")
     _check_ranges(out, where)
@@ -696,7 +697,7 @@ def _check_ranges(out: Mapping[str, Any], where: Callable[[str], str]) -> None:
         value = out[key]
         if key == "train_freq" and isinstance(value, list):
             value = value[0]
-        start = schedule_start(value) if key in ("learning_rate", "actor_learning_rate", "kreg_coef") else None
+        start = schedule_start(value) if key in SCHEDULE_KEYS else None
         if start is not None:
             check_range(start, allowed, f"{where(key)}: the schedule's start")
         for item in value if isinstance(value, list) else [value]:

@@ -33,6 +33,7 @@ from sb3_kreg.config.hyperparams import (
 )
 from sb3_kreg.config.values import (
     REPLAY_BUFFER_CLASSES,
+    SCHEDULE_KEYS,
     SEED_RANGE,
     ConfigError,
     as_dict,
@@ -283,7 +284,7 @@ def model_kwargs(spec: RunSpec, n_actions: int) -> dict[str, Any]:
     from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
     kwargs = {key: copy.deepcopy(value) for key, value in spec.hyperparams.items() if key not in RUN_KEYS}
-    for key in ("learning_rate", "actor_learning_rate", "kreg_coef"):
+    for key in SCHEDULE_KEYS:
         if key in kwargs:
             kwargs[key] = resolve_schedule(kwargs[key])
     if "policy_kwargs" in kwargs:

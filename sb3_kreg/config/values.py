@@ -38,6 +38,7 @@ __all__ = [
     "NET_ARCH_RANGE",
     "NUMERIC_RANGES",
     "REPLAY_BUFFER_CLASSES",
+    "SCHEDULE_KEYS",
     "SEED_RANGE",
     "ConfigError",
     "LinearSchedule",
@@ -298,6 +299,10 @@ class LinearSchedule:
 
 
 _LIN = re.compile(r"^lin_([+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?)$")
+
+
+#: The keys that take a schedule (``lin_<start>``, a callable) as well as a number.
+SCHEDULE_KEYS = ("learning_rate", "actor_learning_rate", "kreg_coef")
 
 
 def resolve_schedule(value: Any) -> Any:
