@@ -28,7 +28,7 @@ from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, PRIOR_MASS_SCALES, evaluate_s
 from sb3_kreg.evaluation_defaults import default_score, takes_any_kwargs, takes_mass_scale
 from sb3_kreg.export import write_prior_files
 
-__all__ = ["CloneResult", "clone_prior", "collect_states", "flatten_observation"]
+__all__ = ["CloneResult", "clone_command", "clone_prior", "collect_states", "flatten_observation"]
 
 CloneResult = dict[str, Any]
 
@@ -334,3 +334,81 @@ def clone_prior(
     }
     weights, meta = write_prior_files(state, record, output, name)
     return weights, meta, record
+
+
+def clone_command(
+    controller: str,
+    env_id: str,
+    name: str,
+    output: str | Path,
+    *,
+    command: str,
+    net_arch: Sequence[int] = (400, 300),
+    n_states: int = 50_000,
+    noise_std: float = 0.1,
+    dagger_rounds: int = 0,
+    epochs: int = 30,
+    batch_size: int = 256,
+    seed: int = 0,
+    mass_scales: Sequence[float] | None = None,
+    n_eval_episodes: int = 10,
+    score: str | None = None,
+    score_kwargs: dict[str, Any] | None = None,
+) -> int:
+    """``sb3-kreg clone-prior``: clone a registered controller (or a trusted ``MODULE:attribute``) into a prior
+    file pair (:func:`clone_prior`) and print the fit's error and the clone's scores.
+
+    :param controller: a registered controller's name (``bipedal-heuristic``) or ``MODULE:attribute``.
+    :param env_id: the env to collect states in.
+    :param name: the prior's file stem.
+    :param output: the folder written into.
+    :param command: the command line, recorded as the prior's provenance.
+    :param net_arch: the actor's hidden layers.
+    :param n_states: states collected.
+    :param noise_std: exploration noise (fraction of the action half-range).
+    :param dagger_rounds: DAgger rounds.
+    :param epochs: fit epochs.
+    :param batch_size: fit minibatch size.
+    :param seed: the seed.
+    :param mass_scales: masses to score the clone on (see :func:`clone_prior`).
+    :param n_eval_episodes: episodes per mass.
+    :param score: the score's name (default: the env's).
+    :param score_kwargs: the score's kwargs.
+    :return: the exit status, 0.
+    :raises ConfigError: for a bad env id, controller or setting.
+    """
+    from sb3_kreg.config import DEMONSTRATORS, ConfigError, check_env_id
+    from sb3_kreg.registry import import_registered
+
+    check_env_id(env_id, "--env")
+    registered = controller if ":" in controller else controller.replace("-", "_")
+    try:
+        factory = import_registered(registered, DEMONSTRATORS, "controller")
+        policy = factory() if isinstance(factory, type) else factory
+        weights, meta, record = clone_prior(
+            policy,
+            env_id,
+            name,
+            output,
+            net_arch=net_arch,
+            n_states=n_states,
+            noise_std=noise_std,
+            dagger_rounds=dagger_rounds,
+            epochs=epochs,
+            batch_size=batch_size,
+            seed=seed,
+            mass_scales=mass_scales,
+            n_eval_episodes=n_eval_episodes,
+            score=score,
+            score_kwargs=score_kwargs,
+            provenance={"command": command},
+        )
+    except (ValueError, TypeError, ImportError) as error:
+        raise ConfigError(str(error)) from None
+    print(f"held-out RMS action error {record['held_out_rms_error']} on {record['n_held_out']} states")
+    for mass_scale, summary in record.get("scores_by_mass_scale", {}).items():
+        print(f"mass {mass_scale}: score {summary.get('score_mean')}")
+    if "scores" in record:
+        print(f"{env_id}: score {record['scores'].get('score_mean')}")
+    print(f"wrote {weights} and {meta}")
+    return 0

@@ -26,6 +26,7 @@ __all__ = [
     "EXIT_IO",
     "EXIT_NON_FINITE",
     "EXIT_OK",
+    "os_error_message",
     "result_exit_code",
 ]
 
@@ -56,3 +57,23 @@ def result_exit_code(status: str) -> int:
     if status not in _BY_STATUS:
         raise ValueError(f"status: expected one of {list(_BY_STATUS)}, got {status!r}")
     return _BY_STATUS[status]
+
+
+def os_error_message(error: OSError) -> str:
+    """One line for an :class:`OSError` that ends a command (status 74): the file, the system's reason, and
+    what to do.
+
+    :param error: the error.
+    """
+    import errno
+
+    where = f" {error.filename!r}" if error.filename else ""
+    reason = error.strerror or str(error)
+    advice = {
+        errno.ENOSPC: "free disk space there, then run the same command again (a run resumes from its last checkpoint)",
+        errno.EDQUOT: "free space within your disk quota, then run the same command again",
+        errno.EROFS: "the file system is read-only: choose a writable folder (--run_dir, --root or --output)",
+        errno.EACCES: "you may not write there: choose a folder you can write (--run_dir, --root or --output)",
+        errno.EPERM: "you may not write there: choose a folder you can write (--run_dir, --root or --output)",
+    }.get(error.errno or 0, "check the path and the disk, then run the same command again")
+    return f"cannot access{where}: {reason}; {advice}"

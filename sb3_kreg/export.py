@@ -13,7 +13,7 @@ import json
 from collections.abc import Sequence
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import torch as th
@@ -24,7 +24,10 @@ from sb3_kreg.common.prior import space_records
 from sb3_kreg.common.regularizer import tensor_hash
 from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, PRIOR_MASS_SCALES, evaluate_score, one_torch_thread
 
-__all__ = ["export_prior"]
+if TYPE_CHECKING:
+    from sb3_kreg.config.resolve import EvalSettings
+
+__all__ = ["export_command", "export_prior"]
 
 
 def export_prior(
@@ -127,3 +130,91 @@ def write_prior_files(
     atomic_write(weights, lambda file: th.save(state, file))
     atomic_write_text(meta, json.dumps(record, indent=1, ensure_ascii=False) + "\n")
     return weights, meta
+
+
+def export_command(
+    model_path: Path,
+    settings: EvalSettings,
+    name: str,
+    output: str | Path,
+    *,
+    mass_scales: Sequence[float] | None = None,
+    n_episodes: int = 10,
+    train_command: str | None = None,
+    selection: str | None = None,
+    trust_pickle: bool = False,
+) -> int:
+    """``sb3-kreg export-prior``: write a saved model's actor as a prior file pair, with its provenance (the run
+    config next to it, the rule that picked it) and its scores, and print them.
+
+    :param model_path: the model zip.
+    :param settings: env, score and seed to score it with (:func:`sb3_kreg.config.resolve.eval_settings`).
+    :param name: the prior's name (file stem).
+    :param output: the folder written into.
+    :param mass_scales: masses to score it on (default :data:`PRIOR_MASS_SCALES` for an env with a
+        ``mass_scale`` kwarg; an env without one is scored once, as it is, and takes none).
+    :param n_episodes: episodes per mass.
+    :param train_command: the command that trained it, recorded.
+    :param selection: how it was picked, recorded (default for a run's ``best_model.zip``: its best epoch).
+    :param trust_pickle: open the model with SB3's full ``load()`` (trusted files only).
+    :return: the exit status, 0.
+    :raises ConfigError: for mass scales the env cannot take, or a model the prior format cannot hold.
+    """
+    from sb3_kreg.config import ConfigError
+    from sb3_kreg.evaluation_defaults import mass_scale_advice, mass_scaled_env, takes_mass_scale
+    from sb3_kreg.models import open_model, read_run_config
+    from sb3_kreg.run_folder import BEST, BEST_MODEL
+
+    env_id = mass_scaled_env(settings.env)
+    env_kwargs = {key: value for key, value in settings.env_kwargs.items() if key != "mass_scale"}
+    if not takes_mass_scale(env_id):  # scored as the run's env is, with its kwargs
+        if mass_scales is not None:
+            raise ConfigError(
+                f"--mass_scales: env {env_id!r} has no mass_scale kwarg; leave --mass_scales out, or "
+                f"{mass_scale_advice(env_id)}"
+            )
+        env_id, env_kwargs, mass_scales = settings.env, settings.env_kwargs, []
+    elif mass_scales is None:
+        mass_scales = list(PRIOR_MASS_SCALES)
+    elif any(scale <= 0 for scale in mass_scales):
+        raise ConfigError(f"--mass_scales: expected numbers > 0, got {list(mass_scales)}")
+    provenance: dict[str, object] = {"source_model": str(model_path)}
+    if train_command:
+        provenance["train_command"] = train_command
+    config = read_run_config(model_path)
+    if config is not None:
+        provenance["run_config"] = config
+    best = model_path.parent / BEST
+    if selection:
+        provenance["selection"] = {"rule": selection}
+    elif model_path.name == BEST_MODEL and best.is_file():
+        provenance["selection"] = {
+            "rule": "epoch with the highest score_mean (ties: score_min)",
+            **json.loads(best.read_text()),
+        }
+    model = open_model(model_path, settings.algo, settings.env, settings.env_kwargs, trust_pickle)
+    try:
+        weights, meta = export_prior(
+            model,
+            name,
+            output,
+            env_id,
+            mass_scales=mass_scales,
+            env_kwargs=env_kwargs,
+            n_episodes=n_episodes,
+            eval_seed=settings.eval_seed,
+            score=settings.score,
+            score_kwargs=settings.score_kwargs,
+            provenance=provenance,
+        )
+    except (ValueError, TypeError) as error:
+        raise ConfigError(str(error)) from None
+    record = json.loads(meta.read_text())
+    by_scale = record.get("scores_by_mass_scale") or {settings.env: record["scores"]}
+    for where, summary in by_scale.items():
+        print(
+            f"{'mass_scale ' if 'scores_by_mass_scale' in record else ''}{where}: score {summary['score_mean']:.3f} "
+            f"[{summary['score_min']:.3f}, {summary['score_max']:.3f}] over {n_episodes} episodes"
+        )
+    print(f"wrote {weights} and {meta}")
+    return 0

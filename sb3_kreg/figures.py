@@ -21,7 +21,7 @@ from sb3_kreg.metrics import asymptotic_performance
 from sb3_kreg.results import SweepResults, group_robustness, read_robustness_csv
 from sb3_kreg.training_log import TRAINING_LOG
 
-__all__ = ["plot_robustness", "plot_scores", "plot_value_estimates", "pyplot"]
+__all__ = ["plot_command", "plot_robustness", "plot_scores", "plot_value_estimates", "pyplot"]
 
 
 def pyplot() -> Any:
@@ -215,3 +215,41 @@ def plot_robustness(csv_path: str | Path, path: str | Path, title: str = "robust
     ax.set_title(title, fontsize=11)
     figure.tight_layout()
     return _save_figure(plt, figure, path)
+
+
+def plot_command(
+    root: str | Path,
+    output: str | Path | None = None,
+    fmt: str = "png",
+    threshold: float | None = None,
+    finished_only: bool = False,
+) -> int:
+    """``sb3-kreg plot``: draw a sweep folder's figures (scores; value estimates, retention and robustness where
+    the sweep has them) and print their paths.
+
+    :param root: the sweep folder (or a run folder).
+    :param output: the figures' folder (default ``<root>/figures``).
+    :param fmt: the image format (``png``, ``pdf``, ``svg``).
+    :param threshold: the time-to-threshold threshold (default: the sweep's).
+    :param finished_only: only finished runs.
+    :return: the exit status, 0.
+    """
+    from sb3_kreg.results import load_sweep_results
+    from sb3_kreg.run_folder import FIGURES
+
+    results = load_sweep_results(root, finished_only, threshold)
+    folder = Path(output) if output else results.root / FIGURES
+    written = [plot_scores(results, folder / f"scores.{fmt}")] if results.arms else []
+    if any(arm.value_estimates for arm in results.arms):
+        written.append(plot_value_estimates(results, folder / f"value_estimates.{fmt}"))
+    if any(arm.retention for arm in results.arms):
+        written.append(plot_retention(results, folder / f"retention.{fmt}"))
+    if results.robustness_csv is not None:
+        written.append(
+            plot_robustness(
+                results.robustness_csv, folder / f"robustness.{fmt}", f"{results.title}: score by mass scale"
+            )
+        )
+    for path in written:
+        print(f"wrote {path}")
+    return 0

@@ -36,6 +36,7 @@ __all__ = [
     "adjust_family",
     "common_metrics",
     "compare_arms_markdown",
+    "report_command",
     "report_markdown",
     "robustness_markdown",
 ]
@@ -578,3 +579,30 @@ def compare_arms_markdown(results: SweepResults, arm: str, other: str) -> str:
             f"{_p(p_value)} ({_p(float(permutation_holm[index]))}) |"
         )
     return "\n".join(lines) + "\n"
+
+
+def report_command(
+    root: str | Path, output: str | Path | None = None, threshold: float | None = None, finished_only: bool = False
+) -> int:
+    """``sb3-kreg report``: write a sweep folder's Markdown report (:func:`report_markdown`, with the figures
+    in ``<root>/figures``) and print it.
+
+    :param root: the sweep folder.
+    :param output: the Markdown file (default ``<root>/report.md``).
+    :param threshold: the time-to-threshold threshold (default: the sweep's).
+    :param finished_only: only finished runs.
+    :return: the exit status, 0.
+    """
+    from sb3_kreg.common.atomic import atomic_write_text
+    from sb3_kreg.results import load_sweep_results
+    from sb3_kreg.run_folder import FIGURES, REPORT
+
+    results = load_sweep_results(root, finished_only, threshold)
+    figures = sorted((results.root / FIGURES).glob("*.png")) if (results.root / FIGURES).is_dir() else []
+    text = report_markdown(results, figures)
+    path = Path(output) if output else results.root / REPORT
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, text)
+    print(text, end="")
+    print(f"\nwrote {path}")
+    return 0

@@ -42,6 +42,7 @@ __all__ = [
     "SweepResults",
     "group_robustness",
     "load_results",
+    "load_sweep_results",
     "read_robustness_csv",
     "robustness_arm",
 ]
@@ -377,3 +378,24 @@ def robustness_arm(label: str) -> str:
     :param label: a label of ``robustness.csv``.
     """
     return re.sub(r" \(seed-\d+\)$", "", label)
+
+
+def load_sweep_results(root: str | Path, finished_only: bool = False, threshold: float | None = None) -> SweepResults:
+    """A sweep folder's results for ``plot`` and ``report``: :func:`load_results` with another threshold.
+
+    :param root: the sweep folder (or a run folder).
+    :param finished_only: only finished runs.
+    :param threshold: the time-to-threshold threshold, in [0, 1] (default: the sweep's).
+    :raises ConfigError: for a missing folder or a threshold outside [0, 1].
+    """
+    import dataclasses
+
+    try:
+        results = load_results(root, finished_only=finished_only)
+    except FileNotFoundError as error:
+        raise ConfigError(str(error)) from None
+    if threshold is not None:
+        if not 0.0 <= threshold <= 1.0:
+            raise ConfigError(f"--threshold: expected a score in [0, 1], got {threshold}")
+        results = dataclasses.replace(results, threshold=threshold)
+    return results

@@ -15,7 +15,7 @@ import csv
 import io
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.config import ConfigError, check_gym_packages
@@ -24,7 +24,10 @@ from sb3_kreg.models import read_run_config
 from sb3_kreg.run_folder import FINAL_MODEL, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, is_finished, seed_folders
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
-__all__ = ["robustness_rows", "sweep_robustness", "write_robustness_csv"]
+if TYPE_CHECKING:
+    from sb3_kreg.config.resolve import EvalSettings
+
+__all__ = ["model_label", "robustness_command", "robustness_rows", "sweep_robustness", "write_robustness_csv"]
 
 Echo = Callable[[str], None]
 
@@ -245,3 +248,99 @@ def sweep_robustness(root: Path, echo: Echo | None = print, jobs: int = 1) -> Pa
     if echo is not None:
         echo(f"[robustness] wrote {path}")
     return path
+
+
+def model_label(path: Path) -> str:
+    """The label of a model in a robustness curve: ``<arm label> (seed-<k>)`` for the final model of a sweep's
+    run (the label the sweep's own curve uses, so the runs of an arm are averaged; the arm's folder name
+    outside a sweep), ``<run>/epoch-<k>`` for a checkpoint, else the file's stem.
+
+    :param path: the model zip.
+    """
+    run_dir = path.resolve().parent
+    if path.name == FINAL_MODEL and run_dir.name.startswith("seed-"):
+        arm = run_dir.parent.name
+        sweep_file = run_dir.parent.parent / SWEEP_FILE
+        if sweep_file.is_file():
+            try:
+                record = load_yaml_file(sweep_file) or {}
+            except YamlError as error:
+                raise ConfigError(str(error)) from None
+            arms = record.get("arms") if isinstance(record, dict) else None
+            entry = arms.get(arm) if isinstance(arms, dict) else None
+            arm = str(entry.get("label", arm)) if isinstance(entry, dict) else arm
+        return f"{arm} ({run_dir.name})"
+    if path.name == "model.zip" and path.parent.parent.name == "checkpoints":
+        return f"{path.parent.parent.parent.name}/{path.parent.name}"
+    return path.stem
+
+
+def robustness_command(
+    models: Sequence[Path],
+    settings: Sequence[EvalSettings],
+    output: Path,
+    *,
+    labels: Sequence[str] | None = None,
+    mass_scales: Sequence[float] = ROBUSTNESS_MASS_SCALES,
+    n_eval_episodes: int = 10,
+    jobs: int = 1,
+    algo: str | None = None,
+    trust_pickle: bool = False,
+) -> int:
+    """``sb3-kreg robustness``: score models across mass scales and write ``robustness.csv``, its figure and
+    its Markdown table into ``output``.
+
+    :param models: the model zips.
+    :param settings: each model's env, score and seed (:func:`sb3_kreg.config.resolve.eval_settings`); the
+        first model's are used for all, at every mass scale.
+    :param output: the folder written into.
+    :param labels: one label per model (default: :func:`model_label`).
+    :param mass_scales: the mass scales, > 0.
+    :param n_eval_episodes: episodes per model and scale.
+    :param jobs: models scored at once, >= 1.
+    :param algo: the models' algorithm (default: detected per model).
+    :param trust_pickle: open the models with SB3's full ``load()`` (trusted files only).
+    :return: the exit status, 0.
+    :raises ConfigError: for a bad count of labels, jobs, scales, or an env without a ``mass_scale`` kwarg.
+    """
+    from sb3_kreg.evaluation_defaults import mass_scale_advice, mass_scaled_env, takes_mass_scale
+    from sb3_kreg.plotting import plot_robustness, robustness_markdown
+
+    if labels is not None and len(labels) != len(models):
+        raise ConfigError(f"--labels: {len(labels)} labels for {len(models)} models")
+    if jobs < 1:
+        raise ConfigError(f"--jobs: expected an integer >= 1, got {jobs}")
+    if any(scale <= 0 for scale in mass_scales):
+        raise ConfigError(f"--mass_scales: expected numbers > 0, got {list(mass_scales)}")
+    for setting in settings:
+        if not takes_mass_scale(mass_scaled_env(setting.env)):
+            raise ConfigError(
+                f"robustness scores models across masses, and env {setting.env!r} has no mass_scale kwarg "
+                f"({mass_scale_advice(mass_scaled_env(setting.env))})"
+            )
+    first = settings[0]
+    env_kwargs = dict(first.env_kwargs)
+    env_kwargs.pop("mass_scale", None)
+    rows = robustness_rows(
+        list(zip(labels or [model_label(path) for path in models], models, strict=True)),
+        mass_scales,
+        n_eval_episodes,
+        first.eval_seed,
+        first.env,
+        env_kwargs,
+        first.score,
+        first.score_kwargs,
+        algo=algo,
+        echo=print,
+        jobs=jobs,
+        gym_packages=first.gym_packages,
+        safe=not trust_pickle,
+    )
+    output.mkdir(parents=True, exist_ok=True)
+    csv_path = output / ROBUSTNESS_CSV
+    write_robustness_csv(csv_path, rows)
+    figure = plot_robustness(csv_path, csv_path.with_suffix(".png"), "score by mass scale")
+    table = csv_path.with_suffix(".md")
+    atomic_write_text(table, "\n".join(robustness_markdown(csv_path)) + "\n")
+    print(f"wrote {csv_path}, {figure} and {table}")
+    return 0

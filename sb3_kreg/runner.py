@@ -518,3 +518,64 @@ def finish_run(
     drop_replay_buffers(run_dir)  # the run is finished: its replay buffer is no longer needed
     message = f"[{name}] finished: {len(scores)} epochs, {model.num_timesteps} steps, results in {run_dir}"
     return RunResult("finished", run_dir, len(scores), int(model.num_timesteps), message)
+
+
+def train_command(
+    spec: RunSpec,
+    run_dir: Path,
+    *,
+    name: str | None = None,
+    threads: int = 1,
+    quiet: bool = False,
+    resume: bool = False,
+    dry_run: bool = False,
+    title: str | None = None,
+) -> int:
+    """``sb3-kreg train``: train (or resume, or validate) one run folder and say where its results are.
+
+    :param spec: the run's config (:func:`sb3_kreg.config.resolve.resolve_train`).
+    :param run_dir: the run folder.
+    :param name: the prefix of the progress lines (default: the run folder).
+    :param threads: torch threads, >= 1.
+    :param quiet: no progress lines and no closing summary.
+    :param resume: refuse a folder without a checkpoint to resume from.
+    :param dry_run: validate, print the config and write nothing.
+    :param title: what the first progress line says the run is (the main job).
+    :return: the exit status (:mod:`sb3_kreg.exit_codes`).
+    :raises ConfigError: for a bad thread count, config or run folder.
+    """
+    import sys
+
+    import torch as th
+
+    from sb3_kreg.run_folder import TENSORBOARD
+
+    if threads < 1:
+        raise ConfigError(f"--threads: expected an int >= 1, got {threads}")
+    th.set_num_threads(threads)
+    echo = None if quiet else (lambda line: print(line, flush=True))
+    try:
+        result = train_folder(
+            run_dir, spec, name=name or str(run_dir), echo=echo, resume=resume, dry_run=dry_run, title=title
+        )
+    except RunBusyError as error:
+        print(f"sb3-kreg train: error: {error}", file=sys.stderr)
+        return EXIT_BUSY
+    if dry_run:
+        print(spec.to_yaml(), end="")
+    if result.status == "already_finished":
+        print(f"{run_dir} is already finished (it has a 'done' marker); nothing to do")
+        return 0
+    if result.status == "valid":
+        print(f"# {result.message}")
+        return 0
+    if result.status in ("interrupted", "non_finite"):
+        print(result.message, file=sys.stderr)
+        return result_exit_code(result.status)
+    if not quiet:
+        print(result.message)
+        print(f"  scores:      {run_dir / SCORES}")
+        print(f"  model:       {run_dir / FINAL_MODEL}")
+        print(f"  TensorBoard: tensorboard --logdir {run_dir / TENSORBOARD}")
+        print(f"  figure:      sb3-kreg plot {run_dir}")
+    return 0

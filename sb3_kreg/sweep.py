@@ -68,7 +68,7 @@ from sb3_kreg.run_folder import (
 )
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file
 
-__all__ = ["SWEEP_FILE", "SWEEP_STATES", "SweepRun", "plan_sweep", "run_sweep", "write_sweep_files"]
+__all__ = ["SWEEP_FILE", "SWEEP_STATES", "SweepRun", "plan_sweep", "run_sweep", "sweep_command", "write_sweep_files"]
 
 #: The states ``sweep --list`` shows a run in (:meth:`SweepRun.describe`).
 SWEEP_STATES = ("done", "running", "partial", "pending", "damaged")
@@ -691,3 +691,85 @@ def run_sweep(
     echo(f"  sb3-kreg report {root}    # {root / 'report.md'}")
     echo(f"  tensorboard --logdir {root}")
     return 0
+
+
+def sweep_command(
+    experiment: str,
+    *,
+    preset: str | None = None,
+    root: Path | None = None,
+    jobs: int | None = None,
+    backend: str = "local",
+    population_size: int | None = None,
+    compiled: bool = False,
+    address: str | None = None,
+    arms: Sequence[str] | None = None,
+    seeds: Sequence[int] | None = None,
+    list_only: bool = False,
+    gym_packages: Sequence[str] = (),
+) -> int:
+    """``sb3-kreg sweep``: run an experiment file's runs (:func:`run_sweep`), or list them and their state.
+
+    :param experiment: a shipped experiment's name or an experiment file.
+    :param preset: the preset (default: the experiment's ``default_preset``).
+    :param root: the sweep folder (default ``runs/<experiment>-<preset>``).
+    :param jobs: runs at a time (default: the CPUs, at most the runs), >= 1.
+    :param backend: ``local``, ``ray`` or ``population``.
+    :param population_size: runs per population (``population`` backend only; default
+        :data:`DEFAULT_POPULATION_SIZE`).
+    :param compiled: compile each population's update (``population`` backend).
+    :param address: a Ray cluster's address (default: a local Ray instance).
+    :param arms: run only these arms.
+    :param seeds: these seeds instead of the preset's.
+    :param list_only: print the runs, their state and an estimate of the time left; run nothing.
+    :param gym_packages: packages that register the experiment's envs.
+    :return: the exit status (:mod:`sb3_kreg.exit_codes`).
+    """
+    import collections
+
+    from sb3_kreg.config import load_experiment
+    from sb3_kreg.config.resolve import DEFAULT_ROOT
+
+    loaded = load_experiment(experiment, gym_packages)
+    preset = loaded.preset(preset).name
+    root = root if root is not None else DEFAULT_ROOT / f"{loaded.name}-{preset}"
+    if list_only:
+        if jobs is not None and jobs < 1:  # what run_sweep checks when it runs them
+            raise ConfigError(f"--jobs: expected an int >= 1, got {jobs!r}")
+        runs = plan_sweep(loaded, preset, root, arms, seeds, build=False)
+        states = [run.inspect() for run in runs]
+        counts = collections.Counter(state.status for state in states)
+        summary = ", ".join(f"{counts[status]} {status}" for status in SWEEP_STATES if counts[status])
+        print(f"{loaded.name} (preset {preset}) in {root}: {len(runs)} runs ({summary})")
+        for run, state in zip(runs, states, strict=True):
+            print(f"  {run.name:<28} {run.describe(state)}")
+        hours = remaining_hours(runs, states)
+        if hours is not None and counts["done"] < len(runs):
+            timed, per_run, left = hours
+            at_once = jobs or os.cpu_count() or 1
+            timed_runs = f"{len(timed)} finished run" + ("s" if len(timed) > 1 else "")
+            print(
+                f"Estimate: the {timed_runs} with a recorded time trained {min(timed):.1f}–{max(timed):.1f} h each "
+                f"(median {per_run:.1f} h, wall time); at that median the other "
+                f"{len(runs) - counts['done']} need about {left:.1f} run-hours, {left / at_once:.1f} h with "
+                f"{at_once} at a time."
+            )
+        return 0
+    if jobs is None:
+        n_runs = len(arms or loaded.preset(preset).arms) * len(seeds or loaded.preset(preset).seeds)
+        jobs = max(1, min(os.cpu_count() or 1, n_runs))
+    if population_size is not None and backend != "population":
+        raise ConfigError("--population-size needs --backend population")
+    return run_sweep(
+        loaded,
+        preset,
+        root,
+        jobs=jobs,
+        backend=backend,
+        address=address,
+        arms=arms,
+        seeds=seeds,
+        echo=lambda line: print(line, flush=True),
+        population_size=population_size or DEFAULT_POPULATION_SIZE,
+        compiled=compiled,
+    )

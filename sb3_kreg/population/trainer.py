@@ -20,6 +20,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from stable_baselines3.common.callbacks import BaseCallback
 
@@ -30,7 +31,7 @@ from sb3_kreg.preparation import PreparedRun
 from sb3_kreg.run_folder import Checkpoint, RunLock
 from sb3_kreg.runner import EpochEnd, RunResult, finish_run, start_run, stopped_run
 
-__all__ = ["population_step", "train_population"]
+__all__ = ["population_command", "population_step", "train_population"]
 
 
 @dataclass
@@ -256,3 +257,66 @@ def _record(population: Population, update: PopulationUpdate) -> None:
             if kreg_loss is not None and distance is not None:
                 logger.record("train/kreg_loss", kreg_loss)
                 logger.record("train/prior_distance", distance)
+
+
+def population_command(
+    run_dirs: Sequence[Path],
+    *,
+    names: Sequence[str] | None = None,
+    threads: int = 1,
+    quiet: bool = False,
+    compiled: bool = False,
+) -> int:
+    """``sb3-kreg train-population``: train planned run folders (same env and shapes) as one population.
+
+    :param run_dirs: the run folders, each with its ``config.yml``.
+    :param names: one name per run for the progress lines (default: the folders).
+    :param threads: torch threads, >= 1.
+    :param quiet: no progress lines.
+    :param compiled: compile the population's update.
+    :return: the exit status: the worst of the runs' (:mod:`sb3_kreg.exit_codes`).
+    :raises ConfigError: for bad options, a folder without a run config, or runs that cannot share a population.
+    """
+    import sys
+
+    import torch as th
+
+    from sb3_kreg.config import ConfigError, RunSpec
+    from sb3_kreg.exit_codes import EXIT_BUSY, result_exit_code
+    from sb3_kreg.preparation import prepare_run
+    from sb3_kreg.run_folder import CONFIG, RunBusyError, check_run_folder
+
+    if threads < 1:
+        raise ConfigError(f"--threads: expected an int >= 1, got {threads}")
+    if names is not None and len(names) != len(run_dirs):
+        raise ConfigError(f"--names: expected {len(run_dirs)} names, got {len(names)}")
+    specs = []
+    for run_dir in run_dirs:
+        if not (run_dir / CONFIG).is_file():
+            raise ConfigError(f"run folder {str(run_dir)!r} has no {CONFIG} (plan it with sweep, or use train)")
+        check_run_folder(run_dir)
+        specs.append(RunSpec.from_file(run_dir / CONFIG))
+    th.set_num_threads(threads)
+    # The locks come before the checkpoints are read, as for `train`.
+    locks = [RunLock(run_dir) for run_dir in run_dirs]
+    try:
+        for lock in locks:
+            lock.acquire()
+        prepared = [prepare_run(spec, run_dir) for spec, run_dir in zip(specs, run_dirs, strict=True)]
+        echo = None if quiet else (lambda line: print(line, flush=True))
+        labels = list(names) if names else [str(run_dir) for run_dir in run_dirs]
+        if echo is not None:
+            echo(f"[population] {len(prepared)} runs of {specs[0].algo} on {specs[0].env}: {', '.join(labels)}")
+        results = train_population(prepared, names=labels, echo=echo, locks=locks, compiled=compiled)
+    except RunBusyError as error:
+        print(f"sb3-kreg train-population: error: {error}", file=sys.stderr)
+        return EXIT_BUSY
+    except ValueError as error:  # the runs cannot share a population (a ConfigError is one too)
+        raise ConfigError(str(error)) from None
+    finally:
+        for lock in locks:
+            lock.release()
+    for result in results:
+        if result.status in ("interrupted", "non_finite"):
+            print(result.message, file=sys.stderr)
+    return max(result_exit_code(result.status) for result in results)
