@@ -307,7 +307,7 @@ def _eval_settings(args: argparse.Namespace, model: Path, mass_scale: float | No
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from sb3_kreg.evaluation import evaluate_command
+    from sb3_kreg.commands import evaluate_command
 
     model = _model(args.model)
     settings = _eval_settings(args, model, args.mass_scale)

@@ -28,8 +28,7 @@ import contextlib
 import math
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -49,9 +48,6 @@ from sb3_kreg.evaluation_defaults import (  # noqa: F401
 )
 from sb3_kreg.registry import import_registered
 
-if TYPE_CHECKING:
-    from sb3_kreg.config.resolve import EvalSettings
-
 __all__ = [
     "SCORES",
     "BipedalScore",
@@ -62,7 +58,6 @@ __all__ = [
     "ScoreFn",
     "SuccessScore",
     "episode_final_x",
-    "evaluate_command",
     "evaluate_score",
     "make_score",
     "one_torch_thread",
@@ -428,47 +423,3 @@ def robustness_curve(
         stats = result.summary()
         points.append(RobustnessPoint(float(mass_scale), stats["score_mean"], stats["score_min"], stats["score_max"]))
     return points
-
-
-def evaluate_command(
-    model_path: Path, settings: EvalSettings, n_episodes: int = 10, trust_pickle: bool = False, as_json: bool = False
-) -> int:
-    """``sb3-kreg evaluate``: score a saved model and print the result.
-
-    :param model_path: the model zip.
-    :param settings: env, score and seed (:func:`sb3_kreg.config.resolve.eval_settings`).
-    :param n_episodes: episodes to score.
-    :param trust_pickle: open the model with SB3's full ``load()`` (trusted files only).
-    :param as_json: print the summary as JSON instead of one line.
-    :return: the exit status, 0.
-    """
-    import json
-
-    from sb3_kreg.models import open_model
-    from sb3_kreg.preparation import make_env
-
-    env: gym.Env = make_env(settings.env, settings.env_kwargs, "--env")
-    try:
-        model = open_model(model_path, settings.algo, settings.env, settings.env_kwargs, trust_pickle, env)
-        with one_torch_thread():  # as `train` evaluates by default, so best.json's scores reproduce
-            result = evaluate_score(
-                model,
-                env,
-                n_episodes=n_episodes,
-                seed=settings.eval_seed,
-                score_fn=settings.score,
-                score_kwargs=settings.score_kwargs,
-            )
-    finally:
-        env.close()
-    summary = result.summary()
-    if as_json:
-        out = {"model": str(model_path), "env": settings.env, "env_kwargs": settings.env_kwargs, **summary}
-        print(json.dumps(out, indent=1))
-    else:
-        print(
-            f"{model_path}: score {summary['score_mean']:.3f} (min {summary['score_min']:.3f}, max "
-            f"{summary['score_max']:.3f}) over {n_episodes} episodes on {settings.env} "
-            f"{settings.env_kwargs or ''}; return {summary['return_mean']:.1f}, length {summary['length_mean']:.0f}"
-        )
-    return 0

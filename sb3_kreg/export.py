@@ -162,7 +162,8 @@ def export_command(
     """
     from sb3_kreg.config import ConfigError
     from sb3_kreg.evaluation_defaults import mass_scale_advice, mass_scaled_env, takes_mass_scale
-    from sb3_kreg.models import open_model, read_run_config
+    from sb3_kreg.models import read_run_config
+    from sb3_kreg.preparation import open_model
     from sb3_kreg.run_folder import BEST, BEST_MODEL
 
     env_id = mass_scaled_env(settings.env)

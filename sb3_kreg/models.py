@@ -204,33 +204,3 @@ def _load_trusted(
             return cls.load(source(), env=None, device="cpu", custom_objects=no_her, **resupply)
     except (zipfile.BadZipFile, KeyError, ValueError, TypeError) as error:  # not a zip, without SB3's members, …
         raise ConfigError(_cannot_load(model_path, cls, error)) from None
-
-
-def open_model(
-    path: Path,
-    algo: str | None,
-    env_id: str,
-    env_kwargs: dict[str, Any],
-    trust_pickle: bool = False,
-    env: Any = None,
-) -> BaseAlgorithm:
-    """A model a command names: opened without unpickling anything, on the spaces of ``env`` (default: an env
-    made from ``env_id`` and ``env_kwargs``), or with ``trust_pickle`` by SB3's full ``load()``.
-
-    :param path: the model zip.
-    :param algo: its algorithm (``None``: detected).
-    :param env_id: the env whose spaces it acts on.
-    :param env_kwargs: that env's kwargs.
-    :param trust_pickle: open it with SB3's ``load()``, which unpickles the zip's data (trusted files only).
-    :param env: an env already made for it (left open).
-    """
-    from sb3_kreg.preparation import make_env
-
-    if trust_pickle:
-        return load_model(path, algo, safe=False)
-    probe = env if env is not None else make_env(env_id, env_kwargs, "--env")
-    try:
-        return load_model(path, algo, observation_space=probe.observation_space, action_space=probe.action_space)
-    finally:
-        if env is None:
-            probe.close()

@@ -21,7 +21,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_kreg.callbacks import ScoreCallback
 from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, algo_class, model_kwargs, sb3_callbacks_trusted
-from sb3_kreg.models import controller_prior
+from sb3_kreg.models import controller_prior, load_model
 from sb3_kreg.registry import CALLBACKS, import_callback, import_registered
 from sb3_kreg.run_folder import (
     CONFIG,
@@ -45,6 +45,7 @@ __all__ = [
     "check_same_spec",
     "check_score",
     "make_env",
+    "open_model",
     "prepare_run",
 ]
 
@@ -490,3 +491,31 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
     return PreparedRun(
         spec, run_dir, env, model, checkpoint, _make_score_callback(spec, run_dir), demonstrator, extra_callbacks
     )
+
+
+def open_model(
+    path: Path,
+    algo: str | None,
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    trust_pickle: bool = False,
+    env: Any = None,
+) -> BaseAlgorithm:
+    """A model a command names: opened without unpickling anything, on the spaces of ``env`` (default: an env
+    made from ``env_id`` and ``env_kwargs``), or with ``trust_pickle`` by SB3's full ``load()``.
+
+    :param path: the model zip.
+    :param algo: its algorithm (``None``: detected).
+    :param env_id: the env whose spaces it acts on.
+    :param env_kwargs: that env's kwargs.
+    :param trust_pickle: open it with SB3's ``load()``, which unpickles the zip's data (trusted files only).
+    :param env: an env already made for it (left open).
+    """
+    if trust_pickle:
+        return load_model(path, algo, safe=False)
+    probe = env if env is not None else make_env(env_id, env_kwargs, "--env")
+    try:
+        return load_model(path, algo, observation_space=probe.observation_space, action_space=probe.action_space)
+    finally:
+        if env is None:
+            probe.close()

@@ -32,7 +32,7 @@ from _tiny import PENDULUM, TINY, score_rows, write_pendulum_prior
 
 from sb3_kreg.cli import main
 from sb3_kreg.config import ALGOS, NUMERIC_RANGES, RESERVED_KEYS, RUN_KEYS, algo_class
-from sb3_kreg.config.hyperparams import _constructor_hints
+from sb3_kreg.config.values import constructor_hints as _constructor_hints
 from sb3_kreg.registry import TRUST_ENV
 
 SEED = 20261218

@@ -560,7 +560,7 @@ def test_every_numeric_key_has_a_documented_range():
     import typing
 
     from sb3_kreg.config import ALGOS, NUMERIC_RANGES, RESERVED_KEYS, RUN_KEYS, algo_class
-    from sb3_kreg.config.hyperparams import _constructor_hints
+    from sb3_kreg.config.values import constructor_hints as _constructor_hints
 
     def numeric(hint: Any) -> bool:
         return hint in (int, float) or any(numeric(arg) for arg in typing.get_args(hint))

@@ -1,21 +1,27 @@
 """Configuration: zoo-style hyperparameter files, experiment files and the resolved config of one run.
 
-The package has four modules, each importing only those before it:
+The package has seven modules, each importing only those before it:
 
 - :mod:`sb3_kreg.config.values`: plain values: :func:`parse_literal` (``"dict(net_arch=[400, 300])"`` and
   other Python literals without ``eval``), :func:`parse_assignment`, :func:`load_yaml`, schedules
   (:class:`LinearSchedule`) and the type-hint checks.
+- :mod:`sb3_kreg.config.ranges`: the sane range of every numeric key (:data:`NUMERIC_RANGES`, :class:`Range`).
+- :mod:`sb3_kreg.config.callbacks`: :func:`flatten_callbacks`: rl-zoo3 ``callback:`` entries as flat keys,
+  and the checks of other callbacks.
 - :mod:`sb3_kreg.config.hyperparams`: :func:`check_hyperparams`: the keys and types of a hyperparameter
   mapping against the algorithm's constructor and the keys the runner consumes (:data:`RUN_KEYS`); unknown
-  keys are an error naming the closest valid key. :func:`flatten_callbacks`: rl-zoo3 ``callback:`` entries.
+  keys are an error naming the closest valid key.
 - :mod:`sb3_kreg.config.spec`: :class:`RunSpec`, everything that defines one run (algorithm, env id, seed,
   hyperparameters), written to the run folder as ``config.yml``; :func:`load_hyperparams` (the entry of a
   hyperparameter file for one env id), :func:`make_spec` (layers of hyperparameters merged and validated)
   and :func:`model_kwargs` (a spec's hyperparameters as constructor arguments).
 - :mod:`sb3_kreg.config.experiment`: :class:`Experiment` and :func:`load_experiment`: an experiment file
   (arms × seeds, presets, robustness and analysis sections).
+- :mod:`sb3_kreg.config.resolve`: from a command's options (plain values) to what it runs:
+  :func:`~sb3_kreg.config.resolve.resolve_train` (the spec and run folder of ``train``, the main job by
+  default) and :func:`~sb3_kreg.config.resolve.eval_settings` (how a saved model is scored).
 
-Every name is importable from ``sb3_kreg.config`` itself.
+Every name is importable from ``sb3_kreg.config`` itself, but for those of :mod:`sb3_kreg.config.resolve`.
 
 YAML reads ``1e-3`` (no dot) as a string: write ``1.0e-3`` or ``!!float 1e-3``. Strings ``"dict(...)"`` are
 parsed as literals (:func:`parse_literal`), never evaluated; ``nn.ReLU``-style names are allowed for
@@ -25,6 +31,14 @@ schedule arguments (``learning_rate``, ``kreg_coef``).
 
 from pathlib import Path
 
+from sb3_kreg.config.callbacks import (
+    CALLBACK_COUNTS,
+    CALLBACK_KEYS,
+    DEMONSTRATION_CALLBACK,
+    SCORE_CALLBACK,
+    flatten_callbacks,
+    sb3_callbacks_trusted,
+)
 from sb3_kreg.config.experiment import (
     ANALYSIS_KEYS,
     ANALYSIS_METRICS,
@@ -44,24 +58,19 @@ from sb3_kreg.config.experiment import (
 )
 from sb3_kreg.config.hyperparams import (
     ALGOS,
-    CALLBACK_COUNTS,
-    CALLBACK_KEYS,
-    DEMONSTRATION_CALLBACK,
     DEMONSTRATORS,
     NOISE_TYPES,
     RESERVED_KEYS,
     RUN_DEFAULTS,
     RUN_KEYS,
-    SCORE_CALLBACK,
     UNSUPPORTED_KEYS,
     GymPackageError,
     algo_class,
     check_env_id,
     check_gym_packages,
     check_hyperparams,
-    flatten_callbacks,
-    sb3_callbacks_trusted,
 )
+from sb3_kreg.config.ranges import NUMERIC_RANGES, Range
 from sb3_kreg.config.spec import (
     HYPERPARAMS_DIR,
     RunSpec,
@@ -72,10 +81,8 @@ from sb3_kreg.config.spec import (
 )
 from sb3_kreg.config.values import (
     ALLOWED_CLASSES,
-    NUMERIC_RANGES,
     ConfigError,
     LinearSchedule,
-    Range,
     load_yaml,
     parse_assignment,
     parse_literal,

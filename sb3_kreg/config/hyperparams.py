@@ -10,13 +10,14 @@ closest valid key.
 **Callbacks.** Scoring and demonstrations are rl-zoo3 ``callback:`` entries, e.g.
 ``- sb3_kreg.callbacks.ScoreCallback: {epoch_steps: 2000, score: bipedal}`` and
 ``- sb3_kreg.callbacks.DemonstrationCallback: {n_steps: 10000}``. Internally (in a run's ``config.yml``, in
-experiment files, presets and ``--set``) their arguments are flat keys (:data:`CALLBACK_KEYS`):
-``epoch_steps``, ``n_eval_episodes``, ``eval_seed``, ``score``, ``score_kwargs``, ``eval_env_kwargs``, and
-``demonstrations``, ``demonstrator`` (the demonstration callback's ``n_steps`` and ``demonstrator``).
-:func:`flatten_callbacks` is the one place that maps the entries to the keys, so both spellings give the
-same run (and the same :meth:`~sb3_kreg.config.spec.RunSpec.identity`). Other ``callback:`` entries must be
-registered callbacks (:data:`sb3_kreg.registry.CALLBACKS`) or classes of modules trusted with
-``--trust-module``; they stay in ``callback`` and the runner adds them to its own.
+experiment files, presets and ``--set``) their arguments are flat keys
+(:data:`~sb3_kreg.config.callbacks.CALLBACK_KEYS`): ``epoch_steps``, ``n_eval_episodes``, ``eval_seed``,
+``score``, ``score_kwargs``, ``eval_env_kwargs``, and ``demonstrations``, ``demonstrator`` (the demonstration
+callback's ``n_steps`` and ``demonstrator``). :func:`~sb3_kreg.config.callbacks.flatten_callbacks` is the one
+place that maps the entries to the keys, so both spellings give the same run (and the same
+:meth:`~sb3_kreg.config.spec.RunSpec.identity`). Other ``callback:`` entries must be registered callbacks
+(:data:`sb3_kreg.registry.CALLBACKS`) or classes of modules trusted with ``--trust-module``; they stay in
+``callback`` and the runner adds them to its own.
 
 Validation imports nothing at import time beyond :mod:`sb3_kreg.registry`: the score (to check its
 arguments, :mod:`sb3_kreg.evaluation`), the shipped priors' folder (:mod:`sb3_kreg.common.prior`) and the
@@ -29,24 +30,25 @@ import copy
 import difflib
 import math
 import os
-import typing
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from sb3_kreg.config.values import (
+from sb3_kreg.config.callbacks import flatten_callbacks, other_callbacks
+from sb3_kreg.config.ranges import (
     MAX_EPISODE_STEPS_RANGE,
     NET_ARCH_MAX_LAYERS,
     NET_ARCH_RANGE,
     NUMERIC_RANGES,
+    check_range,
+)
+from sb3_kreg.config.values import (
     REPLAY_BUFFER_CLASSES,
     SCHEDULE_KEYS,
     ConfigError,
-    Range,
     as_dict,
-    as_mapping,
-    check_range,
     check_value,
+    constructor_hints,
     import_object,
     non_empty_str,
     non_negative_int,
@@ -56,23 +58,13 @@ from sb3_kreg.config.values import (
     suggest,
 )
 from sb3_kreg.evaluation_defaults import DEFAULT_EVAL_SEED, default_demonstrator, default_score
-from sb3_kreg.registry import (
-    CALLBACKS,
-    CONTROLLERS,
-    check_callback,
-    check_registered,
-    controller_name,
-    import_callback,
-    trusted_modules,
-)
+from sb3_kreg.registry import CONTROLLERS, check_registered, controller_name
 
 if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
 
 __all__ = [
     "ALGOS",
-    "CALLBACK_COUNTS",
-    "CALLBACK_KEYS",
     "DEMONSTRATORS",
     "RESERVED_KEYS",
     "RUN_DEFAULTS",
@@ -83,8 +75,6 @@ __all__ = [
     "check_env_id",
     "check_gym_packages",
     "check_hyperparams",
-    "flatten_callbacks",
-    "sb3_callbacks_trusted",
 ]
 
 #: Algorithms by the name configs and the CLI use: ``module:class``, imported on demand.
@@ -133,28 +123,6 @@ UNSUPPORTED_KEYS: dict[str, str] = {
     "vec_env_wrapper": "is not supported",
     "hyperparams": "is not a hyperparameter key (hyperparameter entries are flat mappings)",
 }
-
-
-def _constructor_hints(cls: type) -> dict[str, Any]:
-    """Each settable constructor argument and its type hint (``Any`` where the hint cannot be resolved)."""
-    import inspect
-
-    init = cls.__init__  # type: ignore[misc]
-    signature = inspect.signature(init)
-    hints: dict[str, Any] = {}
-    for name, parameter in signature.parameters.items():
-        if name == "self" or parameter.kind in (parameter.VAR_POSITIONAL, parameter.VAR_KEYWORD):
-            continue
-        annotation = init.__annotations__.get(name, Any)
-
-        def stub() -> None: ...
-
-        stub.__annotations__ = {"value": annotation}
-        try:
-            hints[name] = typing.get_type_hints(stub, globalns=init.__globals__)["value"]
-        except Exception:
-            hints[name] = Any
-    return hints
 
 
 # --- the keys the runner consumes --------------------------------------------------------------------
@@ -215,7 +183,7 @@ RUN_KEYS: dict[str, Callable[[Any, str], Any]] = {
     "eval_env_kwargs": optional_dict,
     "demonstrations": non_negative_int,
     "demonstrator": non_empty_str,
-    "callback": lambda value, where: _other_callbacks(value, where),  # defined with the callback entries below
+    "callback": other_callbacks,
 }
 
 #: Defaults of the runner's keys (``score`` and ``demonstrator`` default by env, see :func:`check_hyperparams`).
@@ -325,152 +293,6 @@ def _check_prior(value: Any, where: str) -> str | None:
     return str(path.resolve())
 
 
-SCORE_CALLBACK = "sb3_kreg.callbacks.ScoreCallback"
-DEMONSTRATION_CALLBACK = "sb3_kreg.callbacks.DemonstrationCallback"
-
-#: The flat keys of this package's ``callback:`` entries: ``{callback: {argument: key}}``.
-CALLBACK_KEYS: dict[str, dict[str, str]] = {
-    SCORE_CALLBACK: {
-        key: key for key in ("epoch_steps", "n_eval_episodes", "eval_seed", "score", "score_kwargs", "eval_env_kwargs")
-    },
-    DEMONSTRATION_CALLBACK: {"n_steps": "demonstrations", "demonstrator": "demonstrator"},
-}
-
-#: Arguments of our callbacks that ``sb3-kreg train`` sets itself, and why.
-_RUNNER_CALLBACK_ARGS: dict[str, str] = {
-    "eval_env_id": "is the run's env (--env)",
-    "run_dir": "is the run folder (--run_dir)",
-    "csv_name": "is scores.csv, the run folder's",
-    "epoch_episodes": "is not supported: epochs are counted in steps (epoch_steps)",
-    "deterministic": "is true: the paper scores the deterministic policy",
-    "seed": "is the run's seed",
-}
-
-
-def _callback_entries(value: Any, where: str) -> list[tuple[str, dict[str, Any]]]:
-    """``callback:`` as rl-zoo3 reads it (a name, a ``{name: kwargs}``, or a list of them) as pairs."""
-    if value is None:
-        return []
-    items = value if isinstance(value, list) else [value]
-    entries = []
-    for item in items:
-        kwargs: dict[str, Any] = {}
-        if isinstance(item, str):
-            name = item
-        elif isinstance(item, Mapping) and len(item) == 1:
-            name, raw = next(iter(item.items()))
-            kwargs = as_mapping(raw, f"{where}: {name}")
-        else:
-            raise ConfigError(
-                f"{where}: expected a callback class path or a mapping {{path: {{argument: value}}}} (one per list "
-                f"item), got {item!r}"
-            )
-        try:
-            check_callback(name)
-        except ValueError as error:
-            raise ConfigError(f"{where}: {error}") from None
-        dotted = {path: dotted for dotted, path in CALLBACKS.items()}
-        entries.append((dotted.get(name, name), kwargs))  # "module:Class" of a registered one: its dotted name
-    return entries
-
-
-#: The counts SB3's registered callbacks take: a 0 divides by zero once training starts, or stops it at once.
-CALLBACK_COUNTS: dict[str, Range] = {
-    "save_freq": Range(1, 1_000_000_000, integer=True),
-    "n_steps": Range(1, 1_000_000_000, integer=True),
-    "max_episodes": Range(1, 1_000_000_000, integer=True),
-    "verbose": Range(0, 2, integer=True),
-}
-
-
-def sb3_callbacks_trusted() -> bool:
-    """Whether ``stable_baselines3`` is a trusted module: then SB3's callbacks may write outside the run folder."""
-    return "stable_baselines3" in trusted_modules()
-
-
-def _check_registered_callback(name: str, kwargs: Mapping[str, Any], where: str) -> None:
-    """The arguments of a registered SB3 callback against its signature and type hints, its counts against
-    :data:`CALLBACK_COUNTS`, and ``name_prefix`` as a plain file name (its ``save_path`` needs the run
-    folder: :func:`sb3_kreg.preparation.check_callback_paths`)."""
-    import inspect
-
-    cls = import_callback(name)  # registered: SB3's own module
-    hints = _constructor_hints(cls)
-    for argument, value in kwargs.items():
-        at = f"{where}: {name}: {argument}"
-        if argument not in hints:
-            shown = sorted(hints) or "no arguments"
-            raise ConfigError(f"{at}: unknown argument{suggest(argument, list(hints))} ({name} takes {shown})")
-        check_value(value, hints[argument], at)
-        if argument in CALLBACK_COUNTS:
-            check_range(value, CALLBACK_COUNTS[argument], at)
-    parameters = inspect.signature(cls.__init__).parameters.values()
-    missing = [p.name for p in parameters if p.name in hints and p.default is p.empty and p.name not in kwargs]
-    if missing:
-        raise ConfigError(f"{where}: {name}: missing argument(s) {missing}")
-    prefix = kwargs.get("name_prefix")
-    if isinstance(prefix, str) and "\0" in prefix:
-        raise ConfigError(f"{where}: {name}: name_prefix {prefix!r} contains a NUL character")
-    separators = {"/", "\\", os.sep, os.altsep or "/"}
-    if isinstance(prefix, str) and any(sep in prefix for sep in separators) and not sb3_callbacks_trusted():
-        raise ConfigError(
-            f"{where}: {name}: name_prefix {prefix!r} is not a plain file name (no '/' or '\\'): the files go into "
-            "save_path, inside the run folder (--trust-module stable_baselines3 lifts this)"
-        )
-
-
-def _other_callbacks(value: Any, where: str) -> list[dict[str, dict[str, Any]]]:
-    """The ``callback`` key as stored: entries other than ours, each ``{path: kwargs}``; the arguments of
-    registered ones are checked (:func:`_check_registered_callback`)."""
-    entries = _callback_entries(value, where)
-    for name, kwargs in entries:
-        if name in CALLBACK_KEYS:
-            raise ConfigError(f"{where}: {name} is given as its flat keys here (e.g. epoch_steps), not as an entry")
-        if name in CALLBACKS:
-            _check_registered_callback(name, kwargs, where)
-    return [{name: kwargs} for name, kwargs in entries]
-
-
-def flatten_callbacks(hyperparams: Mapping[str, Any], where: str = "hyperparams") -> dict[str, Any]:
-    """A hyperparameter mapping with its ``ScoreCallback``/``DemonstrationCallback`` entries as flat keys.
-
-    ``callback: [{sb3_kreg.callbacks.ScoreCallback: {epoch_steps: 2000}}]`` becomes ``epoch_steps: 2000``;
-    the demonstration callback's ``n_steps`` becomes ``demonstrations``. Other entries stay in ``callback``
-    (dropped when none is left). Every entry is checked against the registry first: nothing is imported.
-
-    :param hyperparams: one layer of hyperparameters (a file's entry, an experiment's, the command line).
-    :param where: the layer's source, for errors.
-    :raises ConfigError: for an unregistered or untrusted callback, an argument ``sb3-kreg train`` sets itself
-        or does not know, or a key given both flat and in an entry.
-    """
-    if "callback" not in hyperparams:
-        return dict(hyperparams)
-    out = {key: value for key, value in hyperparams.items() if key != "callback"}
-    others = []
-    for name, kwargs in _callback_entries(hyperparams["callback"], f"{where}: callback"):
-        if name not in CALLBACK_KEYS:
-            others.append({name: kwargs})
-            continue
-        keys = CALLBACK_KEYS[name]
-        for argument, value in kwargs.items():
-            at = f"{where}: callback: {name}: {argument}"
-            if argument == "verbose":
-                continue  # the runner prints its own progress lines
-            if argument in _RUNNER_CALLBACK_ARGS:
-                raise ConfigError(f"{at} {_RUNNER_CALLBACK_ARGS[argument]}: sb3-kreg train sets it")
-            if argument not in keys:
-                raise ConfigError(
-                    f"{at}: unknown argument{suggest(argument, list(keys))} (sb3-kreg train reads {sorted(keys)})"
-                )
-            key = keys[argument]
-            if key in out:
-                raise ConfigError(f"{at}: {key} is also set as a key of its own here: set it in one place")
-            out[key] = value
-    if others:
-        out["callback"] = others
-    return out
-
-
 def check_hyperparams(
     algo: str, hyperparams: Mapping[str, Any], env_id: str, sources: Mapping[str, str] | None = None
 ) -> dict[str, Any]:
@@ -484,7 +306,7 @@ def check_hyperparams(
     :raises ConfigError: on the first bad key or value, naming it and what was expected.
     """
     cls = algo_class(algo)
-    hints = _constructor_hints(cls)
+    hints = constructor_hints(cls)
     constructor_keys = [k for k in hints if k not in RESERVED_KEYS and k not in ("policy", "env")]
     valid = sorted(set(RUN_KEYS) | set(constructor_keys))
     sources = sources or {}
@@ -505,7 +327,7 @@ def check_hyperparams(
         if key in UNSUPPORTED_KEYS:
             raise ConfigError(f"{where(key)} {UNSUPPORTED_KEYS[key]}")
         if key not in valid:
-            others = [name for name in ALGOS if name != algo and key in _constructor_hints(algo_class(name))]
+            others = [name for name in ALGOS if name != algo and key in constructor_hints(algo_class(name))]
             elsewhere = f"; it is an argument of algo {others[0]!r}" if others else ""
             raise ConfigError(
                 f"{sources.get(key, 'hyperparams')}: unknown key {key!r}{suggest(key, valid)} "
@@ -690,7 +512,7 @@ def _check_episode_steps(kwargs: Any, where: str) -> None:
 
 def _check_ranges(out: Mapping[str, Any], where: Callable[[str], str]) -> None:
     """Refuse values of the right type that cannot train or would not finish (a batch of 0, a discount
-    above 1, an evaluation of 10¹² episodes: :data:`~sb3_kreg.config.values.NUMERIC_RANGES`)."""
+    above 1, an evaluation of 10¹² episodes: :data:`~sb3_kreg.config.ranges.NUMERIC_RANGES`)."""
     for key, allowed in NUMERIC_RANGES.items():
         if key not in out or key in ("ent_coef", "target_entropy"):
             continue

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from sb3_kreg.config.callbacks import flatten_callbacks
 from sb3_kreg.config.hyperparams import (
     ALGOS,
     RUN_KEYS,
@@ -29,17 +30,15 @@ from sb3_kreg.config.hyperparams import (
     check_env_id,
     check_gym_packages,
     check_hyperparams,
-    flatten_callbacks,
 )
+from sb3_kreg.config.ranges import SEED_RANGE, check_range
 from sb3_kreg.config.values import (
     REPLAY_BUFFER_CLASSES,
     SCHEDULE_KEYS,
-    SEED_RANGE,
     ConfigError,
     as_dict,
     as_mapping,
     check_keys,
-    check_range,
     import_object,
     load_yaml,
     resolve_classes,
