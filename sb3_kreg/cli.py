@@ -52,7 +52,7 @@ from sb3_kreg.exit_codes import (
     EXIT_OK,
     os_error_message,
 )
-from sb3_kreg.registry import import_gym_packages, trust_modules
+from sb3_kreg.registry import trust_command_line
 
 __all__ = [
     "EXIT_BUSY",
@@ -416,9 +416,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return EXIT_CONFIG
     try:
-        trust_modules(getattr(args, "trust_modules", []))
-        trust_modules(getattr(args, "gym_packages", []), "--gym_packages")  # typed by the user: trusted
-        import_gym_packages(getattr(args, "gym_packages", []), "--gym_packages")
+        trust_command_line(getattr(args, "trust_modules", []), getattr(args, "gym_packages", []))
     except (ValueError, ImportError) as error:
         print(f"sb3-kreg {args.command}: error: {error}", file=sys.stderr)
         return EXIT_CONFIG

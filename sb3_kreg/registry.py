@@ -28,7 +28,7 @@ from __future__ import annotations
 import importlib
 import os
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 __all__ = [
@@ -42,6 +42,7 @@ __all__ = [
     "import_gym_packages",
     "import_registered",
     "make_controller",
+    "trust_command_line",
     "trust_modules",
     "trusted_modules",
 ]
@@ -233,3 +234,17 @@ def import_gym_packages(names: Iterable[Any], where: str = "gym_packages") -> tu
                 "registers the env"
             ) from None
     return tuple(checked)
+
+
+def trust_command_line(modules: Sequence[str], gym_packages: Sequence[str]) -> None:
+    """Trust what a command line names, then import its gym packages: ``--trust-module`` modules, and the
+    ``--gym_packages`` packages (typed by the user, so trusted too).
+
+    :param modules: the ``--trust-module`` names.
+    :param gym_packages: the ``--gym_packages`` names.
+    :raises ValueError: for a name that is not a module name.
+    :raises ImportError: if a package cannot be imported.
+    """
+    trust_modules(modules)
+    trust_modules(gym_packages, "--gym_packages")
+    import_gym_packages(gym_packages, "--gym_packages")
