@@ -149,7 +149,7 @@ def plot_retention(results: SweepResults, path: str | Path) -> Path:
     :return: the path.
     :raises ValueError: when no run starts from its prior with an epoch-0 score.
     """
-    from sb3_kreg.metrics import t_ci
+    from sb3_kreg.statistics import t_ci
 
     arms = [arm for arm in results.arms if arm.retention]
     if not arms:

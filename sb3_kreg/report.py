@@ -17,18 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from sb3_kreg.analysis import registered_analysis, registered_markdown
-from sb3_kreg.metrics import (
-    TransferMetrics,
-    WelchResult,
-    fraction_count,
-    holm,
-    permutation_test,
-    runs_needed,
-    t_ci,
-    welch_test,
-)
+from sb3_kreg.metrics import TransferMetrics, fraction_count
 from sb3_kreg.results import ArmResults, SweepResults, group_robustness, read_robustness_csv, robustness_arm
 from sb3_kreg.retention import retention_markdown
+from sb3_kreg.statistics import WelchResult, holm, permutation_test, runs_needed, t_ci, welch_test
 
 __all__ = [
     "DELTA_METRICS",
@@ -95,7 +87,7 @@ def _delta(values: np.ndarray, reference: np.ndarray) -> str:
 
 
 def adjust_family(comparisons: Sequence[Comparison | None]) -> int:
-    """Holm-adjust the permutation p-values of a family of comparisons in place (:func:`~sb3_kreg.metrics.holm`).
+    """Holm-adjust the permutation p-values of a family of comparisons in place (:func:`~sb3_kreg.statistics.holm`).
 
     :param comparisons: the family (``None`` and comparisons without a p-value are not tests and left out).
     :return: the number of tests in the family.
@@ -333,7 +325,7 @@ def _primary_lines(
 ) -> list[str]:
     """The report's section of the primary endpoint: each arm's asymptotic Δ to the reference with Welch's
     interval and test, the permutation p Holm-adjusted within the primary family, and the runs per arm that
-    the observed Δ would need (:func:`~sb3_kreg.metrics.runs_needed`)."""
+    the observed Δ would need (:func:`~sb3_kreg.statistics.runs_needed`)."""
     rows = []
     for arm in results.arms:
         comparison, both = primary.get(arm.name), common[arm.name]

@@ -125,7 +125,7 @@ def retention_markdown(arms: Sequence[tuple[str, Mapping[str, Retention]]]) -> l
         from a prior are left out.
     :return: the section's lines (none when no arm has a retention).
     """
-    from sb3_kreg.metrics import t_ci  # here: the metrics module is only needed to report
+    from sb3_kreg.statistics import t_ci  # here: the statistics module (and scipy) is only needed to report
 
     rows = [(label, list(by_run.values())) for label, by_run in arms if by_run]
     if not rows:

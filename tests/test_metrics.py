@@ -2,26 +2,27 @@ import math
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from sb3_kreg.metrics import (
     ScoreCurves,
     aggregate_runs,
     as_score_curves,
     asymptotic_performance,
+    initial_performance,
+    minimum_asymptotic_performance,
+    read_score_csv,
+    time_to_threshold,
+    transfer_metrics,
+)
+from sb3_kreg.statistics import (
     bootstrap_ci,
     bootstrap_diff_ci,
     holm,
-    initial_performance,
     interquartile_mean,
-    minimum_asymptotic_performance,
     permutation_test,
-    read_score_csv,
     runs_needed,
-    student_t_cdf,
-    student_t_ppf,
     t_ci,
-    time_to_threshold,
-    transfer_metrics,
     welch_test,
 )
 
@@ -210,32 +211,52 @@ def test_permutation_test():
 
 @pytest.mark.parametrize(
     ("q", "df", "expected"),
-    [  # the two-sided values of a printed t table, and the normal limit
+    [  # the two-sided values of a printed t table
         (0.975, 1, 12.7062),
         (0.975, 2, 4.3027),
         (0.975, 4, 2.7764),
         (0.975, 10, 2.2281),
         (0.995, 30, 2.7500),
         (0.95, 8, 1.8595),
-        (0.975, 1e7, 1.9600),
     ],
 )
-def test_student_t_quantiles_match_the_table(q, df, expected):
-    assert student_t_ppf(q, df) == pytest.approx(expected, abs=5e-5)
-    assert student_t_ppf(1 - q, df) == pytest.approx(-expected, abs=5e-5)  # symmetric
-    assert student_t_cdf(student_t_ppf(q, df), df) == pytest.approx(q, abs=1e-12)
+def test_t_ci_half_width_is_the_t_table_quantile(q, df, expected):
+    # df + 1 values scaled so that s / √n = 1: the half-width is the quantile itself
+    values = np.arange(df + 1.0)
+    values *= math.sqrt(df + 1) / values.std(ddof=1)
+    low, high = t_ci(values, confidence=2 * q - 1)
+    assert (high - low) / 2 == pytest.approx(expected, abs=5e-5)
+    assert (low + high) / 2 == pytest.approx(values.mean())
 
 
-def test_student_t_cdf_closed_forms():
-    for t in (-30.0, -2.5, -0.3, 0.0, 0.7, 4.0, 100.0):
-        assert student_t_cdf(t, 1) == pytest.approx(0.5 + math.atan(t) / math.pi, abs=1e-13)  # Cauchy
-        assert student_t_cdf(t, 2) == pytest.approx(0.5 + t / (2 * math.sqrt(2 + t * t)), abs=1e-13)
-    assert student_t_cdf(1.5, 2.5) < student_t_cdf(1.5, 25)  # heavier tails with fewer degrees of freedom
-    assert student_t_cdf(math.inf, 3) == 1.0 and student_t_cdf(-math.inf, 3) == 0.0
-    with pytest.raises(ValueError, match="df must be a finite number > 0"):
-        student_t_cdf(1.0, 0)
-    with pytest.raises(ValueError, match=r"q must be in \(0, 1\)"):
-        student_t_ppf(1.0, 3)
+def test_welch_test_closed_forms():
+    # a = x, x + 2 and b = 0, 2: s²/n = 1 each, se = √2, df = 2² / (1 + 1) = 2, where the t distribution has
+    # the CDF 1/2 + t / (2 √(2 + t²)) and the quantile u √(2 / (1 − u²)), u = 2q − 1 (0.95 · √(2 / 0.0975)).
+    result = welch_test([2.0, 4.0], [0.0, 2.0])
+    assert result.diff == 2.0 and result.df == pytest.approx(2.0)
+    assert result.p_value == pytest.approx(1 - math.sqrt(2) / 2, abs=1e-12)  # t = √2: 1 − √2 / √4
+    half = 0.95 * math.sqrt(2 / (1 - 0.95**2)) * math.sqrt(2)
+    assert half == pytest.approx(4.3027 * math.sqrt(2), abs=1e-4)  # the t table's 4.3027
+    assert result.ci == (pytest.approx(2.0 - half, abs=1e-12), pytest.approx(2.0 + half, abs=1e-12))
+    # b without spread: df = 1 / (1 + 0) = 1, the Cauchy distribution: p = 1 − 2 atan(t) / π, t = 1
+    cauchy = welch_test([0.0, 2.0], [0.0, 0.0])
+    assert cauchy.df == pytest.approx(1.0) and cauchy.p_value == pytest.approx(0.5, abs=1e-12)
+    assert cauchy.ci == (pytest.approx(1.0 - math.tan(0.475 * math.pi)), pytest.approx(1.0 + math.tan(0.475 * math.pi)))
+    # far in the tail p keeps its relative precision: df 2, t = 10⁴: p = 1 − t / r = 2 / (r (r + t)), r = √(2 + t²)
+    tail = welch_test([1e4 * math.sqrt(2), 1e4 * math.sqrt(2) + 2.0], [0.0, 2.0])
+    r = math.sqrt(2 + 1e8)
+    assert tail.p_value == pytest.approx(2 / (r * (r + 1e4)), rel=1e-9)
+
+
+def test_welch_test_is_scipys_unequal_variance_t_test():
+    rng = np.random.default_rng(3)
+    for n_a, n_b in ((2, 2), (3, 7), (10, 4)):
+        a, b = rng.normal(0.5, 0.2, n_a), rng.normal(0.4, 0.05, n_b)
+        result, theirs = welch_test(a, b, confidence=0.9), stats.ttest_ind(a, b, equal_var=False)
+        assert result.p_value == pytest.approx(theirs.pvalue, rel=1e-12)
+        assert result.df == pytest.approx(theirs.df, rel=1e-12)
+        interval = theirs.confidence_interval(0.9)
+        assert result.ci == (pytest.approx(interval.low, rel=1e-12), pytest.approx(interval.high, rel=1e-12))
 
 
 def test_t_ci_by_hand():
@@ -260,10 +281,10 @@ def test_welch_test_by_hand():
     result = welch_test([1.0, 2.0, 3.0, 4.0], [2.0, 4.0, 6.0, 8.0])
     assert result.diff == pytest.approx(-2.5)
     assert result.df == pytest.approx(4.411765, abs=1e-6)
-    half = student_t_ppf(0.975, result.df) * math.sqrt(25 / 12)
+    half = stats.t.ppf(0.975, result.df) * math.sqrt(25 / 12)
     assert result.ci == (pytest.approx(-2.5 - half), pytest.approx(-2.5 + half))
     assert result.ci == (pytest.approx(-6.3642, abs=1e-4), pytest.approx(1.3642, abs=1e-4))
-    assert result.p_value == pytest.approx(2 * student_t_cdf(-2.5 / math.sqrt(25 / 12), result.df))
+    assert result.p_value == pytest.approx(2 * stats.t.cdf(-2.5 / math.sqrt(25 / 12), result.df))
     assert result.p_value == pytest.approx(0.1516, abs=1e-4)
     swapped = welch_test([2.0, 4.0, 6.0, 8.0], [1.0, 2.0, 3.0, 4.0])
     assert swapped.diff == 2.5 and swapped.p_value == pytest.approx(result.p_value)  # two-sided
