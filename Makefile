@@ -14,7 +14,7 @@ CHECK_TOOLS := constraints/check-tools.txt
 INSTALL_OPTS ?= -c $(CHECK_TOOLS)
 LATEST_VENV ?= .venv-latest
 
-.PHONY: setup run test check-latest lint format typecheck pytest docs slow results fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere fig2-population fig2-population-float32 fig4 fig4-all clean
+.PHONY: setup run test check-latest lint format typecheck pytest docs slow results fig4-all clean
 
 # The project's install names the torch pin again, so that no upgrade (check-latest's) replaces the CPU wheel.
 $(BIN)/.installed: pyproject.toml $(CHECK_TOOLS)
@@ -55,28 +55,28 @@ check-latest:
 	rm -rf $(LATEST_VENV)
 	$(MAKE) test VENV=$(LATEST_VENV) INSTALL_OPTS="--upgrade --upgrade-strategy eager"
 
-# The paper's experiments at the CPU budget (resumable: rerun to continue), then their small result files
-# into results/ for committing. fig2-td3 (not in the paper): fig2's reference and λ = 0.1 arms with KRegTD3;
-# fig2-strong: fig2's transfer with the strong original-mass prior and a pre-registered analysis;
-# priors-from-anywhere: the heuristic walker as prior knowledge, three ways (docs/priors.md).
-fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere: setup
-	$(BIN)/sb3-kreg sweep $@ --jobs 2
-	$(BIN)/python scripts/collect_results.py runs/$@-cpu results/$@-cpu
+# The studies at the CPU budget (resumable: rerun to continue), then their small result files into results/
+# for committing: `make STUDY` runs `sb3-kreg sweep` of the experiment, with its options below, then
+# `sb3-kreg collect runs/<experiment>-cpu results/<experiment>-cpu`. fig2-td3 (not in the paper): fig2's
+# reference and λ = 0.1 arms with KRegTD3; fig2-strong: fig2's transfer with the strong original-mass prior and
+# a pre-registered analysis; priors-from-anywhere: the heuristic walker as prior knowledge, three ways
+# (docs/priors.md); keep-prior-screen: the remedies for forgetting the prior (docs/finetuning.md);
+# fig2-population(-float32): Fig. 2's reference and λ = 0.1 arms trained as populations (bf16; float32 with the
+# compiled update), to compare with the single runs of fig2-cpu (docs/results.md, "Population training").
+# fig4: Fig. 4 at the CPU budget scores Fig. 2's reference and λ = 0.1 runs (the fig4 experiment's cpu preset
+# would train the very same runs), so it trains only those two arms of the Fig. 2 sweep.
+STUDIES := fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere keep-prior-screen fig2-population \
+	fig2-population-float32 fig4
+EXPERIMENT_fig4 := fig2
+SWEEP_OPTS_fig4 := --arms reference kreg-0.1
+SWEEP_OPTS_fig2-population := --backend population --population-size 5
+SWEEP_OPTS_fig2-population-float32 := $(SWEEP_OPTS_fig2-population) --compile
+experiment = $(or $(EXPERIMENT_$@),$@)
+.PHONY: $(STUDIES)
 
-# Fig. 2's reference and λ = 0.1 arms trained as populations (bf16; float32 with the compiled update), to
-# compare with the single runs of fig2-cpu (docs/results.md, "Population training").
-fig2-population: setup
-	$(BIN)/sb3-kreg sweep $@ --backend population --population-size 5 --jobs 2
-	$(BIN)/python scripts/collect_results.py runs/$@-cpu results/$@-cpu
-fig2-population-float32: setup
-	$(BIN)/sb3-kreg sweep $@ --backend population --population-size 5 --jobs 2 --compile
-	$(BIN)/python scripts/collect_results.py runs/$@-cpu results/$@-cpu
-
-# Fig. 4 at the CPU budget scores Fig. 2's reference and λ = 0.1 runs (the fig4 experiment's cpu preset would
-# train the very same runs), so it trains only those two arms of the Fig. 2 sweep, then its robustness curve.
-fig4: setup
-	$(BIN)/sb3-kreg sweep fig2 --arms reference kreg-0.1 --jobs 2
-	$(BIN)/python scripts/collect_results.py runs/fig2-cpu results/fig2-cpu
+$(STUDIES): setup
+	$(BIN)/sb3-kreg sweep $(experiment) --jobs 2 $(SWEEP_OPTS_$@)
+	$(BIN)/sb3-kreg collect runs/$(experiment)-cpu results/$(experiment)-cpu
 
 # Fig. 4 for every finished run of Fig. 2's reference and λ = 0.1 arms (not one picked policy per arm), averaged
 # per arm (runs/fig4-all/robustness.{csv,png,md}), then its CSV into results/fig4-cpu.
@@ -84,30 +84,28 @@ FIG4_RUNS = $(sort $(wildcard runs/fig2-cpu/reference/seed-*/done runs/fig2-cpu/
 fig4-all: setup
 	$(if $(FIG4_RUNS),,$(error no finished reference or kreg-0.1 run in runs/fig2-cpu: run make fig4 first))
 	$(BIN)/sb3-kreg robustness $(FIG4_RUNS:done=final_model.zip) --jobs 2 --output runs/fig4-all
-	$(BIN)/python scripts/collect_results.py runs/fig4-all results/fig4-cpu
+	$(BIN)/sb3-kreg collect runs/fig4-all results/fig4-cpu
 
 # Every figure and table of docs/results.md, from the committed result files alone (finished runs only; the
-# second report uses a 0.5 threshold, which a CPU budget can reach, beside the paper's).
+# second report uses a 0.5 threshold, which a CPU budget can reach, beside the paper's): the results folders
+# REPORTED (those present), the arms COMPARED directly (folder:arm:other) and the POPULATIONS reruns against
+# fig2-cpu. It stops at the first command that fails.
+REPORTED := $(wildcard $(patsubst %,results/%-cpu,fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere \
+	fig2-population fig2-population-float32))
+COMPARED := fig2-cpu:kreg-0.01:kreg-0.1 fig2-cpu:kreg-0.1:reference fig2-cpu:kreg-1:reference \
+	fig3-cpu:kreg-0.1:reference fig3-cpu:demonstrations:kreg-0.1
+POPULATIONS := $(wildcard results/fig2-population-cpu results/fig2-population-float32-cpu)
 results: setup
-	for root in results/fig2-cpu results/fig3-cpu results/fig2-td3-cpu results/fig2-strong-cpu \
-		results/priors-from-anywhere-cpu results/fig2-population-cpu results/fig2-population-float32-cpu; do \
-		if [ -d $$root ]; then \
-			$(BIN)/sb3-kreg plot $$root --finished && $(BIN)/sb3-kreg report $$root --finished && \
-			$(BIN)/sb3-kreg report $$root --finished --threshold 0.5 --output $$root/report-threshold-0.5.md; \
-		fi; \
+	set -e; for root in $(REPORTED); do \
+		$(BIN)/sb3-kreg plot $$root --finished; $(BIN)/sb3-kreg report $$root --finished; \
+		$(BIN)/sb3-kreg report $$root --finished --threshold 0.5 --output $$root/report-threshold-0.5.md; \
 	done
 	if [ -d results/fig4-cpu ]; then $(BIN)/sb3-kreg plot results/fig4-cpu && $(BIN)/sb3-kreg report results/fig4-cpu; fi
-	for pair in "fig2-cpu kreg-0.01 kreg-0.1" "fig2-cpu kreg-0.1 reference" "fig2-cpu kreg-1 reference" \
-		"fig3-cpu kreg-0.1 reference" "fig3-cpu demonstrations kreg-0.1"; do \
-		set -- $$pair; \
+	set -e; for triple in $(COMPARED); do set -- $$(echo $$triple | tr : ' '); \
 		$(BIN)/python scripts/compare_arms.py results/$$1 $$2 $$3 --finished --output results/$$1/compare-$$2-$$3.md; \
 	done
-	for root in results/fig2-population-cpu results/fig2-population-float32-cpu; do \
-		if [ -d $$root ]; then \
-			$(BIN)/python scripts/compare_sweeps.py $$root results/fig2-cpu --arms reference kreg-0.1 --margin 0.10 \
-				--output $$root/compare-fig2-cpu.md; \
-		fi; \
-	done
+	set -e; for root in $(POPULATIONS); do $(BIN)/python scripts/compare_sweeps.py $$root results/fig2-cpu \
+		--arms reference kreg-0.1 --margin 0.10 --output $$root/compare-fig2-cpu.md; done
 	$(BIN)/python scripts/interval_widths.py results/fig2-cpu results/fig3-cpu --output results/interval-widths.md
 	$(BIN)/python scripts/plot_probe.py
 

@@ -122,7 +122,7 @@ def plot_value_estimates(results: SweepResults, path: str | Path) -> Path:
     """
     arms = [arm for arm in results.arms if arm.value_estimates]
     if not arms:
-        raise ValueError(f"no run of {results.root} has a {TRAINING_LOG} (scripts/collect_results.py writes them)")
+        raise ValueError(f"no run of {results.root} has a {TRAINING_LOG} (sb3-kreg collect writes them)")
     plt = pyplot()
     figure, panels, _ = _panel_grid(plt, results, len(arms), 3.0, "value estimate")
     for index, (arm, ax) in enumerate(zip(arms, panels, strict=True)):

@@ -4,7 +4,7 @@ TensorBoard event files are not committed (they are large and many), but two of 
 of what a run's score does: the actor loss, whose negative is the critic's value estimate of the current
 policy on replay states (a critic that overestimates shows as a value estimate far above the returns the
 task can give), and the distance to the prior θᴷ. :func:`training_log_rows` averages them over each epoch;
-:func:`write_training_csv` writes them next to ``scores.csv``.
+:func:`write_training_csv` writes them next to ``scores.csv`` (:func:`training_csv_text`: the same as text).
 
 ``training.csv`` columns: ``epoch``, ``timesteps`` (at the epoch's end), ``q_estimate`` (the mean of
 ``-train/actor_loss`` over the epoch's logged points), ``critic_loss``, ``prior_distance`` (empty when the
@@ -23,7 +23,14 @@ import numpy as np
 from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.run_folder import SCORES, TENSORBOARD, TRAINING_LOG, read_scores
 
-__all__ = ["TRAINING_COLUMNS", "TRAINING_LOG", "read_scalars", "training_log_rows", "write_training_csv"]
+__all__ = [
+    "TRAINING_COLUMNS",
+    "TRAINING_LOG",
+    "read_scalars",
+    "training_csv_text",
+    "training_log_rows",
+    "write_training_csv",
+]
 
 TRAINING_COLUMNS = ("epoch", "timesteps", "q_estimate", "critic_loss", "prior_distance")
 # column -> (TensorBoard tag, sign)
@@ -100,16 +107,15 @@ def training_log_rows(run_dir: str | Path, n_epochs: int, epoch_steps: int) -> l
     return rows
 
 
-def write_training_csv(run_dir: str | Path, output: str | Path, epoch_steps: int) -> Path:
-    """Write a run's :data:`TRAINING_LOG` (one row per row of its ``scores.csv``), atomically.
+def training_csv_text(run_dir: str | Path, epoch_steps: int) -> str:
+    """A run's :data:`TRAINING_LOG` as text (one row per row of its ``scores.csv``), as
+    :func:`write_training_csv` writes it.
 
     :param run_dir: the run folder (with ``scores.csv`` and ``tb/``).
-    :param output: the CSV file to write.
     :param epoch_steps: training steps per epoch.
-    :return: ``output``.
     :raises FileNotFoundError: when the run has no ``scores.csv`` or no TensorBoard events.
     """
-    run_dir, output = Path(run_dir), Path(output)
+    run_dir = Path(run_dir)
     scores = run_dir / SCORES
     if not scores.is_file():
         raise FileNotFoundError(f"{str(scores)!r} does not exist")
@@ -120,6 +126,20 @@ def write_training_csv(run_dir: str | Path, output: str | Path, epoch_steps: int
     writer = csv.DictWriter(buffer, TRAINING_COLUMNS, lineterminator="\n")
     writer.writeheader()
     writer.writerows(training_log_rows(run_dir, n_epochs, epoch_steps))
+    return buffer.getvalue()
+
+
+def write_training_csv(run_dir: str | Path, output: str | Path, epoch_steps: int) -> Path:
+    """Write a run's :data:`TRAINING_LOG` (one row per row of its ``scores.csv``), atomically.
+
+    :param run_dir: the run folder (with ``scores.csv`` and ``tb/``).
+    :param output: the CSV file to write.
+    :param epoch_steps: training steps per epoch.
+    :return: ``output``.
+    :raises FileNotFoundError: when the run has no ``scores.csv`` or no TensorBoard events.
+    """
+    output = Path(output)
+    text = training_csv_text(run_dir, epoch_steps)
     output.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(output, buffer.getvalue())
+    atomic_write_text(output, text)
     return output

@@ -1,0 +1,109 @@
+"""collect_results: a sweep's small result files copied into a results folder, checked first, written safely."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import yaml
+from _tiny import files_under
+
+from sb3_kreg.collect import collect_results
+from sb3_kreg.config import ConfigError
+
+
+def _sweep(tmp_path, trained):
+    """A sweep folder around the tiny finished run: ``tiny-cpu/reference/seed-0`` with its models,
+    checkpoints and TensorBoard events, and the sweep's own files."""
+    root = tmp_path / "runs" / "tiny-cpu"
+    run = root / "reference" / "seed-0"
+    shutil.copytree(trained, run)
+    (root / "sweep.yml").write_text(yaml.safe_dump({"experiment": "tiny", "reference": "reference"}))
+    (root / "experiment.yml").write_text(yaml.safe_dump({"name": "tiny"}))
+    return root, run
+
+
+def _snapshot(folder):
+    return {path.relative_to(folder).as_posix(): path.read_bytes() for path in files_under(folder)}
+
+
+def test_collect_copies_the_small_files_and_writes_training_csv(tmp_path, trained):
+    root, run = _sweep(tmp_path, trained)
+    assert (run / "final_model.zip").is_file() and (run / "tb").is_dir()  # what must not be copied is there
+    results = tmp_path / "results" / "tiny-cpu"
+    assert collect_results(root, results) == 1
+    run_files = ["best.json", "config.yml", "done", "scores.csv", "training.csv"]
+    assert sorted(_snapshot(results)) == sorted(
+        ["experiment.yml", "sweep.yml", *(f"reference/seed-0/{name}" for name in run_files)]
+    )
+    for name in ("config.yml", "scores.csv", "best.json", "done"):
+        assert (results / "reference" / "seed-0" / name).read_bytes() == (run / name).read_bytes()
+    training = (results / "reference" / "seed-0" / "training.csv").read_text().splitlines()
+    assert training[0] == "epoch,timesteps,q_estimate,critic_loss,prior_distance" and len(training) == 4
+
+
+def test_collecting_twice_gives_the_same_results(tmp_path, trained):
+    root, _ = _sweep(tmp_path, trained)
+    results = tmp_path / "results" / "tiny-cpu"
+    assert collect_results(root, results) == 1
+    first = _snapshot(results)
+    assert collect_results(root, results) == 1
+    assert _snapshot(results) == first
+
+
+def test_a_run_folder_and_a_run_without_events(tmp_path, trained, capsys):
+    """One run folder collects into the results folder itself; a run with no TensorBoard events yet gets no
+    training.csv but its other files, and still counts."""
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    shutil.rmtree(run / "tb")
+    results = tmp_path / "results"
+    assert collect_results(run, results) == 1
+    assert sorted(_snapshot(results)) == ["best.json", "config.yml", "done", "scores.csv"]
+    assert "no training.csv for" in capsys.readouterr().out
+
+
+def test_a_corrupt_input_raises_one_error_and_leaves_the_results_as_they_were(tmp_path, trained):
+    root, run = _sweep(tmp_path, trained)
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    before = _snapshot(results)
+    (run / "done").write_text('{"changed": true}')  # a change that must not be written alone
+    second = root / "kreg" / "seed-0"
+    shutil.copytree(trained, second)
+    lines = (second / "scores.csv").read_text().splitlines()
+    (second / "scores.csv").write_text("\n".join([*lines[:-1], lines[-1].rsplit(",", 1)[0]]) + "\n")  # cut short
+    with pytest.raises(ConfigError, match=r"kreg/seed-0/scores\.csv: line \d+ has \d+ fields"):
+        collect_results(root, results)
+    assert _snapshot(results) == before
+    shutil.copy2(trained / "scores.csv", second / "scores.csv")
+    (second / "config.yml").write_text("hyperparams: [unclosed\n")
+    with pytest.raises(ConfigError, match=r"kreg/seed-0/config\.yml: invalid YAML"):
+        collect_results(root, results)
+    (second / "config.yml").write_text(yaml.safe_dump({"hyperparams": {"epoch_steps": "many"}}))
+    with pytest.raises(ConfigError, match="hyperparams.epoch_steps is 'many', expected an integer >= 1"):
+        collect_results(root, results)
+    assert _snapshot(results) == before
+    assert not list(results.rglob(".*"))  # no temporary file left behind
+
+
+def test_bad_folders_are_refused(tmp_path, trained):
+    root, _ = _sweep(tmp_path, trained)
+    with pytest.raises(ConfigError, match="'.*nowhere' does not exist: expected a sweep, run or robustness folder"):
+        collect_results(tmp_path / "nowhere", tmp_path / "results")
+    empty = tmp_path / "empty"
+    (empty / "figures").mkdir(parents=True)
+    with pytest.raises(ConfigError, match="holds no result file"):
+        collect_results(empty, tmp_path / "results")
+    with pytest.raises(ConfigError, match="is .* or inside it"):
+        collect_results(root, root / "results")
+    results = tmp_path / "results"
+    collect_results(root, results)
+    before = _snapshot(root)
+    (tmp_path / "x").write_text("")
+    with pytest.raises(ConfigError, match="exists and is not a folder"):
+        collect_results(root, tmp_path / "x")
+    with pytest.raises(ConfigError, match="are the two arguments swapped"):
+        collect_results(results, root)
+    assert _snapshot(root) == before
+    assert not (empty / "results").exists() and not (tmp_path / "nowhere").exists()
