@@ -28,7 +28,7 @@ from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, PRIOR_MASS_SCALES, evaluate_s
 from sb3_kreg.evaluation_defaults import default_score, takes_any_kwargs, takes_mass_scale
 from sb3_kreg.export import write_prior_files
 
-__all__ = ["CloneResult", "clone_prior", "collect_states", "flatten_observation"]
+__all__ = ["CloneController", "CloneResult", "clone_prior", "collect_states", "flatten_observation", "rms_error"]
 
 CloneResult = dict[str, Any]
 
@@ -45,8 +45,13 @@ def flatten_observation(obs: Any, space: gym.Space) -> np.ndarray:
     return np.asarray(obs, dtype=np.float32).reshape(-1)
 
 
-class _CloneController:
-    """The clone as a :class:`~sb3_kreg.demonstrations.Controller`: its action in the env's units."""
+class CloneController:
+    """The clone as a :class:`~sb3_kreg.demonstrations.Controller`: its action in the env's units.
+
+    :param network: the clone's actor (actions in [-1, 1]).
+    :param observation_space: the env's observation space (a Dict's keys are flattened in its order).
+    :param action_space: the env's action space, whose bounds the actions are scaled to.
+    """
 
     def __init__(self, network: PriorActor, observation_space: gym.Space, action_space: gym.spaces.Box) -> None:
         self.network, self.observation_space = network, observation_space
@@ -144,8 +149,13 @@ def _fit(
     network.requires_grad_(False)
 
 
-def _rms_error(network: PriorActor, obs: np.ndarray, actions: np.ndarray) -> float:
-    """sqrt(E‖clone(s) − controller(s)‖²) in the normalised action space."""
+def rms_error(network: PriorActor, obs: np.ndarray, actions: np.ndarray) -> float:
+    """sqrt(E‖clone(s) − controller(s)‖²) in the normalised action space.
+
+    :param network: the clone's actor.
+    :param obs: the states, flattened (one row each).
+    :param actions: the controller's actions on them, normalised to [-1, 1].
+    """
     with th.no_grad():
         return float((network(th.as_tensor(obs)) - th.as_tensor(actions)).square().sum(dim=1).mean().sqrt())
 
@@ -176,21 +186,21 @@ def _clone(
     sizes = [gym.spaces.flatdim(env.observation_space), *[int(n) for n in net_arch], int(np.prod(space.shape))]
     network = PriorActor("deterministic", sizes)
     _fit(network, train_obs, train_actions, epochs, batch_size, learning_rate, seed)
-    rounds = [{"states": len(train_obs), "held_out_rms_error": round(_rms_error(network, test_obs, test_actions), 5)}]
+    rounds = [{"states": len(train_obs), "held_out_rms_error": round(rms_error(network, test_obs, test_actions), 5)}]
     for round_index in range(dagger_rounds):
-        clone = _CloneController(network, env.observation_space, space)
+        clone = CloneController(network, env.observation_space, space)
         new_obs, new_actions = collect_states(
             env, controller, n_states, noise_std, rng, actor=clone, seed=seed + 100_000 * (round_index + 1)
         )
         train_obs, train_actions = np.concatenate([train_obs, new_obs]), np.concatenate([train_actions, new_actions])
         _fit(network, train_obs, train_actions, epochs, batch_size, learning_rate, seed + round_index + 1)
         rounds.append(
-            {"states": len(train_obs), "held_out_rms_error": round(_rms_error(network, test_obs, test_actions), 5)}
+            {"states": len(train_obs), "held_out_rms_error": round(rms_error(network, test_obs, test_actions), 5)}
         )
     return network, {
         "n_states": len(train_obs) + len(test_obs),
         "n_held_out": len(test_obs),
-        "train_rms_error": round(_rms_error(network, train_obs, train_actions), 5),
+        "train_rms_error": round(rms_error(network, train_obs, train_actions), 5),
         "held_out_rms_error": rounds[-1]["held_out_rms_error"],
         "rounds": rounds,
     }
@@ -286,7 +296,7 @@ def clone_prior(
         try:
             with one_torch_thread():  # as export-prior scores: the walker is chaotic under reassociation
                 summary = evaluate_score(
-                    _CloneController(network, env.observation_space, space),
+                    CloneController(network, env.observation_space, space),
                     eval_env,
                     n_episodes=n_eval_episodes,
                     seed=DEFAULT_EVAL_SEED,

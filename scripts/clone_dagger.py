@@ -30,10 +30,9 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 
-import sb3_kreg.envs  # noqa: F401  (registers the sb3_kreg/ env ids)
-from sb3_kreg.clone import _CloneController, _rms_error, clone_prior, collect_states
+from sb3_kreg import load_prior  # (importing sb3_kreg registers the sb3_kreg/ env ids)
+from sb3_kreg.clone import CloneController, clone_prior, collect_states, rms_error
 from sb3_kreg.common.action_prior import PriorActor
-from sb3_kreg.common.prior import load_prior
 from sb3_kreg.demonstrations import BipedalHeuristic
 from sb3_kreg.evaluation import evaluate_score
 
@@ -97,7 +96,7 @@ def _clone_row(variant: str, seed: int, n_states: int, rounds: int, epochs: int,
         ON_CLONE_STATES,
         0.0,
         np.random.default_rng(seed),
-        actor=_CloneController(network, env.observation_space, env.action_space),  # type: ignore[arg-type]
+        actor=CloneController(network, env.observation_space, env.action_space),  # type: ignore[arg-type]
         seed=500_000 + 1000 * seed,
     )
     env.close()
@@ -109,7 +108,7 @@ def _clone_row(variant: str, seed: int, n_states: int, rounds: int, epochs: int,
         "dagger_rounds": rounds,
         "labels": n_states * (rounds + 1),
         "held_out_rms_error": record["held_out_rms_error"],
-        "on_clone_rms_error": round(_rms_error(network, obs, actions), 5),
+        "on_clone_rms_error": round(rms_error(network, obs, actions), 5),
     }
     for mass in ("1.0", "0.5"):
         row[f"score_{mass}"] = scores[mass]["score_mean"]
@@ -119,7 +118,7 @@ def _clone_row(variant: str, seed: int, n_states: int, rounds: int, epochs: int,
     return row
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     """Clone in every variant and seed not yet in ``--out``, appending one row per clone."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
@@ -127,7 +126,7 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=30, help="fit epochs (clone-prior's default)")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per mass")
     parser.add_argument("--out", type=Path, required=True, help="CSV to append to")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     th.set_num_threads(1)
     done: set[tuple[str, str]] = set()
     if args.out.is_file():
@@ -150,7 +149,8 @@ def main() -> None:
                 print(row, flush=True)
                 writer.writerow(row)
                 handle.flush()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -2,7 +2,7 @@
 
 On each metric of the report (initial, mean score, asymptotic, minimum asymptotic): the difference of the
 two arms' means over runs, Welch's 95 % t interval and p, the exact permutation p, each p Holm-adjusted
-within the comparison's 4 tests.
+within the comparison's 4 tests. ``make results`` writes the committed comparisons with it.
 
     python scripts/compare_arms.py results/fig2-cpu kreg-0.01 kreg-0.1 \\
         --output results/fig2-cpu/compare-kreg-0.01-kreg-0.1.md

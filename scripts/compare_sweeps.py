@@ -5,7 +5,7 @@ Per arm and endpoint (mean score over the epochs, asymptotic score): the differe
 permutation p and Welch's p, the p-values Holm-adjusted over the whole family (arms × endpoints), and a
 verdict against an equivalence margin: "equivalent" when the 90 % Welch interval lies inside ±margin (two
 one-sided tests at 5 %), "different" when the Holm-adjusted permutation p is below 0.05, else "not shown
-either way".
+either way". ``make results`` compares the population reruns with it.
 
     python scripts/compare_sweeps.py results/fig2-population-cpu results/fig2-cpu \\
         --arms reference kreg-0.1 --margin 0.10 --output results/fig2-population-cpu/compare-fig2-cpu.md
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from sb3_kreg.metrics import TransferMetrics, bootstrap_diff_ci, holm, permutation_test, welch_test
-from sb3_kreg.plotting import SweepResults, load_results
+from sb3_kreg.results import SweepResults, load_results
 
 ENDPOINTS = {"mean_score": "per_run_mean_score", "asymptotic": "per_run_asymptotic"}
 

@@ -3,6 +3,7 @@
 For every arm's difference to the reference on each report metric: the width of the 95 % percentile
 bootstrap interval (:func:`~sb3_kreg.metrics.bootstrap_diff_ci`) and of Welch's 95 % t interval, and whether
 the bootstrap interval excludes 0 where Welch's does not. With few runs per arm the bootstrap is too narrow.
+``make results`` writes ``results/interval-widths.md`` with it.
 
     python scripts/interval_widths.py results/fig2-cpu results/fig3-cpu --output results/interval-widths.md
 """

@@ -19,7 +19,7 @@ from sb3_kreg import KRegDDPG
 from sb3_kreg.callbacks import ScoreCallback
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="sb3_kreg/BipedalWalkerHalfMass-v0")
     parser.add_argument("--net", type=int, nargs="+", default=[400, 300])
@@ -28,7 +28,7 @@ def main() -> None:
     parser.add_argument("--n-eval", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", required=True)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     th.set_num_threads(1)
     model = KRegDDPG(
         "MlpPolicy",
@@ -47,7 +47,8 @@ def main() -> None:
     start = time.time()
     model.learn(args.steps, callback=callback)
     print(f"done: {args.steps} steps in {time.time() - start:.0f} s")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -25,9 +25,9 @@ from typing import Any
 
 import gymnasium as gym
 
-import sb3_kreg.envs  # noqa: F401  (registers the sb3_kreg/ env ids)
+from sb3_kreg import KRegDDPG  # (importing sb3_kreg registers the sb3_kreg/ env ids)
 from sb3_kreg.evaluation import evaluate_score, one_torch_thread
-from sb3_kreg.runner import load_model
+from sb3_kreg.models import load_model
 
 FIELDS = ["model", "env", "episodes", "eval_seed", "score_mean", "score_min", "score_max", "return_mean", "length_mean"]
 
@@ -40,8 +40,6 @@ def _policy(path: Path, env_id: str) -> Any:
             return load_model(path, observation_space=env.observation_space, action_space=env.action_space)
         finally:
             env.close()
-    from sb3_kreg import KRegDDPG
-
     net_arch = json.loads(path.with_suffix(".json").read_text())["net_arch"]
     return KRegDDPG(
         "MlpPolicy", env_id, prior=str(path), init_from_prior=True, kreg_coef=0.0, policy_kwargs={"net_arch": net_arch}
@@ -73,7 +71,7 @@ def score_candidates(models: list[Path], env_id: str, episodes: int, eval_seed: 
     return sorted(rows, key=lambda row: -float(row["score_mean"]))  # type: ignore[arg-type]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     """Score the candidates and write the CSV."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("models", nargs="+", type=Path, help="candidate model zips or .pth prior files")
@@ -84,7 +82,7 @@ def main() -> None:
     parser.add_argument(
         "--append", action="store_true", help="keep --out's other rows (a rescored model's row is replaced)"
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     missing = [str(path) for path in args.models if not path.is_file()]
     if missing:
         parser.error(f"no such model file(s): {', '.join(missing)}")
@@ -114,7 +112,8 @@ def main() -> None:
         writer.writerows(rows)
     tmp.replace(args.out)
     print(f"best: {rows[0]['model']} ({rows[0]['score_mean']}); wrote {args.out}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -19,7 +19,7 @@ import argparse
 import gymnasium as gym
 import numpy as np
 
-import sb3_kreg.envs  # noqa: F401  (registers the sb3_kreg/ env ids)
+import sb3_kreg  # noqa: F401  (registers the sb3_kreg/ env ids)
 from sb3_kreg.clone import collect_states
 from sb3_kreg.common.action_prior import PerState
 from sb3_kreg.demonstrations import BipedalHeuristic
@@ -29,13 +29,13 @@ def _rms(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(((a - b) ** 2).sum(axis=1).mean()))
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     """Print the three RMS distances."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--states", type=int, default=20_000)
     parser.add_argument("--env", default="sb3_kreg/BipedalWalkerOriginalMass-v0")
     parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     env = gym.make(args.env)
     rng = np.random.default_rng(args.seed)
     obs, labels = collect_states(env, BipedalHeuristic(), args.states, 0.1, rng, seed=args.seed)
@@ -53,7 +53,8 @@ def main() -> None:
     print(f"  PerState on the shuffled states: {_rms(shuffled, labels):.3f}")
     print(f"  reset before every state:        {_rms(np.stack(reset_each), labels):.3f}")
     print(f"  the mean action (a constant):    {_rms(labels.mean(axis=0, keepdims=True), labels):.3f}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -22,7 +22,7 @@ import torch as th
 
 import sb3_kreg  # noqa: F401  (registers the sb3_kreg/ envs)
 from sb3_kreg.common.atomic import atomic_write_text
-from sb3_kreg.runner import load_model
+from sb3_kreg.models import load_model
 
 COLUMNS = ("model", "env", "gamma", "episode_seed", "length", "episode_return", "mean_return_to_go", "max_return_to_go")
 
@@ -35,16 +35,16 @@ def returns_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
     return out[:-1]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("model", type=Path, help="a saved model (.zip)")
-    parser.add_argument("--algo", help="the model's algorithm (default: detected, see runner.detect_algo)")
+    parser.add_argument("--algo", help="the model's algorithm (default: detected, see sb3_kreg.models.detect_algo)")
     parser.add_argument("--env", required=True)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--gamma", type=float, default=0.99)
     parser.add_argument("--eval-seed", type=int, default=2_000_000, help="the first episode's reset seed")
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     th.set_num_threads(1)
     env = gym.make(args.env)
     model = load_model(args.model, args.algo, observation_space=env.observation_space, action_space=env.action_space)
@@ -79,7 +79,8 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out, buffer.getvalue())
     print(f"wrote {args.out}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

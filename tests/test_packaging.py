@@ -45,6 +45,7 @@ def test_sdist_has_what_the_tests_read(tmp_path):
     needed += ["Makefile", "constraints/check-tools.txt"]
     needed += [str(path.relative_to(ROOT)) for path in (ROOT / "tests").glob("*.py")]
     needed += [str(path.relative_to(ROOT)) for path in (ROOT / "examples").glob("*.py")]
+    needed += [str(path.relative_to(ROOT)) for path in (ROOT / "scripts").glob("*")]
     assert not [name for name in needed if name not in names]
 
 
