@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
@@ -99,7 +100,7 @@ def _epoch_steps(config: Path) -> int:
     return value
 
 
-def _plan(runs_dir: Path, results_dir: Path) -> tuple[list[_Write], int]:
+def _plan(runs_dir: Path, results_dir: Path, echo: Callable[[str], object] | None) -> tuple[list[_Write], int]:
     """Read and check every input: the files to write, and the number of run folders they come from."""
     writes: list[_Write] = []
     run_dirs: set[Path] = set()
@@ -119,7 +120,8 @@ def _plan(runs_dir: Path, results_dir: Path) -> tuple[list[_Write], int]:
         try:
             text = training_csv_text(run_dir, epoch_steps)
         except FileNotFoundError as error:  # no TensorBoard events (yet)
-            print(f"no {TRAINING_LOG} for {run_dir}: {error}")
+            if echo is not None:
+                echo(f"no {TRAINING_LOG} for {run_dir}: {error}")
             continue
         destination = results_dir / run_dir.relative_to(runs_dir) / TRAINING_LOG
         writes.append(_Write(destination, text.encode("utf-8"), None))
@@ -130,7 +132,7 @@ def _write_bytes(content: bytes, file: BinaryIO) -> None:
     file.write(content)
 
 
-def collect_results(runs_dir: Path, results_dir: Path) -> int:
+def collect_results(runs_dir: Path, results_dir: Path, echo: Callable[[str], object] | None = print) -> int:
     """Copy the small result files of a sweep (or run, or robustness) folder into a results folder.
 
     See the module docstring for the files. Rerunning it is safe: unchanged files are left alone, changed ones
@@ -138,13 +140,15 @@ def collect_results(runs_dir: Path, results_dir: Path) -> int:
 
     :param runs_dir: the sweep folder (e.g. ``runs/fig2-cpu``), a run folder, or a robustness output folder.
     :param results_dir: the folder to copy into (e.g. ``results/fig2-cpu``); made if missing.
+    :param echo: where the note on a run without TensorBoard events (no ``training.csv`` yet) goes; ``None``:
+        nowhere.
     :return: the number of run folders collected (a folder with a ``config.yml`` or ``scores.csv``).
     :raises ConfigError: when ``runs_dir`` is missing or holds no result file, when ``results_dir`` is inside it
         or holds runs, or when an input is corrupt (nothing is written then).
     """
     runs_dir, results_dir = Path(runs_dir), Path(results_dir)
     _check_folders(runs_dir, results_dir)
-    writes, n_runs = _plan(runs_dir, results_dir)
+    writes, n_runs = _plan(runs_dir, results_dir, echo)
     if not writes:
         raise ConfigError(
             f"runs folder {str(runs_dir)!r} holds no result file ({', '.join(COLLECTED_FILES)}): expected a sweep "

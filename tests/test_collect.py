@@ -61,6 +61,9 @@ def test_a_run_folder_and_a_run_without_events(tmp_path, trained, capsys):
     assert collect_results(run, results) == 1
     assert sorted(_snapshot(results)) == ["best.json", "config.yml", "done", "scores.csv"]
     assert "no training.csv for" in capsys.readouterr().out
+    notes: list[str] = []
+    assert collect_results(run, results, echo=notes.append) == 1
+    assert len(notes) == 1 and "holds no TensorBoard event file" in notes[0] and not capsys.readouterr().out
 
 
 def test_a_corrupt_input_raises_one_error_and_leaves_the_results_as_they_were(tmp_path, trained):
@@ -107,3 +110,36 @@ def test_bad_folders_are_refused(tmp_path, trained):
         collect_results(results, root)
     assert _snapshot(root) == before
     assert not (empty / "results").exists() and not (tmp_path / "nowhere").exists()
+
+
+def test_a_write_that_fails_halfway_leaves_no_half_file(tmp_path, trained, monkeypatch):
+    """The disk fills while the second changed file is written: that file keeps its old content whole, no
+    temporary file stays, and the next collect completes the results."""
+    import sb3_kreg.collect as collect
+
+    root, run = _sweep(tmp_path, trained)
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    before = _snapshot(results)
+    for name in ("best.json", "done"):
+        (run / name).write_text(f'{{"{name}": "changed"}}')
+    calls = []
+    write_bytes = collect._write_bytes
+
+    def full_disk(content, file):
+        calls.append(content)
+        if len(calls) == 2:
+            file.write(content[:3])
+            raise OSError(28, "No space left on device")
+        write_bytes(content, file)
+
+    monkeypatch.setattr(collect, "_write_bytes", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        collect_results(root, results)
+    after = _snapshot(results)
+    assert after["reference/seed-0/best.json"] == (run / "best.json").read_bytes()  # the first: new, whole
+    assert after["reference/seed-0/done"] == before["reference/seed-0/done"]  # the second: old, whole
+    assert not list(results.rglob(".*"))
+    monkeypatch.setattr(collect, "_write_bytes", write_bytes)
+    collect_results(root, results)
+    assert _snapshot(results)["reference/seed-0/done"] == (run / "done").read_bytes()
