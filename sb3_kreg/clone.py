@@ -22,7 +22,7 @@ import numpy as np
 import torch as th
 
 from sb3_kreg.common.action_prior import PriorActor
-from sb3_kreg.common.prior import space_records
+from sb3_kreg.common.prior_space import space_records
 from sb3_kreg.common.regularizer import tensor_hash
 from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, PRIOR_MASS_SCALES, evaluate_score, one_torch_thread
 from sb3_kreg.evaluation_defaults import default_score, takes_any_kwargs, takes_mass_scale

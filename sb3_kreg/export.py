@@ -20,7 +20,7 @@ import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_kreg.common.atomic import atomic_write, atomic_write_text
-from sb3_kreg.common.prior import space_records
+from sb3_kreg.common.prior_space import space_records
 from sb3_kreg.common.regularizer import tensor_hash
 from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, PRIOR_MASS_SCALES, evaluate_score, one_torch_thread
 

@@ -629,7 +629,7 @@ def test_a_goal_prior_file_records_its_keys_and_a_model_with_other_keys_is_refus
     other = DDPG("MultiInputPolicy", _TwoKeyEnv(order=("a", "b")), policy_kwargs=net, seed=0)
     path = tmp_path / "ab.pth"
     th.save(other.actor.state_dict(), path)
-    from sb3_kreg.common.prior import space_records
+    from sb3_kreg.common.prior_space import space_records
 
     meta_ab = tmp_path / "ab.json"
     meta_ab.write_text(json.dumps(space_records(_TwoKeyEnv().observation_space, _TwoKeyEnv().action_space)))
@@ -646,7 +646,7 @@ def test_a_goal_prior_file_records_its_keys_and_a_model_with_other_keys_is_refus
 
 
 def test_a_malformed_keys_record_in_a_sidecar_is_one_error_naming_the_field():
-    from sb3_kreg.common.prior import SpaceSummary
+    from sb3_kreg.common.prior_space import SpaceSummary
 
     for keys, message in (
         ("abc", r"space.keys is 'abc', expected a list"),

@@ -427,18 +427,18 @@ def test_exported_sidecar_records_spaces_and_bounds_are_checked(exported):
         KRegDDPG("MlpPolicy", _pendulum_obs_times_100(), prior=exported, policy_kwargs=NET)
 
 
-def test_sidecar_without_space_fields_checks_shapes_only(exported, tmp_path):
-    old = tmp_path / "old.pth"
-    old.write_bytes(exported.read_bytes())
+def test_sidecar_with_shapes_but_no_spaces_is_refused(exported, tmp_path):
+    shapes_only = tmp_path / "shapes-only.pth"
+    shapes_only.write_bytes(exported.read_bytes())
     record = json.loads(exported.with_suffix(".json").read_text())
     del record["observation_space"], record["action_space"]
-    old.with_suffix(".json").write_text(json.dumps(record))
-    # only shapes are known: other bounds pass, another shape does not
-    KRegDDPG("MlpPolicy", gym.wrappers.RescaleAction(gym.make("Pendulum-v1"), -1.0, 1.0), prior=old, policy_kwargs=NET)
+    shapes_only.with_suffix(".json").write_text(json.dumps(record))
     with pytest.raises(
-        ValueError, match=r"observation space .*: the shape differs: \(3,\) in the prior, \(2,\) in the model"
+        ValueError,
+        match=r"its sidecar 'shapes-only\.json' records observation_shape \[3\] but no observation_space; a "
+        r"sidecar records both",
     ):
-        KRegDDPG("MlpPolicy", "MountainCarContinuous-v0", prior=old, policy_kwargs=NET)
+        load_prior(shapes_only)
 
 
 def test_sidecar_of_other_weights_is_refused(exported, tmp_path):
@@ -454,7 +454,7 @@ def test_sidecar_of_other_weights_is_refused(exported, tmp_path):
 
 
 def test_shipped_sidecars_record_the_walker_spaces():
-    from sb3_kreg.common.prior import SpaceSummary
+    from sb3_kreg.common.prior_space import SpaceSummary
 
     env = gym.make("sb3_kreg/BipedalWalkerMass-v0")
     for name in ("walker-original-mass", "walker-half-mass", "walker-original-mass-strong", "walker-heuristic-clone"):
@@ -484,8 +484,9 @@ def test_values_beyond_the_actors_dtype_are_refused(source_model):
 
 def test_zip_directory_and_json_caps(source_zip, tmp_path, monkeypatch):
     from sb3_kreg.common import prior as prior_module
+    from sb3_kreg.common import untrusted_file
 
-    monkeypatch.setattr(prior_module, "MAX_ZIP_DIRECTORY_BYTES", 100)
+    monkeypatch.setattr(untrusted_file, "MAX_ZIP_DIRECTORY_BYTES", 100)
     monkeypatch.setattr(zipfile, "ZipFile", None)  # the directory is refused before zipfile reads it
     with pytest.raises(ValueError, match=r"source\.zip': its zip directory takes \d+ bytes, more than the 100 bytes"):
         load_prior(source_zip)

@@ -27,7 +27,8 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import get_obs_shape, is_image_space
 from torch import nn
 
-from sb3_kreg.common.prior import Prior, SpaceSummary, _actor_state_from_policy_state, load_prior
+from sb3_kreg.common.prior import Prior, _actor_state_from_policy_state, load_prior
+from sb3_kreg.common.prior_space import SpaceSummary
 from sb3_kreg.common.regularizer import tensor_hash
 from sb3_kreg.registry import controller_name, make_controller
 

@@ -21,17 +21,15 @@ from typing import Any
 
 from stable_baselines3.common.save_util import open_path
 
-from sb3_kreg.common.prior import (
-    _OVERHEAD_BYTES,
-    MAX_ACTOR_BYTES,
-    MAX_JSON_BYTES,
-    POLICY_TO_ACTOR,
-    _check_torch_zip,
-    _human,
-    _open_zip,
-    _parse_json,
-    _read_entry,
-    _safe_torch_load,
+from sb3_kreg.common.prior import MAX_ACTOR_BYTES, MAX_JSON_BYTES, POLICY_TO_ACTOR
+from sb3_kreg.common.untrusted_file import (
+    TORCH_FILE_OVERHEAD_BYTES,
+    check_torch_zip,
+    human_bytes,
+    open_zip,
+    parse_json,
+    read_entry,
+    safe_torch_load,
 )
 
 __all__ = ["MAX_TEXT_BYTES", "ModelZip", "max_model_bytes", "member_limit", "read_model_zip"]
@@ -59,14 +57,14 @@ def member_limit(name: str, max_actor_bytes: int = MAX_ACTOR_BYTES) -> tuple[int
     :param name: the member's name
     :param max_actor_bytes: the most bytes of actor weights
     """
-    actor = _human(max_actor_bytes)
+    actor = human_bytes(max_actor_bytes)
     if name == "data":
         return MAX_JSON_BYTES, "for a model's JSON 'data'"
     if name.endswith(".pt"):  # this package's members: θᴷ and an action prior's network (SB3 reads none)
-        return max_actor_bytes + _OVERHEAD_BYTES, f"for the prior of an actor of at most {actor}"
+        return max_actor_bytes + TORCH_FILE_OVERHEAD_BYTES, f"for the prior of an actor of at most {actor}"
     if name.endswith(".pth"):
         return (
-            POLICY_TO_ACTOR * max_actor_bytes + _OVERHEAD_BYTES,
+            POLICY_TO_ACTOR * max_actor_bytes + TORCH_FILE_OVERHEAD_BYTES,
             f"for a state dict of the model of an actor of at most {actor} ({POLICY_TO_ACTOR} times the actor)",
         )
     if name in _TEXT_MEMBERS:
@@ -92,7 +90,7 @@ class ModelZip:
         :raises ValueError: if it is not JSON or not a JSON object
         """
         raw = self.members.get("data")
-        return {} if raw is None else _parse_json(raw, f"{self.where}: its 'data' entry")
+        return {} if raw is None else parse_json(raw, f"{self.where}: its 'data' entry")
 
     def tensors(self, name: str) -> Any:
         """A ``torch.save`` member loaded with ``torch.load(weights_only=True)`` onto the CPU; None if absent.
@@ -101,7 +99,7 @@ class ModelZip:
         :raises ValueError: naming the member, if it holds anything but tensors and plain containers
         """
         raw = self.members.get(name)
-        return None if raw is None else _safe_torch_load(raw, f"{self.where}: {name}")
+        return None if raw is None else safe_torch_load(raw, f"{self.where}: {name}")
 
     def as_file(self) -> io.BytesIO:
         """A new zip of the members read (stored, sizes as written), for SB3's loader: it reads no more than
@@ -144,7 +142,7 @@ def read_model_zip(
     try:
         file.seek(0, io.SEEK_END)
         size = file.tell()
-        archive = _open_zip(file, size, where)
+        archive = open_zip(file, size, where)
         if archive is None:
             raise ValueError(f"{where} is not a zip file (no zip end record), so not an SB3 model")
         with archive:
@@ -157,14 +155,15 @@ def read_model_zip(
             declared = sum(archive.getinfo(name).file_size for name, _, _ in wanted)
             if declared > total_limit:
                 raise ValueError(
-                    f"{where}: its members would inflate to {_human(declared)}, more than the {_human(total_limit)} "
-                    f"allowed for the model of an actor of at most {_human(max_actor_bytes)}"
+                    f"{where}: its members would inflate to {human_bytes(declared)}, more than the "
+                    f"{human_bytes(total_limit)} allowed for the model of an actor of at most "
+                    f"{human_bytes(max_actor_bytes)}"
                 )
             members: dict[str, bytes] = {}
             for name, limit, why in wanted:
-                raw = _read_entry(archive, name, limit, why, where)
+                raw = read_entry(archive, name, limit, why, where)
                 if name.endswith((".pth", ".pt")):
-                    _check_torch_zip(raw, f"{where}: {name}")  # stored records only: torch inflates nothing
+                    check_torch_zip(raw, f"{where}: {name}")  # stored records only: torch inflates nothing
                 members[name] = raw
     finally:
         if isinstance(path, (str, os.PathLike)):
