@@ -28,8 +28,8 @@ __all__ = ["controller_prior", "detect_algo", "load_model", "read_run_config"]
 
 def detect_algo(path: Path) -> str:
     """The algorithm of a saved model: from the ``config.yml`` of its run folder, else from the readable
-    JSON of the zip; nothing is unpickled. A KRegDDPG, KRegTD3 or KRegSAC model stores its name as ``kreg_algo`` (older
-    ones only ``kreg_coef``); a DDPG is a TD3 with one critic, ``policy_delay`` 1 and no target policy smoothing.
+    JSON of the zip; nothing is unpickled. A KRegDDPG, KRegTD3 or KRegSAC model stores its name as ``kreg_algo``;
+    of stock zips, a DDPG is a TD3 with one critic, ``policy_delay`` 1 and no target policy smoothing.
 
     :param path: a model zip (``final_model.zip``, ``checkpoints/epoch-*/model.zip`` or any SB3 zip).
     """
@@ -55,13 +55,12 @@ def detect_algo(path: Path) -> str:
                 else ""
             )
         )
-    if data.get("kreg_algo") in ("kreg_ddpg", "kreg_td3"):  # saved since 0.1.0 (older zips: the heuristic below)
+    if data.get("kreg_algo") in ("kreg_ddpg", "kreg_td3"):
         return str(data["kreg_algo"])
     policy_kwargs = data.get("policy_kwargs")
     n_critics = policy_kwargs.get("n_critics", 2) if isinstance(policy_kwargs, dict) else None
     is_ddpg = data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0 and n_critics in (1, None)
-    family = "ddpg" if is_ddpg else "td3"
-    return f"kreg_{family}" if "kreg_coef" in data else family
+    return "ddpg" if is_ddpg else "td3"
 
 
 def _read_data(path: Path) -> dict[str, Any]:

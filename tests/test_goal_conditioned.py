@@ -655,6 +655,8 @@ def test_a_malformed_keys_record_in_a_sidecar_is_one_error_naming_the_field():
     ):
         with pytest.raises(ValueError, match=message):
             SpaceSummary.from_record({"kind": "Dict", "shape": None, "keys": keys}, "space")
+    with pytest.raises(ValueError, match=r"space is a Dict space without its keys, expected 'keys'"):
+        SpaceSummary.from_record({"kind": "Dict", "shape": None}, "space")
     nested: dict = {"kind": "Dict", "shape": None}
     for _ in range(6):
         nested = {"kind": "Dict", "shape": None, "keys": [{"key": "k", **nested}]}

@@ -118,18 +118,16 @@ def test_save_and_load_through_a_buffer_and_set_parameters_from_a_path(tmp_path)
         th.testing.assert_close(saved, restored, rtol=0, atol=0)
 
 
-def test_zips_that_hold_theta_k_as_a_state_dict_still_load(tmp_path):
-    """Zips saved before θᴷ had its own entry keep it in ``kreg.pth``."""
+def test_a_zip_with_theta_k_as_a_kreg_pth_member_is_refused(tmp_path):
     prior = DDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, seed=5)
     model = KRegDDPG("MlpPolicy", "Pendulum-v1", prior=prior, **TINY)
     model.save(tmp_path / "new.zip")
-    with zipfile.ZipFile(tmp_path / "new.zip") as new, zipfile.ZipFile(tmp_path / "old.zip", "w") as old:
+    with zipfile.ZipFile(tmp_path / "new.zip") as new, zipfile.ZipFile(tmp_path / "other.zip", "w") as other:
         for name in new.namelist():
             if name != "kreg_theta_k.pt":
-                old.writestr(name, new.read(name))
+                other.writestr(name, new.read(name))
         entry = io.BytesIO()
         th.save(model.kreg.state_dict(), entry)
-        old.writestr("kreg.pth", entry.getvalue())
-    loaded = KRegDDPG.load(tmp_path / "old.zip")
-    for saved, restored in zip(_theta_k(model), _theta_k(loaded), strict=True):
-        th.testing.assert_close(saved, restored, rtol=0, atol=0)
+        other.writestr("kreg.pth", entry.getvalue())
+    with pytest.raises(ValueError, match=r"other\.zip': member 'kreg\.pth' is not one sb3-kreg reads"):
+        KRegDDPG.load(tmp_path / "other.zip")

@@ -322,11 +322,7 @@ class KRegMixin(KeepPriorMixin):
             _, theta_k, action_saved = read_kreg_entries(zipped, device)
             _, params, _ = load_from_zip_file(zipped.as_file(), device=device, load_data=False)
             load_path_or_dict = params
-        # Zips saved before θᴷ moved to its own entry hold it as the state dict "kreg".
-        old_theta_k = load_path_or_dict.pop("kreg", None)
         super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
-        if old_theta_k is not None and self.kreg is not None:
-            self.kreg.load_state_dict(old_theta_k)  # type: ignore[arg-type]  # a state dict, as TensorDict holds
         if theta_k is not None:
             self._set_theta_k(theta_k, where)
         if action_saved is not None:
@@ -551,6 +547,10 @@ def read_kreg_entries(
         )
     if not isinstance(data.get("kreg_algo", ""), str):
         raise ValueError(f"{zipped.where}: data.kreg_algo is {data['kreg_algo']!r:.80}, expected an algorithm's name")
+    if "kreg.pth" in zipped.members:  # SB3's loader would take it for a module's state dict
+        raise ValueError(
+            f"{zipped.where}: member 'kreg.pth' is not one sb3-kreg reads (θᴷ is the member {THETA_K_ENTRY!r})"
+        )
     theta_k = None
     saved = zipped.tensors(THETA_K_ENTRY)
     if saved is not None:

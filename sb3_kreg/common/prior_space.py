@@ -105,6 +105,8 @@ class SpaceSummary:
                     raise ValueError(f"{where}.keys[{index}].key is {short_repr(name)}, expected the key's name")
                 parsed.append((name, cls.from_record(entry, f"{where}.keys[{index}]", depth + 1)))
             keys = tuple(parsed)
+        elif kind == "Dict":
+            raise ValueError(f"{where} is a Dict space without its keys, expected 'keys': a list of its spaces")
         low_high = record.get("low"), record.get("high")
         if low_high == (None, None):
             return cls(kind, shape, keys=keys)
