@@ -8,6 +8,7 @@ one [400, 300] layer's forward with its operands hot in L2 or cycled through man
     python benchmarks/profile_step.py layouts      # the three products of a [400, 300] layer, operand layouts
     python benchmarks/profile_step.py mkl-pack     # F.linear vs MKL packed weights (packed once / every use)
     python benchmarks/profile_step.py buffers      # the update vs one that allocates nothing (interleaved)
+    python benchmarks/profile_step.py adam         # SB3's single-tensor Adam vs the fused kernel, a walker critic
 
 Run it on a quiet machine; the numbers in ``docs/performance.md``'s gap analysis come from it.
 """
@@ -222,11 +223,33 @@ def buffers(rounds: int) -> None:
     print(f"speed-up of no allocation: median {statistics.median(ratios):.3f} [{min(ratios):.3f}-{max(ratios):.3f}]")
 
 
+def adam(rounds: int) -> None:
+    """One Adam step over the parameters of the walker's [400, 300] critic (24 + 4 inputs): the kernel stock
+    SB3 runs on CPU (``foreach=None``, the single-tensor path) against the fused one, interleaved."""
+    shapes = [(400, 28), (400,), (300, 400), (300,), (1, 300), (1,)]
+    optimizers = {}
+    for name, kwargs in (("single-tensor (stock)", {"foreach": False}), ("fused", {"fused": True})):
+        params = [th.nn.Parameter(th.randn(shape)) for shape in shapes]
+        for param in params:
+            param.grad = th.randn_like(param)
+        optimizers[name] = th.optim.Adam(params, lr=1e-3, **kwargs)
+    cases: dict[str, Callable[[], object]] = {name: optimizer.step for name, optimizer in optimizers.items()}
+    times = _interleave(cases, rounds, 40)
+    for name, values in times.items():
+        print(f"{name}: median {statistics.median(values) * 1e3:.3f} ms per critic step")
+    ratios = [slow / fast for slow, fast in zip(times["single-tensor (stock)"], times["fused"], strict=True)]
+    print(f"fused speed-up: median {statistics.median(ratios):.2f} [{min(ratios):.2f}-{max(ratios):.2f}]")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("mode", choices=["profile", "gemm", "trace", "faults", "layouts", "mkl-pack", "buffers"])
+    parser.add_argument(
+        "mode", choices=["profile", "gemm", "trace", "faults", "layouts", "mkl-pack", "buffers", "adam"]
+    )
     parser.add_argument("--steps", type=int, default=600, help="profile: env steps")
-    parser.add_argument("--rounds", type=int, default=15, help="gemm, layouts, mkl-pack, buffers: interleaved rounds")
+    parser.add_argument(
+        "--rounds", type=int, default=15, help="gemm, layouts, mkl-pack, buffers, adam: interleaved rounds"
+    )
     parser.add_argument("--updates", type=int, default=300, help="trace, faults: training updates")
     args = parser.parse_args()
     th.set_num_threads(1)
@@ -238,6 +261,7 @@ def main() -> None:
         "layouts": lambda: layouts(args.rounds),
         "mkl-pack": lambda: mkl_pack(args.rounds),
         "buffers": lambda: buffers(args.rounds),
+        "adam": lambda: adam(args.rounds),
     }
     modes[args.mode]()
 
