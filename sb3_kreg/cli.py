@@ -379,10 +379,11 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _collect(args: argparse.Namespace) -> int:
-    # The module is imported here, so that the other commands work without it.
     from sb3_kreg.collect import collect_results
 
-    return collect_results(Path(args.runs_dir), Path(args.results_dir))
+    n_runs = collect_results(Path(args.runs_dir), Path(args.results_dir))
+    print(f"collected {n_runs} run folder{'' if n_runs == 1 else 's'} into {args.results_dir}")
+    return EXIT_OK
 
 
 COMMANDS = {

@@ -1,4 +1,5 @@
-"""``sb3-kreg collect RUNS_DIR RESULTS_DIR``: listed in the help, and handed to sb3_kreg.collect.collect_results."""
+"""``sb3-kreg collect RUNS_DIR RESULTS_DIR``: listed in the help, handed to sb3_kreg.collect.collect_results, and
+its errors are a bad command line's."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from sb3_kreg import collect
 from sb3_kreg.cli import main
 
 
@@ -19,14 +21,20 @@ def test_the_help_lists_collect(capsys):
     )
 
 
-def test_collect_calls_collect_results_with_the_two_folders(tmp_path, monkeypatch):
-    collect = pytest.importorskip("sb3_kreg.collect")
+def test_collect_calls_collect_results_with_the_two_folders(tmp_path, monkeypatch, capsys):
     calls: list[tuple[Path, Path]] = []
 
     def collect_results(runs_dir: Path, results_dir: Path) -> int:
         calls.append((runs_dir, results_dir))
-        return 0
+        return 3
 
     monkeypatch.setattr(collect, "collect_results", collect_results)
-    assert main(["collect", str(tmp_path / "runs"), str(tmp_path / "results")]) == 0
+    assert main(["collect", str(tmp_path / "runs"), str(tmp_path / "results")]) == 0  # not the count of runs
     assert calls == [(tmp_path / "runs", tmp_path / "results")]
+    assert capsys.readouterr().out == f"collected 3 run folders into {tmp_path / 'results'}\n"
+
+
+def test_collect_refuses_a_missing_runs_folder(tmp_path, capsys):
+    assert main(["collect", str(tmp_path / "runs"), str(tmp_path / "results")]) == 2
+    assert "sb3-kreg collect: error: runs folder" in capsys.readouterr().err
+    assert not (tmp_path / "results").exists()
