@@ -142,3 +142,13 @@ def test_eval_settings_take_the_run_config_under_the_options():
         eval_settings(run_config, model, n_eval_episodes=0)
     with pytest.raises(ConfigError, match="--score: "):
         eval_settings(run_config, model, score="no_such_score")
+
+
+def test_another_runs_config_trains_into_a_derived_folder(tmp_path):
+    first = resolve_train({"n_timesteps": 2000}, root=tmp_path, env="Pendulum-v1")
+    config = tmp_path / "elsewhere.yml"
+    config.write_text(first.spec.to_yaml())
+    again = resolve_train(root=tmp_path, config=str(config), seed=4)
+    assert (again.spec.env, again.spec.seed, again.spec.origin["config"]) == ("Pendulum-v1", 4, str(config))
+    assert again.run_dir == tmp_path / "Pendulum-v1" / f"kreg_ddpg-{short_hash(again.spec)}" / "seed-4"
+    assert short_hash(again.spec) == short_hash(first.spec)

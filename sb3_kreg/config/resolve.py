@@ -132,6 +132,11 @@ def short_hash(spec: RunSpec) -> str:
     return hashlib.sha256(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()[:8]
 
 
+def _derived_run_dir(root: Path, spec: RunSpec) -> Path:
+    """``<root>/<env>/<algo>-<hash>/seed-<k>``: the folder of a run outside an experiment."""
+    return root / spec.env.replace("/", "_") / f"{spec.algo}-{short_hash(spec)}" / f"seed-{spec.seed}"
+
+
 @dataclass(frozen=True)
 class TrainTarget:
     """The run ``train`` trains.
@@ -221,7 +226,8 @@ def resolve_train(
 
     :param overrides: hyperparameters above those of the config source.
     :param root: the base folder of derived run folders.
-    :param run_dir: the run folder (default: derived from the config under ``root``).
+    :param run_dir: the run folder (default: derived under ``root``: ``<experiment>-<preset>/<arm>/seed-<k>``
+        for an experiment's arm, ``<env>/<algo>-<hash>/seed-<k>`` otherwise).
     :param config: a resolved ``config.yml`` of another run.
     :param experiment: an experiment's name or file.
     :param arm: the experiment's arm.
@@ -244,6 +250,8 @@ def resolve_train(
             {**stored.origin, "config": config},
             [*stored.gym_packages, *gym_packages],
         )
+        if run_dir is None:
+            run_dir = _derived_run_dir(root, spec)
     elif experiment or arm or preset:
         if not experiment:
             raise ConfigError("--arm and --preset need --experiment")
@@ -265,7 +273,7 @@ def resolve_train(
             gym_packages,
         )
         if run_dir is None:
-            run_dir = root / env.replace("/", "_") / f"{algo}-{short_hash(spec)}" / f"seed-{spec.seed}"
+            run_dir = _derived_run_dir(root, spec)
     elif run_dir is not None and (stored_spec := _from_run_folder(run_dir, seed, layer)) is not None:
         spec = stored_spec
     else:
