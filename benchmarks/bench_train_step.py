@@ -47,7 +47,7 @@ from stable_baselines3.common.noise import NormalActionNoise  # noqa: E402
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm  # noqa: E402
 
 from sb3_kreg import KRegDDPG, KRegTD3  # noqa: E402
-from sb3_kreg.fast.step import FastStep  # noqa: E402
+from sb3_kreg.common.fast_step import FastStep  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

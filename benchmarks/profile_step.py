@@ -153,12 +153,13 @@ def mkl_pack(rounds: int) -> None:
 def buffers(rounds: int) -> None:
     """The update as it is against one whose regularizer difference, weight gradients and activations go into
     buffers kept between updates (patched in for the measurement only)."""
-    from sb3_kreg.common import fast, regularizer
+    from sb3_kreg.common import regularizer
+    from sb3_kreg.fast import kernels
 
     model = _model()
     kreg = model.kreg
     assert kreg is not None
-    stock = (regularizer.KnowledgeRegularizer.add_penalty_grad_, fast.MLPKernel.forward, fast.MLPKernel.backward)
+    stock = (regularizer.KnowledgeRegularizer.add_penalty_grad_, kernels.MLPKernel.forward, kernels.MLPKernel.backward)
     diffs = [th.empty_like(prior) for prior in kreg.prior_tensors]
     outputs: dict[tuple[int, int, int], th.Tensor] = {}
     grads: dict[tuple[int, int], tuple[th.Tensor, th.Tensor]] = {}
@@ -209,12 +210,12 @@ def buffers(rounds: int) -> None:
             order = list(variants.items())[:: 1 if round_index % 2 == 0 else -1]
             for name, (pen, fwd, bwd) in order:
                 regularizer.KnowledgeRegularizer.add_penalty_grad_ = pen  # type: ignore[method-assign]
-                fast.MLPKernel.forward, fast.MLPKernel.backward = fwd, bwd  # type: ignore[method-assign]
+                kernels.MLPKernel.forward, kernels.MLPKernel.backward = fwd, bwd  # type: ignore[method-assign]
                 _updates(model, 3)
                 start = time.perf_counter()
                 _updates(model, 25)
                 times[name].append((time.perf_counter() - start) / 25)
-    regularizer.KnowledgeRegularizer.add_penalty_grad_, fast.MLPKernel.forward, fast.MLPKernel.backward = stock  # type: ignore[method-assign]
+    regularizer.KnowledgeRegularizer.add_penalty_grad_, kernels.MLPKernel.forward, kernels.MLPKernel.backward = stock  # type: ignore[method-assign]
     ratios = [a / b for a, b in zip(times["current"], times["no allocation"], strict=True)]
     for name, values in times.items():
         print(f"{name}: median {statistics.median(values) * 1e3:.3f} ms per update")

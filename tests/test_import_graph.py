@@ -88,3 +88,25 @@ def test_imports_where_warnings_are_errors():
         timeout=120,
     )
     assert result.returncode == 0 and "imported" in result.stdout, (result.returncode, result.stderr[-2000:])
+
+
+def test_the_fast_kernels_import_nothing_else_of_the_package():
+    """`sb3_kreg.fast` is a kernel library: its modules import no `sb3_kreg` module outside `sb3_kreg.fast`."""
+    paths = sorted((PACKAGE / "fast").glob("*.py"))
+    assert len(paths) > 1
+    outside = []
+    for path in paths:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                targets = [node.module or ""] if node.level == 0 else []
+                if node.level > 1:
+                    outside.append(f"{path.name}: a relative import from above sb3_kreg.fast")
+            elif isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            else:
+                continue
+            for target in targets:
+                in_package = target == "sb3_kreg" or target.startswith("sb3_kreg.")
+                if in_package and not (target == "sb3_kreg.fast" or target.startswith("sb3_kreg.fast.")):
+                    outside.append(f"{path.name}: {target}")
+    assert outside == []

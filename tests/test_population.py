@@ -19,7 +19,7 @@ from sb3_kreg import KRegDDPG, KRegTD3
 from sb3_kreg.cli import main
 from sb3_kreg.fast.ops import sample_plain_replay
 from sb3_kreg.population import Population
-from sb3_kreg.population.core import stack_batches
+from sb3_kreg.population.members import stack_batches
 from sb3_kreg.runner import latest_checkpoint
 
 NET = {"net_arch": [16, 16]}

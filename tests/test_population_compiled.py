@@ -11,7 +11,7 @@ from test_population import _batch_for, _member, _member_state
 
 from sb3_kreg import KRegDDPG, KRegTD3
 from sb3_kreg.population import Population
-from sb3_kreg.population.core import stack_batches
+from sb3_kreg.population.members import stack_batches
 from sb3_kreg.population.tail import TailKernels
 
 SETTINGS = [

@@ -7,7 +7,7 @@ import torch as th
 from test_population import _batch_for, _member
 
 from sb3_kreg.population import Population
-from sb3_kreg.population.core import stack_batches
+from sb3_kreg.population.members import stack_batches
 from sb3_kreg.population.stacked import StackedLayout, StackedMLP, Workspace, ones_column_buffer
 
 

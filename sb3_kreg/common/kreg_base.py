@@ -12,8 +12,9 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.td3.policies import CnnPolicy, MultiInputPolicy, TD3Policy
-from torch.nn import functional as F
 
+from sb3_kreg.common import losses
+from sb3_kreg.common.fast_step import FastStep, Losses
 from sb3_kreg.common.kreg_mixin import (
     ACTION_PRIOR_ENTRY,
     CRITIC_LOSSES,
@@ -26,10 +27,9 @@ from sb3_kreg.common.kreg_mixin import (
     read_kreg_entries,
 )
 from sb3_kreg.common.policies import MlpPolicy
-from sb3_kreg.common.regularizer import evaluate_kreg_coef, huber_loss
+from sb3_kreg.common.regularizer import evaluate_kreg_coef
 from sb3_kreg.fast.adam import FusedAdamStepper
 from sb3_kreg.fast.kernels import MLPNetworks
-from sb3_kreg.fast.step import FastStep, Losses
 
 __all__ = [
     "ACTION_PRIOR_ENTRY",
@@ -55,7 +55,7 @@ class KRegBase(KRegMixin, TD3):
     The actor minimises ``−Q₁(s, π_θ(s)) + λ · Σᵢ (θᵢ − θᵢᴷ)²`` (Gottwald et al., "Learning to Walk with Prior
     Knowledge", AIM 2017), which pulls its weights θ toward the weights θᴷ of an existing policy (the prior);
     each critic minimises the Huber loss of its TD error. :meth:`train` is that update as SB3's TD3 writes it
-    (``step="exact"``); with ``step="fast"`` (the default) :class:`~sb3_kreg.fast.step.FastStep` computes the
+    (``step="exact"``); with ``step="fast"`` (the default) :class:`~sb3_kreg.common.fast_step.FastStep` computes the
     same update with less work. Not for direct use: a subclass's ``__init__`` calls its SB3 parent's, then
     :meth:`_init_kreg`, then ``_setup_model``.
     """
@@ -89,17 +89,11 @@ class KRegBase(KRegMixin, TD3):
         # This package's MlpPolicy is saved as SB3's (they share their weights), so no import of ours is pickled.
         return TD3Policy if self.policy_class is MlpPolicy else None
 
-    def _critic_loss(self, current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
-        """One critic's loss: the paper's Huber loss of the TD error (bounded gradient), or SB3's MSE."""
-        if self.critic_loss == "mse":
-            return F.mse_loss(current_q, target_q)
-        return huber_loss(current_q - target_q, self.huber_delta)
-
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         """
         ``gradient_steps`` updates of the critics and (every ``policy_delay``-th) the actor: SB3's TD3 update
         with the Huber critic loss and the knowledge regularizer. With ``step="exact"`` it runs as written here,
-        op for op as SB3's ``TD3.train``; with ``step="fast"`` :class:`~sb3_kreg.fast.step.FastStep` computes the
+        op for op as SB3's ``TD3.train``; with ``step="fast"`` :class:`~sb3_kreg.common.fast_step.FastStep` computes the
         same update with less work.
 
         :param gradient_steps: the number of updates
@@ -114,7 +108,7 @@ class KRegBase(KRegMixin, TD3):
         # λ of this point of training (a constant, or a schedule of the progress).
         kreg_coef = evaluate_kreg_coef(self.kreg_coef_schedule, self._current_progress_remaining)
 
-        losses: list[Losses] = []
+        records: list[Losses] = []
         for _ in range(gradient_steps):
             self._n_updates += 1
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
@@ -125,16 +119,19 @@ class KRegBase(KRegMixin, TD3):
                 # TD3's target policy smoothing: clipped noise on the target action. DDPG's clip is 0, so its
                 # noise is 0, but it is drawn all the same to keep the torch random stream of stock DDPG.
                 noise = replay_data.actions.clone().normal_(0, self.target_policy_noise)
-                noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip)
-                next_actions = (self.actor_target(replay_data.next_observations) + noise).clamp(-1, 1)
+                next_actions = losses.smoothed_target_action(
+                    self.actor_target(replay_data.next_observations), noise, self.target_noise_clip
+                )
                 # The TD target, from the lowest of the target critics.
-                next_q_values = th.cat(self.critic_target(replay_data.next_observations, next_actions), dim=1)
-                next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
-                target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
+                next_q_values = losses.min_q(self.critic_target(replay_data.next_observations, next_actions))
+                target_q_values = losses.td_target(replay_data.rewards, replay_data.dones, discounts, next_q_values)
 
             # ---- The critic loss: the paper's Huber loss of each critic's TD error (critic_loss="mse": SB3's) ----
             current_q_values = self.critic(replay_data.observations, replay_data.actions)
-            critic_loss = sum(self._critic_loss(current_q, target_q_values) for current_q in current_q_values)
+            critic_loss = sum(
+                losses.critic_loss(current_q, target_q_values, self.critic_loss, self.huber_delta)
+                for current_q in current_q_values
+            )
             assert isinstance(critic_loss, th.Tensor)
             critic_loss_value = critic_loss.item()
             self._check_finite("critic loss", critic_loss_value)
@@ -146,26 +143,23 @@ class KRegBase(KRegMixin, TD3):
             self.critic.optimizer.step()
 
             if self._n_updates % self.policy_delay != 0:  # TD3's delayed actor update (DDPG: every update)
-                losses.append((critic_loss_value, None, None, None))
+                records.append((critic_loss_value, None, None, None))
                 continue
             if self._in_critic_warmup(self._n_updates):
                 # The critic warm-up: the critic's target follows it; the actor, its target and its optimizer stay.
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
                 polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
-                losses.append((critic_loss_value, None, None, None))
+                records.append((critic_loss_value, None, None, None))
                 continue
             # Eq. (4): J(θ) = E[−Q₁(s, π_θ(s))]
             actions_pi = self.actor(replay_data.observations)
-            actor_loss = -self.critic.q1_forward(replay_data.observations, actions_pi).mean()
+            actor_loss = losses.actor_loss(self.critic.q1_forward(replay_data.observations, actions_pi))
             actor_loss_value = actor_loss.item()
             self._check_finite("actor loss", actor_loss_value)
             # ---- The knowledge regularizer, Eq. (5): J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², in the same gradient step ----
-            penalty, kreg_loss_value, distance_value = self._kreg_penalty(
-                replay_data.observations, actions_pi, kreg_coef
-            )
-            loss = actor_loss if penalty is None else actor_loss + penalty
+            penalty = self._kreg_penalty(replay_data.observations, actions_pi, kreg_coef)
             self.actor.optimizer.zero_grad()
-            loss.backward()
+            losses.regularized(actor_loss, penalty).backward()
             self.actor.optimizer.step()
 
             polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
@@ -173,9 +167,12 @@ class KRegBase(KRegMixin, TD3):
             # Batch-norm running statistics are copied to the targets, not averaged.
             polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
             polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
-            losses.append((critic_loss_value, actor_loss_value, kreg_loss_value, distance_value))
+            if penalty is None:
+                records.append((critic_loss_value, actor_loss_value, None, None))
+            else:
+                records.append((critic_loss_value, actor_loss_value, penalty.value, penalty.distance))
 
-        self._record_train(kreg_coef, losses)
+        self._record_train(kreg_coef, records)
 
     def _record_train(self, kreg_coef: float, losses: list[Losses]) -> None:
         """Log the means of the updates' losses (both steps log the same keys)."""

@@ -26,12 +26,12 @@ from torch import nn
 from sb3_kreg.common.action_prior import ActionPrior, load_action_prior, prior_actor_from_saved
 from sb3_kreg.common.errors import NonFiniteError
 from sb3_kreg.common.keep_prior import KeepPriorMixin
+from sb3_kreg.common.losses import Penalty, kreg_penalty
 from sb3_kreg.common.model_zip import ModelZip, read_model_zip
 from sb3_kreg.common.prior import check_prior_fits, load_prior
 from sb3_kreg.common.regularizer import (
     KnowledgeRegularizer,
     KRegCoef,
-    action_penalty,
     kreg_coef_positive_somewhere,
     make_kreg_coef_schedule,
 )
@@ -245,60 +245,30 @@ class KRegMixin(KeepPriorMixin):
         """After ``init_from_prior``: the target actor (if the algorithm has one) starts at θᴷ too."""
 
     def _kreg_penalty(
-        self, observations: th.Tensor, actions: th.Tensor, kreg_coef: float
-    ) -> tuple[th.Tensor | None, float | None, float | None]:
+        self, observations: th.Tensor, actions: th.Tensor, kreg_coef: float, weights: bool = True
+    ) -> Penalty | None:
         """
-        The regularizer's term of the actor's loss, in autograd (the exact steps): Eq. (5)'s ``λ Σ(θ − θᴷ)²``
-        (``kreg_space="weights"``) or ``λ · E_s ‖π_θ(s) − πᴷ(s)‖²`` (``"actions"``).
+        The regularizer's term of the actor's loss, in autograd (:func:`~sb3_kreg.common.losses.kreg_penalty`):
+        Eq. (5)'s ``λ Σ(θ − θᴷ)²`` (``kreg_space="weights"``) or ``λ · E_s ‖π_θ(s) − πᴷ(s)‖²`` (``"actions"``).
 
         :param observations: the replay batch's observations
         :param actions: the actor's (deterministic) actions for them, differentiable
         :param kreg_coef: λ
-        :return: the penalty to add to the actor's loss (None when λ = 0: only logged), its value and the
-            distance to the prior; all None without a prior
+        :param weights: include a weight-space prior (False: the fast steps, which add its gradient directly)
+        :return: the term (None when λ = 0: only logged), its value and the distance to the prior; None without
+            a prior
         """
-        if self.action_prior is not None:
-            return self._action_penalty(observations, actions, kreg_coef)
-        if self.kreg is None:
-            return None, None, None
-        params = list(self.actor.parameters())
-        if kreg_coef > 0:
-            penalty, distance = self.kreg(params, kreg_coef)
-        else:
-            with th.no_grad():
-                penalty, distance = self.kreg(params, 0.0)
-        value = penalty.item()
-        self._check_finite("kreg loss", value)
-        return (penalty if kreg_coef > 0 else None), value, distance.item()
+        kreg = self.kreg if weights else None
+        params = list(self.actor.parameters()) if kreg is not None else []
+        penalty = kreg_penalty(kreg, self.action_prior, params, observations, actions, kreg_coef)
+        if penalty is not None:
+            self._check_finite("kreg loss", penalty.value)
+        return penalty
 
     def _check_finite(self, quantity: str, value: float) -> None:
         """Raise :class:`NonFiniteError` for a NaN or infinite loss: called before the optimizer step."""
         if not math.isfinite(value):
             raise NonFiniteError(quantity, value, self._n_updates, self.num_timesteps)
-
-    def _action_penalty(
-        self, observations: th.Tensor, actions: th.Tensor, kreg_coef: float
-    ) -> tuple[th.Tensor | None, float | None, float | None]:
-        """
-        The action-space regularizer for a batch, in autograd (the exact step and the fast step's autograd path).
-
-        :param observations: the replay batch's observations
-        :param actions: ``π_θ(s)`` for them, differentiable
-        :param kreg_coef: λ
-        :return: the penalty to add to the actor's loss (None when λ = 0: only logged), its value and the
-            distance ``sqrt(E‖π_θ − πᴷ‖²)``; all None without an action prior
-        """
-        if self.action_prior is None:
-            return None, None, None
-        prior_actions = self.action_prior(observations)
-        if kreg_coef > 0:
-            penalty, distance = action_penalty(actions.float(), prior_actions, kreg_coef)
-        else:
-            with th.no_grad():
-                penalty, distance = action_penalty(actions.float(), prior_actions, 0.0)
-        value = penalty.item()
-        self._check_finite("kreg loss", value)
-        return (penalty if kreg_coef > 0 else None), value, distance.item()
 
     def _record_kreg(self, kreg_coef: float, kreg_losses: list[float], distances: list[float]) -> None:
         """Log λ and, where there is a prior, the regularizer's loss and the distance to the prior."""

@@ -224,15 +224,12 @@ class KnowledgeRegularizer(nn.Module):
         else:
             diffs = [param - theta_k for param, theta_k in zip(params, self.prior_tensors, strict=True)]
         if isinstance(coef, th.Tensor):
-            norms = [th.linalg.vector_norm(diff, dim=tuple(range(1, diff.dim()))) for diff in diffs]
-            distance = th.linalg.vector_norm(th.stack(norms), dim=0)
-            for param, diff in zip(params, diffs, strict=True):
-                scale = (2.0 * coef).view(-1, *(1,) * (diff.dim() - 1))
-                if param.grad is None:
-                    param.grad = diff.mul_(scale)
-                else:
-                    param.grad.addcmul_(diff, scale)
-            return distance
+            grads = []
+            for param in params:
+                if param.grad is None:  # a parameter the loss did not reach: its gradient is the penalty's alone
+                    param.grad = th.zeros_like(param)
+                grads.append(param.grad)
+            return add_stacked_penalty_grad_(grads, diffs, coef)
         norms = list(th._foreach_norm(diffs)) if foreach else [th.linalg.vector_norm(diff) for diff in diffs]
         distance = th.linalg.vector_norm(th.stack(norms))
         if coef != 0:
@@ -262,6 +259,26 @@ class KnowledgeRegularizer(nn.Module):
     def hash(self) -> str:
         """SHA-256 of θᴷ, stored with saved models to identify the prior."""
         return tensor_hash(self.prior_state_dict())
+
+
+@th.no_grad()
+def add_stacked_penalty_grad_(grads: list[th.Tensor], diffs: list[th.Tensor], coefs: th.Tensor) -> th.Tensor:
+    """
+    The penalty's gradient for K networks stacked along a leading member axis: ``2λₖ · (θₖ − θₖᴷ)`` added to each
+    member's slice of each gradient, in place.
+
+    :param grads: the gradients, ``[K, ...]`` each (contiguous)
+    :param diffs: ``θ − θᴷ``, one per gradient, same shapes
+    :param coefs: one λ per member, ``[K]``
+    :return: ``‖θₖ − θₖᴷ‖₂`` per member, ``[K]``
+    """
+    k = coefs.shape[0]
+    flat_diffs = [diff.reshape(k, -1) for diff in diffs]
+    distance = th.linalg.vector_norm(th.stack([th.linalg.vector_norm(diff, dim=1) for diff in flat_diffs]), dim=0)
+    scale = (2.0 * coefs).view(k, 1)
+    for grad, diff in zip(grads, flat_diffs, strict=True):
+        grad.view(k, -1).addcmul_(diff, scale)
+    return distance
 
 
 def action_penalty(actions: th.Tensor, prior_actions: th.Tensor, coef: float) -> tuple[th.Tensor, th.Tensor]:

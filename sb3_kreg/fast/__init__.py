@@ -1,12 +1,11 @@
-"""The fast training step of KRegDDPG and KRegTD3 (``step="fast"``, the default), and its pieces.
+"""The kernels of the fast training steps: a library that knows no algorithm (it imports only torch, NumPy, SB3).
 
-- :mod:`sb3_kreg.fast.step`: :class:`~sb3_kreg.fast.step.FastStep`, the step itself, held by the model;
 - :mod:`sb3_kreg.fast.kernels`: forward and backward passes of SB3's plain MLPs written out;
 - :mod:`sb3_kreg.fast.adam`: Adam's fused kernel, chosen in place and called directly;
 - :mod:`sb3_kreg.fast.ops`: the small operations (Polyak update, replay sampling, mode check, denormals) and
   the probe of the private torch ops the step uses.
 
-The pieces are re-exported here; the step is not (it needs the algorithm's modules, which use the pieces).
+The algorithm-aware step that uses them is :class:`~sb3_kreg.common.fast_step.FastStep`.
 """
 
 from sb3_kreg.fast.adam import FusedAdamStepper, fused_adam_works, set_adam_kernel_

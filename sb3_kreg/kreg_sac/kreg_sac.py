@@ -12,11 +12,11 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.sac.policies import SACPolicy
-from torch.nn import functional as F
 
+from sb3_kreg.common import losses
 from sb3_kreg.common.action_prior import ActionPriorSource
 from sb3_kreg.common.kreg_mixin import KRegMixin
-from sb3_kreg.common.regularizer import KRegCoef, evaluate_kreg_coef, huber_loss
+from sb3_kreg.common.regularizer import KRegCoef, evaluate_kreg_coef
 from sb3_kreg.fast.ops import clear_grads, flush_denormals, soft_update_
 
 SelfKRegSAC = TypeVar("SelfKRegSAC", bound="KRegSAC")
@@ -211,15 +211,6 @@ class KRegSAC(KRegMixin, SAC):
         # SAC's actor samples its squashed Gaussian unless deterministic.
         return actor(obs, deterministic=not stochastic)
 
-    def _critic_loss(self, current_q_values: tuple[th.Tensor, ...], target_q: th.Tensor) -> th.Tensor:
-        """The critics' loss: SAC's ``0.5 · Σ MSE``, or ``Σ Huber`` (whose quadratic part is the same ½δ²)."""
-        if self.critic_loss == "mse":
-            loss = 0.5 * sum(F.mse_loss(current_q, target_q) for current_q in current_q_values)
-        else:
-            loss = sum(huber_loss(current_q - target_q, self.huber_delta) for current_q in current_q_values)
-        assert isinstance(loss, th.Tensor)
-        return loss
-
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         self.policy.set_training_mode(True)
         optimizers = [self.actor.optimizer, self.critic.optimizer]
@@ -298,14 +289,14 @@ class KRegSAC(KRegMixin, SAC):
         # The soft TD target: min over the target critics, minus α log π of the next action.
         with th.no_grad():
             next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
-            next_q_values = th.cat(self.critic_target(replay_data.next_observations, next_actions), dim=1)
-            next_q_values, _ = th.min(next_q_values, dim=1, keepdim=True)
-            next_q_values = next_q_values - ent_coef * next_log_prob.reshape(-1, 1)
-            target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values
+            next_q_values = self.critic_target(replay_data.next_observations, next_actions)
+            target_q_values = losses.soft_td_target(
+                replay_data.rewards, replay_data.dones, discounts, next_q_values, ent_coef, next_log_prob
+            )
 
         exact = self.step == "exact"
         current_q_values = self.critic(replay_data.observations, replay_data.actions)
-        critic_loss = self._critic_loss(current_q_values, target_q_values)
+        critic_loss = losses.sac_critic_loss(current_q_values, target_q_values, self.critic_loss, self.huber_delta)
         critic_loss_value = critic_loss.item()
         self._check_finite("critic loss", critic_loss_value)
         conservative = self._conservative_penalty(replay_data.observations, current_q_values)
@@ -323,18 +314,13 @@ class KRegSAC(KRegMixin, SAC):
             return ent_coef_value, None, critic_loss_value, None, None, None
 
         # J(θ) = E[α log π_θ(a|s) − min_j Q_j(s, a)], a ~ π_θ(·|s)
-        q_values_pi = th.cat(self.critic(replay_data.observations, actions_pi), dim=1)
-        min_qf_pi, _ = th.min(q_values_pi, dim=1, keepdim=True)
-        actor_loss = (ent_coef * log_prob - min_qf_pi).mean()
+        actor_loss = losses.sac_actor_loss(ent_coef, log_prob, self.critic(replay_data.observations, actions_pi))
         actor_loss_value = actor_loss.item()
         self._check_finite("actor loss", actor_loss_value)
         # The regularizer; an action-space prior acts on the deterministic action tanh(μ_θ(s)), the one SAC acts
         # with at test time. The fast step adds the weight-space penalty's gradient after the backward pass.
-        regularizer = self._kreg_penalty if exact else self._action_penalty
-        penalty, kreg_loss_value, distance_value = regularizer(
-            replay_data.observations, th.tanh(mean_actions), kreg_coef
-        )
-        loss = actor_loss if penalty is None else actor_loss + penalty
+        penalty = self._kreg_penalty(replay_data.observations, th.tanh(mean_actions), kreg_coef, weights=exact)
+        loss = losses.regularized(actor_loss, penalty)
 
         if exact:
             self.actor.optimizer.zero_grad()
@@ -346,11 +332,11 @@ class KRegSAC(KRegMixin, SAC):
             loss.backward(inputs=actor_params)
             if self.kreg is not None:
                 # Eq. (5)'s penalty gradient 2λ(θ − θᴷ), added to the actor's without an autograd graph.
-                distance_value = self.kreg.add_penalty_grad_(actor_params, kreg_coef).item()
-                kreg_loss_value = kreg_coef * distance_value**2
-                self._check_finite("kreg loss", kreg_loss_value)
+                penalty = losses.add_weight_penalty_grad_(self.kreg, actor_params, kreg_coef)
+                self._check_finite("kreg loss", penalty.value)
         self.actor.optimizer.step()
         self._update_sac_targets(gradient_step, exact)
+        kreg_loss_value, distance_value = (None, None) if penalty is None else (penalty.value, penalty.distance)
         return ent_coef_value, ent_coef_loss_value, critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
 
     def _update_sac_targets(self, gradient_step: int, exact: bool) -> None:

@@ -27,112 +27,35 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
-from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.preprocessing import is_image_space
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
-from torch.nn import functional as F
 
+from sb3_kreg.common import losses
 from sb3_kreg.common.errors import NonFiniteError
-from sb3_kreg.common.keep_prior import KEEP_PRIOR_KEYS
 from sb3_kreg.common.kreg_base import KRegBase
-from sb3_kreg.common.regularizer import evaluate_kreg_coef
+from sb3_kreg.common.regularizer import add_stacked_penalty_grad_
 from sb3_kreg.fast.adam import FusedAdamStepper
 from sb3_kreg.fast.kernels import MLPKernel, MLPNetworks
 from sb3_kreg.fast.ops import copy_all_, flush_denormals, sample_plain_replay, soft_update_
+from sb3_kreg.population.members import (
+    adam_state,
+    check_members,
+    draw_batches_,
+    kreg_coefs,
+    prior_or_placeholder,
+    stack_batches,
+    stacked_adam,
+    write_adam_back,
+)
 from sb3_kreg.population.stacked import StackedMLP, Workspace, ones_column_buffer
-from sb3_kreg.population.tail import AdamSettings, TailKernels
+from sb3_kreg.population.tail import TailKernels
 
-__all__ = ["Population", "PopulationUpdate", "StackedMLP", "shared_settings", "stack_batches", "stacked", "unstacked"]
+__all__ = ["Population", "PopulationUpdate", "StackedMLP"]
 
 #: bf16 populations pad their layers' rows and columns to a multiple of this (64 bytes of bfloat16).
 BF16_ALIGN = 32
-
-#: Settings all members of a population must share (the batched update runs one of each).
-SHARED_ATTRIBUTES = (
-    "gamma",
-    "tau",
-    "batch_size",
-    "policy_delay",
-    "target_policy_noise",
-    "target_noise_clip",
-    "critic_loss",
-    "huber_delta",
-    "precision",
-    "learning_starts",
-    "gradient_steps",
-    "train_freq",
-    "device",
-)
-
-
-def shared_settings(model: KRegBase) -> dict[str, Any]:
-    """What a model must share with the other members of its population: algorithm, shapes, hyperparameters.
-
-    :param model: a KRegDDPG or KRegTD3
-    :return: comparable values (two models can share a population iff these are equal)
-    """
-    kernels = model._kernels
-    shapes = None
-    if kernels is not None:
-        nets = [kernels.actor, kernels.actor_target, *kernels.critics, *kernels.critic_targets]
-        shapes = [(net.activation, net.squash, [tuple(p.shape) for p in net.parameters]) for net in nets]
-    settings: dict[str, Any] = {name: getattr(model, name) for name in SHARED_ATTRIBUTES}
-    settings["device"] = str(settings["device"])
-    settings["algo"] = model.kreg_algo
-    settings["exact"] = model.exact
-    settings["shapes"] = shapes
-    settings["observation_space"] = repr(model.observation_space)
-    settings["action_space"] = repr(model.action_space)
-    for net in ("actor", "critic"):
-        group = getattr(model, net).optimizer.param_groups[0]
-        settings[f"{net}_adam"] = (type(getattr(model, net).optimizer).__name__, group["betas"], group["eps"])
-        settings[f"{net}_adam"] += (group["weight_decay"], group["amsgrad"], group.get("maximize", False))
-    settings["lr_schedule"] = [float(model.lr_schedule(p)) for p in (1.0, 0.5, 0.0)]
-    return settings
-
-
-def _prior_or_placeholder(member: KRegBase) -> list[th.Tensor]:
-    """θᴷ of a member, or its own actor weights for a member without a prior (trained with λ = 0)."""
-    if member.kreg is not None:
-        return member.kreg.prior_tensors
-    return [param.detach() for param in member.actor.parameters()]
-
-
-def stacked(tensors: Sequence[th.Tensor]) -> th.Tensor:
-    """Tensors stacked along a new leading axis, each weight ``[out, in]`` transposed to ``[in, out]``."""
-    return th.stack([tensor.detach().t() if tensor.dim() == 2 else tensor.detach() for tensor in tensors])
-
-
-def unstacked(tensor: th.Tensor, index: int) -> th.Tensor:
-    """Entry ``index`` of a tensor :func:`stacked` made, in its own layout (a copy)."""
-    part = tensor.detach()[index]
-    return (part.t() if part.dim() == 2 else part).clone(memory_format=th.contiguous_format)
-
-
-def stack_batches(batches: Sequence[ReplayBufferSamples]) -> ReplayBufferSamples:
-    """One batch per member, stacked along a leading member axis (SB3's plain replay fields)."""
-    if any(batch.discounts is not None for batch in batches):
-        raise ValueError("a population trains on plain replay batches (no n-step discounts)")
-    fields = zip(*(batch[:5] for batch in batches), strict=True)
-    return ReplayBufferSamples(*(th.stack(field) for field in fields))
-
-
-def _check_member(index: int, member: KRegBase) -> None:
-    """What the batched update needs beyond :func:`shared_settings`: plain replay, flat float observations."""
-    buffer = member.replay_buffer
-    if type(buffer) is not ReplayBuffer or buffer.optimize_memory_usage or member._vec_normalize_env is not None:
-        raise ValueError(
-            f"member {index}: a population samples plain replay buffers (SB3's ReplayBuffer without "
-            f"optimize_memory_usage or VecNormalize), got {type(buffer).__name__}"
-        )
-    space = member.observation_space
-    if not isinstance(space, spaces.Box) or is_image_space(space):
-        raise ValueError(f"member {index}: a population needs a non-image Box observation space, got {space}")
 
 
 @dataclass
@@ -151,34 +74,15 @@ class PopulationUpdate:
     prior_distance: list[float | None] | None = None
 
 
-def critic_loss_and_grad(
-    current_q: th.Tensor, target_q: th.Tensor, kind: str, huber_delta: float
-) -> tuple[th.Tensor, th.Tensor]:
-    """
-    Each member's critic loss and its gradient w.r.t. ``current_q``: the single run's kernel step, per member.
-
-    :param current_q: ``[K, B, 1]`` float32
-    :param target_q: ``[K, B, 1]`` float32
-    :param kind: ``"huber"`` (bound ``huber_delta``) or ``"mse"``
-    :param huber_delta: the Huber bound σ
-    :return: the losses ``[K]`` (means over the batch) and dLoss/dQ ``[K, B, 1]``
-    """
-    batch_size = current_q.shape[1] * current_q.shape[2]
-    td_error = current_q - target_q
-    if kind == "mse":
-        return td_error.square().mean(dim=(1, 2)), td_error.mul_(2.0 / batch_size)
-    loss = F.huber_loss(current_q, target_q, reduction="none", delta=huber_delta).mean(dim=(1, 2))
-    return loss, td_error.clamp_(-huber_delta, huber_delta).mul_(1.0 / batch_size)
-
-
 class Population:
     """
     K KRegDDPG (or KRegTD3) models trained by one batched update.
 
-    The models must share :func:`shared_settings` (algorithm, network shapes, hyperparameters, device) and
-    their update count; each keeps its own seed, replay buffer, prior, λ schedule, initialisation and action
-    noise. Only SB3's default MLP networks on Box observations with plain replay buffers qualify (the layout
-    :class:`~sb3_kreg.fast.kernels.MLPKernel` covers), run with the fast step (``step="fast"``).
+    The models must share :func:`~sb3_kreg.population.members.shared_settings` (algorithm, network shapes,
+    hyperparameters, device) and their update count; each keeps its own seed, replay buffer, prior, λ schedule,
+    initialisation and action noise. Only SB3's default MLP networks on Box observations with plain replay
+    buffers qualify (the layout :class:`~sb3_kreg.fast.kernels.MLPKernel` covers), run with the fast step
+    (``step="fast"``).
 
     :param members: the models; their current networks and Adam states are copied in
     :param compiled: run the elementwise end of each network's update (the bf16 gradient's cast, the
@@ -188,43 +92,9 @@ class Population:
     """
 
     def __init__(self, members: Sequence[KRegBase], compiled: bool = False) -> None:
-        if not members:
-            raise ValueError("a population needs at least one member")
+        check_members(members)
         self.members = list(members)
         first = self.members[0]
-        for net in ("actor", "critic"):
-            AdamSettings(getattr(first, net).optimizer)  # shared (shared_settings below): checked for member 0
-        settings = shared_settings(first)
-        if settings["exact"]:
-            raise ValueError("a population runs the fast step: its members cannot have step='exact'")
-        if settings["shapes"] is None:
-            if first._fast_step is not None and not first._fast_step.private_ops:
-                raise ValueError(
-                    "a population needs torch's private ops (torch._foreach_*, torch.ops.aten.*_backward), which "
-                    "this torch lacks (model._fast_step.private_ops is False); train these runs on their own"
-                )
-            raise ValueError("a population needs SB3's default MLP actor and critic (MlpPolicy, Box observations)")
-        for index, member in enumerate(self.members):
-            options = [key for key in KEEP_PRIOR_KEYS if getattr(member, key, None) not in (None, 0, False)]
-            if options:
-                raise ValueError(
-                    f"member {index} sets {', '.join(options)}: a population trains without the keep-the-prior "
-                    "options; train these runs on their own (sb3-kreg train, or sweep's local backend)"
-                )
-            if member.kreg_space != "weights":
-                raise ValueError(
-                    f"member {index} has kreg_space={member.kreg_space!r}: a population regularizes in weight space "
-                    "only; train action-space runs on their own (sb3-kreg train, or sweep's local backend)"
-                )
-        for index, member in enumerate(self.members[1:], start=1):
-            other = shared_settings(member)
-            differing = sorted(key for key in settings if settings[key] != other[key])
-            if differing:
-                raise ValueError(f"member {index} differs from member 0 in {', '.join(differing)}")
-            if member._n_updates != first._n_updates:
-                raise ValueError(f"member {index} has {member._n_updates} updates, member 0 {first._n_updates}")
-        for index, member in enumerate(self.members):
-            _check_member(index, member)
         self.device = first.device
         #: The dtype of the matrix work: bfloat16 for ``precision="bf16"``, else None (the weights' float32).
         self.dtype = th.bfloat16 if first.precision == "bf16" else None
@@ -260,7 +130,7 @@ class Population:
         #: θᴷ of every member in the actor's layout (a placeholder for members without a prior, whose λ is 0).
         self.prior: th.Tensor | None = None
         if any(self._with_prior):
-            self.prior = self.actor.layout.pack([_prior_or_placeholder(member) for member in self.members])
+            self.prior = self.actor.layout.pack([prior_or_placeholder(member) for member in self.members])
         self._make_optimizers()
         self._allocate()
 
@@ -272,44 +142,10 @@ class Population:
 
     def _make_optimizers(self) -> None:
         """Fused Adam over the stacked tensors, with the members' Adam moments stacked in (if any)."""
-        first = self.members[0]
         self.optimizers: dict[str, th.optim.Adam] = {}
         self._steppers: dict[str, FusedAdamStepper] = {}
         for net, mlps in self._trained().items():
-            group = getattr(first, net).optimizer.param_groups[0]
-            params = [mlp.flat for mlp in mlps]
-            optimizer = th.optim.Adam(
-                params,
-                lr=group["lr"],
-                betas=group["betas"],
-                eps=group["eps"],
-                weight_decay=group["weight_decay"],
-                fused=True,
-            )
-            states = [
-                [getattr(member, net).optimizer.state.get(param) for param in getattr(member, net).parameters()]
-                for member in self.members
-            ]
-            if states[0] and states[0][0]:
-                steps = {float(state["step"]) for member_states in states for state in member_states}
-                if len(steps) != 1:
-                    raise ValueError(f"the members' {net} optimizers have taken different numbers of steps")
-                step = steps.pop()
-                start = 0
-                for mlp in mlps:  # TD3's critic optimizer holds both critics' parameters, one after the other
-                    count = 2 * len(mlp.parameters)
-                    moments = {
-                        key: mlp.layout.pack(
-                            [[state[key] for state in member[start : start + count]] for member in states],
-                            constants=False,
-                        )
-                        for key in ("exp_avg", "exp_avg_sq")
-                    }
-                    optimizer.state[mlp.flat] = {
-                        "step": th.tensor(step, dtype=th.float32, device=mlp.flat.device),
-                        **moments,
-                    }
-                    start += count
+            optimizer = stacked_adam(self.members, net, mlps)
             for mlp in mlps:
                 mlp.flat.grad = th.zeros_like(mlp.flat)
             self.optimizers[net] = optimizer
@@ -400,24 +236,7 @@ class Population:
             for mlp, kernel in pairs:
                 copy_all_(kernel.parameters, mlp.layout.member(mlp.flat, index))
             for net, mlps in self._trained().items():
-                optimizer = self.optimizers[net]
-                network = getattr(member, net)
-                member_params = list(network.parameters())
-                start = 0
-                for mlp in mlps:
-                    state = optimizer.state.get(mlp.flat)
-                    count = 2 * len(mlp.parameters)
-                    if state:
-                        moments = [mlp.layout.member(state[key], index) for key in ("exp_avg", "exp_avg_sq")]
-                        for param, exp_avg, exp_avg_sq in zip(
-                            member_params[start : start + count], *moments, strict=True
-                        ):
-                            network.optimizer.state[param] = {
-                                "step": state["step"].detach().clone(),
-                                "exp_avg": exp_avg,
-                                "exp_avg_sq": exp_avg_sq,
-                            }
-                    start += count
+                write_adam_back(self.optimizers[net], mlps, index, getattr(member, net))
             # The member's own steppers collect the (now replaced) state again if it ever trains alone.
             member._actor_stepper = FusedAdamStepper(member.actor.optimizer)
             member._critic_stepper = FusedAdamStepper(member.critic.optimizer)
@@ -511,24 +330,7 @@ class Population:
         :meth:`sample` without the copies: each member's batch (the same indices from the same NumPy random
         stream as :func:`~sb3_kreg.fast.ops.sample_plain_replay`) gathered straight into the staged arrays.
         """
-        staged = self._staged
-        batch_size = self.batch_size
-        for index, member in enumerate(self.members):
-            buffer = member.replay_buffer
-            assert buffer is not None
-            upper_bound = buffer.buffer_size if buffer.full else buffer.pos
-            batch_inds = np.random.randint(0, upper_bound, size=batch_size)
-            env_inds = np.random.randint(0, high=buffer.n_envs, size=(batch_size,))
-            rows = batch_inds * buffer.n_envs + env_inds if buffer.n_envs > 1 else batch_inds
-            n_rows = buffer.buffer_size * buffer.n_envs
-            for name in staged:
-                array = getattr(buffer, name)
-                target = staged[name][index]
-                source = array.reshape(n_rows, -1)
-                if source.dtype == target.dtype:
-                    np.take(source, rows, axis=0, out=target, mode="clip")
-                else:
-                    target[...] = source.take(rows, axis=0)
+        draw_batches_(self.members, self.batch_size, self._staged)
         self._load_staged()
 
     def _load_staged(self) -> None:
@@ -563,14 +365,7 @@ class Population:
 
     def kreg_coefs(self) -> th.Tensor:
         """Each member's λ now (its own schedule at its own progress), ``[K]``."""
-        return th.tensor(
-            [
-                evaluate_kreg_coef(member.kreg_coef_schedule, member._current_progress_remaining)
-                for member in self.members
-            ],
-            dtype=th.float32,
-            device=self.device,
-        )
+        return kreg_coefs(self.members, self.device)
 
     def train(self, gradient_steps: int = 1) -> PopulationUpdate | None:
         """
@@ -641,16 +436,6 @@ class Population:
             target.weights(self._own_casts[f"critic_target_{index}"])
         self._casts_current = True
 
-    def _adam_state(self, net: str, param: th.Tensor) -> dict[str, Any]:
-        """The optimizer's state of ``param`` (created as ``th.optim.Adam`` creates it, if it has none)."""
-        optimizer = self.optimizers[net]
-        state = optimizer.state[param]
-        if not state:
-            state["step"] = th.tensor(0.0, dtype=th.float32, device=param.device)
-            state["exp_avg"] = th.zeros_like(param, memory_format=th.preserve_format)
-            state["exp_avg_sq"] = th.zeros_like(param, memory_format=th.preserve_format)
-        return state
-
     @th.no_grad()
     def _update(self, kreg_coefs: th.Tensor) -> PopulationUpdate:
         """One update from the batch in the input buffers (:meth:`_draw` or :meth:`_load`)."""
@@ -676,18 +461,15 @@ class Population:
         if first.target_noise_clip > 0:
             # TD3's target policy smoothing (DDPG's clip is 0: its noise is exactly 0 and not drawn).
             noise = th.randn_like(next_actions).mul_(first.target_policy_noise)
-            noise = noise.clamp_(-first.target_noise_clip, first.target_noise_clip)
-            next_actions.copy_((next_actions + noise).clamp_(-1, 1))
-        next_q: th.Tensor | None = None
+            next_actions.copy_(losses.smoothed_target_action(next_actions, noise, first.target_noise_clip))
+        next_qs = []
         for index, target in enumerate(self.critic_targets):
             if tails is not None:
                 weights = self._cast(f"critic_target_{index}", target)
             else:
                 weights = target.weights(self._critic_cast)
-            q = target.forward(self._next_critic_in, weights, self._critic_ws).float()
-            next_q = q if next_q is None else th.minimum(next_q, q)  # TD3: the smaller of its two critics
-        assert next_q is not None
-        target_q = self._rewards + (1 - self._dones) * first.gamma * next_q
+            next_qs.append(target.forward(self._next_critic_in, weights, self._critic_ws).float())
+        target_q = losses.td_target(self._rewards, self._dones, first.gamma, losses.min_q(next_qs))
 
         # Each critic: forward, the loss's gradient, backward into its gradient (bf16: cast into the float32
         # .grad), then (compiled) its Adam step with its target's Polyak update and bf16 copies.
@@ -695,7 +477,9 @@ class Population:
         for index, critic in enumerate(self.critics):
             weights = self._critic_weights(index)
             current_q = critic.forward(self._critic_in, weights, self._critic_ws)
-            loss, grad_q = critic_loss_and_grad(current_q.float(), target_q, first.critic_loss, first.huber_delta)
+            loss, grad_q = losses.critic_loss_and_grad(
+                current_q.float(), target_q, first.critic_loss, first.huber_delta
+            )
             grad = critic.flat.grad if self._critic_grad is None else self._critic_grad
             assert grad is not None
             grads = critic.layout.views(grad)
@@ -706,7 +490,7 @@ class Population:
                     critic.layout,
                     critic.flat,
                     grad,
-                    self._adam_state("critic", critic.flat),
+                    adam_state(self.optimizers["critic"], critic.flat),
                     self.optimizers["critic"].param_groups[0]["lr"],
                     cast=self._critic_casts[index] if self.dtype is not None else None,
                     target=target.flat if actor_turn else None,
@@ -736,9 +520,9 @@ class Population:
         actor.forward(self._obs_in, actor_weights, self._actor_ws, out=pi)
         q1_weights = self._critic_weights(0)
         actor_q = q1.forward(self._critic_in, q1_weights, self._critic_ws)
-        actor_loss = -actor_q.float().mean(dim=(1, 2))
-        # dJ/dQ = −1/B; only the action's gradient through the critic, none for the critic's weights.
-        grad_q = th.full_like(actor_q, -1.0 / self.batch_size)
+        actor_loss = losses.actor_loss(actor_q)
+        # dJ/dQ; only the action's gradient through the critic, none for the critic's weights.
+        grad_q = losses.actor_loss_grad(actor_q)
         grad_input = q1.backward(grad_q, actor_q, self._critic_in, q1_weights, self._critic_ws, input_grad=True)
         assert grad_input is not None
         grad = actor.flat.grad if self._actor_grad is None else self._actor_grad
@@ -755,7 +539,7 @@ class Population:
                 actor.layout,
                 actor.flat,
                 grad,
-                self._adam_state("actor", actor.flat),
+                adam_state(self.optimizers["actor"], actor.flat),
                 self.optimizers["actor"].param_groups[0]["lr"],
                 cast=self._own_casts.get("actor"),
                 target=self.actor_target.flat,
@@ -774,7 +558,8 @@ class Population:
             coefs = kreg_coefs.tolist()
             result.prior_distance = [d if has else None for d, has in zip(distances, self._with_prior, strict=True)]
             result.kreg_loss = [
-                c * d**2 if has else None for c, d, has in zip(coefs, distances, self._with_prior, strict=True)
+                losses.penalty_value(c, d) if has else None
+                for c, d, has in zip(coefs, distances, self._with_prior, strict=True)
             ]
             self._note_non_finite("kreg loss", [v if v is not None else 0.0 for v in result.kreg_loss])
         if tails is None:
@@ -788,26 +573,19 @@ class Population:
 
     def _add_penalty_grad(self, kreg_coefs: th.Tensor) -> th.Tensor:
         """
-        Add ``2λₖ(θₖ − θₖᴷ)`` to each member's actor gradient (the stacked form of
-        :meth:`~sb3_kreg.common.regularizer.KnowledgeRegularizer.add_penalty_grad_`), after the bf16 gradient's
-        cast to float32.
+        Add ``2λₖ(θₖ − θₖᴷ)`` to each member's actor gradient
+        (:func:`~sb3_kreg.common.regularizer.add_stacked_penalty_grad_`), after the bf16 gradient's cast to float32.
 
         :param kreg_coefs: λ per member, ``[K]``
         :return: ``‖θₖ − θₖᴷ‖₂`` per member, ``[K]``
         """
         assert self.prior is not None and self._diff is not None
-        actor, k = self.actor, len(self.members)
+        actor = self.actor
         diff = th.sub(actor.flat, self.prior, out=self._diff)
-        diffs = [layer.view(k, -1) for layer in actor.layout.views(diff)]
-        distance = th.linalg.vector_norm(th.stack([th.linalg.vector_norm(d, dim=1) for d in diffs]), dim=0)
-        scale = (2.0 * kreg_coefs).view(k, 1)
         assert actor.flat.grad is not None
-        grads = [layer.view(k, -1) for layer in actor.layout.views(actor.flat.grad)]
         if self._actor_grad is not None:
             actor.flat.grad.copy_(self._actor_grad)  # (an addcmul reading the bf16 gradient is twice as slow)
-        for grad, d in zip(grads, diffs, strict=True):
-            grad.addcmul_(d, scale)
-        return distance
+        return add_stacked_penalty_grad_(actor.layout.views(actor.flat.grad), actor.layout.views(diff), kreg_coefs)
 
     def _note_non_finite(self, quantity: str, values: list[float]) -> None:
         noted = {index for index, _ in self.non_finite}

@@ -76,7 +76,7 @@ def train_population(
     others go on. Ctrl-C stops all of them (``interrupted``).
 
     :param prepared_runs: from :func:`~sb3_kreg.runner.prepare_run`; KRegDDPG or KRegTD3 models that can share a
-        population (:func:`~sb3_kreg.population.core.shared_settings`)
+        population (:func:`~sb3_kreg.population.members.shared_settings`)
     :param names: the runs' names in progress lines (default: their folders' names)
     :param echo: where progress lines go (``None``: nowhere)
     :param locks: the runs' locks, if the caller took them before :func:`~sb3_kreg.runner.prepare_run` read the

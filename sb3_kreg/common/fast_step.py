@@ -24,11 +24,12 @@ from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.td3.policies import Actor, TD3Policy
-from torch.nn import functional as F
 
+from sb3_kreg.common import losses
 from sb3_kreg.common.action_prior import ActionPrior
+from sb3_kreg.common.losses import Penalty
 from sb3_kreg.common.policies import MlpPolicy
-from sb3_kreg.common.regularizer import KnowledgeRegularizer, action_penalty_grad, evaluate_kreg_coef
+from sb3_kreg.common.regularizer import KnowledgeRegularizer, evaluate_kreg_coef
 from sb3_kreg.fast.adam import FusedAdamStepper
 from sb3_kreg.fast.kernels import MLPNetworks
 from sb3_kreg.fast.ops import (
@@ -109,10 +110,9 @@ class TD3Model(Protocol):
     def _check_finite(self, quantity: str, value: float) -> None: ...
     def _in_critic_warmup(self, update: int) -> bool: ...
     def _conservative_penalty(self, observations: Any, data_q_values: tuple[th.Tensor, ...]) -> th.Tensor | None: ...
-    def _critic_loss(self, current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor: ...
-    def _action_penalty(
-        self, observations: th.Tensor, actions: th.Tensor, kreg_coef: float
-    ) -> tuple[th.Tensor | None, float | None, float | None]: ...
+    def _kreg_penalty(
+        self, observations: th.Tensor, actions: th.Tensor, kreg_coef: float, weights: bool = True
+    ) -> Penalty | None: ...
     def _record_train(self, kreg_coef: float, losses: list[Losses]) -> None: ...
 
 
@@ -165,13 +165,13 @@ class FastStep:
         model._update_learning_rate([model.actor.optimizer, model.critic.optimizer])
         kreg_coef = evaluate_kreg_coef(model.kreg_coef_schedule, model._current_progress_remaining)
         update = self._autograd_update if self.networks is None else self._kernel_update
-        losses = []
+        records = []
         # Subnormal floats (Adam's decaying moments) are flushed to zero on CPU: see flush_denormals.
         with flush_denormals(model.device.type == "cpu"):
             for _ in range(gradient_steps):
                 model._n_updates += 1
-                losses.append(update(batch_size, kreg_coef))
-        model._record_train(kreg_coef, losses)
+                records.append(update(batch_size, kreg_coef))
+        model._record_train(kreg_coef, records)
 
     def _sample_replay(self, batch_size: int) -> ReplayBufferSamples:
         buffer = self.model.replay_buffer
@@ -199,15 +199,16 @@ class FastStep:
                 # TD3's target policy smoothing. DDPG's clip is 0, so its noise is exactly 0: the draw and the
                 # clamp are skipped (a tanh actor's output is already in [-1, 1]).
                 noise = th.randn_like(replay_data.actions).mul_(model.target_policy_noise)
-                noise = noise.clamp_(-model.target_noise_clip, model.target_noise_clip)
-                next_actions = (next_actions + noise).clamp(-1, 1)
-            next_q = model.critic_target(replay_data.next_observations, next_actions)
-            next_q_values = next_q[0] if len(next_q) == 1 else th.min(th.cat(next_q, dim=1), dim=1, keepdim=True)[0]
-            target_q_values = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q_values.float()
+                next_actions = losses.smoothed_target_action(next_actions, noise, model.target_noise_clip)
+            next_q = losses.min_q(model.critic_target(replay_data.next_observations, next_actions))
+            target_q_values = losses.td_target(replay_data.rewards, replay_data.dones, discounts, next_q.float())
 
         with self._autocast():
             current_q_values = model.critic(replay_data.observations, replay_data.actions)
-        critic_losses = [model._critic_loss(q.float(), target_q_values) for q in current_q_values]
+        critic_losses = [
+            losses.critic_loss(q.float(), target_q_values, model.critic_loss, model.huber_delta)
+            for q in current_q_values
+        ]
         critic_loss = critic_losses[0] if len(critic_losses) == 1 else th.stack(critic_losses).sum()
         critic_loss_value = critic_loss.item()
         model._check_finite("critic loss", critic_loss_value)
@@ -227,24 +228,19 @@ class FastStep:
         with self._autocast():
             actions_pi = model.actor(replay_data.observations)
             actor_q = model.critic.q1_forward(replay_data.observations, actions_pi)
-        actor_loss = -actor_q.float().mean()
+        actor_loss = losses.actor_loss(actor_q)
         actor_loss_value = actor_loss.item()
         model._check_finite("actor loss", actor_loss_value)
-        penalty, action_kreg_loss, action_distance = model._action_penalty(
-            replay_data.observations, actions_pi, kreg_coef
-        )
-        if penalty is not None:
-            actor_loss = actor_loss + penalty
+        # An action-space term in autograd; a weight-space one's gradient is added after the backward pass.
+        penalty = model._kreg_penalty(replay_data.observations, actions_pi, kreg_coef, weights=False)
         clear_grads(self.actor_params)
         # Gradients for the actor's parameters only. Stock DDPG and TD3 also compute the critic's weight
         # gradients here (a third of this backward's matrix work) and discard them at the next zero_grad.
-        actor_loss.backward(inputs=self.actor_params)
-        kreg_loss_value, distance_value = self._finish_actor_update(kreg_coef)
-        if model.action_prior is not None:
-            kreg_loss_value, distance_value = action_kreg_loss, action_distance
+        losses.regularized(actor_loss, penalty).backward(inputs=self.actor_params)
+        penalty = self._finish_actor_update(kreg_coef, penalty)
         soft_update_(model.critic_batch_norm_stats_target, model.critic_batch_norm_stats, 1.0)
         soft_update_(model.actor_batch_norm_stats_target, model.actor_batch_norm_stats, 1.0)
-        return critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
+        return _losses(critic_loss_value, actor_loss_value, penalty)
 
     def _finish_critic_warmup(self, critic_loss_value: float) -> Losses:
         """An update of the critic warm-up: the critic's target follows it; the actor and its target stay."""
@@ -253,23 +249,23 @@ class FastStep:
         soft_update_(model.critic_batch_norm_stats_target, model.critic_batch_norm_stats, 1.0)
         return critic_loss_value, None, None, None
 
-    def _finish_actor_update(self, kreg_coef: float) -> tuple[float | None, float | None]:
-        """Add the regularizer's gradient to the actor's, step the actor, Polyak-update both targets.
+    def _finish_actor_update(self, kreg_coef: float, penalty: Penalty | None) -> Penalty | None:
+        """Add the weight-space regularizer's gradient to the actor's, step the actor, Polyak-update both targets.
 
         :param kreg_coef: λ
-        :return: the regularizer's loss and ‖θ − θᴷ‖₂ (``None`` without a weight-space prior)
+        :param penalty: the action-space term, already in the actor's gradient (None: none)
+        :return: the regularizer's term (``penalty``, or the weight-space one; None without a prior)
         """
         model = self.model
-        kreg_loss_value = distance_value = None
         if model.kreg is not None:
             # Eq. (5): J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², in the same gradient step: its gradient 2λ(θ − θᴷ) is
             # added to the actor's directly, without an autograd graph for the penalty.
-            distance_value = model.kreg.add_penalty_grad_(self.actor_params, kreg_coef).item()
-            kreg_loss_value = kreg_coef * distance_value**2
-            model._check_finite("kreg loss", kreg_loss_value)
+            weight_penalty = losses.add_weight_penalty_grad_(model.kreg, self.actor_params, kreg_coef)
+            model._check_finite("kreg loss", weight_penalty.value)
+            penalty = weight_penalty if penalty is None else penalty
         self.actor_stepper.step()
         soft_update_(self.target_params, self.source_params, model.tau)
-        return kreg_loss_value, distance_value
+        return penalty
 
     def _features(self, obs: th.Tensor) -> th.Tensor:
         """What the actor's and critic's ``FlattenExtractor`` make of an observation batch."""
@@ -301,28 +297,24 @@ class FastStep:
         next_actions = actor_target.forward(next_observations, actor_target.weights(dtype))
         if model.target_noise_clip > 0:
             # TD3's target policy smoothing; DDPG's clip is 0, so its noise is exactly 0 and the draw is skipped.
-            clip = model.target_noise_clip
             noise = th.randn_like(next_actions).mul_(model.target_policy_noise)
-            next_actions = (next_actions + noise.clamp_(-clip, clip)).clamp(-1, 1)
+            next_actions = losses.smoothed_target_action(next_actions, noise, model.target_noise_clip)
         target_input = th.cat([next_observations, next_actions], dim=1)
-        next_qs = [critic.forward(target_input, critic.weights(dtype)) for critic in networks.critic_targets]
-        next_q = next_qs[0] if len(next_qs) == 1 else th.min(th.cat(next_qs, dim=1), dim=1, keepdim=True)[0]
-        target_q = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q.float()
+        next_q = losses.min_q(
+            [critic.forward(target_input, critic.weights(dtype)) for critic in networks.critic_targets]
+        )
+        target_q = losses.td_target(replay_data.rewards, replay_data.dones, discounts, next_q.float())
 
-        # Critic: the mean Huber (or squared) TD error; its gradient w.r.t. Q is clamp(δ, ±σ)/B (or 2δ/B).
+        # Critic: the mean Huber (or squared) TD error and its gradient w.r.t. Q, backward by hand.
         critic_input = th.cat([observations, actions], dim=1)
         critic_weights = [critic.weights(dtype) for critic in networks.critics]
         critic_loss = None
         for critic, weights in zip(networks.critics, critic_weights, strict=True):
             inputs: list[th.Tensor] = []
             current_q = critic.forward(critic_input, weights, inputs)
-            td_error = current_q.float() - target_q
-            if model.critic_loss == "mse":
-                loss = td_error.square().mean()
-                grad_q = td_error.mul_(2.0 / batch_size)
-            else:
-                loss = F.huber_loss(current_q.float(), target_q, delta=model.huber_delta)
-                grad_q = td_error.clamp_(-model.huber_delta, model.huber_delta).mul_(1.0 / batch_size)
+            loss, grad_q = losses.critic_loss_and_grad(
+                current_q.float(), target_q, model.critic_loss, model.huber_delta
+            )
             grads, _ = critic.backward(grad_q.to(current_q.dtype), current_q, inputs, weights)
             _set_grads(critic.parameters, grads)
             critic_loss = loss if critic_loss is None else critic_loss + loss
@@ -344,29 +336,31 @@ class FastStep:
         pi = actor.forward(observations, actor_weights, actor_inputs)
         q1_inputs: list[th.Tensor] = []
         actor_q = q1.forward(th.cat([observations, pi], dim=1), q1_weights, q1_inputs)
-        actor_loss_value = -actor_q.float().mean().item()
+        actor_loss_value = losses.actor_loss(actor_q).item()
         model._check_finite("actor loss", actor_loss_value)
-        # dJ/dQ = −1/B; only the action's gradient through the critic, none for the critic's weights.
-        grad_q = th.full_like(actor_q, -1.0 / batch_size)
+        # dJ/dQ; only the action's gradient through the critic, none for the critic's weights.
         _, grad_pi = q1.backward(
-            grad_q, actor_q, q1_inputs, q1_weights, param_grads=False, input_columns=slice(observations.shape[1], None)
+            losses.actor_loss_grad(actor_q),
+            actor_q,
+            q1_inputs,
+            q1_weights,
+            param_grads=False,
+            input_columns=slice(observations.shape[1], None),
         )
         assert grad_pi is not None
-        action_kreg_loss = action_distance = None
+        penalty = None
         if model.action_prior is not None:
             # The action-space regularizer's gradient w.r.t. the action, 2λ/B · (π_θ(s) − πᴷ(s)), joins dJ/dπ.
-            grad_kreg, distance = action_penalty_grad(pi, model.action_prior(replay_data.observations), kreg_coef)
-            action_distance = distance.item()
-            action_kreg_loss = kreg_coef * action_distance**2
-            model._check_finite("kreg loss", action_kreg_loss)
+            grad_kreg, penalty = losses.action_penalty_term_grad(
+                model.action_prior, replay_data.observations, pi, kreg_coef
+            )
+            model._check_finite("kreg loss", penalty.value)
             if kreg_coef > 0:
                 grad_pi = grad_pi + grad_kreg.to(grad_pi.dtype)
         grads, _ = actor.backward(grad_pi, pi, actor_inputs, actor_weights)
         _set_grads(actor.parameters, grads)
-        kreg_loss_value, distance_value = self._finish_actor_update(kreg_coef)
-        if model.action_prior is not None:
-            kreg_loss_value, distance_value = action_kreg_loss, action_distance
-        return critic_loss_value, actor_loss_value, kreg_loss_value, distance_value
+        penalty = self._finish_actor_update(kreg_coef, penalty)
+        return _losses(critic_loss_value, actor_loss_value, penalty)
 
     def sample_action(self, action_noise: ActionNoise | None) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -397,3 +391,10 @@ def _set_grads(params: list[th.Tensor], grads: list[th.Tensor]) -> None:
     """Give each parameter its gradient (as float32 master weights need: bf16 gradients are cast)."""
     for param, grad in zip(params, grads, strict=True):
         param.grad = grad if grad.dtype == param.dtype else grad.to(param.dtype)
+
+
+def _losses(critic_loss: float, actor_loss: float, penalty: Penalty | None) -> Losses:
+    """One update's :data:`Losses`, from the regularizer's term (None without a prior)."""
+    if penalty is None:
+        return critic_loss, actor_loss, None, None
+    return critic_loss, actor_loss, penalty.value, penalty.distance
