@@ -255,8 +255,8 @@ class KRegMixin(KeepPriorMixin):
         :param actions: the actor's (deterministic) actions for them, differentiable
         :param kreg_coef: λ
         :param weights: include a weight-space prior (False: the fast steps, which add its gradient directly)
-        :return: the term (None when λ = 0: only logged), its value and the distance to the prior; None without
-            a prior
+        :return: the term, its value and the distance to the prior (``term`` is None when λ = 0: only logged);
+            None without a prior
         """
         kreg = self.kreg if weights else None
         params = list(self.actor.parameters()) if kreg is not None else []
