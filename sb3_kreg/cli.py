@@ -79,8 +79,8 @@ from sb3_kreg.run_folder import (
     SCORES,
     SWEEP_FILE,
     TENSORBOARD,
-    RunBusyError,
 )
+from sb3_kreg.run_lock import RunBusyError
 
 if TYPE_CHECKING:
     from sb3_kreg.plotting import SweepResults
@@ -253,7 +253,7 @@ def _build_parser() -> argparse.ArgumentParser:
         help="how this model was picked, for the record (default for a run's best_model.zip: its best epoch)",
     )
 
-    from sb3_kreg.sweep import DEFAULT_POPULATION_SIZE
+    from sb3_kreg.sweep_local import DEFAULT_POPULATION_SIZE
 
     sweep = commands.add_parser("sweep", help="run an experiment file's runs (arms × seeds), resumable")
     shipped = ", ".join(sorted(path.stem for path in EXPERIMENTS_DIR.glob("*.yml")))
@@ -443,7 +443,8 @@ def _from_experiment(
 
 def _resolve_train(args: argparse.Namespace) -> tuple[RunSpec, Path, str | None]:
     """The spec and run folder of ``train``; the third value names the main job when it is the default."""
-    from sb3_kreg.run_folder import check_run_folder, run_started
+    from sb3_kreg.run_folder import check_run_folder
+    from sb3_kreg.run_state import run_started
 
     overrides = _overrides(args)
     cli = ("command line", overrides)
@@ -749,7 +750,8 @@ def _robustness(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from sb3_kreg.sweep import DEFAULT_POPULATION_SIZE, SWEEP_STATES, plan_sweep, remaining_hours, run_sweep
+    from sb3_kreg.sweep import SWEEP_STATES, plan_sweep, remaining_hours, run_sweep
+    from sb3_kreg.sweep_local import DEFAULT_POPULATION_SIZE
 
     experiment = load_experiment(args.experiment, args.gym_packages)
     preset = experiment.preset(args.preset).name
@@ -803,7 +805,8 @@ def _train_population(args: argparse.Namespace) -> int:
 
     from sb3_kreg.population.trainer import train_population
     from sb3_kreg.preparation import prepare_run
-    from sb3_kreg.run_folder import RunLock, check_run_folder
+    from sb3_kreg.run_folder import check_run_folder
+    from sb3_kreg.run_lock import RunLock
 
     if args.threads < 1:
         raise ConfigError(f"--threads: expected an int >= 1, got {args.threads}")

@@ -146,13 +146,13 @@ def as_score_curves(run: RunLike) -> ScoreCurves:
 
 def read_score_csv(path: str | Path) -> ScoreCurves:
     """Read a run's curves from a ``scores.csv`` written by :class:`~sb3_kreg.callbacks.ScoreCallback`
-    (through :func:`sb3_kreg.run_folder.read_scores`, which checks it).
+    (through :func:`sb3_kreg.scores.read_scores`, which checks it).
 
     :param path: the CSV file, or the run folder.
     :raises FileNotFoundError: if there is no such file.
-    :raises ValueError: if it has no epochs, or is not a scores CSV (:class:`~sb3_kreg.run_folder.ScoresError`).
+    :raises ValueError: if it has no epochs, or is not a scores CSV (:class:`~sb3_kreg.scores.ScoresError`).
     """
-    from sb3_kreg.run_folder import read_scores  # here: importing this module needs numpy only
+    from sb3_kreg.scores import read_scores  # here: importing this module needs numpy only
 
     scores = read_scores(path)
     if not scores.path.is_file():

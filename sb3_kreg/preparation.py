@@ -1,6 +1,6 @@
 """A run validated and built, with nothing written: its envs, model (fresh, or loaded from its latest
-checkpoint), callbacks, demonstrator and score (:func:`prepare_run`), and the checks behind it: the folder's
-config (:func:`check_same_spec`), the replay buffer's memory (:func:`check_buffer_memory`) and kind
+checkpoint), callbacks, demonstrator and score (:func:`prepare_run`), and the checks behind it: the folder
+(:func:`~sb3_kreg.run_state.inspect_run`), the replay buffer's memory (:func:`check_buffer_memory`) and kind
 (:func:`check_replay_buffer`), envs that fail when they run (:func:`make_env`), a score that cannot score the
 eval env's episodes (:func:`check_score`). :mod:`sb3_kreg.runner` trains what :func:`prepare_run` returns.
 """
@@ -20,20 +20,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_kreg.callbacks import ScoreCallback
+from sb3_kreg.checkpoints import Checkpoint, DamagedCheckpointError
 from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, algo_class, model_kwargs, sb3_callbacks_trusted
 from sb3_kreg.models import controller_prior
 from sb3_kreg.registry import CALLBACKS, import_callback, import_registered
-from sb3_kreg.run_folder import (
-    CONFIG,
-    RUN_FOLDER_NAMES,
-    TENSORBOARD,
-    Checkpoint,
-    DamagedCheckpointError,
-    check_run_folder,
-    is_finished,
-    latest_checkpoint,
-    run_started,
-)
+from sb3_kreg.run_folder import RUN_FOLDER_NAMES, TENSORBOARD
+from sb3_kreg.run_state import RunFolderState, inspect_run
 
 __all__ = [
     "PreparedRun",
@@ -42,7 +34,6 @@ __all__ = [
     "check_demonstrator",
     "check_policy",
     "check_replay_buffer",
-    "check_same_spec",
     "check_score",
     "make_env",
     "prepare_run",
@@ -412,42 +403,21 @@ class PreparedRun:
     callbacks: list[BaseCallback] = field(default_factory=list)
 
 
-def _stored_spec(run_dir: Path) -> RunSpec | None:
-    config = run_dir / CONFIG
-    return RunSpec.from_file(config) if config.is_file() else None
-
-
-def check_same_spec(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> None:
-    """Refuse a run folder that holds another config.
-
-    :param spec: the config to run.
-    :param run_dir: the run folder.
-    :param replace_plan: accept another config in a folder that has not started
-        (:func:`~sb3_kreg.run_folder.run_started`), whose ``config.yml`` is only a plan (a sweep replaces it;
-        ``train`` refuses it)
-    :raises ConfigError: listing the differences.
-    """
-    if replace_plan and not run_started(run_dir):
-        return
-    stored = _stored_spec(run_dir)
-    if stored is not None and stored.identity() != spec.identity():
-        raise ConfigError(
-            f"run folder {str(run_dir)!r} holds a different config ({'; '.join(spec.differences(stored))}, "
-            "given != stored): choose another run folder, or delete this one to start again"
-        )
-
-
-def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> PreparedRun:
+def prepare_run(
+    spec: RunSpec, run_dir: Path, replace_plan: bool = False, state: RunFolderState | None = None
+) -> PreparedRun:
     """Validate everything a run needs without writing anything: envs, model (fresh, or loaded from the
     latest checkpoint), demonstrator, score.
 
     :param spec: the run's config.
     :param run_dir: the run folder (may not exist yet).
-    :param replace_plan: see :func:`check_same_spec`
+    :param replace_plan: see :func:`~sb3_kreg.run_state.inspect_run`
+    :param state: the folder as the caller inspected it with ``spec`` (under the run's lock); ``None``: inspected
+        here (:func:`~sb3_kreg.run_state.inspect_run`).
     :raises ConfigError: on the first problem.
     """
-    check_run_folder(run_dir)
-    check_same_spec(spec, run_dir, replace_plan)
+    if state is None:
+        state = inspect_run(run_dir, spec, replace_plan=replace_plan)
     extra_callbacks = _make_extra_callbacks(spec, run_dir)
     env = _make_training_env(spec)
     try:
@@ -459,7 +429,7 @@ def prepare_run(spec: RunSpec, run_dir: Path, replace_plan: bool = False) -> Pre
         check_policy(spec, env)
         check_replay_buffer(spec, env)
         check_buffer_memory(spec, env)
-        checkpoint = latest_checkpoint(run_dir) if not is_finished(run_dir) else None
+        checkpoint = None if state.finished else state.checkpoint
     except ConfigError:
         env.close()
         raise

@@ -23,16 +23,8 @@ from sb3_kreg.config.experiment import check_paper
 from sb3_kreg.config.values import as_mapping, load_yaml, non_empty_str
 from sb3_kreg.metrics import ScoreCurves, TransferMetrics, as_score_curves, transfer_metrics
 from sb3_kreg.retention import Retention, first_update_epoch, run_retention, starts_from_prior
-from sb3_kreg.run_folder import (
-    CONFIG,
-    DONE,
-    ROBUSTNESS_CSV,
-    SCORES,
-    SWEEP_FILE,
-    ScoresError,
-    read_scores,
-    seed_folders,
-)
+from sb3_kreg.run_folder import CONFIG, DONE, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, seed_folders
+from sb3_kreg.scores import ScoresError, read_scores
 from sb3_kreg.training_log import TRAINING_LOG
 
 __all__ = [
@@ -179,7 +171,7 @@ def _retention(run_dir: Path, curves: ScoreCurves) -> Retention | None:
 
 def _read_scores(run_dir: Path) -> ScoreCurves | None:
     """A run's score curves, ``None`` before its first epoch; a damaged ``scores.csv`` raises
-    :class:`~sb3_kreg.run_folder.ScoresError`."""
+    :class:`~sb3_kreg.scores.ScoresError`."""
     if not (run_dir / SCORES).is_file():
         return None
     scores = read_scores(run_dir)

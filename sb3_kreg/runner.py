@@ -1,11 +1,11 @@
 """One training run in its own folder: build, validate, train, checkpoint every epoch, resume.
 
-The folder's files, its checkpoints and its lock are those of :mod:`sb3_kreg.run_folder`; :func:`train_folder`
-trains one (``sb3-kreg train`` and a sweep's runs call it).
+The folder's files are those of :mod:`sb3_kreg.run_folder`, read with :func:`~sb3_kreg.run_state.inspect_run`;
+:func:`train_folder` trains one (``sb3-kreg train`` and a sweep's runs call it).
 
 **Checkpoints.** After every epoch, once its row is in ``scores.csv`` and the step's transition and gradient
 steps are done (see :class:`EpochEnd`), the model and replay buffer are written as a checkpoint
-(:func:`~sb3_kreg.run_folder.write_checkpoint`, atomic); only then is the previous checkpoint deleted. A kill at
+(:func:`~sb3_kreg.checkpoints.write_checkpoint`, atomic); only then is the previous checkpoint deleted. A kill at
 any moment leaves the previous checkpoint or the new one, complete.
 
 **Resume.** A folder with a checkpoint and no ``done`` is resumed: the model and its replay buffer are
@@ -17,8 +17,7 @@ after the checkpoint, so its curves may show that stretch twice.
 
 Validating and building a run (:func:`~sb3_kreg.preparation.prepare_run`) lives in :mod:`sb3_kreg.preparation`,
 model loading (:func:`~sb3_kreg.models.load_model`, :func:`~sb3_kreg.models.detect_algo`) in
-:mod:`sb3_kreg.models`, the run folder's names and functions in :mod:`sb3_kreg.run_folder`; their names are
-re-exported here.
+:mod:`sb3_kreg.models`.
 """
 
 from __future__ import annotations
@@ -35,81 +34,33 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_kreg.callbacks import ScoreCallback
+from sb3_kreg.checkpoints import (
+    Checkpoint,
+    DamagedCheckpointError,
+    buffer_transitions,
+    clean_checkpoints,
+    drop_replay_buffers,
+    write_checkpoint,
+)
 from sb3_kreg.common.atomic import atomic_write, atomic_write_text
 from sb3_kreg.common.errors import NonFiniteError
 from sb3_kreg.config import ConfigError, RunSpec
-from sb3_kreg.exit_codes import EXIT_BUSY, result_exit_code
-from sb3_kreg.models import detect_algo, load_model, read_run_config
-from sb3_kreg.preparation import PreparedRun, check_buffer_memory, check_same_spec, make_env, prepare_run
+from sb3_kreg.exit_codes import result_exit_code
+from sb3_kreg.preparation import PreparedRun, make_env, prepare_run
 from sb3_kreg.progress import EpochBar, SpeedEstimate
-from sb3_kreg.run_folder import (
-    BEST,
-    BEST_MODEL,
-    BEST_PENDING,
-    BEST_PENDING_MODEL,
-    CHECKPOINTS,
-    CONFIG,
-    DONE,
-    FINAL_MODEL,
-    SCORES,
-    Checkpoint,
-    DamagedCheckpointError,
-    RunBusyError,
-    RunLock,
-    best_rank,
-    buffer_transitions,
-    check_run_folder,
-    clean_checkpoints,
-    clear_results,
-    drop_replay_buffers,
-    is_finished,
-    latest_checkpoint,
-    mark_finished,
-    promote_best,
-    read_scores,
-    run_started,
-    truncate_scores,
-    write_best_candidate,
-    write_checkpoint,
-    write_run_marker,
-)
+from sb3_kreg.run_folder import CONFIG, FINAL_MODEL, clear_results, mark_finished, write_run_marker
+from sb3_kreg.run_lock import RunBusyError, RunLock
+from sb3_kreg.run_state import inspect_run
+from sb3_kreg.scores import best_rank, promote_best, read_scores, truncate_scores, write_best_candidate
 
 __all__ = [
-    "BEST",
-    "BEST_MODEL",
-    "BEST_PENDING",
-    "BEST_PENDING_MODEL",
-    "CHECKPOINTS",
-    "CONFIG",
-    "DONE",
-    "EXIT_BUSY",
-    "FINAL_MODEL",
-    "SCORES",
-    "Checkpoint",
-    "DamagedCheckpointError",
     "EpochEnd",
-    "PreparedRun",
-    "RunBusyError",
-    "RunLock",
     "RunResult",
-    "check_buffer_memory",
-    "check_run_folder",
-    "check_same_spec",
-    "detect_algo",
     "finish_run",
-    "is_finished",
-    "latest_checkpoint",
-    "load_model",
-    "make_env",
-    "prepare_run",
-    "promote_best",
-    "read_run_config",
-    "run_started",
     "start_run",
     "stopped_run",
     "train_folder",
     "train_run",
-    "write_checkpoint",
 ]
 
 
@@ -231,7 +182,7 @@ class EpochEnd(BaseCallback):
         """Keep this epoch's model as the best candidate when its score beats every earlier epoch's.
 
         The candidate is promoted to ``best_model.zip`` only once the epoch's checkpoint is written
-        (:func:`~sb3_kreg.run_folder.promote_best`): a kill before that drops the epoch on resume, and its
+        (:func:`~sb3_kreg.scores.promote_best`): a kill before that drops the epoch on resume, and its
         candidate with it.
         """
         row = read_scores(self.run_dir).last()
@@ -319,8 +270,8 @@ def train_folder(
 ) -> RunResult:
     """Train (or resume) a run folder to the end of its budget: what ``sb3-kreg train`` and a sweep's runs do.
 
-    The folder is checked (:func:`~sb3_kreg.run_folder.check_run_folder`), its lock is taken before the
-    checkpoints are read (a run another process is resuming is busy, not damaged), a started run must hold
+    The folder is read once (:func:`~sb3_kreg.run_state.inspect_run`): whose it is, then its lock is taken before
+    the checkpoints are read (a run another process is resuming is busy, not damaged), a started run must hold
     the same config, then the run is validated (:func:`prepare_run`) and trained (:func:`train_run`). A
     finished run is left as it is (status ``already_finished``).
 
@@ -335,31 +286,30 @@ def train_folder(
     :raises ConfigError: for a folder that holds no run or another config, a bad config, or a damaged checkpoint.
     :raises RunBusyError: if another process trains the run.
     """
-    check_run_folder(run_dir)
-    stored = spec is None
-    if spec is None:
-        if not (run_dir / CONFIG).is_file():
-            raise ConfigError(f"run folder {str(run_dir)!r} has no {CONFIG}: plan it with a sweep, or use train")
-        spec = RunSpec.from_file(run_dir / CONFIG)
     lock = RunLock(run_dir)
     try:
-        if run_dir.is_dir() and not is_finished(run_dir):  # a finished run never changes: nothing to lock
-            if not dry_run:
-                lock.acquire()
-            elif lock.held_elsewhere():
-                raise RunBusyError(f"run {str(run_dir)!r} is being trained by another process")
-        if not stored:
-            check_same_spec(spec, run_dir, replace_plan=True)
-        if resume and latest_checkpoint(run_dir) is None:
+        # The lock is taken before the checkpoints are read; a finished run never changes: nothing to lock.
+        state = inspect_run(
+            run_dir,
+            spec,
+            replace_plan=True,
+            read_config=spec is None,
+            lock=None if dry_run else lock,
+            probe_lock=dry_run,
+        )
+        if spec is None:
+            assert state.stored_spec is not None
+            spec = state.stored_spec
+        if resume and state.checkpoint is None:
             raise ConfigError(f"--resume: run folder {str(run_dir)!r} has no checkpoint to resume from")
-        if is_finished(run_dir):
+        if state.finished:
             return RunResult("already_finished", run_dir, _epochs(run_dir), spec.hyperparams["n_timesteps"])
-        prepared = prepare_run(spec, run_dir, replace_plan=True)
+        prepared = prepare_run(spec, run_dir, replace_plan=True, state=state)
         if dry_run:
             prepared.env.close()
             last = prepared.checkpoint
-            state = f"resumes after epoch {last.epoch}" if last else "starts afresh"
-            message = f"valid; would train into {run_dir} ({state}); nothing written"
+            plan = f"resumes after epoch {last.epoch}" if last else "starts afresh"
+            message = f"valid; would train into {run_dir} ({plan}); nothing written"
             return RunResult("valid", run_dir, _epochs(run_dir), int(prepared.model.num_timesteps), message)
         name = name or run_dir.name
         if echo is not None:
@@ -383,9 +333,10 @@ def start_run(
     """
     spec, run_dir, model = prepared.spec, prepared.run_dir, prepared.model
     say = echo or (lambda _line: None)
-    if is_finished(run_dir):
+    state = inspect_run(run_dir, strict=False)
+    if state.finished:
         return RunResult("already_finished", run_dir, _epochs(run_dir), spec.hyperparams["n_timesteps"]), None
-    checkpoint = latest_checkpoint(run_dir)
+    checkpoint = state.checkpoint
     if (checkpoint and checkpoint.path) != (prepared.checkpoint and prepared.checkpoint.path):
         raise RunBusyError(f"run {str(run_dir)!r} changed while it was being prepared; start it again")
     if checkpoint is not None:

@@ -14,13 +14,8 @@ Every run is validated before anything is written. A run whose folder has ``done
 checkpoint resumes, so a killed sweep is resumed by running the same command again. A run that another
 process is training (it holds the run's lock) is skipped, so two sweeps of one folder share its runs.
 
-Backends:
-
-- ``local``: up to ``jobs`` runs at a time, each its own ``python -m sb3_kreg train`` process with one torch
-  thread; its output goes to its ``train.log``, and its epoch lines are relayed to the console. On Linux the
-  runs die with the sweep (``PR_SET_PDEATHSIG``), so a killed sweep leaves no run behind.
-- ``ray``: one Ray task per run (``num_cpus=1``), on the cluster at ``address`` or on a local Ray instance;
-  the results layout is the same. On a cluster, ``root`` must be on storage that every node sees.
+Backends: ``local`` and ``population`` (:mod:`sb3_kreg.sweep_local`: a process per run, or per population of
+runs), ``ray`` (:mod:`sb3_kreg.sweep_ray`: a Ray task per run, on this machine or a cluster).
 """
 
 from __future__ import annotations
@@ -28,12 +23,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
-import signal
 import statistics
-import subprocess
-import sys
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,32 +31,21 @@ from typing import Any
 
 import yaml
 
+from sb3_kreg.checkpoints import Checkpoint
 from sb3_kreg.common.atomic import atomic_write_text
-from sb3_kreg.common.keep_prior import KEEP_PRIOR_KEYS
 from sb3_kreg.config import ConfigError, Experiment, RunSpec
-from sb3_kreg.exit_codes import EXIT_BUSY, EXIT_CONFIG, EXIT_FAILED
-from sb3_kreg.preparation import check_same_spec, prepare_run
-from sb3_kreg.registry import trusted_modules
+from sb3_kreg.exit_codes import EXIT_BUSY, EXIT_FAILED
+from sb3_kreg.preparation import prepare_run
 from sb3_kreg.robustness import ROBUSTNESS_CSV as ROBUSTNESS_CSV
 from sb3_kreg.robustness import robustness_rows as robustness_rows
 from sb3_kreg.robustness import sweep_robustness
 from sb3_kreg.robustness import write_robustness_csv as write_robustness_csv
-from sb3_kreg.run_folder import (
-    CONFIG,
-    DONE,
-    EXPERIMENT_COPY,
-    SWEEP_FILE,
-    TRAIN_LOG,
-    Checkpoint,
-    RunBusyError,
-    RunLock,
-    check_run_folder,
-    is_finished,
-    latest_checkpoint,
-    run_started,
-    write_run_marker,
-)
+from sb3_kreg.run_folder import CONFIG, DONE, EXPERIMENT_COPY, SWEEP_FILE, TRAIN_LOG, write_run_marker
+from sb3_kreg.run_lock import RunBusyError, RunLock
+from sb3_kreg.run_state import RunFolderState, inspect_run
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file
+from sb3_kreg.sweep_local import DEFAULT_POPULATION_SIZE, run_local
+from sb3_kreg.sweep_ray import run_ray
 
 __all__ = ["SWEEP_FILE", "SWEEP_STATES", "SweepRun", "plan_sweep", "run_sweep", "write_sweep_files"]
 
@@ -105,11 +84,12 @@ class SweepRun:
 
         :raises DamagedCheckpointError: if its newest checkpoint is damaged.
         """
-        if is_finished(self.run_dir):
+        state = inspect_run(self.run_dir, strict=False)
+        if state.finished:
             return "done"
-        if self.run_dir.is_dir() and RunLock(self.run_dir).locked_now():
+        if state.busy:
             return "running"
-        return "partial" if latest_checkpoint(self.run_dir) is not None else "pending"
+        return "partial" if state.checkpoint is not None else "pending"
 
     @property
     def n_epochs(self) -> int:
@@ -122,12 +102,11 @@ class SweepRun:
         """The run's state for ``sweep --list``. A run that the sweep would refuse or could not resume (a
         damaged checkpoint, a folder that is not a run's, one that cannot be read) is ``damaged``, with why."""
         try:
-            check_run_folder(self.run_dir)
-            if is_finished(self.run_dir):
+            folder = inspect_run(self.run_dir)
+            if folder.finished:
                 return RunState("done", train_hours=_finished_hours(self.run_dir))
-            checkpoint = latest_checkpoint(self.run_dir)  # read once: status() would read it again
-            running = self.run_dir.is_dir() and RunLock(self.run_dir).locked_now()
-            status = "running" if running else "partial" if checkpoint is not None else "pending"
+            checkpoint = folder.checkpoint
+            status = "running" if folder.busy else "partial" if checkpoint is not None else "pending"
         except (ConfigError, OSError) as error:
             return RunState("damaged", problem=str(error))
         if status == "partial" and checkpoint is not None and not checkpoint.replay_buffer.is_file():
@@ -240,21 +219,19 @@ def plan_sweep(
     if any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seed_list):
         raise ConfigError(f"seeds: expected ints >= 0, got {seed_list}")
     # Seed-major order: a sweep stopped part-way has compared its arms at (nearly) equal repetitions.
-    runs = []
+    runs: list[tuple[SweepRun, RunFolderState]] = []
     for seed in seed_list:
         for arm in arm_names:
             spec = experiment.spec(arm, seed, chosen.name)
             run = SweepRun(arm, seed, spec, root / arm / f"seed-{seed}")
-            if build:  # a folder of the user's own is never planned over (--list shows it as damaged)
-                check_run_folder(run.run_dir)
-            check_same_spec(spec, run.run_dir, replace_plan=True)
-            runs.append(run)
+            # A folder of the user's own is never planned over (--list shows it as damaged).
+            runs.append((run, inspect_run(run.run_dir, spec, replace_plan=True, strict=build)))
     for arm in arm_names if build else ():
-        pending = [run for run in runs if run.arm == arm and not is_finished(run.run_dir)]
+        pending = [(run, state) for run, state in runs if run.arm == arm and not state.finished]
         if pending:
-            prepared = prepare_run(pending[0].spec, pending[0].run_dir, replace_plan=True)
-            prepared.env.close()
-    return runs
+            run, state = pending[0]
+            prepare_run(run.spec, run.run_dir, replace_plan=True, state=state).env.close()
+    return [run for run, _ in runs]
 
 
 def _arm_record(experiment: Experiment, arm: str) -> dict[str, Any]:
@@ -296,7 +273,7 @@ def _sweep_record(experiment: Experiment, preset: str, runs: Sequence[SweepRun],
 def write_sweep_files(experiment: Experiment, preset: str, root: Path, runs: Sequence[SweepRun]) -> None:
     """Write ``sweep.yml``, ``experiment.yml`` and the ``config.yml`` of each run not started yet.
 
-    A run that has not started (:func:`~sb3_kreg.run_folder.run_started`) gets the current config even if an
+    A run that has not started (:func:`~sb3_kreg.run_state.run_started`) gets the current config even if an
     earlier sweep planned another one (a changed experiment file or prior file), unless another process is
     training it right now.
 
@@ -323,302 +300,19 @@ def _write_plan(run_dir: Path, text: str) -> None:
     :param run_dir: the run folder (exists).
     :param text: the config as YAML.
     """
-    config = run_dir / CONFIG
-    if config.is_file() and (run_started(run_dir) or config.read_text() == text):
+    state = inspect_run(run_dir, strict=False)
+    if state.config is not None and (state.started or state.config.read_text() == text):
         return
     lock = RunLock(run_dir)
     try:
-        lock.acquire()
+        state = inspect_run(run_dir, lock=lock, strict=False)
+        if state.config is None or not state.started:
+            write_run_marker(run_dir)
+            atomic_write_text(state.config or run_dir / CONFIG, text)
     except RunBusyError:
         return
-    try:
-        if not config.is_file() or not run_started(run_dir):
-            write_run_marker(run_dir)
-            atomic_write_text(config, text)
     finally:
         lock.release()
-
-
-# --- backends -----------------------------------------------------------------------------------------
-
-
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
-    """Ask Linux to SIGKILL this process when its parent dies (a killed sweep leaves no run behind)."""
-    with contextlib.suppress(Exception):
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
-
-
-def _train_argv(run: SweepRun) -> list[str]:
-    return ["train", "--run_dir", str(run.run_dir), "--threads", "1", "--name", run.name]
-
-
-@dataclass
-class _Outcome:
-    run: SweepRun
-    exit_code: int
-
-
-def _tail(path: Path, lines: int = 3) -> str:
-    with contextlib.suppress(OSError):
-        text = path.read_text(errors="replace").strip().splitlines()
-        return " | ".join(text[-lines:])
-    return ""
-
-
-class _LogRelay:
-    """Echo the progress lines (those starting with ``[``) that runs append to their ``train.log``."""
-
-    def __init__(self, echo: Echo):
-        self.echo = echo
-        self.offsets: dict[Path, int] = {}
-
-    def start(self, run: SweepRun) -> Path:
-        path = run.run_dir / TRAIN_LOG
-        self.offsets[path] = path.stat().st_size if path.exists() else 0
-        return path
-
-    def poll(self, run: SweepRun) -> None:
-        path = run.run_dir / TRAIN_LOG
-        offset = self.offsets.get(path, 0)
-        try:
-            with open(path, "rb") as file:
-                file.seek(offset)
-                chunk = file.read()
-        except OSError:
-            return
-        complete = chunk.rfind(b"\n") + 1
-        for line in chunk[:complete].decode(errors="replace").splitlines():
-            if line.startswith("["):
-                self.echo(line)
-        self.offsets[path] = offset + complete
-
-
-def _population_argv(runs: Sequence[SweepRun], compiled: bool = False) -> list[str]:
-    names = [run.name for run in runs]
-    argv = ["train-population", *(str(run.run_dir) for run in runs), "--names", *names, "--threads", "1"]
-    return [*argv, "--compile"] if compiled else argv
-
-
-def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun]]:
-    """Split runs into populations of at most ``size`` runs that can share a process.
-
-    Runs share a population when they have the same algorithm (KRegDDPG or KRegTD3), env and hyperparameters
-    except those a member keeps for itself (:data:`MEMBER_KEYS`; the seed too); any other run (``step: exact``,
-    another algorithm, an action-space prior: ``kreg_space="actions"``, an optimizer other than plain Adam, a
-    policy other than ``MlpPolicy``, a replay buffer other than SB3's plain one, e.g. ``HerReplayBuffer``, one of
-    the keep-the-prior options, e.g. ``prior_steps``) is a group of its own, trained by ``train``.
-
-    :param runs: the runs, in the order to train them.
-    :param size: the most runs in one population.
-    :return: the groups, each in the runs' order.
-    """
-    groups: dict[str, list[list[SweepRun]]] = {}
-    for run in runs:
-        hp = run.spec.hyperparams
-        if (
-            run.spec.algo not in POPULATION_ALGOS
-            or hp.get("step") == "exact"
-            or hp.get("exact")
-            or hp.get("kreg_space", "weights") != "weights"
-            or not _plain_adam(hp.get("policy_kwargs"))
-            or hp.get("policy", "MlpPolicy") != "MlpPolicy"
-            or hp.get("replay_buffer_class") not in (None, "ReplayBuffer")
-            or hp.get("optimize_memory_usage")
-            or any(hp.get(key) not in (None, 0, False) for key in KEEP_PRIOR_KEYS)
-        ):
-            key = f"alone:{run.name}"
-        else:
-            # A key written out at its default groups as the key left out (`step: fast`, `precision: float32`).
-            shared = {k: v for k, v in hp.items() if k not in MEMBER_KEYS and SHARED_DEFAULTS.get(k, _NO_DEFAULT) != v}
-            key = yaml.safe_dump([run.spec.algo, run.spec.env, shared], sort_keys=True)
-        chunks = groups.setdefault(key, [[]])
-        if len(chunks[-1]) >= size:
-            chunks.append([])
-        chunks[-1].append(run)
-    return [chunk for chunks in groups.values() for chunk in chunks]
-
-
-def _plain_adam(policy_kwargs: object) -> bool:
-    """Whether ``policy_kwargs`` leave the optimizer the plain Adam a population implements."""
-    if not isinstance(policy_kwargs, dict):
-        return True
-    optimizer_class = policy_kwargs.get("optimizer_class")
-    name = str(getattr(optimizer_class, "__name__", optimizer_class)).split(".")[-1]
-    if optimizer_class is not None and name != "Adam":
-        return False
-    options = policy_kwargs.get("optimizer_kwargs") or {}
-    return not any(options.get(key) for key in ("amsgrad", "maximize", "weight_decay", "decoupled_weight_decay"))
-
-
-def _run_local(
-    runs: Sequence[SweepRun], jobs: int, echo: Echo, population_size: int | None = None, compiled: bool = False
-) -> list[_Outcome]:
-    """Train the runs in local processes, ``jobs`` at a time: one run per process, or with ``population_size``
-    one population of up to that many runs per process (whose log is its first run's ``train.log``), its
-    update compiled with ``compiled``."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-    pending = [[run] for run in runs] if population_size is None else population_groups(runs, population_size)
-    active: dict[subprocess.Popen, tuple[list[SweepRun], Any]] = {}
-    outcomes: list[_Outcome] = []
-    relay = _LogRelay(echo)
-    preexec = _die_with_parent if sys.platform.startswith("linux") else None
-    try:
-        while pending or active:
-            while pending and len(active) < jobs:
-                group = []
-                for run in pending.pop(0):
-                    if RunLock(run.run_dir).held_elsewhere():  # another sweep or train has it: not started
-                        outcomes.append(_Outcome(run, EXIT_BUSY))
-                        _report(run, EXIT_BUSY, len(outcomes), len(runs), echo)
-                    else:
-                        group.append(run)
-                if not group:
-                    continue
-                log_path = relay.start(group[0])
-                log = open(log_path, "ab")  # noqa: SIM115 - the run's output, closed when it ends
-                argv = _train_argv(group[0]) if population_size is None else _population_argv(group, compiled)
-                proc = subprocess.Popen(
-                    [sys.executable, "-m", "sb3_kreg", *argv],
-                    stdout=log,
-                    stderr=subprocess.STDOUT,
-                    env=env,
-                    preexec_fn=preexec,  # the sweep starts runs from its only thread
-                )
-                active[proc] = (group, log)
-                names = ", ".join(run.name for run in group)
-                what = f"a population of {len(group)}: {names}" if population_size is not None else names
-                echo(f"[sweep] started {what} (log: {log_path})")
-            time.sleep(0.2)
-            for proc in list(active):
-                group, log = active[proc]
-                relay.poll(group[0])
-                code = proc.poll()
-                if code is None:
-                    continue
-                relay.poll(group[0])
-                log.close()
-                del active[proc]
-                for run in group:
-                    # A population's exit status is its worst member's: each run is judged by its own folder.
-                    run_code = code if len(group) == 1 else (0 if is_finished(run.run_dir) else code or 1)
-                    outcomes.append(_Outcome(run, run_code))
-                    _report(run, run_code, len(outcomes), len(runs), echo)
-    except KeyboardInterrupt:
-        echo("[sweep] interrupted: stopping the runs (each keeps its last checkpoint)")
-        for proc in active:
-            with contextlib.suppress(OSError):
-                proc.send_signal(signal.SIGINT)
-        deadline = time.monotonic() + 30
-        for proc in active:
-            try:
-                proc.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-        raise
-    return outcomes
-
-
-#: The algorithms a population trains (:mod:`sb3_kreg.population`).
-POPULATION_ALGOS = ("kreg_ddpg", "kreg_td3")
-#: Hyperparameters that members of one population may set each for itself (besides the seed).
-MEMBER_KEYS = ("kreg_coef", "prior", "init_from_prior", "demonstrations", "demonstrator", "n_timesteps", "eval_seed")
-#: Hyperparameters that group the same written out at these values as left out.
-SHARED_DEFAULTS: dict[str, Any] = {"step": "fast", "exact": False, "precision": "float32", "kreg_space": "weights"}
-_NO_DEFAULT = object()
-#: Runs per population by default (benchmarks/bench_population.py: the best K for bf16 on a 2-core CPU).
-DEFAULT_POPULATION_SIZE = 16
-
-
-def _report(run: SweepRun, code: int, n_done: int, n_total: int, echo: Echo) -> None:
-    if code == 0:
-        echo(f"[sweep] finished {run.name} ({n_done}/{n_total})")
-    elif code == EXIT_BUSY:
-        echo(f"[sweep] skipped {run.name}: another process is training it ({n_done}/{n_total})")
-    else:
-        echo(f"[sweep] FAILED {run.name} (exit {code}, {n_done}/{n_total}): {_tail(run.run_dir / TRAIN_LOG)}")
-
-
-def ray_train(run_dir: str, name: str, trust: Sequence[str] = ()) -> int:
-    """The Ray task of a run: :func:`~sb3_kreg.runner.train_folder` in the worker (what
-    ``sb3-kreg train --run_dir <run_dir>`` does), with one torch thread and its output appended to the run's
-    ``train.log``, as with the local backend.
-
-    :param run_dir: the run folder (its ``config.yml`` is written by the sweep).
-    :param name: the run's name in progress lines.
-    :param trust: the modules the sweep's command line trusts (``--trust-module``; a worker does not inherit them).
-    :return: the exit status.
-    """
-    import torch as th
-
-    from sb3_kreg.registry import trust_modules
-    from sb3_kreg.runner import train_folder
-
-    trust_modules(trust)
-    th.set_num_threads(1)
-    with (
-        open(Path(run_dir) / TRAIN_LOG, "a", buffering=1) as log,
-        contextlib.redirect_stdout(log),
-        contextlib.redirect_stderr(log),
-    ):
-        try:
-            result = train_folder(Path(run_dir), name=name, echo=lambda line: print(line, flush=True))
-        except RunBusyError as error:
-            print(f"sb3-kreg train: error: {error}", file=sys.stderr)
-            return EXIT_BUSY
-        except ConfigError as error:
-            print(f"sb3-kreg train: error: {error}", file=sys.stderr)
-            return EXIT_CONFIG
-        print(result.message or f"[{name}] {result.status}", file=sys.stderr if result.exit_code else sys.stdout)
-        return result.exit_code
-
-
-def _run_ray(runs: Sequence[SweepRun], jobs: int, address: str | None, echo: Echo) -> list[_Outcome]:
-    try:
-        import ray
-    except ImportError:
-        raise ConfigError("--backend ray needs Ray: pip install 'ray[default]>=2.9' (or sb3-kreg[ray])") from None
-    started = False
-    if not ray.is_initialized():
-        if address is None:
-            ray.init(num_cpus=jobs, include_dashboard=False)
-        else:
-            ray.init(address=address)
-        started = True
-    task = ray.remote(num_cpus=1, max_retries=0)(ray_train)
-    relay = _LogRelay(echo)
-    refs = {}
-    for run in runs:
-        relay.start(run)
-        refs[task.remote(str(run.run_dir.resolve()), run.name, trusted_modules())] = run  # type: ignore[call-arg]
-        echo(f"[sweep] submitted {run.name} to Ray")
-    outcomes: list[_Outcome] = []
-    try:
-        while refs:
-            ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.5)
-            for run in refs.values():
-                relay.poll(run)  # the logs are readable here when root is on shared storage
-            for ref in ready:
-                run = refs.pop(ref)
-                relay.poll(run)
-                try:
-                    code = int(ray.get(ref))
-                except Exception as error:  # a task that died (worker killed, node lost)
-                    echo(f"[sweep] {run.name}: Ray task failed: {type(error).__name__}: {error}")
-                    code = 1
-                outcomes.append(_Outcome(run, code))
-                _report(run, code, len(outcomes), len(runs), echo)
-    except KeyboardInterrupt:
-        echo("[sweep] interrupted: cancelling the Ray tasks (each run keeps its last checkpoint)")
-        for ref in refs:
-            with contextlib.suppress(Exception):
-                ray.cancel(ref)
-        raise
-    finally:
-        if started:
-            ray.shutdown()
-    return outcomes
 
 
 def run_sweep(
@@ -662,15 +356,15 @@ def run_sweep(
     preset_name = experiment.preset(preset).name
     runs = plan_sweep(experiment, preset_name, root, arms, seeds)
     write_sweep_files(experiment, preset_name, root, runs)
-    todo = [run for run in runs if not is_finished(run.run_dir)]
+    todo = [run for run in runs if not inspect_run(run.run_dir, strict=False).finished]
     echo(
         f"[sweep] {experiment.name} (preset {preset_name}): {len(runs)} runs, {len(runs) - len(todo)} already "
         f"done, {len(todo)} to run with the {backend} backend, {jobs} at a time; folder {root}"
     )
     if backend == "ray":
-        outcomes = _run_ray(todo, jobs, address, echo)
+        outcomes = run_ray(todo, jobs, address, echo)
     else:
-        outcomes = _run_local(todo, jobs, echo, population_size if backend == "population" else None, compiled)
+        outcomes = run_local(todo, jobs, echo, population_size if backend == "population" else None, compiled)
     failed = [outcome for outcome in outcomes if outcome.exit_code not in (0, EXIT_BUSY)]
     busy = [outcome.run.name for outcome in outcomes if outcome.exit_code == EXIT_BUSY]
     if failed:

@@ -27,7 +27,7 @@ import gymnasium as gym
 
 import sb3_kreg.envs  # noqa: F401  (registers the sb3_kreg/ env ids)
 from sb3_kreg.evaluation import evaluate_score, one_torch_thread
-from sb3_kreg.runner import load_model
+from sb3_kreg.models import load_model
 
 FIELDS = ["model", "env", "episodes", "eval_seed", "score_mean", "score_min", "score_max", "return_mean", "length_mean"]
 

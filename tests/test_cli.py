@@ -14,9 +14,10 @@ import yaml
 from _tiny import PENDULUM, files_under, score_rows, train_tiny, write_tiny_hyperparams, write_walker_priors
 
 import sb3_kreg.common.prior as prior_module
+from sb3_kreg.checkpoints import latest_checkpoint
 from sb3_kreg.cli import main
 from sb3_kreg.exit_codes import EXIT_BUSY
-from sb3_kreg.run_folder import RunLock, latest_checkpoint
+from sb3_kreg.run_lock import RunLock
 
 
 def test_train_progress_and_rerun(tmp_path, capsys):

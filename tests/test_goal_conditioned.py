@@ -20,12 +20,12 @@ from stable_baselines3.common.envs import BitFlippingEnv
 from stable_baselines3.common.save_util import load_from_pkl
 
 from sb3_kreg import KRegDDPG, KRegSAC, KRegTD3
+from sb3_kreg.checkpoints import latest_checkpoint
 from sb3_kreg.cli import main
 from sb3_kreg.config import ConfigError, make_spec, model_kwargs
 from sb3_kreg.evaluation import EpisodeSummary, SuccessScore, evaluate_score
 from sb3_kreg.models import load_model
-from sb3_kreg.run_folder import latest_checkpoint
-from sb3_kreg.sweep import population_groups
+from sb3_kreg.sweep_local import population_groups
 
 ENV_ID = "sb3_kreg_test/BitFlipping-v0"
 ENV_KWARGS = {"n_bits": 4, "continuous": True, "max_steps": 4}

@@ -16,10 +16,13 @@ import yaml
 from _tiny import PENDULUM, TINY, files_under, score_rows, write_tiny_experiment, write_tiny_hyperparams
 
 import sb3_kreg.runner as runner_module
+from sb3_kreg.checkpoints import latest_checkpoint, write_checkpoint
 from sb3_kreg.cli import main
 from sb3_kreg.config import ConfigError, load_yaml, parse_assignment
+from sb3_kreg.exit_codes import EXIT_BUSY
+from sb3_kreg.models import load_model
 from sb3_kreg.registry import TRUST_ENV
-from sb3_kreg.runner import EXIT_BUSY, RunLock, latest_checkpoint, load_model, write_checkpoint
+from sb3_kreg.run_lock import RunLock
 from sb3_kreg.safe_yaml import MAX_DEPTH, YamlError, load_yaml_text
 
 

@@ -13,7 +13,7 @@ from sb3_kreg.metrics import read_score_csv
 from sb3_kreg.report import report_markdown
 from sb3_kreg.results import load_results
 from sb3_kreg.retention import RETENTION_HEADING, first_update_epoch, run_retention, starts_from_prior
-from sb3_kreg.run_folder import read_scores
+from sb3_kreg.scores import read_scores
 
 
 @pytest.mark.parametrize(

@@ -13,25 +13,14 @@ from pathlib import Path
 import pytest
 from _tiny import PENDULUM, train_tiny
 
-import sb3_kreg.runner as runner
-from sb3_kreg import run_folder
+from sb3_kreg import checkpoints as checkpoint_module
+from sb3_kreg.checkpoints import latest_checkpoint, write_checkpoint
 from sb3_kreg.cli import main
 from sb3_kreg.common.atomic import atomic_write, atomic_write_folder, atomic_write_text, write_synced
 from sb3_kreg.models import load_model
-from sb3_kreg.run_folder import (
-    BEST,
-    BEST_MODEL,
-    BEST_PENDING,
-    BEST_PENDING_MODEL,
-    RunBusyError,
-    RunLock,
-    ScoresError,
-    latest_checkpoint,
-    promote_best,
-    read_scores,
-    truncate_scores,
-    write_checkpoint,
-)
+from sb3_kreg.run_folder import BEST, BEST_MODEL, BEST_PENDING, BEST_PENDING_MODEL
+from sb3_kreg.run_lock import RunBusyError, RunLock
+from sb3_kreg.scores import ScoresError, promote_best, read_scores, truncate_scores
 
 HEADER = "epoch,timesteps,score_mean,score_min,score_max\n"
 
@@ -197,7 +186,7 @@ HOLDER = textwrap.dedent(
     """
     import sys, time
     from pathlib import Path
-    from sb3_kreg.run_folder import RunLock
+    from sb3_kreg.run_lock import RunLock
     lock = RunLock(Path(sys.argv[1]))
     lock.acquire()
     print("held", flush=True)
@@ -212,7 +201,7 @@ HOLDER = textwrap.dedent(
 def _holder(run_dir: Path) -> subprocess.Popen:
     """Another process that takes the run's lock (it prints ``held``), releases it on a line of input (it
     prints ``released``), and ends on the next."""
-    package_root = str(Path(run_folder.__file__).parent.parent)
+    package_root = str(Path(checkpoint_module.__file__).parent.parent)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))}
     return subprocess.Popen(
         [sys.executable, "-c", HOLDER, str(run_dir)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env
@@ -261,22 +250,22 @@ def test_a_killed_holder_releases_the_lock(tmp_path):
             holder.kill()
 
 
-# --- names users import from the runner ---------------------------------------------------------------
+# --- where names live --------------------------------------------------------------------------------
 
 
-def test_the_runner_re_exports_what_moved():
-    from sb3_kreg import exit_codes, models, preparation
+@pytest.mark.parametrize("module", ["runner", "run_folder", "checkpoints", "scores", "run_lock", "run_state"])
+def test_a_module_exports_only_what_it_defines(module):
+    """No re-exports: every name in a module's ``__all__`` is defined there (the runner re-exported the run
+    folder's, the models' and the preparation's names before)."""
+    import importlib
 
-    for name in ("Checkpoint", "DamagedCheckpointError", "RunBusyError", "RunLock", "check_run_folder",
-                 "is_finished", "latest_checkpoint", "promote_best", "run_started", "write_checkpoint",
-                 "BEST", "BEST_MODEL", "BEST_PENDING", "BEST_PENDING_MODEL", "CHECKPOINTS", "CONFIG", "DONE",
-                 "FINAL_MODEL", "SCORES"):  # fmt: skip
-        assert getattr(runner, name) is getattr(run_folder, name), name
-    for name in ("detect_algo", "load_model", "read_run_config"):
-        assert getattr(runner, name) is getattr(models, name), name
-    for name in ("PreparedRun", "check_buffer_memory", "check_same_spec", "make_env", "prepare_run"):
-        assert getattr(runner, name) is getattr(preparation, name), name
-    assert runner.EXIT_BUSY == exit_codes.EXIT_BUSY == 75
+    loaded = importlib.import_module(f"sb3_kreg.{module}")
+    for name in loaded.__all__:
+        value = getattr(loaded, name)
+        home = getattr(value, "__module__", loaded.__name__) if callable(value) else loaded.__name__
+        assert home == loaded.__name__, f"{module}.{name} is defined in {home}"
+        if not callable(value):  # a constant: assigned in this module's own source
+            assert f"\n{name} = " in Path(loaded.__file__).read_text(), name
 
 
 def test_remove_folder_never_leaves_a_half_deleted_checkpoint(tmp_path, monkeypatch):
@@ -310,7 +299,7 @@ def test_latest_checkpoint_looks_again_when_the_newest_is_replaced_while_read(tm
     for epoch in (1, 2):
         path = checkpoints / f"epoch-{epoch:06d}"
         path.mkdir(parents=True)
-    read = run_folder._read_checkpoint
+    read = checkpoint_module._read_checkpoint
     calls = []
 
     def racing(path):
@@ -319,9 +308,9 @@ def test_latest_checkpoint_looks_again_when_the_newest_is_replaced_while_read(tm
             path.rename(checkpoints / ".epoch-000002.trash-1")  # training replaced it meanwhile
             (checkpoints / "epoch-000003").mkdir()
             raise ValueError("its model.zip is missing or empty")
-        return run_folder.Checkpoint(path, int(path.name.split("-")[1]), 0, 0, None)
+        return checkpoint_module.Checkpoint(path, int(path.name.split("-")[1]), 0, 0, None)
 
-    monkeypatch.setattr(run_folder, "_read_checkpoint", racing)
-    assert run_folder.latest_checkpoint(tmp_path).epoch == 3
+    monkeypatch.setattr(checkpoint_module, "_read_checkpoint", racing)
+    assert checkpoint_module.latest_checkpoint(tmp_path).epoch == 3
     assert calls == ["epoch-000002", "epoch-000003"]
-    monkeypatch.setattr(run_folder, "_read_checkpoint", read)
+    monkeypatch.setattr(checkpoint_module, "_read_checkpoint", read)

@@ -19,9 +19,9 @@ from _tiny import (
     write_tiny_hyperparams,
 )
 
+from sb3_kreg.checkpoints import latest_checkpoint
 from sb3_kreg.cli import main
 from sb3_kreg.models import load_model
-from sb3_kreg.run_folder import latest_checkpoint
 
 
 def test_train_writes_the_run_folder(trained):

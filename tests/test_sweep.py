@@ -14,8 +14,10 @@ import yaml
 from _tiny import PENDULUM, files_under, score_rows, sigkill_when, write_pendulum_prior, write_tiny_experiment
 
 import sb3_kreg.common.prior as prior_module
+from sb3_kreg.checkpoints import latest_checkpoint
 from sb3_kreg.cli import main
-from sb3_kreg.runner import RunLock, is_finished, latest_checkpoint
+from sb3_kreg.run_folder import is_finished
+from sb3_kreg.run_lock import RunLock
 
 ROBUSTNESS = {
     "arms": ["reference", "kreg"],
@@ -293,7 +295,7 @@ def test_sweep_runs_seed_major(tmp_path, capsys):
 def test_remaining_hours_scales_the_finished_runs_median_by_the_epochs_left():
     from types import SimpleNamespace
 
-    from sb3_kreg.run_folder import Checkpoint
+    from sb3_kreg.checkpoints import Checkpoint
     from sb3_kreg.sweep import RunState, remaining_hours
 
     def checkpoint(epoch):

@@ -1,6 +1,6 @@
 """Train prepared runs as one population: each member writes a normal run folder.
 
-Each member is a run prepared by :func:`~sb3_kreg.runner.prepare_run` (its own env, model, replay buffer,
+Each member is a run prepared by :func:`~sb3_kreg.preparation.prepare_run` (its own env, model, replay buffer,
 score and epoch callbacks) and set up by :func:`~sb3_kreg.runner.start_run` under its own lock, exactly as
 ``sb3-kreg train`` does. Every member then collects its env steps with its callbacks (which score the
 epochs, keep the best model and write the checkpoints): SB3's own ``collect_rollouts`` while actions are
@@ -23,11 +23,12 @@ from dataclasses import dataclass, field
 
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_kreg.checkpoints import Checkpoint
 from sb3_kreg.common.kreg_base import KRegBase
 from sb3_kreg.population.core import Population, PopulationUpdate
 from sb3_kreg.population.rollout import can_act_batched, collect_population_rollouts
 from sb3_kreg.preparation import PreparedRun
-from sb3_kreg.run_folder import Checkpoint, RunLock
+from sb3_kreg.run_lock import RunLock
 from sb3_kreg.runner import EpochEnd, RunResult, finish_run, start_run, stopped_run
 
 __all__ = ["population_step", "train_population"]
@@ -75,11 +76,11 @@ def train_population(
     :func:`~sb3_kreg.runner.train_run`'s ``non_finite`` result and message (its last checkpoint stays); the
     others go on. Ctrl-C stops all of them (``interrupted``).
 
-    :param prepared_runs: from :func:`~sb3_kreg.runner.prepare_run`; KRegDDPG or KRegTD3 models that can share a
+    :param prepared_runs: from :func:`~sb3_kreg.preparation.prepare_run`; KRegDDPG or KRegTD3 models that can share a
         population (:func:`~sb3_kreg.population.core.shared_settings`)
     :param names: the runs' names in progress lines (default: their folders' names)
     :param echo: where progress lines go (``None``: nowhere)
-    :param locks: the runs' locks, if the caller took them before :func:`~sb3_kreg.runner.prepare_run` read the
+    :param locks: the runs' locks, if the caller took them before :func:`~sb3_kreg.preparation.prepare_run` read the
         checkpoints (released here); ``None``: taken here
     :param compiled: compile the population's update (:class:`~sb3_kreg.population.core.Population`)
     :return: one result per run, in order

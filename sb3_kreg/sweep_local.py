@@ -1,0 +1,240 @@
+"""The sweep's local backends: up to ``jobs`` runs at a time, each its own ``python -m sb3_kreg train`` process
+with one torch thread (``local``), or one population of runs per process (``population``:
+:func:`population_groups`). A run's output goes to its ``train.log``, and its epoch lines are relayed to the
+console. On Linux the runs die with the sweep (``PR_SET_PDEATHSIG``), so a killed sweep leaves no run behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import yaml
+
+from sb3_kreg.common.keep_prior import KEEP_PRIOR_KEYS
+from sb3_kreg.exit_codes import EXIT_BUSY
+from sb3_kreg.run_folder import TRAIN_LOG, is_finished
+from sb3_kreg.run_lock import RunLock
+
+if TYPE_CHECKING:
+    from sb3_kreg.sweep import SweepRun
+
+__all__ = [
+    "DEFAULT_POPULATION_SIZE",
+    "MEMBER_KEYS",
+    "POPULATION_ALGOS",
+    "SHARED_DEFAULTS",
+    "LogRelay",
+    "Outcome",
+    "population_groups",
+    "report_outcome",
+    "run_local",
+]
+
+Echo = Callable[[str], None]
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Ask Linux to SIGKILL this process when its parent dies (a killed sweep leaves no run behind)."""
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+
+
+def _train_argv(run: SweepRun) -> list[str]:
+    return ["train", "--run_dir", str(run.run_dir), "--threads", "1", "--name", run.name]
+
+
+@dataclass
+class Outcome:
+    run: SweepRun
+    exit_code: int
+
+
+def _tail(path: Path, lines: int = 3) -> str:
+    with contextlib.suppress(OSError):
+        text = path.read_text(errors="replace").strip().splitlines()
+        return " | ".join(text[-lines:])
+    return ""
+
+
+class LogRelay:
+    """Echo the progress lines (those starting with ``[``) that runs append to their ``train.log``."""
+
+    def __init__(self, echo: Echo):
+        self.echo = echo
+        self.offsets: dict[Path, int] = {}
+
+    def start(self, run: SweepRun) -> Path:
+        path = run.run_dir / TRAIN_LOG
+        self.offsets[path] = path.stat().st_size if path.exists() else 0
+        return path
+
+    def poll(self, run: SweepRun) -> None:
+        path = run.run_dir / TRAIN_LOG
+        offset = self.offsets.get(path, 0)
+        try:
+            with open(path, "rb") as file:
+                file.seek(offset)
+                chunk = file.read()
+        except OSError:
+            return
+        complete = chunk.rfind(b"\n") + 1
+        for line in chunk[:complete].decode(errors="replace").splitlines():
+            if line.startswith("["):
+                self.echo(line)
+        self.offsets[path] = offset + complete
+
+
+def _population_argv(runs: Sequence[SweepRun], compiled: bool = False) -> list[str]:
+    names = [run.name for run in runs]
+    argv = ["train-population", *(str(run.run_dir) for run in runs), "--names", *names, "--threads", "1"]
+    return [*argv, "--compile"] if compiled else argv
+
+
+def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun]]:
+    """Split runs into populations of at most ``size`` runs that can share a process.
+
+    Runs share a population when they have the same algorithm (KRegDDPG or KRegTD3), env and hyperparameters
+    except those a member keeps for itself (:data:`MEMBER_KEYS`; the seed too); any other run (``step: exact``,
+    another algorithm, an action-space prior: ``kreg_space="actions"``, an optimizer other than plain Adam, a
+    policy other than ``MlpPolicy``, a replay buffer other than SB3's plain one, e.g. ``HerReplayBuffer``, one of
+    the keep-the-prior options, e.g. ``prior_steps``) is a group of its own, trained by ``train``.
+
+    :param runs: the runs, in the order to train them.
+    :param size: the most runs in one population.
+    :return: the groups, each in the runs' order.
+    """
+    groups: dict[str, list[list[SweepRun]]] = {}
+    for run in runs:
+        hp = run.spec.hyperparams
+        if (
+            run.spec.algo not in POPULATION_ALGOS
+            or hp.get("step") == "exact"
+            or hp.get("exact")
+            or hp.get("kreg_space", "weights") != "weights"
+            or not _plain_adam(hp.get("policy_kwargs"))
+            or hp.get("policy", "MlpPolicy") != "MlpPolicy"
+            or hp.get("replay_buffer_class") not in (None, "ReplayBuffer")
+            or hp.get("optimize_memory_usage")
+            or any(hp.get(key) not in (None, 0, False) for key in KEEP_PRIOR_KEYS)
+        ):
+            key = f"alone:{run.name}"
+        else:
+            # A key written out at its default groups as the key left out (`step: fast`, `precision: float32`).
+            shared = {k: v for k, v in hp.items() if k not in MEMBER_KEYS and SHARED_DEFAULTS.get(k, _NO_DEFAULT) != v}
+            key = yaml.safe_dump([run.spec.algo, run.spec.env, shared], sort_keys=True)
+        chunks = groups.setdefault(key, [[]])
+        if len(chunks[-1]) >= size:
+            chunks.append([])
+        chunks[-1].append(run)
+    return [chunk for chunks in groups.values() for chunk in chunks]
+
+
+def _plain_adam(policy_kwargs: object) -> bool:
+    """Whether ``policy_kwargs`` leave the optimizer the plain Adam a population implements."""
+    if not isinstance(policy_kwargs, dict):
+        return True
+    optimizer_class = policy_kwargs.get("optimizer_class")
+    name = str(getattr(optimizer_class, "__name__", optimizer_class)).split(".")[-1]
+    if optimizer_class is not None and name != "Adam":
+        return False
+    options = policy_kwargs.get("optimizer_kwargs") or {}
+    return not any(options.get(key) for key in ("amsgrad", "maximize", "weight_decay", "decoupled_weight_decay"))
+
+
+def run_local(
+    runs: Sequence[SweepRun], jobs: int, echo: Echo, population_size: int | None = None, compiled: bool = False
+) -> list[Outcome]:
+    """Train the runs in local processes, ``jobs`` at a time: one run per process, or with ``population_size``
+    one population of up to that many runs per process (whose log is its first run's ``train.log``), its
+    update compiled with ``compiled``."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    pending = [[run] for run in runs] if population_size is None else population_groups(runs, population_size)
+    active: dict[subprocess.Popen, tuple[list[SweepRun], Any]] = {}
+    outcomes: list[Outcome] = []
+    relay = LogRelay(echo)
+    preexec = _die_with_parent if sys.platform.startswith("linux") else None
+    try:
+        while pending or active:
+            while pending and len(active) < jobs:
+                group = []
+                for run in pending.pop(0):
+                    if RunLock(run.run_dir).held_elsewhere():  # another sweep or train has it: not started
+                        outcomes.append(Outcome(run, EXIT_BUSY))
+                        report_outcome(run, EXIT_BUSY, len(outcomes), len(runs), echo)
+                    else:
+                        group.append(run)
+                if not group:
+                    continue
+                log_path = relay.start(group[0])
+                log = open(log_path, "ab")  # noqa: SIM115 - the run's output, closed when it ends
+                argv = _train_argv(group[0]) if population_size is None else _population_argv(group, compiled)
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "sb3_kreg", *argv],
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    env=env,
+                    preexec_fn=preexec,  # the sweep starts runs from its only thread
+                )
+                active[proc] = (group, log)
+                names = ", ".join(run.name for run in group)
+                what = f"a population of {len(group)}: {names}" if population_size is not None else names
+                echo(f"[sweep] started {what} (log: {log_path})")
+            time.sleep(0.2)
+            for proc in list(active):
+                group, log = active[proc]
+                relay.poll(group[0])
+                code = proc.poll()
+                if code is None:
+                    continue
+                relay.poll(group[0])
+                log.close()
+                del active[proc]
+                for run in group:
+                    # A population's exit status is its worst member's: each run is judged by its own folder.
+                    run_code = code if len(group) == 1 else (0 if is_finished(run.run_dir) else code or 1)
+                    outcomes.append(Outcome(run, run_code))
+                    report_outcome(run, run_code, len(outcomes), len(runs), echo)
+    except KeyboardInterrupt:
+        echo("[sweep] interrupted: stopping the runs (each keeps its last checkpoint)")
+        for proc in active:
+            with contextlib.suppress(OSError):
+                proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + 30
+        for proc in active:
+            try:
+                proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        raise
+    return outcomes
+
+
+#: The algorithms a population trains (:mod:`sb3_kreg.population`).
+POPULATION_ALGOS = ("kreg_ddpg", "kreg_td3")
+#: Hyperparameters that members of one population may set each for itself (besides the seed).
+MEMBER_KEYS = ("kreg_coef", "prior", "init_from_prior", "demonstrations", "demonstrator", "n_timesteps", "eval_seed")
+#: Hyperparameters that group the same written out at these values as left out.
+SHARED_DEFAULTS: dict[str, Any] = {"step": "fast", "exact": False, "precision": "float32", "kreg_space": "weights"}
+_NO_DEFAULT = object()
+#: Runs per population by default (benchmarks/bench_population.py: the best K for bf16 on a 2-core CPU).
+DEFAULT_POPULATION_SIZE = 16
+
+
+def report_outcome(run: SweepRun, code: int, n_done: int, n_total: int, echo: Echo) -> None:
+    if code == 0:
+        echo(f"[sweep] finished {run.name} ({n_done}/{n_total})")
+    elif code == EXIT_BUSY:
+        echo(f"[sweep] skipped {run.name}: another process is training it ({n_done}/{n_total})")
+    else:
+        echo(f"[sweep] FAILED {run.name} (exit {code}, {n_done}/{n_total}): {_tail(run.run_dir / TRAIN_LOG)}")
