@@ -23,7 +23,8 @@ from sb3_kreg.config.experiment import check_paper
 from sb3_kreg.config.values import as_mapping, load_yaml, non_empty_str
 from sb3_kreg.metrics import ScoreCurves, TransferMetrics, as_score_curves, transfer_metrics
 from sb3_kreg.retention import Retention, first_update_epoch, run_retention, starts_from_prior
-from sb3_kreg.run_folder import CONFIG, DONE, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, seed_folders
+from sb3_kreg.run_folder import CONFIG, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, seed_folders
+from sb3_kreg.run_state import inspect_run
 from sb3_kreg.scores import ScoresError, read_scores
 from sb3_kreg.training_log import TRAINING_LOG
 
@@ -191,7 +192,7 @@ def _read_scores(run_dir: Path) -> ScoreCurves | None:
 def _add_run(arm: ArmResults, run_dir: Path, finished_only: bool) -> None:
     """Add a run folder's curves, value estimates, epochs before learning and finished state to ``arm`` (an
     unfinished run is left out with ``finished_only``; a run without an epoch adds no curves)."""
-    finished = (run_dir / DONE).is_file()
+    finished = inspect_run(run_dir, strict=False).finished
     if finished_only and not finished:
         return
     curves = _read_scores(run_dir)

@@ -15,17 +15,15 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol, TypeVar
 
 import yaml
 
 from sb3_kreg.common.keep_prior import KEEP_PRIOR_KEYS
+from sb3_kreg.config import RunSpec
 from sb3_kreg.exit_codes import EXIT_BUSY
 from sb3_kreg.run_folder import TRAIN_LOG, is_finished
 from sb3_kreg.run_lock import RunLock
-
-if TYPE_CHECKING:
-    from sb3_kreg.sweep import SweepRun
 
 __all__ = [
     "DEFAULT_POPULATION_SIZE",
@@ -34,12 +32,32 @@ __all__ = [
     "SHARED_DEFAULTS",
     "LogRelay",
     "Outcome",
+    "PlannedRun",
     "population_groups",
     "report_outcome",
     "run_local",
 ]
 
 Echo = Callable[[str], None]
+
+
+class PlannedRun(Protocol):
+    """What a backend needs of a run (a :class:`~sb3_kreg.sweep.SweepRun`)."""
+
+    @property
+    def name(self) -> str:
+        """``<arm>/seed-<seed>``."""
+
+    @property
+    def spec(self) -> RunSpec:
+        """Its resolved config."""
+
+    @property
+    def run_dir(self) -> Path:
+        """Its folder."""
+
+
+Run = TypeVar("Run", bound=PlannedRun)
 
 
 def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
@@ -50,13 +68,20 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
 
 
-def _train_argv(run: SweepRun) -> list[str]:
+def _train_argv(run: PlannedRun) -> list[str]:
     return ["train", "--run_dir", str(run.run_dir), "--threads", "1", "--name", run.name]
 
 
 @dataclass
 class Outcome:
-    run: SweepRun
+    """How a run of the sweep ended.
+
+    :param run: the run.
+    :param exit_code: its exit status (``sb3-kreg train``'s; :data:`~sb3_kreg.exit_codes.EXIT_BUSY`: skipped, another
+        process trains it).
+    """
+
+    run: PlannedRun
     exit_code: int
 
 
@@ -74,12 +99,21 @@ class LogRelay:
         self.echo = echo
         self.offsets: dict[Path, int] = {}
 
-    def start(self, run: SweepRun) -> Path:
+    def start(self, run: PlannedRun) -> Path:
+        """Relay what a run appends to its log from now on.
+
+        :param run: the run.
+        :return: its ``train.log``.
+        """
         path = run.run_dir / TRAIN_LOG
         self.offsets[path] = path.stat().st_size if path.exists() else 0
         return path
 
-    def poll(self, run: SweepRun) -> None:
+    def poll(self, run: PlannedRun) -> None:
+        """Echo the run's complete progress lines written since the last poll.
+
+        :param run: the run.
+        """
         path = run.run_dir / TRAIN_LOG
         offset = self.offsets.get(path, 0)
         try:
@@ -95,13 +129,13 @@ class LogRelay:
         self.offsets[path] = offset + complete
 
 
-def _population_argv(runs: Sequence[SweepRun], compiled: bool = False) -> list[str]:
+def _population_argv(runs: Sequence[PlannedRun], compiled: bool = False) -> list[str]:
     names = [run.name for run in runs]
     argv = ["train-population", *(str(run.run_dir) for run in runs), "--names", *names, "--threads", "1"]
     return [*argv, "--compile"] if compiled else argv
 
 
-def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun]]:
+def population_groups(runs: Sequence[Run], size: int) -> list[list[Run]]:
     """Split runs into populations of at most ``size`` runs that can share a process.
 
     Runs share a population when they have the same algorithm (KRegDDPG or KRegTD3), env and hyperparameters
@@ -114,7 +148,7 @@ def population_groups(runs: Sequence[SweepRun], size: int) -> list[list[SweepRun
     :param size: the most runs in one population.
     :return: the groups, each in the runs' order.
     """
-    groups: dict[str, list[list[SweepRun]]] = {}
+    groups: dict[str, list[list[Run]]] = {}
     for run in runs:
         hp = run.spec.hyperparams
         if (
@@ -153,14 +187,22 @@ def _plain_adam(policy_kwargs: object) -> bool:
 
 
 def run_local(
-    runs: Sequence[SweepRun], jobs: int, echo: Echo, population_size: int | None = None, compiled: bool = False
+    runs: Sequence[PlannedRun], jobs: int, echo: Echo, population_size: int | None = None, compiled: bool = False
 ) -> list[Outcome]:
     """Train the runs in local processes, ``jobs`` at a time: one run per process, or with ``population_size``
-    one population of up to that many runs per process (whose log is its first run's ``train.log``), its
-    update compiled with ``compiled``."""
+    one population of up to that many runs per process (whose log is its first run's ``train.log``). A run whose
+    lock another process holds is skipped (:data:`~sb3_kreg.exit_codes.EXIT_BUSY`).
+
+    :param runs: the runs, in the order to train them.
+    :param jobs: processes at a time.
+    :param echo: where progress lines go.
+    :param population_size: the most runs in one population (``None``: one run per process).
+    :param compiled: compile the populations' updates.
+    :return: one outcome per run, in the order they ended.
+    """
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     pending = [[run] for run in runs] if population_size is None else population_groups(runs, population_size)
-    active: dict[subprocess.Popen, tuple[list[SweepRun], Any]] = {}
+    active: dict[subprocess.Popen, tuple[list[PlannedRun], Any]] = {}
     outcomes: list[Outcome] = []
     relay = LogRelay(echo)
     preexec = _die_with_parent if sys.platform.startswith("linux") else None
@@ -231,7 +273,15 @@ _NO_DEFAULT = object()
 DEFAULT_POPULATION_SIZE = 16
 
 
-def report_outcome(run: SweepRun, code: int, n_done: int, n_total: int, echo: Echo) -> None:
+def report_outcome(run: PlannedRun, code: int, n_done: int, n_total: int, echo: Echo) -> None:
+    """Say how a run ended: finished, skipped (busy) or failed (with its log's last lines).
+
+    :param run: the run.
+    :param code: its exit status.
+    :param n_done: runs ended so far, this one included.
+    :param n_total: runs to train.
+    :param echo: where the line goes.
+    """
     if code == 0:
         echo(f"[sweep] finished {run.name} ({n_done}/{n_total})")
     elif code == EXIT_BUSY:

@@ -9,17 +9,13 @@ import contextlib
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from sb3_kreg.config import ConfigError
 from sb3_kreg.exit_codes import EXIT_BUSY, EXIT_CONFIG
 from sb3_kreg.registry import trusted_modules
 from sb3_kreg.run_folder import TRAIN_LOG
 from sb3_kreg.run_lock import RunBusyError
-from sb3_kreg.sweep_local import Echo, LogRelay, Outcome, report_outcome
-
-if TYPE_CHECKING:
-    from sb3_kreg.sweep import SweepRun
+from sb3_kreg.sweep_local import Echo, LogRelay, Outcome, PlannedRun, report_outcome
 
 __all__ = ["ray_train", "run_ray"]
 
@@ -58,7 +54,16 @@ def ray_train(run_dir: str, name: str, trust: Sequence[str] = ()) -> int:
         return result.exit_code
 
 
-def run_ray(runs: Sequence[SweepRun], jobs: int, address: str | None, echo: Echo) -> list[Outcome]:
+def run_ray(runs: Sequence[PlannedRun], jobs: int, address: str | None, echo: Echo) -> list[Outcome]:
+    """Train the runs as Ray tasks (:func:`ray_train`), their progress lines relayed from their logs.
+
+    :param runs: the runs.
+    :param jobs: the CPUs of a local Ray instance.
+    :param address: the Ray cluster's address (``None``: start a local instance, shut down at the end).
+    :param echo: where progress lines go.
+    :return: one outcome per run, in the order they ended.
+    :raises ConfigError: if Ray is not installed.
+    """
     try:
         import ray
     except ImportError:
