@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -253,7 +254,9 @@ def test_a_killed_holder_releases_the_lock(tmp_path):
 # --- where names live --------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("module", ["runner", "run_folder", "checkpoints", "scores", "run_lock", "run_state"])
+@pytest.mark.parametrize(
+    "module", ["runner", "run_folder", "checkpoints", "scores", "run_lock", "run_state", "sweep_local", "sweep_ray"]
+)
 def test_a_module_exports_only_what_it_defines(module):
     """No re-exports: every name in a module's ``__all__`` is defined there (the runner re-exported the run
     folder's, the models' and the preparation's names before)."""
@@ -265,7 +268,7 @@ def test_a_module_exports_only_what_it_defines(module):
         home = getattr(value, "__module__", loaded.__name__) if callable(value) else loaded.__name__
         assert home == loaded.__name__, f"{module}.{name} is defined in {home}"
         if not callable(value):  # a constant: assigned in this module's own source
-            assert f"\n{name} = " in Path(loaded.__file__).read_text(), name
+            assert re.search(rf"\n{name}(: [^=]+)? = ", Path(loaded.__file__).read_text()), name
 
 
 def test_remove_folder_never_leaves_a_half_deleted_checkpoint(tmp_path, monkeypatch):
