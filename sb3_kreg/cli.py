@@ -165,7 +165,7 @@ def _build_parser() -> argparse.ArgumentParser:
     text = "how this model was picked, for the record (default for a run's best_model.zip: its best epoch)"
     export.add_argument("--selection", help=text)
 
-    from sb3_kreg.sweep import DEFAULT_POPULATION_SIZE
+    from sb3_kreg.sweep_local import DEFAULT_POPULATION_SIZE
 
     sweep = commands.add_parser("sweep", help="run an experiment file's runs (arms × seeds), resumable")
     shipped = ", ".join(sorted(path.stem for path in EXPERIMENTS_DIR.glob("*.yml")))

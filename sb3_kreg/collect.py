@@ -40,9 +40,9 @@ from sb3_kreg.run_folder import (
     SCORES,
     SWEEP_FILE,
     TRAINING_LOG,
-    read_scores,
 )
 from sb3_kreg.safe_yaml import YamlError, load_yaml_file
+from sb3_kreg.scores import read_scores
 from sb3_kreg.training_log import training_csv_text
 
 __all__ = ["COLLECTED_FILES", "collect_results"]

@@ -176,16 +176,17 @@ def _from_experiment(
 def _from_run_folder(run_dir: Path, seed: int | None, layer: tuple[str, dict[str, Any]]) -> RunSpec | None:
     """The spec of a run folder's ``config.yml`` (``None`` without one), with ``seed`` and ``layer`` on top."""
     # The run folder's layout and states are the runner's; imported here, for this source only.
-    from sb3_kreg.run_folder import CONFIG, check_run_folder, run_started
+    from sb3_kreg.run_folder import CONFIG
+    from sb3_kreg.run_state import inspect_run
 
     config = run_dir / CONFIG
     if not config.is_file():
         return None
-    check_run_folder(run_dir)  # a config.yml of the user's own is not a run to train
+    state = inspect_run(run_dir)  # a config.yml of the user's own is not a run to train
     try:
         stored = RunSpec.from_file(config)
     except ConfigError as error:
-        if run_started(run_dir) or isinstance(error, GymPackageError):
+        if state.started or isinstance(error, GymPackageError):
             raise
         raise ConfigError(
             f"{error}. This run has not started: its config.yml is a sweep's plan; rerun the sweep to replace it"

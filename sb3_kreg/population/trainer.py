@@ -1,6 +1,6 @@
 """Train prepared runs as one population: each member writes a normal run folder.
 
-Each member is a run prepared by :func:`~sb3_kreg.runner.prepare_run` (its own env, model, replay buffer,
+Each member is a run prepared by :func:`~sb3_kreg.preparation.prepare_run` (its own env, model, replay buffer,
 score and epoch callbacks) and set up by :func:`~sb3_kreg.runner.start_run` under its own lock, exactly as
 ``sb3-kreg train`` does. Every member then collects its env steps with its callbacks (which score the
 epochs, keep the best model and write the checkpoints): SB3's own ``collect_rollouts`` while actions are
@@ -24,11 +24,12 @@ from pathlib import Path
 
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_kreg.checkpoints import Checkpoint
 from sb3_kreg.common.kreg_base import KRegBase
 from sb3_kreg.population.core import Population, PopulationUpdate
 from sb3_kreg.population.rollout import can_act_batched, collect_population_rollouts
 from sb3_kreg.preparation import PreparedRun
-from sb3_kreg.run_folder import Checkpoint, RunLock
+from sb3_kreg.run_lock import RunLock
 from sb3_kreg.runner import EpochEnd, RunResult, finish_run, start_run, stopped_run
 
 __all__ = ["population_command", "population_step", "train_population"]
@@ -76,11 +77,11 @@ def train_population(
     :func:`~sb3_kreg.runner.train_run`'s ``non_finite`` result and message (its last checkpoint stays); the
     others go on. Ctrl-C stops all of them (``interrupted``).
 
-    :param prepared_runs: from :func:`~sb3_kreg.runner.prepare_run`; KRegDDPG or KRegTD3 models that can share a
+    :param prepared_runs: from :func:`~sb3_kreg.preparation.prepare_run`; KRegDDPG or KRegTD3 models that can share a
         population (:func:`~sb3_kreg.population.members.shared_settings`)
     :param names: the runs' names in progress lines (default: their folders' names)
     :param echo: where progress lines go (``None``: nowhere)
-    :param locks: the runs' locks, if the caller took them before :func:`~sb3_kreg.runner.prepare_run` read the
+    :param locks: the runs' locks, if the caller took them before :func:`~sb3_kreg.preparation.prepare_run` read the
         checkpoints (released here); ``None``: taken here
     :param compiled: compile the population's update (:class:`~sb3_kreg.population.core.Population`)
     :return: one result per run, in order
@@ -284,7 +285,9 @@ def population_command(
     from sb3_kreg.config import ConfigError, RunSpec
     from sb3_kreg.exit_codes import EXIT_BUSY, result_exit_code
     from sb3_kreg.preparation import prepare_run
-    from sb3_kreg.run_folder import CONFIG, RunBusyError, check_run_folder
+    from sb3_kreg.run_folder import CONFIG, check_run_folder
+    from sb3_kreg.run_lock import RunBusyError
+    from sb3_kreg.run_state import inspect_run
 
     if threads < 1:
         raise ConfigError(f"--threads: expected an int >= 1, got {threads}")
@@ -297,12 +300,16 @@ def population_command(
         check_run_folder(run_dir)
         specs.append(RunSpec.from_file(run_dir / CONFIG))
     th.set_num_threads(threads)
-    # The locks come before the checkpoints are read, as for `train`.
+    # Each folder is read once, under its lock (taken before the checkpoints are read, as for `train`).
     locks = [RunLock(run_dir) for run_dir in run_dirs]
     try:
-        for lock in locks:
-            lock.acquire()
-        prepared = [prepare_run(spec, run_dir) for spec, run_dir in zip(specs, run_dirs, strict=True)]
+        states = [
+            inspect_run(run_dir, spec, lock=lock) for spec, run_dir, lock in zip(specs, run_dirs, locks, strict=True)
+        ]
+        prepared = [
+            prepare_run(spec, run_dir, state=state)
+            for spec, run_dir, state in zip(specs, run_dirs, states, strict=True)
+        ]
         echo = None if quiet else (lambda line: print(line, flush=True))
         labels = list(names) if names else [str(run_dir) for run_dir in run_dirs]
         if echo is not None:
