@@ -20,8 +20,8 @@ from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_kreg import KRegDDPG
 from sb3_kreg.callbacks import ScoreCallback
-from sb3_kreg.figures import pyplot
-from sb3_kreg.metrics import read_score_csv
+from sb3_kreg.studies.figures import pyplot
+from sb3_kreg.studies.metrics import read_score_csv
 
 ENV = "sb3_kreg/BipedalWalkerHalfMass-v0"
 

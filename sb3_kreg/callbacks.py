@@ -28,8 +28,8 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, default_demonstrator, evaluate_score, make_score
-from sb3_kreg.run_folder import SCORES
-from sb3_kreg.scores import read_scores, write_scores
+from sb3_kreg.runs.run_folder import SCORES
+from sb3_kreg.runs.scores import read_scores, write_scores
 
 __all__ = ["DEFAULT_EPOCH_STEPS", "DEFAULT_EVAL_SEED", "DemonstrationCallback", "ScoreCallback", "training_env_spec"]
 
@@ -84,7 +84,7 @@ class ScoreCallback(BaseCallback):
     **Epoch 0.** Before the first step of a fresh run (``initial_eval=True``, the default) the initial policy is
     scored too, with the same episodes and seeds, as epoch 0: the prior's own score when training starts from
     it (``init_from_prior``, ``residual``), the reference for a run's retention of it. Epoch 0 is not an epoch
-    of the paper's metrics (:meth:`sb3_kreg.scores.Scores.initial` reads it apart).
+    of the paper's metrics (:meth:`sb3_kreg.runs.scores.Scores.initial` reads it apart).
 
     **Resuming.** When ``scores.csv`` already exists, numbering goes on after its last epoch, and rows
     already there are kept. Each row is written by replacing the file atomically, so after a crash a row
@@ -322,7 +322,7 @@ class DemonstrationCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         from sb3_kreg.config import DEMONSTRATORS
-        from sb3_kreg.demonstrations import fill_model_replay_buffer
+        from sb3_kreg.priors.demonstrations import fill_model_replay_buffer
         from sb3_kreg.registry import import_registered
 
         buffer = getattr(self.model, "replay_buffer", None)

@@ -2,7 +2,7 @@
 
 Commands:
 
-- ``train``: one run into a run folder (see :mod:`sb3_kreg.runner`); resumes a started one. With no
+- ``train``: one run into a run folder (see :mod:`sb3_kreg.runs.runner`); resumes a started one. With no
   arguments: the main job, the paper's Fig. 2 transfer (half-mass walker, shipped prior
   ``walker-original-mass``, λ = 0.1) with the CPU preset's budget.
 - ``evaluate``: the score of a saved model.
@@ -13,7 +13,7 @@ Commands:
 - ``zoo``: an rl-zoo3 script (``train``, ``enjoy``, ``record_video``, ...) with our algorithms registered
   (see :mod:`sb3_kreg.zoo`).
 
-Exit status (:mod:`sb3_kreg.exit_codes`): 0 success, 1 a sweep with failed runs, 2 a bad command line or
+Exit status (:mod:`sb3_kreg.runs.exit_codes`): 0 success, 1 a sweep with failed runs, 2 a bad command line or
 config (nothing written), 3 training stopped on a non-finite value, 74 a file cannot be written or read, 75 the
 run is busy in another process, 130 interrupted.
 
@@ -41,7 +41,8 @@ from sb3_kreg.config.resolve import (
     resolve_train,
 )
 from sb3_kreg.evaluation_defaults import ROBUSTNESS_MASS_SCALES
-from sb3_kreg.exit_codes import (
+from sb3_kreg.registry import trust_command_line
+from sb3_kreg.runs.exit_codes import (
     EXIT_BROKEN_PIPE,
     EXIT_BUSY,
     EXIT_CONFIG,
@@ -52,7 +53,6 @@ from sb3_kreg.exit_codes import (
     EXIT_OK,
     os_error_message,
 )
-from sb3_kreg.registry import trust_command_line
 
 __all__ = [
     "EXIT_BUSY",
@@ -165,7 +165,7 @@ def _build_parser() -> argparse.ArgumentParser:
     text = "how this model was picked, for the record (default for a run's best_model.zip: its best epoch)"
     export.add_argument("--selection", help=text)
 
-    from sb3_kreg.sweep_local import DEFAULT_POPULATION_SIZE
+    from sb3_kreg.studies.sweep_local import DEFAULT_POPULATION_SIZE
 
     sweep = commands.add_parser("sweep", help="run an experiment file's runs (arms × seeds), resumable")
     shipped = ", ".join(sorted(path.stem for path in EXPERIMENTS_DIR.glob("*.yml")))
@@ -275,7 +275,7 @@ def _pick(args: argparse.Namespace, *names: str) -> dict[str, Any]:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from sb3_kreg.runner import train_command
+    from sb3_kreg.runs.runner import train_command
 
     names = ("params", "eval_freq", "device", "env_kwargs", "mass_scale", "prior", "kreg_coef", "n_timesteps")
     overrides = command_line_overrides(set_values=args.set, **_pick(args, *names, "tensorboard_log"))
@@ -296,7 +296,7 @@ def _model(text: str) -> Path:
 
 
 def _eval_settings(args: argparse.Namespace, model: Path, mass_scale: float | None = None) -> EvalSettings:
-    from sb3_kreg.models import read_run_config
+    from sb3_kreg.runs.models import read_run_config
 
     env_kwargs = assignments(args.env_kwargs, "--env_kwargs")
     if mass_scale is not None:
@@ -315,7 +315,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _robustness(args: argparse.Namespace) -> int:
-    from sb3_kreg.robustness import robustness_command
+    from sb3_kreg.studies.robustness import robustness_command
 
     models = [_model(str(Path(text))) for text in args.models]
     settings = [_eval_settings(args, model) for model in models]
@@ -324,7 +324,7 @@ def _robustness(args: argparse.Namespace) -> int:
 
 
 def _export_prior(args: argparse.Namespace) -> int:
-    from sb3_kreg.export import export_command
+    from sb3_kreg.priors.export import export_command
 
     model = _model(args.model)
     options = _pick(args, "mass_scales", "train_command", "selection", "trust_pickle")
@@ -333,7 +333,7 @@ def _export_prior(args: argparse.Namespace) -> int:
 
 
 def _clone_prior(args: argparse.Namespace) -> int:
-    from sb3_kreg.clone import clone_command
+    from sb3_kreg.priors.clone import clone_command
 
     return clone_command(
         args.controller,
@@ -348,7 +348,7 @@ def _clone_prior(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from sb3_kreg.sweep import sweep_command
+    from sb3_kreg.studies.sweep import sweep_command
 
     return sweep_command(
         args.experiment,
@@ -367,19 +367,19 @@ def _train_population(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from sb3_kreg.figures import plot_command
+    from sb3_kreg.studies.figures import plot_command
 
     return plot_command(args.root, args.output, args.format, args.threshold, args.finished)
 
 
 def _report(args: argparse.Namespace) -> int:
-    from sb3_kreg.report import report_command
+    from sb3_kreg.studies.report import report_command
 
     return report_command(args.root, args.output, args.threshold, args.finished)
 
 
 def _collect(args: argparse.Namespace) -> int:
-    from sb3_kreg.collect import collect_results
+    from sb3_kreg.studies.collect import collect_results
 
     n_runs = collect_results(Path(args.runs_dir), Path(args.results_dir))
     print(f"collected {n_runs} run folder{'' if n_runs == 1 else 's'} into {args.results_dir}")

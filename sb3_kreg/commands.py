@@ -1,6 +1,6 @@
 """Command bodies that the module owning them cannot hold without an import cycle.
 
-- :func:`evaluate_command`: ``sb3-kreg evaluate`` (it needs :mod:`sb3_kreg.preparation`, which imports
+- :func:`evaluate_command`: ``sb3-kreg evaluate`` (it needs :mod:`sb3_kreg.runs.preparation`, which imports
   :mod:`sb3_kreg.evaluation`).
 """
 
@@ -13,7 +13,7 @@ import gymnasium as gym
 
 from sb3_kreg.config.resolve import EvalSettings
 from sb3_kreg.evaluation import evaluate_score, one_torch_thread
-from sb3_kreg.preparation import make_env, open_model
+from sb3_kreg.runs.preparation import make_env, open_model
 
 __all__ = ["evaluate_command"]
 

@@ -305,7 +305,7 @@ def evaluate_score(
     model unchanged: a model trained with ``VecNormalize`` needs an env that normalizes the same way.
 
     :param model_or_policy: an SB3 model or policy (anything with ``predict(obs, state, episode_start,
-        deterministic)``), or a :class:`~sb3_kreg.demonstrations.Controller` (called with the observation,
+        deterministic)``), or a :class:`~sb3_kreg.priors.demonstrations.Controller` (called with the observation,
         reset before each episode).
     :param env: the evaluation env.
     :param n_episodes: number of episodes (the paper uses 10).
@@ -394,7 +394,7 @@ def robustness_curve(
 ) -> list[RobustnessPoint]:
     """Score one policy across mass scales (the paper's Fig. 4).
 
-    For a saved policy, load it first (:func:`sb3_kreg.models.load_model` detects its algorithm).
+    For a saved policy, load it first (:func:`sb3_kreg.runs.models.load_model` detects its algorithm).
 
     :param model_or_policy: what :func:`evaluate_score` accepts.
     :param mass_scales: the scales to test, e.g. ``np.linspace(0.5, 1.5, 11)``.

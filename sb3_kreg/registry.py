@@ -65,7 +65,7 @@ CALLBACKS: dict[str, str] = {
 
 #: Controllers a config may name without ``--trust-module``, spelled with ``-`` or ``_``: name to
 #: ``module:attribute`` (a class is instantiated without arguments).
-CONTROLLERS: dict[str, str] = {"bipedal-heuristic": "sb3_kreg.demonstrations:BipedalHeuristic"}
+CONTROLLERS: dict[str, str] = {"bipedal-heuristic": "sb3_kreg.priors.demonstrations:BipedalHeuristic"}
 
 _MODULE_ATTRIBUTE = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
 

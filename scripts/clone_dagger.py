@@ -31,10 +31,10 @@ import numpy as np
 import torch as th
 
 from sb3_kreg import load_prior  # (importing sb3_kreg registers the sb3_kreg/ env ids)
-from sb3_kreg.clone import CloneController, clone_prior, collect_states, rms_error
 from sb3_kreg.common.action_prior import PriorActor
-from sb3_kreg.demonstrations import BipedalHeuristic
 from sb3_kreg.evaluation import evaluate_score
+from sb3_kreg.priors.clone import CloneController, clone_prior, collect_states, rms_error
+from sb3_kreg.priors.demonstrations import BipedalHeuristic
 
 ENV = "sb3_kreg/BipedalWalkerOriginalMass-v0"
 FIELDS = [

@@ -13,8 +13,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sb3_kreg.report import compare_arms_markdown
-from sb3_kreg.results import load_results
+from sb3_kreg.studies.report import compare_arms_markdown
+from sb3_kreg.studies.results import load_results
 
 
 def main(argv: list[str] | None = None) -> int:

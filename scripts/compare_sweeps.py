@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sb3_kreg.metrics import TransferMetrics
-from sb3_kreg.results import SweepResults, load_results
-from sb3_kreg.statistics import bootstrap_diff_ci, holm, permutation_test, welch_test
+from sb3_kreg.studies.metrics import TransferMetrics
+from sb3_kreg.studies.results import SweepResults, load_results
+from sb3_kreg.studies.statistics import bootstrap_diff_ci, holm, permutation_test, welch_test
 
 ENDPOINTS = {"mean_score": "per_run_mean_score", "asymptotic": "per_run_asymptotic"}
 

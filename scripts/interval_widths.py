@@ -1,7 +1,7 @@
 """Percentile bootstrap against Welch t intervals on the Δ cells of sweep reports, as Markdown.
 
 For every arm's difference to the reference on each report metric: the width of the 95 % percentile
-bootstrap interval (:func:`~sb3_kreg.statistics.bootstrap_diff_ci`) and of Welch's 95 % t interval, and whether
+bootstrap interval (:func:`~sb3_kreg.studies.statistics.bootstrap_diff_ci`) and of Welch's 95 % t interval, and whether
 the bootstrap interval excludes 0 where Welch's does not. With few runs per arm the bootstrap is too narrow.
 ``make results`` writes ``results/interval-widths.md`` with it.
 
@@ -13,9 +13,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sb3_kreg.report import DELTA_METRICS, common_metrics
-from sb3_kreg.results import load_results
-from sb3_kreg.statistics import bootstrap_diff_ci, welch_test
+from sb3_kreg.studies.report import DELTA_METRICS, common_metrics
+from sb3_kreg.studies.results import load_results
+from sb3_kreg.studies.statistics import bootstrap_diff_ci, welch_test
 
 
 def interval_widths(roots: list[Path]) -> str:

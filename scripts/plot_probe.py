@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sb3_kreg.figures import pyplot
-from sb3_kreg.metrics import read_score_csv
+from sb3_kreg.studies.figures import pyplot
+from sb3_kreg.studies.metrics import read_score_csv
 
 ROOT = Path(__file__).resolve().parent.parent / "results" / "probe"
 

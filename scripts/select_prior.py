@@ -27,7 +27,7 @@ import gymnasium as gym
 
 from sb3_kreg import KRegDDPG  # (importing sb3_kreg registers the sb3_kreg/ env ids)
 from sb3_kreg.evaluation import evaluate_score, one_torch_thread
-from sb3_kreg.models import load_model
+from sb3_kreg.runs.models import load_model
 
 FIELDS = ["model", "env", "episodes", "eval_seed", "score_mean", "score_min", "score_max", "return_mean", "length_mean"]
 

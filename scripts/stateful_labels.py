@@ -20,9 +20,9 @@ import gymnasium as gym
 import numpy as np
 
 import sb3_kreg  # noqa: F401  (registers the sb3_kreg/ env ids)
-from sb3_kreg.clone import collect_states
 from sb3_kreg.common.action_prior import PerState
-from sb3_kreg.demonstrations import BipedalHeuristic
+from sb3_kreg.priors.clone import collect_states
+from sb3_kreg.priors.demonstrations import BipedalHeuristic
 
 
 def _rms(a: np.ndarray, b: np.ndarray) -> float:

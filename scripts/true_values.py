@@ -22,7 +22,7 @@ import torch as th
 
 import sb3_kreg  # noqa: F401  (registers the sb3_kreg/ envs)
 from sb3_kreg.common.atomic import atomic_write_text
-from sb3_kreg.models import load_model
+from sb3_kreg.runs.models import load_model
 
 COLUMNS = ("model", "env", "gamma", "episode_seed", "length", "episode_return", "mean_return_to_go", "max_return_to_go")
 
@@ -38,7 +38,7 @@ def returns_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("model", type=Path, help="a saved model (.zip)")
-    parser.add_argument("--algo", help="the model's algorithm (default: detected, see sb3_kreg.models.detect_algo)")
+    parser.add_argument("--algo", help="the model's algorithm (default: detected, see runs.models.detect_algo)")
     parser.add_argument("--env", required=True)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--gamma", type=float, default=0.99)

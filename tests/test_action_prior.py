@@ -178,7 +178,7 @@ def test_prior_files_of_any_architecture_and_algorithm(tmp_path, big_prior):
 
 
 def test_bipedal_heuristic_as_a_per_state_prior():
-    from sb3_kreg.demonstrations import BipedalHeuristic
+    from sb3_kreg.priors.demonstrations import BipedalHeuristic
 
     env = gym.make("sb3_kreg/BipedalWalkerOriginalMass-v0")
     prior = load_action_prior(PerState(BipedalHeuristic()), env.observation_space, env.action_space)

@@ -10,10 +10,10 @@ import pytest
 import yaml
 from _tiny import fake_sweep
 
-from sb3_kreg.analysis import registered_analysis
 from sb3_kreg.cli import main
-from sb3_kreg.results import load_results
-from sb3_kreg.statistics import holm, holm_fixed_sequence
+from sb3_kreg.studies.analysis import registered_analysis
+from sb3_kreg.studies.results import load_results
+from sb3_kreg.studies.statistics import holm, holm_fixed_sequence
 
 ALL_ABOVE = 2 / 252  # 5 runs against 5, every run of one arm above every run of the other
 

@@ -14,10 +14,10 @@ import yaml
 from _tiny import PENDULUM, files_under, score_rows, train_tiny, write_tiny_hyperparams, write_walker_priors
 
 import sb3_kreg.common.prior as prior_module
-from sb3_kreg.checkpoints import latest_checkpoint
 from sb3_kreg.cli import main
-from sb3_kreg.exit_codes import EXIT_BUSY
-from sb3_kreg.run_lock import RunLock
+from sb3_kreg.runs.checkpoints import latest_checkpoint
+from sb3_kreg.runs.exit_codes import EXIT_BUSY
+from sb3_kreg.runs.run_lock import RunLock
 
 
 def test_train_progress_and_rerun(tmp_path, capsys):
@@ -180,8 +180,9 @@ def test_python_dash_m_help():
 
 
 def test_exit_statuses():
-    from sb3_kreg import cli, exit_codes
-    from sb3_kreg.runner import RunResult
+    from sb3_kreg import cli
+    from sb3_kreg.runs import exit_codes
+    from sb3_kreg.runs.runner import RunResult
 
     statuses = (cli.EXIT_FAILED, cli.EXIT_CONFIG, cli.EXIT_NON_FINITE, cli.EXIT_IO, cli.EXIT_BUSY, cli.EXIT_INTERRUPTED)
     assert statuses == (1, 2, 3, 74, 75, 130)

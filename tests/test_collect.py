@@ -8,8 +8,8 @@ import pytest
 import yaml
 from _tiny import files_under
 
-from sb3_kreg.collect import collect_results
 from sb3_kreg.config import ConfigError
+from sb3_kreg.studies.collect import collect_results
 
 
 def _sweep(tmp_path, trained):
@@ -115,7 +115,7 @@ def test_bad_folders_are_refused(tmp_path, trained):
 def test_a_write_that_fails_halfway_leaves_no_half_file(tmp_path, trained, monkeypatch):
     """The disk fills while the second changed file is written: that file keeps its old content whole, no
     temporary file stays, and the next collect completes the results."""
-    import sb3_kreg.collect as collect
+    import sb3_kreg.studies.collect as collect
 
     root, run = _sweep(tmp_path, trained)
     results = tmp_path / "results" / "tiny-cpu"

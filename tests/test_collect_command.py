@@ -1,5 +1,5 @@
-"""``sb3-kreg collect RUNS_DIR RESULTS_DIR``: listed in the help, handed to sb3_kreg.collect.collect_results, and
-its errors are a bad command line's."""
+"""``sb3-kreg collect RUNS_DIR RESULTS_DIR``: listed in the help, handed to
+sb3_kreg.studies.collect.collect_results, and its errors are a bad command line's."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from sb3_kreg import collect
 from sb3_kreg.cli import main
+from sb3_kreg.studies import collect
 
 
 def test_the_help_lists_collect(capsys):

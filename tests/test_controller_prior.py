@@ -11,11 +11,11 @@ import yaml
 from _tiny import PENDULUM, TINY, score_rows, sigkill_when, write_tiny_hyperparams
 
 from sb3_kreg import KRegDDPG
-from sb3_kreg.checkpoints import latest_checkpoint
 from sb3_kreg.cli import main
 from sb3_kreg.config import ConfigError, make_spec
-from sb3_kreg.models import load_model
 from sb3_kreg.registry import TRUST_ENV, controller_name, make_controller
+from sb3_kreg.runs.checkpoints import latest_checkpoint
+from sb3_kreg.runs.models import load_model
 
 WALKER = "sb3_kreg/BipedalWalkerOriginalMass-v0"
 #: The tiny walker: a 16-unit network, epochs of 200 steps, one evaluation episode.

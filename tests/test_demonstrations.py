@@ -7,7 +7,7 @@ from stable_baselines3 import DDPG
 from stable_baselines3.common.buffers import ReplayBuffer
 
 import sb3_kreg  # noqa: F401  (registers the ids)
-from sb3_kreg.demonstrations import (
+from sb3_kreg.priors.demonstrations import (
     BipedalHeuristic,
     Controller,
     fill_model_replay_buffer,

@@ -90,7 +90,7 @@ def test_first_observation_depends_on_mass():
 
 
 def _rollout(env, seed, steps=120):
-    from sb3_kreg.demonstrations import BipedalHeuristic
+    from sb3_kreg.priors.demonstrations import BipedalHeuristic
 
     controller = BipedalHeuristic()
     obs, _ = env.reset(seed=seed)

@@ -8,7 +8,6 @@ from stable_baselines3 import DDPG
 
 import sb3_kreg  # noqa: F401  (registers the ids)
 from sb3_kreg.callbacks import DEFAULT_EPOCH_STEPS, ScoreCallback
-from sb3_kreg.demonstrations import BipedalHeuristic
 from sb3_kreg.envs import BIPEDAL_GOAL_X
 from sb3_kreg.evaluation import (
     BipedalScore,
@@ -18,6 +17,7 @@ from sb3_kreg.evaluation import (
     make_score,
     robustness_curve,
 )
+from sb3_kreg.priors.demonstrations import BipedalHeuristic
 
 PENDULUM_SCORE = {"low": -1600.0, "high": -150.0}
 

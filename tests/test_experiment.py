@@ -139,7 +139,7 @@ def test_preregistered_analysis_is_validated_and_recorded(tmp_path):
     from _tiny import write_tiny_experiment
 
     from sb3_kreg.config import load_experiment
-    from sb3_kreg.sweep import plan_sweep, write_sweep_files
+    from sb3_kreg.studies.sweep import plan_sweep, write_sweep_files
 
     prior = write_pendulum_prior(tmp_path)
     experiment = load_experiment(write_tiny_experiment(tmp_path, prior, analysis=ANALYSIS))

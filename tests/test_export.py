@@ -8,7 +8,7 @@ from _tiny import PENDULUM
 
 import sb3_kreg.common.prior as prior_module
 from sb3_kreg.cli import main
-from sb3_kreg.models import load_model
+from sb3_kreg.runs.models import load_model
 
 
 def test_export_prior_writes_weights_and_provenance(trained, tmp_path, capsys, monkeypatch):

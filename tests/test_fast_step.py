@@ -440,8 +440,8 @@ def test_the_hyperparameter_key_step_is_checked_and_a_step_exact_run_trains_alon
     from _tiny import TINY as TINY_CONFIG
 
     from sb3_kreg.config import ConfigError, check_hyperparams, make_spec
-    from sb3_kreg.sweep import SweepRun
-    from sb3_kreg.sweep_local import population_groups
+    from sb3_kreg.studies.sweep import SweepRun
+    from sb3_kreg.studies.sweep_local import population_groups
 
     assert check_hyperparams("kreg_ddpg", {**TINY_CONFIG, "step": "exact"}, PENDULUM)["step"] == "exact"
     assert check_hyperparams("kreg_td3", {**TINY_CONFIG, "exact": True}, PENDULUM)["exact"] is True  # deprecated

@@ -20,12 +20,12 @@ from stable_baselines3.common.envs import BitFlippingEnv
 from stable_baselines3.common.save_util import load_from_pkl
 
 from sb3_kreg import KRegDDPG, KRegSAC, KRegTD3
-from sb3_kreg.checkpoints import latest_checkpoint
 from sb3_kreg.cli import main
 from sb3_kreg.config import ConfigError, make_spec, model_kwargs
 from sb3_kreg.evaluation import EpisodeSummary, SuccessScore, evaluate_score
-from sb3_kreg.models import load_model
-from sb3_kreg.sweep_local import population_groups
+from sb3_kreg.runs.checkpoints import latest_checkpoint
+from sb3_kreg.runs.models import load_model
+from sb3_kreg.studies.sweep_local import population_groups
 
 ENV_ID = "sb3_kreg_test/BitFlipping-v0"
 ENV_KWARGS = {"n_bits": 4, "continuous": True, "max_steps": 4}
@@ -295,7 +295,7 @@ class _FlipTheBits:
 
 
 def test_demonstrations_fill_a_her_buffer_by_episodes():
-    from sb3_kreg.demonstrations import fill_model_replay_buffer
+    from sb3_kreg.priors.demonstrations import fill_model_replay_buffer
 
     model = KRegDDPG("MultiInputPolicy", _env(), **_tiny())
     fill_model_replay_buffer(model, _env(), _FlipTheBits(), 40, seed=0)
@@ -445,7 +445,7 @@ def test_settings_sb3_would_fail_on_later_are_refused_before_anything_is_written
     tmp_path, capsys, monkeypatch, env, settings, message
 ):
     if any(setting.startswith("buffer_size=") for setting in settings):
-        import sb3_kreg.preparation as preparation
+        import sb3_kreg.runs.preparation as preparation
 
         monkeypatch.setattr(preparation, "_available_memory", lambda: 2**30)  # 1 GiB, whatever this machine has
     if env == PENDULUM:
@@ -589,7 +589,7 @@ def test_a_saved_dict_action_prior_with_foreign_keys_is_refused_on_load(tmp_path
 def test_a_goal_controller_cloned_into_a_network_is_a_weight_space_prior_that_succeeds(tmp_path):
     """clone-prior on Dict observations: the clone takes the keys flattened as MultiInputPolicy does, is scored
     once (a goal env has no masses), and as θᴷ copied into a KRegDDPG actor it reaches the goal."""
-    from sb3_kreg.clone import clone_prior
+    from sb3_kreg.priors.clone import clone_prior
 
     weights, meta, record = clone_prior(
         _FlipTheBits(), ENV_ID, "goal-clone", tmp_path, net_arch=[32, 32], n_states=3000, epochs=40, score="success"
@@ -612,7 +612,7 @@ def test_a_goal_controller_cloned_into_a_network_is_a_weight_space_prior_that_su
 def test_a_goal_prior_file_records_its_keys_and_a_model_with_other_keys_is_refused(tmp_path):
     """The sidecar records a Dict's keys in order with each key's space; θᴷ fits only a model whose actor
     concatenates the same keys in the same order (a size that merely matches is not enough)."""
-    from sb3_kreg.clone import clone_prior
+    from sb3_kreg.priors.clone import clone_prior
 
     weights, meta, record = clone_prior(
         _FlipTheBits(), ENV_ID, "goal", tmp_path, net_arch=[16], n_states=50, epochs=1, score="success"

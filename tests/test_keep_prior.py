@@ -303,7 +303,7 @@ def test_options_round_trip(tmp_path):
 
 def test_a_residual_model_is_no_prior_of_weights(tmp_path):
     """Its actor's weights are only the residual: as θᴷ or as an exported prior they would be a wrong policy."""
-    from sb3_kreg.export import export_prior
+    from sb3_kreg.priors.export import export_prior
 
     model = _model(KRegDDPG, prior=_prior(KRegDDPG), kreg_space="actions", residual=True)
     path = tmp_path / "residual.zip"
@@ -322,7 +322,7 @@ def test_a_residual_model_is_no_prior_of_weights(tmp_path):
 
 
 def test_a_residual_model_opens_safely_and_predicts_as_saved(tmp_path):
-    from sb3_kreg.safe_load import load_model_safely
+    from sb3_kreg.runs.safe_load import load_model_safely
 
     model = _model(KRegTD3, prior=_prior(KRegTD3), kreg_space="actions", residual=True)
     model.learn(80)

@@ -118,7 +118,7 @@ def test_cli_trains_and_evaluates_kreg_sac(tmp_path):
     from _tiny import PENDULUM, write_tiny_hyperparams
 
     from sb3_kreg.cli import main
-    from sb3_kreg.models import detect_algo
+    from sb3_kreg.runs.models import detect_algo
 
     hyperparams = write_tiny_hyperparams(tmp_path, n_timesteps=400, noise_type=None, noise_std=None)
     text = hyperparams.read_text().replace("  noise_std: null\n", "").replace("  noise_type: null\n", "")

@@ -19,7 +19,7 @@ from sb3_kreg import KRegDDPG, KRegTD3
 from sb3_kreg.cli import main
 from sb3_kreg.common.kreg_base import KRegBase
 from sb3_kreg.config import ConfigError
-from sb3_kreg.models import detect_algo, load_model
+from sb3_kreg.runs.models import detect_algo, load_model
 
 NET = {"net_arch": [16, 16]}
 TINY = {"policy_kwargs": NET, "learning_starts": 100, "batch_size": 32, "seed": 3}

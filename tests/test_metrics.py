@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from sb3_kreg.metrics import (
+from sb3_kreg.studies.metrics import (
     ScoreCurves,
     aggregate_runs,
     as_score_curves,
@@ -15,7 +15,7 @@ from sb3_kreg.metrics import (
     time_to_threshold,
     transfer_metrics,
 )
-from sb3_kreg.statistics import (
+from sb3_kreg.studies.statistics import (
     bootstrap_ci,
     bootstrap_diff_ci,
     holm,

@@ -29,9 +29,9 @@ from sb3_kreg.config import (
     load_experiment,
     make_spec,
 )
-from sb3_kreg.preparation import prepare_run
 from sb3_kreg.registry import TRUST_ENV, check_callback
-from sb3_kreg.runner import train_run
+from sb3_kreg.runs.preparation import prepare_run
+from sb3_kreg.runs.runner import train_run
 from tests._tiny import PENDULUM, TINY, score_rows
 
 needs_zoo = pytest.mark.skipif(importlib.util.find_spec("rl_zoo3") is None, reason="rl-zoo3 is not installed")

@@ -16,11 +16,11 @@ from _tiny import TINY as TINY_RUN
 from stable_baselines3 import DDPG
 
 from sb3_kreg import KRegDDPG, KRegTD3
-from sb3_kreg.checkpoints import latest_checkpoint
 from sb3_kreg.cli import main
 from sb3_kreg.fast.ops import sample_plain_replay
 from sb3_kreg.population import Population
 from sb3_kreg.population.members import stack_batches
+from sb3_kreg.runs.checkpoints import latest_checkpoint
 
 NET = {"net_arch": [16, 16]}
 TINY = {"learning_starts": 100, "batch_size": 32, "policy_kwargs": NET}
@@ -183,7 +183,7 @@ def test_members_must_share_shapes_and_hyperparameters():
 def _plan(tmp_path, n_runs, n_timesteps=600, **overrides):
     """Planned run folders (config.yml only) of tiny Pendulum runs: seeds 0.., every second one with a prior."""
     from sb3_kreg.config import make_spec
-    from sb3_kreg.run_state import check_same_spec
+    from sb3_kreg.runs.run_state import check_same_spec
 
     prior = write_pendulum_prior(tmp_path)
     run_dirs = []
@@ -268,7 +268,7 @@ def test_non_finite_member_stops_alone(tmp_path, monkeypatch):
     """A member whose critic loss turns NaN stops with the single run's message; the others finish."""
     from sb3_kreg.config import RunSpec
     from sb3_kreg.population import trainer
-    from sb3_kreg.preparation import prepare_run
+    from sb3_kreg.runs.preparation import prepare_run
 
     run_dirs = _plan(tmp_path, 3)
     prepared = [prepare_run(RunSpec.from_file(run_dir / "config.yml"), run_dir) for run_dir in run_dirs]
@@ -294,8 +294,8 @@ def test_non_finite_member_stops_alone(tmp_path, monkeypatch):
 def test_population_groups_split_by_shared_settings_and_size(tmp_path):
     """Runs differing only in member keys share a population (up to the size); others do not."""
     from sb3_kreg.config import make_spec
-    from sb3_kreg.sweep import SweepRun
-    from sb3_kreg.sweep_local import population_groups
+    from sb3_kreg.studies.sweep import SweepRun
+    from sb3_kreg.studies.sweep_local import population_groups
 
     prior = write_pendulum_prior(tmp_path)
 

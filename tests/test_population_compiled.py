@@ -182,7 +182,7 @@ def test_sigkill_then_resume_compiled(tmp_path):
     from _tiny import score_rows, sigkill_when
     from test_population import _plan, _population_argv
 
-    from sb3_kreg.checkpoints import latest_checkpoint
+    from sb3_kreg.runs.checkpoints import latest_checkpoint
 
     run_dirs = _plan(tmp_path, 2, n_timesteps=2400)
 

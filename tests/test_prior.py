@@ -379,7 +379,7 @@ def test_non_finite_and_non_float_tensors_in_memory_are_refused(source_model):
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """A Pendulum prior written by ``export_prior``: ``<name>.pth`` and its sidecar ``<name>.json``."""
-    from sb3_kreg.export import export_prior
+    from sb3_kreg.priors.export import export_prior
 
     model = KRegDDPG("MlpPolicy", "sb3_kreg/PendulumMass-v0", policy_kwargs=NET, kreg_coef=0.0, seed=1)
     weights, _ = export_prior(

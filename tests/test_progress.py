@@ -2,7 +2,7 @@
 
 import pytest
 
-from sb3_kreg.progress import EpochBar, SpeedEstimate
+from sb3_kreg.runs.progress import EpochBar, SpeedEstimate
 
 
 def _feed(estimate: SpeedEstimate, epochs: list[tuple[int, float]]) -> None:

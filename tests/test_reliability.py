@@ -15,15 +15,15 @@ import pytest
 import yaml
 from _tiny import PENDULUM, TINY, files_under, score_rows, write_tiny_experiment, write_tiny_hyperparams
 
-import sb3_kreg.runner as runner_module
-from sb3_kreg.checkpoints import latest_checkpoint, write_checkpoint
+import sb3_kreg.runs.runner as runner_module
 from sb3_kreg.cli import main
 from sb3_kreg.config import ConfigError, load_yaml, parse_assignment
-from sb3_kreg.exit_codes import EXIT_BUSY
-from sb3_kreg.models import load_model
+from sb3_kreg.config.safe_yaml import MAX_DEPTH, YamlError, load_yaml_text
 from sb3_kreg.registry import TRUST_ENV
-from sb3_kreg.run_lock import RunLock
-from sb3_kreg.safe_yaml import MAX_DEPTH, YamlError, load_yaml_text
+from sb3_kreg.runs.checkpoints import latest_checkpoint, write_checkpoint
+from sb3_kreg.runs.exit_codes import EXIT_BUSY
+from sb3_kreg.runs.models import load_model
+from sb3_kreg.runs.run_lock import RunLock
 
 
 def _train(tmp_path: Path, run_dir: Path, *extra: str, **overrides: Any) -> int:
@@ -344,7 +344,7 @@ def test_walker_mass_the_physics_engine_cannot_hold_is_refused_before_writing(tm
 
 
 def test_buffer_memory_error_says_how_much(tmp_path, capsys, monkeypatch):
-    import sb3_kreg.preparation as preparation
+    import sb3_kreg.runs.preparation as preparation
 
     monkeypatch.setattr(preparation, "_available_memory", lambda: 2**30)  # 1 GiB, whatever this machine has
     assert _train(tmp_path, tmp_path / "run", "--dry_run", buffer_size=10**8) == 2

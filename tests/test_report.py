@@ -10,7 +10,7 @@ import yaml
 from _tiny import fake_sweep
 
 from sb3_kreg.cli import main
-from sb3_kreg.training_log import TRAINING_COLUMNS
+from sb3_kreg.runs.training_log import TRAINING_COLUMNS
 
 
 def test_report_differences_and_threshold(tmp_path, capsys):
@@ -69,7 +69,8 @@ def test_report_differences_and_threshold(tmp_path, capsys):
 
 
 def test_compare_arms_directly(tmp_path):
-    from sb3_kreg.plotting import compare_arms_markdown, load_results
+    from sb3_kreg.studies.report import compare_arms_markdown
+    from sb3_kreg.studies.results import load_results
 
     root = tmp_path / "sweep"
     flat = [[0.1, 0.1, 0.1, 0.1], [0.2, 0.1, 0.2, 0.1], [0.1, 0.2, 0.1, 0.2]]
@@ -115,7 +116,7 @@ def test_compare_and_interval_width_scripts(tmp_path, capsys):
 
 
 def test_report_initial_leaves_out_the_epochs_before_learning_starts(tmp_path):
-    from sb3_kreg.plotting import load_results
+    from sb3_kreg.studies.results import load_results
 
     start, tail = [0.1, 0.1], [0.5] * 6  # the untrained policy's 2 epochs, the same in every arm
     arms = {

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from _tiny import all_score_rows, train_tiny, write_pendulum_prior
 
-from sb3_kreg.metrics import read_score_csv
-from sb3_kreg.report import report_markdown
-from sb3_kreg.results import load_results
-from sb3_kreg.retention import RETENTION_HEADING, first_update_epoch, run_retention, starts_from_prior
-from sb3_kreg.scores import read_scores
+from sb3_kreg.runs.scores import read_scores
+from sb3_kreg.studies.metrics import read_score_csv
+from sb3_kreg.studies.report import report_markdown
+from sb3_kreg.studies.results import load_results
+from sb3_kreg.studies.retention import RETENTION_HEADING, first_update_epoch, run_retention, starts_from_prior
 
 
 @pytest.mark.parametrize(

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from sb3_kreg.config import ConfigError
-from sb3_kreg.robustness import robustness_rows, sweep_robustness, write_robustness_csv
+from sb3_kreg.studies.robustness import robustness_rows, sweep_robustness, write_robustness_csv
 
 SETTINGS = {
     "mass_scales": [0.5, 1.0],
@@ -22,8 +22,8 @@ SETTINGS = {
 
 
 def test_the_sweep_module_keeps_the_robustness_names():
-    import sb3_kreg.robustness as robustness
-    import sb3_kreg.sweep as sweep
+    import sb3_kreg.studies.robustness as robustness
+    import sb3_kreg.studies.sweep as sweep
 
     for name in ("robustness_rows", "sweep_robustness", "write_robustness_csv", "ROBUSTNESS_CSV", "SWEEP_FILE"):
         assert getattr(sweep, name) is getattr(robustness, name)

@@ -10,7 +10,7 @@ import yaml
 from _tiny import fake_sweep
 
 from sb3_kreg.cli import main
-from sb3_kreg.plotting import robustness_markdown
+from sb3_kreg.studies.report import robustness_markdown
 
 
 def _sweep_of_copies(root: Path, trained: Path, arm: str, label: str, seeds: int) -> list[str]:

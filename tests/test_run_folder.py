@@ -1,4 +1,4 @@
-"""The run folder (sb3_kreg.run_folder): atomic writes, checkpoints, the best model, one checked reader of
+"""The run folder (sb3_kreg.runs.run_folder): atomic writes, checkpoints, the best model, one checked reader of
 scores.csv for every reader, and the lock across processes."""
 
 from __future__ import annotations
@@ -14,14 +14,15 @@ from pathlib import Path
 import pytest
 from _tiny import PENDULUM, train_tiny
 
-from sb3_kreg import checkpoints as checkpoint_module
-from sb3_kreg.checkpoints import latest_checkpoint, write_checkpoint
+import sb3_kreg
 from sb3_kreg.cli import main
 from sb3_kreg.common.atomic import atomic_write, atomic_write_folder, atomic_write_text, write_synced
-from sb3_kreg.models import load_model
-from sb3_kreg.run_folder import BEST, BEST_MODEL, BEST_PENDING, BEST_PENDING_MODEL
-from sb3_kreg.run_lock import RunBusyError, RunLock
-from sb3_kreg.scores import ScoresError, promote_best, read_scores, truncate_scores
+from sb3_kreg.runs import checkpoints as checkpoint_module
+from sb3_kreg.runs.checkpoints import latest_checkpoint, write_checkpoint
+from sb3_kreg.runs.models import load_model
+from sb3_kreg.runs.run_folder import BEST, BEST_MODEL, BEST_PENDING, BEST_PENDING_MODEL
+from sb3_kreg.runs.run_lock import RunBusyError, RunLock
+from sb3_kreg.runs.scores import ScoresError, promote_best, read_scores, truncate_scores
 
 HEADER = "epoch,timesteps,score_mean,score_min,score_max\n"
 
@@ -147,9 +148,9 @@ def test_a_damaged_scores_csv_is_the_same_clear_error_for_every_reader(tmp_path,
     from stable_baselines3 import DDPG
 
     from sb3_kreg.callbacks import ScoreCallback
-    from sb3_kreg.metrics import read_score_csv
-    from sb3_kreg.plotting import load_results
-    from sb3_kreg.training_log import write_training_csv
+    from sb3_kreg.runs.training_log import write_training_csv
+    from sb3_kreg.studies.metrics import read_score_csv
+    from sb3_kreg.studies.results import load_results
 
     content, expected = DAMAGED[kind]
     run_dir = tmp_path / "sweep" / "arm" / "seed-0"
@@ -187,7 +188,7 @@ HOLDER = textwrap.dedent(
     """
     import sys, time
     from pathlib import Path
-    from sb3_kreg.run_lock import RunLock
+    from sb3_kreg.runs.run_lock import RunLock
     lock = RunLock(Path(sys.argv[1]))
     lock.acquire()
     print("held", flush=True)
@@ -202,7 +203,7 @@ HOLDER = textwrap.dedent(
 def _holder(run_dir: Path) -> subprocess.Popen:
     """Another process that takes the run's lock (it prints ``held``), releases it on a line of input (it
     prints ``released``), and ends on the next."""
-    package_root = str(Path(checkpoint_module.__file__).parent.parent)
+    package_root = str(Path(sb3_kreg.__file__).parent.parent)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))}
     return subprocess.Popen(
         [sys.executable, "-c", HOLDER, str(run_dir)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env
@@ -255,7 +256,17 @@ def test_a_killed_holder_releases_the_lock(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "module", ["runner", "run_folder", "checkpoints", "scores", "run_lock", "run_state", "sweep_local", "sweep_ray"]
+    "module",
+    [
+        "runs.runner",
+        "runs.run_folder",
+        "runs.checkpoints",
+        "runs.scores",
+        "runs.run_lock",
+        "runs.run_state",
+        "studies.sweep_local",
+        "studies.sweep_ray",
+    ],
 )
 def test_a_module_exports_only_what_it_defines(module):
     """No re-exports: every name in a module's ``__all__`` is defined there (the runner re-exported the run

@@ -1,4 +1,4 @@
-"""A run folder read once (sb3_kreg.run_state.inspect_run): missing or empty, started with a checkpoint,
+"""A run folder read once (sb3_kreg.runs.run_state.inspect_run): missing or empty, started with a checkpoint,
 finished, a damaged checkpoint, a folder that is not a run's, a busy one, another config, and every committed
 result folder."""
 
@@ -15,11 +15,11 @@ from pathlib import Path
 import pytest
 from _tiny import PENDULUM, TINY
 
-from sb3_kreg.checkpoints import DamagedCheckpointError, latest_checkpoint
 from sb3_kreg.config import ConfigError, make_spec
-from sb3_kreg.run_folder import BEST_MODEL, CHECKPOINTS, CONFIG, DONE, MARKER, SCORES, write_run_marker
-from sb3_kreg.run_lock import RunBusyError, RunLock
-from sb3_kreg.run_state import inspect_run
+from sb3_kreg.runs.checkpoints import DamagedCheckpointError, latest_checkpoint
+from sb3_kreg.runs.run_folder import BEST_MODEL, CHECKPOINTS, CONFIG, DONE, MARKER, SCORES, write_run_marker
+from sb3_kreg.runs.run_lock import RunBusyError, RunLock
+from sb3_kreg.runs.run_state import inspect_run
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -29,7 +29,7 @@ def _spec(seed: int = 0, **overrides):
 
 
 def _checkpoint(run_dir: Path, epoch: int, model: bytes | None = None) -> Path:
-    """A checkpoint folder as :func:`~sb3_kreg.checkpoints.write_checkpoint` leaves it (a stand-in model zip)."""
+    """A checkpoint folder as :func:`~sb3_kreg.runs.checkpoints.write_checkpoint` leaves it (a stand-in model zip)."""
     folder = run_dir / CHECKPOINTS / f"epoch-{epoch:06d}"
     folder.mkdir(parents=True)
     if model is None:
@@ -140,7 +140,7 @@ HOLDER = textwrap.dedent(
     """
     import sys
     from pathlib import Path
-    from sb3_kreg.run_lock import RunLock
+    from sb3_kreg.runs.run_lock import RunLock
     lock = RunLock(Path(sys.argv[1]))
     lock.acquire()
     print("held", flush=True)

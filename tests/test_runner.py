@@ -1,4 +1,4 @@
-"""One run end to end on tiny budgets (sb3_kreg.runner): the run folder it writes, the best model, seeds,
+"""One run end to end on tiny budgets (sb3_kreg.runs.runner): the run folder it writes, the best model, seeds,
 priors and demonstrations, and stopping (NaN, Ctrl-C, SIGKILL) and resuming without a missing or repeated epoch."""
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from _tiny import (
     write_tiny_hyperparams,
 )
 
-from sb3_kreg.checkpoints import latest_checkpoint
 from sb3_kreg.cli import main
-from sb3_kreg.models import load_model
+from sb3_kreg.runs.checkpoints import latest_checkpoint
+from sb3_kreg.runs.models import load_model
 
 
 def test_train_writes_the_run_folder(trained):

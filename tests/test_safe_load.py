@@ -21,7 +21,7 @@ from stable_baselines3.common import save_util
 from sb3_kreg import KRegDDPG, KRegSAC, KRegTD3
 from sb3_kreg.cli import main
 from sb3_kreg.config import ConfigError
-from sb3_kreg.models import load_model
+from sb3_kreg.runs.models import load_model
 
 NET = {"net_arch": [16]}
 TINY = {"learning_starts": 100, "buffer_size": 500, "batch_size": 32, "seed": 0}
@@ -122,7 +122,7 @@ def no_unpickling(monkeypatch):
 
 @pytest.mark.parametrize(("name", "cls", "algo"), CASES, ids=[f"{name}-{cls.__name__}" for name, cls, _ in CASES])
 def test_stock_and_kreg_zips_open_without_unpickling(zips, name, cls, algo, monkeypatch, no_unpickling):
-    from sb3_kreg.safe_load import load_model_safely
+    from sb3_kreg.runs.safe_load import load_model_safely
 
     env = gym.make("Pendulum-v1")
     opened = load_model_safely(zips[name], cls)  # spaces from the zip's readable Box fields
@@ -158,7 +158,7 @@ def test_a_dict_observation_model_opens_on_the_env_spaces(tmp_path, no_unpicklin
     """A goal env's Dict space has no readable fields to rebuild it from: it comes from the env."""
     from stable_baselines3.common.envs import BitFlippingEnv
 
-    from sb3_kreg.safe_load import load_model_safely
+    from sb3_kreg.runs.safe_load import load_model_safely
 
     env = BitFlippingEnv(n_bits=4, continuous=True, max_steps=4)
     model = KRegDDPG("MultiInputPolicy", env, policy_kwargs=dict(NET), kreg_coef=0.0, buffer_size=100)
@@ -171,7 +171,7 @@ def test_a_dict_observation_model_opens_on_the_env_spaces(tmp_path, no_unpicklin
 
 
 def test_what_cannot_be_rebuilt_without_unpickling_is_one_error_naming_it(zips, tmp_path):
-    from sb3_kreg.safe_load import load_model_safely
+    from sb3_kreg.runs.safe_load import load_model_safely
 
     data = _data(zips["kreg_ddpg_tanh"])
     custom = dict(data, policy_kwargs={**data["policy_kwargs"], "features_extractor_class": "<class 'evil.X'>"})
@@ -238,7 +238,7 @@ def test_trust_pickle_is_sb3s_load_and_runs_what_the_zip_holds(zips, tmp_path, c
 
 
 def test_a_file_like_opens_and_is_rewound(zips, no_unpickling):
-    from sb3_kreg.safe_load import load_model_safely
+    from sb3_kreg.runs.safe_load import load_model_safely
 
     buffer = io.BytesIO(zips["kreg_ddpg_prior"].read_bytes())
     assert load_model_safely(buffer, KRegDDPG).kreg is not None and buffer.tell() == 0

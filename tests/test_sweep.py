@@ -14,10 +14,10 @@ import yaml
 from _tiny import PENDULUM, files_under, score_rows, sigkill_when, write_pendulum_prior, write_tiny_experiment
 
 import sb3_kreg.common.prior as prior_module
-from sb3_kreg.checkpoints import latest_checkpoint
 from sb3_kreg.cli import main
-from sb3_kreg.run_folder import is_finished
-from sb3_kreg.run_lock import RunLock
+from sb3_kreg.runs.checkpoints import latest_checkpoint
+from sb3_kreg.runs.run_folder import is_finished
+from sb3_kreg.runs.run_lock import RunLock
 
 ROBUSTNESS = {
     "arms": ["reference", "kreg"],
@@ -226,7 +226,7 @@ def _pendulum_actor(seed: int) -> dict[str, th.Tensor]:
 def test_sweep_replans_runs_not_started_and_keeps_started_ones(tmp_path, capsys):
     from sb3_kreg import load_prior
     from sb3_kreg.config import load_experiment
-    from sb3_kreg.sweep import plan_sweep, write_sweep_files
+    from sb3_kreg.studies.sweep import plan_sweep, write_sweep_files
 
     prior = write_pendulum_prior(tmp_path)
     experiment = write_tiny_experiment(tmp_path, prior, seeds=2)
@@ -295,8 +295,8 @@ def test_sweep_runs_seed_major(tmp_path, capsys):
 def test_remaining_hours_scales_the_finished_runs_median_by_the_epochs_left():
     from types import SimpleNamespace
 
-    from sb3_kreg.checkpoints import Checkpoint
-    from sb3_kreg.sweep import RunState, remaining_hours
+    from sb3_kreg.runs.checkpoints import Checkpoint
+    from sb3_kreg.studies.sweep import RunState, remaining_hours
 
     def checkpoint(epoch):
         return Checkpoint(Path("c"), epoch, epoch * 10, 0, 3600.0)

@@ -7,7 +7,7 @@ import csv
 import numpy as np
 import pytest
 
-from sb3_kreg.training_log import read_scalars, training_log_rows, write_training_csv
+from sb3_kreg.runs.training_log import read_scalars, training_log_rows, write_training_csv
 
 
 def test_training_log_from_the_runs_events(trained, tmp_path):

@@ -93,7 +93,7 @@ def sb3_callbacks_trusted() -> bool:
 def _check_registered_callback(name: str, kwargs: Mapping[str, Any], where: str) -> None:
     """The arguments of a registered SB3 callback against its signature and type hints, its counts against
     :data:`CALLBACK_COUNTS`, and ``name_prefix`` as a plain file name (its ``save_path`` needs the run
-    folder: :func:`sb3_kreg.preparation.check_callback_paths`)."""
+    folder: :func:`sb3_kreg.runs.preparation.check_callback_paths`)."""
     import inspect
 
     cls = import_callback(name)  # registered: SB3's own module

@@ -82,7 +82,7 @@ EXPERIMENT_KEYS = (
     "analysis",
 )
 
-#: Transfer metrics an experiment's pre-registered ``analysis`` may name (see :mod:`sb3_kreg.metrics`).
+#: Transfer metrics an experiment's pre-registered ``analysis`` may name (see :mod:`sb3_kreg.studies.metrics`).
 ANALYSIS_METRICS = ("mean_score", "asymptotic", "min_asymptotic", "initial", "time_to_threshold")
 #: Keys of an experiment's ``analysis`` section.
 ANALYSIS_KEYS = ("registered", "primary", "secondary", "comparisons", "test", "order", "alpha", "stages", "notes")
@@ -411,7 +411,7 @@ def load_experiment(name: str | os.PathLike, gym_packages: Sequence[str] = ()) -
 
 
 def check_analysis(section: Any, where: str, arms: Sequence[str], reference: str | None) -> dict[str, Any] | None:
-    """Validate a pre-registered analysis (see :class:`Experiment`; :mod:`sb3_kreg.analysis` carries it out).
+    """Validate a pre-registered analysis (see :class:`Experiment`; :mod:`sb3_kreg.studies.analysis` carries it out).
 
     :param section: the ``analysis`` mapping (``None``: none).
     :param where: what to name in an error (the file and section).

@@ -176,8 +176,8 @@ def _from_experiment(
 def _from_run_folder(run_dir: Path, seed: int | None, layer: tuple[str, dict[str, Any]]) -> RunSpec | None:
     """The spec of a run folder's ``config.yml`` (``None`` without one), with ``seed`` and ``layer`` on top."""
     # The run folder's layout and states are the runner's; imported here, for this source only.
-    from sb3_kreg.run_folder import CONFIG
-    from sb3_kreg.run_state import inspect_run
+    from sb3_kreg.runs.run_folder import CONFIG
+    from sb3_kreg.runs.run_state import inspect_run
 
     config = run_dir / CONFIG
     if not config.is_file():
@@ -342,7 +342,7 @@ def eval_settings(
     kwargs; ``env_kwargs`` and ``score_kwargs`` apply on top. A ``score`` named ``MODULE:attribute`` is
     trusted (typed by the user).
 
-    :param run_config: the run's config next to the model (:func:`sb3_kreg.models.read_run_config`), if any.
+    :param run_config: the run's config next to the model (:func:`sb3_kreg.runs.models.read_run_config`), if any.
     :param model: the model's path, for errors.
     :param algo: the model's algorithm (default: the run's).
     :param env: the env id (default: the run's).

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sb3_kreg.safe_yaml import YamlError, load_yaml_file, load_yaml_text
+from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file, load_yaml_text
 
 __all__ = [
     "ALLOWED_CLASSES",
@@ -196,7 +196,7 @@ def parse_assignment(text: str, where: str = "--set") -> tuple[str, Any]:
 
 
 def load_yaml(path: Path) -> Any:
-    """Read a YAML file safely (bounded size, depth and aliases, no duplicate keys: :mod:`sb3_kreg.safe_yaml`).
+    """Read a YAML file safely (bounded size, depth and aliases, no duplicate keys: :mod:`sb3_kreg.config.safe_yaml`).
 
     :param path: the file.
     :raises ConfigError: if it is missing, not UTF-8 text or not valid YAML (naming the line and column).

@@ -1,7 +1,7 @@
 """Train prepared runs as one population: each member writes a normal run folder.
 
-Each member is a run prepared by :func:`~sb3_kreg.preparation.prepare_run` (its own env, model, replay buffer,
-score and epoch callbacks) and set up by :func:`~sb3_kreg.runner.start_run` under its own lock, exactly as
+Each member is a run prepared by :func:`~sb3_kreg.runs.preparation.prepare_run` (its own env, model, replay buffer,
+score and epoch callbacks) and set up by :func:`~sb3_kreg.runs.runner.start_run` under its own lock, exactly as
 ``sb3-kreg train`` does. Every member then collects its env steps with its callbacks (which score the
 epochs, keep the best model and write the checkpoints): SB3's own ``collect_rollouts`` while actions are
 random, then :func:`~sb3_kreg.population.rollout.collect_population_rollouts`, whose actions come from one
@@ -24,13 +24,13 @@ from pathlib import Path
 
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_kreg.checkpoints import Checkpoint
 from sb3_kreg.common.kreg_base import KRegBase
 from sb3_kreg.population.core import Population, PopulationUpdate
 from sb3_kreg.population.rollout import can_act_batched, collect_population_rollouts
-from sb3_kreg.preparation import PreparedRun
-from sb3_kreg.run_lock import RunLock
-from sb3_kreg.runner import EpochEnd, RunResult, finish_run, start_run, stopped_run
+from sb3_kreg.runs.checkpoints import Checkpoint
+from sb3_kreg.runs.preparation import PreparedRun
+from sb3_kreg.runs.run_lock import RunLock
+from sb3_kreg.runs.runner import EpochEnd, RunResult, finish_run, start_run, stopped_run
 
 __all__ = ["population_command", "population_step", "train_population"]
 
@@ -73,16 +73,16 @@ def train_population(
     Train (or resume) runs as one population, each to the end of its budget.
 
     Each run's folder, lock, checkpoints, scores, TensorBoard events, best and final models are those of
-    :func:`~sb3_kreg.runner.train_run`. A member whose loss turns NaN or infinite stops alone, with
-    :func:`~sb3_kreg.runner.train_run`'s ``non_finite`` result and message (its last checkpoint stays); the
+    :func:`~sb3_kreg.runs.runner.train_run`. A member whose loss turns NaN or infinite stops alone, with
+    :func:`~sb3_kreg.runs.runner.train_run`'s ``non_finite`` result and message (its last checkpoint stays); the
     others go on. Ctrl-C stops all of them (``interrupted``).
 
-    :param prepared_runs: from :func:`~sb3_kreg.preparation.prepare_run`; KRegDDPG or KRegTD3 models that can share a
-        population (:func:`~sb3_kreg.population.members.shared_settings`)
+    :param prepared_runs: from :func:`~sb3_kreg.runs.preparation.prepare_run`; KRegDDPG or KRegTD3 models that can
+        share a population (:func:`~sb3_kreg.population.members.shared_settings`)
     :param names: the runs' names in progress lines (default: their folders' names)
     :param echo: where progress lines go (``None``: nowhere)
-    :param locks: the runs' locks, if the caller took them before :func:`~sb3_kreg.preparation.prepare_run` read the
-        checkpoints (released here); ``None``: taken here
+    :param locks: the runs' locks, if the caller took them before :func:`~sb3_kreg.runs.preparation.prepare_run`
+        read the checkpoints (released here); ``None``: taken here
     :param compiled: compile the population's update (:class:`~sb3_kreg.population.core.Population`)
     :return: one result per run, in order
     :raises RunBusyError: if another process trains one of the runs (none is started then)
@@ -126,7 +126,7 @@ def train_population(
 
 
 def _setup_learn(member: _Member, echo: Callable[[str], None] | None) -> None:
-    """What ``learn()`` does before its loop, with :func:`~sb3_kreg.runner.train_run`'s callbacks."""
+    """What ``learn()`` does before its loop, with :func:`~sb3_kreg.runs.runner.train_run`'s callbacks."""
     prepared, model = member.prepared, member.model
     n_timesteps = prepared.spec.hyperparams["n_timesteps"]
     earlier = 0.0 if member.checkpoint is None else member.checkpoint.train_time_s
@@ -275,7 +275,7 @@ def population_command(
     :param threads: torch threads, >= 1.
     :param quiet: no progress lines.
     :param compiled: compile the population's update.
-    :return: the exit status: the worst of the runs' (:mod:`sb3_kreg.exit_codes`).
+    :return: the exit status: the worst of the runs' (:mod:`sb3_kreg.runs.exit_codes`).
     :raises ConfigError: for bad options, a folder without a run config, or runs that cannot share a population.
     """
     import sys
@@ -283,11 +283,11 @@ def population_command(
     import torch as th
 
     from sb3_kreg.config import ConfigError, RunSpec
-    from sb3_kreg.exit_codes import EXIT_BUSY, result_exit_code
-    from sb3_kreg.preparation import prepare_run
-    from sb3_kreg.run_folder import CONFIG, check_run_folder
-    from sb3_kreg.run_lock import RunBusyError
-    from sb3_kreg.run_state import inspect_run
+    from sb3_kreg.runs.exit_codes import EXIT_BUSY, result_exit_code
+    from sb3_kreg.runs.preparation import prepare_run
+    from sb3_kreg.runs.run_folder import CONFIG, check_run_folder
+    from sb3_kreg.runs.run_lock import RunBusyError
+    from sb3_kreg.runs.run_state import inspect_run
 
     if threads < 1:
         raise ConfigError(f"--threads: expected an int >= 1, got {threads}")

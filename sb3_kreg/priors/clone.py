@@ -26,7 +26,7 @@ from sb3_kreg.common.prior_space import space_records
 from sb3_kreg.common.regularizer import tensor_hash
 from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, PRIOR_MASS_SCALES, evaluate_score, one_torch_thread
 from sb3_kreg.evaluation_defaults import default_score, takes_any_kwargs, takes_mass_scale
-from sb3_kreg.export import write_prior_files
+from sb3_kreg.priors.export import write_prior_files
 
 __all__ = [
     "CloneController",
@@ -54,7 +54,7 @@ def flatten_observation(obs: Any, space: gym.Space) -> np.ndarray:
 
 
 class CloneController:
-    """The clone as a :class:`~sb3_kreg.demonstrations.Controller`: its action in the env's units.
+    """The clone as a :class:`~sb3_kreg.priors.demonstrations.Controller`: its action in the env's units.
 
     :param network: the clone's actor (actions in [-1, 1]).
     :param observation_space: the env's observation space (a Dict's keys are flattened in its order).

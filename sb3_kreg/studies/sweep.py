@@ -5,17 +5,17 @@ Sweep folder layout (``<root>/``, default ``runs/<experiment>-<preset>``):
 - ``sweep.yml``: experiment, preset, arms (with labels and the paper's numbers), seeds, threshold, reference
   arm, robustness settings.
 - ``experiment.yml``: a copy of the experiment file.
-- ``<arm>/seed-<k>/``: one run folder each (see :mod:`sb3_kreg.run_folder`), with ``train.log``.
+- ``<arm>/seed-<k>/``: one run folder each (see :mod:`sb3_kreg.runs.run_folder`), with ``train.log``.
 - ``robustness.csv``: Fig. 4's scores, when the experiment has a ``robustness`` section
-  (:mod:`sb3_kreg.robustness`; its functions are importable from here too).
+  (:mod:`sb3_kreg.studies.robustness`; its functions are importable from here too).
 - ``figures/`` and ``report.md``: from ``sb3-kreg plot`` and ``sb3-kreg report``.
 
 Every run is validated before anything is written. A run whose folder has ``done`` is skipped, a run with a
 checkpoint resumes, so a killed sweep is resumed by running the same command again. A run that another
 process is training (it holds the run's lock) is skipped, so two sweeps of one folder share its runs.
 
-Backends: ``local`` and ``population`` (:mod:`sb3_kreg.sweep_local`: a process per run, or per population of
-runs), ``ray`` (:mod:`sb3_kreg.sweep_ray`: a Ray task per run, on this machine or a cluster).
+Backends: ``local`` and ``population`` (:mod:`sb3_kreg.studies.sweep_local`: a process per run, or per population of
+runs), ``ray`` (:mod:`sb3_kreg.studies.sweep_ray`: a Ray task per run, on this machine or a cluster).
 """
 
 from __future__ import annotations
@@ -32,21 +32,21 @@ from typing import Any
 
 import yaml
 
-from sb3_kreg.checkpoints import Checkpoint
 from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.config import ConfigError, Experiment, RunSpec
-from sb3_kreg.exit_codes import EXIT_BUSY, EXIT_FAILED
-from sb3_kreg.preparation import prepare_run
-from sb3_kreg.robustness import ROBUSTNESS_CSV as ROBUSTNESS_CSV
-from sb3_kreg.robustness import robustness_rows as robustness_rows
-from sb3_kreg.robustness import sweep_robustness
-from sb3_kreg.robustness import write_robustness_csv as write_robustness_csv
-from sb3_kreg.run_folder import CONFIG, DONE, EXPERIMENT_COPY, SWEEP_FILE, TRAIN_LOG, write_run_marker
-from sb3_kreg.run_lock import RunBusyError, RunLock
-from sb3_kreg.run_state import RunFolderState, inspect_run
-from sb3_kreg.safe_yaml import YamlError, load_yaml_file
-from sb3_kreg.sweep_local import DEFAULT_POPULATION_SIZE, run_local
-from sb3_kreg.sweep_ray import run_ray
+from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
+from sb3_kreg.runs.checkpoints import Checkpoint
+from sb3_kreg.runs.exit_codes import EXIT_BUSY, EXIT_FAILED
+from sb3_kreg.runs.preparation import prepare_run
+from sb3_kreg.runs.run_folder import CONFIG, DONE, EXPERIMENT_COPY, SWEEP_FILE, TRAIN_LOG, write_run_marker
+from sb3_kreg.runs.run_lock import RunBusyError, RunLock
+from sb3_kreg.runs.run_state import RunFolderState, inspect_run
+from sb3_kreg.studies.robustness import ROBUSTNESS_CSV as ROBUSTNESS_CSV
+from sb3_kreg.studies.robustness import robustness_rows as robustness_rows
+from sb3_kreg.studies.robustness import sweep_robustness
+from sb3_kreg.studies.robustness import write_robustness_csv as write_robustness_csv
+from sb3_kreg.studies.sweep_local import DEFAULT_POPULATION_SIZE, run_local
+from sb3_kreg.studies.sweep_ray import run_ray
 
 __all__ = ["SWEEP_FILE", "SWEEP_STATES", "SweepRun", "plan_sweep", "run_sweep", "sweep_command", "write_sweep_files"]
 
@@ -274,7 +274,7 @@ def _sweep_record(experiment: Experiment, preset: str, runs: Sequence[SweepRun],
 def write_sweep_files(experiment: Experiment, preset: str, root: Path, runs: Sequence[SweepRun]) -> None:
     """Write ``sweep.yml``, ``experiment.yml`` and the ``config.yml`` of each run not started yet.
 
-    A run that has not started (:func:`~sb3_kreg.run_state.run_started`) gets the current config even if an
+    A run that has not started (:func:`~sb3_kreg.runs.run_state.run_started`) gets the current config even if an
     earlier sweep planned another one (a changed experiment file or prior file), unless another process is
     training it right now.
 
@@ -418,7 +418,7 @@ def sweep_command(
     :param seeds: these seeds instead of the preset's.
     :param list_only: print the runs, their state and an estimate of the time left; run nothing.
     :param gym_packages: packages that register the experiment's envs.
-    :return: the exit status (:mod:`sb3_kreg.exit_codes`).
+    :return: the exit status (:mod:`sb3_kreg.runs.exit_codes`).
     """
     import collections
 

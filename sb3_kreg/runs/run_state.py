@@ -7,10 +7,10 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from sb3_kreg.checkpoints import Checkpoint, DamagedCheckpointError, latest_checkpoint
 from sb3_kreg.config import ConfigError, RunSpec
-from sb3_kreg.run_folder import BEST_MODEL, CONFIG, SCORES, check_run_folder, is_finished
-from sb3_kreg.run_lock import RunBusyError, RunLock
+from sb3_kreg.runs.checkpoints import Checkpoint, DamagedCheckpointError, latest_checkpoint
+from sb3_kreg.runs.run_folder import BEST_MODEL, CONFIG, SCORES, check_run_folder, is_finished
+from sb3_kreg.runs.run_lock import RunBusyError, RunLock
 
 __all__ = ["RunFolderState", "check_same_spec", "inspect_run", "run_started"]
 
@@ -33,7 +33,7 @@ class RunFolderState:
     :param damage: why its newest checkpoint is damaged, ``""`` if it is not.
     :param best_model: its ``best_model.zip`` (``None``: none yet).
     :param busy: whether a process holds its lock, other than through the lock :func:`inspect_run` was given
-        (read without touching the lock: :meth:`~sb3_kreg.run_lock.RunLock.locked_now`; ``None``: unknown).
+        (read without touching the lock: :meth:`~sb3_kreg.runs.run_lock.RunLock.locked_now`; ``None``: unknown).
     :param holder: the pid the lock's holder wrote when it is busy (``?``: unreadable), ``None`` otherwise.
     :param stored_spec: the config read from ``config.yml``, when :func:`inspect_run` read it (``read_config``,
         or to compare it with a spec), else ``None``.
@@ -58,7 +58,7 @@ class RunFolderState:
         """The newest checkpoint, ``None`` if there is none (a damaged one is never taken for none).
 
         :raises DamagedCheckpointError: if the newest checkpoint is damaged, as
-            :func:`~sb3_kreg.checkpoints.latest_checkpoint` says.
+            :func:`~sb3_kreg.runs.checkpoints.latest_checkpoint` says.
         """
         if self.damage:
             raise DamagedCheckpointError(self.damage)

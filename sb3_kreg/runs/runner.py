@@ -1,11 +1,11 @@
 """One training run in its own folder: build, validate, train, checkpoint every epoch, resume.
 
-The folder's files are those of :mod:`sb3_kreg.run_folder`, read with :func:`~sb3_kreg.run_state.inspect_run`;
+The folder's files are those of :mod:`sb3_kreg.runs.run_folder`, read with :func:`~sb3_kreg.runs.run_state.inspect_run`;
 :func:`train_folder` trains one (``sb3-kreg train`` and a sweep's runs call it).
 
 **Checkpoints.** After every epoch, once its row is in ``scores.csv`` and the step's transition and gradient
 steps are done (see :class:`EpochEnd`), the model and replay buffer are written as a checkpoint
-(:func:`~sb3_kreg.checkpoints.write_checkpoint`, atomic); only then is the previous checkpoint deleted. A kill at
+(:func:`~sb3_kreg.runs.checkpoints.write_checkpoint`, atomic); only then is the previous checkpoint deleted. A kill at
 any moment leaves the previous checkpoint or the new one, complete.
 
 **Resume.** A folder with a checkpoint and no ``done`` is resumed: the model and its replay buffer are
@@ -15,9 +15,9 @@ checkpoint), the random generators are reseeded from ``(seed, epoch)``, and trai
 running at the checkpoint is not continued (the env restarts), and TensorBoard keeps the events written
 after the checkpoint, so its curves may show that stretch twice.
 
-Validating and building a run (:func:`~sb3_kreg.preparation.prepare_run`) lives in :mod:`sb3_kreg.preparation`,
-model loading (:func:`~sb3_kreg.models.load_model`, :func:`~sb3_kreg.models.detect_algo`) in
-:mod:`sb3_kreg.models`.
+Validating and building a run (:func:`~sb3_kreg.runs.preparation.prepare_run`) lives in
+:mod:`sb3_kreg.runs.preparation`, model loading (:func:`~sb3_kreg.runs.models.load_model`,
+:func:`~sb3_kreg.runs.models.detect_algo`) in :mod:`sb3_kreg.runs.models`.
 """
 
 from __future__ import annotations
@@ -34,7 +34,10 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_kreg.callbacks import ScoreCallback
-from sb3_kreg.checkpoints import (
+from sb3_kreg.common.atomic import atomic_write, atomic_write_text
+from sb3_kreg.common.errors import NonFiniteError
+from sb3_kreg.config import ConfigError, RunSpec
+from sb3_kreg.runs.checkpoints import (
     Checkpoint,
     DamagedCheckpointError,
     buffer_transitions,
@@ -42,16 +45,13 @@ from sb3_kreg.checkpoints import (
     drop_replay_buffers,
     write_checkpoint,
 )
-from sb3_kreg.common.atomic import atomic_write, atomic_write_text
-from sb3_kreg.common.errors import NonFiniteError
-from sb3_kreg.config import ConfigError, RunSpec
-from sb3_kreg.exit_codes import EXIT_BUSY, result_exit_code
-from sb3_kreg.preparation import PreparedRun, make_env, prepare_run
-from sb3_kreg.progress import EpochBar, SpeedEstimate
-from sb3_kreg.run_folder import CONFIG, FINAL_MODEL, SCORES, clear_results, mark_finished, write_run_marker
-from sb3_kreg.run_lock import RunBusyError, RunLock
-from sb3_kreg.run_state import inspect_run
-from sb3_kreg.scores import best_rank, promote_best, read_scores, truncate_scores, write_best_candidate
+from sb3_kreg.runs.exit_codes import EXIT_BUSY, result_exit_code
+from sb3_kreg.runs.preparation import PreparedRun, make_env, prepare_run
+from sb3_kreg.runs.progress import EpochBar, SpeedEstimate
+from sb3_kreg.runs.run_folder import CONFIG, FINAL_MODEL, SCORES, clear_results, mark_finished, write_run_marker
+from sb3_kreg.runs.run_lock import RunBusyError, RunLock
+from sb3_kreg.runs.run_state import inspect_run
+from sb3_kreg.runs.scores import best_rank, promote_best, read_scores, truncate_scores, write_best_candidate
 
 __all__ = [
     "EpochEnd",
@@ -87,7 +87,7 @@ class RunResult:
 
     @property
     def exit_code(self) -> int:
-        """The ``sb3-kreg`` exit status for this result (:func:`sb3_kreg.exit_codes.result_exit_code`)."""
+        """The ``sb3-kreg`` exit status for this result (:func:`sb3_kreg.runs.exit_codes.result_exit_code`)."""
         return result_exit_code(self.status)
 
 
@@ -182,7 +182,7 @@ class EpochEnd(BaseCallback):
         """Keep this epoch's model as the best candidate when its score beats every earlier epoch's.
 
         The candidate is promoted to ``best_model.zip`` only once the epoch's checkpoint is written
-        (:func:`~sb3_kreg.scores.promote_best`): a kill before that drops the epoch on resume, and its
+        (:func:`~sb3_kreg.runs.scores.promote_best`): a kill before that drops the epoch on resume, and its
         candidate with it.
         """
         row = read_scores(self.run_dir).last()
@@ -270,7 +270,7 @@ def train_folder(
 ) -> RunResult:
     """Train (or resume) a run folder to the end of its budget: what ``sb3-kreg train`` and a sweep's runs do.
 
-    The folder is read once (:func:`~sb3_kreg.run_state.inspect_run`): whose it is, then its lock is taken before
+    The folder is read once (:func:`~sb3_kreg.runs.run_state.inspect_run`): whose it is, then its lock is taken before
     the checkpoints are read (a run another process is resuming is busy, not damaged), a started run must hold
     the same config, then the run is validated (:func:`prepare_run`) and trained (:func:`train_run`). A
     finished run is left as it is (status ``already_finished``).
@@ -362,7 +362,7 @@ def start_run(
         if not config.is_file() or config.read_text() != config_text:
             atomic_write_text(config, config_text)
         if prepared.demonstrator is not None:
-            from sb3_kreg.demonstrations import fill_model_replay_buffer
+            from sb3_kreg.priors.demonstrations import fill_model_replay_buffer
 
             demo_env = make_env(spec.env, spec.hyperparams["env_kwargs"], "demonstration env")
             try:
@@ -492,14 +492,14 @@ def train_command(
     :param resume: refuse a folder without a checkpoint to resume from.
     :param dry_run: validate, print the config and write nothing.
     :param title: what the first progress line says the run is (the main job).
-    :return: the exit status (:mod:`sb3_kreg.exit_codes`).
+    :return: the exit status (:mod:`sb3_kreg.runs.exit_codes`).
     :raises ConfigError: for a bad thread count, config or run folder.
     """
     import sys
 
     import torch as th
 
-    from sb3_kreg.run_folder import TENSORBOARD
+    from sb3_kreg.runs.run_folder import TENSORBOARD
 
     if threads < 1:
         raise ConfigError(f"--threads: expected an int >= 1, got {threads}")

@@ -9,7 +9,7 @@ Example:
 
 >>> import gymnasium as gym
 >>> from stable_baselines3 import DDPG
->>> from sb3_kreg.demonstrations import BipedalHeuristic, fill_model_replay_buffer
+>>> from sb3_kreg.priors.demonstrations import BipedalHeuristic, fill_model_replay_buffer
 >>> model = DDPG("MlpPolicy", "sb3_kreg/BipedalWalkerOriginalMass-v0", buffer_size=10_000)
 >>> buffer = fill_model_replay_buffer(model, gym.make("sb3_kreg/BipedalWalkerOriginalMass-v0"),
 ...                                  BipedalHeuristic(), n_transitions=100, seed=0)

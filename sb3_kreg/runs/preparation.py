@@ -1,8 +1,8 @@
 """A run validated and built, with nothing written: its envs, model (fresh, or loaded from its latest
 checkpoint), callbacks, demonstrator and score (:func:`prepare_run`), and the checks behind it: the folder
-(:func:`~sb3_kreg.run_state.inspect_run`), the replay buffer's memory (:func:`check_buffer_memory`) and kind
+(:func:`~sb3_kreg.runs.run_state.inspect_run`), the replay buffer's memory (:func:`check_buffer_memory`) and kind
 (:func:`check_replay_buffer`), envs that fail when they run (:func:`make_env`), a score that cannot score the
-eval env's episodes (:func:`check_score`). :mod:`sb3_kreg.runner` trains what :func:`prepare_run` returns.
+eval env's episodes (:func:`check_score`). :mod:`sb3_kreg.runs.runner` trains what :func:`prepare_run` returns.
 """
 
 from __future__ import annotations
@@ -20,12 +20,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_kreg.callbacks import ScoreCallback
-from sb3_kreg.checkpoints import Checkpoint, DamagedCheckpointError
 from sb3_kreg.config import DEMONSTRATORS, ConfigError, RunSpec, algo_class, model_kwargs, sb3_callbacks_trusted
-from sb3_kreg.models import controller_prior, load_model
 from sb3_kreg.registry import CALLBACKS, import_callback, import_registered
-from sb3_kreg.run_folder import RUN_FOLDER_NAMES, TENSORBOARD
-from sb3_kreg.run_state import RunFolderState, inspect_run
+from sb3_kreg.runs.checkpoints import Checkpoint, DamagedCheckpointError
+from sb3_kreg.runs.models import controller_prior, load_model
+from sb3_kreg.runs.run_folder import RUN_FOLDER_NAMES, TENSORBOARD
+from sb3_kreg.runs.run_state import RunFolderState, inspect_run
 
 __all__ = [
     "PreparedRun",
@@ -412,9 +412,9 @@ def prepare_run(
 
     :param spec: the run's config.
     :param run_dir: the run folder (may not exist yet).
-    :param replace_plan: see :func:`~sb3_kreg.run_state.inspect_run`
+    :param replace_plan: see :func:`~sb3_kreg.runs.run_state.inspect_run`
     :param state: the folder as the caller inspected it with ``spec`` (under the run's lock); ``None``: inspected
-        here (:func:`~sb3_kreg.run_state.inspect_run`).
+        here (:func:`~sb3_kreg.runs.run_state.inspect_run`).
     :raises ConfigError: on the first problem.
     """
     if state is None:

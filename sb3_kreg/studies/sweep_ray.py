@@ -11,17 +11,17 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from sb3_kreg.config import ConfigError
-from sb3_kreg.exit_codes import EXIT_BUSY, EXIT_CONFIG
 from sb3_kreg.registry import trusted_modules
-from sb3_kreg.run_folder import TRAIN_LOG
-from sb3_kreg.run_lock import RunBusyError
-from sb3_kreg.sweep_local import Echo, LogRelay, Outcome, PlannedRun, report_outcome
+from sb3_kreg.runs.exit_codes import EXIT_BUSY, EXIT_CONFIG
+from sb3_kreg.runs.run_folder import TRAIN_LOG
+from sb3_kreg.runs.run_lock import RunBusyError
+from sb3_kreg.studies.sweep_local import Echo, LogRelay, Outcome, PlannedRun, report_outcome
 
 __all__ = ["ray_train", "run_ray"]
 
 
 def ray_train(run_dir: str, name: str, trust: Sequence[str] = ()) -> int:
-    """The Ray task of a run: :func:`~sb3_kreg.runner.train_folder` in the worker (what
+    """The Ray task of a run: :func:`~sb3_kreg.runs.runner.train_folder` in the worker (what
     ``sb3-kreg train --run_dir <run_dir>`` does), with one torch thread and its output appended to the run's
     ``train.log``, as with the local backend.
 
@@ -33,7 +33,7 @@ def ray_train(run_dir: str, name: str, trust: Sequence[str] = ()) -> int:
     import torch as th
 
     from sb3_kreg.registry import trust_modules
-    from sb3_kreg.runner import train_folder
+    from sb3_kreg.runs.runner import train_folder
 
     trust_modules(trust)
     th.set_num_threads(1)

@@ -49,7 +49,7 @@ _BY_STATUS = {
 
 
 def result_exit_code(status: str) -> int:
-    """The exit status of a run that ended with ``status`` (:attr:`sb3_kreg.runner.RunResult.status`).
+    """The exit status of a run that ended with ``status`` (:attr:`sb3_kreg.runs.runner.RunResult.status`).
 
     :param status: ``finished``, ``already_finished``, ``valid``, ``interrupted`` or ``non_finite``.
     :raises ValueError: for another status.

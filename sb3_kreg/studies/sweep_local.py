@@ -21,9 +21,9 @@ import yaml
 
 from sb3_kreg.common.keep_prior import KEEP_PRIOR_KEYS
 from sb3_kreg.config import RunSpec
-from sb3_kreg.exit_codes import EXIT_BUSY
-from sb3_kreg.run_folder import TRAIN_LOG, is_finished
-from sb3_kreg.run_lock import RunLock
+from sb3_kreg.runs.exit_codes import EXIT_BUSY
+from sb3_kreg.runs.run_folder import TRAIN_LOG, is_finished
+from sb3_kreg.runs.run_lock import RunLock
 
 __all__ = [
     "DEFAULT_POPULATION_SIZE",
@@ -42,7 +42,7 @@ Echo = Callable[[str], None]
 
 
 class PlannedRun(Protocol):
-    """What a backend needs of a run (a :class:`~sb3_kreg.sweep.SweepRun`)."""
+    """What a backend needs of a run (a :class:`~sb3_kreg.studies.sweep.SweepRun`)."""
 
     @property
     def name(self) -> str:
@@ -77,8 +77,8 @@ class Outcome:
     """How a run of the sweep ended.
 
     :param run: the run.
-    :param exit_code: its exit status (``sb3-kreg train``'s; :data:`~sb3_kreg.exit_codes.EXIT_BUSY`: skipped, another
-        process trains it).
+    :param exit_code: its exit status (``sb3-kreg train``'s; :data:`~sb3_kreg.runs.exit_codes.EXIT_BUSY`: skipped,
+        another process trains it).
     """
 
     run: PlannedRun
@@ -191,7 +191,7 @@ def run_local(
 ) -> list[Outcome]:
     """Train the runs in local processes, ``jobs`` at a time: one run per process, or with ``population_size``
     one population of up to that many runs per process (whose log is its first run's ``train.log``). A run whose
-    lock another process holds is skipped (:data:`~sb3_kreg.exit_codes.EXIT_BUSY`).
+    lock another process holds is skipped (:data:`~sb3_kreg.runs.exit_codes.EXIT_BUSY`).
 
     :param runs: the runs, in the order to train them.
     :param jobs: processes at a time.

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from filelock import FileLock, Timeout
 
-from sb3_kreg.run_folder import LOCK
+from sb3_kreg.runs.run_folder import LOCK
 
 __all__ = ["RunBusyError", "RunLock"]
 

@@ -4,7 +4,7 @@
 robustness output folder), ``config.yml``, ``scores.csv``, ``best.json`` and ``done``, and the sweep's
 ``sweep.yml``, ``experiment.yml`` and ``robustness.csv``; never models, replay buffers, checkpoints or
 TensorBoard events. From each run's TensorBoard events it writes ``training.csv`` (the critic's value
-estimate, critic loss and distance to the prior per epoch: :mod:`sb3_kreg.training_log`). Rerun it as runs
+estimate, critic loss and distance to the prior per epoch: :mod:`sb3_kreg.runs.training_log`). Rerun it as runs
 finish; ``sb3-kreg plot`` and ``sb3-kreg report`` (``make results``) then draw every figure and table from the
 results folder alone.
 
@@ -29,7 +29,8 @@ from typing import BinaryIO
 
 from sb3_kreg.common.atomic import atomic_write
 from sb3_kreg.config import ConfigError
-from sb3_kreg.run_folder import (
+from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
+from sb3_kreg.runs.run_folder import (
     BEST,
     CHECKPOINTS,
     CONFIG,
@@ -41,9 +42,8 @@ from sb3_kreg.run_folder import (
     SWEEP_FILE,
     TRAINING_LOG,
 )
-from sb3_kreg.safe_yaml import YamlError, load_yaml_file
-from sb3_kreg.scores import read_scores
-from sb3_kreg.training_log import training_csv_text
+from sb3_kreg.runs.scores import read_scores
+from sb3_kreg.runs.training_log import training_csv_text
 
 __all__ = ["COLLECTED_FILES", "collect_results"]
 

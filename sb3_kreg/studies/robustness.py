@@ -5,7 +5,7 @@
 - :func:`sweep_robustness`: for a sweep folder, pick the policies of its ``robustness`` arms and write
   ``<root>/robustness.csv`` (:func:`write_robustness_csv`).
 
-:func:`sb3_kreg.figures.plot_robustness` draws the CSV and :func:`sb3_kreg.report.robustness_markdown`
+:func:`sb3_kreg.studies.figures.plot_robustness` draws the CSV and :func:`sb3_kreg.studies.report.robustness_markdown`
 tabulates it.
 """
 
@@ -19,10 +19,10 @@ from typing import TYPE_CHECKING, Any
 
 from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.config import ConfigError, check_gym_packages
+from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
 from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, ROBUSTNESS_MASS_SCALES
-from sb3_kreg.models import read_run_config
-from sb3_kreg.run_folder import FINAL_MODEL, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, is_finished, seed_folders
-from sb3_kreg.safe_yaml import YamlError, load_yaml_file
+from sb3_kreg.runs.models import read_run_config
+from sb3_kreg.runs.run_folder import FINAL_MODEL, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, is_finished, seed_folders
 
 if TYPE_CHECKING:
     from sb3_kreg.config.resolve import EvalSettings
@@ -33,7 +33,7 @@ Echo = Callable[[str], None]
 
 
 def _asymptotic_of(run_dir: Path, rule: str) -> float:
-    from sb3_kreg.metrics import asymptotic_performance, read_score_csv
+    from sb3_kreg.studies.metrics import asymptotic_performance, read_score_csv
 
     curves = read_score_csv(run_dir / SCORES)
     return asymptotic_performance(curves.min if rule == "min_asymptotic" else curves.mean)
@@ -73,7 +73,7 @@ def _robustness_points(
     import gymnasium as gym
 
     from sb3_kreg import evaluation
-    from sb3_kreg.models import load_model
+    from sb3_kreg.runs.models import load_model
 
     check_gym_packages(list(gym_packages))  # a worker process registers the env again (trust is inherited)
     if safe:  # opened without unpickling, on the env's spaces
@@ -304,7 +304,8 @@ def robustness_command(
     :raises ConfigError: for a bad count of labels, jobs, scales, or an env without a ``mass_scale`` kwarg.
     """
     from sb3_kreg.evaluation_defaults import mass_scale_advice, mass_scaled_env, takes_mass_scale
-    from sb3_kreg.plotting import plot_robustness, robustness_markdown
+    from sb3_kreg.studies.figures import plot_robustness
+    from sb3_kreg.studies.report import robustness_markdown
 
     if labels is not None and len(labels) != len(models):
         raise ConfigError(f"--labels: {len(labels)} labels for {len(models)} models")

@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from sb3_kreg.common.atomic import atomic_write_text
-from sb3_kreg.run_folder import SCORES, TENSORBOARD, TRAINING_LOG
-from sb3_kreg.scores import read_scores
+from sb3_kreg.runs.run_folder import SCORES, TENSORBOARD, TRAINING_LOG
+from sb3_kreg.runs.scores import read_scores
 
 __all__ = [
     "TRAINING_COLUMNS",

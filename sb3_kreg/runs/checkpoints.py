@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from sb3_kreg.common.atomic import atomic_write_folder, remove_folder, write_synced
 from sb3_kreg.config import ConfigError
-from sb3_kreg.run_folder import CHECKPOINTS
+from sb3_kreg.runs.run_folder import CHECKPOINTS
 
 if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm

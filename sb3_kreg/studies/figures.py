@@ -1,4 +1,4 @@
-"""The paper's figures from :func:`~sb3_kreg.results.load_results`, drawn with matplotlib's Agg backend (no
+"""The paper's figures from :func:`~sb3_kreg.studies.results.load_results`, drawn with matplotlib's Agg backend (no
 display needed).
 
 - :func:`plot_scores`: one panel per arm (as Fig. 2 and 3): the average score with the band between the
@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from sb3_kreg.metrics import asymptotic_performance
-from sb3_kreg.results import SweepResults, group_robustness, read_robustness_csv
-from sb3_kreg.training_log import TRAINING_LOG
+from sb3_kreg.runs.training_log import TRAINING_LOG
+from sb3_kreg.studies.metrics import asymptotic_performance
+from sb3_kreg.studies.results import SweepResults, group_robustness, read_robustness_csv
 
 __all__ = ["plot_command", "plot_robustness", "plot_scores", "plot_value_estimates", "pyplot"]
 
@@ -71,7 +71,7 @@ def _save_figure(plt: Any, figure: Any, path: str | Path) -> Path:
 def plot_scores(results: SweepResults, path: str | Path) -> Path:
     """Draw one panel per arm: average score, min/max band and the guide lines; save it.
 
-    :param results: from :func:`~sb3_kreg.results.load_results`.
+    :param results: from :func:`~sb3_kreg.studies.results.load_results`.
     :param path: the image file (its suffix picks the format: ``.png``, ``.pdf``, ``.svg``).
     :return: the path.
     """
@@ -115,7 +115,7 @@ def plot_value_estimates(results: SweepResults, path: str | Path) -> Path:
     replay states. The y axis is symmetric-logarithmic, so that a critic that overestimates by orders of
     magnitude and one near the task's returns both show.
 
-    :param results: from :func:`~sb3_kreg.results.load_results`, with the runs' ``training.csv``.
+    :param results: from :func:`~sb3_kreg.studies.results.load_results`, with the runs' ``training.csv``.
     :param path: the image file (its suffix picks the format).
     :return: the path.
     :raises ValueError: when no run has a ``training.csv``.
@@ -144,12 +144,12 @@ def plot_retention(results: SweepResults, path: str | Path) -> Path:
     with its 95 % t band, epoch 0 (the prior, before any update) included, the runs' mean prior score as a
     line and the first epoch that follows an actor update; save it.
 
-    :param results: from :func:`~sb3_kreg.results.load_results`.
+    :param results: from :func:`~sb3_kreg.studies.results.load_results`.
     :param path: the image file (its suffix picks the format).
     :return: the path.
     :raises ValueError: when no run starts from its prior with an epoch-0 score.
     """
-    from sb3_kreg.statistics import t_ci
+    from sb3_kreg.studies.statistics import t_ci
 
     arms = [arm for arm in results.arms if arm.retention]
     if not arms:
@@ -234,8 +234,8 @@ def plot_command(
     :param finished_only: only finished runs.
     :return: the exit status, 0.
     """
-    from sb3_kreg.results import load_sweep_results
-    from sb3_kreg.run_folder import FIGURES
+    from sb3_kreg.runs.run_folder import FIGURES
+    from sb3_kreg.studies.results import load_sweep_results
 
     results = load_sweep_results(root, finished_only, threshold)
     folder = Path(output) if output else results.root / FIGURES

@@ -1,35 +1,35 @@
 """The run folder and the sweep folder on disk: every file name, whose folder it is, finished or not.
 
-Checkpoints are in :mod:`sb3_kreg.checkpoints`, scores and the best model in :mod:`sb3_kreg.scores`, the lock in
-:mod:`sb3_kreg.run_lock`; :func:`~sb3_kreg.run_state.inspect_run` reads all of a folder at once.
+Checkpoints are in :mod:`sb3_kreg.runs.checkpoints`, scores and the best model in :mod:`sb3_kreg.runs.scores`, the
+lock in :mod:`sb3_kreg.runs.run_lock`; :func:`~sb3_kreg.runs.run_state.inspect_run` reads all of a folder at once.
 
-Run folder (``<run_dir>/``), written by :mod:`sb3_kreg.runner`:
+Run folder (``<run_dir>/``), written by :mod:`sb3_kreg.runs.runner`:
 
 - ``.sb3-kreg-run`` (:data:`MARKER`): written first, when the folder becomes a run's (a ``train`` that starts
   it, a sweep that plans it): the mark that the folder is ours (:func:`check_run_folder`).
 - ``config.yml`` (:data:`CONFIG`): the resolved :class:`~sb3_kreg.config.RunSpec`, written after validation,
   before anything else but the marker.
 - ``scores.csv`` (:data:`SCORES`): one row per epoch, the paper's score (:class:`~sb3_kreg.callbacks.ScoreCallback`);
-  read with :func:`~sb3_kreg.scores.read_scores`.
+  read with :func:`~sb3_kreg.runs.scores.read_scores`.
 - ``tb/<algo>_1/`` (:data:`TENSORBOARD`): TensorBoard events: SB3's ``train/*`` and ``rollout/*``, and
   ``eval/score_*``.
 - ``checkpoints/epoch-<k>/`` (:data:`CHECKPOINTS`): ``model.zip``, ``replay_buffer.pkl`` and ``state.json`` after
-  epoch ``k`` (:func:`~sb3_kreg.checkpoints.write_checkpoint`,
-  :func:`~sb3_kreg.checkpoints.latest_checkpoint`); only the latest complete one is kept. The
+  epoch ``k`` (:func:`~sb3_kreg.runs.checkpoints.write_checkpoint`,
+  :func:`~sb3_kreg.runs.checkpoints.latest_checkpoint`); only the latest complete one is kept. The
   replay buffer is deleted once the run is done.
 - ``final_model.zip`` (:data:`FINAL_MODEL`): the model after the last epoch.
 - ``best_model.zip`` and ``best.json`` (:data:`BEST_MODEL`, :data:`BEST`): the policy scored best so far (highest
   ``score_mean``, ties: the higher ``score_min``), as SB3's ``EvalCallback`` keeps one; ``best.json`` says which
   epoch. It is saved the moment it is scored, as ``.best_model.pending.zip`` and ``.best.pending.json``, and
-  becomes ``best_model.zip`` once that epoch's checkpoint exists (:func:`~sb3_kreg.scores.promote_best`).
+  becomes ``best_model.zip`` once that epoch's checkpoint exists (:func:`~sb3_kreg.runs.scores.promote_best`).
 - ``done`` (:data:`DONE`): written last (JSON: epochs, timesteps, final score, wall time); a folder with it is
   finished (:func:`is_finished`).
-- ``.lock`` (:data:`LOCK`): held by the process training the run (:class:`~sb3_kreg.run_lock.RunLock`); a second
+- ``.lock`` (:data:`LOCK`): held by the process training the run (:class:`~sb3_kreg.runs.run_lock.RunLock`); a second
   process refuses to start.
 - ``train.log`` (:data:`TRAIN_LOG`): the run's console output, when a sweep runs it.
-- ``training.csv`` (:data:`TRAINING_LOG`): the training scalars per epoch (:mod:`sb3_kreg.training_log`).
+- ``training.csv`` (:data:`TRAINING_LOG`): the training scalars per epoch (:mod:`sb3_kreg.runs.training_log`).
 
-Sweep folder (``<root>/``), written by :mod:`sb3_kreg.sweep`: ``sweep.yml`` (:data:`SWEEP_FILE`),
+Sweep folder (``<root>/``), written by :mod:`sb3_kreg.studies.sweep`: ``sweep.yml`` (:data:`SWEEP_FILE`),
 ``experiment.yml`` (:data:`EXPERIMENT_COPY`), ``<arm>/seed-<k>/`` run folders, ``robustness.csv``
 (:data:`ROBUSTNESS_CSV`), ``figures/`` (:data:`FIGURES`) and ``report.md`` (:data:`REPORT`).
 
@@ -38,7 +38,7 @@ when its ``config.yml`` is a run config this package wrote: a mapping of a spec'
 ``sb3_kreg_version``. Any other folder that is not empty is refused, untouched, and a fresh start deletes
 only what a run writes (its score files, models, checkpoints and SB3's TensorBoard event folders).
 
-**Checkpoints** (:mod:`sb3_kreg.checkpoints`) are written atomically; every other file of the folder that is
+**Checkpoints** (:mod:`sb3_kreg.runs.checkpoints`) are written atomically; every other file of the folder that is
 rewritten is replaced atomically (:func:`~sb3_kreg.common.atomic.atomic_write`).
 """
 
@@ -170,7 +170,7 @@ def _written_config(run_dir: Path) -> str | None:
     """Why the folder's ``config.yml`` is not a run config this package wrote, ``None`` if it is one: a mapping
     of :meth:`~sb3_kreg.config.RunSpec.to_dict`'s keys, ``sb3_kreg_version`` included (every version wrote it).
     Its values are validated when it is read (:meth:`~sb3_kreg.config.RunSpec.from_file`)."""
-    from sb3_kreg.safe_yaml import YamlError, load_yaml_file
+    from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
 
     try:
         data = load_yaml_file(run_dir / CONFIG)

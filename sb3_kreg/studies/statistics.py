@@ -1,6 +1,6 @@
 """Statistics over the runs of an arm, or of two arms: intervals, tests and multiplicity adjustments.
 
-Each function takes one value per run (repetition), e.g. a metric of :mod:`sb3_kreg.metrics` per run.
+Each function takes one value per run (repetition), e.g. a metric of :mod:`sb3_kreg.studies.metrics` per run.
 
 - :func:`t_ci`: the Student t interval of an arm's mean; :func:`welch_test`: Welch's interval and test of the
   difference of two arms' means (both keep their coverage with few runs, where a percentile bootstrap

@@ -19,7 +19,7 @@ import numpy as np
 
 from sb3_kreg.common.atomic import atomic_write, atomic_write_text, fsync_dir
 from sb3_kreg.config import ConfigError
-from sb3_kreg.run_folder import BEST, BEST_MODEL, BEST_PENDING, BEST_PENDING_MODEL, SCORES
+from sb3_kreg.runs.run_folder import BEST, BEST_MODEL, BEST_PENDING, BEST_PENDING_MODEL, SCORES
 
 __all__ = [
     "Scores",

@@ -10,7 +10,7 @@ mean, minimum and maximum score over the evaluation episodes of each epoch (:cla
   difference between two arms is Taylor and Stone's *jumpstart*, averaged over the early epochs).
 - :func:`aggregate_runs`: the paper's aggregation, the epoch-wise average of each curve over repetitions.
 - :func:`transfer_metrics`: all of the above for a set of runs (:class:`TransferMetrics`), with t intervals
-  and interquartile means over the runs (from :mod:`sb3_kreg.statistics`, which also has the tests and
+  and interquartile means over the runs (from :mod:`sb3_kreg.studies.statistics`, which also has the tests and
   intervals of a difference between two arms).
 - :func:`read_score_csv`: a run's curves from the ``scores.csv`` of :class:`~sb3_kreg.callbacks.ScoreCallback`.
 
@@ -18,7 +18,7 @@ Epochs are numbered from 1, as in ``scores.csv``: epoch ``k`` is the score after
 
 Example:
 
->>> from sb3_kreg.metrics import asymptotic_performance, time_to_threshold
+>>> from sb3_kreg.studies.metrics import asymptotic_performance, time_to_threshold
 >>> time_to_threshold([0.2, 0.5, 0.9, 0.7], threshold=0.9)
 3
 >>> print(time_to_threshold([0.2, 0.5], threshold=0.9))
@@ -39,7 +39,7 @@ from typing import Any, TypeAlias
 
 import numpy as np
 
-from sb3_kreg.statistics import interquartile_mean, t_ci
+from sb3_kreg.studies.statistics import interquartile_mean, t_ci
 
 __all__ = [
     "RunLike",
@@ -128,13 +128,13 @@ def as_score_curves(run: RunLike) -> ScoreCurves:
 
 def read_score_csv(path: str | Path) -> ScoreCurves:
     """Read a run's curves from a ``scores.csv`` written by :class:`~sb3_kreg.callbacks.ScoreCallback`
-    (through :func:`sb3_kreg.scores.read_scores`, which checks it).
+    (through :func:`sb3_kreg.runs.scores.read_scores`, which checks it).
 
     :param path: the CSV file, or the run folder.
     :raises FileNotFoundError: if there is no such file.
-    :raises ValueError: if it has no epochs, or is not a scores CSV (:class:`~sb3_kreg.scores.ScoresError`).
+    :raises ValueError: if it has no epochs, or is not a scores CSV (:class:`~sb3_kreg.runs.scores.ScoresError`).
     """
-    from sb3_kreg.scores import read_scores  # here: importing this module does not import the run folder module
+    from sb3_kreg.runs.scores import read_scores  # here: importing this module does not import the run folder module
 
     scores = read_scores(path)
     if not scores.path.is_file():

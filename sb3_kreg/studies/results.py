@@ -5,7 +5,7 @@
   run's value estimates from ``training.csv`` and its epochs before learning starts from ``config.yml``).
 - :func:`read_robustness_csv` and :func:`group_robustness`: Fig. 4's scores by policy, and by arm.
 
-:mod:`sb3_kreg.figures` draws these results, :mod:`sb3_kreg.report` writes them up.
+:mod:`sb3_kreg.studies.figures` draws these results, :mod:`sb3_kreg.studies.report` writes them up.
 """
 
 from __future__ import annotations
@@ -21,12 +21,12 @@ import numpy as np
 from sb3_kreg.config import ConfigError
 from sb3_kreg.config.experiment import check_paper
 from sb3_kreg.config.values import as_mapping, load_yaml, non_empty_str
-from sb3_kreg.metrics import ScoreCurves, TransferMetrics, as_score_curves, transfer_metrics
-from sb3_kreg.retention import Retention, first_update_epoch, run_retention, starts_from_prior
-from sb3_kreg.run_folder import CONFIG, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, seed_folders
-from sb3_kreg.run_state import inspect_run
-from sb3_kreg.scores import ScoresError, read_scores
-from sb3_kreg.training_log import TRAINING_LOG
+from sb3_kreg.runs.run_folder import CONFIG, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, seed_folders
+from sb3_kreg.runs.run_state import inspect_run
+from sb3_kreg.runs.scores import ScoresError, read_scores
+from sb3_kreg.runs.training_log import TRAINING_LOG
+from sb3_kreg.studies.metrics import ScoreCurves, TransferMetrics, as_score_curves, transfer_metrics
+from sb3_kreg.studies.retention import Retention, first_update_epoch, run_retention, starts_from_prior
 
 __all__ = [
     "ROBUSTNESS_CSV",
@@ -55,7 +55,7 @@ class ArmResults:
         ``training.csv``, NaN where an epoch logged none), for the runs that have one.
     :param pre_learning_epochs: by run, the epochs before learning starts (``learning_starts // epoch_steps``
         of the run's ``config.yml``), for the runs that have one.
-    :param retention: by run, how much of its prior it kept (:mod:`sb3_kreg.retention`), for the runs that start
+    :param retention: by run, how much of its prior it kept (:mod:`sb3_kreg.studies.retention`), for the runs that start
         from a prior and recorded its score as epoch 0.
     """
 
@@ -102,7 +102,7 @@ class SweepResults:
     :param epoch_steps: training steps per epoch.
     :param robustness_csv: ``robustness.csv``, if present.
     :param analysis: the experiment's pre-registered analysis, as ``sweep.yml`` records it (``None``: none;
-        :mod:`sb3_kreg.analysis` carries it out).
+        :mod:`sb3_kreg.studies.analysis` carries it out).
     :param seeds: the sweep's seeds, as ``sweep.yml`` records them (empty: not recorded).
     :param preset: the experiment's preset the sweep ran (``None``: not recorded).
     """
@@ -173,7 +173,7 @@ def _retention(run_dir: Path, curves: ScoreCurves) -> Retention | None:
 
 def _read_scores(run_dir: Path) -> ScoreCurves | None:
     """A run's score curves, ``None`` before its first epoch; a damaged ``scores.csv`` raises
-    :class:`~sb3_kreg.scores.ScoresError`."""
+    :class:`~sb3_kreg.runs.scores.ScoresError`."""
     if not (run_dir / SCORES).is_file():
         return None
     scores = read_scores(run_dir)

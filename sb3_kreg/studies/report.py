@@ -1,8 +1,8 @@
-"""The Markdown report of a sweep's results (:func:`~sb3_kreg.results.load_results`).
+"""The Markdown report of a sweep's results (:func:`~sb3_kreg.studies.results.load_results`).
 
 - :func:`report_markdown`: a table of the transfer metrics with t intervals, Welch intervals of the differences
   to the reference, permutation p-values and their Holm adjustment within the report's family of tests; the
-  primary endpoint (or the experiment's pre-registered analysis, :mod:`sb3_kreg.analysis`), the paper's
+  primary endpoint (or the experiment's pre-registered analysis, :mod:`sb3_kreg.studies.analysis`), the paper's
   numbers beside ours, per-run rows and the robustness table.
 - :func:`compare_arms_markdown`: a direct comparison of two arms (e.g. two values of λ).
 - :func:`robustness_markdown`: Fig. 4 as a table, with the differences of arms of several policies.
@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sb3_kreg.analysis import registered_analysis, registered_markdown
-from sb3_kreg.metrics import TransferMetrics, fraction_count
-from sb3_kreg.results import ArmResults, SweepResults, group_robustness, read_robustness_csv, robustness_arm
-from sb3_kreg.retention import retention_markdown
-from sb3_kreg.statistics import WelchResult, holm, permutation_test, runs_needed, t_ci, welch_test
+from sb3_kreg.studies.analysis import registered_analysis, registered_markdown
+from sb3_kreg.studies.metrics import TransferMetrics, fraction_count
+from sb3_kreg.studies.results import ArmResults, SweepResults, group_robustness, read_robustness_csv, robustness_arm
+from sb3_kreg.studies.retention import retention_markdown
+from sb3_kreg.studies.statistics import WelchResult, holm, permutation_test, runs_needed, t_ci, welch_test
 
 __all__ = [
     "DELTA_METRICS",
@@ -88,7 +88,8 @@ def _delta(values: np.ndarray, reference: np.ndarray) -> str:
 
 
 def adjust_family(comparisons: Sequence[Comparison | None]) -> int:
-    """Holm-adjust the permutation p-values of a family of comparisons in place (:func:`~sb3_kreg.statistics.holm`).
+    """Holm-adjust the permutation p-values of a family of comparisons in place
+    (:func:`~sb3_kreg.studies.statistics.holm`).
 
     :param comparisons: the family (``None`` and comparisons without a p-value are not tests and left out).
     :return: the number of tests in the family.
@@ -326,7 +327,7 @@ def _primary_lines(
 ) -> list[str]:
     """The report's section of the primary endpoint: each arm's asymptotic Δ to the reference with Welch's
     interval and test, the permutation p Holm-adjusted within the primary family, and the runs per arm that
-    the observed Δ would need (:func:`~sb3_kreg.statistics.runs_needed`)."""
+    the observed Δ would need (:func:`~sb3_kreg.studies.statistics.runs_needed`)."""
     rows = []
     for arm in results.arms:
         comparison, both = primary.get(arm.name), common[arm.name]
@@ -378,11 +379,11 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
     (last quarter of the epochs), each with a 95 % t interval over runs and its difference Δ to the
     reference arm with Welch's 95 % t interval, the permutation p-value and its Holm adjustment within the
     table's family of tests. The primary endpoint (asymptotic Δ) has its own family and the runs per arm it
-    would need; a sweep with a pre-registered analysis gets that analysis instead (:mod:`sb3_kreg.analysis`).
+    would need; a sweep with a pre-registered analysis gets that analysis instead (:mod:`sb3_kreg.studies.analysis`).
     When the sweep recorded the paper's numbers (the arms' ``paper`` in the experiment file), a section puts
     them beside ours.
 
-    :param results: from :func:`~sb3_kreg.results.load_results`.
+    :param results: from :func:`~sb3_kreg.studies.results.load_results`.
     :param figures: figure files to link (relative to the report's folder when possible).
     :return: the Markdown text.
     """
@@ -523,7 +524,7 @@ def compare_arms_markdown(results: SweepResults, arm: str, other: str) -> str:
     Both arms are cut to the epochs they have in common; the initial performance leaves out the epochs
     before learning starts (:attr:`SweepResults.initial_skip`).
 
-    :param results: from :func:`~sb3_kreg.results.load_results`.
+    :param results: from :func:`~sb3_kreg.studies.results.load_results`.
     :param arm: the arm whose mean comes first in the difference (its folder name).
     :param other: the arm it is compared with.
     :return: the Markdown text.
@@ -586,8 +587,8 @@ def report_command(
     :return: the exit status, 0.
     """
     from sb3_kreg.common.atomic import atomic_write_text
-    from sb3_kreg.results import load_sweep_results
-    from sb3_kreg.run_folder import FIGURES, REPORT
+    from sb3_kreg.runs.run_folder import FIGURES, REPORT
+    from sb3_kreg.studies.results import load_sweep_results
 
     results = load_sweep_results(root, finished_only, threshold)
     figures = sorted((results.root / FIGURES).glob("*.png")) if (results.root / FIGURES).is_dir() else []

@@ -19,7 +19,7 @@ The procedure:
   of the arm means decides (exact over every split of the runs up to :data:`REGISTERED_SPLITS` splits, else
   that many random ones), Welch's 95 % t interval stands beside it; the p-values are adjusted by Holm's
   procedure across the comparisons with a fixed sequence within each
-  (:func:`~sb3_kreg.statistics.holm_fixed_sequence`).
+  (:func:`~sb3_kreg.studies.statistics.holm_fixed_sequence`).
 """
 
 from __future__ import annotations
@@ -31,10 +31,17 @@ import numpy as np
 import yaml
 
 from sb3_kreg.config.experiment import check_analysis
-from sb3_kreg.metrics import TransferMetrics, transfer_metrics
-from sb3_kreg.results import ArmResults, SweepResults
-from sb3_kreg.run_folder import EXPERIMENT_COPY, SWEEP_FILE
-from sb3_kreg.statistics import WelchResult, holm_fixed_sequence, permutation_test, runs_needed, t_ci, welch_test
+from sb3_kreg.runs.run_folder import EXPERIMENT_COPY, SWEEP_FILE
+from sb3_kreg.studies.metrics import TransferMetrics, transfer_metrics
+from sb3_kreg.studies.results import ArmResults, SweepResults
+from sb3_kreg.studies.statistics import (
+    WelchResult,
+    holm_fixed_sequence,
+    permutation_test,
+    runs_needed,
+    t_ci,
+    welch_test,
+)
 
 __all__ = [
     "METRIC_LABELS",
@@ -71,7 +78,8 @@ class EndpointTest:
     :param reference_mean: the reference's, with ``reference_ci``.
     :param welch: Welch's interval and test of the difference (``arm − reference``).
     :param p_value: the two-sided permutation p-value.
-    :param adjusted: the p-value adjusted over the whole family (:func:`~sb3_kreg.statistics.holm_fixed_sequence`).
+    :param adjusted: the p-value adjusted over the whole family
+        (:func:`~sb3_kreg.studies.statistics.holm_fixed_sequence`).
     :param tested: whether every endpoint before it in its comparison holds (else it is not tested).
     :param holds: whether it is tested and its adjusted p-value is at most the look's level.
     """
@@ -110,7 +118,7 @@ class RunsNeeded:
     :param effect: the difference (arm − reference).
     :param source: where the difference comes from: ``"observed"`` (the look's Δ) or ``"paper"`` (the arm's
         ``paper`` record, e.g. ``asymptotic_delta``).
-    :param runs: the runs per arm (:func:`~sb3_kreg.statistics.runs_needed`, two-sided at the comparison's first
+    :param runs: the runs per arm (:func:`~sb3_kreg.studies.statistics.runs_needed`, two-sided at the comparison's first
         level, ``level / len(comparisons)``, with 80 % power); ``None``: no difference or no spread.
     """
 
@@ -217,7 +225,7 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
     """Carry out a sweep's pre-registered analysis at the latest registered look its finished runs allow
     (the procedure: this module's docstring).
 
-    :param results: from :func:`~sb3_kreg.results.load_results`.
+    :param results: from :func:`~sb3_kreg.studies.results.load_results`.
     :return: the analysis, ``None`` when the sweep has no registered analysis.
     :raises ~sb3_kreg.config.ConfigError: when the recorded analysis is not a valid one.
     """

@@ -10,7 +10,7 @@ epoch, :func:`first_update_epoch`):
 - ``epochs_below``: how many epochs score below ``0.8 × prior_score``;
 - ``mean_after``: the mean epoch-mean score over those epochs.
 
-The paper's metrics (:mod:`sb3_kreg.metrics`) count epochs from 1 and never include epoch 0.
+The paper's metrics (:mod:`sb3_kreg.studies.metrics`) count epochs from 1 and never include epoch 0.
 """
 
 from __future__ import annotations
@@ -125,7 +125,7 @@ def retention_markdown(arms: Sequence[tuple[str, Mapping[str, Retention]]]) -> l
         from a prior are left out.
     :return: the section's lines (none when no arm has a retention).
     """
-    from sb3_kreg.statistics import t_ci  # here: the statistics module (and scipy) is only needed to report
+    from sb3_kreg.studies.statistics import t_ci  # here: the statistics module (and scipy) is only needed to report
 
     rows = [(label, list(by_run.values())) for label, by_run in arms if by_run]
     if not rows:

@@ -162,9 +162,9 @@ def export_command(
     """
     from sb3_kreg.config import ConfigError
     from sb3_kreg.evaluation_defaults import mass_scale_advice, mass_scaled_env, takes_mass_scale
-    from sb3_kreg.models import read_run_config
-    from sb3_kreg.preparation import open_model
-    from sb3_kreg.run_folder import BEST, BEST_MODEL
+    from sb3_kreg.runs.models import read_run_config
+    from sb3_kreg.runs.preparation import open_model
+    from sb3_kreg.runs.run_folder import BEST, BEST_MODEL
 
     env_id = mass_scaled_env(settings.env)
     env_kwargs = {key: value for key, value in settings.env_kwargs.items() if key != "mass_scale"}

@@ -3,7 +3,7 @@
 - :func:`detect_algo`: the algorithm of a model zip, read without unpickling anything.
 - :func:`read_run_config`: the ``config.yml`` of a run folder, or of the run folder a model zip is in.
 - :func:`load_model`: load a model zip with the class of its algorithm; by default without unpickling
-  anything in it (:func:`sb3_kreg.safe_load.load_model_safely`), for prediction.
+  anything in it (:func:`sb3_kreg.runs.safe_load.load_model_safely`), for prediction.
 - :func:`controller_prior`: ``load``'s ``prior=`` for a run trained with a controller as its action-space prior.
 """
 
@@ -19,9 +19,9 @@ from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_kreg.config import ConfigError, algo_class
+from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
 from sb3_kreg.registry import controller_name
-from sb3_kreg.run_folder import CONFIG
-from sb3_kreg.safe_yaml import YamlError, load_yaml_file
+from sb3_kreg.runs.run_folder import CONFIG
 
 __all__ = ["controller_prior", "detect_algo", "load_model", "read_run_config"]
 
@@ -124,7 +124,7 @@ def load_model(
     """Load a saved model with the class of its algorithm.
 
     By default (``safe=True``) nothing in the zip is unpickled, so a file from elsewhere runs no code: the
-    model is rebuilt for prediction from its plain data and weights (:func:`sb3_kreg.safe_load.load_model_safely`:
+    model is rebuilt for prediction from its plain data and weights (:func:`sb3_kreg.runs.safe_load.load_model_safely`:
     no optimizer state, no replay buffer, no env). ``safe=False`` is SB3's full ``load()``, which unpickles the
     ``:serialized:`` entries of the zip's ``data``: **a zip can run any code then**; use it only for files you
     trust (your own runs), e.g. to train on. Either way every member read is capped as ``prior=`` caps a prior
@@ -153,7 +153,7 @@ def load_model(
                 "load_model(env=...) attaches an env for training, which needs SB3's full load: pass safe=False "
                 "for a file you trust (a safe load is for prediction; pass the env's spaces instead)"
             )
-        from sb3_kreg.safe_load import load_model_safely
+        from sb3_kreg.runs.safe_load import load_model_safely
 
         try:
             return load_model_safely(model_path, cls, observation_space, action_space, prior=resupply.get("prior"))
