@@ -110,3 +110,58 @@ def test_the_fast_kernels_import_nothing_else_of_the_package():
                 if in_package and not (target == "sb3_kreg.fast" or target.startswith("sb3_kreg.fast.")):
                     outside.append(f"{path.name}: {target}")
     assert outside == []
+
+
+#: The package's layers, lowest first (docs/architecture.md). A module may import its own layer and those below.
+LAYERS: tuple[tuple[str, ...], ...] = (
+    ("sb3_kreg.fast", "sb3_kreg.envs", "sb3_kreg.registry", "sb3_kreg.evaluation_defaults"),
+    ("sb3_kreg.common",),
+    (
+        "sb3_kreg.kreg_ddpg",
+        "sb3_kreg.kreg_td3",
+        "sb3_kreg.kreg_sac",
+        "sb3_kreg.population.core",
+        "sb3_kreg.population.members",
+        "sb3_kreg.population.rollout",
+        "sb3_kreg.population.stacked",
+        "sb3_kreg.population.tail",
+        "sb3_kreg.population",
+    ),
+    ("sb3_kreg.config", "sb3_kreg.evaluation"),
+    ("sb3_kreg.runs", "sb3_kreg.callbacks", "sb3_kreg.priors", "sb3_kreg.population.trainer"),
+    ("sb3_kreg.studies",),
+    ("sb3_kreg.cli", "sb3_kreg.commands", "sb3_kreg.zoo", "sb3_kreg.__main__"),
+)
+
+#: Imports that point up a layer, each made inside the one function that needs it (module: imported module).
+UPWARD = {
+    # `train --run_dir` of a started run: its config.yml and whether it started (the run folder's layer).
+    ("sb3_kreg.config.resolve", "sb3_kreg.runs.run_folder"),
+    ("sb3_kreg.config.resolve", "sb3_kreg.runs.run_state"),
+}
+
+
+def _layer(module: str) -> int:
+    best = (-1, -1)  # (length of the longest matching prefix, its layer)
+    for rank, prefixes in enumerate(LAYERS):
+        for prefix in prefixes:
+            if (module == prefix or module.startswith(f"{prefix}.")) and len(prefix) > best[0]:
+                best = (len(prefix), rank)
+    return best[1]
+
+
+def test_every_module_has_a_layer():
+    graph = _graph()
+    assert [name for name in graph if name != "sb3_kreg" and _layer(name) < 0] == []
+
+
+def test_imports_point_down_the_layers():
+    """A module imports only from its layer or those below (docs/architecture.md), but for the listed few."""
+    upward = {
+        (name, target)
+        for name, targets in _graph().items()
+        if name != "sb3_kreg"
+        for target in targets
+        if _layer(target) > _layer(name)
+    }
+    assert upward == UPWARD

@@ -88,8 +88,7 @@ def _delta(values: np.ndarray, reference: np.ndarray) -> str:
 
 
 def adjust_family(comparisons: Sequence[Comparison | None]) -> int:
-    """Holm-adjust the permutation p-values of a family of comparisons in place
-    (:func:`~sb3_kreg.studies.statistics.holm`).
+    """Holm-adjust a family's permutation p-values in place (:func:`~sb3_kreg.studies.statistics.holm`).
 
     :param comparisons: the family (``None`` and comparisons without a p-value are not tests and left out).
     :return: the number of tests in the family.
