@@ -27,7 +27,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import get_obs_shape, is_image_space
 from torch import nn
 
-from sb3_kreg.common.prior import Prior, _actor_state_from_policy_state, load_prior
+from sb3_kreg.common.prior import Prior, actor_state_from_policy_state, load_prior
 from sb3_kreg.common.prior_space import SpaceSummary
 from sb3_kreg.common.regularizer import tensor_hash
 from sb3_kreg.registry import controller_name, make_controller
@@ -506,7 +506,7 @@ def prior_actor_from_saved(saved: object, where: str) -> PriorActor:
     if not isinstance(saved, Mapping) or not isinstance(saved.get("spec"), Mapping):
         raise ValueError(f"{where}: expected a mapping with 'spec' and 'state'")
     spec = saved["spec"]
-    state = _actor_state_from_policy_state(saved.get("state") or {}, where)
+    state = actor_state_from_policy_state(saved.get("state") or {}, where)
     network = PriorActor.from_state(state, str(spec.get("activation", "ReLU")), where)
     if network.spec != {**network.spec, **spec}:
         raise ValueError(f"{where}: its spec {dict(spec)} does not match its weights ({network.spec})")

@@ -500,7 +500,7 @@ def read_kreg_entries(
     :return: ``data``, θᴷ by actor parameter name (None without one) and what the action-prior entry holds
     :raises ValueError: naming the file and the member that is damaged, too large or of the wrong type
     """
-    from sb3_kreg.common.prior import _actor_state_from_policy_state
+    from sb3_kreg.common.prior import actor_state_from_policy_state
 
     zipped = path if isinstance(path, ModelZip) else read_model_zip(path)
     data = zipped.data()
@@ -527,6 +527,6 @@ def read_kreg_entries(
         where = f"{zipped.where}: {THETA_K_ENTRY}"
         if not isinstance(saved, Mapping):
             raise ValueError(f"{where} holds a {type(saved).__name__}, expected θᴷ: the actor's tensors by name")
-        state = _actor_state_from_policy_state(saved, where)
+        state = actor_state_from_policy_state(saved, where)
         theta_k = {name: tensor.to(get_device(device)) for name, tensor in state.items()}
     return data, theta_k, zipped.tensors(ACTION_PRIOR_ENTRY)

@@ -125,7 +125,7 @@ def _check_finite(name: str, value: th.Tensor, where: str) -> None:
         )
 
 
-def _actor_state_from_policy_state(
+def actor_state_from_policy_state(
     state: Mapping[Any, Any], where: str, max_actor_bytes: int | None = None
 ) -> dict[str, th.Tensor]:
     """
@@ -196,7 +196,7 @@ def _load_zip(archive: zipfile.ZipFile, where: str, name: str, max_actor_bytes: 
         if isinstance(data, Mapping) and data.get("residual") is True:
             raise ValueError(RESIDUAL_NOT_A_PRIOR.format(where=where))
         observation_space, action_space = zip_data_spaces(data, where)
-    actor_state = _actor_state_from_policy_state(state, f"{where}: policy.pth", max_actor_bytes)
+    actor_state = actor_state_from_policy_state(state, f"{where}: policy.pth", max_actor_bytes)
     return Prior(actor_state, name, observation_space, action_space)
 
 
@@ -232,7 +232,7 @@ def _load_pth(file: IO[bytes], path: Path, where: str, max_actor_bytes: int) -> 
             meta, f"{where}: its sidecar {path.with_suffix('.json').name!r}"
         )
     prior = Prior(
-        _actor_state_from_policy_state(state, where, max_actor_bytes), path.name, observation_space, action_space
+        actor_state_from_policy_state(state, where, max_actor_bytes), path.name, observation_space, action_space
     )
     recorded = None if meta is None else meta.get("sha256")
     if recorded is not None and recorded != prior.sha256:
@@ -334,7 +334,7 @@ def load_prior(source: PriorSource, max_actor_bytes: int | None = None) -> Prior
     if isinstance(source, nn.Module):
         return _from_module(source, type(source).__name__)
     if isinstance(source, Mapping):
-        return Prior(_actor_state_from_policy_state(source, "Prior state dict"), "state dict")
+        return Prior(actor_state_from_policy_state(source, "Prior state dict"), "state dict")
     raise TypeError(
         f"prior must be a path, a shipped prior name, an SB3 model, a TD3Policy, an actor or a state dict, "
         f"got {type(source).__name__}"
@@ -350,7 +350,7 @@ def _from_module(module: nn.Module, where: str) -> Prior:
     observation_space = getattr(module, "observation_space", None)
     action_space = getattr(module, "action_space", None)
     return Prior(
-        _actor_state_from_policy_state(module.state_dict(), f"Prior {where}"),
+        actor_state_from_policy_state(module.state_dict(), f"Prior {where}"),
         where,
         SpaceSummary.of(observation_space) if isinstance(observation_space, spaces.Space) else None,
         SpaceSummary.of(action_space) if isinstance(action_space, spaces.Space) else None,

@@ -42,6 +42,7 @@ from sb3_kreg.runs.run_folder import (
     SWEEP_FILE,
     TRAINING_LOG,
 )
+from sb3_kreg.runs.run_state import inspect_run
 from sb3_kreg.runs.scores import read_scores
 from sb3_kreg.runs.training_log import training_csv_text
 
@@ -114,9 +115,10 @@ def _plan(runs_dir: Path, results_dir: Path, echo: Callable[[str], object] | Non
             run_dirs.add(path.parent)
         writes.append(_Write(results_dir / relative, path.read_bytes(), path))
     for run_dir in sorted(run_dirs):
-        if not (run_dir / SCORES).is_file() or not (run_dir / CONFIG).is_file():
+        state = inspect_run(run_dir, strict=False)  # what the folder holds, read once
+        if not state.scored or state.config is None:
             continue
-        epoch_steps = _epoch_steps(run_dir / CONFIG)
+        epoch_steps = _epoch_steps(state.config)
         try:
             text = training_csv_text(run_dir, epoch_steps)
         except FileNotFoundError as error:  # no TensorBoard events (yet)
