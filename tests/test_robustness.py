@@ -21,14 +21,6 @@ SETTINGS = {
 }
 
 
-def test_the_sweep_module_keeps_the_robustness_names():
-    import sb3_kreg.studies.robustness as robustness
-    import sb3_kreg.studies.sweep as sweep
-
-    for name in ("robustness_rows", "sweep_robustness", "write_robustness_csv", "ROBUSTNESS_CSV", "SWEEP_FILE"):
-        assert getattr(sweep, name) is getattr(robustness, name)
-
-
 def test_rows_refuse_a_repeated_label_and_bad_jobs(tmp_path):
     models = [("a", tmp_path / "one.zip"), ("a", tmp_path / "two.zip")]
     with pytest.raises(ConfigError, match=r"every model needs its own label; repeated: 'a': .*one.zip, .*two.zip"):

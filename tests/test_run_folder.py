@@ -264,6 +264,7 @@ def test_a_killed_holder_releases_the_lock(tmp_path):
         "runs.scores",
         "runs.run_lock",
         "runs.run_state",
+        "studies.sweep",
         "studies.sweep_local",
         "studies.sweep_ray",
     ],

@@ -7,7 +7,7 @@ Sweep folder layout (``<root>/``, default ``runs/<experiment>-<preset>``):
 - ``experiment.yml``: a copy of the experiment file.
 - ``<arm>/seed-<k>/``: one run folder each (see :mod:`sb3_kreg.runs.run_folder`), with ``train.log``.
 - ``robustness.csv``: Fig. 4's scores, when the experiment has a ``robustness`` section
-  (:mod:`sb3_kreg.studies.robustness`; its functions are importable from here too).
+  (:mod:`sb3_kreg.studies.robustness`).
 - ``figures/`` and ``report.md``: from ``sb3-kreg plot`` and ``sb3-kreg report``.
 
 Every run is validated before anything is written. A run whose folder has ``done`` is skipped, a run with a
@@ -41,14 +41,11 @@ from sb3_kreg.runs.preparation import prepare_run
 from sb3_kreg.runs.run_folder import CONFIG, DONE, EXPERIMENT_COPY, SWEEP_FILE, TRAIN_LOG, write_run_marker
 from sb3_kreg.runs.run_lock import RunBusyError, RunLock
 from sb3_kreg.runs.run_state import RunFolderState, inspect_run
-from sb3_kreg.studies.robustness import ROBUSTNESS_CSV as ROBUSTNESS_CSV
-from sb3_kreg.studies.robustness import robustness_rows as robustness_rows
 from sb3_kreg.studies.robustness import sweep_robustness
-from sb3_kreg.studies.robustness import write_robustness_csv as write_robustness_csv
 from sb3_kreg.studies.sweep_local import DEFAULT_POPULATION_SIZE, run_local
 from sb3_kreg.studies.sweep_ray import run_ray
 
-__all__ = ["SWEEP_FILE", "SWEEP_STATES", "SweepRun", "plan_sweep", "run_sweep", "sweep_command", "write_sweep_files"]
+__all__ = ["SWEEP_STATES", "SweepRun", "plan_sweep", "run_sweep", "sweep_command", "write_sweep_files"]
 
 #: The states ``sweep --list`` shows a run in (:meth:`SweepRun.describe`).
 SWEEP_STATES = ("done", "running", "partial", "pending", "damaged")
