@@ -44,26 +44,14 @@ from sb3_kreg.evaluation_defaults import ROBUSTNESS_MASS_SCALES
 from sb3_kreg.registry import trust_command_line
 from sb3_kreg.runs.exit_codes import (
     EXIT_BROKEN_PIPE,
-    EXIT_BUSY,
     EXIT_CONFIG,
-    EXIT_FAILED,
     EXIT_INTERRUPTED,
     EXIT_IO,
-    EXIT_NON_FINITE,
     EXIT_OK,
     os_error_message,
 )
 
-__all__ = [
-    "EXIT_BUSY",
-    "EXIT_CONFIG",
-    "EXIT_FAILED",
-    "EXIT_INTERRUPTED",
-    "EXIT_IO",
-    "EXIT_NON_FINITE",
-    "EXIT_OK",
-    "main",
-]
+__all__ = ["main"]
 
 
 def _flag(name: str) -> list[str]:

@@ -180,11 +180,18 @@ def test_python_dash_m_help():
 
 
 def test_exit_statuses():
-    from sb3_kreg import cli
     from sb3_kreg.runs import exit_codes
     from sb3_kreg.runs.runner import RunResult
 
-    statuses = (cli.EXIT_FAILED, cli.EXIT_CONFIG, cli.EXIT_NON_FINITE, cli.EXIT_IO, cli.EXIT_BUSY, cli.EXIT_INTERRUPTED)
+    codes = exit_codes
+    statuses = (
+        codes.EXIT_FAILED,
+        codes.EXIT_CONFIG,
+        codes.EXIT_NON_FINITE,
+        codes.EXIT_IO,
+        codes.EXIT_BUSY,
+        codes.EXIT_INTERRUPTED,
+    )
     assert statuses == (1, 2, 3, 74, 75, 130)
     codes = {status: RunResult(status, Path("run"), 0, 0).exit_code for status in ("finished", "interrupted")}
     assert codes == {"finished": 0, "interrupted": 130}
