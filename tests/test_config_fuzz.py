@@ -123,7 +123,6 @@ PLAUSIBLE: dict[str, tuple[Any, ...]] = {
     "critic_loss": ("huber", "mse"),
     "step": ("fast", "exact"),
     "precision": ("float32", "bf16"),
-    "exact": (None, True, False),
     "device": ("cpu", "auto"),
     "learning_rate": (1e-3, "lin_1.0e-3", 0.5),
     "actor_learning_rate": (None, 1e-4, "lin_1.0e-3"),

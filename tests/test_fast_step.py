@@ -4,9 +4,7 @@ No timings here: benchmarks/bench_train_step.py measures speed; these tests chec
 """
 
 import copy
-import io
 import json
-import warnings
 import zipfile
 
 import gymnasium as gym
@@ -227,49 +225,13 @@ def test_save_load_keeps_step_and_precision(prior_model, tmp_path):
 
     # A fast model loaded as exact runs the stock optimizer again, and the other way round.
     as_exact = KRegDDPG.load(tmp_path / "fast.zip", step="exact", precision="float32")
-    assert as_exact.step == "exact" and as_exact.exact and as_exact._fast_step is None
+    assert as_exact.step == "exact" and as_exact._fast_step is None
     assert not as_exact.actor.optimizer.param_groups[0]["fused"]
     as_exact.save(tmp_path / "exact.zip")
     as_fast = KRegDDPG.load(tmp_path / "exact.zip", custom_objects={"step": "fast"})
     assert as_fast._fast_step is not None and as_fast.actor.optimizer.param_groups[0]["fused"]
     with pytest.raises(ValueError, match="'quick'"):
         KRegDDPG.load(tmp_path / "exact.zip", step="quick")
-
-
-def _as_saved_before_step(path, exact):
-    """The zip as this package saved it before ``step``: ``exact`` in its data instead."""
-    with zipfile.ZipFile(path) as archive:
-        entries = {name: archive.read(name) for name in archive.namelist()}
-    data = json.loads(entries["data"])
-    del data["step"]
-    data["exact"] = exact
-    entries["data"] = json.dumps(data).encode()
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w") as archive:
-        for name, content in entries.items():
-            archive.writestr(name, content)
-    path.write_bytes(buffer.getvalue())
-
-
-@pytest.mark.parametrize("exact", [True, False])
-def test_a_zip_saved_with_exact_loads_with_its_step(prior_model, tmp_path, exact):
-    model = KRegDDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=NET, prior=prior_model, **TINY).learn(120)
-    model.save(tmp_path / "old.zip")
-    _as_saved_before_step(tmp_path / "old.zip", exact)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", DeprecationWarning)  # the user asked for nothing deprecated
-        loaded = KRegDDPG.load(tmp_path / "old.zip", env=gym.make("Pendulum-v1"))
-    assert loaded.step == ("exact" if exact else "fast") and (loaded._fast_step is None) == exact
-    assert "exact" not in vars(loaded)
-    loaded.learn(20, reset_num_timesteps=False)
-    loaded.save(tmp_path / "again.zip")
-    with zipfile.ZipFile(tmp_path / "again.zip") as archive:
-        data = json.loads(archive.read("data"))
-    assert data["step"] == loaded.step and "exact" not in data
-    # What the caller asks for on load wins over the zip's exact.
-    assert KRegDDPG.load(tmp_path / "old.zip", step="fast").step == "fast"
-    with pytest.warns(DeprecationWarning, match="step='exact'"):
-        assert KRegDDPG.load(tmp_path / "old.zip", custom_objects={"exact": True}).step == "exact"
 
 
 def test_bf16_runs_and_follows_the_float32_update(prior_model):
@@ -335,28 +297,14 @@ def test_non_finite_loss_raises_before_the_step(prior_model, step, poison, quant
     [
         ({"step": "quick"}, ValueError, "step must be one of .*'quick'"),
         ({"step": True}, ValueError, "step must be one of"),
-        ({"exact": 1}, TypeError, "exact"),
         ({"precision": "fp16"}, ValueError, "'fp16'"),
         ({"step": "exact", "precision": "bf16"}, ValueError, "bf16"),
-        ({"exact": True, "precision": "bf16"}, ValueError, "bf16"),
-        ({"step": "exact", "exact": False}, ValueError, "contradict"),
+        ({"exact": True}, TypeError, "exact"),
     ],
 )
 def test_bad_fast_step_arguments_are_named(kwargs, error, match):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        with pytest.raises(error, match=match):
-            KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, **kwargs)
-
-
-@pytest.mark.parametrize(("exact", "step"), [(True, "exact"), (False, "fast")])
-def test_exact_is_a_deprecated_alias_of_step(exact, step):
-    with pytest.warns(DeprecationWarning, match=f"step={step!r}") as record:
-        model = KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, exact=exact, **TINY)
-    assert record[0].filename == __file__  # the warning points at the caller
-    assert model.step == step and model.exact is exact
-    with pytest.warns(DeprecationWarning):  # both given, consistently
-        assert KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, step=step, exact=exact, **TINY).step == step
+    with pytest.raises(error, match=match):
+        KRegDDPG("MlpPolicy", "Pendulum-v1", kreg_coef=0.0, **kwargs)
 
 
 def test_the_exact_step_sets_up_nothing_of_the_fast_step(monkeypatch):
@@ -444,15 +392,14 @@ def test_the_hyperparameter_key_step_is_checked_and_a_step_exact_run_trains_alon
     from sb3_kreg.studies.sweep_local import population_groups
 
     assert check_hyperparams("kreg_ddpg", {**TINY_CONFIG, "step": "exact"}, PENDULUM)["step"] == "exact"
-    assert check_hyperparams("kreg_td3", {**TINY_CONFIG, "exact": True}, PENDULUM)["exact"] is True  # deprecated
     with pytest.raises(ConfigError, match=r"step: expected one of 'fast', 'exact', got 'quick'"):
         check_hyperparams("kreg_sac", {**TINY_CONFIG, "step": "quick"}, PENDULUM)
-    with pytest.raises(ConfigError, match="contradicts step: exact"):
-        check_hyperparams("kreg_ddpg", {**TINY_CONFIG, "step": "exact", "exact": False}, PENDULUM)
+    with pytest.raises(ConfigError, match="exact"):  # the step is `step`: there is no `exact` key
+        check_hyperparams("kreg_td3", {**TINY_CONFIG, "exact": True}, PENDULUM)
 
     def run(seed, **overrides):
         spec = make_spec("kreg_ddpg", PENDULUM, seed, [("tiny", {**TINY_CONFIG, **overrides})])
         return SweepRun(f"arm-{seed}", seed, spec, tmp_path / str(seed))
 
-    groups = population_groups([run(0), run(1, step="exact"), run(2), run(3, exact=True)], size=4)
-    assert [[r.seed for r in group] for group in groups] == [[0, 2], [1], [3]]
+    groups = population_groups([run(0), run(1, step="exact"), run(2), run(3, step="fast")], size=4)
+    assert [[r.seed for r in group] for group in groups] == [[0, 2, 3], [1]]  # `step: fast` is the default

@@ -12,7 +12,6 @@ from __future__ import annotations
 import io
 import math
 import pathlib
-import warnings
 import zipfile
 from collections.abc import Iterable, Mapping
 from typing import Any, ClassVar, TypeVar
@@ -56,33 +55,6 @@ ACTION_PRIOR_ENTRY = "kreg_action_prior.pt"
 SelfKRegMixin = TypeVar("SelfKRegMixin", bound="KRegMixin")
 
 
-def resolve_step(step: object, exact: object = None, stacklevel: int = 2) -> str:
-    """
-    The training step from ``step`` and the deprecated ``exact``.
-
-    :param step: ``"fast"`` or ``"exact"``
-    :param exact: None (not given), or a bool: True for ``"exact"``, False for ``"fast"`` (deprecated)
-    :param stacklevel: where the deprecation warning points, counted from this function
-    :return: ``"fast"`` or ``"exact"``
-    :raises ValueError: for another ``step``, or ``step="exact"`` with ``exact=False``
-    :raises TypeError: for an ``exact`` that is not a bool
-    """
-    if not isinstance(step, str) or step not in STEPS:
-        raise ValueError(f"step must be one of {STEPS}, got {step!r}")
-    if exact is None:
-        return step
-    if not isinstance(exact, bool):
-        raise TypeError(f"exact must be a bool, got {exact!r}")
-    warnings.warn(
-        f"exact={exact} is deprecated: pass step={'exact' if exact else 'fast'!r} instead",
-        DeprecationWarning,
-        stacklevel=stacklevel + 1,
-    )
-    if step == "exact" and not exact:
-        raise ValueError("step='exact' and exact=False contradict each other: pass step only")
-    return "exact" if exact else step
-
-
 def check_step(step: object, precision: object) -> None:
     """
     Refuse a step that cannot run.
@@ -111,16 +83,8 @@ class KRegMixin(KeepPriorMixin):
     #: ``"fast"`` or ``"exact"`` (see :data:`STEPS`).
     step: str
 
-    @property
-    def exact(self) -> bool:
-        """Whether the model runs SB3's own step (``step == "exact"``); deprecated as an argument."""
-        return self.step == "exact"
-
     def _settle_step(self) -> None:
-        """In ``_setup_model``: take the step of a zip saved with ``exact`` (before ``step``), and check it."""
-        saved_exact = self.__dict__.pop("exact", None)  # load() put the zip's entry here
-        if saved_exact is not None:
-            self.step = "exact" if saved_exact else "fast"
+        """In ``_setup_model``: check the step (a loaded zip's, or the one ``load`` was given)."""
         check_step(self.step, getattr(self, "precision", "float32"))
 
     def _choose_adam_kernels(self) -> None:
@@ -142,7 +106,6 @@ class KRegMixin(KeepPriorMixin):
         huber_delta: float,
         init_from_prior: bool,
         step: str,
-        exact: bool | None,
         precision: str,
         kreg_space: str = "weights",
     ) -> None:
@@ -155,7 +118,6 @@ class KRegMixin(KeepPriorMixin):
             raise TypeError(f"init_from_prior must be a bool, got {init_from_prior!r}")
         if init_from_prior and prior is None:
             raise ValueError("init_from_prior=True needs a prior")
-        step = resolve_step(step, exact, stacklevel=3)
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         check_step(step, precision)
@@ -441,13 +403,9 @@ class KRegMixin(KeepPriorMixin):
         zipped = read_model_zip(path, kwargs.pop("max_actor_bytes", None))
         data, theta_k, action_saved = read_kreg_entries(zipped, device)
         custom_objects = dict(custom_objects or {})
-        given = {name: kwargs.pop(name, custom_objects.pop(name, None)) for name in ("step", "exact")}
-        if given["step"] is not None or given["exact"] is not None:
-            # step (or the deprecated exact) given to load: it replaces what the zip says. exact=None clears
-            # the entry of a zip saved with exact (see _settle_step).
-            step = given["step"] if given["step"] is not None else "fast"
-            kwargs["step"] = resolve_step(step, given["exact"], stacklevel=2)
-            kwargs["exact"] = None
+        step = kwargs.pop("step", custom_objects.pop("step", None))
+        if step is not None:  # given to load: it replaces what the zip says (checked in _settle_step)
+            kwargs["step"] = step
         if "kreg_algo" not in data:
             # Saved by stock SB3: a model without a prior, trained with SB3's MSE critic loss.
             kwargs.setdefault("critic_loss", "mse")

@@ -542,5 +542,3 @@ def _check_ranges(out: Mapping[str, Any], where: Callable[[str], str]) -> None:
 
         if out["step"] not in STEPS:
             raise ConfigError(f"{where('step')}: expected one of {', '.join(map(repr, STEPS))}, got {out['step']!r}")
-        if out["step"] == "exact" and out.get("exact") is False:
-            raise ConfigError(f"{where('exact')}: exact: false contradicts step: exact (exact is deprecated: drop it)")

@@ -66,7 +66,6 @@ class KRegDDPG(KRegBase, DDPG):
         written out without autograd); ``"exact"`` runs SB3's own training step and action selection, op for
         op: with ``kreg_coef=0`` and ``critic_loss="mse"`` training is then bitwise identical to stock
         DDPG. See ``docs/performance.md``
-    :param exact: deprecated: ``exact=True`` is ``step="exact"``, ``exact=False`` is ``step="fast"``
     :param precision: ``"float32"`` or ``"bf16"``: run the networks' matrix work in bfloat16 (CPU or CUDA;
         weights, gradients, Adam and the losses stay float32), about 3× cheaper on CPUs with AMX. Opt-in:
         see ``docs/performance.md`` for its effect on learning. Not available with ``step="exact"``
@@ -122,7 +121,6 @@ class KRegDDPG(KRegBase, DDPG):
         huber_delta: float = 1.0,
         init_from_prior: bool = False,
         step: str = "fast",
-        exact: bool | None = None,
         precision: str = "float32",
         kreg_space: str = "weights",
         prior_steps: int = 0,
@@ -158,7 +156,7 @@ class KRegDDPG(KRegBase, DDPG):
             device=device,
             _init_setup_model=False,
         )
-        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, step, exact, precision, kreg_space)
+        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, step, precision, kreg_space)
         self._init_keep_prior(
             prior,
             kreg_space,

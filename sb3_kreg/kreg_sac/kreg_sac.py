@@ -79,7 +79,6 @@ class KRegSAC(KRegMixin, SAC):
         computes the same update up to floating-point reassociation with fused Adam, one-pass Polyak updates,
         no critic weight gradients in the actor's backward pass, and the weight-space penalty's gradient added
         without autograd
-    :param exact: deprecated: ``exact=True`` is ``step="exact"``, ``exact=False`` is ``step="fast"``
     :param kreg_space: ``"weights"`` (``λ · Σ(θ − θᴷ)²``, the paper's) or ``"actions"``
         (``λ · E_s ‖π_θ(s) − πᴷ(s)‖²`` on replay states); see ``docs/priors.md``
     :param prior_steps: for the first N environment steps the prior acts instead of SB3's uniform random
@@ -137,7 +136,6 @@ class KRegSAC(KRegMixin, SAC):
         huber_delta: float = 1.0,
         init_from_prior: bool = False,
         step: str = "fast",
-        exact: bool | None = None,
         kreg_space: str = "weights",
         prior_steps: int = 0,
         prior_noise: float | None = None,
@@ -183,7 +181,7 @@ class KRegSAC(KRegMixin, SAC):
             or target_update_interval < 1
         ):
             raise ValueError(f"target_update_interval must be an int >= 1, got {target_update_interval!r}")
-        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, step, exact, "float32", kreg_space)
+        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, step, "float32", kreg_space)
         self._init_keep_prior(
             prior,
             kreg_space,

@@ -72,7 +72,6 @@ class KRegTD3(KRegBase):
         written out without autograd); ``"exact"`` runs SB3's own training step and action selection, op for
         op: with ``kreg_coef=0`` and ``critic_loss="mse"`` training is then bitwise identical to stock
         TD3. See ``docs/performance.md``
-    :param exact: deprecated: ``exact=True`` is ``step="exact"``, ``exact=False`` is ``step="fast"``
     :param precision: ``"float32"`` or ``"bf16"``: run the networks' matrix work in bfloat16 (CPU or CUDA;
         weights, gradients, Adam and the losses stay float32), about 3× cheaper on CPUs with AMX. Opt-in:
         see ``docs/performance.md`` for its effect on learning. Not available with ``step="exact"``
@@ -132,7 +131,6 @@ class KRegTD3(KRegBase):
         huber_delta: float = 1.0,
         init_from_prior: bool = False,
         step: str = "fast",
-        exact: bool | None = None,
         precision: str = "float32",
         kreg_space: str = "weights",
         prior_steps: int = 0,
@@ -177,7 +175,7 @@ class KRegTD3(KRegBase):
         for name, value in (("target_policy_noise", target_policy_noise), ("target_noise_clip", target_noise_clip)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
                 raise ValueError(f"{name} must be a float >= 0, got {value!r}")
-        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, step, exact, precision, kreg_space)
+        self._init_kreg(prior, kreg_coef, critic_loss, huber_delta, init_from_prior, step, precision, kreg_space)
         self._init_keep_prior(
             prior,
             kreg_space,

@@ -72,7 +72,7 @@ def shared_settings(model: KRegBase) -> dict[str, Any]:
     settings: dict[str, Any] = {name: getattr(model, name) for name in SHARED_ATTRIBUTES}
     settings["device"] = str(settings["device"])
     settings["algo"] = model.kreg_algo
-    settings["exact"] = model.exact
+    settings["step"] = model.step
     settings["shapes"] = shapes
     settings["observation_space"] = repr(model.observation_space)
     settings["action_space"] = repr(model.action_space)
@@ -138,7 +138,7 @@ def check_members(members: Sequence[KRegBase]) -> None:
     for net in ("actor", "critic"):
         AdamSettings(getattr(first, net).optimizer)  # shared (shared_settings below): checked for member 0
     settings = shared_settings(first)
-    if settings["exact"]:
+    if settings["step"] == "exact":
         raise ValueError("a population runs the fast step: its members cannot have step='exact'")
     if settings["shapes"] is None:
         if first._fast_step is not None and not first._fast_step.private_ops:

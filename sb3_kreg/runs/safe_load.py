@@ -278,8 +278,6 @@ def _constructor_kwargs(data: Mapping[str, Any], cls: type[BaseAlgorithm], where
     if issubclass(cls, KRegMixin):
         kwargs["kreg_coef"] = 0.0  # restored below once the prior is
         step = data.get("step")
-        if step is None and isinstance(data.get("exact"), bool):  # saved before step
-            step = "exact" if data["exact"] else "fast"
         if step in STEPS:
             kwargs["step"] = step
         if data.get("precision") in PRECISIONS and not (data["precision"] != "float32" and step == "exact"):

@@ -267,7 +267,7 @@ POPULATION_ALGOS = ("kreg_ddpg", "kreg_td3")
 #: Hyperparameters that members of one population may set each for itself (besides the seed).
 MEMBER_KEYS = ("kreg_coef", "prior", "init_from_prior", "demonstrations", "demonstrator", "n_timesteps", "eval_seed")
 #: Hyperparameters that group the same written out at these values as left out.
-SHARED_DEFAULTS: dict[str, Any] = {"step": "fast", "exact": False, "precision": "float32", "kreg_space": "weights"}
+SHARED_DEFAULTS: dict[str, Any] = {"step": "fast", "precision": "float32", "kreg_space": "weights"}
 _NO_DEFAULT = object()
 #: Runs per population by default (benchmarks/bench_population.py: the best K for bf16 on a 2-core CPU).
 DEFAULT_POPULATION_SIZE = 16
