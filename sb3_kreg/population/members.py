@@ -34,9 +34,7 @@ __all__ = [
     "prior_or_placeholder",
     "shared_settings",
     "stack_batches",
-    "stacked",
     "stacked_adam",
-    "unstacked",
     "write_adam_back",
 ]
 
@@ -89,17 +87,6 @@ def prior_or_placeholder(member: KRegBase) -> list[th.Tensor]:
     if member.kreg is not None:
         return member.kreg.prior_tensors
     return [param.detach() for param in member.actor.parameters()]
-
-
-def stacked(tensors: Sequence[th.Tensor]) -> th.Tensor:
-    """Tensors stacked along a new leading axis, each weight ``[out, in]`` transposed to ``[in, out]``."""
-    return th.stack([tensor.detach().t() if tensor.dim() == 2 else tensor.detach() for tensor in tensors])
-
-
-def unstacked(tensor: th.Tensor, index: int) -> th.Tensor:
-    """Entry ``index`` of a tensor :func:`stacked` made, in its own layout (a copy)."""
-    part = tensor.detach()[index]
-    return (part.t() if part.dim() == 2 else part).clone(memory_format=th.contiguous_format)
 
 
 def stack_batches(batches: Sequence[ReplayBufferSamples]) -> ReplayBufferSamples:
