@@ -60,13 +60,14 @@ check-latest:
 # `sb3-kreg collect runs/<experiment>-cpu results/<experiment>-cpu`. fig2-td3 (not in the paper): fig2's
 # reference and λ = 0.1 arms with KRegTD3; fig2-strong: fig2's transfer with the strong original-mass prior and
 # a pre-registered analysis; priors-from-anywhere: the heuristic walker as prior knowledge, three ways
-# (docs/priors.md); keep-prior-screen: the remedies for forgetting the prior (docs/finetuning.md);
-# fig2-population(-float32): Fig. 2's reference and λ = 0.1 arms trained as populations (bf16; float32 with the
-# compiled update), to compare with the single runs of fig2-cpu (docs/results.md, "Population training").
+# (docs/priors.md); keep-prior-screen, keep-prior-critic-screen: the remedies for forgetting the prior
+# (docs/finetuning.md); fig2-population(-float32): Fig. 2's reference and λ = 0.1 arms trained as populations
+# (bf16; float32 with the compiled update), to compare with the single runs of fig2-cpu (docs/results.md,
+# "Population training").
 # fig4: Fig. 4 at the CPU budget scores Fig. 2's reference and λ = 0.1 runs (the fig4 experiment's cpu preset
 # would train the very same runs), so it trains only those two arms of the Fig. 2 sweep.
-STUDIES := fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere keep-prior-screen fig2-population \
-	fig2-population-float32 fig4
+STUDIES := fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere keep-prior-screen keep-prior-critic-screen \
+	fig2-population fig2-population-float32 fig4
 EXPERIMENT_fig4 := fig2
 SWEEP_OPTS_fig4 := --arms reference kreg-0.1
 SWEEP_OPTS_fig2-population := --backend population --population-size 5

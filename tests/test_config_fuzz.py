@@ -190,6 +190,7 @@ HOSTILE: dict[str, tuple[Any, ...]] = {
     "seed": (-1, 2**32, 10**30),  # ints only: the command line's --seed takes an int
     "init_from_prior": (True, "yes"),
     "residual": (True, 1),
+    "normalize_q": (True, 1),
     "use_sde": (True, "on"),
     "use_sde_at_warmup": (True, None),
 }

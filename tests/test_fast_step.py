@@ -89,6 +89,27 @@ def test_fast_update_matches_stock_update(prior_model, policy_kwargs, kernels, c
         assert fast.logger.name_to_value[key] == pytest.approx(reference.logger.name_to_value[key], rel=1e-4)
 
 
+@pytest.mark.parametrize("kernels", [True, False], ids=["kernels", "autograd"])
+def test_fast_update_with_normalize_q_matches_the_exact_one(prior_model, kernels):
+    """TD3+BC's normalised critic term with the action-space pull: the fast update equals the exact one."""
+    policy_kwargs = NET if kernels else {**NET, "activation_fn": nn.ELU}
+    prior = DDPG("MlpPolicy", "Pendulum-v1", policy_kwargs=policy_kwargs, seed=11)
+    kwargs = {"policy_kwargs": policy_kwargs, "kreg_coef": 0.5, "prior": prior, "kreg_space": "actions"}
+    reference = KRegDDPG(
+        "MlpPolicy", "Pendulum-v1", step="exact", normalize_q=True, action_noise=_noise(), **kwargs, **TINY
+    )
+    fast = KRegDDPG("MlpPolicy", "Pendulum-v1", normalize_q=True, **kwargs, **TINY)
+    assert (fast._fast_step.networks is not None) == kernels
+    reference.learn(150)
+    _copy_state(reference, fast)
+    for _ in range(3):
+        state = np.random.get_state()
+        reference.train(1, TINY["batch_size"])
+        np.random.set_state(state)
+        fast.train(1, TINY["batch_size"])
+        _assert_same_state(reference, fast)
+
+
 @pytest.mark.parametrize("kreg_coef", [0.0, 0.1])
 def test_fast_training_tracks_stock_training_for_a_while(prior_model, kreg_coef):
     """Whole learn() calls: same batches and noise, so the runs agree until rounding differences grow (with

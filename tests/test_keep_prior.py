@@ -380,3 +380,66 @@ def test_the_conservative_penalty_is_logged_and_round_trips(tmp_path):
     assert KRegDDPG.load(path).conservative_coef == 2.0
     with pytest.raises(ValueError, match="conservative_coef must be a finite float >= 0, got -1"):
         _model(KRegDDPG, conservative_coef=-1)
+
+
+# --- normalize_q -------------------------------------------------------------------------------------------
+
+
+def _scale_critics_(model, factor: float) -> None:
+    """Multiply every critic's (and target critic's) output by ``factor``: its last layer's weights and bias."""
+    for critic in (model.critic, model.critic_target):
+        for q_net in critic.q_networks:
+            last = [layer for layer in q_net if isinstance(layer, th.nn.Linear)][-1]
+            with th.no_grad():
+                last.weight.mul_(factor)
+                last.bias.mul_(factor)
+
+
+@pytest.mark.parametrize("algo", [KRegDDPG, KRegTD3])
+@pytest.mark.parametrize("step", ["fast", "exact"])
+def test_normalize_q_keeps_the_pull_s_weight_however_large_the_values(algo, step):
+    """With the action-space pull from θᴷ, the same updates against a critic whose values are 1000× larger: with
+    normalize_q the actor ends where it ends against the unscaled critic; without, the critic term outweighs the
+    pull and the actor ends elsewhere (Adam alone is invariant to the loss's scale, not to the terms' ratio)."""
+
+    def actor_after(normalize_q: bool, factor: float) -> th.Tensor:
+        model = _model(
+            algo,
+            prior=_prior(algo),
+            init_from_prior=True,
+            kreg_space="actions",
+            kreg_coef=1.0,
+            normalize_q=normalize_q,
+            learning_rate=1e-12,  # the critic stays as scaled
+            actor_learning_rate=1e-2,
+            step=step,
+        )
+        model.learn(40)  # learning_starts 20: the buffer, and 20 updates at the usual scale
+        _scale_critics_(model, factor)
+        model.train(gradient_steps=30, batch_size=16)
+        return th.cat([p.detach().flatten() for p in model.actor.parameters()])
+
+    reference = actor_after(True, 1.0)
+    th.testing.assert_close(actor_after(True, 1000.0), reference, rtol=1e-3, atol=1e-4)
+    unnormalized = actor_after(False, 1.0)
+    assert float((actor_after(False, 1000.0) - unnormalized).norm()) > 0.05 * float(unnormalized.norm())
+
+
+def test_normalize_q_logs_the_unnormalized_actor_loss_and_round_trips(tmp_path):
+    model = _model(KRegDDPG, prior=_prior(KRegDDPG), kreg_space="actions", kreg_coef=0.1, normalize_q=True)
+    model.learn(60)
+    _scale_critics_(model, 1000.0)  # values of hundreds: the normalised objective would be about ±1
+    observations = th.as_tensor(model.replay_buffer.observations[:60, 0])
+    with th.no_grad():
+        q = model.critic.q1_forward(observations, model.actor(observations))
+    model.train(gradient_steps=1, batch_size=16)
+    # −E[Q₁] of the batch, on the scale of the values.
+    assert abs(float(q.mean())) > 20
+    assert model.logger.name_to_value["train/actor_loss"] == pytest.approx(-float(q.mean()), rel=0.5)
+    path = tmp_path / "model.zip"
+    model.save(path)
+    assert KRegDDPG.load(path).normalize_q is True
+    with pytest.raises(TypeError, match="normalize_q must be a bool, got 1"):
+        _model(KRegDDPG, normalize_q=1)
+    with pytest.raises(ValueError, match="normalize_q=True is not available for KRegSAC"):
+        _model(KRegSAC, normalize_q=True)

@@ -193,3 +193,22 @@ def test_sac_target_and_losses():
     assert huber.item() == pytest.approx((parts[0] + parts[1]).item())
     actor = losses.sac_actor_loss(alpha, log_prob.reshape(-1, 1), [q1, q2])
     assert actor.item() == pytest.approx((alpha * log_prob.reshape(-1, 1) - th.minimum(q1, q2)).mean().item())
+
+
+def test_the_normalized_actor_objective_and_its_gradient_against_autograd():
+    """J(θ)/E|Q₁| with E|Q₁| not differentiated: its gradient w.r.t. Q₁ is −1/(B · E|Q₁|), per member."""
+    for shape in [(B, 1), (K, B, 1)]:
+        q = _q(*shape, seed=4).requires_grad_(True)
+        objective = losses.actor_objective(losses.actor_loss(q), q, normalize_q=True)
+        (want,) = th.autograd.grad(objective.sum(), q)
+        scale = q.detach().abs().mean(dim=tuple(range(1, q.dim()))) if len(shape) == 3 else q.detach().abs().mean()
+        expected = th.full_like(q, -1.0 / B) / (scale.reshape(-1, 1, 1) if len(shape) == 3 else scale)
+        th.testing.assert_close(want, expected)
+        th.testing.assert_close(losses.actor_objective_grad(q.detach(), normalize_q=True), want)
+        # Without normalize_q: J(θ) itself and −1/B.
+        th.testing.assert_close(
+            losses.actor_objective(losses.actor_loss(q), q, normalize_q=False), losses.actor_loss(q)
+        )
+        th.testing.assert_close(losses.actor_objective_grad(q.detach(), normalize_q=False), th.full_like(q, -1.0 / B))
+    # A critic of zeros (a fresh one) does not divide by zero.
+    assert th.isfinite(losses.actor_objective_grad(th.zeros(B, 1), normalize_q=True)).all()

@@ -323,6 +323,19 @@ def test_population_refuses_an_action_space_member():
         Population([weights, actions])
 
 
+@pytest.mark.parametrize(
+    ("option", "value"), [("normalize_q", True), ("critic_warmup_steps", 10), ("actor_learning_rate", 1e-4)]
+)
+def test_population_refuses_a_keep_the_prior_option(option, value):
+    """The population's batched update has none of the keep-the-prior options: a member with one is refused."""
+    from sb3_kreg.population.core import Population
+
+    plain = _member(seed=1)
+    other = _member(seed=2, **{option: value})
+    with pytest.raises(ValueError, match=f"member 1 sets {option}: a population trains without"):
+        Population([plain, other])
+
+
 def test_population_names_missing_private_ops(monkeypatch):
     """Without torch's private ops the fast step has no written-out passes: the population says that, not 'MLP'."""
     from sb3_kreg.fast import ops

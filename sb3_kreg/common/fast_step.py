@@ -99,6 +99,8 @@ class TD3Model(Protocol):
     @property
     def critic_loss(self) -> str: ...
     @property
+    def normalize_q(self) -> bool: ...
+    @property
     def huber_delta(self) -> float: ...
     @property
     def kreg(self) -> KnowledgeRegularizer | None: ...
@@ -236,7 +238,8 @@ class FastStep:
         clear_grads(self.actor_params)
         # Gradients for the actor's parameters only. Stock DDPG and TD3 also compute the critic's weight
         # gradients here (a third of this backward's matrix work) and discard them at the next zero_grad.
-        losses.regularized(actor_loss, penalty).backward(inputs=self.actor_params)
+        objective = losses.actor_objective(actor_loss, actor_q, model.normalize_q)
+        losses.regularized(objective, penalty).backward(inputs=self.actor_params)
         penalty = self._finish_actor_update(kreg_coef, penalty)
         soft_update_(model.critic_batch_norm_stats_target, model.critic_batch_norm_stats, 1.0)
         soft_update_(model.actor_batch_norm_stats_target, model.actor_batch_norm_stats, 1.0)
@@ -340,7 +343,7 @@ class FastStep:
         model._check_finite("actor loss", actor_loss_value)
         # dJ/dQ; only the action's gradient through the critic, none for the critic's weights.
         _, grad_pi = q1.backward(
-            losses.actor_loss_grad(actor_q),
+            losses.actor_objective_grad(actor_q, model.normalize_q),
             actor_q,
             q1_inputs,
             q1_weights,

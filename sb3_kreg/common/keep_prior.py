@@ -14,6 +14,8 @@ follow it. :class:`KeepPriorMixin` gives each algorithm the remedies, all off by
 - ``conservative_coef``: α of a conservative critic penalty (CQL-style): each critic's loss gains
   ``α · E_s[½ (Q(s, π(s)) + Q(s, a_U)) − Q(s, a)]`` (``a_U`` uniform in the action bounds, ``a`` the replay
   batch's action), so that the critic learns low values off the data's actions instead of extrapolating;
+- ``normalize_q`` (the TD3 family): the actor's critic term is divided by the batch's mean ``|Q₁|``, as TD3+BC
+  does, so that λ keeps its weight against it however large the values grow;
 - ``residual`` (the TD3 family): the actor is the prior's action plus a learned residual that starts at exactly
   zero, ``π(s) = clip(πᴷ(s) + tanh(f_θ(s)), -1, 1)`` in the normalised action space, where ``f_θ`` is SB3's actor
   network before its tanh with its last layer zeroed; λ then pulls the residual toward zero (it needs
@@ -44,6 +46,7 @@ KEEP_PRIOR_KEYS = (
     "critic_warmup_steps",
     "actor_learning_rate",
     "conservative_coef",
+    "normalize_q",
     "residual",
 )
 
@@ -97,13 +100,15 @@ class KeepPriorMixin(OffPolicyAlgorithm):
     actor: Any
     actor_target: Any
     critic: Any
-    #: Whether the algorithm can make its actor a residual on the prior (its actor is deterministic).
-    supports_residual: ClassVar[bool] = True
+    #: Whether the algorithm can make its actor a residual on the prior and normalise its critic term (its actor
+    #: is deterministic and its actor loss ``−E[Q₁]``).
+    supports_deterministic_options: ClassVar[bool] = True
     prior_steps: int = 0
     prior_noise: float | None = None
     critic_warmup_steps: int = 0
     actor_learning_rate: float | Callable[[float], float] | None = None
     conservative_coef: float = 0.0
+    normalize_q: bool = False
     residual: bool = False
 
     def _init_keep_prior(
@@ -117,6 +122,7 @@ class KeepPriorMixin(OffPolicyAlgorithm):
         actor_learning_rate: float | Callable[[float], float] | None,
         residual: bool,
         conservative_coef: float = 0.0,
+        normalize_q: bool = False,
     ) -> None:
         """Validate and set the options (see the subclasses' ``:param:`` entries)."""
         self.prior_steps = _count("prior_steps", prior_steps)
@@ -150,10 +156,18 @@ class KeepPriorMixin(OffPolicyAlgorithm):
         ):
             raise ValueError(f"conservative_coef must be a finite float >= 0, got {conservative_coef!r}")
         self.conservative_coef = float(conservative_coef)
+        if not isinstance(normalize_q, bool):
+            raise TypeError(f"normalize_q must be a bool, got {normalize_q!r}")
+        if normalize_q and not self.supports_deterministic_options:
+            raise ValueError(
+                f"normalize_q=True is not available for {type(self).__name__}: its actor loss has an entropy term "
+                "beside −Q; use KRegDDPG or KRegTD3"
+            )
+        self.normalize_q = normalize_q
         if not isinstance(residual, bool):
             raise TypeError(f"residual must be a bool, got {residual!r}")
         if residual:
-            if not self.supports_residual:
+            if not self.supports_deterministic_options:
                 raise ValueError(
                     f"residual=True is not available for {type(self).__name__}: its actor is a squashed Gaussian; "
                     "use KRegDDPG or KRegTD3"

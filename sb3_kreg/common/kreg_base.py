@@ -153,13 +153,15 @@ class KRegBase(KRegMixin, TD3):
                 continue
             # Eq. (4): J(θ) = E[−Q₁(s, π_θ(s))]
             actions_pi = self.actor(replay_data.observations)
-            actor_loss = losses.actor_loss(self.critic.q1_forward(replay_data.observations, actions_pi))
+            actor_q = self.critic.q1_forward(replay_data.observations, actions_pi)
+            actor_loss = losses.actor_loss(actor_q)
             actor_loss_value = actor_loss.item()
             self._check_finite("actor loss", actor_loss_value)
             # ---- The knowledge regularizer, Eq. (5): J^K(θ) = J(θ) + λ Σ(θ − θᴷ)², in the same gradient step ----
             penalty = self._kreg_penalty(replay_data.observations, actions_pi, kreg_coef)
             self.actor.optimizer.zero_grad()
-            losses.regularized(actor_loss, penalty).backward()
+            objective = losses.actor_objective(actor_loss, actor_q, self.normalize_q)
+            losses.regularized(objective, penalty).backward()
             self.actor.optimizer.step()
 
             polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)

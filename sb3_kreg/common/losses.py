@@ -24,10 +24,13 @@ from sb3_kreg.common.regularizer import KnowledgeRegularizer, action_penalty, ac
 
 __all__ = [
     "CRITIC_LOSS_KINDS",
+    "Q_SCALE_FLOOR",
     "Penalty",
     "action_penalty_term_grad",
     "actor_loss",
     "actor_loss_grad",
+    "actor_objective",
+    "actor_objective_grad",
     "add_weight_penalty_grad_",
     "critic_loss",
     "critic_loss_and_grad",
@@ -35,6 +38,7 @@ __all__ = [
     "kreg_penalty",
     "min_q",
     "penalty_value",
+    "q_scale",
     "regularized",
     "sac_actor_loss",
     "sac_critic_loss",
@@ -170,6 +174,54 @@ def actor_loss_grad(q1: th.Tensor) -> th.Tensor:
     :return: same shape and dtype
     """
     return th.full_like(q1, -1.0 / (q1.shape[-2] * q1.shape[-1]))
+
+
+#: The smallest :func:`q_scale`: a critic of zeros (a fresh one) does not divide by zero.
+Q_SCALE_FLOOR = 1e-6
+
+
+def q_scale(q1: th.Tensor) -> th.Tensor:
+    """
+    TD3+BC's normaliser of the actor's critic term (Fujimoto & Gu 2021): the batch's mean ``|Q₁|``, not
+    differentiated, per member (at least :data:`Q_SCALE_FLOOR`).
+
+    :param q1: the first critic's values of the actor's actions, ``[B, 1]`` or ``[K, B, 1]``
+    :return: a scalar, or ``[K]`` (float32)
+    """
+    magnitude = q1.detach().float().abs()
+    dims = _member_dims(magnitude)
+    scale = magnitude.mean() if dims is None else magnitude.mean(dim=dims)
+    return scale.clamp_min(Q_SCALE_FLOOR)
+
+
+def actor_objective(loss: th.Tensor, q1: th.Tensor, normalize_q: bool) -> th.Tensor:
+    """
+    What the actor's step minimises before the regularizer's term: ``J(θ)``, or with ``normalize_q``
+    ``J(θ) / E|Q₁|`` (TD3+BC's form), so that λ weighs the pull against a critic term of about 1 however large
+    the values grow.
+
+    :param loss: :func:`actor_loss` of ``q1``
+    :param q1: the first critic's values of the actor's actions
+    :param normalize_q: divide by :func:`q_scale`
+    """
+    return loss / q_scale(q1) if normalize_q else loss
+
+
+def actor_objective_grad(q1: th.Tensor, normalize_q: bool) -> th.Tensor:
+    """
+    The gradient of :func:`actor_objective` w.r.t. ``Q₁``: ``−1/B``, or ``−1/(B · E|Q₁|)`` with ``normalize_q``.
+
+    :param q1: ``[B, 1]`` or ``[K, B, 1]``
+    :param normalize_q: divide by :func:`q_scale`
+    :return: the shape and dtype of ``q1``
+    """
+    grad = actor_loss_grad(q1)
+    if not normalize_q:
+        return grad
+    scale = q_scale(q1)
+    if scale.dim() > 0:  # one scale per member
+        scale = scale.reshape(-1, *([1] * (q1.dim() - 1)))
+    return grad.div_(scale.to(grad.dtype))
 
 
 # --- the regularizer's term of the actor's loss -----------------------------------------------------------

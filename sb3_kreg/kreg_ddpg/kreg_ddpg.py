@@ -85,6 +85,10 @@ class KRegDDPG(KRegBase, DDPG):
     :param conservative_coef: α of a conservative critic penalty (CQL-style): each critic's loss gains
         ``α · E_s[½ (Q(s, π(s)) + Q(s, a_U)) − Q(s, a)]`` (``a_U`` uniform actions, ``a`` the batch's), so that the
         critic learns low values off the data's actions instead of extrapolating; 0 (the default): none
+    :param normalize_q: divide the actor's critic term by the replay batch's mean ``|Q₁|`` (not differentiated), as
+        TD3+BC does, so that λ keeps its weight against it however large the values grow (the logged actor loss
+        stays ``−E[Q₁]``). A fresh critic's values are near 0, which makes its term large: pair it with
+        ``critic_warmup_steps``
     :param residual: make the actor the prior's action plus a learned residual that starts at exactly zero,
         ``clip(πᴷ(s) + tanh(f_θ(s)), -1, 1)`` in the normalised action space (``f_θ``: the actor's network, its
         last layer zeroed); λ then pulls the residual toward zero. Needs ``kreg_space="actions"``
@@ -128,6 +132,7 @@ class KRegDDPG(KRegBase, DDPG):
         critic_warmup_steps: int = 0,
         actor_learning_rate: float | Schedule | None = None,
         conservative_coef: float = 0.0,
+        normalize_q: bool = False,
         residual: bool = False,
         _init_setup_model: bool = True,
     ) -> None:
@@ -167,6 +172,7 @@ class KRegDDPG(KRegBase, DDPG):
             actor_learning_rate,
             residual,
             conservative_coef,
+            normalize_q,
         )
         if _init_setup_model:
             self._setup_model()

@@ -94,6 +94,8 @@ class KRegSAC(KRegMixin, SAC):
     :param conservative_coef: α of a conservative critic penalty (CQL-style): each critic's loss gains
         ``α · E_s[½ (Q(s, π(s)) + Q(s, a_U)) − Q(s, a)]`` (``a_U`` uniform actions, ``a`` the batch's), so that the
         critic learns low values off the data's actions instead of extrapolating; 0 (the default): none
+    :param normalize_q: not available for SAC (its actor loss has an entropy term beside ``−Q``): ``True`` is
+        refused; use KRegDDPG or KRegTD3
     :param residual: not available for SAC (its actor is a squashed Gaussian): ``True`` is refused; use
         KRegDDPG or KRegTD3
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
@@ -142,6 +144,7 @@ class KRegSAC(KRegMixin, SAC):
         critic_warmup_steps: int = 0,
         actor_learning_rate: float | Schedule | None = None,
         conservative_coef: float = 0.0,
+        normalize_q: bool = False,
         residual: bool = False,
         _init_setup_model: bool = True,
     ) -> None:
@@ -192,12 +195,13 @@ class KRegSAC(KRegMixin, SAC):
             actor_learning_rate,
             residual,
             conservative_coef,
+            normalize_q,
         )
         if _init_setup_model:
             self._setup_model()
 
-    #: SAC's actor is a squashed Gaussian: no residual on the prior's action (see KeepPriorMixin).
-    supports_residual: ClassVar[bool] = False
+    #: SAC's actor is a squashed Gaussian: no residual on the prior's action, no normalised critic term.
+    supports_deterministic_options: ClassVar[bool] = False
 
     def _setup_model(self) -> None:
         self._settle_step()

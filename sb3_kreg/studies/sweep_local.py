@@ -154,7 +154,6 @@ def population_groups(runs: Sequence[Run], size: int) -> list[list[Run]]:
         if (
             run.spec.algo not in POPULATION_ALGOS
             or hp.get("step") == "exact"
-            or hp.get("exact")
             or hp.get("kreg_space", "weights") != "weights"
             or not _plain_adam(hp.get("policy_kwargs"))
             or hp.get("policy", "MlpPolicy") != "MlpPolicy"
