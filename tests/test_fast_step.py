@@ -61,6 +61,19 @@ def _assert_same_state(reference, model, rtol=1e-5, atol=1e-6):
             assert opt.state[p]["step"].item() == ref_opt.state[p_ref]["step"].item()
 
 
+def _learn_then_step_both(reference, fast, updates: int = 3):
+    """Train ``reference`` a little (so the Adam moments are not zero), give ``fast`` its state, then update both on
+    the same batches and check after each update that they agree."""
+    reference.learn(150)
+    _copy_state(reference, fast)
+    for _ in range(updates):
+        state = np.random.get_state()
+        reference.train(1, TINY["batch_size"])
+        np.random.set_state(state)  # the same batch
+        fast.train(1, TINY["batch_size"])
+        _assert_same_state(reference, fast)
+
+
 @pytest.mark.parametrize(
     ("policy_kwargs", "kernels"),
     [(NET, True), ({**NET, "activation_fn": nn.Tanh}, True), ({**NET, "activation_fn": nn.ELU}, False)],
@@ -77,14 +90,7 @@ def test_fast_update_matches_stock_update(prior_model, policy_kwargs, kernels, c
     fast = KRegDDPG("MlpPolicy", "Pendulum-v1", **kwargs, **TINY)
     assert reference._fast_step is None and (fast._fast_step.networks is not None) == kernels
     assert fast.actor.optimizer.param_groups[0]["fused"] and not reference.actor.optimizer.param_groups[0]["fused"]
-    reference.learn(150)  # some updates, so the Adam moments are not zero
-    _copy_state(reference, fast)
-    for _ in range(3):
-        state = np.random.get_state()
-        reference.train(1, TINY["batch_size"])
-        np.random.set_state(state)  # the same batch
-        fast.train(1, TINY["batch_size"])
-        _assert_same_state(reference, fast)
+    _learn_then_step_both(reference, fast)
     for key in ("train/critic_loss", "train/actor_loss", *(("train/kreg_loss",) if kreg_coef else ())):
         assert fast.logger.name_to_value[key] == pytest.approx(reference.logger.name_to_value[key], rel=1e-4)
 
@@ -100,14 +106,7 @@ def test_fast_update_with_normalize_q_matches_the_exact_one(prior_model, kernels
     )
     fast = KRegDDPG("MlpPolicy", "Pendulum-v1", normalize_q=True, **kwargs, **TINY)
     assert (fast._fast_step.networks is not None) == kernels
-    reference.learn(150)
-    _copy_state(reference, fast)
-    for _ in range(3):
-        state = np.random.get_state()
-        reference.train(1, TINY["batch_size"])
-        np.random.set_state(state)
-        fast.train(1, TINY["batch_size"])
-        _assert_same_state(reference, fast)
+    _learn_then_step_both(reference, fast)
 
 
 @pytest.mark.parametrize("kreg_coef", [0.0, 0.1])
@@ -374,14 +373,7 @@ def test_without_private_torch_ops_the_fast_step_uses_public_ones(prior_model, w
     assert not adam.fused_adam_works("cpu") and not adam._direct_call_works("cpu")
     private = without_private_ops == "adam"
     assert fast._fast_step.private_ops is private and (fast._fast_step.networks is not None) is private
-    reference.learn(150)
-    _copy_state(reference, fast)
-    for _ in range(3):
-        state = np.random.get_state()
-        reference.train(1, TINY["batch_size"])
-        np.random.set_state(state)
-        fast.train(1, TINY["batch_size"])
-        _assert_same_state(reference, fast)
+    _learn_then_step_both(reference, fast)
     fast.learn(50, reset_num_timesteps=False)  # acting, rollouts and updates: no missing op is called
 
 
