@@ -138,11 +138,14 @@ def fake_sweep(
     learning_starts: Any = None,
     analysis: Any = None,
     seeds: Any = None,
+    prior_score: dict[str, float] | None = None,
 ) -> None:
     """A sweep folder with hand-written score curves: ``arms`` maps arm -> list of per-run mean curves;
     ``paper`` maps arm -> the paper's numbers recorded for it; ``learning_starts``: steps before learning
     starts, recorded in each run's ``config.yml`` (epochs of 10 steps; none: no ``config.yml``);
-    ``analysis`` and ``seeds``: a pre-registered analysis and the seeds, recorded in ``sweep.yml``."""
+    ``analysis`` and ``seeds``: a pre-registered analysis and the seeds, recorded in ``sweep.yml``;
+    ``prior_score`` maps arm -> the epoch-0 score of runs that start from their prior (``init_from_prior``;
+    with ``learning_starts``, default 0, in their ``config.yml``)."""
     root.mkdir()
     record = {
         "experiment": "fake",
@@ -159,8 +162,13 @@ def fake_sweep(
             run = root / arm / f"seed-{seed}"
             run.mkdir(parents=True)
             rows = [f"{i + 1},{(i + 1) * 10},{v},{max(v - 0.1, 0)},{min(v + 0.1, 1)}" for i, v in enumerate(curve)]
+            initial = (prior_score or {}).get(arm)
+            if initial is not None:
+                rows.insert(0, f"0,0,{initial},{max(initial - 0.1, 0)},{min(initial + 0.1, 1)}")
             (run / "scores.csv").write_text("epoch,timesteps,score_mean,score_min,score_max\n" + "\n".join(rows) + "\n")
             (run / "done").write_text("")
-            if learning_starts is not None:
-                hyperparams = {"learning_starts": learning_starts, "epoch_steps": 10}
+            if learning_starts is not None or initial is not None:
+                hyperparams: dict[str, Any] = {"learning_starts": learning_starts or 0, "epoch_steps": 10}
+                if initial is not None:
+                    hyperparams.update(prior="walker-original-mass", init_from_prior=True)
                 (run / "config.yml").write_text(yaml.safe_dump({"hyperparams": hyperparams}))

@@ -286,3 +286,91 @@ def test_a_damaged_recorded_analysis_is_one_clear_error(tmp_path, capsys, edit, 
     error = capsys.readouterr().err
     assert message in error and "sweep.yml" in error and "Traceback" not in error
     assert not (root / "report.md").exists()
+
+
+def test_comparisons_against_other_arms_with_their_own_endpoints_including_retention(tmp_path, capsys):
+    """The confirmatory design: a remedy against fine-tune on retention, and against the reference on mean score,
+    Holm over the two."""
+    root = tmp_path / "sweep"
+    remedy = [[0.85 + 0.01 * i] * 8 for i in range(5)]  # keeps ≈ all of its 0.9 prior
+    fine_tune = [[0.9, 0.04 + 0.01 * i, *[0.3] * 6] for i in range(5)]  # falls to 0.04–0.08, then 0.3
+    analysis = {
+        "registered": "2026-12-24",
+        "comparisons": [
+            {"arm": "remedy", "against": "fine-tune", "primary": "retention"},
+            {"arm": "remedy", "primary": "mean_score"},
+        ],
+        "stages": [5],
+    }
+    arms = {"reference": _runs(0.5), "remedy": remedy, "fine-tune": fine_tune}
+    fake_sweep(root, arms, analysis=analysis, prior_score={"remedy": 0.9, "fine-tune": 0.9})
+    result = registered_analysis(load_results(root))
+    assert result is not None and result.problem is None and result.family == ("reference", "remedy", "fine-tune")
+    retention, mean_score = result.tests
+    assert (retention.arm, retention.against, retention.metric) == ("remedy", "fine-tune", "retention")
+    # Retention from epoch 1 (learning_starts 0): min over the epochs / 0.9.
+    assert retention.mean == pytest.approx(np.mean([(0.85 + 0.01 * i) / 0.9 for i in range(5)]))
+    assert retention.reference_mean == pytest.approx(np.mean([(0.04 + 0.01 * i) / 0.9 for i in range(5)]))
+    assert (mean_score.against, mean_score.metric) == ("reference", "mean_score")
+    # Holm over two comparisons of one endpoint each: the smaller p doubled, the larger kept (both at 2/252).
+    assert retention.p_value == pytest.approx(ALL_ABOVE) and retention.adjusted == pytest.approx(2 * ALL_ABOVE)
+    assert retention.holds and mean_score.holds
+    assert [(n.arm, n.against, n.metric) for n in result.needed] == [
+        ("remedy", "fine-tune", "retention"),
+        ("remedy", "reference", "mean_score"),
+    ]
+    assert main(["report", str(root)]) == 0
+    text = (root / "report.md").read_text()
+    assert "Comparisons, each with its endpoints (primary first): remedy against fine-tune: retention; remedy " in text
+    assert "| remedy vs fine-tune | retention | 5 / 5 |" in text and "higher than fine-tune |" in text
+    assert "| remedy | mean score | 5 / 5 |" in text and "higher than the reference |" in text
+
+
+def test_retention_of_an_arm_that_does_not_start_from_its_prior_is_not_tested(tmp_path):
+    root = tmp_path / "sweep"
+    analysis = {
+        "registered": "2026-12-24",
+        "comparisons": [{"arm": "remedy", "primary": "retention"}],  # the reference has no prior
+        "stages": [5],
+    }
+    fake_sweep(root, {"reference": _runs(0.5), "remedy": _runs(0.8)}, analysis=analysis, prior_score={"remedy": 0.9})
+    result = registered_analysis(load_results(root))
+    assert result is not None and result.tests == ()
+    assert result.problem is not None and "reference/seed-0 has no retention" in result.problem
+
+
+@pytest.mark.parametrize(
+    ("comparisons", "message"),
+    [
+        ([{"arm": "good", "against": "good", "primary": "retention"}], "'good' against 'good': expected another arm"),
+        ([{"arm": "good", "secondary": ["asymptotic"]}], "secondary without primary"),
+        ([{"arm": "good", "primary": "retention", "versus": "same"}], "versus"),
+        ([{"against": "same", "primary": "retention"}], "arm is missing"),
+        (["good", {"arm": "good", "primary": "retention"}], "'good' against 'reference' is made twice"),
+        (
+            ["good", {"arm": "same", "against": "good", "primary": "retention"}],
+            "every comparison tests the same number of endpoints",
+        ),
+        ([3], "expected an arm or a mapping"),
+    ],
+)
+def test_a_bad_comparison_is_one_clear_error(tmp_path, capsys, comparisons, message):
+    root = tmp_path / "sweep"
+    fake_sweep(
+        root,
+        {"reference": _runs(0.1), "good": _runs(0.5), "same": _runs(0.1)},
+        analysis=_analysis(comparisons=comparisons),
+    )
+    assert main(["report", str(root)]) == 2
+    error = capsys.readouterr().err
+    assert message in error and "Traceback" not in error
+    assert not (root / "report.md").exists()
+
+
+def test_a_comparison_against_an_arm_the_experiment_lacks_is_refused():
+    from sb3_kreg.config import ConfigError
+    from sb3_kreg.config.experiment import check_analysis
+
+    section = _analysis(comparisons=[{"arm": "good", "against": "nobody"}])
+    with pytest.raises(ConfigError, match="'good' against 'nobody': expected another arm of"):
+        check_analysis(section, "x.yml: analysis", ["reference", "good"], "reference")

@@ -32,11 +32,13 @@ __all__ = [
     "ANALYSIS_KEYS",
     "ANALYSIS_METRICS",
     "ANALYSIS_ORDERS",
+    "COMPARISON_KEYS",
     "EXPERIMENTS_DIR",
     "Experiment",
     "Preset",
     "check_analysis",
     "check_paper",
+    "comparison_plan",
     "load_experiment",
     "resolve_experiment_path",
 ]
@@ -82,8 +84,12 @@ EXPERIMENT_KEYS = (
     "analysis",
 )
 
-#: Transfer metrics an experiment's pre-registered ``analysis`` may name (see :mod:`sb3_kreg.studies.metrics`).
-ANALYSIS_METRICS = ("mean_score", "asymptotic", "min_asymptotic", "initial", "time_to_threshold")
+#: Endpoints an experiment's pre-registered ``analysis`` may name: the transfer metrics (see
+#: :mod:`sb3_kreg.studies.metrics`) and the retention of the prior (:mod:`sb3_kreg.studies.retention`).
+ANALYSIS_METRICS = ("mean_score", "asymptotic", "min_asymptotic", "initial", "time_to_threshold", "retention")
+#: Keys of a comparison written as a mapping in an analysis's ``comparisons`` (a plain arm name is compared with
+#: the reference on the analysis's own endpoints).
+COMPARISON_KEYS = ("arm", "against", "primary", "secondary")
 #: Keys of an experiment's ``analysis`` section.
 ANALYSIS_KEYS = ("registered", "primary", "secondary", "comparisons", "test", "order", "alpha", "stages", "notes")
 ANALYSIS_TESTS = ("permutation", "permutation+welch")
@@ -116,8 +122,10 @@ class Experiment:
     (``{name: {hyperparameter: value, ..., algo?, env?, label?, paper?}}``) and ``robustness`` (Fig. 4:
     ``arms``, ``mass_scales``, ``n_eval_episodes``, ``env``, ``env_kwargs``, ``select``, ``eval_seed``), and
     ``analysis``: the analysis fixed before the first run (:data:`ANALYSIS_KEYS`: the date ``registered``, the
-    ``primary`` metric, the ``secondary`` ones in testing order, the arms ``comparisons`` makes with the
-    reference, the ``test``, ``order``, ``alpha``, the ``stages`` in runs per arm, ``notes``).
+    ``primary`` metric, the ``secondary`` ones in testing order, the ``comparisons``: arms compared with the
+    reference on those, or mappings of an ``arm``, what it is compared ``against`` and its own ``primary`` and
+    ``secondary`` (:func:`comparison_plan`), the ``test``, ``order``, ``alpha``, the ``stages`` in runs per arm,
+    ``notes``).
     An arm's ``paper`` holds what the paper reports for it (:data:`PAPER_KEYS`: ``figure``,
     ``time_to_threshold`` in the paper's epochs or ``never`` with the ``threshold`` it refers to,
     ``asymptotic``, ``asymptotic_delta`` and ``min_asymptotic_delta`` to the paper's reference, ``claim``),
@@ -410,6 +418,87 @@ def load_experiment(name: str | os.PathLike, gym_packages: Sequence[str] = ()) -
     )
 
 
+def _endpoints(primary: Any, secondary: Any, where: str) -> tuple[str, ...]:
+    """A primary endpoint and its secondary ones, checked: known metrics, none twice, in testing order."""
+    if secondary is None:
+        secondary = []
+    if not isinstance(secondary, list):
+        raise ConfigError(f"{where}: secondary: expected a list of metrics in testing order, got {secondary!r}")
+    metrics = [primary, *secondary]
+    for metric in metrics:
+        if not isinstance(metric, str) or metric not in ANALYSIS_METRICS:
+            raise ConfigError(f"{where}: unknown metric {metric!r}{suggest(str(metric), ANALYSIS_METRICS)}")
+    if len(set(metrics)) < len(metrics):
+        raise ConfigError(f"{where}: a metric is tested twice in primary + secondary {metrics!r}")
+    return tuple(metrics)
+
+
+def comparison_plan(
+    data: Mapping[str, Any], where: str, arms: Sequence[str], reference: str
+) -> list[tuple[str, str, tuple[str, ...]]]:
+    """The comparisons of an analysis section: ``(arm, against, endpoints in testing order)`` each.
+
+    A comparison is an arm's name (compared with ``reference`` on the section's ``primary`` and ``secondary``) or
+    a mapping of :data:`COMPARISON_KEYS`: ``arm``, ``against`` (default: the reference), and its own ``primary``
+    and ``secondary`` (default: the section's). Every comparison tests the same number of endpoints.
+
+    :param data: the ``analysis`` mapping.
+    :param where: what to name in an error.
+    :param arms: the experiment's arms.
+    :param reference: its reference arm.
+    :raises ConfigError: on an unknown arm or metric, a comparison of an arm with itself or made twice, or
+        comparisons of different lengths.
+    """
+    comparisons = data.get("comparisons")
+    if not isinstance(comparisons, list) or not comparisons:
+        raise ConfigError(f"{where}: comparisons: expected a list of arms, got {comparisons!r}")
+    shared: tuple[str, ...] | None = None
+    plan: list[tuple[str, str, tuple[str, ...]]] = []
+    for item in comparisons:
+        if isinstance(item, str):
+            if item == reference:
+                raise ConfigError(
+                    f"{where}: comparisons: {item!r} is not an arm other than the reference {reference!r}"
+                )
+            arm, against, own = item, reference, None
+        elif isinstance(item, Mapping):
+            cwhere = f"{where}: comparisons: {dict(item)!r}"
+            check_keys(item, COMPARISON_KEYS, cwhere)
+            if "arm" not in item:
+                raise ConfigError(f"{cwhere}: arm is missing")
+            arm, against = item["arm"], item.get("against", reference)
+            if "secondary" in item and "primary" not in item:
+                raise ConfigError(
+                    f"{cwhere}: secondary without primary (its endpoints are the section's, or name both)"
+                )
+            own = _endpoints(item["primary"], item.get("secondary"), cwhere) if "primary" in item else None
+        else:
+            raise ConfigError(
+                f"{where}: comparisons: expected an arm or a mapping of {list(COMPARISON_KEYS)}, got {item!r}"
+            )
+        if own is None:
+            if shared is None:
+                if data.get("primary") is None:
+                    raise ConfigError(f"{where}: primary is missing (a comparison of {arm!r} uses the section's)")
+                shared = _endpoints(data["primary"], data.get("secondary"), where)
+            own = shared
+        if not isinstance(arm, str) or arm not in arms:
+            raise ConfigError(f"{where}: comparisons: {arm!r} is not an arm of the experiment {list(arms)}")
+        if not isinstance(against, str) or against not in arms or against == arm:
+            raise ConfigError(
+                f"{where}: comparisons: {arm!r} against {against!r}: expected another arm of {list(arms)}"
+            )
+        if any((arm, against) == (a, b) for a, b, _ in plan):
+            raise ConfigError(f"{where}: comparisons: {arm!r} against {against!r} is made twice")
+        plan.append((arm, against, own))
+    if len({len(endpoints) for _, _, endpoints in plan}) > 1:
+        raise ConfigError(
+            f"{where}: comparisons: every comparison tests the same number of endpoints, got "
+            + ", ".join(f"{arm} against {against}: {list(endpoints)}" for arm, against, endpoints in plan)
+        )
+    return plan
+
+
 def check_analysis(section: Any, where: str, arms: Sequence[str], reference: str | None) -> dict[str, Any] | None:
     """Validate a pre-registered analysis (see :class:`Experiment`; :mod:`sb3_kreg.studies.analysis` carries it out).
 
@@ -424,7 +513,7 @@ def check_analysis(section: Any, where: str, arms: Sequence[str], reference: str
         return None
     data = as_mapping(section, where)
     check_keys(data, ANALYSIS_KEYS, where)
-    for key in ("registered", "primary", "comparisons"):
+    for key in ("registered", "comparisons"):
         if key not in data:
             raise ConfigError(f"{where}: {key} is missing")
     if reference is None:
@@ -432,26 +521,15 @@ def check_analysis(section: Any, where: str, arms: Sequence[str], reference: str
     if not re.fullmatch(r"\d{4}-\d{2}-\d{2}", str(data["registered"])):
         raise ConfigError(f"{where}: registered: expected a date YYYY-MM-DD, got {data['registered']!r}")
     data["registered"] = str(data["registered"])
-    secondary = data.get("secondary") or []
-    if not isinstance(secondary, list):
-        raise ConfigError(f"{where}: secondary: expected a list of metrics in testing order, got {secondary!r}")
-    metrics = [data["primary"], *secondary]
-    for metric in metrics:
-        if not isinstance(metric, str) or metric not in ANALYSIS_METRICS:
-            raise ConfigError(f"{where}: unknown metric {metric!r}{suggest(str(metric), ANALYSIS_METRICS)}")
-    if len(set(metrics)) < len(metrics):
-        raise ConfigError(f"{where}: a metric is tested twice in primary + secondary {metrics!r}")
-    data["secondary"] = secondary
+    if "primary" in data:
+        data["secondary"] = list(_endpoints(data["primary"], data.get("secondary"), where)[1:])
+    elif "secondary" in data:
+        raise ConfigError(f"{where}: secondary without primary")
     order = data.get("order", "fixed")
     if order not in ANALYSIS_ORDERS:
         raise ConfigError(f"{where}: order: expected one of {list(ANALYSIS_ORDERS)}, got {order!r}")
     data["order"] = order
-    comparisons = data["comparisons"]
-    if not isinstance(comparisons, list) or not comparisons or len(set(map(str, comparisons))) < len(comparisons):
-        raise ConfigError(f"{where}: comparisons: expected a list of arms, got {comparisons!r}")
-    for arm in comparisons:
-        if arm not in arms or arm == reference:
-            raise ConfigError(f"{where}: comparisons: {arm!r} is not an arm other than the reference {reference!r}")
+    comparison_plan(data, where, arms, reference)
     test = data.get("test", "permutation+welch")
     if test not in ANALYSIS_TESTS:
         raise ConfigError(f"{where}: test: expected one of {list(ANALYSIS_TESTS)}, got {test!r}")

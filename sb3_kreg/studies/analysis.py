@@ -14,12 +14,13 @@ The procedure:
   unfinished one: how fast a run finishes can depend on how it learns). Its runs must have the same epochs.
 - **Level.** Each of the ``L`` registered looks is tested at ``alpha / L`` (Bonferroni over the looks), so
   the family-wise error rate stays at ``alpha`` over every look and test, whichever look the study stops at.
-- **Tests.** Each comparison (an arm against the reference) tests its endpoints in the registered order,
-  primary first, each only when the ones before it hold; the two-sided permutation test of the difference
-  of the arm means decides (exact over every split of the runs up to :data:`REGISTERED_SPLITS` splits, else
-  that many random ones), Welch's 95 % t interval stands beside it; the p-values are adjusted by Holm's
-  procedure across the comparisons with a fixed sequence within each
-  (:func:`~sb3_kreg.studies.statistics.holm_fixed_sequence`).
+- **Tests.** Each comparison (an arm against the reference, or against the arm it names) tests its endpoints
+  in the registered order, primary first, each only when the ones before it hold; the two-sided permutation
+  test of the difference of the arm means decides (exact over every split of the runs up to
+  :data:`REGISTERED_SPLITS` splits, else that many random ones), Welch's 95 % t interval stands beside it;
+  the p-values are adjusted by Holm's procedure across the comparisons with a fixed sequence within each
+  (:func:`~sb3_kreg.studies.statistics.holm_fixed_sequence`). Endpoints: the transfer metrics, and
+  ``retention`` (:mod:`sb3_kreg.studies.retention`) for arms whose runs start from their prior.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sb3_kreg.config.experiment import check_analysis
+from sb3_kreg.config.experiment import check_analysis, comparison_plan
 from sb3_kreg.runs.run_folder import EXPERIMENT_COPY, SWEEP_FILE
 from sb3_kreg.studies.metrics import TransferMetrics, transfer_metrics
 from sb3_kreg.studies.results import ArmResults, SweepResults
@@ -46,6 +47,7 @@ from sb3_kreg.studies.statistics import (
 __all__ = [
     "METRIC_LABELS",
     "REGISTERED_SPLITS",
+    "Comparison",
     "EndpointTest",
     "RegisteredAnalysis",
     "RunsNeeded",
@@ -62,7 +64,22 @@ METRIC_LABELS = {
     "min_asymptotic": "min. asymptotic",
     "initial": "initial",
     "time_to_threshold": "time to threshold",
+    "retention": "retention",
 }
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One registered comparison.
+
+    :param arm: the compared arm.
+    :param against: the arm it is compared with (the reference, unless the analysis names another).
+    :param endpoints: its endpoints in testing order, primary first.
+    """
+
+    arm: str
+    against: str
+    endpoints: tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -71,12 +88,13 @@ class EndpointTest:
 
     :param arm: the compared arm (its folder name).
     :param label: its display name.
+    :param against: the arm it is compared with (the reference unless the comparison names another).
     :param metric: the endpoint (:data:`~sb3_kreg.config.ANALYSIS_METRICS`).
     :param n_runs: the arm's runs in the look.
-    :param n_reference: the reference's runs in the look.
+    :param n_reference: the runs of ``against`` in the look.
     :param mean: the arm's mean over its runs, with ``mean_ci`` its 95 % t interval.
-    :param reference_mean: the reference's, with ``reference_ci``.
-    :param welch: Welch's interval and test of the difference (``arm − reference``).
+    :param reference_mean: the mean of ``against``, with ``reference_ci``.
+    :param welch: Welch's interval and test of the difference (``arm − against``).
     :param p_value: the two-sided permutation p-value.
     :param adjusted: the p-value adjusted over the whole family
         (:func:`~sb3_kreg.studies.statistics.holm_fixed_sequence`).
@@ -86,6 +104,7 @@ class EndpointTest:
 
     arm: str
     label: str
+    against: str
     metric: str
     n_runs: int
     n_reference: int
@@ -101,7 +120,7 @@ class EndpointTest:
 
     @property
     def diff(self) -> float:
-        """The difference of the means, arm − reference."""
+        """The difference of the means, arm − against."""
         return self.mean - self.reference_mean
 
 
@@ -114,8 +133,9 @@ class RunsNeeded:
     """The runs per arm one difference on one endpoint would need at the spread of a look's runs.
 
     :param arm: the compared arm.
+    :param against: the arm it is compared with.
     :param metric: the endpoint.
-    :param effect: the difference (arm − reference).
+    :param effect: the difference (arm − against).
     :param source: where the difference comes from: ``"observed"`` (the look's Δ) or ``"paper"`` (the arm's
         ``paper`` record, e.g. ``asymptotic_delta``).
     :param runs: the runs per arm (:func:`~sb3_kreg.studies.statistics.runs_needed`, two-sided at the comparison's first
@@ -123,6 +143,7 @@ class RunsNeeded:
     """
 
     arm: str
+    against: str
     metric: str
     effect: float
     source: str
@@ -134,8 +155,7 @@ class RegisteredAnalysis:
     """A sweep's pre-registered analysis at one look (or before the first).
 
     :param registered: the date it was fixed.
-    :param primary: the primary endpoint; ``secondary``: the others, in testing order.
-    :param comparisons: the compared arms, each against ``reference``.
+    :param comparisons: the comparisons, each an arm against another (:class:`Comparison`) with its endpoints.
     :param reference: the reference arm.
     :param alpha: the family-wise level over all looks and tests.
     :param stages: the registered stages, in runs per arm (empty: none registered).
@@ -154,9 +174,7 @@ class RegisteredAnalysis:
     """
 
     registered: str
-    primary: str
-    secondary: tuple[str, ...]
-    comparisons: tuple[str, ...]
+    comparisons: tuple[Comparison, ...]
     reference: str
     alpha: float
     stages: tuple[int, ...]
@@ -176,9 +194,9 @@ class RegisteredAnalysis:
         return self.alpha / max(1, len(self.looks))
 
     @property
-    def endpoints(self) -> tuple[str, ...]:
-        """The endpoints in testing order, primary first."""
-        return (self.primary, *self.secondary)
+    def family(self) -> tuple[str, ...]:
+        """The arms the comparisons involve: the reference first (if it is one), then in the order named."""
+        return _family(self.reference, self.comparisons)
 
     @property
     def next_stage(self) -> int | None:
@@ -214,8 +232,14 @@ def _preset_seeds(results: SweepResults) -> int | None:
     return len(seeds) if isinstance(seeds, list) and seeds else None
 
 
+def _family(reference: str, comparisons: tuple[Comparison, ...]) -> tuple[str, ...]:
+    named = [arm for comparison in comparisons for arm in (comparison.arm, comparison.against)]
+    ordered = ([reference] if reference in named else []) + named
+    return tuple(dict.fromkeys(ordered))
+
+
 def _per_run(metrics: TransferMetrics, metric: str, n_epochs: int) -> np.ndarray:
-    """One value per run of an endpoint (a run that never reaches the threshold counts ``n_epochs + 1``)."""
+    """One value per run of a transfer metric (a run that never reaches the threshold counts ``n_epochs + 1``)."""
     if metric == "time_to_threshold":
         return np.array([n_epochs + 1 if t is None else t for t in metrics.per_run_time_to_threshold], float)
     return np.asarray(getattr(metrics, f"per_run_{metric}"), dtype=np.float64)
@@ -235,15 +259,24 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
     names = [arm.name for arm in results.arms]
     if isinstance(raw, dict) and isinstance(raw.get("comparisons"), list):
         # an arm the sweep did not run (``--arms``) is a comparison with no runs yet, not a bad analysis
-        names += [str(arm) for arm in raw["comparisons"] if arm not in names]
-    analysis: dict[str, Any] = (
-        check_analysis(raw, f"{results.root / SWEEP_FILE}: analysis", names, results.reference) or {}
-    )
+        for item in raw["comparisons"]:
+            named = (
+                [item]
+                if isinstance(item, str)
+                else [item.get("arm"), item.get("against")]
+                if isinstance(item, dict)
+                else []
+            )
+            names += [str(arm) for arm in named if arm is not None and str(arm) not in names]
+    where = f"{results.root / SWEEP_FILE}: analysis"
+    analysis: dict[str, Any] = check_analysis(raw, where, names, results.reference) or {}
     reference = str(results.reference)
-    comparisons = tuple(str(arm) for arm in analysis["comparisons"])
-    endpoints = (str(analysis["primary"]), *(str(m) for m in analysis["secondary"]))
+    comparisons = tuple(
+        Comparison(arm, against, endpoints)
+        for arm, against, endpoints in comparison_plan(analysis, where, names, reference)
+    )
     by_name = {arm.name: arm for arm in results.arms}
-    family = (reference, *comparisons)
+    family = _family(reference, comparisons)
     done = {name: _finished_seeds(by_name.get(name)) for name in family}
     stages = tuple(int(n) for n in analysis.get("stages") or ())
     preset_seeds = _preset_seeds(results)
@@ -252,8 +285,6 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
     reached = [n for n in looks if n <= len(known) and all(set(known[:n]) <= seeds for seeds in done.values())]
     before_look = RegisteredAnalysis(
         registered=str(analysis["registered"]),
-        primary=endpoints[0],
-        secondary=endpoints[1:],
         comparisons=comparisons,
         reference=reference,
         alpha=float(analysis["alpha"]),
@@ -272,7 +303,8 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
         return before_look
     stage = max(reached)
     seeds = tuple(known[:stage])
-    curves = {name: [by_name[name].runs[f"seed-{seed}"] for seed in seeds] for name in family}
+    runs_of = {name: [f"seed-{seed}" for seed in seeds] for name in family}
+    curves = {name: [by_name[name].runs[run] for run in runs_of[name]] for name in family}
     epochs = sorted({c.n_epochs for runs in curves.values() for c in runs})
     if len(epochs) > 1:
         problem = (
@@ -283,28 +315,44 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
     n_epochs = epochs[0]
     skip = min(results.initial_skip, n_epochs - 1)
     metrics = {name: transfer_metrics(runs, results.threshold, initial_skip=skip) for name, runs in curves.items()}
-    values = {(name, metric): _per_run(metrics[name], metric, n_epochs) for name in family for metric in endpoints}
+    values: dict[tuple[str, str], np.ndarray] = {}
+    for comparison in comparisons:
+        for name in (comparison.arm, comparison.against):
+            for metric in comparison.endpoints:
+                if metric != "retention":
+                    values[name, metric] = _per_run(metrics[name], metric, n_epochs)
+                    continue
+                kept = by_name[name].retention
+                missing = [run for run in runs_of[name] if run not in kept]
+                if missing:
+                    problem = (
+                        f"{name}/{missing[0]} has no retention (it does not start from its prior, or has no "
+                        "epoch 0): the retention endpoint is not tested"
+                    )
+                    return replace(before_look, stage=stage, seeds=seeds, n_epochs=n_epochs, problem=problem)
+                values[name, metric] = np.array([kept[run].retention for run in runs_of[name]], dtype=np.float64)
     p_values = np.array(
         [
             [
-                permutation_test(values[arm, metric], values[reference, metric], REGISTERED_SPLITS)
-                for metric in endpoints
+                permutation_test(values[c.arm, metric], values[c.against, metric], REGISTERED_SPLITS)
+                for metric in c.endpoints
             ]
-            for arm in comparisons
+            for c in comparisons
         ]
     )
     adjusted = holm_fixed_sequence(p_values)
     level = before_look.level
     tests = []
-    for i, arm in enumerate(comparisons):
+    for i, comparison in enumerate(comparisons):
         held = True
-        for k, metric in enumerate(endpoints):
-            ours, theirs = values[arm, metric], values[reference, metric]
+        for k, metric in enumerate(comparison.endpoints):
+            ours, theirs = values[comparison.arm, metric], values[comparison.against, metric]
             holds = held and adjusted[i, k] <= level
             tests.append(
                 EndpointTest(
-                    arm=arm,
-                    label=by_name[arm].label,
+                    arm=comparison.arm,
+                    label=by_name[comparison.arm].label,
+                    against=comparison.against,
                     metric=metric,
                     n_runs=ours.size,
                     n_reference=theirs.size,
@@ -322,22 +370,25 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
             held = bool(holds)
     confidence = 1.0 - level / len(comparisons)
 
-    def runs(arm: str, metric: str, effect: float, source: str) -> RunsNeeded:
-        ours, theirs = values[arm, metric], values[reference, metric]
+    def runs(comparison: Comparison, metric: str, effect: float, source: str) -> RunsNeeded:
+        ours, theirs = values[comparison.arm, metric], values[comparison.against, metric]
         spread = float(np.var(ours, ddof=1) + np.var(theirs, ddof=1))
         n = runs_needed(ours, theirs, effect, confidence) if effect and spread else None
-        return RunsNeeded(arm=arm, metric=metric, effect=effect, source=source, runs=n)
+        return RunsNeeded(
+            arm=comparison.arm, against=comparison.against, metric=metric, effect=effect, source=source, runs=n
+        )
 
     needed = []
-    for arm in comparisons:
-        for metric in endpoints:
-            needed.append(
-                runs(arm, metric, float(values[arm, metric].mean() - values[reference, metric].mean()), "observed")
-            )
+    for comparison in comparisons:
+        arm, against = comparison.arm, comparison.against
+        for metric in comparison.endpoints:
+            effect = float(values[arm, metric].mean() - values[against, metric].mean())
+            needed.append(runs(comparison, metric, effect, "observed"))
         paper = by_name[arm].paper
         for metric, key in PAPER_DELTAS.items():
-            if metric in endpoints and key in paper:
-                needed.append(runs(arm, metric, float(paper[key]), "paper"))
+            # the paper's differences are to its reference
+            if against == reference and metric in comparison.endpoints and key in paper:
+                needed.append(runs(comparison, metric, float(paper[key]), "paper"))
     return replace(before_look, stage=stage, seeds=seeds, n_epochs=n_epochs, tests=tuple(tests), needed=tuple(needed))
 
 
@@ -346,18 +397,46 @@ def _p(value: float) -> str:
     return f"{value:.3f}" if value >= 0.001 else f"{value:.1g}"
 
 
-def _verdict(test: EndpointTest, before: str) -> str:
-    """A test's verdict, worded no stronger than its adjusted p-value and its Welch interval."""
+def _verdict(test: EndpointTest, before: str, against: str) -> str:
+    """A test's verdict, worded no stronger than its adjusted p-value and its Welch interval.
+
+    :param test: the test.
+    :param before: the endpoint before it in its comparison (``""``: it is the primary).
+    :param against: how to name the arm it is compared with (``"the reference"``, or the arm's name).
+    """
     if not test.tested:
         return f"not tested ({before} not shown)"
     if not test.holds:
         return "not shown"
     if test.metric == "time_to_threshold":
-        text = "earlier than the reference" if test.diff < 0 else "later than the reference"
+        text = f"earlier than {against}" if test.diff < 0 else f"later than {against}"
     else:
-        text = "higher than the reference" if test.diff > 0 else "lower than the reference"
+        text = f"higher than {against}" if test.diff > 0 else f"lower than {against}"
     low, high = test.welch.ci
     return text if low > 0 or high < 0 else f"{text} (permutation test; the Welch interval includes 0)"
+
+
+def _design(analysis: RegisteredAnalysis, name: Any) -> str:
+    """The sentence naming the endpoints and the comparisons."""
+
+    def order(endpoints: tuple[str, ...]) -> str:
+        labels = [METRIC_LABELS[m] for m in endpoints]
+        then = f"; then, each only if the one before it holds: {', '.join(labels[1:])}" if len(labels) > 1 else ""
+        return labels[0] + then
+
+    shared = {c.endpoints for c in analysis.comparisons}
+    if len(shared) == 1 and all(c.against == analysis.reference for c in analysis.comparisons):
+        (endpoints,) = shared
+        return (
+            f"Primary endpoint: {order(endpoints)}. Comparisons: "
+            + ", ".join(name(c.arm) for c in analysis.comparisons)
+            + f", each against {name(analysis.reference)}."
+        )
+    return (
+        "Comparisons, each with its endpoints (primary first): "
+        + "; ".join(f"{name(c.arm)} against {name(c.against)}: {order(c.endpoints)}" for c in analysis.comparisons)
+        + "."
+    )
 
 
 def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | None = None) -> list[str]:
@@ -372,11 +451,7 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
     def name(arm: str) -> str:
         return labels.get(arm, arm)
 
-    endpoints = [METRIC_LABELS[m] for m in analysis.endpoints]
-    order = endpoints[0] + (
-        f"; then, each only if the one before it holds: {', '.join(endpoints[1:])}" if len(endpoints) > 1 else ""
-    )
-    n_tests = len(analysis.comparisons) * len(endpoints)
+    n_tests = sum(len(c.endpoints) for c in analysis.comparisons)
     if analysis.stages:
         looks = f"at {', '.join(map(str, analysis.stages))} runs per arm"
     elif analysis.looks:
@@ -390,9 +465,7 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
         "## Pre-registered analysis",
         "",
         f"Fixed on {analysis.registered}, before the first run (the experiment file's `analysis`, recorded in "
-        f"`sweep.yml`). Primary endpoint: {order}. Comparisons: "
-        + ", ".join(name(arm) for arm in analysis.comparisons)
-        + f", each against {name(analysis.reference)}. Registered looks: {looks}; a look at n uses the sweep's "
+        f"`sweep.yml`). {_design(analysis, name)} Registered looks: {looks}; a look at n uses the sweep's "
         "n smallest seeds once every arm has finished them. Test: the two-sided permutation test of the "
         f"difference of the arm means (exact over every split of the runs up to {REGISTERED_SPLITS:,} splits, "
         f"else {REGISTERED_SPLITS:,} random ones) decides; Welch's 95 % t interval and p stand beside it. "
@@ -424,16 +497,26 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
             "Δ [95 % Welch] | Welch p | permutation p | adjusted p | verdict |",
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
+
+        def row_name(arm: str, label: str, against: str) -> str:
+            return label if against == analysis.reference else f"{label} vs {name(against)}"
+
+        def against_name(against: str) -> str:
+            return "the reference" if against == analysis.reference else name(against)
+
+        endpoints = {(c.arm, c.against): c.endpoints for c in analysis.comparisons}
         for test in analysis.tests:
-            k = analysis.endpoints.index(test.metric)
-            before = endpoints[k - 1] if k else ""
+            chain = endpoints[test.arm, test.against]
+            k = chain.index(test.metric)
+            before = METRIC_LABELS[chain[k - 1]] if k else ""
             low, high = test.welch.ci
             lines.append(
-                f"| {test.label} | {METRIC_LABELS[test.metric]} | {test.n_runs} / {test.n_reference} | "
+                f"| {row_name(test.arm, test.label, test.against)} | {METRIC_LABELS[test.metric]} | "
+                f"{test.n_runs} / {test.n_reference} | "
                 f"{test.mean:.3f} [{test.mean_ci[0]:.3f}, {test.mean_ci[1]:.3f}] | "
                 f"{test.reference_mean:.3f} [{test.reference_ci[0]:.3f}, {test.reference_ci[1]:.3f}] | "
                 f"{test.diff:+.3f} [{low:+.3f}, {high:+.3f}] | {_p(test.welch.p_value)} | {_p(test.p_value)} | "
-                f"{_p(test.adjusted)} | {_verdict(test, before)} |"
+                f"{_p(test.adjusted)} | {_verdict(test, before, against_name(test.against))} |"
             )
 
         first_level = analysis.level / len(analysis.comparisons)
@@ -453,7 +536,8 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
             else:
                 runs = "— (no difference)" if row.effect == 0 else "— (no spread)"
             lines.append(
-                f"| {label.get(row.arm, name(row.arm))} | {METRIC_LABELS[row.metric]} | {row.effect:+.3f} | "
+                f"| {row_name(row.arm, label.get(row.arm, name(row.arm)), row.against)} | "
+                f"{METRIC_LABELS[row.metric]} | {row.effect:+.3f} | "
                 f"{'observed' if row.source == 'observed' else 'the paper'} | {runs} |"
             )
     if analysis.notes:
