@@ -87,20 +87,23 @@ fig4-all: setup
 	$(BIN)/sb3-kreg robustness $(FIG4_RUNS:done=final_model.zip) --jobs 2 --output runs/fig4-all
 	$(BIN)/sb3-kreg collect runs/fig4-all results/fig4-cpu
 
-# Every figure and table of docs/results.md, from the committed result files alone (finished runs only; the
-# second report uses a 0.5 threshold, which a CPU budget can reach, beside the paper's): the results folders
-# REPORTED (those present), the arms COMPARED directly (folder:arm:other) and the POPULATIONS reruns against
-# fig2-cpu. It stops at the first command that fails.
+# Every figure and table of docs/results.md and docs/finetuning.md, from the committed result files alone
+# (finished runs only; the second report uses a 0.5 threshold, which a CPU budget can reach, beside the
+# paper's): the results folders REPORTED (those present), the keep-prior SCREENS, the arms COMPARED directly
+# (folder:arm:other) and the POPULATIONS reruns against fig2-cpu. It stops at the first command that fails.
 REPORTED := $(wildcard $(patsubst %,results/%-cpu,fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere \
 	fig2-population fig2-population-float32))
 COMPARED := fig2-cpu:kreg-0.01:kreg-0.1 fig2-cpu:kreg-0.1:reference fig2-cpu:kreg-1:reference \
 	fig3-cpu:kreg-0.1:reference fig3-cpu:demonstrations:kreg-0.1
 POPULATIONS := $(wildcard results/fig2-population-cpu results/fig2-population-float32-cpu)
+# The keep-prior screens' figures and reports (docs/finetuning.md): their threshold is the prior's own level.
+SCREENS := $(wildcard results/keep-prior-screen-cpu results/keep-prior-critic-screen-cpu)
 results: setup
 	set -e; for root in $(REPORTED); do \
 		$(BIN)/sb3-kreg plot $$root --finished; $(BIN)/sb3-kreg report $$root --finished; \
 		$(BIN)/sb3-kreg report $$root --finished --threshold 0.5 --output $$root/report-threshold-0.5.md; \
 	done
+	set -e; for root in $(SCREENS); do $(BIN)/sb3-kreg plot $$root --finished; $(BIN)/sb3-kreg report $$root --finished; done
 	if [ -d results/fig4-cpu ]; then $(BIN)/sb3-kreg plot results/fig4-cpu && $(BIN)/sb3-kreg report results/fig4-cpu; fi
 	set -e; for triple in $(COMPARED); do set -- $$(echo $$triple | tr : ' '); \
 		$(BIN)/python scripts/compare_arms.py results/$$1 $$2 $$3 --finished --output results/$$1/compare-$$2-$$3.md; \

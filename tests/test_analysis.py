@@ -202,7 +202,7 @@ def test_a_look_waits_for_its_seeds_and_uses_no_others(tmp_path):
     analysis = registered_analysis(load_results(root))
     assert analysis is not None and analysis.stage == 5 and analysis.seeds == (0, 1, 2, 3, 4)
     test = next(t for t in analysis.tests if t.arm == "good" and t.metric == "mean_score")
-    assert test.reference_mean == pytest.approx(0.12)  # seeds 0-4: the sixth run (0.9) is left out
+    assert test.against_mean == pytest.approx(0.12)  # seeds 0-4: the sixth run (0.9) is left out
     # Of two reached stages the later one is the look.
     staged = tmp_path / "staged"
     arms = {"reference": _runs(0.1, 5), "good": _runs(0.5, 5), "same": _runs(0.1, 5)}
@@ -310,7 +310,7 @@ def test_comparisons_against_other_arms_with_their_own_endpoints_including_reten
     assert (retention.arm, retention.against, retention.metric) == ("remedy", "fine-tune", "retention")
     # Retention from epoch 1 (learning_starts 0): min over the epochs / 0.9.
     assert retention.mean == pytest.approx(np.mean([(0.85 + 0.01 * i) / 0.9 for i in range(5)]))
-    assert retention.reference_mean == pytest.approx(np.mean([(0.04 + 0.01 * i) / 0.9 for i in range(5)]))
+    assert retention.against_mean == pytest.approx(np.mean([(0.04 + 0.01 * i) / 0.9 for i in range(5)]))
     assert (mean_score.against, mean_score.metric) == ("reference", "mean_score")
     # Holm over two comparisons of one endpoint each: the smaller p doubled, the larger kept (both at 2/252).
     assert retention.p_value == pytest.approx(ALL_ABOVE) and retention.adjusted == pytest.approx(2 * ALL_ABOVE)
@@ -352,6 +352,13 @@ def test_retention_of_an_arm_that_does_not_start_from_its_prior_is_not_tested(tm
             "every comparison tests the same number of endpoints",
         ),
         ([3], "expected an arm or a mapping"),
+        (
+            [
+                {"arm": "good", "against": "same", "primary": "retention"},
+                {"arm": "same", "against": "good", "primary": "retention"},
+            ],
+            "'same' against 'good' is made twice",
+        ),
     ],
 )
 def test_a_bad_comparison_is_one_clear_error(tmp_path, capsys, comparisons, message):
@@ -374,3 +381,19 @@ def test_a_comparison_against_an_arm_the_experiment_lacks_is_refused():
     section = _analysis(comparisons=[{"arm": "good", "against": "nobody"}])
     with pytest.raises(ConfigError, match="'good' against 'nobody': expected another arm of"):
         check_analysis(section, "x.yml: analysis", ["reference", "good"], "reference")
+
+
+def test_arms_compared_on_retention_alone_may_have_other_budgets(tmp_path):
+    """Retention is a ratio within each run: a warm-up arm of 10 epochs against fine-tune of 8 is tested; the same
+    arms compared on mean score are not."""
+    remedy = [[0.85 + 0.01 * i] * 10 for i in range(5)]
+    fine_tune = [[0.9, 0.04 + 0.01 * i, *[0.3] * 6] for i in range(5)]
+    arms = {"reference": _runs(0.5), "remedy": remedy, "fine-tune": fine_tune}
+    for endpoints, tested in ((["retention"], True), (["mean_score"], False)):
+        root = tmp_path / endpoints[0]
+        comparison = {"arm": "remedy", "against": "fine-tune", "primary": endpoints[0]}
+        analysis = {"registered": "2026-12-24", "comparisons": [comparison], "stages": [5]}
+        fake_sweep(root, arms, analysis=analysis, prior_score={"remedy": 0.9, "fine-tune": 0.9})
+        result = registered_analysis(load_results(root))
+        assert result is not None and bool(result.tests) is tested
+        assert (result.problem is None) is tested

@@ -161,3 +161,18 @@ def test_preregistered_analysis_is_validated_and_recorded(tmp_path):
         with pytest.raises(ConfigError, match="analysis") as info:
             load_experiment(path)
         assert message in str(info.value), str(info.value)
+
+
+def test_a_retention_endpoint_needs_arms_that_start_from_their_prior(tmp_path):
+    """Checked when the sweep is planned, before any run, not found at the first look."""
+    from _tiny import write_tiny_experiment
+
+    from sb3_kreg.config import load_experiment
+    from sb3_kreg.studies.sweep import plan_sweep
+
+    prior = write_pendulum_prior(tmp_path)
+    retention = {"registered": "2026-12-24", "comparisons": [{"arm": "kreg", "primary": "retention"}]}
+    experiment = load_experiment(write_tiny_experiment(tmp_path, prior, analysis=retention))
+    with pytest.raises(ConfigError, match="on retention, but the runs of 'kreg' do not start from their prior"):
+        plan_sweep(experiment, "cpu", tmp_path / "sweep", build=False)
+    assert not (tmp_path / "sweep").exists()

@@ -215,13 +215,14 @@ def actor_objective_grad(q1: th.Tensor, normalize_q: bool) -> th.Tensor:
     :param normalize_q: divide by :func:`q_scale`
     :return: the shape and dtype of ``q1``
     """
-    grad = actor_loss_grad(q1)
     if not normalize_q:
-        return grad
+        return actor_loss_grad(q1)
     scale = q_scale(q1)
     if scale.dim() > 0:  # one scale per member
         scale = scale.reshape(-1, *([1] * (q1.dim() - 1)))
-    return grad.div_(scale.to(grad.dtype))
+    # In float32, rounded once to Q₁'s dtype (bf16 would round −1/B and the scale before dividing).
+    grad = th.full(q1.shape, -1.0 / (q1.shape[-2] * q1.shape[-1]), dtype=th.float32, device=q1.device)
+    return grad.div_(scale).to(q1.dtype)
 
 
 # --- the regularizer's term of the actor's loss -----------------------------------------------------------

@@ -488,7 +488,7 @@ def comparison_plan(
             raise ConfigError(
                 f"{where}: comparisons: {arm!r} against {against!r}: expected another arm of {list(arms)}"
             )
-        if any((arm, against) == (a, b) for a, b, _ in plan):
+        if any({arm, against} == {a, b} for a, b, _ in plan):
             raise ConfigError(f"{where}: comparisons: {arm!r} against {against!r} is made twice")
         plan.append((arm, against, own))
     if len({len(endpoints) for _, _, endpoints in plan}) > 1:

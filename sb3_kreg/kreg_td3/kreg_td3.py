@@ -93,7 +93,7 @@ class KRegTD3(KRegBase):
         critic learns low values off the data's actions instead of extrapolating; 0 (the default): none
     :param normalize_q: divide the actor's critic term by the replay batch's mean ``|Q₁|`` (not differentiated), as
         TD3+BC does, so that λ keeps its weight against it however large the values grow (the logged actor loss
-        stays ``−E[Q₁]``). A fresh critic's values are near 0, which makes its term large: pair it with
+        stays ``−E[Q₁]``). A fresh critic's values are near 0, which makes its term's gradient large: pair it with
         ``critic_warmup_steps``
     :param residual: make the actor the prior's action plus a learned residual that starts at exactly zero,
         ``clip(πᴷ(s) + tanh(f_θ(s)), -1, 1)`` in the normalised action space (``f_θ``: the actor's network, its

@@ -91,9 +91,9 @@ class EndpointTest:
     :param against: the arm it is compared with (the reference unless the comparison names another).
     :param metric: the endpoint (:data:`~sb3_kreg.config.ANALYSIS_METRICS`).
     :param n_runs: the arm's runs in the look.
-    :param n_reference: the runs of ``against`` in the look.
+    :param n_against: the runs of ``against`` in the look.
     :param mean: the arm's mean over its runs, with ``mean_ci`` its 95 % t interval.
-    :param reference_mean: the mean of ``against``, with ``reference_ci``.
+    :param against_mean: the mean of ``against``, with ``against_ci`` its 95 % t interval.
     :param welch: Welch's interval and test of the difference (``arm − against``).
     :param p_value: the two-sided permutation p-value.
     :param adjusted: the p-value adjusted over the whole family
@@ -107,11 +107,11 @@ class EndpointTest:
     against: str
     metric: str
     n_runs: int
-    n_reference: int
+    n_against: int
     mean: float
     mean_ci: tuple[float, float]
-    reference_mean: float
-    reference_ci: tuple[float, float]
+    against_mean: float
+    against_ci: tuple[float, float]
     welch: WelchResult
     p_value: float
     adjusted: float
@@ -121,7 +121,7 @@ class EndpointTest:
     @property
     def diff(self) -> float:
         """The difference of the means, arm − against."""
-        return self.mean - self.reference_mean
+        return self.mean - self.against_mean
 
 
 #: The paper's stated differences (an arm's ``paper`` keys) by the endpoint they are about.
@@ -305,16 +305,26 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
     seeds = tuple(known[:stage])
     runs_of = {name: [f"seed-{seed}" for seed in seeds] for name in family}
     curves = {name: [by_name[name].runs[run] for run in runs_of[name]] for name in family}
-    epochs = sorted({c.n_epochs for runs in curves.values() for c in runs})
-    if len(epochs) > 1:
-        problem = (
-            f"the look's runs have {epochs[0]} to {epochs[-1]} epochs (finished runs of different budgets): "
-            "nothing is tested until they are rerun or left out"
-        )
-        return replace(before_look, stage=stage, seeds=seeds, n_epochs=epochs[0], problem=problem)
-    n_epochs = epochs[0]
-    skip = min(results.initial_skip, n_epochs - 1)
-    metrics = {name: transfer_metrics(runs, results.threshold, initial_skip=skip) for name, runs in curves.items()}
+
+    # The runs compared on a transfer metric must have the same epochs; retention is a ratio within each run, so
+    # arms compared on it alone need only their own runs to agree.
+    def epochs_of(names: Any) -> list[int]:
+        return sorted({c.n_epochs for name in names for c in curves[name]})
+
+    on_curves = sorted({name for c in comparisons if set(c.endpoints) != {"retention"} for name in (c.arm, c.against)})
+    for group in [on_curves, *([name] for name in family if name not in on_curves)]:
+        epochs = epochs_of(group)
+        if len(epochs) > 1:
+            problem = (
+                f"the look's runs have {epochs[0]} to {epochs[-1]} epochs (finished runs of different budgets): "
+                "nothing is tested until they are rerun or left out"
+            )
+            return replace(before_look, stage=stage, seeds=seeds, n_epochs=epochs[0], problem=problem)
+    n_epochs = epochs_of(on_curves or family)[0]
+    metrics = {
+        name: transfer_metrics(runs, results.threshold, initial_skip=min(results.initial_skip, runs[0].n_epochs - 1))
+        for name, runs in curves.items()
+    }
     values: dict[tuple[str, str], np.ndarray] = {}
     for comparison in comparisons:
         for name in (comparison.arm, comparison.against):
@@ -326,8 +336,9 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
                 missing = [run for run in runs_of[name] if run not in kept]
                 if missing:
                     problem = (
-                        f"{name}/{missing[0]} has no retention (it does not start from its prior, or has no "
-                        "epoch 0): the retention endpoint is not tested"
+                        f"{name}/{missing[0]} has no retention (it does not start from its prior, has no epoch 0 "
+                        "or a prior score above 0, trains other than once per step, or has no epoch after its "
+                        "first actor update): nothing is tested"
                     )
                     return replace(before_look, stage=stage, seeds=seeds, n_epochs=n_epochs, problem=problem)
                 values[name, metric] = np.array([kept[run].retention for run in runs_of[name]], dtype=np.float64)
@@ -355,11 +366,11 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
                     against=comparison.against,
                     metric=metric,
                     n_runs=ours.size,
-                    n_reference=theirs.size,
+                    n_against=theirs.size,
                     mean=float(ours.mean()),
                     mean_ci=t_ci(ours),
-                    reference_mean=float(theirs.mean()),
-                    reference_ci=t_ci(theirs),
+                    against_mean=float(theirs.mean()),
+                    against_ci=t_ci(theirs),
                     welch=welch_test(ours, theirs),
                     p_value=float(p_values[i, k]),
                     adjusted=float(adjusted[i, k]),
@@ -498,7 +509,7 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
 
-        def row_name(arm: str, label: str, against: str) -> str:
+        def row_name(label: str, against: str) -> str:
             return label if against == analysis.reference else f"{label} vs {name(against)}"
 
         def against_name(against: str) -> str:
@@ -511,10 +522,10 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
             before = METRIC_LABELS[chain[k - 1]] if k else ""
             low, high = test.welch.ci
             lines.append(
-                f"| {row_name(test.arm, test.label, test.against)} | {METRIC_LABELS[test.metric]} | "
-                f"{test.n_runs} / {test.n_reference} | "
+                f"| {row_name(test.label, test.against)} | {METRIC_LABELS[test.metric]} | "
+                f"{test.n_runs} / {test.n_against} | "
                 f"{test.mean:.3f} [{test.mean_ci[0]:.3f}, {test.mean_ci[1]:.3f}] | "
-                f"{test.reference_mean:.3f} [{test.reference_ci[0]:.3f}, {test.reference_ci[1]:.3f}] | "
+                f"{test.against_mean:.3f} [{test.against_ci[0]:.3f}, {test.against_ci[1]:.3f}] | "
                 f"{test.diff:+.3f} [{low:+.3f}, {high:+.3f}] | {_p(test.welch.p_value)} | {_p(test.p_value)} | "
                 f"{_p(test.adjusted)} | {_verdict(test, before, against_name(test.against))} |"
             )
@@ -536,7 +547,7 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
             else:
                 runs = "— (no difference)" if row.effect == 0 else "— (no spread)"
             lines.append(
-                f"| {row_name(row.arm, label.get(row.arm, name(row.arm)), row.against)} | "
+                f"| {row_name(label.get(row.arm, name(row.arm)), row.against)} | "
                 f"{METRIC_LABELS[row.metric]} | {row.effect:+.3f} | "
                 f"{'observed' if row.source == 'observed' else 'the paper'} | {runs} |"
             )

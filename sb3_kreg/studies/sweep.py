@@ -34,6 +34,7 @@ import yaml
 
 from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.config import ConfigError, Experiment, RunSpec
+from sb3_kreg.config.experiment import comparison_plan
 from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
 from sb3_kreg.runs.checkpoints import Checkpoint
 from sb3_kreg.runs.exit_codes import EXIT_BUSY, EXIT_FAILED
@@ -41,6 +42,7 @@ from sb3_kreg.runs.preparation import prepare_run
 from sb3_kreg.runs.run_folder import CONFIG, DONE, EXPERIMENT_COPY, SWEEP_FILE, TRAIN_LOG, write_run_marker
 from sb3_kreg.runs.run_lock import RunBusyError, RunLock
 from sb3_kreg.runs.run_state import RunFolderState, inspect_run
+from sb3_kreg.studies.retention import first_update_epoch, starts_from_prior
 from sb3_kreg.studies.robustness import sweep_robustness
 from sb3_kreg.studies.sweep_local import DEFAULT_POPULATION_SIZE, run_local
 from sb3_kreg.studies.sweep_ray import run_ray
@@ -185,6 +187,31 @@ def remaining_hours(runs: Sequence[SweepRun], states: Sequence[RunState]) -> tup
     return finished, per_run, left
 
 
+def _check_retention_endpoints(experiment: Experiment, preset: str) -> None:
+    """An analysis that compares arms on retention needs runs that start from their prior and whose first actor
+    update the hyperparameters tell: checked before any run, not found at the first look."""
+    if not experiment.analysis or experiment.reference is None:
+        return
+    where = f"{experiment.path}: analysis"
+    for arm, against, endpoints in comparison_plan(
+        experiment.analysis, where, list(experiment.arms), experiment.reference
+    ):
+        if "retention" not in endpoints:
+            continue
+        for name in (arm, against):
+            spec = experiment.spec(name, 0, preset)
+            if not starts_from_prior(spec.hyperparams):
+                raise ConfigError(
+                    f"{where}: comparisons: {arm!r} against {against!r} on retention, but the runs of {name!r} do "
+                    "not start from their prior (init_from_prior, or residual, with a prior)"
+                )
+            if first_update_epoch(spec.hyperparams, spec.algo) is None:
+                raise ConfigError(
+                    f"{where}: comparisons: {arm!r} against {against!r} on retention, but the runs of {name!r} "
+                    "do not train once per step with epoch_steps set, so their first actor update is not known"
+                )
+
+
 def plan_sweep(
     experiment: Experiment,
     preset: str | None,
@@ -216,6 +243,7 @@ def plan_sweep(
     seed_list = list(seeds) if seeds else list(chosen.seeds)
     if any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seed_list):
         raise ConfigError(f"seeds: expected ints >= 0, got {seed_list}")
+    _check_retention_endpoints(experiment, chosen.name)
     # Seed-major order: a sweep stopped part-way has compared its arms at (nearly) equal repetitions.
     runs: list[tuple[SweepRun, RunFolderState]] = []
     for seed in seed_list:
