@@ -9,7 +9,8 @@ Commands:
 - ``robustness``: Fig. 4's curve (score by mass scale) for one or more saved models.
 - ``sweep``: an experiment file's runs (arms × seeds), in parallel here or on a Ray cluster; resumable.
 - ``plot``: a sweep's figures; ``report``: its Markdown table of transfer metrics; ``collect``: its small result
-  files copied into a results folder to commit.
+  files copied into a results folder to commit; ``restore``: a results folder's finished runs put back into a
+  sweep folder, so that the sweep trains only the rest.
 - ``zoo``: an rl-zoo3 script (``train``, ``enjoy``, ``record_video``, ...) with our algorithms registered
   (see :mod:`sb3_kreg.zoo`).
 
@@ -219,6 +220,10 @@ def _build_parser() -> argparse.ArgumentParser:
     collect = commands.add_parser("collect", help=text)
     collect.add_argument("runs_dir", metavar="RUNS_DIR", help="the sweep folder (e.g. runs/fig2-cpu)")
     collect.add_argument("results_dir", metavar="RESULTS_DIR", help="the results folder (e.g. results/fig2-cpu)")
+    text = "put a results folder's finished runs back into a sweep folder, so that the sweep trains only the rest"
+    restore = commands.add_parser("restore", help=text)
+    restore.add_argument("results_dir", metavar="RESULTS_DIR", help="the results folder (e.g. results/fig2-cpu)")
+    restore.add_argument("runs_dir", metavar="RUNS_DIR", help="the sweep folder (e.g. runs/fig2-cpu)")
     packages = (
         "import these packages first, to register their envs (e.g. gymnasium_robotics); a run records them, and "
         "its resume needs them named again"
@@ -366,6 +371,27 @@ def _report(args: argparse.Namespace) -> int:
     return report_command(args.root, args.output, args.threshold, args.finished)
 
 
+def _restore(args: argparse.Namespace) -> int:
+    from sb3_kreg.studies.collect import restore_results
+
+    summary = restore_results(Path(args.results_dir), Path(args.runs_dir))
+    n = len(summary.restored)
+    print(f"restored {n} finished run{'' if n == 1 else 's'} into {args.runs_dir} (no models or checkpoints)")
+    if summary.kept:
+        print(f"left {len(summary.kept)} run folder(s) already there as they were: {_names(summary.kept)}")
+    if summary.unfinished:
+        print(
+            f"not restored: {len(summary.unfinished)} unfinished run(s), which the sweep trains from the start: "
+            f"{_names(summary.unfinished)}"
+        )
+    return 0
+
+
+def _names(paths: Sequence[Path], shown: int = 6) -> str:
+    names = ", ".join(f"{path.parent.name}/{path.name}" for path in paths[:shown])
+    return names + (f" and {len(paths) - shown} more" if len(paths) > shown else "")
+
+
 def _collect(args: argparse.Namespace) -> int:
     from sb3_kreg.studies.collect import collect_results
 
@@ -385,6 +411,7 @@ COMMANDS = {
     "plot": _plot,
     "report": _report,
     "collect": _collect,
+    "restore": _restore,
 }
 
 

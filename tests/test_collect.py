@@ -143,3 +143,65 @@ def test_a_write_that_fails_halfway_leaves_no_half_file(tmp_path, trained, monke
     monkeypatch.setattr(collect, "_write_bytes", write_bytes)
     collect_results(root, results)
     assert _snapshot(results)["reference/seed-0/done"] == (run / "done").read_bytes()
+
+
+def test_restore_puts_the_finished_runs_back_and_nothing_else(tmp_path, trained):
+    """A finished run comes back with its result files and a run marker; an unfinished one does not; a run
+    folder already there is left as it was, so restoring twice changes nothing."""
+    from sb3_kreg.runs.run_folder import is_run_folder
+    from sb3_kreg.runs.run_state import inspect_run
+    from sb3_kreg.studies.collect import restore_results
+
+    root, _ = _sweep(tmp_path, trained)
+    unfinished = root / "kreg" / "seed-0"
+    shutil.copytree(trained, unfinished)
+    (unfinished / "done").unlink()
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    runs = tmp_path / "new" / "tiny-cpu"
+    summary = restore_results(results, runs)
+    restored = runs / "reference" / "seed-0"
+    assert summary.restored == (restored,) and summary.unfinished == (runs / "kreg" / "seed-0",) and not summary.kept
+    run_files = [".sb3-kreg-run", *_snapshot(results / "reference" / "seed-0")]
+    assert sorted(_snapshot(runs)) == sorted(
+        ["experiment.yml", "sweep.yml", *(f"reference/seed-0/{n}" for n in run_files)]
+    )
+    for name in ("config.yml", "scores.csv", "best.json", "done", "training.csv"):
+        assert (restored / name).read_bytes() == (results / "reference" / "seed-0" / name).read_bytes()
+    assert is_run_folder(restored) and inspect_run(restored, read_config=True).finished
+    before = _snapshot(runs)
+    (restored / "scores.csv").write_text("epoch,timesteps\n")  # a folder already there is not overwritten
+    summary = restore_results(results, runs)
+    assert summary.kept == (restored,) and not summary.restored
+    assert (restored / "scores.csv").read_text() == "epoch,timesteps\n"
+    assert set(_snapshot(runs)) == set(before)
+
+
+def test_restore_refuses_bad_folders_and_corrupt_results_before_writing(tmp_path, trained):
+    from sb3_kreg.studies.collect import restore_results
+
+    root, _ = _sweep(tmp_path, trained)
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    runs = tmp_path / "new"
+    with pytest.raises(ConfigError, match="'.*nowhere' is not a folder: expected one written by collect"):
+        restore_results(tmp_path / "nowhere", runs)
+    with pytest.raises(ConfigError, match="are the two arguments swapped"):
+        restore_results(root, results)
+    with pytest.raises(ConfigError, match="is .* or inside it"):
+        restore_results(results, results / "runs")
+    (tmp_path / "x").write_text("")
+    with pytest.raises(ConfigError, match="exists and is not a folder"):
+        restore_results(results, tmp_path / "x")
+    empty = tmp_path / "empty"
+    (empty / "figures").mkdir(parents=True)
+    with pytest.raises(ConfigError, match="holds no run"):
+        restore_results(empty, runs)
+    scores = results / "reference" / "seed-0" / "scores.csv"
+    scores.write_text(scores.read_text().rsplit(",", 1)[0] + "\n")  # the last row cut short
+    with pytest.raises(ConfigError, match=r"reference/seed-0/scores\.csv: line \d+ has \d+ fields"):
+        restore_results(results, runs)
+    (results / "reference" / "seed-0" / "config.yml").write_text("hyperparams: [unclosed\n")
+    with pytest.raises(ConfigError, match=r"seed-0/config\.yml"):
+        restore_results(results, runs)
+    assert not runs.exists() and not (results / "runs").exists()

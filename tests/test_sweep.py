@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -314,3 +315,29 @@ def test_remaining_hours_scales_the_finished_runs_median_by_the_epochs_left():
     finished, per_run, left = remaining_hours(runs, states)
     assert finished == [1.0, 2.0, 6.0] and per_run == 2.0 and left == pytest.approx(5.0)
     assert remaining_hours(runs[:5], [RunState("done"), *states[4:]]) is None  # no finished run with a time
+
+
+def test_a_sweep_restored_from_its_results_trains_only_the_unfinished_runs(tmp_path, capsys):
+    """The run folders are lost (a new machine) and only the collected results are left: ``restore`` puts the
+    finished runs back, the same sweep trains only the others, and collecting again changes no result file."""
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path), seeds=2)
+    root, results = tmp_path / "runs" / "tiny-cpu", tmp_path / "results" / "tiny-cpu"
+    sweep = ["sweep", str(experiment), "--root", str(root), "--arms", "reference"]
+    assert main([*sweep, "--seeds", "0"]) == 0
+    assert main(["collect", str(root), str(results)]) == 0
+    collected = _digest(results)
+    shutil.rmtree(root)
+
+    assert main(["restore", str(results), str(root)]) == 0
+    assert "restored 1 finished run into" in capsys.readouterr().out
+    assert is_finished(root / "reference" / "seed-0") and not (root / "reference" / "seed-0" / "tb").exists()
+    assert main(sweep) == 0
+    assert "1 already done, 1 to run" in capsys.readouterr().out
+    assert is_finished(root / "reference" / "seed-1")
+    assert main(["collect", str(root), str(results)]) == 0
+    after = _digest(results)
+    # the restored run's files, training.csv too (sweep.yml now records both seeds)
+    assert {name: after[name] for name in collected if name != "sweep.yml"} == {
+        name: digest for name, digest in collected.items() if name != "sweep.yml"
+    }
+    assert any(name.startswith("reference/seed-1/") for name in after)

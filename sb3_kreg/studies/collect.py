@@ -16,6 +16,10 @@ a file whose content is unchanged is not rewritten.
 
 Temporary and trash entries (names starting with ``.``, see :mod:`sb3_kreg.common.atomic`) and ``checkpoints/``
 folders are skipped.
+
+**Back into a runs folder.** :func:`restore_results` is the way back (``sb3-kreg restore``): on a machine whose
+run folders are gone it puts the finished runs of a results folder into a new sweep folder, so that the same
+``sb3-kreg sweep`` trains only the runs that had not finished.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
-from sb3_kreg.common.atomic import atomic_write
+from sb3_kreg.common.atomic import atomic_write, atomic_write_folder, write_synced
 from sb3_kreg.config import ConfigError
 from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
 from sb3_kreg.runs.run_folder import (
@@ -41,12 +45,13 @@ from sb3_kreg.runs.run_folder import (
     SCORES,
     SWEEP_FILE,
     TRAINING_LOG,
+    write_run_marker,
 )
 from sb3_kreg.runs.run_state import inspect_run
 from sb3_kreg.runs.scores import read_scores
 from sb3_kreg.runs.training_log import training_csv_text
 
-__all__ = ["COLLECTED_FILES", "collect_results"]
+__all__ = ["COLLECTED_FILES", "RestoreSummary", "collect_results", "restore_results"]
 
 #: The files copied as they are, wherever they are below the runs folder.
 COLLECTED_FILES = (CONFIG, SCORES, BEST, DONE, SWEEP_FILE, EXPERIMENT_COPY, ROBUSTNESS_CSV)
@@ -164,3 +169,110 @@ def collect_results(runs_dir: Path, results_dir: Path, echo: Callable[[str], obj
         if write.source is not None:
             shutil.copystat(write.source, write.destination)  # as a copy keeps them: times, mode
     return n_runs
+
+
+#: What a finished run folder gets back from its results folder (``done`` last, so a run is finished only once
+#: its other files are there); the sweep's own files (:data:`SWEEP_FILE`, :data:`EXPERIMENT_COPY`) go to its root.
+RESTORED_FILES = (CONFIG, SCORES, BEST, TRAINING_LOG, DONE)
+
+
+@dataclass(frozen=True)
+class RestoreSummary:
+    """What :func:`restore_results` did.
+
+    :param restored: the run folders it wrote (finished runs).
+    :param kept: run folders that were already in the runs folder, left as they were.
+    :param unfinished: run folders of the results folder without ``done``: not restored (their checkpoints are
+        not in a results folder, so the sweep trains them from the start).
+    """
+
+    restored: tuple[Path, ...]
+    kept: tuple[Path, ...]
+    unfinished: tuple[Path, ...]
+
+
+def _finished_results(results_dir: Path) -> tuple[list[Path], list[Path]]:
+    """The run folders of a results folder (relative), checked: the finished ones and the unfinished ones."""
+    from sb3_kreg.config import RunSpec
+
+    finished: list[Path] = []
+    unfinished: list[Path] = []
+    for config in sorted(results_dir.rglob(CONFIG)):
+        relative = config.parent.relative_to(results_dir)
+        if _skipped(relative) or not config.is_file():
+            continue
+        try:
+            RunSpec.from_file(config)  # a config that is not a run's is refused before anything is written
+        except ConfigError as error:
+            raise ConfigError(f"results folder {str(results_dir)!r}: {error}") from None
+        read_scores(config.parent / SCORES)
+        (finished if (config.parent / DONE).is_file() else unfinished).append(relative)
+    return finished, unfinished
+
+
+def restore_results(results_dir: Path, runs_dir: Path) -> RestoreSummary:
+    """Put the finished runs of a results folder back into a sweep folder, so that a sweep resumed there
+    trains only the runs that had not finished (the way back of :func:`collect_results`, for a machine whose
+    run folders are gone).
+
+    Each finished run (a folder with ``done``) gets its :data:`RESTORED_FILES` and a run marker; the sweep
+    folder gets ``sweep.yml`` and ``experiment.yml`` where it has none. A restored run has no models,
+    checkpoints or TensorBoard events: ``plot``, ``report`` and a later ``collect`` work with it (a
+    ``collect`` keeps its ``training.csv``), but nothing that needs its model (``evaluate``, ``export-prior``,
+    an experiment's robustness step). Unfinished runs are not restored. Every input is checked before
+    anything is written; each run folder is written whole or not at all (:func:`~sb3_kreg.common.atomic.
+    atomic_write_folder`), and a run folder that already exists is left as it was, so rerunning it is safe.
+
+    :param results_dir: the results folder (e.g. ``results/fig2-cpu``).
+    :param runs_dir: the sweep folder to restore into (e.g. ``runs/fig2-cpu``); made if missing.
+    :return: what was restored, kept and left out.
+    :raises ConfigError: when ``results_dir`` is missing, holds runs (``.sb3-kreg-run`` files: the arguments
+        swapped?) or no run, or holds a corrupt file; when ``runs_dir`` is inside it, or is not a folder.
+    """
+    results_dir, runs_dir = Path(results_dir), Path(runs_dir)
+    if not results_dir.is_dir():
+        raise ConfigError(f"results folder {str(results_dir)!r} is not a folder: expected one written by collect")
+    if runs_dir.exists() and not runs_dir.is_dir():
+        raise ConfigError(f"runs folder {str(runs_dir)!r} exists and is not a folder")
+    results, runs = results_dir.resolve(), runs_dir.resolve()
+    if runs == results or results in runs.parents:
+        raise ConfigError(
+            f"runs folder {str(runs_dir)!r} is {str(results_dir)!r} or inside it: expected a folder outside the "
+            "results folder (e.g. runs/<sweep>)"
+        )
+    if any(results_dir.rglob(MARKER)):
+        raise ConfigError(
+            f"results folder {str(results_dir)!r} holds runs ({MARKER} files): it is a runs folder, not a results "
+            "folder; are the two arguments swapped? (the results folder comes first)"
+        )
+    finished, unfinished = _finished_results(results_dir)
+    if not finished and not unfinished:
+        raise ConfigError(
+            f"results folder {str(results_dir)!r} holds no run ({CONFIG}): expected one written by collect"
+        )
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    for name in (SWEEP_FILE, EXPERIMENT_COPY):
+        source = results_dir / name
+        if source.is_file() and not (runs_dir / name).exists():
+            content = source.read_bytes()
+            atomic_write(runs_dir / name, functools.partial(_write_bytes, content))
+    restored: list[Path] = []
+    kept: list[Path] = []
+    for relative in finished:
+        target = runs_dir / relative
+        if target.exists():
+            kept.append(target)
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        sources = [results_dir / relative / name for name in RESTORED_FILES]
+
+        def fill(folder: Path, sources: list[Path] = sources) -> None:
+            write_run_marker(folder)
+            for source in sources:
+                if source.is_file():
+                    content = source.read_bytes()
+                    write_synced(folder / source.name, functools.partial(_write_bytes, content))
+
+        atomic_write_folder(target, fill)
+        restored.append(target)
+    return RestoreSummary(tuple(restored), tuple(kept), tuple(runs_dir / relative for relative in unfinished))
