@@ -59,6 +59,7 @@ __all__ = [
     "SuccessScore",
     "episode_final_x",
     "evaluate_score",
+    "evaluation_machine",
     "make_score",
     "one_torch_thread",
     "robustness_curve",
@@ -81,6 +82,36 @@ def one_torch_thread() -> Iterator[None]:
         yield
     finally:
         th.set_num_threads(threads)
+
+
+def evaluation_machine() -> dict[str, str]:
+    """What a walker's score depends on beyond the code and the seeds: the CPU and the torch release.
+
+    The same policy, env and episodes score differently on another CPU (its floating-point kernels round
+    otherwise, and a walker's episodes are chaotic): the shipped strong prior scores 0.913 on the half-mass
+    walker on one machine and 0.845 on another. A prior's sidecar records this with its scores, so that a
+    check of those scores runs only where they can repeat.
+    """
+    import hashlib
+    import platform
+
+    import torch as th
+
+    cpu, flags = platform.processor() or "", ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as file:
+            lines = file.read().splitlines()
+    except OSError:
+        lines = []
+    fields = {key.strip(): value.strip() for key, _, value in (line.partition(":") for line in lines) if value}
+    cpu, flags = fields.get("model name", cpu), fields.get("flags", "")
+    return {
+        "cpu": cpu or "unknown",
+        "arch": platform.machine() or "unknown",
+        # the instruction sets the kernels may use (AVX2, AVX-512, ...): one CPU name covers several generations
+        "cpu_flags": hashlib.sha256(flags.encode()).hexdigest()[:12] if flags else "unknown",
+        "torch": th.__version__,
+    }
 
 
 @dataclass(frozen=True)

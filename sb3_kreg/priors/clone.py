@@ -24,7 +24,13 @@ import torch as th
 from sb3_kreg.common.action_prior import PriorActor
 from sb3_kreg.common.prior_space import space_records
 from sb3_kreg.common.regularizer import tensor_hash
-from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, PRIOR_MASS_SCALES, evaluate_score, one_torch_thread
+from sb3_kreg.evaluation import (
+    DEFAULT_EVAL_SEED,
+    PRIOR_MASS_SCALES,
+    evaluate_score,
+    evaluation_machine,
+    one_torch_thread,
+)
 from sb3_kreg.evaluation_defaults import default_score, takes_any_kwargs, takes_mass_scale
 from sb3_kreg.priors.export import write_prior_files
 
@@ -345,6 +351,7 @@ def clone_prior(
             "eval_seed": DEFAULT_EVAL_SEED,
             "score": score,
             "torch_threads": 1,
+            "machine": evaluation_machine(),
         },
         **({"scores": once} if once is not None else {"scores_by_mass_scale": scores}),
         "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),

@@ -22,12 +22,18 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from sb3_kreg.common.atomic import atomic_write, atomic_write_text
 from sb3_kreg.common.prior_space import space_records
 from sb3_kreg.common.regularizer import tensor_hash
-from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, PRIOR_MASS_SCALES, evaluate_score, one_torch_thread
+from sb3_kreg.evaluation import (
+    DEFAULT_EVAL_SEED,
+    PRIOR_MASS_SCALES,
+    evaluate_score,
+    evaluation_machine,
+    one_torch_thread,
+)
 
 if TYPE_CHECKING:
     from sb3_kreg.config.resolve import EvalSettings
 
-__all__ = ["export_command", "export_prior"]
+__all__ = ["export_command", "export_prior", "rescore_prior", "scores_for_this_machine"]
 
 
 def export_prior(
@@ -105,6 +111,7 @@ def export_prior(
             "score": score,
             **({"env_kwargs": base} if base else {}),
             "torch_threads": 1,
+            "machine": evaluation_machine(),
         },
         **scored,
         "exported_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -219,3 +226,62 @@ def export_command(
         )
     print(f"wrote {weights} and {meta}")
     return 0
+
+
+def rescore_prior(path: str | Path) -> dict[str, Any]:
+    """Score a ``.pth`` prior again as its sidecar's ``evaluation`` says (env, episodes, seed, score, torch
+    threads), on each of its sidecar's mass scales, here.
+
+    :param path: the prior's ``.pth`` file (its sidecar ``.json`` beside it, with ``scores_by_mass_scale``).
+    :return: ``{"machine": ..., "scores_by_mass_scale": {scale: summary}}``, the summaries rounded as the sidecar's.
+    """
+    from sb3_kreg.kreg_ddpg import KRegDDPG
+
+    path = Path(path)
+    record = json.loads(path.with_suffix(".json").read_text(encoding="utf-8"))
+    evaluation = record["evaluation"]
+    model = KRegDDPG(
+        "MlpPolicy",
+        evaluation["env"],
+        prior=path,
+        init_from_prior=True,
+        kreg_coef=0.0,
+        policy_kwargs={"net_arch": record["net_arch"]},
+        seed=0,
+    )
+    threads = th.get_num_threads()
+    th.set_num_threads(int(evaluation.get("torch_threads", 2)))  # sidecars from before it was recorded: 2
+    scores: dict[str, dict[str, float]] = {}
+    try:
+        for mass_scale in record["scores_by_mass_scale"]:
+            env = gym.make(evaluation["env"], **evaluation.get("env_kwargs", {}), mass_scale=float(mass_scale))
+            try:
+                summary = evaluate_score(
+                    model,
+                    env,
+                    n_episodes=evaluation["n_episodes"],
+                    seed=evaluation["eval_seed"],
+                    score_fn=evaluation["score"],
+                ).summary()
+            finally:
+                env.close()
+            scores[mass_scale] = {key: round(value, 4) for key, value in summary.items()}
+    finally:
+        th.set_num_threads(threads)
+    return {"machine": evaluation_machine(), "scores_by_mass_scale": scores}
+
+
+def scores_for_this_machine(record: dict[str, Any]) -> dict[str, Any] | None:
+    """The scores a sidecar recorded on this machine (:func:`~sb3_kreg.evaluation.evaluation_machine`): its own
+    ``scores_by_mass_scale`` when its ``evaluation.machine`` is this one, else those of a ``rescored`` entry
+    (:func:`rescore_prior`'s results, added by ``scripts/rescore_priors.py``) for this machine; ``None`` if none.
+
+    :param record: the parsed sidecar.
+    """
+    here = evaluation_machine()
+    if record.get("evaluation", {}).get("machine") == here:
+        return dict(record["scores_by_mass_scale"])
+    for entry in record.get("rescored", []):
+        if entry.get("machine") == here:
+            return dict(entry["scores_by_mass_scale"])
+    return None
