@@ -172,6 +172,11 @@ def _build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--arms", nargs="+", help="run only these arms (any arm of the experiment)")
     sweep.add_argument("--seeds", nargs="+", type=int, help="run these seeds instead of the preset's")
     sweep.add_argument("--list", action="store_true", help="list the runs and their state; run nothing")
+    text = (
+        "be done within this time (2h50m, 170m, 90s, 3600): start no run expected to end after it (from the "
+        "times of finished runs), stop those still going at it as Ctrl-C does; rerun to go on"
+    )
+    sweep.add_argument("--time-limit", metavar="DURATION", help=text)
 
     text = "train planned run folders (same env and shapes) as one population"
     population = commands.add_parser("train-population", help=text)
@@ -348,6 +353,7 @@ def _sweep(args: argparse.Namespace) -> int:
         root=Path(args.root) if args.root else None,
         compiled=args.compile,
         list_only=args.list,
+        time_limit=args.time_limit,
         **_pick(args, "preset", "jobs", "backend", "population_size", "address", "arms", "seeds", "gym_packages"),
     )
 

@@ -341,3 +341,60 @@ def test_a_sweep_restored_from_its_results_trains_only_the_unfinished_runs(tmp_p
         name: digest for name, digest in collected.items() if name != "sweep.yml"
     }
     assert any(name.startswith("reference/seed-1/") for name in after)
+
+
+@pytest.mark.parametrize(
+    ("text", "seconds"), [("2h50m", 10200.0), ("170m", 10200.0), ("90s", 90.0), ("3600", 3600.0), ("1.5h", 5400.0)]
+)
+def test_parse_duration(text, seconds):
+    from sb3_kreg.studies.sweep_local import parse_duration
+
+    assert parse_duration(text) == seconds
+
+
+@pytest.mark.parametrize("text", ["", "-5", "2x", "1h1h", "h", "5m3", "m5", "2 hours"])
+def test_a_bad_duration_is_one_clear_error(text):
+    from sb3_kreg.config import ConfigError
+    from sb3_kreg.studies.sweep_local import parse_duration
+
+    with pytest.raises(ConfigError, match=f"--time-limit: expected a duration such as 2h50m.*got {text!r}"):
+        parse_duration(text)
+
+
+def test_a_time_limit_starts_no_run_that_would_not_end_before_it(tmp_path, capsys):
+    """With the time of a finished run to go by, a limit shorter than a run starts nothing; nothing fails."""
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path), seeds=3)
+    root = tmp_path / "sweep"
+    sweep = ["sweep", str(experiment), "--root", str(root), "--arms", "reference"]
+    assert main([*sweep, "--seeds", "0"]) == 0
+    capsys.readouterr()
+    before = _digest(root)
+    assert main([*sweep, "--time-limit", "0.5s"]) == 0
+    out = capsys.readouterr().out
+    assert "2 run(s) not started, expected to end after it: reference/seed-1, reference/seed-2" in out
+    assert "2 run(s) left for a later sweep" in out and "FAILED" not in out and "all 3 runs done" not in out
+    assert not (root / "reference" / "seed-1" / "scores.csv").exists()
+    assert {name: digest for name, digest in _digest(root).items() if name.startswith("reference/seed-0/")} == {
+        name: digest for name, digest in before.items() if name.startswith("reference/seed-0/")
+    }
+    assert main([*sweep, "--time-limit", "soon"]) == 2
+    assert "--time-limit: expected a duration such as 2h50m" in capsys.readouterr().err
+    assert main([*sweep, "--backend", "ray", "--time-limit", "1h"]) == 2
+    assert "not with Ray's" in capsys.readouterr().err
+
+
+def test_a_time_limit_stops_the_runs_still_going_at_it(tmp_path, capsys):
+    """A run that is still training at the limit is stopped as Ctrl-C stops it: not finished, not failed, its
+    lock released, and the sweep ends soon after the limit."""
+    hyperparams = {"env_kwargs": {"mass_scale": 0.5}, "n_timesteps": 200_000}  # far longer than the limit
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path), hyperparams=hyperparams)
+    root = tmp_path / "sweep"
+    started = time.monotonic()
+    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference", "--time-limit", "8s"]) == 0
+    assert time.monotonic() - started < 8 + 40  # the limit, then at most 30 s for the run to stop
+    out = capsys.readouterr().out
+    assert "time limit reached: stopping 1 run(s)" in out
+    assert "stopped reference/seed-0 at the time limit; it resumes from its last checkpoint" in out
+    assert "FAILED" not in out and "1 run(s) left for a later sweep" in out
+    run_dir = root / "reference" / "seed-0"
+    assert not is_finished(run_dir) and not RunLock(run_dir).held_elsewhere()

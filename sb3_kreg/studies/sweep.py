@@ -25,6 +25,7 @@ import json
 import math
 import os
 import statistics
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,12 +40,20 @@ from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
 from sb3_kreg.runs.checkpoints import Checkpoint
 from sb3_kreg.runs.exit_codes import EXIT_BUSY, EXIT_FAILED
 from sb3_kreg.runs.preparation import prepare_run
-from sb3_kreg.runs.run_folder import CONFIG, DONE, EXPERIMENT_COPY, SWEEP_FILE, TRAIN_LOG, write_run_marker
+from sb3_kreg.runs.run_folder import (
+    CONFIG,
+    DONE,
+    EXPERIMENT_COPY,
+    SWEEP_FILE,
+    TRAIN_LOG,
+    is_finished,
+    write_run_marker,
+)
 from sb3_kreg.runs.run_lock import RunBusyError, RunLock
 from sb3_kreg.runs.run_state import RunFolderState, inspect_run
 from sb3_kreg.studies.retention import first_update_epoch, starts_from_prior
 from sb3_kreg.studies.robustness import sweep_robustness
-from sb3_kreg.studies.sweep_local import DEFAULT_POPULATION_SIZE, run_local
+from sb3_kreg.studies.sweep_local import DEFAULT_POPULATION_SIZE, TimeLimit, parse_duration, run_local
 from sb3_kreg.studies.sweep_ray import run_ray
 
 __all__ = ["SWEEP_STATES", "SweepRun", "plan_sweep", "run_sweep", "sweep_command", "write_sweep_files"]
@@ -149,10 +158,13 @@ def _finished_hours(run_dir: Path) -> float | None:
     """A finished run's ``train_time_s`` in hours (``None``: unreadable, not recorded, or a population's)."""
     try:
         record = json.loads((run_dir / DONE).read_text(encoding="utf-8"))
-        with open(run_dir / TRAIN_LOG, encoding="utf-8", errors="replace") as log:
-            first_line = log.readline()
     except (OSError, ValueError):
         return None
+    try:
+        with open(run_dir / TRAIN_LOG, encoding="utf-8", errors="replace") as log:
+            first_line = log.readline()
+    except OSError:  # no log: a run restored from its results (sb3-kreg restore)
+        first_line = ""
     # A population member records the population's time (runs finished before ``population`` was recorded
     # are told by their log's first line, which names the population).
     if not isinstance(record, dict) or "population" in record or first_line.startswith("[population] "):
@@ -185,6 +197,30 @@ def remaining_hours(runs: Sequence[SweepRun], states: Sequence[RunState]) -> tup
             done_epochs = state.checkpoint.epoch if state.checkpoint is not None else 0
             left += per_run * max(0.0, 1 - done_epochs / run.n_epochs)
     return finished, per_run, left
+
+
+def expected_seconds(runs: Sequence[SweepRun], states: Sequence[RunState]) -> dict[str, float]:
+    """Each unfinished run's expected training time in seconds, for a time limit: the median time of its arm's
+    finished runs (an arm with none: of all finished runs), times the share of its epochs not yet checkpointed.
+    Empty when no finished run records its own time.
+
+    :param runs: the sweep's runs.
+    :param states: their states (:meth:`SweepRun.inspect`), in the same order.
+    """
+    by_arm: dict[str, list[float]] = {}
+    for run, state in zip(runs, states, strict=True):
+        if state.status == "done" and state.train_hours is not None:
+            by_arm.setdefault(run.arm, []).append(state.train_hours * 3600)
+    if not by_arm:
+        return {}
+    overall = statistics.median([seconds for times in by_arm.values() for seconds in times])
+    expected = {}
+    for run, state in zip(runs, states, strict=True):
+        if state.status != "done":
+            per_run = statistics.median(by_arm[run.arm]) if run.arm in by_arm else overall
+            done_epochs = state.checkpoint.epoch if state.checkpoint is not None else 0
+            expected[run.name] = per_run * max(0.0, 1 - done_epochs / run.n_epochs)
+    return expected
 
 
 def _check_retention_endpoints(experiment: Experiment, preset: str) -> None:
@@ -353,6 +389,7 @@ def run_sweep(
     echo: Echo = print,
     population_size: int = DEFAULT_POPULATION_SIZE,
     compiled: bool = False,
+    time_limit_s: float | None = None,
 ) -> int:
     """Validate, write the sweep folder, train every unfinished run, then score robustness if asked.
 
@@ -368,8 +405,12 @@ def run_sweep(
     :param population_size: the most runs in one population (``population`` backend).
     :param compiled: compile the populations' updates (``population`` backend; see
         :class:`~sb3_kreg.population.Population`).
-    :return: 0 when every run finished or is being trained by another process (a second sweep of the same
-        folder shares the runs with the first: it skips those the first is training), 1 if a run failed.
+    :param time_limit_s: be done within this many seconds (local and population backends): start no run
+        expected to end after it (:func:`expected_seconds`), and stop the runs still going at it, as Ctrl-C does
+        (each keeps its last checkpoint). ``None``: no limit.
+    :return: 0 when every run finished, is being trained by another process (a second sweep of the same
+        folder shares the runs with the first: it skips those the first is training) or was left to a later
+        sweep by the time limit; 1 if a run failed.
     """
     if backend not in ("local", "ray", "population"):
         raise ConfigError(f"--backend: expected 'local', 'ray' or 'population', got {backend!r}")
@@ -379,6 +420,12 @@ def run_sweep(
         raise ConfigError(f"--jobs: expected an int >= 1, got {jobs!r}")
     if compiled and backend != "population":
         raise ConfigError(f"--compile needs --backend population, got --backend {backend}")
+    if time_limit_s is not None:
+        if isinstance(time_limit_s, bool) or not isinstance(time_limit_s, (int, float)) or not time_limit_s > 0:
+            raise ConfigError(f"--time-limit: expected a duration > 0, got {time_limit_s!r} seconds")
+        if backend == "ray":
+            raise ConfigError("--time-limit works with the local and population backends, not with Ray's")
+    start = time.monotonic()
     preset_name = experiment.preset(preset).name
     runs = plan_sweep(experiment, preset_name, root, arms, seeds)
     write_sweep_files(experiment, preset_name, root, runs)
@@ -387,11 +434,15 @@ def run_sweep(
         f"[sweep] {experiment.name} (preset {preset_name}): {len(runs)} runs, {len(runs) - len(todo)} already "
         f"done, {len(todo)} to run with the {backend} backend, {jobs} at a time; folder {root}"
     )
+    limit = None
+    if time_limit_s is not None:
+        limit = TimeLimit(start + time_limit_s, expected_seconds(runs, [run.inspect() for run in runs]))
     if backend == "ray":
         outcomes = run_ray(todo, jobs, address, echo)
     else:
-        outcomes = run_local(todo, jobs, echo, population_size if backend == "population" else None, compiled)
-    failed = [outcome for outcome in outcomes if outcome.exit_code not in (0, EXIT_BUSY)]
+        size = population_size if backend == "population" else None
+        outcomes = run_local(todo, jobs, echo, size, compiled, time_limit=limit)
+    failed = [o for o in outcomes if o.exit_code not in (0, EXIT_BUSY) and not o.stopped]
     busy = [outcome.run.name for outcome in outcomes if outcome.exit_code == EXIT_BUSY]
     if failed:
         echo(f"[sweep] {len(failed)} run(s) failed; rerun the same command to retry them:")
@@ -403,6 +454,10 @@ def run_sweep(
             f"[sweep] {len(busy)} run(s) left to the process(es) training them: {', '.join(busy)}. Rerun the "
             "same command once they end for the rest (robustness, summary)"
         )
+        return 0
+    left = [run.name for run in todo if limit is not None and not is_finished(run.run_dir)]
+    if left:
+        echo(f"[sweep] time limit: {len(left)} run(s) left for a later sweep; rerun the same command to go on")
         return 0
     if experiment.robustness_settings(preset_name) is not None:
         sweep_robustness(root, echo=echo, jobs=jobs)
@@ -427,6 +482,7 @@ def sweep_command(
     seeds: Sequence[int] | None = None,
     list_only: bool = False,
     gym_packages: Sequence[str] = (),
+    time_limit: str | None = None,
 ) -> int:
     """``sb3-kreg sweep``: run an experiment file's runs (:func:`run_sweep`), or list them and their state.
 
@@ -443,6 +499,8 @@ def sweep_command(
     :param seeds: these seeds instead of the preset's.
     :param list_only: print the runs, their state and an estimate of the time left; run nothing.
     :param gym_packages: packages that register the experiment's envs.
+    :param time_limit: be done within this duration (``2h50m``, ``170m``, ``90s``, ``3600``:
+        :func:`~sb3_kreg.studies.sweep_local.parse_duration`); see :func:`run_sweep`.
     :return: the exit status (:mod:`sb3_kreg.runs.exit_codes`).
     """
     import collections
@@ -450,6 +508,7 @@ def sweep_command(
     from sb3_kreg.config import load_experiment
     from sb3_kreg.config.resolve import DEFAULT_ROOT
 
+    time_limit_s = parse_duration(time_limit) if time_limit is not None else None
     loaded = load_experiment(experiment, gym_packages)
     preset = loaded.preset(preset).name
     root = root if root is not None else DEFAULT_ROOT / f"{loaded.name}-{preset}"
@@ -492,4 +551,5 @@ def sweep_command(
         echo=lambda line: print(line, flush=True),
         population_size=population_size or DEFAULT_POPULATION_SIZE,
         compiled=compiled,
+        time_limit_s=time_limit_s,
     )

@@ -20,8 +20,8 @@ from typing import Any, Protocol, TypeVar
 import yaml
 
 from sb3_kreg.common.keep_prior import KEEP_PRIOR_KEYS
-from sb3_kreg.config import RunSpec
-from sb3_kreg.runs.exit_codes import EXIT_BUSY
+from sb3_kreg.config import ConfigError, RunSpec
+from sb3_kreg.runs.exit_codes import EXIT_BUSY, EXIT_INTERRUPTED
 from sb3_kreg.runs.run_folder import TRAIN_LOG, is_finished
 from sb3_kreg.runs.run_lock import RunLock
 
@@ -33,6 +33,8 @@ __all__ = [
     "LogRelay",
     "Outcome",
     "PlannedRun",
+    "TimeLimit",
+    "parse_duration",
     "population_groups",
     "report_outcome",
     "run_local",
@@ -83,6 +85,52 @@ class Outcome:
 
     run: PlannedRun
     exit_code: int
+    stopped: bool = False
+
+
+@dataclass(frozen=True)
+class TimeLimit:
+    """When a sweep must be done: no run is started that is expected to end after ``deadline``, and the runs
+    still going at it are stopped as Ctrl-C stops them (each keeps its last checkpoint, and resumes from it).
+
+    :param deadline: the end, in :func:`time.monotonic` seconds.
+    :param expected_s: each run's expected training time in seconds, by run name (missing: not known, and the
+        run is started whenever there is time left).
+    """
+
+    deadline: float
+    expected_s: dict[str, float]
+
+    def allows(self, run: PlannedRun) -> bool:
+        """Whether the run is expected to end before the deadline.
+
+        :param run: the run.
+        """
+        return time.monotonic() + self.expected_s.get(run.name, 0.0) < self.deadline
+
+
+_UNITS = {"h": 3600.0, "m": 60.0, "s": 1.0}
+
+
+def parse_duration(text: str) -> float:
+    """Seconds from a duration such as ``2h50m``, ``170m``, ``90s`` or ``3600`` (seconds).
+
+    :param text: the duration.
+    :raises ConfigError: naming the text, for anything else (a negative or empty one, another unit).
+    """
+    import re
+
+    value = text.strip().lower()
+    if re.fullmatch(r"\d+(\.\d+)?", value):
+        return float(value)
+    parts = re.findall(r"(\d+(?:\.\d+)?)([hms])", value)
+    if (
+        not parts
+        or "".join(number + unit for number, unit in parts) != value
+        or len({u for _, u in parts}) < len(parts)
+    ):
+        raise ConfigError(f"--time-limit: expected a duration such as 2h50m, 170m, 90s or 3600, got {text!r}")
+    return sum(float(number) * _UNITS[unit] for number, unit in parts)
 
 
 def _tail(path: Path, lines: int = 3) -> str:
@@ -186,28 +234,44 @@ def _plain_adam(policy_kwargs: object) -> bool:
 
 
 def run_local(
-    runs: Sequence[PlannedRun], jobs: int, echo: Echo, population_size: int | None = None, compiled: bool = False
+    runs: Sequence[PlannedRun],
+    jobs: int,
+    echo: Echo,
+    population_size: int | None = None,
+    compiled: bool = False,
+    time_limit: TimeLimit | None = None,
 ) -> list[Outcome]:
     """Train the runs in local processes, ``jobs`` at a time: one run per process, or with ``population_size``
     one population of up to that many runs per process (whose log is its first run's ``train.log``). A run whose
-    lock another process holds is skipped (:data:`~sb3_kreg.runs.exit_codes.EXIT_BUSY`).
+    lock another process holds is skipped (:data:`~sb3_kreg.runs.exit_codes.EXIT_BUSY`). With a ``time_limit``,
+    a run (a population: its first run) that it does not allow is not started, and the runs still going at its
+    deadline are stopped (:attr:`Outcome.stopped`).
 
     :param runs: the runs, in the order to train them.
     :param jobs: processes at a time.
     :param echo: where progress lines go.
     :param population_size: the most runs in one population (``None``: one run per process).
     :param compiled: compile the populations' updates.
-    :return: one outcome per run, in the order they ended.
+    :param time_limit: when to stop starting runs, and to stop them.
+    :return: one outcome per run started or skipped, in the order they ended (none for a run not started).
     """
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     pending = [[run] for run in runs] if population_size is None else population_groups(runs, population_size)
     active: dict[subprocess.Popen, tuple[list[PlannedRun], Any]] = {}
     outcomes: list[Outcome] = []
+    not_started: list[PlannedRun] = []
     relay = LogRelay(echo)
     preexec = _die_with_parent if sys.platform.startswith("linux") else None
     try:
         while pending or active:
+            if time_limit is not None and active and time.monotonic() >= time_limit.deadline:
+                echo(f"[sweep] time limit reached: stopping {len(active)} run(s) (each keeps its last checkpoint)")
+                outcomes.extend(_stop(active, relay, len(runs), echo))
             while pending and len(active) < jobs:
+                if time_limit is not None and not time_limit.allows(pending[0][0]):
+                    # the time left only shrinks: a run that would not end before the limit now never will
+                    not_started.extend(pending.pop(0))
+                    continue
                 group = []
                 for run in pending.pop(0):
                     if RunLock(run.run_dir).held_elsewhere():  # another sweep or train has it: not started
@@ -248,16 +312,49 @@ def run_local(
                     report_outcome(run, run_code, len(outcomes), len(runs), echo)
     except KeyboardInterrupt:
         echo("[sweep] interrupted: stopping the runs (each keeps its last checkpoint)")
-        for proc in active:
-            with contextlib.suppress(OSError):
-                proc.send_signal(signal.SIGINT)
-        deadline = time.monotonic() + 30
-        for proc in active:
-            try:
-                proc.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        _interrupt(active)
         raise
+    if not_started:
+        echo(
+            f"[sweep] time limit: {len(not_started)} run(s) not started, expected to end after it: "
+            + ", ".join(run.name for run in not_started)
+        )
+    return outcomes
+
+
+def _interrupt(active: dict[subprocess.Popen, Any]) -> None:
+    """Stop the processes as Ctrl-C does (SIGINT: each run checkpoints and exits), killing any still alive
+    after 30 s."""
+    for proc in active:
+        with contextlib.suppress(OSError):
+            proc.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + 30
+    for proc in active:
+        try:
+            proc.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def _stop(
+    active: dict[subprocess.Popen, tuple[list[PlannedRun], Any]], relay: LogRelay, n_total: int, echo: Echo
+) -> list[Outcome]:
+    """Stop the runs still going at the time limit: their outcomes, marked stopped (a run that finished just
+    then counts as finished)."""
+    _interrupt(active)
+    outcomes = []
+    for proc, (group, log) in list(active.items()):
+        relay.poll(group[0])
+        log.close()
+        for run in group:
+            finished = is_finished(run.run_dir)
+            outcomes.append(Outcome(run, 0 if finished else proc.returncode or EXIT_INTERRUPTED, not finished))
+            if finished:
+                report_outcome(run, 0, len(outcomes), n_total, echo)
+            else:
+                echo(f"[sweep] stopped {run.name} at the time limit; it resumes from its last checkpoint")
+    active.clear()
     return outcomes
 
 
