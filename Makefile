@@ -75,8 +75,14 @@ SWEEP_OPTS_fig2-population-float32 := $(SWEEP_OPTS_fig2-population) --compile
 experiment = $(or $(EXPERIMENT_$@),$@)
 .PHONY: $(STUDIES)
 
+# On a machine without the run folders, the finished runs of the committed results are restored first, so that
+# only the others are trained; not for the studies with a robustness step (NO_RESTORE), which scores every
+# run's model, and a restored run has none. TIME_LIMIT=2h50m: the sweep is done by then (sweep --time-limit).
+NO_RESTORE := fig2 fig4
 $(STUDIES): setup
-	$(BIN)/sb3-kreg sweep $(experiment) --jobs 2 $(SWEEP_OPTS_$@)
+	$(if $(filter $@,$(NO_RESTORE)),,if [ -d results/$(experiment)-cpu ]; then \
+		$(BIN)/sb3-kreg restore results/$(experiment)-cpu runs/$(experiment)-cpu; fi)
+	$(BIN)/sb3-kreg sweep $(experiment) --jobs 2 $(SWEEP_OPTS_$@) $(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT))
 	$(BIN)/sb3-kreg collect runs/$(experiment)-cpu results/$(experiment)-cpu
 
 # Fig. 4 for every finished run of Fig. 2's reference and λ = 0.1 arms (not one picked policy per arm), averaged
