@@ -85,7 +85,7 @@ def one_torch_thread() -> Iterator[None]:
 
 
 def evaluation_machine() -> dict[str, str]:
-    """What a walker's score depends on beyond the code and the seeds: the CPU and the torch release.
+    """What a walker's score depends on beyond the code and the seeds: the CPU, the torch and Box2D releases.
 
     The same policy, env and episodes score differently on another CPU (its floating-point kernels round
     otherwise, and a walker's episodes are chaotic): the shipped strong prior scores 0.913 on the half-mass
@@ -111,7 +111,18 @@ def evaluation_machine() -> dict[str, str]:
         # the instruction sets the kernels may use (AVX2, AVX-512, ...): one CPU name covers several generations
         "cpu_flags": hashlib.sha256(flags.encode()).hexdigest()[:12] if flags else "unknown",
         "torch": th.__version__,
+        "box2d": _version("box2d"),  # the walker's physics
     }
+
+
+def _version(package: str) -> str:
+    """An installed package's version, ``"none"`` if it is not installed."""
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version(package)
+    except importlib.metadata.PackageNotFoundError:
+        return "none"
 
 
 @dataclass(frozen=True)

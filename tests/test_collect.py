@@ -205,3 +205,43 @@ def test_restore_refuses_bad_folders_and_corrupt_results_before_writing(tmp_path
     with pytest.raises(ConfigError, match=r"seed-0/config\.yml"):
         restore_results(results, runs)
     assert not runs.exists() and not (results / "runs").exists()
+
+
+def test_restore_refuses_what_collect_never_writes_and_another_sweep(tmp_path, trained):
+    """A symbolic link, one run's files alone, a done record that is not one, a sweep with a robustness step
+    (it scores every run's model), and a runs folder of another sweep: each one error, nothing written."""
+    from sb3_kreg.studies.collect import restore_results
+
+    root, _ = _sweep(tmp_path, trained)
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    runs = tmp_path / "new"
+    run = results / "reference" / "seed-0"
+
+    secret = tmp_path / "secret.txt"
+    secret.write_text("not a result")
+    (run / "best.json").unlink()
+    (run / "best.json").symlink_to(secret)
+    with pytest.raises(ConfigError, match=r"best\.json is a symbolic link: expected only the files collect writes"):
+        restore_results(results, runs)
+    (run / "best.json").unlink()
+    shutil.copy2(trained / "best.json", run / "best.json")
+
+    with pytest.raises(ConfigError, match="holds one run's files, not a sweep's"):
+        restore_results(run, runs)
+    (run / "done").write_text("[1, 2]")
+    with pytest.raises(ConfigError, match=r"done: expected a run's done record \(a JSON object\)"):
+        restore_results(results, runs)
+    shutil.copy2(trained / "done", run / "done")
+    assert not runs.exists()
+
+    sweep_file = results / "sweep.yml"
+    sweep_file.write_text(yaml.safe_dump({"experiment": "tiny", "preset": "cpu", "robustness": {"mass_scales": [1.0]}}))
+    with pytest.raises(ConfigError, match="a robustness step, which scores every run's model"):
+        restore_results(results, runs)
+    sweep_file.write_text(yaml.safe_dump({"experiment": "tiny", "preset": "cpu"}))
+    runs.mkdir()
+    (runs / "sweep.yml").write_text(yaml.safe_dump({"experiment": "other", "preset": "cpu"}))
+    with pytest.raises(ConfigError, match="holds another sweep .*'other'.* than .*'tiny'"):
+        restore_results(results, runs)
+    assert sorted(path.name for path in runs.iterdir()) == ["sweep.yml"]

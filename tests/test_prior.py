@@ -407,7 +407,7 @@ def test_exported_sidecar_records_spaces_and_bounds_are_checked(exported):
 
     record = json.loads(exported.with_suffix(".json").read_text())
     assert record["evaluation"]["machine"] == evaluation_machine()  # where its scores can repeat
-    assert set(evaluation_machine()) == {"cpu", "arch", "cpu_flags", "torch"}
+    assert set(evaluation_machine()) == {"cpu", "arch", "cpu_flags", "torch", "box2d"}
     assert record["action_space"] == {"kind": "Box", "shape": [1], "low": [-2.0], "high": [2.0]}
     assert record["observation_space"]["high"] == [1.0, 1.0, 8.0]
     KRegDDPG("MlpPolicy", "Pendulum-v1", prior=exported, policy_kwargs=NET)

@@ -352,12 +352,14 @@ def test_parse_duration(text, seconds):
     assert parse_duration(text) == seconds
 
 
-@pytest.mark.parametrize("text", ["", "-5", "2x", "1h1h", "h", "5m3", "m5", "2 hours"])
+@pytest.mark.parametrize(
+    "text", ["", "-5", "2x", "1h1h", "h", "5m3", "m5", "2 hours", "0", "0s", "inf", "nan", "1e3", "50m2h", "\u0663"]
+)
 def test_a_bad_duration_is_one_clear_error(text):
     from sb3_kreg.config import ConfigError
     from sb3_kreg.studies.sweep_local import parse_duration
 
-    with pytest.raises(ConfigError, match=f"--time-limit: expected a duration such as 2h50m.*got {text!r}"):
+    with pytest.raises(ConfigError, match=f"--time-limit: expected a duration > 0 such as 2h50m.*got {text!r}"):
         parse_duration(text)
 
 
@@ -378,7 +380,7 @@ def test_a_time_limit_starts_no_run_that_would_not_end_before_it(tmp_path, capsy
         name: digest for name, digest in before.items() if name.startswith("reference/seed-0/")
     }
     assert main([*sweep, "--time-limit", "soon"]) == 2
-    assert "--time-limit: expected a duration such as 2h50m" in capsys.readouterr().err
+    assert "--time-limit: expected a duration > 0 such as 2h50m" in capsys.readouterr().err
     assert main([*sweep, "--backend", "ray", "--time-limit", "1h"]) == 2
     assert "not with Ray's" in capsys.readouterr().err
 
@@ -398,3 +400,61 @@ def test_a_time_limit_stops_the_runs_still_going_at_it(tmp_path, capsys):
     assert "FAILED" not in out and "1 run(s) left for a later sweep" in out
     run_dir = root / "reference" / "seed-0"
     assert not is_finished(run_dir) and not RunLock(run_dir).held_elsewhere()
+
+
+def test_expected_seconds_go_by_the_arm_s_finished_runs_then_by_all():
+    from types import SimpleNamespace
+
+    from sb3_kreg.runs.checkpoints import Checkpoint
+    from sb3_kreg.studies.sweep import RunState, expected_seconds
+
+    def run(arm, seed):
+        return SimpleNamespace(arm=arm, name=f"{arm}/seed-{seed}", n_epochs=10)
+
+    runs = [run("a", 0), run("a", 1), run("b", 0), run("a", 2), run("b", 1), run("c", 0)]
+    states = [
+        RunState("done", train_hours=1.0),
+        RunState("done", train_hours=3.0),
+        RunState("done", train_hours=10.0),
+        RunState("partial", Checkpoint(Path("c"), 5, 50, 0, 3600.0)),  # half of arm a's median (2 h) left
+        RunState("pending"),  # arm b's own median: 10 h
+        RunState("pending"),  # arm c has no finished run: the median of all three, 3 h
+    ]
+    assert expected_seconds(runs, states) == pytest.approx(
+        {"a/seed-2": 3600.0, "b/seed-1": 36000.0, "c/seed-0": 10800.0}
+    )
+    assert expected_seconds(runs[3:], states[3:]) == {}  # no finished run to go by
+
+
+def test_a_run_that_fails_at_the_time_limit_is_failed_not_stopped(tmp_path):
+    """Stopping at the limit: a run that exits as interrupted is stopped; one that exits otherwise (a crash in
+    its handler) is failed, with its log's tail; one that finished just then is finished."""
+    import subprocess
+    from types import SimpleNamespace
+
+    from sb3_kreg.studies.sweep_local import LogRelay, _stop
+
+    def child(name, code):
+        run_dir = tmp_path / name
+        run_dir.mkdir()
+        (run_dir / "train.log").write_text(f"[{name}] last words\n")
+        program = (
+            "import signal, sys, time\n"
+            f"signal.signal(signal.SIGINT, lambda *_: sys.exit({code}))\n"
+            "print('ready', flush=True)\n"
+            "time.sleep(60)\n"
+        )
+        proc = subprocess.Popen([sys.executable, "-c", program], stdout=subprocess.PIPE, text=True)
+        assert proc.stdout is not None and proc.stdout.readline() == "ready\n"
+        return proc, ([SimpleNamespace(name=name, run_dir=run_dir)], open(run_dir / "train.log", "ab"))
+
+    active = dict([child("stopped", 130), child("crashed", 1), child("finished", 0)])
+    (tmp_path / "finished" / "done").write_text("{}")
+    lines: list[str] = []
+    outcomes = _stop(active, LogRelay(lines.append), 4, 7, lines.append)
+    by_name = {outcome.run.name: (outcome.exit_code, outcome.stopped) for outcome in outcomes}
+    assert by_name == {"stopped": (130, True), "crashed": (1, False), "finished": (0, False)}
+    assert not active
+    assert "[sweep] stopped stopped at the time limit; it resumes from its last checkpoint" in lines
+    assert any(line.startswith("[sweep] FAILED crashed (exit 1, 6/7): [crashed] last words") for line in lines)
+    assert "[sweep] finished finished (7/7)" in lines

@@ -25,13 +25,14 @@ run folders are gone it puts the finished runs of a results folder into a new sw
 from __future__ import annotations
 
 import functools
+import os
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
-from sb3_kreg.common.atomic import atomic_write, atomic_write_folder, write_synced
+from sb3_kreg.common.atomic import atomic_write, fsync_dir, temporary_name, write_synced
 from sb3_kreg.config import ConfigError
 from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
 from sb3_kreg.runs.run_folder import (
@@ -195,19 +196,56 @@ def _finished_results(results_dir: Path) -> tuple[list[Path], list[Path]]:
     """The run folders of a results folder (relative), checked: the finished ones and the unfinished ones."""
     from sb3_kreg.config import RunSpec
 
+    where = f"results folder {str(results_dir)!r}"
+    for path in results_dir.rglob("*"):
+        if path.is_symlink():
+            raise ConfigError(f"{where}: {path} is a symbolic link: expected only the files collect writes")
     finished: list[Path] = []
     unfinished: list[Path] = []
     for config in sorted(results_dir.rglob(CONFIG)):
         relative = config.parent.relative_to(results_dir)
         if _skipped(relative) or not config.is_file():
             continue
+        if relative == Path("."):
+            raise ConfigError(f"{where} holds one run's files, not a sweep's: restore puts a sweep's runs back")
         try:
             RunSpec.from_file(config)  # a config that is not a run's is refused before anything is written
         except ConfigError as error:
-            raise ConfigError(f"results folder {str(results_dir)!r}: {error}") from None
+            raise ConfigError(f"{where}: {error}") from None
+        done = config.parent / DONE
+        if done.exists():
+            if not (config.parent / SCORES).is_file():
+                raise ConfigError(f"{where}: {relative} has {DONE} but no {SCORES}")
+            _check_done(done)
         read_scores(config.parent / SCORES)
-        (finished if (config.parent / DONE).is_file() else unfinished).append(relative)
+        (finished if done.exists() else unfinished).append(relative)
     return finished, unfinished
+
+
+def _check_done(done: Path) -> None:
+    """Refuse a ``done`` record that is not a JSON object (a folder, garbage)."""
+    import json
+
+    try:
+        record = json.loads(done.read_text(encoding="utf-8")) if done.is_file() else None
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise ConfigError(f"{done}: cannot be read ({type(error).__name__}): expected a run's done record") from None
+    if not isinstance(record, dict):
+        raise ConfigError(f"{done}: expected a run's done record (a JSON object)")
+
+
+def _sweep_record(folder: Path) -> dict[str, Any] | None:
+    """A sweep folder's ``sweep.yml`` (``None``: none)."""
+    path = folder / SWEEP_FILE
+    if not path.is_file():
+        return None
+    try:
+        data = load_yaml_file(path)
+    except YamlError as error:
+        raise ConfigError(str(error)) from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a sweep record (a mapping)")
+    return data
 
 
 def restore_results(results_dir: Path, runs_dir: Path) -> RestoreSummary:
@@ -217,17 +255,20 @@ def restore_results(results_dir: Path, runs_dir: Path) -> RestoreSummary:
 
     Each finished run (a folder with ``done``) gets its :data:`RESTORED_FILES` and a run marker; the sweep
     folder gets ``sweep.yml`` and ``experiment.yml`` where it has none. A restored run has no models,
-    checkpoints or TensorBoard events: ``plot``, ``report`` and a later ``collect`` work with it (a
-    ``collect`` keeps its ``training.csv``), but nothing that needs its model (``evaluate``, ``export-prior``,
-    an experiment's robustness step). Unfinished runs are not restored. Every input is checked before
-    anything is written; each run folder is written whole or not at all (:func:`~sb3_kreg.common.atomic.
-    atomic_write_folder`), and a run folder that already exists is left as it was, so rerunning it is safe.
+    checkpoints, TensorBoard events or ``train.log``: ``plot``, ``report`` and a later ``collect`` work with it
+    (a ``collect`` keeps its ``training.csv``), but nothing that needs its model (``evaluate``,
+    ``export-prior``), and ``sweep --list`` and ``--time-limit`` take no training time from it. Unfinished runs
+    are not restored. Every input is checked before anything is written; each run folder is written whole
+    into a temporary folder and renamed into place, and a run folder that exists already is left as it is, so
+    rerunning it is safe.
 
-    :param results_dir: the results folder (e.g. ``results/fig2-cpu``).
+    :param results_dir: the results folder of a sweep (e.g. ``results/fig2-cpu``).
     :param runs_dir: the sweep folder to restore into (e.g. ``runs/fig2-cpu``); made if missing.
     :return: what was restored, kept and left out.
     :raises ConfigError: when ``results_dir`` is missing, holds runs (``.sb3-kreg-run`` files: the arguments
-        swapped?) or no run, or holds a corrupt file; when ``runs_dir`` is inside it, or is not a folder.
+        swapped?), no run or one run's files only, a symbolic link or a corrupt file, or comes from a sweep with
+        a robustness step (it scores every run's model); when ``runs_dir`` is inside it, is not a folder, or
+        holds another experiment's or preset's sweep.
     """
     results_dir, runs_dir = Path(results_dir), Path(runs_dir)
     if not results_dir.is_dir():
@@ -250,6 +291,20 @@ def restore_results(results_dir: Path, runs_dir: Path) -> RestoreSummary:
         raise ConfigError(
             f"results folder {str(results_dir)!r} holds no run ({CONFIG}): expected one written by collect"
         )
+    record = _sweep_record(results_dir)
+    if record is not None and record.get("robustness"):
+        raise ConfigError(
+            f"results folder {str(results_dir)!r} is of a sweep with a robustness step, which scores every run's "
+            "model, and a restored run has none: run that sweep in full instead"
+        )
+    existing = _sweep_record(runs_dir) if runs_dir.is_dir() else None
+    if record is not None and existing is not None:
+        theirs, ours = ({key: data.get(key) for key in ("experiment", "preset")} for data in (existing, record))
+        if theirs != ours:
+            raise ConfigError(
+                f"runs folder {str(runs_dir)!r} holds another sweep ({theirs}) than {str(results_dir)!r} ({ours}): "
+                "restore into that sweep's own folder"
+            )
     runs_dir.mkdir(parents=True, exist_ok=True)
     for name in (SWEEP_FILE, EXPERIMENT_COPY):
         source = results_dir / name
@@ -260,19 +315,34 @@ def restore_results(results_dir: Path, runs_dir: Path) -> RestoreSummary:
     kept: list[Path] = []
     for relative in finished:
         target = runs_dir / relative
-        if target.exists():
-            kept.append(target)
-            continue
         target.parent.mkdir(parents=True, exist_ok=True)
-        sources = [results_dir / relative / name for name in RESTORED_FILES]
-
-        def fill(folder: Path, sources: list[Path] = sources) -> None:
-            write_run_marker(folder)
-            for source in sources:
-                if source.is_file():
-                    content = source.read_bytes()
-                    write_synced(folder / source.name, functools.partial(_write_bytes, content))
-
-        atomic_write_folder(target, fill)
-        restored.append(target)
+        if target.exists() or not _restore_run(results_dir / relative, target):
+            kept.append(target)
+        else:
+            restored.append(target)
     return RestoreSummary(tuple(restored), tuple(kept), tuple(runs_dir / relative for relative in unfinished))
+
+
+def _restore_run(source: Path, target: Path) -> bool:
+    """Write one finished run's folder whole: its files into a temporary folder beside ``target``, renamed into
+    place only if ``target`` is still missing (or empty). Whether it was written."""
+    tmp = temporary_name(target)
+    if tmp.exists():
+        shutil.rmtree(tmp)  # this process's own leftover
+    tmp.mkdir()
+    try:
+        write_run_marker(tmp)
+        for name in RESTORED_FILES:
+            if (source / name).is_file():
+                content = (source / name).read_bytes()
+                write_synced(tmp / name, functools.partial(_write_bytes, content))
+        fsync_dir(tmp)
+        try:
+            os.rename(tmp, target)  # refuses a target that another process has filled meanwhile
+        except OSError:
+            return False
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    fsync_dir(target.parent)
+    return True

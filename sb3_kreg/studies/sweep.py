@@ -158,13 +158,11 @@ def _finished_hours(run_dir: Path) -> float | None:
     """A finished run's ``train_time_s`` in hours (``None``: unreadable, not recorded, or a population's)."""
     try:
         record = json.loads((run_dir / DONE).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    try:
+        # No log (a run restored from its results): whether it was a population's cannot be told, so no time.
         with open(run_dir / TRAIN_LOG, encoding="utf-8", errors="replace") as log:
             first_line = log.readline()
-    except OSError:  # no log: a run restored from its results (sb3-kreg restore)
-        first_line = ""
+    except (OSError, ValueError):
+        return None
     # A population member records the population's time (runs finished before ``population`` was recorded
     # are told by their log's first line, which names the population).
     if not isinstance(record, dict) or "population" in record or first_line.startswith("[population] "):

@@ -81,6 +81,7 @@ class Outcome:
     :param run: the run.
     :param exit_code: its exit status (``sb3-kreg train``'s; :data:`~sb3_kreg.runs.exit_codes.EXIT_BUSY`: skipped,
         another process trains it).
+    :param stopped: stopped at the sweep's time limit (:class:`TimeLimit`): not finished, resumable, not failed.
     """
 
     run: PlannedRun
@@ -109,28 +110,29 @@ class TimeLimit:
         return time.monotonic() + self.expected_s.get(run.name, 0.0) < self.deadline
 
 
-_UNITS = {"h": 3600.0, "m": 60.0, "s": 1.0}
-
-
 def parse_duration(text: str) -> float:
     """Seconds from a duration such as ``2h50m``, ``170m``, ``90s`` or ``3600`` (seconds).
 
-    :param text: the duration.
-    :raises ConfigError: naming the text, for anything else (a negative or empty one, another unit).
+    :param text: the duration: a number of seconds, or hours, minutes and seconds in that order, each once.
+    :raises ConfigError: naming the text, for anything else (zero, another unit or order, an endless number).
     """
+    import math
     import re
 
     value = text.strip().lower()
-    if re.fullmatch(r"\d+(\.\d+)?", value):
-        return float(value)
-    parts = re.findall(r"(\d+(?:\.\d+)?)([hms])", value)
-    if (
-        not parts
-        or "".join(number + unit for number, unit in parts) != value
-        or len({u for _, u in parts}) < len(parts)
-    ):
-        raise ConfigError(f"--time-limit: expected a duration such as 2h50m, 170m, 90s or 3600, got {text!r}")
-    return sum(float(number) * _UNITS[unit] for number, unit in parts)
+    match = re.fullmatch(r"([0-9]+(?:\.[0-9]+)?)|(?:([0-9.]+)h)?(?:([0-9.]+)m)?(?:([0-9.]+)s)?", value, re.ASCII)
+    seconds = math.nan
+    if value and match is not None:
+        plain, hours, minutes, secs = match.groups()
+        with contextlib.suppress(ValueError):
+            seconds = (
+                float(plain)
+                if plain
+                else sum(float(number) * unit for number, unit in ((hours, 3600), (minutes, 60), (secs, 1)) if number)
+            )
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ConfigError(f"--time-limit: expected a duration > 0 such as 2h50m, 170m, 90s or 3600, got {text!r}")
+    return seconds
 
 
 def _tail(path: Path, lines: int = 3) -> str:
@@ -266,7 +268,7 @@ def run_local(
         while pending or active:
             if time_limit is not None and active and time.monotonic() >= time_limit.deadline:
                 echo(f"[sweep] time limit reached: stopping {len(active)} run(s) (each keeps its last checkpoint)")
-                outcomes.extend(_stop(active, relay, len(runs), echo))
+                outcomes.extend(_stop(active, relay, len(outcomes), len(runs), echo))
             while pending and len(active) < jobs:
                 if time_limit is not None and not time_limit.allows(pending[0][0]):
                     # the time left only shrinks: a run that would not end before the limit now never will
@@ -338,24 +340,41 @@ def _interrupt(active: dict[subprocess.Popen, Any]) -> None:
 
 
 def _stop(
-    active: dict[subprocess.Popen, tuple[list[PlannedRun], Any]], relay: LogRelay, n_total: int, echo: Echo
+    active: dict[subprocess.Popen, tuple[list[PlannedRun], Any]],
+    relay: LogRelay,
+    n_done: int,
+    n_total: int,
+    echo: Echo,
 ) -> list[Outcome]:
-    """Stop the runs still going at the time limit: their outcomes, marked stopped (a run that finished just
-    then counts as finished)."""
+    """Stop the runs still going at the time limit. A run that ends as stopped (interrupted, or killed after
+    the grace: its checkpoints are written atomically) is marked :attr:`Outcome.stopped`; one that finished just
+    then counts as finished, one that exited otherwise as failed.
+
+    :param active: the processes and their runs.
+    :param relay: the log relay.
+    :param n_done: runs ended before these.
+    :param n_total: runs to train.
+    :param echo: where the lines go.
+    """
     _interrupt(active)
     outcomes = []
     for proc, (group, log) in list(active.items()):
         relay.poll(group[0])
         log.close()
         for run in group:
-            finished = is_finished(run.run_dir)
-            outcomes.append(Outcome(run, 0 if finished else proc.returncode or EXIT_INTERRUPTED, not finished))
-            if finished:
-                report_outcome(run, 0, len(outcomes), n_total, echo)
-            else:
+            code = 0 if is_finished(run.run_dir) else proc.returncode
+            stopped = code in _STOPPED
+            outcomes.append(Outcome(run, EXIT_INTERRUPTED if stopped else code, stopped))
+            if stopped:
                 echo(f"[sweep] stopped {run.name} at the time limit; it resumes from its last checkpoint")
+            else:
+                report_outcome(run, code, n_done + len(outcomes), n_total, echo)
     active.clear()
     return outcomes
+
+
+#: How a run stopped at the time limit ends: interrupted (its exit status, or the signal) or killed after the grace.
+_STOPPED = (EXIT_INTERRUPTED, -signal.SIGINT, -signal.SIGKILL)
 
 
 #: The algorithms a population trains (:mod:`sb3_kreg.population`).
