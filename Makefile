@@ -60,13 +60,14 @@ check-latest:
 # `sb3-kreg collect runs/<experiment>-cpu results/<experiment>-cpu`. fig2-td3 (not in the paper): fig2's
 # reference and λ = 0.1 arms with KRegTD3; fig2-strong: fig2's transfer with the strong original-mass prior and
 # a pre-registered analysis; priors-from-anywhere: the heuristic walker as prior knowledge, three ways
-# (docs/priors.md); keep-prior-screen, keep-prior-critic-screen: the remedies for forgetting the prior
+# (docs/priors.md); keep-prior-screen, keep-prior-critic-screen: the remedies for forgetting the prior, keep-prior:
+# the confirmatory study of the screens' pick
 # (docs/finetuning.md); fig2-population(-float32): Fig. 2's reference and λ = 0.1 arms trained as populations
 # (bf16; float32 with the compiled update), to compare with the single runs of fig2-cpu (docs/results.md,
 # "Population training").
 # fig4: Fig. 4 at the CPU budget scores Fig. 2's reference and λ = 0.1 runs (the fig4 experiment's cpu preset
 # would train the very same runs), so it trains only those two arms of the Fig. 2 sweep.
-STUDIES := fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere keep-prior-screen keep-prior-critic-screen \
+STUDIES := fig2 fig3 fig2-td3 fig2-strong priors-from-anywhere keep-prior-screen keep-prior-critic-screen keep-prior \
 	fig2-population fig2-population-float32 fig4
 EXPERIMENT_fig4 := fig2
 SWEEP_OPTS_fig4 := --arms reference kreg-0.1
@@ -80,7 +81,7 @@ experiment = $(or $(EXPERIMENT_$@),$@)
 # run's model, and a restored run has none. TIME_LIMIT=2h50m: the sweep is done by then (sweep --time-limit).
 NO_RESTORE := fig2 fig4
 $(STUDIES): setup
-	$(if $(filter $@,$(NO_RESTORE)),,if [ -d results/$(experiment)-cpu ]; then \
+	$(if $(filter $@,$(NO_RESTORE)),,if ls results/$(experiment)-cpu/*/seed-*/done > /dev/null 2>&1; then \
 		$(BIN)/sb3-kreg restore results/$(experiment)-cpu runs/$(experiment)-cpu; fi)
 	$(BIN)/sb3-kreg sweep $(experiment) --jobs 2 $(SWEEP_OPTS_$@) $(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT))
 	$(BIN)/sb3-kreg collect runs/$(experiment)-cpu results/$(experiment)-cpu
@@ -104,12 +105,15 @@ COMPARED := fig2-cpu:kreg-0.01:kreg-0.1 fig2-cpu:kreg-0.1:reference fig2-cpu:kre
 POPULATIONS := $(wildcard results/fig2-population-cpu results/fig2-population-float32-cpu)
 # The keep-prior screens' figures and reports (docs/finetuning.md): their threshold is the prior's own level.
 SCREENS := $(wildcard results/keep-prior-screen-cpu results/keep-prior-critic-screen-cpu)
+# The confirmatory study (its registered analysis in the report), once it has runs.
+CONFIRMED := $(wildcard results/keep-prior-cpu/*/seed-*/done)
 results: setup
 	set -e; for root in $(REPORTED); do \
 		$(BIN)/sb3-kreg plot $$root --finished; $(BIN)/sb3-kreg report $$root --finished; \
 		$(BIN)/sb3-kreg report $$root --finished --threshold 0.5 --output $$root/report-threshold-0.5.md; \
 	done
 	set -e; for root in $(SCREENS); do $(BIN)/sb3-kreg plot $$root --finished; $(BIN)/sb3-kreg report $$root --finished; done
+	$(if $(CONFIRMED),$(BIN)/sb3-kreg plot results/keep-prior-cpu --finished && $(BIN)/sb3-kreg report results/keep-prior-cpu --finished)
 	if [ -d results/fig4-cpu ]; then $(BIN)/sb3-kreg plot results/fig4-cpu && $(BIN)/sb3-kreg report results/fig4-cpu; fi
 	set -e; for triple in $(COMPARED); do set -- $$(echo $$triple | tr : ' '); \
 		$(BIN)/python scripts/compare_arms.py results/$$1 $$2 $$3 --finished --output results/$$1/compare-$$2-$$3.md; \

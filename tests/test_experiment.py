@@ -176,3 +176,26 @@ def test_a_retention_endpoint_needs_arms_that_start_from_their_prior(tmp_path):
     with pytest.raises(ConfigError, match="on retention, but the runs of 'kreg' do not start from their prior"):
         plan_sweep(experiment, "cpu", tmp_path / "sweep", build=False)
     assert not (tmp_path / "sweep").exists()
+
+
+def test_the_keep_prior_confirmatory_study_is_the_screens_pick_and_its_controls():
+    """keep-prior: the second screen's td3-bc arm at 150k steps, beside KRegTD3 fine-tuning and learning from
+    scratch, 10 seeds each, and the registered comparisons (retention against fine-tune, the mean score against
+    the reference)."""
+    import yaml
+
+    from sb3_kreg.config.experiment import comparison_plan
+
+    experiment = load_experiment("keep-prior")
+    runs = experiment.runs("cpu")
+    assert len(runs) == 30 and {spec.algo for _, _, spec in runs} == {"kreg_td3"}
+    assert {spec.hyperparams["n_timesteps"] for _, _, spec in runs} == {150_000}
+    screen = yaml.safe_load((EXPERIMENTS_DIR / "keep-prior-critic-screen.yml").read_text())["arms"]["td3-bc"]
+    picked = experiment.spec("td3-bc", 0).hyperparams
+    assert {key: picked[key] for key in screen if key not in ("label", "algo", "n_timesteps")} == {
+        key: value for key, value in screen.items() if key not in ("label", "algo", "n_timesteps")
+    }
+    reference = experiment.spec("reference", 0).hyperparams
+    assert reference["prior"] is None and not reference.get("init_from_prior") and reference["kreg_coef"] == 0.0
+    plan = comparison_plan(experiment.analysis, "analysis", list(experiment.arms), experiment.reference)
+    assert plan == [("td3-bc", "fine-tune", ("retention",)), ("td3-bc", "reference", ("mean_score",))]
