@@ -79,18 +79,28 @@ def _check_folders(runs_dir: Path, results_dir: Path) -> None:
         raise ConfigError(f"runs folder {str(runs_dir)!r} does not exist: expected a sweep, run or robustness folder")
     if not runs_dir.is_dir():
         raise ConfigError(f"runs folder {str(runs_dir)!r} is not a folder: expected a sweep, run or robustness folder")
-    if results_dir.exists() and not results_dir.is_dir():
-        raise ConfigError(f"results folder {str(results_dir)!r} exists and is not a folder")
-    runs, results = runs_dir.resolve(), results_dir.resolve()
-    if results == runs or runs in results.parents:
+    _check_destination(results_dir, "results", runs_dir, "runs")
+    _refuse_runs_in(results_dir, first="runs")
+
+
+def _check_destination(destination: Path, kind: str, source: Path, source_kind: str) -> None:
+    """Refuse a destination folder that is a file, the source folder, or inside it."""
+    if destination.exists() and not destination.is_dir():
+        raise ConfigError(f"{kind} folder {str(destination)!r} exists and is not a folder")
+    resolved, inside = destination.resolve(), source.resolve()
+    if resolved == inside or inside in resolved.parents:
         raise ConfigError(
-            f"results folder {str(results_dir)!r} is {str(runs_dir)!r} or inside it: expected a folder outside the "
-            "runs folder (e.g. results/<sweep>)"
+            f"{kind} folder {str(destination)!r} is {str(source)!r} or inside it: expected a folder outside the "
+            f"{source_kind} folder (e.g. {kind}/<sweep>)"
         )
+
+
+def _refuse_runs_in(results_dir: Path, first: str) -> None:
+    """Refuse a results folder that holds runs: the two folders given the other way round."""
     if results_dir.is_dir() and any(results_dir.rglob(MARKER)):
         raise ConfigError(
             f"results folder {str(results_dir)!r} holds runs ({MARKER} files): it is a runs folder, not a results "
-            "folder; are the two arguments swapped? (the runs folder comes first)"
+            f"folder; are the two arguments swapped? (the {first} folder comes first)"
         )
 
 
@@ -273,19 +283,8 @@ def restore_results(results_dir: Path, runs_dir: Path) -> RestoreSummary:
     results_dir, runs_dir = Path(results_dir), Path(runs_dir)
     if not results_dir.is_dir():
         raise ConfigError(f"results folder {str(results_dir)!r} is not a folder: expected one written by collect")
-    if runs_dir.exists() and not runs_dir.is_dir():
-        raise ConfigError(f"runs folder {str(runs_dir)!r} exists and is not a folder")
-    results, runs = results_dir.resolve(), runs_dir.resolve()
-    if runs == results or results in runs.parents:
-        raise ConfigError(
-            f"runs folder {str(runs_dir)!r} is {str(results_dir)!r} or inside it: expected a folder outside the "
-            "results folder (e.g. runs/<sweep>)"
-        )
-    if any(results_dir.rglob(MARKER)):
-        raise ConfigError(
-            f"results folder {str(results_dir)!r} holds runs ({MARKER} files): it is a runs folder, not a results "
-            "folder; are the two arguments swapped? (the results folder comes first)"
-        )
+    _check_destination(runs_dir, "runs", results_dir, "results")
+    _refuse_runs_in(results_dir, first="results")
     finished, unfinished = _finished_results(results_dir)
     if not finished and not unfinished:
         raise ConfigError(
