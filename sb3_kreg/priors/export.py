@@ -33,7 +33,7 @@ from sb3_kreg.evaluation import (
 if TYPE_CHECKING:
     from sb3_kreg.config.resolve import EvalSettings
 
-__all__ = ["export_command", "export_prior", "rescore_prior", "scores_for_this_machine"]
+__all__ = ["add_rescored", "export_command", "export_prior", "rescore_prior", "scores_for_this_machine"]
 
 
 def export_prior(
@@ -285,3 +285,23 @@ def scores_for_this_machine(record: dict[str, Any]) -> dict[str, Any] | None:
         if entry.get("machine") == here:
             return dict(entry["scores_by_mass_scale"])
     return None
+
+
+def add_rescored(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]] | None:
+    """Score a ``.pth`` prior here (:func:`rescore_prior`) and append the result, dated, to its sidecar's
+    ``rescored`` list (atomically), unless the sidecar holds this machine's scores already. The sidecar's own
+    scores are never changed, nor are the weights (their ``sha256`` stays valid).
+
+    :param path: the prior's ``.pth`` file.
+    :return: the new entry and the sidecar's own ``scores_by_mass_scale``; ``None`` if nothing was added.
+    """
+    from datetime import date
+
+    sidecar = Path(path).with_suffix(".json")
+    record = json.loads(sidecar.read_text(encoding="utf-8"))
+    if scores_for_this_machine(record) is not None:
+        return None
+    entry = {**rescore_prior(path), "rescored_at": date.today().isoformat()}
+    record.setdefault("rescored", []).append(entry)
+    atomic_write_text(sidecar, json.dumps(record, indent=1, ensure_ascii=False) + "\n")
+    return entry, record["scores_by_mass_scale"]
