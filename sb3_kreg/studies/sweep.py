@@ -192,9 +192,14 @@ def remaining_hours(runs: Sequence[SweepRun], states: Sequence[RunState]) -> tup
     left = 0.0
     for run, state in zip(runs, states, strict=True):
         if state.status != "done":
-            done_epochs = state.checkpoint.epoch if state.checkpoint is not None else 0
-            left += per_run * max(0.0, 1 - done_epochs / run.n_epochs)
+            left += per_run * _share_left(run, state)
     return finished, per_run, left
+
+
+def _share_left(run: SweepRun, state: RunState) -> float:
+    """The share of an unfinished run's epochs not yet checkpointed (a damaged run: all of them)."""
+    done_epochs = state.checkpoint.epoch if state.checkpoint is not None else 0
+    return max(0.0, 1 - done_epochs / run.n_epochs)
 
 
 def expected_seconds(runs: Sequence[SweepRun], states: Sequence[RunState]) -> dict[str, float]:
@@ -216,8 +221,7 @@ def expected_seconds(runs: Sequence[SweepRun], states: Sequence[RunState]) -> di
     for run, state in zip(runs, states, strict=True):
         if state.status != "done":
             per_run = statistics.median(by_arm[run.arm]) if run.arm in by_arm else overall
-            done_epochs = state.checkpoint.epoch if state.checkpoint is not None else 0
-            expected[run.name] = per_run * max(0.0, 1 - done_epochs / run.n_epochs)
+            expected[run.name] = per_run * _share_left(run, state)
     return expected
 
 
