@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import json
 import shutil
 import sys
 import time
@@ -370,8 +371,11 @@ def test_a_time_limit_starts_no_run_that_would_not_end_before_it(tmp_path, capsy
     sweep = ["sweep", str(experiment), "--root", str(root), "--arms", "reference"]
     assert main([*sweep, "--seeds", "0"]) == 0
     capsys.readouterr()
+    done = root / "reference" / "seed-0" / "done"
+    record = json.loads(done.read_text())
+    done.write_text(json.dumps({**record, "train_time_s": 60.0}))  # a tiny run can train in under the limit
     before = _digest(root)
-    assert main([*sweep, "--time-limit", "0.5s"]) == 0
+    assert main([*sweep, "--time-limit", "30s"]) == 0
     out = capsys.readouterr().out
     assert "2 run(s) not started, expected to end after it: reference/seed-1, reference/seed-2" in out
     assert "2 run(s) left for a later sweep" in out and "FAILED" not in out and "all 3 runs done" not in out
