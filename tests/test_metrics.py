@@ -207,6 +207,19 @@ def test_permutation_test():
     assert permutation_test([1e-13, 2e-13, 3e-13], [4e-13, 5e-13, 6e-13]) == pytest.approx(0.1)
     with pytest.raises(ValueError, match="n_resamples must be an int >= 1, got 0"):
         permutation_test([1.0], [2.0], n_resamples=0)
+    with pytest.raises(ValueError, match="exact_splits must be an int >= 1 or None, got 0"):
+        permutation_test([1.0], [2.0], exact_splits=0)
+
+
+def test_permutation_test_enumerates_up_to_exact_splits():
+    # 4 + 4 runs have 70 splits: with exact_splits at 70 every split is counted once (p a multiple of 1/70,
+    # no +1 for the observed split) although only 10 random splits would be drawn beyond it.
+    a, b = [0.0, 1.0, 2.0, 4.0], [3.0, 5.0, 6.0, 7.0]
+    exact = permutation_test(a, b, n_resamples=10, exact_splits=70)
+    assert exact == permutation_test(a, b, n_resamples=70)
+    assert exact * 70 == pytest.approx(round(exact * 70))
+    sampled = permutation_test(a, b, n_resamples=10, exact_splits=69)  # one fewer: 10 random splits and the observed
+    assert sampled * 11 == pytest.approx(round(sampled * 11)) and sampled != exact
 
 
 @pytest.mark.parametrize(

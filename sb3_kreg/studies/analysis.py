@@ -17,9 +17,9 @@ The procedure:
 - **Tests.** Each comparison (an arm against the reference, or against the arm it names) tests its endpoints
   in the registered order, primary first, each only when the ones before it hold; the two-sided permutation
   test of the difference of the arm means decides (exact over every split of the runs up to
-  :data:`REGISTERED_SPLITS` splits, else that many random ones), Welch's 95 % t interval stands beside it;
-  the p-values are adjusted by Holm's procedure across the comparisons with a fixed sequence within each
-  (:func:`~sb3_kreg.studies.statistics.holm_fixed_sequence`). Endpoints: the transfer metrics, and
+  :data:`REGISTERED_EXACT_SPLITS` splits, else :data:`REGISTERED_SPLITS` random ones), Welch's 95 % t interval
+  stands beside it; the p-values are adjusted by Holm's procedure across the comparisons with a fixed sequence
+  within each (:func:`~sb3_kreg.studies.statistics.holm_fixed_sequence`). Endpoints: the transfer metrics, and
   ``retention`` (:mod:`sb3_kreg.studies.retention`) for arms whose runs start from their prior.
 """
 
@@ -46,6 +46,7 @@ from sb3_kreg.studies.statistics import (
 
 __all__ = [
     "METRIC_LABELS",
+    "REGISTERED_EXACT_SPLITS",
     "REGISTERED_SPLITS",
     "Comparison",
     "EndpointTest",
@@ -55,8 +56,11 @@ __all__ = [
     "registered_markdown",
 ]
 
-#: Splits of the permutation test: every split when there are at most this many, else this many random ones.
+#: Splits of the permutation test: every split when there are at most :data:`REGISTERED_EXACT_SPLITS`, else
+#: this many random ones.
 REGISTERED_SPLITS = 100_000
+#: The most splits the permutation test enumerates: every split of 10 + 10 runs (184,756).
+REGISTERED_EXACT_SPLITS = 200_000
 #: The endpoints' names in reports.
 METRIC_LABELS = {
     "mean_score": "mean score",
@@ -345,7 +349,12 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
     p_values = np.array(
         [
             [
-                permutation_test(values[c.arm, metric], values[c.against, metric], REGISTERED_SPLITS)
+                permutation_test(
+                    values[c.arm, metric],
+                    values[c.against, metric],
+                    REGISTERED_SPLITS,
+                    exact_splits=REGISTERED_EXACT_SPLITS,
+                )
                 for metric in c.endpoints
             ]
             for c in comparisons
@@ -478,8 +487,8 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
         f"Fixed on {analysis.registered}, before the first run (the experiment file's `analysis`, recorded in "
         f"`sweep.yml`). {_design(analysis, name)} Registered looks: {looks}; a look at n uses the sweep's "
         "n smallest seeds once every arm has finished them. Test: the two-sided permutation test of the "
-        f"difference of the arm means (exact over every split of the runs up to {REGISTERED_SPLITS:,} splits, "
-        f"else {REGISTERED_SPLITS:,} random ones) decides; Welch's 95 % t interval and p stand beside it. "
+        f"difference of the arm means (exact over every split of the runs up to {REGISTERED_EXACT_SPLITS:,} "
+        f"splits, else {REGISTERED_SPLITS:,} random ones) decides; Welch's 95 % t interval and p stand beside it. "
         f"Adjusted p: Holm across the {len(analysis.comparisons)} comparisons with each comparison's endpoints in "
         "this fixed order (Bretz et al.'s graphical procedure: an endpoint that holds passes its level to the "
         f"next one, the last to the other comparisons); a test holds when its adjusted p is at most {level}, "

@@ -341,30 +341,37 @@ def permutation_test(
     reference: Sequence[float] | np.ndarray,
     n_resamples: int = 20_000,
     seed: int | None = 0,
+    exact_splits: int | None = None,
 ) -> float:
     """Two-sided permutation p-value of ``mean(values) − mean(reference)``: the share of ways to split the
     pooled runs into two groups of the same sizes whose difference is at least as large in magnitude.
 
-    Every split is enumerated when there are at most ``n_resamples`` of them (5 + 5 runs: 252), else
-    ``n_resamples`` random ones are drawn (the p-value then counts the observed split, so it is never 0).
+    Every split is enumerated when there are at most ``exact_splits`` of them (5 + 5 runs: 252; 10 + 10:
+    184,756), else ``n_resamples`` random ones are drawn (the p-value then counts the observed split, so it is
+    never 0).
 
     >>> permutation_test([1.0, 2.0, 3.0], [4.0, 5.0, 6.0])  # 2 of the 20 splits are as extreme
     0.1
 
     :param values: one value per run of the arm (at least 1).
     :param reference: one value per run of the reference arm (at least 1).
-    :param n_resamples: the most splits enumerated, and the random ones drawn beyond that.
+    :param n_resamples: the random splits drawn when there are more than ``exact_splits``.
     :param seed: seed of the random splits.
+    :param exact_splits: the most splits enumerated (default: ``n_resamples``).
     :return: the p-value, in (0, 1].
     """
     a, b = _values(values), _values(reference)
     if isinstance(n_resamples, bool) or not isinstance(n_resamples, (int, np.integer)) or n_resamples < 1:
         raise ValueError(f"n_resamples must be an int >= 1, got {n_resamples!r}")
+    if exact_splits is None:
+        exact_splits = n_resamples
+    elif isinstance(exact_splits, bool) or not isinstance(exact_splits, (int, np.integer)) or exact_splits < 1:
+        raise ValueError(f"exact_splits must be an int >= 1 or None, got {exact_splits!r}")
     pooled = np.concatenate([a, b])
     observed = abs(a.mean() - b.mean())
     tolerance = 1e-9 * float(np.abs(pooled).max())  # a split that ties the observed one up to rounding counts
     n, k = pooled.size, a.size
-    if math.comb(n, k) <= n_resamples:
+    if math.comb(n, k) <= exact_splits:
         splits = np.array(list(itertools.combinations(range(n), k)), dtype=np.int64)
         extra = 0
     else:
