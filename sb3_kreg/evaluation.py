@@ -63,25 +63,35 @@ __all__ = [
     "make_score",
     "one_torch_thread",
     "robustness_curve",
+    "torch_threads",
 ]
 
 
 @contextlib.contextmanager
-def one_torch_thread() -> Iterator[None]:
-    """Run the block with one torch thread, then restore the previous count.
+def torch_threads(count: int) -> Iterator[None]:
+    """Run the block with ``count`` torch threads, then restore the previous count.
 
     For evaluations that must reproduce: a walker episode is chaotic, and the rounding differences between
-    one and two BLAS threads change a policy's 10-episode score at one mass by up to 0.2. ``train`` runs with
-    one thread by default, so its ``best.json`` scores reproduce under this.
+    one and two BLAS threads change a policy's 10-episode score at one mass by up to 0.2.
+
+    :param count: the number of threads (at least 1).
     """
     import torch as th
 
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"torch thread count must be an int >= 1, got {count!r}")
     threads = th.get_num_threads()
-    th.set_num_threads(1)
+    th.set_num_threads(count)
     try:
         yield
     finally:
         th.set_num_threads(threads)
+
+
+def one_torch_thread() -> contextlib.AbstractContextManager[None]:
+    """:func:`torch_threads` with one thread: ``train`` runs with one thread by default, so its ``best.json``
+    scores reproduce under this."""
+    return torch_threads(1)
 
 
 def evaluation_machine() -> dict[str, str]:

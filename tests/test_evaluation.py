@@ -232,3 +232,24 @@ def test_evaluation_defaults_by_env_family():
     assert callbacks.DEFAULT_EVAL_SEED == evaluation.DEFAULT_EVAL_SEED == ScoreCallback().eval_seed == 1_000_000
     assert evaluation.ROBUSTNESS_MASS_SCALES == (0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4, 1.5)
     assert evaluation.PRIOR_MASS_SCALES == (1.0, 0.5)
+
+
+def test_torch_threads_sets_and_restores_the_count():
+    import torch as th
+
+    from sb3_kreg.evaluation import one_torch_thread, torch_threads
+
+    before = th.get_num_threads()
+    other = 2 if before != 2 else 3
+    with torch_threads(other):
+        assert th.get_num_threads() == other
+        with one_torch_thread():
+            assert th.get_num_threads() == 1
+        assert th.get_num_threads() == other
+    assert th.get_num_threads() == before
+    with pytest.raises(RuntimeError, match="inside"), torch_threads(other):
+        raise RuntimeError("inside")
+    assert th.get_num_threads() == before  # restored after an error too
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match=rf"torch thread count must be an int >= 1, got {bad!r}"):
+            torch_threads(bad).__enter__()  # type: ignore[arg-type]

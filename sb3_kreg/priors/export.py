@@ -28,6 +28,7 @@ from sb3_kreg.evaluation import (
     evaluate_score,
     evaluation_machine,
     one_torch_thread,
+    torch_threads,
 )
 
 if TYPE_CHECKING:
@@ -249,10 +250,8 @@ def rescore_prior(path: str | Path) -> dict[str, Any]:
         policy_kwargs={"net_arch": record["net_arch"]},
         seed=0,
     )
-    threads = th.get_num_threads()
-    th.set_num_threads(int(evaluation.get("torch_threads", 2)))  # sidecars from before it was recorded: 2
     scores: dict[str, dict[str, float]] = {}
-    try:
+    with torch_threads(int(evaluation.get("torch_threads", 2))):  # sidecars from before it was recorded: 2
         for mass_scale in record["scores_by_mass_scale"]:
             env = gym.make(evaluation["env"], **evaluation.get("env_kwargs", {}), mass_scale=float(mass_scale))
             try:
@@ -266,8 +265,6 @@ def rescore_prior(path: str | Path) -> dict[str, Any]:
             finally:
                 env.close()
             scores[mass_scale] = {key: round(value, 4) for key, value in summary.items()}
-    finally:
-        th.set_num_threads(threads)
     return {"machine": evaluation_machine(), "scores_by_mass_scale": scores}
 
 
