@@ -212,6 +212,52 @@ def test_a_look_waits_for_its_seeds_and_uses_no_others(tmp_path):
     assert analysis.level == pytest.approx(0.05 / 3)
 
 
+def test_a_look_that_pools_stages_reports_each_stage_and_a_within_stage_test(tmp_path):
+    from sb3_kreg.studies.statistics import permutation_test, stratified_permutation_test
+
+    # Stage 2 (seeds 4-7) ran on a machine that scores every run 0.4 higher; within each stage "good" is ahead.
+    def curves(level):
+        return [[level + 0.01 * (i % 4) + (0.4 if i >= 4 else 0.0)] * 8 for i in range(8)]
+
+    root = tmp_path / "sweep"
+    fake_sweep(
+        root,
+        {"reference": curves(0.1), "good": curves(0.15), "same": curves(0.1)},
+        analysis=_analysis(stages=[4, 8]),
+    )
+    analysis = registered_analysis(load_results(root))
+    assert analysis is not None and analysis.stage == 8
+    rows = {(row.arm, row.metric): row for row in analysis.by_stage}
+    assert set(rows) == {(c, m) for c in ("good", "same") for m in ("mean_score", "asymptotic")}
+    good = rows["good", "mean_score"]
+    assert good.stages == ((0, 3), (4, 7))
+    assert [w.diff for w in good.welch] == [pytest.approx(0.05), pytest.approx(0.05)]
+    ours = np.array([0.15 + 0.01 * (i % 4) + (0.4 if i >= 4 else 0.0) for i in range(8)])
+    theirs = ours - 0.05
+    stage = [0] * 4 + [1] * 4
+    assert good.p_value == pytest.approx(stratified_permutation_test(ours, theirs, stage, stage, exact_splits=10**6))
+    assert good.p_value < permutation_test(ours, theirs, exact_splits=10**6)  # the stage shift left out
+    assert rows["same", "mean_score"].p_value == 1.0
+    assert main(["report", str(root)]) == 0
+    text = (root / "report.md").read_text()
+    assert "By stage (exploratory" in text and "| good | mean score | +0.050 [" in text
+    assert "| Δ, seeds 0–3 | Δ, seeds 4–7 | within-stage permutation p |" in text
+    # A look within the first stage, or with a stage of one run, has no by-stage rows.
+    single = tmp_path / "single"
+    fake_sweep(
+        single, {"reference": curves(0.1), "good": curves(0.15), "same": curves(0.1)}, analysis=_analysis(stages=[8])
+    )
+    analysis = registered_analysis(load_results(single))
+    assert analysis is not None and analysis.stage == 8 and analysis.by_stage == ()
+    assert main(["report", str(single)]) == 0 and "By stage" not in (single / "report.md").read_text()
+    tiny = tmp_path / "tiny"
+    fake_sweep(
+        tiny, {"reference": curves(0.1), "good": curves(0.15), "same": curves(0.1)}, analysis=_analysis(stages=[7, 8])
+    )
+    analysis = registered_analysis(load_results(tiny))
+    assert analysis is not None and analysis.stage == 8 and analysis.by_stage == ()
+
+
 def test_a_look_with_unequal_epochs_or_a_missing_arm_tests_nothing(tmp_path):
     root = tmp_path / "sweep"
     reference = [*_runs(0.1, 4), [0.1, 0.1]]  # a finished run of another budget

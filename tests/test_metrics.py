@@ -222,6 +222,37 @@ def test_permutation_test_enumerates_up_to_exact_splits():
     assert sampled * 11 == pytest.approx(round(sampled * 11)) and sampled != exact
 
 
+def test_stratified_permutation_test_keeps_splits_within_strata():
+    from sb3_kreg.studies.statistics import stratified_permutation_test
+
+    rng = np.random.default_rng(3)
+    # Two stages whose runs differ by 100 (another machine); within each, the arm is 1 above the reference.
+    base = rng.normal(0.0, 0.3, 5)
+    ref = np.concatenate([base, base + 100.0])
+    arm = np.concatenate([base + 1.0 + rng.normal(0.0, 0.3, 5), base + 101.0 + rng.normal(0.0, 0.3, 5)])
+    stages = [1] * 5 + [2] * 5
+    stratified = stratified_permutation_test(arm, ref, stages, stages, exact_splits=70_000)  # 252² = 63,504
+    pooled = permutation_test(arm, ref, exact_splits=200_000)  # 184,756 splits of the 20 runs
+    assert stratified < 0.01 < 0.5 < pooled  # the stage shift drowns the difference only in the pooled test
+    assert stratified * 63_504 == pytest.approx(round(stratified * 63_504))  # exact: a count of the splits
+    # One stratum: the plain test, exact and random alike.
+    one = ["x"] * 10
+    assert stratified_permutation_test(arm[:5], ref[5:], one[:5], one[5:]) == permutation_test(arm[:5], ref[5:])
+    assert stratified_permutation_test(arm, ref, one, one, n_resamples=500) == permutation_test(
+        arm, ref, n_resamples=500
+    )
+    # Two strata of 2 + 2 runs: 6 · 6 = 36 splits, each counted once.
+    p = stratified_permutation_test([1.0, 2.0, 11.0, 12.0], [3.0, 4.0, 13.0, 14.0], "aabb", "aabb")
+    assert p == pytest.approx(2 / 36)  # the observed split and its mirror; a mirror in one stratum only gives 0
+    # A stratum with runs of one arm only has a single split: it cannot change the p-value.
+    with_extra = stratified_permutation_test([1.0, 2.0, 50.0], [3.0, 4.0], "aac", "aa")
+    assert with_extra * 6 == pytest.approx(round(with_extra * 6))
+    with pytest.raises(ValueError, match="one stratum per run: 1 for 2 values and 2 for 2 reference values"):
+        stratified_permutation_test([1.0, 2.0], [3.0, 4.0], "a", "ab")
+    with pytest.raises(ValueError, match="exact_splits must be an int >= 1 or None, got -1"):
+        stratified_permutation_test([1.0], [2.0], "a", "a", exact_splits=-1)
+
+
 @pytest.mark.parametrize(
     ("q", "df", "expected"),
     [  # the two-sided values of a printed t table

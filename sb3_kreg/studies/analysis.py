@@ -21,6 +21,9 @@ The procedure:
   stands beside it; the p-values are adjusted by Holm's procedure across the comparisons with a fixed sequence
   within each (:func:`~sb3_kreg.studies.statistics.holm_fixed_sequence`). Endpoints: the transfer metrics, and
   ``retention`` (:mod:`sb3_kreg.studies.retention`) for arms whose runs start from their prior.
+- **By stage** (exploratory, not adjusted). A look that pools registered stages also gives each stage's
+  differences and a permutation test that splits the runs only within stages
+  (:func:`~sb3_kreg.studies.statistics.stratified_permutation_test`): stages may run on different machines.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ from sb3_kreg.studies.statistics import (
     holm_fixed_sequence,
     permutation_test,
     runs_needed,
+    stratified_permutation_test,
     t_ci,
     welch_test,
 )
@@ -52,6 +56,7 @@ __all__ = [
     "EndpointTest",
     "RegisteredAnalysis",
     "RunsNeeded",
+    "StageComparison",
     "registered_analysis",
     "registered_markdown",
 ]
@@ -155,6 +160,28 @@ class RunsNeeded:
 
 
 @dataclass(frozen=True)
+class StageComparison:
+    """One comparison's endpoint stage by stage, in a look that pools registered stages (exploratory: not part of
+    the registered test; the stages' runs may come from different machines).
+
+    :param arm: the compared arm.
+    :param against: the arm it is compared with.
+    :param metric: the endpoint.
+    :param stages: each stage's seeds, first and last.
+    :param welch: Welch's interval and test of the difference within each stage (arm − against).
+    :param p_value: the two-sided permutation p-value of the pooled difference over the splits that keep each
+        stage's runs per arm (:func:`~sb3_kreg.studies.statistics.stratified_permutation_test`).
+    """
+
+    arm: str
+    against: str
+    metric: str
+    stages: tuple[tuple[int, int], ...]
+    welch: tuple[WelchResult, ...]
+    p_value: float
+
+
+@dataclass(frozen=True)
 class RegisteredAnalysis:
     """A sweep's pre-registered analysis at one look (or before the first).
 
@@ -175,6 +202,8 @@ class RegisteredAnalysis:
         comparison by comparison, endpoints in testing order).
     :param problem: why a reached look is not tested (its runs' epochs differ), ``None`` otherwise.
     :param notes: the analysis's registered notes.
+    :param by_stage: when the look pools registered stages, each comparison's endpoints stage by stage
+        (:class:`StageComparison`, exploratory); empty otherwise.
     """
 
     registered: str
@@ -191,6 +220,7 @@ class RegisteredAnalysis:
     needed: tuple[RunsNeeded, ...]
     problem: str | None
     notes: str
+    by_stage: tuple[StageComparison, ...] = ()
 
     @property
     def level(self) -> float:
@@ -409,7 +439,51 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
             # the paper's differences are to its reference
             if against == reference and metric in comparison.endpoints and key in paper:
                 needed.append(runs(comparison, metric, float(paper[key]), "paper"))
-    return replace(before_look, stage=stage, seeds=seeds, n_epochs=n_epochs, tests=tuple(tests), needed=tuple(needed))
+    by_stage = _by_stage(comparisons, values, seeds, stages)
+    return replace(
+        before_look,
+        stage=stage,
+        seeds=seeds,
+        n_epochs=n_epochs,
+        tests=tuple(tests),
+        needed=tuple(needed),
+        by_stage=by_stage,
+    )
+
+
+def _by_stage(
+    comparisons: tuple[Comparison, ...],
+    values: dict[tuple[str, str], np.ndarray],
+    seeds: tuple[int, ...],
+    stages: tuple[int, ...],
+) -> tuple[StageComparison, ...]:
+    """Each comparison's endpoints stage by stage (seed ``s`` is in the first stage whose size exceeds it), when
+    the look's seeds span more than one registered stage; ``values`` hold one value per seed, in ``seeds``'
+    order, for every arm and endpoint."""
+    stage_of = [next((i for i, n in enumerate(stages) if seed < n), len(stages)) for seed in seeds]
+    if len(set(stage_of)) < 2 or min(stage_of.count(i) for i in set(stage_of)) < 2:
+        return ()  # one stage, or a stage too small for Welch's interval
+    order = sorted(set(stage_of))
+    of_stage = {i: [seed for seed, k in zip(seeds, stage_of, strict=True) if k == i] for i in order}
+    bounds = tuple((min(of_stage[i]), max(of_stage[i])) for i in order)
+    rows = []
+    for comparison in comparisons:
+        for metric in comparison.endpoints:
+            ours, theirs = values[comparison.arm, metric], values[comparison.against, metric]
+            within = np.array(stage_of)
+            rows.append(
+                StageComparison(
+                    arm=comparison.arm,
+                    against=comparison.against,
+                    metric=metric,
+                    stages=bounds,
+                    welch=tuple(welch_test(ours[within == i], theirs[within == i]) for i in order),
+                    p_value=stratified_permutation_test(
+                        ours, theirs, stage_of, stage_of, REGISTERED_SPLITS, exact_splits=REGISTERED_EXACT_SPLITS
+                    ),
+                )
+            )
+    return tuple(rows)
 
 
 def _p(value: float) -> str:
@@ -538,6 +612,29 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
                 f"{test.diff:+.3f} [{low:+.3f}, {high:+.3f}] | {_p(test.welch.p_value)} | {_p(test.p_value)} | "
                 f"{_p(test.adjusted)} | {_verdict(test, before, against_name(test.against))} |"
             )
+
+        if analysis.by_stage:
+            stages = analysis.by_stage[0].stages
+            lines += [
+                "",
+                "By stage (exploratory, beside the registered test, not adjusted): the stages' runs may come from "
+                "different machines, and a shift common to a stage's runs cancels in its Δ. Each stage's "
+                "difference [95 % Welch], and the two-sided permutation test of the pooled difference over the "
+                "splits that keep each stage's runs per arm (exact up to "
+                f"{REGISTERED_EXACT_SPLITS:,} splits, else {REGISTERED_SPLITS:,} random ones).",
+                "",
+                "| comparison | endpoint | "
+                + " | ".join(f"Δ, seeds {first}–{last}" for first, last in stages)
+                + " | within-stage permutation p |",
+                "| --- | --- | " + "--- | " * len(stages) + "--- |",
+            ]
+            label_of = {test.arm: test.label for test in analysis.tests}
+            for by_stage in analysis.by_stage:
+                cells = [f"{w.diff:+.3f} [{w.ci[0]:+.3f}, {w.ci[1]:+.3f}]" for w in by_stage.welch]
+                lines.append(
+                    f"| {row_name(label_of.get(by_stage.arm, name(by_stage.arm)), by_stage.against)} | "
+                    f"{METRIC_LABELS[by_stage.metric]} | " + " | ".join(cells) + f" | {_p(by_stage.p_value)} |"
+                )
 
         first_level = analysis.level / len(analysis.comparisons)
         lines += [

@@ -5,7 +5,8 @@ Each function takes one value per run (repetition), e.g. a metric of :mod:`sb3_k
 - :func:`t_ci`: the Student t interval of an arm's mean; :func:`welch_test`: Welch's interval and test of the
   difference of two arms' means (both keep their coverage with few runs, where a percentile bootstrap
   interval, :func:`bootstrap_ci` or :func:`bootstrap_diff_ci`, is too narrow).
-- :func:`permutation_test`: the two-sided p-value of a difference of means, exact for small arms.
+- :func:`permutation_test`: the two-sided p-value of a difference of means, exact for small arms;
+  :func:`stratified_permutation_test`: the same with the runs split only within strata (e.g. stages).
 - :func:`holm`: Holm's adjustment of a family of p-values; :func:`holm_fixed_sequence`: Holm across
   comparisons with a fixed testing order of endpoints within each.
 - :func:`runs_needed`: how many runs per arm a difference of a given size needs, from the spread of runs.
@@ -40,6 +41,7 @@ __all__ = [
     "interquartile_mean",
     "permutation_test",
     "runs_needed",
+    "stratified_permutation_test",
     "t_ci",
     "welch_test",
 ]
@@ -368,18 +370,89 @@ def permutation_test(
     elif isinstance(exact_splits, bool) or not isinstance(exact_splits, (int, np.integer)) or exact_splits < 1:
         raise ValueError(f"exact_splits must be an int >= 1 or None, got {exact_splits!r}")
     pooled = np.concatenate([a, b])
-    observed = abs(a.mean() - b.mean())
-    tolerance = 1e-9 * float(np.abs(pooled).max())  # a split that ties the observed one up to rounding counts
     n, k = pooled.size, a.size
     if math.comb(n, k) <= exact_splits:
         splits = np.array(list(itertools.combinations(range(n), k)), dtype=np.int64)
-        extra = 0
-    else:
-        rng = np.random.default_rng(seed)
-        splits = np.argsort(rng.random((int(n_resamples), n)), axis=1)[:, :k]
-        extra = 1
+        in_a = np.zeros((splits.shape[0], n), dtype=bool)
+        np.put_along_axis(in_a, splits, True, axis=1)
+        return _split_p_value(pooled, k, in_a, extra=0)
+    rng = np.random.default_rng(seed)
+    splits = np.argsort(rng.random((int(n_resamples), n)), axis=1)[:, :k]
     in_a = np.zeros((splits.shape[0], n), dtype=bool)
     np.put_along_axis(in_a, splits, True, axis=1)
+    return _split_p_value(pooled, k, in_a, extra=1)
+
+
+def _split_p_value(pooled: np.ndarray, k: int, in_a: np.ndarray, extra: int) -> float:
+    """The share of splits (rows of ``in_a``: which pooled runs go to the first group of ``k``) whose difference
+    of means is at least the observed one's (the first ``k`` runs against the rest) in magnitude; ``extra``
+    counts the observed split once more (1 for random splits, so that p is never 0)."""
+    n = pooled.size
+    observed = abs(pooled[:k].mean() - pooled[k:].mean())
+    tolerance = 1e-9 * float(np.abs(pooled).max())  # a split that ties the observed one up to rounding counts
     sum_a = (in_a * pooled).sum(axis=1)
     diffs = np.abs(sum_a / k - (pooled.sum() - sum_a) / (n - k))
-    return float((np.count_nonzero(diffs >= observed - tolerance) + extra) / (splits.shape[0] + extra))
+    return float((np.count_nonzero(diffs >= observed - tolerance) + extra) / (in_a.shape[0] + extra))
+
+
+def stratified_permutation_test(
+    values: Sequence[float] | np.ndarray,
+    reference: Sequence[float] | np.ndarray,
+    strata: Sequence[Any],
+    reference_strata: Sequence[Any],
+    n_resamples: int = 20_000,
+    seed: int | None = 0,
+    exact_splits: int | None = None,
+) -> float:
+    """Two-sided permutation p-value of ``mean(values) − mean(reference)`` when the runs come in strata (e.g.
+    stages of a study run on different machines): only the splits that keep each stratum's number of runs in
+    each group count, so that a shift common to one stratum's runs stays out of the null distribution.
+
+    Every such split is enumerated when there are at most ``exact_splits`` of them (the product over the strata
+    of their splits), else ``n_resamples`` random ones are drawn (the observed split then counts once more).
+    With a single stratum it is :func:`permutation_test`.
+
+    >>> stratified_permutation_test([1.0, 11.0], [0.0, 10.0], ["a", "b"], ["a", "b"])  # 2 of the 4 splits
+    0.5
+
+    :param values: one value per run of the arm (at least 1).
+    :param reference: one value per run of the reference arm (at least 1).
+    :param strata: the stratum of each of ``values`` (any hashable labels).
+    :param reference_strata: the stratum of each of ``reference``.
+    :param n_resamples: the random splits drawn when there are more than ``exact_splits``.
+    :param seed: seed of the random splits.
+    :param exact_splits: the most splits enumerated (default: ``n_resamples``).
+    :return: the p-value, in (0, 1].
+    """
+    a, b = _values(values), _values(reference)
+    labels = list(strata) + list(reference_strata)
+    if len(strata) != a.size or len(reference_strata) != b.size:
+        raise ValueError(
+            f"strata must give one stratum per run: {len(strata)} for {a.size} values and {len(reference_strata)} "
+            f"for {b.size} reference values"
+        )
+    if isinstance(n_resamples, bool) or not isinstance(n_resamples, (int, np.integer)) or n_resamples < 1:
+        raise ValueError(f"n_resamples must be an int >= 1, got {n_resamples!r}")
+    if exact_splits is None:
+        exact_splits = n_resamples
+    elif isinstance(exact_splits, bool) or not isinstance(exact_splits, (int, np.integer)) or exact_splits < 1:
+        raise ValueError(f"exact_splits must be an int >= 1 or None, got {exact_splits!r}")
+    pooled = np.concatenate([a, b])
+    n, k = pooled.size, a.size
+    groups = [
+        (np.array([i for i, label in enumerate(labels) if label == stratum]), sum(1 for x in strata if x == stratum))
+        for stratum in dict.fromkeys(labels)
+    ]
+    n_splits = math.prod(math.comb(idx.size, k_s) for idx, k_s in groups)
+    if n_splits <= exact_splits:
+        per_stratum = [[idx[list(c)] for c in itertools.combinations(range(idx.size), k_s)] for idx, k_s in groups]
+        in_a = np.zeros((n_splits, n), dtype=bool)
+        for row, chosen in enumerate(itertools.product(*per_stratum)):
+            in_a[row, np.concatenate(chosen).astype(np.int64)] = True
+        return _split_p_value(pooled, k, in_a, extra=0)
+    rng = np.random.default_rng(seed)
+    in_a = np.zeros((int(n_resamples), n), dtype=bool)
+    for idx, k_s in groups:
+        picks = idx[np.argsort(rng.random((int(n_resamples), idx.size)), axis=1)[:, :k_s]]
+        np.put_along_axis(in_a, picks, True, axis=1)
+    return _split_p_value(pooled, k, in_a, extra=1)
