@@ -384,7 +384,12 @@ def _restore(args: argparse.Namespace) -> int:
     n = len(summary.restored)
     print(f"restored {n} finished run{'' if n == 1 else 's'} into {args.runs_dir} (no models or checkpoints)")
     if summary.kept:
-        print(f"left {len(summary.kept)} run folder(s) already there as they were: {_names(summary.kept)}")
+        print(f"left {len(summary.kept)} finished run folder(s) already there as they were: {_names(summary.kept)}")
+    if summary.resuming:
+        print(
+            f"left {len(summary.resuming)} unfinished run folder(s) with progress of their own as they were (they "
+            f"resume, and a later collect replaces the committed runs with theirs): {_names(summary.resuming)}"
+        )
     if summary.unfinished:
         print(
             f"not restored: {len(summary.unfinished)} unfinished run(s), which the sweep trains from the start: "

@@ -245,3 +245,126 @@ def test_restore_refuses_what_collect_never_writes_and_another_sweep(tmp_path, t
     with pytest.raises(ConfigError, match="holds another sweep .*'other'.* than .*'tiny'"):
         restore_results(results, runs)
     assert sorted(path.name for path in runs.iterdir()) == ["sweep.yml"]
+
+
+def test_restore_replaces_a_planned_run_folder_and_keeps_one_with_progress(tmp_path, trained):
+    """On a new machine a sweep may have planned its run folders before the restore: those (a marker and a config,
+    nothing else) are replaced by the finished runs; an unfinished folder with scores of its own is left to
+    resume, and is reported so; a dangling link or a folder of the user's own where a run goes is an error."""
+    from sb3_kreg.runs.run_folder import write_run_marker
+    from sb3_kreg.studies.collect import restore_results
+
+    root, run = _sweep(tmp_path, trained)
+    shutil.copytree(run, root / "kreg" / "seed-0")
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    runs = tmp_path / "new"
+    planned = runs / "reference" / "seed-0"
+    planned.mkdir(parents=True)
+    write_run_marker(planned)
+    shutil.copy2(results / "reference" / "seed-0" / "config.yml", planned / "config.yml")
+    progress = runs / "kreg" / "seed-0"
+    progress.mkdir(parents=True)
+    write_run_marker(progress)
+    shutil.copy2(results / "kreg" / "seed-0" / "config.yml", progress / "config.yml")
+    (progress / "scores.csv").write_bytes((results / "kreg" / "seed-0" / "scores.csv").read_bytes())
+    before = _snapshot(progress)
+    summary = restore_results(results, runs)
+    assert summary.restored == (planned,) and summary.resuming == (progress,) and not summary.kept
+    assert (planned / "done").read_bytes() == (results / "reference" / "seed-0" / "done").read_bytes()
+    assert _snapshot(progress) == before and not list(runs.rglob(".seed-*"))
+    # A planned folder that a sweep is starting right now (it holds the lock) is left to it.
+    from sb3_kreg.runs.run_lock import RunLock
+
+    busy_runs = tmp_path / "busy"
+    busy = busy_runs / "reference" / "seed-0"
+    busy.mkdir(parents=True)
+    write_run_marker(busy)
+    lock = RunLock(busy)
+    lock.acquire()
+    try:
+        summary = restore_results(results, busy_runs)
+    finally:
+        lock.release()
+    assert busy in summary.resuming and not (busy / "done").exists()
+
+    other = tmp_path / "other"
+    (other / "reference").mkdir(parents=True)
+    (other / "reference" / "seed-0").symlink_to(tmp_path / "gone")
+    with pytest.raises(ConfigError, match=r"seed-0 exists and is not a folder: expected a run folder or nothing"):
+        restore_results(results, other)
+    (other / "reference" / "seed-0").unlink()
+    (other / "reference" / "seed-0").mkdir()
+    (other / "reference" / "seed-0" / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match=r"runs folder .*other"):
+        restore_results(results, other)
+    assert (other / "reference" / "seed-0" / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in other.iterdir()) == ["reference"]  # nothing written before the error
+
+
+def test_restore_reads_and_checks_every_file_before_writing(tmp_path, trained, monkeypatch):
+    from pathlib import Path
+
+    from sb3_kreg.studies.collect import restore_results
+
+    root, _ = _sweep(tmp_path, trained)
+    shutil.copytree(root / "reference" / "seed-0", root / "reference" / "seed-1")
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    runs = tmp_path / "new"
+    late = results / "reference" / "seed-1"  # the second run: the first is checked and would be written first
+    good = {name: (late / name).read_bytes() for name in ("best.json", "training.csv")}
+    for name, content, message in [
+        ("best.json", b"\x00garbage", r"seed-1/best\.json: cannot be read \(UnicodeDecodeError|best-epoch record"),
+        ("best.json", b"[1]", r"seed-1/best\.json: expected a run's best-epoch record \(a JSON object\)"),
+        ("training.csv", b"a,b\n1,2\n", r"seed-1/training\.csv: its header is \['a', 'b'\], expected a training log"),
+    ]:
+        (late / name).write_bytes(content)
+        with pytest.raises(ConfigError, match=message):
+            restore_results(results, runs)
+        (late / name).write_bytes(good[name])
+        assert not runs.exists()
+    (late / "best.json").unlink()
+    (late / "best.json").mkdir()
+    with pytest.raises(ConfigError, match=r"seed-1/best\.json is not a regular file"):
+        restore_results(results, runs)
+    (late / "best.json").rmdir()
+    (late / "best.json").write_bytes(good["best.json"])
+    read_bytes = Path.read_bytes
+
+    def unreadable(path):
+        if path == late / "training.csv":
+            raise PermissionError(13, "Permission denied")
+        return read_bytes(path)
+
+    monkeypatch.setattr(Path, "read_bytes", unreadable)
+    with pytest.raises(ConfigError, match=r"seed-1/training\.csv cannot be read \(Permission denied\)"):
+        restore_results(results, runs)
+    monkeypatch.setattr(Path, "read_bytes", read_bytes)
+    assert not runs.exists()
+    # No sweep.yml: not a sweep's results. A runs folder that holds the results folder: refused.
+    sweep = (results / "sweep.yml").read_bytes()
+    (results / "sweep.yml").unlink()
+    with pytest.raises(ConfigError, match=r"has no sweep\.yml: expected the results of a sweep"):
+        restore_results(results, runs)
+    (results / "sweep.yml").write_bytes(sweep)
+    with pytest.raises(ConfigError, match="is .* or inside it"):
+        restore_results(results, tmp_path)
+    assert not runs.exists() and not (tmp_path / "reference").exists()
+    assert len(restore_results(results, runs).restored) == 2
+
+
+def test_a_restored_run_keeps_its_training_csv_through_collect(tmp_path, trained):
+    """A restored run has no TensorBoard events: a collect into another results folder keeps the training.csv
+    it came with instead of dropping it."""
+    from sb3_kreg.studies.collect import restore_results
+
+    root, _ = _sweep(tmp_path, trained)
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    runs = tmp_path / "new"
+    restore_results(results, runs)
+    fresh = tmp_path / "fresh"
+    collect_results(runs, fresh)
+    name = "reference/seed-0/training.csv"
+    assert (fresh / name).read_bytes() == (results / name).read_bytes()

@@ -462,3 +462,61 @@ def test_a_run_that_fails_at_the_time_limit_is_failed_not_stopped(tmp_path):
     assert "[sweep] stopped stopped at the time limit; it resumes from its last checkpoint" in lines
     assert any(line.startswith("[sweep] FAILED crashed (exit 1, 6/7): [crashed] last words") for line in lines)
     assert "[sweep] finished finished (7/7)" in lines
+
+
+def test_a_restored_run_gives_its_recorded_time_and_a_population_member_none(tmp_path):
+    from sb3_kreg.studies.sweep import _finished_hours
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "done").write_text(json.dumps({"epochs": 3, "train_time_s": 7200.0}))
+    assert _finished_hours(run) == pytest.approx(2.0)  # no train.log: restored from its results
+    (run / "train.log").write_text("[population] 4 runs\n")
+    assert _finished_hours(run) is None  # an older population member, told by its log
+    (run / "train.log").unlink()
+    (run / "done").write_text(json.dumps({"epochs": 3, "train_time_s": 7200.0, "population": 4}))
+    assert _finished_hours(run) is None
+    (run / "done").write_text("{not json")
+    assert _finished_hours(run) is None
+
+
+@pytest.mark.parametrize(
+    ("record", "message"),
+    [
+        (
+            {"experiment": "tiny", "preset": "cpu", "seeds": ["x"]},
+            r"seeds is \['x'\], expected a list of integers >= 0",
+        ),
+        ({"experiment": "tiny", "preset": "cpu", "seeds": 5}, r"seeds is 5, expected a list of integers >= 0"),
+        ({"experiment": "tiny", "preset": "cpu", "arms": 3}, r"arms is 3, expected a mapping of arm names"),
+        ({"experiment": ["tiny"], "preset": "cpu"}, r"experiment is \['tiny'\], expected a name"),
+        ([1, 2], r"expected a sweep record \(a mapping\), got list"),
+    ],
+)
+def test_a_bad_sweep_record_is_one_clear_error(tmp_path, capsys, record, message):
+    """A sweep.yml that a sweep cannot go on from (e.g. restored from a hand-edited results folder) is refused
+    with the file and the bad value named, and is left as it was."""
+    import re
+
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path))
+    root = tmp_path / "sweep"
+    root.mkdir()
+    (root / "sweep.yml").write_text(yaml.safe_dump(record))
+    before = (root / "sweep.yml").read_bytes()
+    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference"]) == 2
+    err = capsys.readouterr().err
+    assert re.search(r"sweep\.yml: " + message, err) and "Traceback" not in err
+    assert (root / "sweep.yml").read_bytes() == before and not (root / "reference").exists()
+
+
+def test_a_time_limit_leaves_the_robustness_step_when_it_has_passed(tmp_path, capsys):
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path), robustness=ROBUSTNESS)
+    root = tmp_path / "sweep"
+    sweep = ["sweep", str(experiment), "--root", str(root)]
+    assert main([*sweep, "--jobs", "2"]) == 0
+    (root / "robustness.csv").unlink()
+    capsys.readouterr()
+    assert main([*sweep, "--time-limit", "0.000001s"]) == 0  # every run done, the limit already past
+    assert "every run is done; the robustness step is left for a later sweep" in capsys.readouterr().out
+    assert not (root / "robustness.csv").exists()
+    assert main(sweep) == 0 and (root / "robustness.csv").is_file()

@@ -80,6 +80,7 @@ __all__ = [
     "is_finished",
     "is_run_folder",
     "mark_finished",
+    "read_sweep_record",
     "seed_folders",
     "write_run_marker",
 ]
@@ -304,3 +305,40 @@ def mark_finished(run_dir: Path, record: dict[str, Any]) -> None:
     :param record: its content (epochs, timesteps, final score, times).
     """
     atomic_write_text(run_dir / DONE, json.dumps(record, indent=1) + "\n")
+
+
+def read_sweep_record(folder: Path) -> dict[str, Any] | None:
+    """A sweep folder's ``sweep.yml`` (:data:`SWEEP_FILE`), checked where a sweep and a restore rely on it.
+
+    :param folder: the sweep folder.
+    :return: the record, ``None`` when the folder has no ``sweep.yml``.
+    :raises ConfigError: when it cannot be read as YAML, is not a mapping, or its ``experiment`` or ``preset`` is
+        not a name, its ``arms`` neither a mapping nor a list of names, or its ``seeds`` not a list of integers
+        ``>= 0``.
+    """
+    from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
+
+    path = folder / SWEEP_FILE
+    if not path.is_file():
+        return None
+    try:
+        data = load_yaml_file(path)
+    except YamlError as error:
+        raise ConfigError(str(error)) from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a sweep record (a mapping), got {type(data).__name__}")
+    for key in ("experiment", "preset"):
+        if data.get(key) is not None and not isinstance(data[key], str):
+            raise ConfigError(f"{path}: {key} is {data[key]!r}, expected a name")
+    arms = data.get("arms")
+    if arms is not None and not (
+        isinstance(arms, dict) or (isinstance(arms, list) and all(isinstance(arm, str) for arm in arms))
+    ):
+        raise ConfigError(f"{path}: arms is {arms!r}, expected a mapping of arm names or a list of them")
+    seeds = data.get("seeds")
+    if seeds is not None and not (
+        isinstance(seeds, list)
+        and all(isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0 for seed in seeds)
+    ):
+        raise ConfigError(f"{path}: seeds is {seeds!r}, expected a list of integers >= 0")
+    return data

@@ -24,13 +24,14 @@ run folders are gone it puts the finished runs of a results folder into a new sw
 
 from __future__ import annotations
 
+import errno
 import functools
 import os
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import BinaryIO
 
 from sb3_kreg.common.atomic import atomic_write, fsync_dir, temporary_name, write_synced
 from sb3_kreg.config import ConfigError
@@ -46,6 +47,7 @@ from sb3_kreg.runs.run_folder import (
     SCORES,
     SWEEP_FILE,
     TRAINING_LOG,
+    read_sweep_record,
     write_run_marker,
 )
 from sb3_kreg.runs.run_state import inspect_run
@@ -137,8 +139,11 @@ def _plan(runs_dir: Path, results_dir: Path, echo: Callable[[str], object] | Non
         epoch_steps = _epoch_steps(state.config)
         try:
             text = training_csv_text(run_dir, epoch_steps)
-        except FileNotFoundError as error:  # no TensorBoard events (yet)
-            if echo is not None:
+        except FileNotFoundError as error:  # no TensorBoard events (yet), or a restored run's
+            own = run_dir / TRAINING_LOG
+            if own.is_file() and not own.is_symlink():  # a restored run keeps the training.csv it came with
+                writes.append(_Write(results_dir / run_dir.relative_to(runs_dir) / TRAINING_LOG, own.read_bytes(), own))
+            elif echo is not None:
                 echo(f"no {TRAINING_LOG} for {run_dir}: {error}")
             continue
         destination = results_dir / run_dir.relative_to(runs_dir) / TRAINING_LOG
@@ -191,26 +196,79 @@ RESTORED_FILES = (CONFIG, SCORES, BEST, TRAINING_LOG, DONE)
 class RestoreSummary:
     """What :func:`restore_results` did.
 
-    :param restored: the run folders it wrote (finished runs).
-    :param kept: run folders that were already in the runs folder, left as they were.
+    :param restored: the run folders it wrote (finished runs), including folders a sweep had only planned.
+    :param kept: finished run folders that were already in the runs folder, left as they were.
+    :param resuming: unfinished run folders already in the runs folder with progress of their own (scores or a
+        checkpoint) or busy in a sweep, left as they were: they resume, and a later ``collect`` replaces the
+        committed run with theirs.
     :param unfinished: run folders of the results folder without ``done``: not restored (their checkpoints are
         not in a results folder, so the sweep trains them from the start).
     """
 
     restored: tuple[Path, ...]
     kept: tuple[Path, ...]
+    resuming: tuple[Path, ...]
     unfinished: tuple[Path, ...]
 
 
-def _finished_results(results_dir: Path) -> tuple[list[Path], list[Path]]:
-    """The run folders of a results folder (relative), checked: the finished ones and the unfinished ones."""
+@dataclass(frozen=True)
+class _FinishedRun:
+    """A finished run of a results folder, read and checked: its folder (relative) and its files' contents."""
+
+    relative: Path
+    files: dict[str, bytes]
+
+
+#: The files a finished run of a results folder must have (the others of :data:`RESTORED_FILES` are optional).
+_REQUIRED = (CONFIG, SCORES, DONE)
+
+
+def _read_result_file(path: Path, where: str) -> bytes:
+    """The bytes of one result file, refused when it is not a regular file or cannot be read."""
+    if not path.is_file():
+        raise ConfigError(f"{where}: {path} is not a regular file: expected the file collect writes")
+    try:
+        return path.read_bytes()
+    except OSError as error:
+        raise ConfigError(f"{where}: {path} cannot be read ({error.strerror or type(error).__name__})") from None
+
+
+def _check_json_record(path: Path, content: bytes, what: str) -> None:
+    """Refuse a JSON record (``done``, ``best.json``) that is not a JSON object."""
+    import json
+
+    try:
+        record = json.loads(content.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as error:
+        raise ConfigError(f"{path}: cannot be read ({type(error).__name__}): expected {what}") from None
+    if not isinstance(record, dict):
+        raise ConfigError(f"{path}: expected {what} (a JSON object)")
+
+
+def _check_training_log(path: Path, content: bytes) -> None:
+    """Refuse a ``training.csv`` that is not the CSV :mod:`sb3_kreg.runs.training_log` writes."""
+    import csv
+    import io
+
+    try:
+        rows = list(csv.reader(io.StringIO(content.decode("utf-8"), newline="")))
+    except (UnicodeDecodeError, csv.Error) as error:
+        raise ConfigError(f"{path}: cannot be read ({type(error).__name__}): expected a training log") from None
+    if not rows or rows[0][:2] != ["epoch", "timesteps"]:
+        header = rows[0] if rows else []
+        raise ConfigError(f"{path}: its header is {header!r}, expected a training log's (epoch, timesteps, ...)")
+
+
+def _finished_results(results_dir: Path) -> tuple[list[_FinishedRun], list[Path]]:
+    """The run folders of a results folder, read and checked: the finished runs (with their files' contents)
+    and the unfinished ones (relative)."""
     from sb3_kreg.config import RunSpec
 
     where = f"results folder {str(results_dir)!r}"
     for path in results_dir.rglob("*"):
         if path.is_symlink():
             raise ConfigError(f"{where}: {path} is a symbolic link: expected only the files collect writes")
-    finished: list[Path] = []
+    finished: list[_FinishedRun] = []
     unfinished: list[Path] = []
     for config in sorted(results_dir.rglob(CONFIG)):
         relative = config.parent.relative_to(results_dir)
@@ -222,40 +280,27 @@ def _finished_results(results_dir: Path) -> tuple[list[Path], list[Path]]:
             RunSpec.from_file(config)  # a config that is not a run's is refused before anything is written
         except ConfigError as error:
             raise ConfigError(f"{where}: {error}") from None
-        done = config.parent / DONE
-        if done.exists():
-            if not (config.parent / SCORES).is_file():
-                raise ConfigError(f"{where}: {relative} has {DONE} but no {SCORES}")
-            _check_done(done)
-        read_scores(config.parent / SCORES)
-        (finished if done.exists() else unfinished).append(relative)
+        run_dir = config.parent
+        if not os.path.lexists(run_dir / DONE):
+            read_scores(run_dir / SCORES)
+            unfinished.append(relative)
+            continue
+        files: dict[str, bytes] = {}
+        for name in RESTORED_FILES:
+            path = run_dir / name
+            if not os.path.lexists(path):
+                if name in _REQUIRED:
+                    raise ConfigError(f"{where}: {relative} has {DONE} but no {name}")
+                continue
+            files[name] = _read_result_file(path, where)
+        read_scores(run_dir / SCORES)
+        _check_json_record(run_dir / DONE, files[DONE], "a run's done record")
+        if BEST in files:
+            _check_json_record(run_dir / BEST, files[BEST], "a run's best-epoch record")
+        if TRAINING_LOG in files:
+            _check_training_log(run_dir / TRAINING_LOG, files[TRAINING_LOG])
+        finished.append(_FinishedRun(relative, files))
     return finished, unfinished
-
-
-def _check_done(done: Path) -> None:
-    """Refuse a ``done`` record that is not a JSON object (a folder, garbage)."""
-    import json
-
-    try:
-        record = json.loads(done.read_text(encoding="utf-8")) if done.is_file() else None
-    except (OSError, UnicodeDecodeError, ValueError) as error:
-        raise ConfigError(f"{done}: cannot be read ({type(error).__name__}): expected a run's done record") from None
-    if not isinstance(record, dict):
-        raise ConfigError(f"{done}: expected a run's done record (a JSON object)")
-
-
-def _sweep_record(folder: Path) -> dict[str, Any] | None:
-    """A sweep folder's ``sweep.yml`` (``None``: none)."""
-    path = folder / SWEEP_FILE
-    if not path.is_file():
-        return None
-    try:
-        data = load_yaml_file(path)
-    except YamlError as error:
-        raise ConfigError(str(error)) from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a sweep record (a mapping)")
-    return data
 
 
 def restore_results(results_dir: Path, runs_dir: Path) -> RestoreSummary:
@@ -267,81 +312,119 @@ def restore_results(results_dir: Path, runs_dir: Path) -> RestoreSummary:
     folder gets ``sweep.yml`` and ``experiment.yml`` where it has none. A restored run has no models,
     checkpoints, TensorBoard events or ``train.log``: ``plot``, ``report`` and a later ``collect`` work with it
     (a ``collect`` keeps its ``training.csv``), but nothing that needs its model (``evaluate``,
-    ``export-prior``), and ``sweep --list`` and ``--time-limit`` take no training time from it. Unfinished runs
-    are not restored. Every input is checked before anything is written; each run folder is written whole
-    into a temporary folder and renamed into place, and a run folder that exists already is left as it is, so
-    rerunning it is safe.
+    ``export-prior``); ``sweep --list`` and ``--time-limit`` take its training time from its ``done``. Unfinished runs
+    are not restored. A run folder that is already there is left as it is when it is finished, busy or has
+    progress of its own (scores or a checkpoint); one that a sweep has only planned is replaced. Every input is
+    read and checked before anything is written; each run folder is written whole into a temporary folder and
+    renamed into place, so rerunning it is safe.
 
     :param results_dir: the results folder of a sweep (e.g. ``results/fig2-cpu``).
     :param runs_dir: the sweep folder to restore into (e.g. ``runs/fig2-cpu``); made if missing.
     :return: what was restored, kept and left out.
-    :raises ConfigError: when ``results_dir`` is missing, holds runs (``.sb3-kreg-run`` files: the arguments
-        swapped?), no run or one run's files only, a symbolic link or a corrupt file, or comes from a sweep with
-        a robustness step (it scores every run's model); when ``runs_dir`` is inside it, is not a folder, or
-        holds another experiment's or preset's sweep.
+    :raises ConfigError: when ``results_dir`` is missing, has no ``sweep.yml``, holds runs (``.sb3-kreg-run``
+        files: the arguments swapped?), no run or one run's files only, a symbolic link, a file that is not a
+        regular one or a corrupt file, or comes from a sweep with a robustness step (it scores every run's
+        model); when ``runs_dir`` is inside it or holds it, is not a folder, holds another experiment's or
+        preset's sweep, or has something other than a run folder where a run goes.
     """
     results_dir, runs_dir = Path(results_dir), Path(runs_dir)
     if not results_dir.is_dir():
         raise ConfigError(f"results folder {str(results_dir)!r} is not a folder: expected one written by collect")
     _check_destination(runs_dir, "runs", results_dir, "results")
+    _check_destination(results_dir, "results", runs_dir, "runs")
     _refuse_runs_in(results_dir, first="results")
     finished, unfinished = _finished_results(results_dir)
     if not finished and not unfinished:
         raise ConfigError(
             f"results folder {str(results_dir)!r} holds no run ({CONFIG}): expected one written by collect"
         )
-    record = _sweep_record(results_dir)
-    if record is not None and record.get("robustness"):
+    record = read_sweep_record(results_dir)
+    if record is None:
+        raise ConfigError(
+            f"results folder {str(results_dir)!r} has no {SWEEP_FILE}: expected the results of a sweep, written by "
+            "collect"
+        )
+    if record.get("robustness"):
         raise ConfigError(
             f"results folder {str(results_dir)!r} is of a sweep with a robustness step, which scores every run's "
             "model, and a restored run has none: run that sweep in full instead"
         )
-    existing = _sweep_record(runs_dir) if runs_dir.is_dir() else None
-    if record is not None and existing is not None:
+    existing = read_sweep_record(runs_dir) if runs_dir.is_dir() else None
+    if existing is not None:
         theirs, ours = ({key: data.get(key) for key in ("experiment", "preset")} for data in (existing, record))
         if theirs != ours:
             raise ConfigError(
                 f"runs folder {str(runs_dir)!r} holds another sweep ({theirs}) than {str(results_dir)!r} ({ours}): "
                 "restore into that sweep's own folder"
             )
+    sweep_files = {name: _read_result_file(results_dir / name, "results folder") for name in (SWEEP_FILE,)}
+    if (results_dir / EXPERIMENT_COPY).exists():
+        sweep_files[EXPERIMENT_COPY] = _read_result_file(results_dir / EXPERIMENT_COPY, "results folder")
+    to_write: list[tuple[_FinishedRun, Path, bool]] = []  # (run, target, replaces a planned folder)
+    kept: list[Path] = []
+    resuming: list[Path] = []
+    for run in finished:
+        target = runs_dir / run.relative
+        if target.is_symlink() or (os.path.lexists(target) and not target.is_dir()):
+            raise ConfigError(
+                f"runs folder {str(runs_dir)!r}: {target} exists and is not a folder: expected a run folder or "
+                "nothing there"
+            )
+        state = inspect_run(target, strict=False)  # busy: read from the lock table, without touching the lock
+        if state.problem:
+            raise ConfigError(f"runs folder {str(runs_dir)!r}: {state.problem}")
+        if state.finished:
+            kept.append(target)
+        elif state.busy is True or state.scored or state.latest is not None or state.damage:
+            resuming.append(target)
+        else:  # missing, empty, or planned by a sweep: nothing of its own to lose
+            to_write.append((run, target, state.is_run))
     runs_dir.mkdir(parents=True, exist_ok=True)
-    for name in (SWEEP_FILE, EXPERIMENT_COPY):
-        source = results_dir / name
-        if source.is_file() and not (runs_dir / name).exists():
-            content = source.read_bytes()
+    for name, content in sweep_files.items():
+        if not (runs_dir / name).exists():
             atomic_write(runs_dir / name, functools.partial(_write_bytes, content))
     restored: list[Path] = []
-    kept: list[Path] = []
-    for relative in finished:
-        target = runs_dir / relative
+    for run, target, planned in to_write:
         target.parent.mkdir(parents=True, exist_ok=True)
-        if target.exists() or not _restore_run(results_dir / relative, target):
-            kept.append(target)
-        else:
+        if _restore_run(run, target, planned):
             restored.append(target)
-    return RestoreSummary(tuple(restored), tuple(kept), tuple(runs_dir / relative for relative in unfinished))
+        else:
+            kept.append(target)
+    return RestoreSummary(
+        tuple(restored), tuple(kept), tuple(resuming), tuple(runs_dir / relative for relative in unfinished)
+    )
 
 
-def _restore_run(source: Path, target: Path) -> bool:
+def _restore_run(run: _FinishedRun, target: Path, planned: bool) -> bool:
     """Write one finished run's folder whole: its files into a temporary folder beside ``target``, renamed into
-    place only if ``target`` is still missing (or empty). Whether it was written."""
+    place if ``target`` is still missing or empty, or (``planned``) in place of the planned folder there.
+    Whether it was written (not: another process filled ``target`` meanwhile)."""
     tmp = temporary_name(target)
-    if tmp.exists():
-        shutil.rmtree(tmp)  # this process's own leftover
+    aside = target.with_name(f".{target.name}.planned-{os.getpid()}")
+    for leftover in (tmp, aside):
+        if leftover.exists():
+            shutil.rmtree(leftover)  # this process's own leftovers
     tmp.mkdir()
     try:
         write_run_marker(tmp)
         for name in RESTORED_FILES:
-            if (source / name).is_file():
-                content = (source / name).read_bytes()
-                write_synced(tmp / name, functools.partial(_write_bytes, content))
+            if name in run.files:
+                write_synced(tmp / name, functools.partial(_write_bytes, run.files[name]))
         fsync_dir(tmp)
+        if planned:
+            os.rename(target, aside)
         try:
             os.rename(tmp, target)  # refuses a target that another process has filled meanwhile
-        except OSError:
-            return False
+        except OSError as error:
+            if planned:
+                os.rename(aside, target)
+            if error.errno in (errno.ENOTEMPTY, errno.EEXIST):
+                return False
+            raise ConfigError(f"cannot restore {target}: {error.strerror or error}") from None
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+        if aside.exists():
+            shutil.rmtree(aside, ignore_errors=True)
     fsync_dir(target.parent)
     return True

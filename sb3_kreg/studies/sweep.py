@@ -20,7 +20,6 @@ runs), ``ray`` (:mod:`sb3_kreg.studies.sweep_ray`: a Ray task per run, on this m
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
@@ -36,7 +35,6 @@ import yaml
 from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.config import ConfigError, Experiment, RunSpec
 from sb3_kreg.config.experiment import comparison_plan
-from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
 from sb3_kreg.runs.checkpoints import Checkpoint
 from sb3_kreg.runs.exit_codes import EXIT_BUSY, EXIT_FAILED
 from sb3_kreg.runs.preparation import prepare_run
@@ -47,6 +45,7 @@ from sb3_kreg.runs.run_folder import (
     SWEEP_FILE,
     TRAIN_LOG,
     is_finished,
+    read_sweep_record,
     write_run_marker,
 )
 from sb3_kreg.runs.run_lock import RunBusyError, RunLock
@@ -158,13 +157,18 @@ def _finished_hours(run_dir: Path) -> float | None:
     """A finished run's ``train_time_s`` in hours (``None``: unreadable, not recorded, or a population's)."""
     try:
         record = json.loads((run_dir / DONE).read_text(encoding="utf-8"))
-        # No log (a run restored from its results): whether it was a population's cannot be told, so no time.
-        with open(run_dir / TRAIN_LOG, encoding="utf-8", errors="replace") as log:
-            first_line = log.readline()
     except (OSError, ValueError):
         return None
-    # A population member records the population's time (runs finished before ``population`` was recorded
-    # are told by their log's first line, which names the population).
+    try:
+        with open(run_dir / TRAIN_LOG, encoding="utf-8", errors="replace") as log:
+            first_line = log.readline()
+    except FileNotFoundError:  # a run restored from its results, or trained outside a sweep
+        first_line = ""
+    except OSError:
+        return None
+    # A population member records the population's time. Members finished before ``population`` was recorded are
+    # told by their log's first line, which names the population; restored without their log, they would count
+    # the population's time, which only makes the estimates cautious.
     if not isinstance(record, dict) or "population" in record or first_line.startswith("[population] "):
         return None
     seconds = record.get("train_time_s")
@@ -305,12 +309,7 @@ def _arm_record(experiment: Experiment, arm: str) -> dict[str, Any]:
 
 
 def _sweep_record(experiment: Experiment, preset: str, runs: Sequence[SweepRun], root: Path) -> dict[str, Any]:
-    previous: dict[str, Any] = {}
-    sweep_file = root / SWEEP_FILE
-    if sweep_file.is_file():
-        with contextlib.suppress(YamlError):
-            loaded = load_yaml_file(sweep_file)
-            previous = loaded if isinstance(loaded, dict) else {}
+    previous = read_sweep_record(root) or {}
     if previous and (previous.get("experiment"), previous.get("preset")) != (experiment.name, preset):
         raise ConfigError(
             f"{root} holds the sweep {previous.get('experiment')!r} (preset {previous.get('preset')!r}), "
@@ -409,7 +408,7 @@ def run_sweep(
         :class:`~sb3_kreg.population.Population`).
     :param time_limit_s: be done within this many seconds (local and population backends): start no run
         expected to end after it (:func:`expected_seconds`), and stop the runs still going at it, as Ctrl-C does
-        (each keeps its last checkpoint). ``None``: no limit.
+        (each keeps its last checkpoint); the robustness step starts only before it. ``None``: no limit.
     :return: 0 when every run finished, is being trained by another process (a second sweep of the same
         folder shares the runs with the first: it skips those the first is training) or was left to a later
         sweep by the time limit; 1 if a run failed.
@@ -462,7 +461,10 @@ def run_sweep(
         echo(f"[sweep] time limit: {len(left)} run(s) left for a later sweep; rerun the same command to go on")
         return 0
     if experiment.robustness_settings(preset_name) is not None:
-        sweep_robustness(root, echo=echo, jobs=jobs)
+        if limit is not None and time.monotonic() >= limit.deadline:
+            echo("[sweep] time limit: every run is done; the robustness step is left for a later sweep")
+            return 0
+        sweep_robustness(root, echo=echo, jobs=jobs)  # started with time left, it is not stopped at the limit
     echo(f"[sweep] all {len(runs)} runs done. Next:")
     echo(f"  sb3-kreg plot {root}      # figures in {root / 'figures'}")
     echo(f"  sb3-kreg report {root}    # {root / 'report.md'}")
