@@ -67,9 +67,10 @@ def _learn_then_step_both(reference, fast, updates: int = 3):
     reference.learn(150)
     _copy_state(reference, fast)
     for _ in range(updates):
-        state = np.random.get_state()
+        state, torch_state = np.random.get_state(), th.get_rng_state()
         reference.train(1, TINY["batch_size"])
         np.random.set_state(state)  # the same batch
+        th.set_rng_state(torch_state)  # the same noise
         fast.train(1, TINY["batch_size"])
         _assert_same_state(reference, fast)
 
@@ -107,6 +108,17 @@ def test_fast_update_with_normalize_q_matches_the_exact_one(prior_model, kernels
     fast = KRegDDPG("MlpPolicy", "Pendulum-v1", normalize_q=True, **kwargs, **TINY)
     assert (fast._fast_step.networks is not None) == kernels
     _learn_then_step_both(reference, fast)
+
+
+def test_fast_update_with_the_conservative_penalty_matches_the_exact_one(prior_model):
+    """DDPG's target noise is 0, but the exact step still draws it: the fast step draws it too when the conservative
+    penalty draws its uniform actions next, so that both take the same ones."""
+    kwargs = {"policy_kwargs": NET, "prior": prior_model, "kreg_coef": 0.5, "conservative_coef": 1.0}
+    reference = KRegDDPG("MlpPolicy", "Pendulum-v1", step="exact", action_noise=_noise(), **kwargs, **TINY)
+    fast = KRegDDPG("MlpPolicy", "Pendulum-v1", **kwargs, **TINY)
+    _learn_then_step_both(reference, fast)
+    key = "train/conservative_loss"
+    assert fast.logger.name_to_value[key] == pytest.approx(reference.logger.name_to_value[key], rel=1e-4)
 
 
 @pytest.mark.parametrize("kreg_coef", [0.0, 0.1])

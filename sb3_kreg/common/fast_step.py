@@ -101,6 +101,8 @@ class TD3Model(Protocol):
     @property
     def normalize_q(self) -> bool: ...
     @property
+    def conservative_coef(self) -> float: ...
+    @property
     def huber_delta(self) -> float: ...
     @property
     def kreg(self) -> KnowledgeRegularizer | None: ...
@@ -197,9 +199,10 @@ class FastStep:
 
         with th.no_grad(), self._autocast():
             next_actions = model.actor_target(replay_data.next_observations)
-            if model.target_noise_clip > 0:
+            if model.target_noise_clip > 0 or model.conservative_coef > 0:
                 # TD3's target policy smoothing. DDPG's clip is 0, so its noise is exactly 0: the draw and the
-                # clamp are skipped (a tanh actor's output is already in [-1, 1]).
+                # clamp are skipped (a tanh actor's output is already in [-1, 1]), unless the conservative
+                # penalty draws its uniform actions next, which must be the exact step's.
                 noise = th.randn_like(replay_data.actions).mul_(model.target_policy_noise)
                 next_actions = losses.smoothed_target_action(next_actions, noise, model.target_noise_clip)
             next_q = losses.min_q(model.critic_target(replay_data.next_observations, next_actions))
@@ -298,8 +301,9 @@ class FastStep:
         # The TD target, from the target networks.
         actor_target = networks.actor_target
         next_actions = actor_target.forward(next_observations, actor_target.weights(dtype))
-        if model.target_noise_clip > 0:
-            # TD3's target policy smoothing; DDPG's clip is 0, so its noise is exactly 0 and the draw is skipped.
+        if model.target_noise_clip > 0 or model.conservative_coef > 0:
+            # TD3's target policy smoothing; DDPG's clip is 0, so its noise is exactly 0 and the draw is skipped
+            # (unless the conservative penalty draws next: its uniform actions must be the exact step's).
             noise = th.randn_like(next_actions).mul_(model.target_policy_noise)
             next_actions = losses.smoothed_target_action(next_actions, noise, model.target_noise_clip)
         target_input = th.cat([next_observations, next_actions], dim=1)

@@ -73,7 +73,7 @@ class KRegSAC(KRegMixin, SAC):
         0.1 when a prior is given, else 0
     :param critic_loss: ``"huber"`` (the paper's bounded-gradient loss) or ``"mse"`` (SB3's SAC)
     :param huber_delta: σ, the bound of the Huber loss: quadratic for ``|δ| <= σ``, linear outside
-    :param init_from_prior: start the actor at θᴷ (weight space only)
+    :param init_from_prior: start the actor at θᴷ (a prior of the same architecture, in either ``kreg_space``)
     :param step: the training step: ``"exact"`` runs SB3's SAC update op for op (with ``kreg_coef=0`` and
         ``critic_loss="mse"`` training is then bitwise identical to stock SAC); ``"fast"`` (the default)
         computes the same update up to floating-point reassociation with fused Adam, one-pass Polyak updates,
