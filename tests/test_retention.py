@@ -103,3 +103,47 @@ def test_report_prints_retention_for_runs_from_their_prior(tmp_path):
     assert RETENTION_HEADING in text
     line = next(line for line in text.splitlines() if line.startswith("| fine-tune |") and "of 3" in line)
     assert f"{retention.retention:.3f}" in line
+    # The figures: retention per arm that starts from its prior, and every arm's mean score on one panel.
+    from sb3_kreg.cli import main
+
+    assert main(["plot", str(arms)]) == 0
+    for name in ("retention.png", "mean_scores.png"):
+        assert (arms / "figures" / name).stat().st_size > 0
+
+
+def test_the_mean_scores_figure_draws_every_arm_and_the_prior(tmp_path, monkeypatch):
+    from _tiny import fake_sweep
+
+    from sb3_kreg.studies.figures import _panel_title, plot_mean_scores
+
+    root = tmp_path / "sweep"
+    fake_sweep(
+        root,
+        {"reference": [[0.1, 0.2, 0.3]] * 3, "fine-tune": [[0.2, 0.5, 0.7], [0.3, 0.4, 0.8]]},
+        learning_starts=0,
+        prior_score={"fine-tune": 0.6},
+    )
+    results = load_results(root)
+    assert any(arm.retention for arm in results.arms)
+    from matplotlib.figure import Figure
+
+    captured = {}
+    save = Figure.savefig
+
+    def keep(figure, *args, **kwargs):
+        captured["axes"] = figure.axes
+        return save(figure, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    path = plot_mean_scores(results, tmp_path / "mean_scores.png")
+    assert path.stat().st_size > 0
+    (ax,) = captured["axes"]
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    assert set(lines) == {"reference (3 runs)", "fine-tune (2 runs)", "prior score (epoch 0)"}
+    assert list(lines["fine-tune (2 runs)"].get_ydata()) == pytest.approx([0.25, 0.45, 0.75])
+    assert list(lines["prior score (epoch 0)"].get_ydata()) == pytest.approx([0.6, 0.6])
+    assert len(ax.collections) == 2  # a t band per arm of more than one run
+    # Long panel titles wrap instead of running into the next panel's.
+    title = _panel_title(3, "KRegTD3, warm-up + normalised pull (TD3+BC, λ = 0.1)", "5 runs")
+    assert title.startswith("(d) KRegTD3") and "\n" in title and max(map(len, title.splitlines())) <= 52
+    assert title.endswith("[5\u00a0runs]")  # the note is never split

@@ -59,6 +59,15 @@ def _panel_grid(
     return figure, panels[:n_panels], columns
 
 
+def _panel_title(index: int, label: str, note: str, width: int = 52) -> str:
+    """A panel's title, ``(a) label  [note]``, wrapped onto lines of about ``width`` characters so that the titles
+    of neighbouring panels never run into each other (the note stays on one line)."""
+    import textwrap
+
+    note = note.replace(" ", "\u00a0")  # textwrap does not break at a no-break space
+    return "\n".join(textwrap.wrap(f"({chr(ord('a') + index)}) {label}  [{note}]", width=width))
+
+
 def _save_figure(plt: Any, figure: Any, path: str | Path) -> Path:
     """Save a figure (its suffix picks the format), creating the folder, and close it."""
     out = Path(path)
@@ -93,10 +102,9 @@ def plot_scores(results: SweepResults, path: str | Path) -> Path:
             ax.axvline(
                 metrics.time_to_threshold, color="black", linestyle="-.", linewidth=1.0, label="time to threshold"
             )
-        letter = chr(ord("a") + index)
         done = f"{len(arm.finished)}/{len(arm.runs)} done" if len(arm.finished) < len(arm.runs) else ""
         runs = f"{len(arm.runs)} run{'' if len(arm.runs) == 1 else 's'}"
-        ax.set_title(f"({letter}) {arm.label}  [{runs}{', ' + done if done else ''}]", fontsize=10)
+        ax.set_title(_panel_title(index, arm.label, runs + (", " + done if done else "")), fontsize=10)
         ax.set_ylim(-0.02, 1.02)
         ax.set_xlim(1, max(2, curves.n_epochs))
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
@@ -131,7 +139,7 @@ def plot_value_estimates(results: SweepResults, path: str | Path) -> Path:
             ax.plot(np.arange(1, estimates.size + 1), estimates, linewidth=1.1, label=label)
         ax.set_yscale("symlog", linthresh=10.0)
         shown = f"{len(arm.value_estimates)} of {len(arm.runs)} runs"
-        ax.set_title(f"({chr(ord('a') + index)}) {arm.label}  [{shown}]", fontsize=10)
+        ax.set_title(_panel_title(index, arm.label, shown), fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, title="run (asymptotic score)", title_fontsize=6, loc="upper left")
     figure.suptitle(f"{results.title}: the critic's value estimate of the policy per epoch", fontsize=11)
@@ -169,15 +177,59 @@ def plot_retention(results: SweepResults, path: str | Path) -> Path:
         ax.axhline(curves[:, 0].mean(), color="black", linestyle="--", linewidth=1.0, label="prior score")
         first = min(arm.retention[name].first_epoch for name in names)
         ax.axvline(first, color="red", linestyle=":", linewidth=1.0, label="first epoch after an actor update")
-        ax.set_title(
-            f"({chr(ord('a') + index)}) {arm.label}  [{len(names)} run{'' if len(names) == 1 else 's'}]", fontsize=10
-        )
+        ax.set_title(_panel_title(index, arm.label, f"{len(names)} run{'' if len(names) == 1 else 's'}"), fontsize=10)
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
     handles, labels = panels[0].get_legend_handles_labels()
     figure.legend(handles, labels, loc="lower center", ncol=4, fontsize=8)
     figure.suptitle(f"{results.title}: score per epoch from the prior (epoch 0)", fontsize=11)
     figure.tight_layout(rect=(0, 0.06, 1, 0.95))
+    return _save_figure(plt, figure, path)
+
+
+def plot_mean_scores(results: SweepResults, path: str | Path) -> Path:
+    """Draw every arm on one panel: the mean over its runs of the epoch-mean score with its 95 % t band, and the
+    prior's score (the mean epoch-0 score of the runs that start from their prior) as a line; save it.
+
+    :param results: from :func:`~sb3_kreg.studies.results.load_results`.
+    :param path: the image file (its suffix picks the format).
+    :return: the path.
+    :raises ValueError: when no arm has a scored epoch.
+    """
+    from matplotlib.ticker import MaxNLocator
+
+    from sb3_kreg.studies.statistics import t_ci
+
+    arms = [arm for arm in results.arms if arm.n_epochs]
+    if not arms:
+        raise ValueError(f"no run of {results.root} has a scored epoch")
+    plt = pyplot()
+    figure, ax = plt.subplots(figsize=(7.5, 4.4))
+    colors = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray"]
+    for index, arm in enumerate(arms):
+        names = list(arm.runs)
+        n = min(arm.runs[name].n_epochs for name in names)
+        curves = np.array([arm.runs[name].mean[:n] for name in names])
+        epochs = np.arange(1, n + 1)
+        color = colors[index % len(colors)]
+        if len(names) > 1:
+            bands = np.array([t_ci(curves[:, epoch]) for epoch in range(n)])
+            ax.fill_between(epochs, bands[:, 0], bands[:, 1], color=color, alpha=0.18, linewidth=0)
+        ax.plot(epochs, curves.mean(axis=0), color=color, linewidth=1.4, label=f"{arm.label} ({len(names)} runs)")
+    priors = [retention.prior_score for arm in arms for retention in arm.retention.values()]
+    if priors:
+        ax.axhline(float(np.mean(priors)), color="black", linestyle="--", linewidth=1.0, label="prior score (epoch 0)")
+    ax.set_xlabel("epoch" + (f" ({results.epoch_steps} steps)" if results.epoch_steps else ""))
+    ax.set_ylabel("score")
+    ax.set_ylim(-0.02, 1.02)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.grid(alpha=0.3)
+    ax.set_title(f"{results.title}: mean score per epoch, 95 % t band over runs", fontsize=11)
+    handles, labels = ax.get_legend_handles_labels()
+    rows = math.ceil(len(labels) / 2)
+    figure.set_size_inches(7.5, 4.0 + 0.22 * rows)
+    figure.legend(handles, labels, loc="lower center", ncol=2, fontsize=8)  # below the panel: no curve hidden
+    figure.tight_layout(rect=(0, (0.1 + 0.22 * rows) / (4.0 + 0.22 * rows), 1, 1))
     return _save_figure(plt, figure, path)
 
 
@@ -224,8 +276,8 @@ def plot_command(
     threshold: float | None = None,
     finished_only: bool = False,
 ) -> int:
-    """``sb3-kreg plot``: draw a sweep folder's figures (scores; value estimates, retention and robustness where
-    the sweep has them) and print their paths.
+    """``sb3-kreg plot``: draw a sweep folder's figures (scores; value estimates, retention with every arm's mean
+    score on one panel, and robustness, where the sweep has them) and print their paths.
 
     :param root: the sweep folder (or a run folder).
     :param output: the figures' folder (default ``<root>/figures``).
@@ -244,6 +296,7 @@ def plot_command(
         written.append(plot_value_estimates(results, folder / f"value_estimates.{fmt}"))
     if any(arm.retention for arm in results.arms):
         written.append(plot_retention(results, folder / f"retention.{fmt}"))
+        written.append(plot_mean_scores(results, folder / f"mean_scores.{fmt}"))
     if results.robustness_csv is not None:
         written.append(
             plot_robustness(
