@@ -363,24 +363,7 @@ def permutation_test(
     :return: the p-value, in (0, 1].
     """
     a, b = _values(values), _values(reference)
-    if isinstance(n_resamples, bool) or not isinstance(n_resamples, (int, np.integer)) or n_resamples < 1:
-        raise ValueError(f"n_resamples must be an int >= 1, got {n_resamples!r}")
-    if exact_splits is None:
-        exact_splits = n_resamples
-    elif isinstance(exact_splits, bool) or not isinstance(exact_splits, (int, np.integer)) or exact_splits < 1:
-        raise ValueError(f"exact_splits must be an int >= 1 or None, got {exact_splits!r}")
-    pooled = np.concatenate([a, b])
-    n, k = pooled.size, a.size
-    if math.comb(n, k) <= exact_splits:
-        splits = np.array(list(itertools.combinations(range(n), k)), dtype=np.int64)
-        in_a = np.zeros((splits.shape[0], n), dtype=bool)
-        np.put_along_axis(in_a, splits, True, axis=1)
-        return _split_p_value(pooled, k, in_a, extra=0)
-    rng = np.random.default_rng(seed)
-    splits = np.argsort(rng.random((int(n_resamples), n)), axis=1)[:, :k]
-    in_a = np.zeros((splits.shape[0], n), dtype=bool)
-    np.put_along_axis(in_a, splits, True, axis=1)
-    return _split_p_value(pooled, k, in_a, extra=1)
+    return stratified_permutation_test(a, b, [0] * a.size, [0] * b.size, n_resamples, seed, exact_splits)
 
 
 def _split_p_value(pooled: np.ndarray, k: int, in_a: np.ndarray, extra: int) -> float:
@@ -445,10 +428,15 @@ def stratified_permutation_test(
     ]
     n_splits = math.prod(math.comb(idx.size, k_s) for idx, k_s in groups)
     if n_splits <= exact_splits:
-        per_stratum = [[idx[list(c)] for c in itertools.combinations(range(idx.size), k_s)] for idx, k_s in groups]
+        # each stratum's choices of its runs for the first group (pooled positions), then every combination of them
+        choices = []
+        for idx, k_s in groups:
+            combos = list(itertools.combinations(range(idx.size), k_s))
+            choices.append(idx[np.array(combos, dtype=np.int64).reshape(len(combos), k_s)])
+        grid = np.meshgrid(*(np.arange(len(c)) for c in choices), indexing="ij")
         in_a = np.zeros((n_splits, n), dtype=bool)
-        for row, chosen in enumerate(itertools.product(*per_stratum)):
-            in_a[row, np.concatenate(chosen).astype(np.int64)] = True
+        for chosen, pick in zip(choices, grid, strict=True):
+            np.put_along_axis(in_a, chosen[pick.ravel()], True, axis=1)
         return _split_p_value(pooled, k, in_a, extra=0)
     rng = np.random.default_rng(seed)
     in_a = np.zeros((int(n_resamples), n), dtype=bool)
