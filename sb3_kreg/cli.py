@@ -390,6 +390,11 @@ def _restore(args: argparse.Namespace) -> int:
             f"left {len(summary.resuming)} unfinished run folder(s) with progress of their own as they were (they "
             f"resume, and a later collect replaces the committed runs with theirs): {_names(summary.resuming)}"
         )
+    if summary.other_config:
+        print(
+            f"left {len(summary.other_config)} run folder(s) that the sweep planned with another config than the "
+            f"results' runs as they were (the sweep trains them): {_names(summary.other_config)}"
+        )
     if summary.unfinished:
         print(
             f"not restored: {len(summary.unfinished)} unfinished run(s), which the sweep trains from the start: "

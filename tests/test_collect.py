@@ -368,3 +368,110 @@ def test_a_restored_run_keeps_its_training_csv_through_collect(tmp_path, trained
     collect_results(runs, fresh)
     name = "reference/seed-0/training.csv"
     assert (fresh / name).read_bytes() == (results / name).read_bytes()
+
+
+def test_restore_replaces_any_folder_with_nothing_of_its_own_and_keeps_one_planned_otherwise(tmp_path, trained):
+    """A folder that holds only a lock file or a log (a sweep stopped while planning it) is replaced; one that a
+    sweep planned with another config (the experiment changed since) is left to the sweep, and said so."""
+    from sb3_kreg.runs.run_folder import write_run_marker
+    from sb3_kreg.studies.collect import restore_results
+
+    root, run = _sweep(tmp_path, trained)
+    shutil.copytree(run, root / "kreg" / "seed-0")
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    runs = tmp_path / "new"
+    only_lock = runs / "reference" / "seed-0"
+    only_lock.mkdir(parents=True)
+    (only_lock / ".lock").write_text("")
+    (only_lock / "train.log").write_text("[sweep] planned\n")
+    changed = runs / "kreg" / "seed-0"
+    changed.mkdir(parents=True)
+    write_run_marker(changed)
+    config = yaml.safe_load((results / "kreg" / "seed-0" / "config.yml").read_text())
+    config["hyperparams"]["learning_rate"] = 0.000123
+    (changed / "config.yml").write_text(yaml.safe_dump(config))
+    before = _snapshot(changed)
+    summary = restore_results(results, runs)
+    assert summary.restored == (only_lock,) and (only_lock / "done").is_file()
+    assert not (only_lock / "train.log").exists()
+    assert summary.other_config == (changed,) and _snapshot(changed) == before
+    assert not summary.kept and not summary.resuming and not list(runs.rglob(".seed-*"))
+
+
+def test_restore_leaves_a_run_whose_lock_is_taken_before_the_swap(tmp_path, trained, monkeypatch):
+    """Between the check and the swap a sweep may start the planned run: the swap takes the run's lock first, so
+    that run is left to it, whole."""
+    import sb3_kreg.studies.collect as collect
+    from sb3_kreg.runs.run_folder import write_run_marker
+    from sb3_kreg.runs.run_lock import RunLock
+
+    root, _ = _sweep(tmp_path, trained)
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    runs = tmp_path / "new"
+    planned = runs / "reference" / "seed-0"
+    planned.mkdir(parents=True)
+    write_run_marker(planned)
+    inspect = collect.inspect_run
+    trainer = RunLock(planned)
+
+    def then_a_sweep_starts_it(run_dir, **kwargs):
+        state = inspect(run_dir, **kwargs)
+        trainer.acquire()  # after the check, before the swap
+        return state
+
+    monkeypatch.setattr(collect, "inspect_run", then_a_sweep_starts_it)
+    try:
+        summary = collect.restore_results(results, runs)
+    finally:
+        trainer.release()
+    assert summary.resuming == (planned,) and not summary.restored and not (planned / "done").exists()
+    assert (planned / ".sb3-kreg-run").is_file() and not list(runs.rglob(".seed-*"))
+
+
+def test_an_interrupted_swap_puts_the_planned_folder_back(tmp_path, trained, monkeypatch):
+    import os
+
+    import sb3_kreg.studies.collect as collect
+    from sb3_kreg.runs.run_folder import write_run_marker
+
+    root, _ = _sweep(tmp_path, trained)
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    runs = tmp_path / "new"
+    planned = runs / "reference" / "seed-0"
+    planned.mkdir(parents=True)
+    write_run_marker(planned)
+    (planned / "train.log").write_text("mine\n")
+    rename = os.rename
+    calls = []
+
+    def interrupted(source, destination):
+        calls.append(source)
+        if len(calls) == 2:  # the finished run into place: Ctrl-C arrives first
+            raise KeyboardInterrupt
+        rename(source, destination)
+
+    monkeypatch.setattr(collect.os, "rename", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        collect.restore_results(results, runs)
+    monkeypatch.setattr(collect.os, "rename", rename)
+    assert (planned / "train.log").read_text() == "mine\n" and not (planned / "done").exists()
+    assert not list(runs.rglob(".seed-*"))
+    assert collect.restore_results(results, runs).restored == (planned,)  # and the next restore completes
+
+
+def test_restore_refuses_an_arm_that_is_a_file_before_writing(tmp_path, trained):
+    from sb3_kreg.studies.collect import restore_results
+
+    root, run = _sweep(tmp_path, trained)
+    shutil.copytree(run, root / "kreg" / "seed-0")
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    runs = tmp_path / "new"
+    runs.mkdir()
+    (runs / "reference").write_text("not an arm")
+    with pytest.raises(ConfigError, match=r"reference exists and is not a folder: expected an arm folder"):
+        restore_results(results, runs)
+    assert sorted(p.name for p in runs.iterdir()) == ["reference"]  # nothing else written

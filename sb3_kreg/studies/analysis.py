@@ -457,10 +457,10 @@ def _by_stage(
     seeds: tuple[int, ...],
     stages: tuple[int, ...],
 ) -> tuple[StageComparison, ...]:
-    """Each comparison's endpoints stage by stage (seed ``s`` is in the first stage whose size exceeds it), when
-    the look's seeds span more than one registered stage; ``values`` hold one value per seed, in ``seeds``'
-    order, for every arm and endpoint."""
-    stage_of = [next((i for i, n in enumerate(stages) if seed < n), len(stages)) for seed in seeds]
+    """Each comparison's endpoints stage by stage, when the look's seeds span more than one registered stage: the
+    ``j``-th smallest seed is in the first stage of more than ``j`` runs per arm (a look at n uses the n smallest
+    seeds); ``values`` hold one value per seed, in ``seeds``' order, for every arm and endpoint."""
+    stage_of = [next((i for i, n in enumerate(stages) if j < n), len(stages)) for j in range(len(seeds))]
     if len(set(stage_of)) < 2 or min(stage_of.count(i) for i in set(stage_of)) < 2:
         return ()  # one stage, or a stage too small for Welch's interval
     order = sorted(set(stage_of))

@@ -50,6 +50,7 @@ from sb3_kreg.runs.run_folder import (
     read_sweep_record,
     write_run_marker,
 )
+from sb3_kreg.runs.run_lock import RunBusyError, RunLock
 from sb3_kreg.runs.run_state import inspect_run
 from sb3_kreg.runs.scores import read_scores
 from sb3_kreg.runs.training_log import training_csv_text
@@ -203,12 +204,15 @@ class RestoreSummary:
         committed run with theirs.
     :param unfinished: run folders of the results folder without ``done``: not restored (their checkpoints are
         not in a results folder, so the sweep trains them from the start).
+    :param other_config: run folders a sweep has planned with another config than the finished run's (a changed
+        experiment), left as they were: the sweep trains them.
     """
 
     restored: tuple[Path, ...]
     kept: tuple[Path, ...]
     resuming: tuple[Path, ...]
     unfinished: tuple[Path, ...]
+    other_config: tuple[Path, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -282,6 +286,7 @@ def _finished_results(results_dir: Path) -> tuple[list[_FinishedRun], list[Path]
             raise ConfigError(f"{where}: {error}") from None
         run_dir = config.parent
         if not os.path.lexists(run_dir / DONE):
+            _read_result_file(run_dir / SCORES, where)  # readable, a regular file
             read_scores(run_dir / SCORES)
             unfinished.append(relative)
             continue
@@ -360,16 +365,18 @@ def restore_results(results_dir: Path, runs_dir: Path) -> RestoreSummary:
     sweep_files = {name: _read_result_file(results_dir / name, "results folder") for name in (SWEEP_FILE,)}
     if (results_dir / EXPERIMENT_COPY).exists():
         sweep_files[EXPERIMENT_COPY] = _read_result_file(results_dir / EXPERIMENT_COPY, "results folder")
-    to_write: list[tuple[_FinishedRun, Path, bool]] = []  # (run, target, replaces a planned folder)
+    to_write: list[tuple[_FinishedRun, Path, bool]] = []  # (run, target, a folder is there to replace)
     kept: list[Path] = []
     resuming: list[Path] = []
+    other_config: list[Path] = []
     for run in finished:
         target = runs_dir / run.relative
-        if target.is_symlink() or (os.path.lexists(target) and not target.is_dir()):
-            raise ConfigError(
-                f"runs folder {str(runs_dir)!r}: {target} exists and is not a folder: expected a run folder or "
-                "nothing there"
-            )
+        for path, what in ((target.parent, "an arm folder"), (target, "a run folder")):
+            if path.is_symlink() or (os.path.lexists(path) and not path.is_dir()):
+                raise ConfigError(
+                    f"runs folder {str(runs_dir)!r}: {path} exists and is not a folder: expected {what} or nothing "
+                    "there"
+                )
         state = inspect_run(target, strict=False)  # busy: read from the lock table, without touching the lock
         if state.problem:
             raise ConfigError(f"runs folder {str(runs_dir)!r}: {state.problem}")
@@ -377,33 +384,55 @@ def restore_results(results_dir: Path, runs_dir: Path) -> RestoreSummary:
             kept.append(target)
         elif state.busy is True or state.scored or state.latest is not None or state.damage:
             resuming.append(target)
-        else:  # missing, empty, or planned by a sweep: nothing of its own to lose
-            to_write.append((run, target, state.is_run))
+        elif state.config is not None and _planned_otherwise(state.config, results_dir / run.relative / CONFIG):
+            other_config.append(target)
+        else:  # missing, empty, or planned by a sweep with this config: nothing of its own to lose
+            to_write.append((run, target, target.exists()))
     runs_dir.mkdir(parents=True, exist_ok=True)
     for name, content in sweep_files.items():
         if not (runs_dir / name).exists():
             atomic_write(runs_dir / name, functools.partial(_write_bytes, content))
     restored: list[Path] = []
-    for run, target, planned in to_write:
+    for run, target, present in to_write:
         target.parent.mkdir(parents=True, exist_ok=True)
-        if _restore_run(run, target, planned):
-            restored.append(target)
-        else:
-            kept.append(target)
+        outcome = _restore_run(run, target, present)
+        {"restored": restored, "kept": kept, "busy": resuming}[outcome].append(target)
     return RestoreSummary(
-        tuple(restored), tuple(kept), tuple(resuming), tuple(runs_dir / relative for relative in unfinished)
+        tuple(restored),
+        tuple(kept),
+        tuple(resuming),
+        tuple(runs_dir / relative for relative in unfinished),
+        tuple(other_config),
     )
 
 
-def _restore_run(run: _FinishedRun, target: Path, planned: bool) -> bool:
+def _planned_otherwise(planned: Path, finished: Path) -> bool:
+    """Whether a run folder's planned ``config.yml`` is of another run than the finished run's (a changed
+    experiment: the sweep trains the planned one); a planned config that cannot be read is not (a sweep plans it
+    again)."""
+    from sb3_kreg.config import RunSpec
+
+    try:
+        mine = RunSpec.from_file(planned).identity()
+    except ConfigError:
+        return False
+    return mine != RunSpec.from_file(finished).identity()
+
+
+def _restore_run(run: _FinishedRun, target: Path, present: bool) -> str:
     """Write one finished run's folder whole: its files into a temporary folder beside ``target``, renamed into
-    place if ``target`` is still missing or empty, or (``planned``) in place of the planned folder there.
-    Whether it was written (not: another process filled ``target`` meanwhile)."""
+    place, in place of the (planned or empty) folder there when ``present``, which is moved aside under the run's
+    lock and deleted only once the finished run is in place.
+
+    :return: ``"restored"``; ``"kept"`` when another process filled ``target`` meanwhile; ``"busy"`` when a
+        process took the run's lock meanwhile (both left as they are).
+    """
     tmp = temporary_name(target)
     aside = target.with_name(f".{target.name}.planned-{os.getpid()}")
     for leftover in (tmp, aside):
         if leftover.exists():
             shutil.rmtree(leftover)  # this process's own leftovers
+    lock = RunLock(target) if present else None
     tmp.mkdir()
     try:
         write_run_marker(tmp)
@@ -411,20 +440,41 @@ def _restore_run(run: _FinishedRun, target: Path, planned: bool) -> bool:
             if name in run.files:
                 write_synced(tmp / name, functools.partial(_write_bytes, run.files[name]))
         fsync_dir(tmp)
-        if planned:
-            os.rename(target, aside)
+        if lock is not None:
+            try:
+                lock.acquire()  # a sweep that starts the run now waits for none of this: it is refused or refuses
+            except RunBusyError:
+                return "busy"
+            except FileNotFoundError:  # the folder went meanwhile (another restore): write in its place
+                lock = None
+        moved = False
         try:
+            if lock is not None:
+                try:
+                    os.rename(target, aside)
+                    moved = True
+                except FileNotFoundError:
+                    pass
             os.rename(tmp, target)  # refuses a target that another process has filled meanwhile
-        except OSError as error:
-            if planned:
-                os.rename(aside, target)
-            if error.errno in (errno.ENOTEMPTY, errno.EEXIST):
-                return False
-            raise ConfigError(f"cannot restore {target}: {error.strerror or error}") from None
+        except BaseException as error:
+            if moved and not os.path.lexists(target):
+                os.rename(aside, target)  # the planned folder back, as it was
+                moved = False
+            if moved:
+                raise ConfigError(
+                    f"cannot restore {target}: it was filled meanwhile; the folder that was there is kept as {aside}"
+                ) from None
+            if isinstance(error, OSError) and error.errno in (errno.ENOTEMPTY, errno.EEXIST):
+                return "kept"
+            if isinstance(error, OSError):
+                raise ConfigError(f"cannot restore {target}: {error.strerror or error}") from None
+            raise
+        if moved:
+            shutil.rmtree(aside, ignore_errors=True)
     finally:
+        if lock is not None:
+            lock.release()
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-        if aside.exists():
-            shutil.rmtree(aside, ignore_errors=True)
     fsync_dir(target.parent)
-    return True
+    return "restored"
