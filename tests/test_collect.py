@@ -156,12 +156,17 @@ def test_restore_puts_the_finished_runs_back_and_nothing_else(tmp_path, trained)
     unfinished = root / "kreg" / "seed-0"
     shutil.copytree(trained, unfinished)
     (unfinished / "done").unlink()
+    planned = root / "kreg" / "seed-1"  # planned by the sweep, not started: a config and nothing else
+    planned.mkdir()
+    shutil.copy2(trained / "config.yml", planned / "config.yml")
     results = tmp_path / "results" / "tiny-cpu"
     collect_results(root, results)
+    assert sorted(p.name for p in (results / "kreg" / "seed-1").iterdir()) == ["config.yml"]
     runs = tmp_path / "new" / "tiny-cpu"
     summary = restore_results(results, runs)
     restored = runs / "reference" / "seed-0"
-    assert summary.restored == (restored,) and summary.unfinished == (runs / "kreg" / "seed-0",) and not summary.kept
+    assert summary.restored == (restored,) and not summary.kept
+    assert summary.unfinished == (runs / "kreg" / "seed-0", runs / "kreg" / "seed-1")
     run_files = [".sb3-kreg-run", *_snapshot(results / "reference" / "seed-0")]
     assert sorted(_snapshot(runs)) == sorted(
         ["experiment.yml", "sweep.yml", *(f"reference/seed-0/{n}" for n in run_files)]

@@ -286,7 +286,8 @@ def _finished_results(results_dir: Path) -> tuple[list[_FinishedRun], list[Path]
             raise ConfigError(f"{where}: {error}") from None
         run_dir = config.parent
         if not os.path.lexists(run_dir / DONE):
-            _read_result_file(run_dir / SCORES, where)  # readable, a regular file
+            if os.path.lexists(run_dir / SCORES):  # a run planned but not started has none
+                _read_result_file(run_dir / SCORES, where)  # readable, a regular file
             read_scores(run_dir / SCORES)
             unfinished.append(relative)
             continue
