@@ -258,7 +258,6 @@ def test_a_look_that_pools_stages_reports_each_stage_and_a_within_stage_test(tmp
     assert analysis is not None and analysis.stage == 8 and analysis.by_stage == ()
 
 
-
 def test_stages_go_by_the_seeds_order_not_their_values():
     """A look at n uses the n smallest seeds, so a stage of n runs per arm is the next seeds in order, wherever
     the seeds start and whatever gaps they have."""
@@ -271,6 +270,7 @@ def test_stages_go_by_the_seeds_order_not_their_values():
         assert row.stages == ((seeds[0], seeds[3]), (seeds[4], seeds[7]))
         assert [w.diff for w in row.welch] == [pytest.approx(1.0), pytest.approx(1.0)]
     assert _by_stage(comparison, values, tuple(range(100, 108)), (8, 16)) == ()  # one stage
+
 
 def test_a_look_with_unequal_epochs_or_a_missing_arm_tests_nothing(tmp_path):
     root = tmp_path / "sweep"
