@@ -383,6 +383,11 @@ def test_a_time_limit_starts_no_run_that_would_not_end_before_it(tmp_path, capsy
     assert {name: digest for name, digest in _digest(root).items() if name.startswith("reference/seed-0/")} == {
         name: digest for name, digest in before.items() if name.startswith("reference/seed-0/")
     }
+    # A later stage's own seeds have no finished run yet: the earlier stage's finished runs give the times.
+    capsys.readouterr()
+    assert main([*sweep, "--seeds", "1", "2", "--time-limit", "30s"]) == 0
+    out = capsys.readouterr().out
+    assert "2 run(s) not started, expected to end after it: reference/seed-1, reference/seed-2" in out
     assert main([*sweep, "--time-limit", "soon"]) == 2
     assert "--time-limit: expected a duration > 0 such as 2h50m" in capsys.readouterr().err
     assert main([*sweep, "--backend", "ray", "--time-limit", "1h"]) == 2

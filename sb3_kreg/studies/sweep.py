@@ -229,6 +229,22 @@ def expected_seconds(runs: Sequence[SweepRun], states: Sequence[RunState]) -> di
     return expected
 
 
+def _finished_elsewhere(experiment: Experiment, preset: str, root: Path, runs: Sequence[SweepRun]) -> list[SweepRun]:
+    """The finished runs of the sweep folder's other seeds (an earlier stage's, recorded in ``sweep.yml``) of the
+    same arms: their times tell a time limit how long this stage's runs take before any of them has finished."""
+    record = read_sweep_record(root) or {}
+    planned = {run.seed for run in runs}
+    others = sorted(set(record.get("seeds") or []) - planned)
+    if not others or not runs:
+        return []
+    arms = list(dict.fromkeys(run.arm for run in runs))
+    try:
+        candidates = plan_sweep(experiment, preset, root, arms, others, build=False)
+    except ConfigError:  # an earlier stage that is not this one's any more (another config): no times from it
+        return []
+    return [run for run in candidates if is_finished(run.run_dir)]
+
+
 def _check_retention_endpoints(experiment: Experiment, preset: str) -> None:
     """An analysis that compares arms on retention needs runs that start from their prior and whose first actor
     update the hyperparameters tell: checked before any run, not found at the first look."""
@@ -437,7 +453,8 @@ def run_sweep(
     )
     limit = None
     if time_limit_s is not None:
-        limit = TimeLimit(start + time_limit_s, expected_seconds(runs, [run.inspect() for run in runs]))
+        timed = [*runs, *_finished_elsewhere(experiment, preset_name, root, runs)]
+        limit = TimeLimit(start + time_limit_s, expected_seconds(timed, [run.inspect() for run in timed]))
     if backend == "ray":
         outcomes = run_ray(todo, jobs, address, echo)
     else:
