@@ -443,3 +443,26 @@ def test_normalize_q_logs_the_unnormalized_actor_loss_and_round_trips(tmp_path):
         _model(KRegDDPG, normalize_q=1)
     with pytest.raises(ValueError, match="normalize_q=True is not available for KRegSAC"):
         _model(KRegSAC, normalize_q=True)
+
+
+def test_options_given_to_load_are_checked_as_the_constructor_checks_them(tmp_path):
+    """SB3's load sets its keyword arguments on the model unchecked: ours are checked, and a residual actor cannot
+    be switched on or off on load (its weights are the residual's or the whole policy's)."""
+    path = tmp_path / "model.zip"
+    _model(KRegDDPG, prior=_prior(KRegDDPG), kreg_coef=0.0, init_from_prior=True, prior_steps=10).save(path)
+    loaded = KRegDDPG.load(path, prior_steps=50, critic_warmup_steps=5, actor_learning_rate=1e-4)
+    assert (loaded.prior_steps, loaded.critic_warmup_steps) == (50, 5)
+    assert loaded.actor_lr_schedule(1.0) == pytest.approx(1e-4)
+    assert KRegDDPG.load(path, residual=False).residual is False  # as saved: nothing changes
+    for kwargs, error, message in [
+        ({"critic_warmup_steps": -3}, ValueError, r"critic_warmup_steps must be an int >= 0, got -3"),
+        ({"normalize_q": 1}, TypeError, r"normalize_q must be a bool, got 1"),
+        ({"prior_noise": -1.0}, ValueError, r"prior_noise must be a finite float >= 0, got -1.0"),
+        ({"residual": True}, ValueError, r"residual=True on load, but .* was saved with residual=False"),
+    ]:
+        with pytest.raises(error, match=message):
+            KRegDDPG.load(path, **kwargs)
+    bare = tmp_path / "bare.zip"
+    _model(KRegDDPG).save(bare)
+    with pytest.raises(ValueError, match=r"prior_steps=50 lets the prior act, which needs a prior"):
+        KRegDDPG.load(bare, prior_steps=50)

@@ -183,6 +183,27 @@ class KeepPriorMixin(OffPolicyAlgorithm):
                 raise ValueError("residual=True starts at the prior's action already: drop init_from_prior=True")
         self.residual = residual
 
+    def _check_keep_prior_options(self) -> None:
+        """Check the options as they are now (set by ``load``'s keyword arguments, which SB3 sets unchecked), as
+        :meth:`_init_keep_prior` checks them; the actor's learning rate is then set up again.
+
+        :raises ValueError, TypeError: as the constructor would.
+        """
+        has_prior = getattr(self, "kreg", None) is not None or getattr(self, "action_prior", None) is not None
+        self._init_keep_prior(
+            True if has_prior else None,
+            getattr(self, "kreg_space", "weights"),
+            bool(getattr(self, "init_from_prior", False)) and not self.residual,
+            self.prior_steps,
+            self.prior_noise,
+            self.critic_warmup_steps,
+            self.actor_learning_rate,
+            self.residual,
+            self.conservative_coef,
+            self.normalize_q,
+        )
+        self.actor_lr_schedule = None if self.actor_learning_rate is None else FloatSchedule(self.actor_learning_rate)
+
     def _setup_keep_prior(self) -> None:
         """Once the networks and the prior exist: the actor's learning rate and the residual's hooks."""
         self.actor_lr_schedule = None if self.actor_learning_rate is None else FloatSchedule(self.actor_learning_rate)

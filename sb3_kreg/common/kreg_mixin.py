@@ -24,7 +24,7 @@ from torch import nn
 
 from sb3_kreg.common.action_prior import ActionPrior, load_action_prior, prior_actor_from_saved
 from sb3_kreg.common.errors import NonFiniteError
-from sb3_kreg.common.keep_prior import KeepPriorMixin
+from sb3_kreg.common.keep_prior import KEEP_PRIOR_KEYS, KeepPriorMixin
 from sb3_kreg.common.losses import Penalty, kreg_penalty
 from sb3_kreg.common.model_zip import ModelZip, read_model_zip
 from sb3_kreg.common.prior import check_prior_fits, load_prior
@@ -395,13 +395,21 @@ class KRegMixin(KeepPriorMixin):
         :param force_reset: Force call to ``reset()`` before training
         :param kwargs: extra arguments to change the model when loading (``prior=``: an action-space prior;
             ``step=``: the training step to run instead of the saved one; ``max_actor_bytes=``: the most bytes
-            of actor weights, from which every member's cap follows, as for ``prior=``)
+            of actor weights, from which every member's cap follows, as for ``prior=``); the keep-the-prior
+            options are checked as the constructor checks them, and ``residual`` cannot change
         :return: new model instance with loaded parameters
         """
         prior = kwargs.pop("prior", None)
+        changed_options = [key for key in KEEP_PRIOR_KEYS if key in kwargs]
         # Every member capped and read once; SB3's loader reads the copy, so it reads no more than that.
         zipped = read_model_zip(path, kwargs.pop("max_actor_bytes", None))
         data, theta_k, action_saved = read_kreg_entries(zipped, device)
+        if "residual" in kwargs and kwargs["residual"] is not data.get("residual", False):
+            raise ValueError(
+                f"residual={kwargs['residual']!r} on load, but {str(path)!r} was saved with "
+                f"residual={data.get('residual', False)!r}: whether the actor is a residual on the prior is fixed "
+                "when the model is made (its weights are the residual's or the whole policy's)"
+            )
         custom_objects = dict(custom_objects or {})
         step = kwargs.pop("step", custom_objects.pop("step", None))
         if step is not None:  # given to load: it replaces what the zip says (checked in _settle_step)
@@ -438,6 +446,8 @@ class KRegMixin(KeepPriorMixin):
                 f"{str(path)!r} was trained with the action-space prior {source!r}, a "
                 f"callable that is not saved as weights: re-supply it, {cls.__name__}.load(path, prior={again})"
             )
+        if changed_options:  # SB3 sets load's keyword arguments as they are: checked as the constructor checks them
+            model._check_keep_prior_options()
         return model
 
     def _kreg_excluded_save_params(self) -> list[str]:
