@@ -334,7 +334,7 @@ def test_registered_endpoints_time_to_threshold_and_initial(tmp_path):
         ({"analysis": _analysis(comparisons=["good", "good"])}, "comparisons"),
         ({"analysis": _analysis(secondary=["mean_score"])}, "tested twice"),
         ({"analysis": _analysis(order="adaptive")}, "order: expected one of ['fixed'], got 'adaptive'"),
-        ({"seeds": "0-4"}, "seeds: expected a list of ints, got '0-4'"),
+        ({"seeds": "0-4"}, "seeds: expected a list of ints >= 0, got '0-4'"),
     ],
 )
 def test_a_damaged_recorded_analysis_is_one_clear_error(tmp_path, capsys, edit, message):

@@ -23,6 +23,28 @@ def _sweep(tmp_path, trained):
     return root, run
 
 
+def _collected(tmp_path, trained, *more_arms):
+    """The tiny sweep (reference/seed-0, and the same run in each of ``more_arms``) collected into a results
+    folder: ``(results, the runs folder to restore into)``."""
+    root, run = _sweep(tmp_path, trained)
+    for arm in more_arms:
+        shutil.copytree(run, root / arm / "seed-0")
+    results = tmp_path / "results" / "tiny-cpu"
+    collect_results(root, results)
+    return results, tmp_path / "new"
+
+
+def _planned(run_dir, config=None):
+    """A run folder as a sweep plans it: the marker and (from ``config``, a file) its config."""
+    from sb3_kreg.runs.run_folder import write_run_marker
+
+    run_dir.mkdir(parents=True)
+    write_run_marker(run_dir)
+    if config is not None:
+        shutil.copy2(config, run_dir / "config.yml")
+    return run_dir
+
+
 def _snapshot(folder):
     return {path.relative_to(folder).as_posix(): path.read_bytes() for path in files_under(folder)}
 
@@ -256,22 +278,11 @@ def test_restore_replaces_a_planned_run_folder_and_keeps_one_with_progress(tmp_p
     """On a new machine a sweep may have planned its run folders before the restore: those (a marker and a config,
     nothing else) are replaced by the finished runs; an unfinished folder with scores of its own is left to
     resume, and is reported so; a dangling link or a folder of the user's own where a run goes is an error."""
-    from sb3_kreg.runs.run_folder import write_run_marker
     from sb3_kreg.studies.collect import restore_results
 
-    root, run = _sweep(tmp_path, trained)
-    shutil.copytree(run, root / "kreg" / "seed-0")
-    results = tmp_path / "results" / "tiny-cpu"
-    collect_results(root, results)
-    runs = tmp_path / "new"
-    planned = runs / "reference" / "seed-0"
-    planned.mkdir(parents=True)
-    write_run_marker(planned)
-    shutil.copy2(results / "reference" / "seed-0" / "config.yml", planned / "config.yml")
-    progress = runs / "kreg" / "seed-0"
-    progress.mkdir(parents=True)
-    write_run_marker(progress)
-    shutil.copy2(results / "kreg" / "seed-0" / "config.yml", progress / "config.yml")
+    results, runs = _collected(tmp_path, trained, "kreg")
+    planned = _planned(runs / "reference" / "seed-0", results / "reference" / "seed-0" / "config.yml")
+    progress = _planned(runs / "kreg" / "seed-0", results / "kreg" / "seed-0" / "config.yml")
     (progress / "scores.csv").write_bytes((results / "kreg" / "seed-0" / "scores.csv").read_bytes())
     before = _snapshot(progress)
     summary = restore_results(results, runs)
@@ -282,9 +293,7 @@ def test_restore_replaces_a_planned_run_folder_and_keeps_one_with_progress(tmp_p
     from sb3_kreg.runs.run_lock import RunLock
 
     busy_runs = tmp_path / "busy"
-    busy = busy_runs / "reference" / "seed-0"
-    busy.mkdir(parents=True)
-    write_run_marker(busy)
+    busy = _planned(busy_runs / "reference" / "seed-0")
     lock = RunLock(busy)
     lock.acquire()
     try:
@@ -378,21 +387,14 @@ def test_a_restored_run_keeps_its_training_csv_through_collect(tmp_path, trained
 def test_restore_replaces_any_folder_with_nothing_of_its_own_and_keeps_one_planned_otherwise(tmp_path, trained):
     """A folder that holds only a lock file or a log (a sweep stopped while planning it) is replaced; one that a
     sweep planned with another config (the experiment changed since) is left to the sweep, and said so."""
-    from sb3_kreg.runs.run_folder import write_run_marker
     from sb3_kreg.studies.collect import restore_results
 
-    root, run = _sweep(tmp_path, trained)
-    shutil.copytree(run, root / "kreg" / "seed-0")
-    results = tmp_path / "results" / "tiny-cpu"
-    collect_results(root, results)
-    runs = tmp_path / "new"
+    results, runs = _collected(tmp_path, trained, "kreg")
     only_lock = runs / "reference" / "seed-0"
     only_lock.mkdir(parents=True)
     (only_lock / ".lock").write_text("")
     (only_lock / "train.log").write_text("[sweep] planned\n")
-    changed = runs / "kreg" / "seed-0"
-    changed.mkdir(parents=True)
-    write_run_marker(changed)
+    changed = _planned(runs / "kreg" / "seed-0")
     config = yaml.safe_load((results / "kreg" / "seed-0" / "config.yml").read_text())
     config["hyperparams"]["learning_rate"] = 0.000123
     (changed / "config.yml").write_text(yaml.safe_dump(config))
@@ -408,16 +410,10 @@ def test_restore_leaves_a_run_whose_lock_is_taken_before_the_swap(tmp_path, trai
     """Between the check and the swap a sweep may start the planned run: the swap takes the run's lock first, so
     that run is left to it, whole."""
     import sb3_kreg.studies.collect as collect
-    from sb3_kreg.runs.run_folder import write_run_marker
     from sb3_kreg.runs.run_lock import RunLock
 
-    root, _ = _sweep(tmp_path, trained)
-    results = tmp_path / "results" / "tiny-cpu"
-    collect_results(root, results)
-    runs = tmp_path / "new"
-    planned = runs / "reference" / "seed-0"
-    planned.mkdir(parents=True)
-    write_run_marker(planned)
+    results, runs = _collected(tmp_path, trained)
+    planned = _planned(runs / "reference" / "seed-0")
     inspect = collect.inspect_run
     trainer = RunLock(planned)
 
@@ -439,15 +435,9 @@ def test_an_interrupted_swap_puts_the_planned_folder_back(tmp_path, trained, mon
     import os
 
     import sb3_kreg.studies.collect as collect
-    from sb3_kreg.runs.run_folder import write_run_marker
 
-    root, _ = _sweep(tmp_path, trained)
-    results = tmp_path / "results" / "tiny-cpu"
-    collect_results(root, results)
-    runs = tmp_path / "new"
-    planned = runs / "reference" / "seed-0"
-    planned.mkdir(parents=True)
-    write_run_marker(planned)
+    results, runs = _collected(tmp_path, trained)
+    planned = _planned(runs / "reference" / "seed-0")
     (planned / "train.log").write_text("mine\n")
     rename = os.rename
     calls = []
@@ -470,11 +460,7 @@ def test_an_interrupted_swap_puts_the_planned_folder_back(tmp_path, trained, mon
 def test_restore_refuses_an_arm_that_is_a_file_before_writing(tmp_path, trained):
     from sb3_kreg.studies.collect import restore_results
 
-    root, run = _sweep(tmp_path, trained)
-    shutil.copytree(run, root / "kreg" / "seed-0")
-    results = tmp_path / "results" / "tiny-cpu"
-    collect_results(root, results)
-    runs = tmp_path / "new"
+    results, runs = _collected(tmp_path, trained, "kreg")
     runs.mkdir()
     (runs / "reference").write_text("not an arm")
     with pytest.raises(ConfigError, match=r"reference exists and is not a folder: expected an arm folder"):

@@ -488,14 +488,11 @@ def test_a_restored_run_gives_its_recorded_time_and_a_population_member_none(tmp
 @pytest.mark.parametrize(
     ("record", "message"),
     [
-        (
-            {"experiment": "tiny", "preset": "cpu", "seeds": ["x"]},
-            r"seeds is \['x'\], expected a list of integers >= 0",
-        ),
-        ({"experiment": "tiny", "preset": "cpu", "seeds": 5}, r"seeds is 5, expected a list of integers >= 0"),
-        ({"experiment": "tiny", "preset": "cpu", "arms": 3}, r"arms is 3, expected a mapping of arm names"),
-        ({"experiment": ["tiny"], "preset": "cpu"}, r"experiment is \['tiny'\], expected a name"),
-        ([1, 2], r"expected a sweep record \(a mapping\), got list"),
+        ({"experiment": "tiny", "preset": "cpu", "seeds": ["x"]}, r"seeds: expected a list of ints >= 0, got \['x'\]"),
+        ({"experiment": "tiny", "preset": "cpu", "seeds": 5}, r"seeds: expected a list of ints >= 0, got 5"),
+        ({"experiment": "tiny", "preset": "cpu", "arms": 3}, r"arms: expected a mapping of key: value, got int 3"),
+        ({"experiment": ["tiny"], "preset": "cpu"}, r"experiment: expected a non-empty string"),
+        ([1, 2], r"expected a mapping of key: value, got list"),
     ],
 )
 def test_a_bad_sweep_record_is_one_clear_error(tmp_path, capsys, record, message):
@@ -510,7 +507,7 @@ def test_a_bad_sweep_record_is_one_clear_error(tmp_path, capsys, record, message
     before = (root / "sweep.yml").read_bytes()
     assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference"]) == 2
     err = capsys.readouterr().err
-    assert re.search(r"sweep\.yml: " + message, err) and "Traceback" not in err
+    assert re.search(r"sweep\.yml'?: " + message, err) and "Traceback" not in err
     assert (root / "sweep.yml").read_bytes() == before and not (root / "reference").exists()
 
 

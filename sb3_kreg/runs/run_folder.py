@@ -308,37 +308,51 @@ def mark_finished(run_dir: Path, record: dict[str, Any]) -> None:
 
 
 def read_sweep_record(folder: Path) -> dict[str, Any] | None:
-    """A sweep folder's ``sweep.yml`` (:data:`SWEEP_FILE`), checked where a sweep and a restore rely on it.
+    """A sweep folder's ``sweep.yml`` (:data:`SWEEP_FILE`), its fields checked (keys it does not know are kept):
+    the one reader of sweep records (a sweep going on, a restore, a report).
 
     :param folder: the sweep folder.
-    :return: the record, ``None`` when the folder has no ``sweep.yml``.
-    :raises ConfigError: when it cannot be read as YAML, is not a mapping, or its ``experiment`` or ``preset`` is
-        not a name, its ``arms`` neither a mapping nor a list of names, or its ``seeds`` not a list of integers
-        ``>= 0``.
+    :return: the record, with ``threshold`` a float (0.9 when not given) and ``arms`` a mapping of arm name to its
+        entry (a ``label`` that is empty dropped, one given a string); ``None`` when the folder has no ``sweep.yml``.
+    :raises ConfigError: naming the file, the field and what was expected, for one that is not YAML, not a
+        mapping, or has a field of the wrong type.
     """
-    from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
+    from sb3_kreg.config.experiment import check_paper
+    from sb3_kreg.config.values import as_mapping, load_yaml, non_empty_str
 
     path = folder / SWEEP_FILE
     if not path.is_file():
         return None
-    try:
-        data = load_yaml_file(path)
-    except YamlError as error:
-        raise ConfigError(str(error)) from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a sweep record (a mapping), got {type(data).__name__}")
-    for key in ("experiment", "preset"):
-        if data.get(key) is not None and not isinstance(data[key], str):
-            raise ConfigError(f"{path}: {key} is {data[key]!r}, expected a name")
-    arms = data.get("arms")
-    if arms is not None and not (
-        isinstance(arms, dict) or (isinstance(arms, list) and all(isinstance(arm, str) for arm in arms))
+    where = repr(str(path))
+    record = as_mapping(load_yaml(path), where)
+    for key in ("experiment", "preset", "reference"):
+        if record.get(key) is not None:
+            non_empty_str(record[key], f"{where}: {key}")
+    threshold = record.get("threshold", 0.9)
+    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 < threshold <= 1:
+        raise ConfigError(f"{where}: threshold: expected a score in (0, 1], got {threshold!r}")
+    record["threshold"] = float(threshold)
+    epoch_steps = record.get("epoch_steps")
+    if epoch_steps is not None and (
+        isinstance(epoch_steps, bool) or not isinstance(epoch_steps, int) or epoch_steps < 1
     ):
-        raise ConfigError(f"{path}: arms is {arms!r}, expected a mapping of arm names or a list of them")
-    seeds = data.get("seeds")
-    if seeds is not None and not (
-        isinstance(seeds, list)
-        and all(isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0 for seed in seeds)
+        raise ConfigError(f"{where}: epoch_steps: expected an int >= 1, got {epoch_steps!r}")
+    seeds = record.get("seeds")
+    if seeds is not None and (
+        not isinstance(seeds, list)
+        or any(isinstance(seed, bool) or not isinstance(seed, int) or seed < 0 for seed in seeds)
     ):
-        raise ConfigError(f"{path}: seeds is {seeds!r}, expected a list of integers >= 0")
-    return data
+        raise ConfigError(f"{where}: seeds: expected a list of ints >= 0, got {seeds!r}")
+    arms = as_mapping(record.get("arms"), f"{where}: arms")
+    for name, entry in arms.items():
+        if "/" in name or name in ("", ".", ".."):
+            raise ConfigError(f"{where}: arms: {name!r} is not an arm folder's name")
+        entry = as_mapping(entry, f"{where}: arms: {name}")
+        entry = {key: value for key, value in entry.items() if not (key == "label" and value in (None, ""))}
+        if "label" in entry:
+            entry["label"] = str(entry["label"])
+        if entry.get("paper") is not None:
+            check_paper(entry["paper"], f"{where}: arms: {name}: paper")
+        arms[name] = entry
+    record["arms"] = arms
+    return dict(record)

@@ -19,9 +19,8 @@ from typing import Any
 import numpy as np
 
 from sb3_kreg.config import ConfigError
-from sb3_kreg.config.experiment import check_paper
-from sb3_kreg.config.values import as_mapping, load_yaml, non_empty_str
-from sb3_kreg.runs.run_folder import CONFIG, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, seed_folders
+from sb3_kreg.config.values import as_mapping, load_yaml
+from sb3_kreg.runs.run_folder import CONFIG, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, read_sweep_record, seed_folders
 from sb3_kreg.runs.run_state import inspect_run
 from sb3_kreg.runs.scores import ScoresError, read_scores
 from sb3_kreg.runs.training_log import TRAINING_LOG
@@ -225,9 +224,7 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"{str(root)!r} is not a folder")
-    record: dict[str, Any] = {}
-    if (root / SWEEP_FILE).is_file():
-        record = _read_record(root / SWEEP_FILE)
+    record: dict[str, Any] = read_sweep_record(root) or {}
     arms: list[ArmResults] = []
     if (root / SCORES).is_file():  # a single run folder
         arm = ArmResults(root.name, f"{root.parent.name}/{root.name}")
@@ -271,45 +268,6 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
         seeds=tuple(record.get("seeds") or ()),
         preset=str(record["preset"]) if record.get("preset") else None,
     )
-
-
-def _read_record(path: Path) -> dict[str, Any]:
-    """A ``sweep.yml``, its fields checked (keys it does not know are kept, not refused).
-
-    :raises ConfigError: naming the file, the field and what was expected, for a field of the wrong type.
-    """
-    where = str(path)
-    record = as_mapping(load_yaml(path), f"{where!r}")
-    for key in ("experiment", "preset", "reference"):
-        if record.get(key) is not None:
-            non_empty_str(record[key], f"{where!r}: {key}")
-    threshold = record.get("threshold", 0.9)
-    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 < threshold <= 1:
-        raise ConfigError(f"{where!r}: threshold: expected a score in (0, 1], got {threshold!r}")
-    record["threshold"] = float(threshold)
-    epoch_steps = record.get("epoch_steps")
-    if epoch_steps is not None and (
-        isinstance(epoch_steps, bool) or not isinstance(epoch_steps, int) or epoch_steps < 1
-    ):
-        raise ConfigError(f"{where!r}: epoch_steps: expected an int >= 1, got {epoch_steps!r}")
-    seeds = record.get("seeds")
-    if seeds is not None and (
-        not isinstance(seeds, list) or any(isinstance(seed, bool) or not isinstance(seed, int) for seed in seeds)
-    ):
-        raise ConfigError(f"{where!r}: seeds: expected a list of ints, got {seeds!r}")
-    arms = as_mapping(record.get("arms"), f"{where!r}: arms")
-    for name, entry in arms.items():
-        if "/" in name or name in ("", ".", ".."):
-            raise ConfigError(f"{where!r}: arms: {name!r} is not an arm folder's name")
-        entry = as_mapping(entry, f"{where!r}: arms: {name}")
-        entry = {key: value for key, value in entry.items() if not (key == "label" and value in (None, ""))}
-        if "label" in entry:
-            entry["label"] = str(entry["label"])
-        if entry.get("paper") is not None:
-            check_paper(entry["paper"], f"{where!r}: arms: {name}: paper")
-        arms[name] = entry
-    record["arms"] = arms
-    return dict(record)
 
 
 def read_robustness_csv(path: str | Path) -> dict[str, list[tuple[float, float, float, float]]]:

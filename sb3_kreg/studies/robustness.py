@@ -19,10 +19,16 @@ from typing import TYPE_CHECKING, Any
 
 from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.config import ConfigError, check_gym_packages
-from sb3_kreg.config.safe_yaml import YamlError, load_yaml_file
 from sb3_kreg.evaluation import DEFAULT_EVAL_SEED, ROBUSTNESS_MASS_SCALES
 from sb3_kreg.runs.models import read_run_config
-from sb3_kreg.runs.run_folder import FINAL_MODEL, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, is_finished, seed_folders
+from sb3_kreg.runs.run_folder import (
+    FINAL_MODEL,
+    ROBUSTNESS_CSV,
+    SCORES,
+    is_finished,
+    read_sweep_record,
+    seed_folders,
+)
 
 if TYPE_CHECKING:
     from sb3_kreg.config.resolve import EvalSettings
@@ -201,11 +207,8 @@ def sweep_robustness(root: Path, echo: Echo | None = print, jobs: int = 1) -> Pa
     :param jobs: models scored at once (see :func:`robustness_rows`).
     :return: the CSV, or ``None`` when the sweep has no robustness section or no finished run.
     """
-    try:
-        record = load_yaml_file(root / SWEEP_FILE) or {}
-    except YamlError as error:
-        raise ConfigError(str(error)) from None
-    settings = record.get("robustness") if isinstance(record, dict) else None
+    record = read_sweep_record(root) or {}
+    settings = record.get("robustness")
     if not settings:
         return None
     rule = settings.get("select", "asymptotic")
@@ -260,15 +263,9 @@ def model_label(path: Path) -> str:
     run_dir = path.resolve().parent
     if path.name == FINAL_MODEL and run_dir.name.startswith("seed-"):
         arm = run_dir.parent.name
-        sweep_file = run_dir.parent.parent / SWEEP_FILE
-        if sweep_file.is_file():
-            try:
-                record = load_yaml_file(sweep_file) or {}
-            except YamlError as error:
-                raise ConfigError(str(error)) from None
-            arms = record.get("arms") if isinstance(record, dict) else None
-            entry = arms.get(arm) if isinstance(arms, dict) else None
-            arm = str(entry.get("label", arm)) if isinstance(entry, dict) else arm
+        record = read_sweep_record(run_dir.parent.parent)
+        if record is not None:
+            arm = str(record["arms"].get(arm, {}).get("label", arm))
         return f"{arm} ({run_dir.name})"
     if path.name == "model.zip" and path.parent.parent.name == "checkpoints":
         return f"{path.parent.parent.parent.name}/{path.parent.name}"
