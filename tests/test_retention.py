@@ -103,6 +103,9 @@ def test_report_prints_retention_for_runs_from_their_prior(tmp_path):
     assert RETENTION_HEADING in text
     line = next(line for line in text.splitlines() if line.startswith("| fine-tune |") and "of 3" in line)
     assert f"{retention.retention:.3f}" in line
+    kept = int(retention.retention >= 0.9)
+    assert f"| {kept} of 1 |" in line and "runs keeping ≥ 0.9" in text  # the runs that keep their prior, counted
+    assert f"- fine-tune: seed-0 {retention.retention:.3f}" in text  # and each run's retention
     # The figures: retention per arm that starts from its prior, and every arm's mean score on one panel.
     from sb3_kreg.cli import main
 

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "KEPT_FRACTION",
     "RETENTION_FRACTION",
     "RETENTION_HEADING",
     "Retention",
@@ -34,6 +35,8 @@ __all__ = [
 
 #: ``epochs_below`` counts the epochs scoring below this fraction of ``prior_score``.
 RETENTION_FRACTION = 0.8
+#: A run keeps its prior when its retention is at least this (the report counts those runs).
+KEPT_FRACTION = 0.9
 
 
 @dataclass(frozen=True)
@@ -127,7 +130,8 @@ def retention_markdown(arms: Sequence[tuple[str, Mapping[str, Retention]]]) -> l
     """
     from sb3_kreg.studies.statistics import t_ci  # here: the statistics module (and scipy) is only needed to report
 
-    rows = [(label, list(by_run.values())) for label, by_run in arms if by_run]
+    names = {label: sorted(by_run, key=_seed_order) for label, by_run in arms if by_run}
+    rows = [(label, [by_run[name] for name in names[label]]) for label, by_run in arms if by_run]
     if not rows:
         return []
 
@@ -146,11 +150,12 @@ def retention_markdown(arms: Sequence[tuple[str, Mapping[str, Retention]]]) -> l
         "update, on the same evaluation episodes as every epoch); from the first epoch whose score follows an actor "
         "update on: retention, the lowest epoch-mean score over the prior score (median [min, max] over runs, and "
         f"the mean with its 95 % t interval); epochs below {RETENTION_FRACTION:g} × the prior score (mean over runs, "
-        "of how many epochs); and the mean score over those epochs [95 % t interval].",
+        "of how many epochs); and the mean score over those epochs [95 % t interval]. A run keeps its prior when its "
+        f"retention is at least {KEPT_FRACTION:g}.",
         "",
         "| arm | runs | prior score | from epoch | retention: median [min, max] | retention: mean [95 % t] | "
-        f"epochs < {RETENTION_FRACTION:g} × prior | mean score after |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        f"runs keeping ≥ {KEPT_FRACTION:g} | epochs < {RETENTION_FRACTION:g} × prior | mean score after |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for label, runs in rows:
         retention = np.array([run.retention for run in runs])
@@ -160,7 +165,18 @@ def retention_markdown(arms: Sequence[tuple[str, Mapping[str, Retention]]]) -> l
         lines.append(
             f"| {label} | {len(runs)} | {summary(np.array([run.prior_score for run in runs]))} | "
             f"{', '.join(map(str, first))} | {np.median(retention):.3f} [{retention.min():.3f}, "
-            f"{retention.max():.3f}] | {summary(retention)} | {below.mean():.1f} of {'/'.join(map(str, epochs))} | "
+            f"{retention.max():.3f}] | {summary(retention)} | {int(np.count_nonzero(retention >= KEPT_FRACTION))} of "
+            f"{len(runs)} | {below.mean():.1f} of {'/'.join(map(str, epochs))} | "
             f"{summary(np.array([run.mean_after for run in runs]))} |"
         )
+    lines += ["", "Retention per run:", ""]
+    for label, runs in rows:
+        each = ", ".join(f"{name} {run.retention:.3f}" for name, run in zip(names[label], runs, strict=True))
+        lines.append(f"- {label}: {each}")
     return lines
+
+
+def _seed_order(run: str) -> tuple[int, str]:
+    """Run folders in seed order (``seed-2`` before ``seed-10``), other names after them."""
+    number = run.rsplit("-", 1)[-1]
+    return (int(number), run) if run.startswith("seed-") and number.isdigit() else (1 << 62, run)
