@@ -522,3 +522,19 @@ def test_a_time_limit_leaves_the_robustness_step_when_it_has_passed(tmp_path, ca
     assert "every run is done; the robustness step is left for a later sweep" in capsys.readouterr().out
     assert not (root / "robustness.csv").exists()
     assert main(sweep) == 0 and (root / "robustness.csv").is_file()
+
+
+def test_a_time_limit_goes_by_the_runs_this_sweep_finishes(tmp_path, capsys, monkeypatch):
+    """No finished run at the start, so the first run starts blind; once it has finished, its time tells whether
+    the next one fits (here it is scaled up a millionfold: the next one does not)."""
+    import sb3_kreg.studies.sweep as sweep_module
+
+    real = sweep_module.expected_seconds
+    monkeypatch.setattr(sweep_module, "expected_seconds", lambda *args: {k: v * 1e6 for k, v in real(*args).items()})
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path), seeds=2)
+    root = tmp_path / "sweep"
+    sweep = ["sweep", str(experiment), "--root", str(root), "--arms", "reference", "--jobs", "1"]
+    assert main([*sweep, "--time-limit", "1h"]) == 0
+    out = capsys.readouterr().out
+    assert is_finished(root / "reference" / "seed-0") and not (root / "reference" / "seed-1" / "scores.csv").exists()
+    assert "1 run(s) not started, expected to end after it: reference/seed-1" in out

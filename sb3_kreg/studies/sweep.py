@@ -454,7 +454,7 @@ def run_sweep(
     limit = None
     if time_limit_s is not None:
         timed = [*runs, *_finished_elsewhere(experiment, preset_name, root, runs)]
-        limit = TimeLimit(start + time_limit_s, expected_seconds(timed, [run.inspect() for run in timed]))
+        limit = TimeLimit(start + time_limit_s, lambda: expected_seconds(timed, [run.inspect() for run in timed]))
     if backend == "ray":
         outcomes = run_ray(todo, jobs, address, echo)
     else:

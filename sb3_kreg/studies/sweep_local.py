@@ -96,18 +96,19 @@ class TimeLimit:
 
     :param deadline: the end, in :func:`time.monotonic` seconds.
     :param expected_s: each run's expected training time in seconds, by run name (missing: not known, and the
-        run is started whenever there is time left).
+        run is started whenever there is time left), made anew before each start (the runs this sweep finishes
+        tell the times of the others).
     """
 
     deadline: float
-    expected_s: dict[str, float]
+    expected_s: Callable[[], dict[str, float]]
 
     def allows(self, run: PlannedRun) -> bool:
         """Whether the run is expected to end before the deadline.
 
         :param run: the run.
         """
-        return time.monotonic() + self.expected_s.get(run.name, 0.0) < self.deadline
+        return time.monotonic() + self.expected_s().get(run.name, 0.0) < self.deadline
 
 
 def parse_duration(text: str) -> float:
