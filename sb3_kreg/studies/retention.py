@@ -130,8 +130,8 @@ def retention_markdown(arms: Sequence[tuple[str, Mapping[str, Retention]]]) -> l
     """
     from sb3_kreg.studies.statistics import t_ci  # here: the statistics module (and scipy) is only needed to report
 
-    names = {label: sorted(by_run, key=_seed_order) for label, by_run in arms if by_run}
-    rows = [(label, [by_run[name] for name in names[label]]) for label, by_run in arms if by_run]
+    names = {label: list(by_run) for label, by_run in arms if by_run}  # in the arm's run order (by seed)
+    rows = [(label, list(by_run.values())) for label, by_run in arms if by_run]
     if not rows:
         return []
 
@@ -174,9 +174,3 @@ def retention_markdown(arms: Sequence[tuple[str, Mapping[str, Retention]]]) -> l
         each = ", ".join(f"{name} {run.retention:.3f}" for name, run in zip(names[label], runs, strict=True))
         lines.append(f"- {label}: {each}")
     return lines
-
-
-def _seed_order(run: str) -> tuple[int, str]:
-    """Run folders in seed order (``seed-2`` before ``seed-10``), other names after them."""
-    number = run.rsplit("-", 1)[-1]
-    return (int(number), run) if run.startswith("seed-") and number.isdigit() else (1 << 62, run)
