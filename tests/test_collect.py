@@ -332,6 +332,9 @@ def test_restore_reads_and_checks_every_file_before_writing(tmp_path, trained, m
         ("best.json", b"\x00garbage", r"seed-1/best\.json: cannot be read \(UnicodeDecodeError|best-epoch record"),
         ("best.json", b"[1]", r"seed-1/best\.json: expected a run's best-epoch record \(a JSON object\)"),
         ("training.csv", b"a,b\n1,2\n", r"seed-1/training\.csv: its header is \['a', 'b'\], expected a training log"),
+        ("training.csv", b"epoch,timesteps,q_estimate\n1,10\n", r"training\.csv: line 2 has 2 cells, expected 3"),
+        ("training.csv", b"epoch,timesteps\n1,ten\n", r"training\.csv: line 2, timesteps: expected a number or"),
+        ("training.csv", b"epoch,timesteps\n\xff\n", r"seed-1/training\.csv: not UTF-8 text"),
     ]:
         (late / name).write_bytes(content)
         with pytest.raises(ConfigError, match=message):

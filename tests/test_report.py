@@ -257,8 +257,14 @@ def test_report_and_plot_value_estimates(tmp_path, capsys):
             "seed-0/config.yml: invalid YAML at line 2",
         ),
         (
-            lambda root: (root / "kreg" / "seed-0" / "training.csv").write_text("timesteps,q_estimate\n10,lots\n"),
-            "training.csv': expected a training log with a numeric q_estimate column",
+            lambda root: (root / "kreg" / "seed-0" / "training.csv").write_text(
+                "epoch,timesteps,q_estimate\n1,10,lots\n"
+            ),
+            "training.csv': line 2, q_estimate: expected a number or nothing, got 'lots'",
+        ),
+        (
+            lambda root: (root / "kreg" / "seed-0" / "training.csv").write_text("timesteps,q_estimate\n10,1\n"),
+            "training.csv': its header is ['timesteps', 'q_estimate'], expected a training log's",
         ),
         (
             lambda root: (root / "kreg" / "seed-1" / "scores.csv").write_text(

@@ -7,7 +7,7 @@ import csv
 import numpy as np
 import pytest
 
-from sb3_kreg.runs.training_log import read_scalars, training_log_rows, write_training_csv
+from sb3_kreg.runs.training_log import read_scalars, read_training_log, training_log_rows, write_training_csv
 
 
 def test_training_log_from_the_runs_events(trained, tmp_path):
@@ -27,6 +27,12 @@ def test_training_log_from_the_runs_events(trained, tmp_path):
         else:
             assert row["q_estimate"] == ""
     assert any(row["q_estimate"] for row in rows) and all(row["prior_distance"] == "" for row in rows)  # no prior
+    columns = read_training_log(out.read_text(), str(out))  # the one reader reads what the writer wrote
+    assert list(columns) == ["epoch", "timesteps", "q_estimate", "critic_loss", "prior_distance"]
+    np.testing.assert_array_equal(columns["epoch"], [1, 2, 3])
+    expected = [float(row["q_estimate"]) if row["q_estimate"] else np.nan for row in rows]
+    np.testing.assert_array_equal(columns["q_estimate"], expected)
+    assert np.isnan(columns["prior_distance"]).all()
     (tmp_path / "scores.csv").write_text((trained / "scores.csv").read_text())  # a run without its events
     with pytest.raises(FileNotFoundError, match="holds no TensorBoard event file"):
         write_training_csv(tmp_path, tmp_path / "x.csv", epoch_steps=200)

@@ -28,6 +28,7 @@ __all__ = [
     "TRAINING_COLUMNS",
     "TRAINING_LOG",
     "read_scalars",
+    "read_training_log",
     "training_csv_text",
     "training_log_rows",
     "write_training_csv",
@@ -128,6 +129,36 @@ def training_csv_text(run_dir: str | Path, epoch_steps: int) -> str:
     writer.writeheader()
     writer.writerows(training_log_rows(run_dir, n_epochs, epoch_steps))
     return buffer.getvalue()
+
+
+def read_training_log(text: str, source: str) -> dict[str, np.ndarray]:
+    """The columns of a :data:`TRAINING_LOG`, as floats (NaN for an empty cell): the one reader of the file,
+    for ``collect``'s check and the report's value estimates.
+
+    :param text: the file's text.
+    :param source: where it comes from, for the error.
+    :return: ``{column: values}``, one value per row, for every column of its header.
+    :raises ValueError: for a header that does not start with ``epoch, timesteps``, a row of another length than
+        the header, or a cell that is not a number, naming the row and column.
+    """
+    try:
+        rows = list(csv.reader(io.StringIO(text, newline="")))
+    except csv.Error as error:
+        raise ValueError(f"{source}: cannot be read as CSV ({error}): expected a training log") from None
+    if not rows or rows[0][:2] != ["epoch", "timesteps"]:
+        header = rows[0] if rows else []
+        raise ValueError(f"{source}: its header is {header!r}, expected a training log's (epoch, timesteps, ...)")
+    header, body = rows[0], rows[1:]
+    columns: dict[str, list[float]] = {name: [] for name in header}
+    for line, row in enumerate(body, start=2):
+        if len(row) != len(header):
+            raise ValueError(f"{source}: line {line} has {len(row)} cells, expected {len(header)} ({header})")
+        for name, cell in zip(header, row, strict=True):
+            try:
+                columns[name].append(float(cell) if cell else math.nan)
+            except ValueError:
+                raise ValueError(f"{source}: line {line}, {name}: expected a number or nothing, got {cell!r}") from None
+    return {name: np.array(values, dtype=np.float64) for name, values in columns.items()}
 
 
 def write_training_csv(run_dir: str | Path, output: str | Path, epoch_steps: int) -> Path:

@@ -53,7 +53,7 @@ from sb3_kreg.runs.run_folder import (
 from sb3_kreg.runs.run_lock import RunBusyError, RunLock
 from sb3_kreg.runs.run_state import inspect_run
 from sb3_kreg.runs.scores import read_scores
-from sb3_kreg.runs.training_log import training_csv_text
+from sb3_kreg.runs.training_log import read_training_log, training_csv_text
 
 __all__ = ["COLLECTED_FILES", "RestoreSummary", "collect_results", "restore_results"]
 
@@ -251,16 +251,12 @@ def _check_json_record(path: Path, content: bytes, what: str) -> None:
 
 def _check_training_log(path: Path, content: bytes) -> None:
     """Refuse a ``training.csv`` that is not the CSV :mod:`sb3_kreg.runs.training_log` writes."""
-    import csv
-    import io
-
     try:
-        rows = list(csv.reader(io.StringIO(content.decode("utf-8"), newline="")))
-    except (UnicodeDecodeError, csv.Error) as error:
-        raise ConfigError(f"{path}: cannot be read ({type(error).__name__}): expected a training log") from None
-    if not rows or rows[0][:2] != ["epoch", "timesteps"]:
-        header = rows[0] if rows else []
-        raise ConfigError(f"{path}: its header is {header!r}, expected a training log's (epoch, timesteps, ...)")
+        read_training_log(content.decode("utf-8"), str(path))
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not UTF-8 text: expected a training log") from None
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
 
 
 def _finished_results(results_dir: Path) -> tuple[list[_FinishedRun], list[Path]]:

@@ -23,7 +23,7 @@ from sb3_kreg.config.values import as_mapping, load_yaml
 from sb3_kreg.runs.run_folder import CONFIG, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, read_sweep_record, seed_folders
 from sb3_kreg.runs.run_state import inspect_run
 from sb3_kreg.runs.scores import ScoresError, read_scores
-from sb3_kreg.runs.training_log import TRAINING_LOG
+from sb3_kreg.runs.training_log import TRAINING_LOG, read_training_log
 from sb3_kreg.studies.metrics import ScoreCurves, TransferMetrics, as_score_curves, transfer_metrics
 from sb3_kreg.studies.retention import Retention, first_update_epoch, run_retention, starts_from_prior
 
@@ -125,18 +125,20 @@ class SweepResults:
 
 
 def _read_value_estimates(run_dir: Path) -> np.ndarray | None:
-    """The ``q_estimate`` column of a run's ``training.csv`` (NaN for empty cells), ``None`` without the file."""
+    """The ``q_estimate`` column of a run's ``training.csv`` (NaN for empty cells, all NaN without the column),
+    ``None`` without the file."""
     path = run_dir / TRAINING_LOG
     if not path.is_file():
         return None
     try:
-        with open(path, newline="", encoding="utf-8") as file:
-            rows = list(csv.DictReader(file))
-        return np.array([float(row.get("q_estimate") or "nan") for row in rows], dtype=np.float64)
-    except (UnicodeDecodeError, ValueError, TypeError, csv.Error) as error:
-        raise ConfigError(
-            f"{str(path)!r}: expected a training log with a numeric q_estimate column ({error})"
-        ) from None
+        columns = read_training_log(path.read_text(encoding="utf-8"), repr(str(path)))
+    except UnicodeDecodeError:
+        raise ConfigError(f"{str(path)!r}: not UTF-8 text: expected a training log") from None
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
+    if "q_estimate" in columns:
+        return columns["q_estimate"]
+    return np.full(len(columns["epoch"]), np.nan)
 
 
 def _pre_learning_epochs(run_dir: Path) -> int | None:
