@@ -18,6 +18,7 @@ from _tiny import PENDULUM, files_under, score_rows, sigkill_when, write_pendulu
 import sb3_kreg.common.prior as prior_module
 from sb3_kreg.cli import main
 from sb3_kreg.runs.checkpoints import latest_checkpoint
+from sb3_kreg.runs.exit_codes import EXIT_INCOMPLETE
 from sb3_kreg.runs.run_folder import is_finished
 from sb3_kreg.runs.run_lock import RunLock
 
@@ -169,7 +170,7 @@ def test_second_sweep_skips_the_run_another_process_trains(tmp_path, capsys):
     lock = RunLock(busy)  # as the process training it would
     lock.acquire()
     try:
-        assert main(["sweep", str(experiment), "--root", str(root), "--jobs", "2"]) == 0
+        assert main(["sweep", str(experiment), "--root", str(root), "--jobs", "2"]) == EXIT_INCOMPLETE
     finally:
         lock.release()
     out = capsys.readouterr().out
@@ -375,7 +376,7 @@ def test_a_time_limit_starts_no_run_that_would_not_end_before_it(tmp_path, capsy
     record = json.loads(done.read_text())
     done.write_text(json.dumps({**record, "train_time_s": 60.0}))  # a tiny run can train in under the limit
     before = _digest(root)
-    assert main([*sweep, "--time-limit", "30s"]) == 0
+    assert main([*sweep, "--time-limit", "30s"]) == EXIT_INCOMPLETE  # nothing failed, but runs are left
     out = capsys.readouterr().out
     assert "2 run(s) not started, expected to end after it: reference/seed-1, reference/seed-2" in out
     assert "2 run(s) left for a later sweep" in out and "FAILED" not in out and "all 3 runs done" not in out
@@ -385,7 +386,7 @@ def test_a_time_limit_starts_no_run_that_would_not_end_before_it(tmp_path, capsy
     }
     # A later stage's own seeds have no finished run yet: the earlier stage's finished runs give the times.
     capsys.readouterr()
-    assert main([*sweep, "--seeds", "1", "2", "--time-limit", "30s"]) == 0
+    assert main([*sweep, "--seeds", "1", "2", "--time-limit", "30s"]) == EXIT_INCOMPLETE
     out = capsys.readouterr().out
     assert "2 run(s) not started, expected to end after it: reference/seed-1, reference/seed-2" in out
     assert main([*sweep, "--time-limit", "soon"]) == 2
@@ -401,7 +402,8 @@ def test_a_time_limit_stops_the_runs_still_going_at_it(tmp_path, capsys):
     experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path), hyperparams=hyperparams)
     root = tmp_path / "sweep"
     started = time.monotonic()
-    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference", "--time-limit", "8s"]) == 0
+    sweep = ["sweep", str(experiment), "--root", str(root), "--arms", "reference", "--time-limit", "8s"]
+    assert main(sweep) == EXIT_INCOMPLETE
     assert time.monotonic() - started < 8 + 40  # the limit, then at most 30 s for the run to stop
     out = capsys.readouterr().out
     assert "time limit reached: stopping 1 run(s)" in out
@@ -518,7 +520,7 @@ def test_a_time_limit_leaves_the_robustness_step_when_it_has_passed(tmp_path, ca
     assert main([*sweep, "--jobs", "2"]) == 0
     (root / "robustness.csv").unlink()
     capsys.readouterr()
-    assert main([*sweep, "--time-limit", "0.000001s"]) == 0  # every run done, the limit already past
+    assert main([*sweep, "--time-limit", "0.000001s"]) == EXIT_INCOMPLETE  # every run done, the limit already past
     assert "every run is done; the robustness step is left for a later sweep" in capsys.readouterr().out
     assert not (root / "robustness.csv").exists()
     assert main(sweep) == 0 and (root / "robustness.csv").is_file()
@@ -534,7 +536,7 @@ def test_a_time_limit_goes_by_the_runs_this_sweep_finishes(tmp_path, capsys, mon
     experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path), seeds=2)
     root = tmp_path / "sweep"
     sweep = ["sweep", str(experiment), "--root", str(root), "--arms", "reference", "--jobs", "1"]
-    assert main([*sweep, "--time-limit", "1h"]) == 0
+    assert main([*sweep, "--time-limit", "1h"]) == EXIT_INCOMPLETE
     out = capsys.readouterr().out
     assert is_finished(root / "reference" / "seed-0") and not (root / "reference" / "seed-1" / "scores.csv").exists()
     assert "1 run(s) not started, expected to end after it: reference/seed-1" in out

@@ -8,6 +8,8 @@ status  meaning
 1       a sweep with failed runs
 2       a bad command line or config; nothing written
 3       training stopped on a non-finite value (its last checkpoint is kept)
+4       a sweep that left work for a later one (runs not started or stopped at its ``--time-limit``, runs another
+        process trains, or its robustness step); nothing failed: rerun it to go on
 74      a file cannot be written or read (disk full, read-only folder): ``EX_IOERR``
 75      the run is busy: another process trains it (``EX_TEMPFAIL``)
 130     interrupted (Ctrl-C); the run resumes from its last checkpoint
@@ -22,6 +24,7 @@ __all__ = [
     "EXIT_BUSY",
     "EXIT_CONFIG",
     "EXIT_FAILED",
+    "EXIT_INCOMPLETE",
     "EXIT_INTERRUPTED",
     "EXIT_IO",
     "EXIT_NON_FINITE",
@@ -34,6 +37,7 @@ EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_CONFIG = 2
 EXIT_NON_FINITE = 3
+EXIT_INCOMPLETE = 4
 EXIT_IO = 74
 EXIT_BUSY = 75
 EXIT_INTERRUPTED = 130

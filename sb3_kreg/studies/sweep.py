@@ -36,7 +36,7 @@ from sb3_kreg.common.atomic import atomic_write_text
 from sb3_kreg.config import ConfigError, Experiment, RunSpec
 from sb3_kreg.config.experiment import comparison_plan
 from sb3_kreg.runs.checkpoints import Checkpoint
-from sb3_kreg.runs.exit_codes import EXIT_BUSY, EXIT_FAILED
+from sb3_kreg.runs.exit_codes import EXIT_BUSY, EXIT_FAILED, EXIT_INCOMPLETE
 from sb3_kreg.runs.preparation import prepare_run
 from sb3_kreg.runs.run_folder import (
     CONFIG,
@@ -425,9 +425,11 @@ def run_sweep(
     :param time_limit_s: be done within this many seconds (local and population backends): start no run
         expected to end after it (:func:`expected_seconds`), and stop the runs still going at it, as Ctrl-C does
         (each keeps its last checkpoint); the robustness step starts only before it. ``None``: no limit.
-    :return: 0 when every run finished, is being trained by another process (a second sweep of the same
-        folder shares the runs with the first: it skips those the first is training) or was left to a later
-        sweep by the time limit; 1 if a run failed.
+    :return: 0 when every run finished (and the robustness step, if any, is done); 4
+        (:data:`~sb3_kreg.runs.exit_codes.EXIT_INCOMPLETE`) when nothing failed but work is left for a later
+        sweep: runs another process trains (a second sweep of the same folder shares the runs with the first: it
+        skips those the first is training), runs the time limit did not start or stopped, or the robustness step;
+        1 if a run failed.
     """
     if backend not in ("local", "ray", "population"):
         raise ConfigError(f"--backend: expected 'local', 'ray' or 'population', got {backend!r}")
@@ -472,15 +474,15 @@ def run_sweep(
             f"[sweep] {len(busy)} run(s) left to the process(es) training them: {', '.join(busy)}. Rerun the "
             "same command once they end for the rest (robustness, summary)"
         )
-        return 0
+        return EXIT_INCOMPLETE
     left = [run.name for run in todo if limit is not None and not is_finished(run.run_dir)]
     if left:
         echo(f"[sweep] time limit: {len(left)} run(s) left for a later sweep; rerun the same command to go on")
-        return 0
+        return EXIT_INCOMPLETE
     if experiment.robustness_settings(preset_name) is not None:
         if limit is not None and time.monotonic() >= limit.deadline:
             echo("[sweep] time limit: every run is done; the robustness step is left for a later sweep")
-            return 0
+            return EXIT_INCOMPLETE
         sweep_robustness(root, echo=echo, jobs=jobs)  # started with time left, it is not stopped at the limit
     echo(f"[sweep] all {len(runs)} runs done. Next:")
     echo(f"  sb3-kreg plot {root}      # figures in {root / 'figures'}")
