@@ -245,6 +245,12 @@ def test_init_from_prior_with_actions_needs_the_actor_s_architecture():
     other = KRegTD3("MlpPolicy", ENV, policy_kwargs={"net_arch": [8, 8]}, seed=1).actor.state_dict()
     with pytest.raises(ValueError, match="init_from_prior=True with kreg_space='actions'.*same architecture"):
         _model(KRegTD3, prior=other, kreg_space="actions", init_from_prior=True)
+    # a controller or a function has no weights to start from: said so, not "prior not found"
+    for prior, named in [("bipedal-heuristic", "the controller 'bipedal-heuristic'"), (np.tanh, "a function")]:
+        with pytest.raises(ValueError, match=f"same architecture: got {named}.*which has no weights"):
+            _model(KRegTD3, prior=prior, kreg_space="actions", init_from_prior=True)
+    with pytest.raises(ValueError, match=r"same architecture: .*nowhere\.zip"):  # a missing file: one ValueError
+        _model(KRegTD3, prior="nowhere.zip", kreg_space="actions", init_from_prior=True)
 
 
 # --- errors ------------------------------------------------------------------------------------------------

@@ -194,13 +194,18 @@ class KRegMixin(KeepPriorMixin):
 
     def _init_actor_from(self, source: Any) -> None:
         """``init_from_prior`` with an action-space prior: copy its weights, which must fit the actor."""
+        needs = (
+            "init_from_prior=True with kreg_space='actions' copies the prior's weights into the actor, so the "
+            "prior must be an actor of the same architecture"
+        )
+        named = controller_name(source)
+        if named is not None or (callable(source) and not isinstance(source, nn.Module)):
+            what = f"the controller {named!r}" if named is not None else f"a function ({type(source).__name__})"
+            raise ValueError(f"{needs}: got {what}, which has no weights (set init_from_prior=False)")
         try:
             theta_k = check_prior_fits(load_prior(source), self.actor, self.observation_space, self.action_space)
-        except (ValueError, TypeError) as error:
-            raise ValueError(
-                "init_from_prior=True with kreg_space='actions' copies the prior's weights into the actor, so the "
-                f"prior must be an actor of the same architecture: {error}"
-            ) from None
+        except (ValueError, TypeError, FileNotFoundError) as error:
+            raise ValueError(f"{needs}: {error}") from None
         self._copy_into_actor(theta_k)
 
     def _copy_actor_to_target(self) -> None:
