@@ -380,7 +380,20 @@ def test_the_conservative_penalty_is_logged_and_round_trips(tmp_path):
     model = _model(KRegDDPG, conservative_coef=2.0)
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
     model.learn(60)
-    assert "train/conservative_loss" in model.logger.name_to_value or (tmp_path / "log" / "progress.csv").read_text()
+    # train/conservative_loss: the mean penalty over one train() call's gradient steps, as SB3 logs its losses
+    seen: list[float] = []
+    penalty_of = model._conservative_penalty
+
+    def spy(*args):
+        penalty = penalty_of(*args)
+        seen.append(penalty.item())
+        return penalty
+
+    model._conservative_penalty = spy
+    model.train(gradient_steps=5, batch_size=16)
+    assert len(seen) == 5 and len(set(seen)) > 1
+    assert model.logger.name_to_value["train/conservative_loss"] == pytest.approx(np.mean(seen), rel=1e-6)
+    del model._conservative_penalty
     path = tmp_path / "model.zip"
     model.save(path)
     assert KRegDDPG.load(path).conservative_coef == 2.0

@@ -242,8 +242,15 @@ class KeepPriorMixin(OffPolicyAlgorithm):
             for q_pi, q_u, q_data in zip(policy_q, uniform_q, data_q_values, strict=True)
         ]
         penalty = self.conservative_coef * th.stack(gaps).sum()
-        self.logger.record("train/conservative_loss", penalty.item())
+        self.__dict__.setdefault("_conservative_losses", []).append(penalty.item())
         return penalty
+
+    def _record_conservative(self) -> None:
+        """Log ``train/conservative_loss``: the mean penalty over the gradient steps of this ``train()`` call, as SB3
+        logs its losses (then forget them); nothing without the penalty."""
+        values = self.__dict__.pop("_conservative_losses", None)
+        if values:
+            self.logger.record("train/conservative_loss", float(np.mean(values)))
 
     def _in_critic_warmup(self, update: int) -> bool:
         """Whether gradient step ``update`` (counted from 1 over the whole run) updates only the critic."""

@@ -185,6 +185,7 @@ class KRegBase(KRegMixin, TD3):
             self.logger.record("train/actor_loss", _mean(actor_losses))
         kreg = [(loss[2], loss[3]) for loss in losses if loss[2] is not None and loss[3] is not None]
         self._record_kreg(kreg_coef, [k for k, _ in kreg], [d for _, d in kreg])
+        self._record_conservative()
 
     def _sample_action(
         self,

@@ -247,6 +247,7 @@ class KRegSAC(KRegMixin, SAC):
         if ent_coef_losses:
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
         self._record_kreg(kreg_coef, kreg_losses, distances)
+        self._record_conservative()
 
     def _update(
         self, gradient_step: int, batch_size: int, kreg_coef: float
