@@ -457,3 +457,41 @@ def test_arms_compared_on_retention_alone_may_have_other_budgets(tmp_path):
         result = registered_analysis(load_results(root))
         assert result is not None and bool(result.tests) is tested
         assert (result.problem is None) is tested
+
+
+def test_beside_the_tests_how_many_runs_carry_a_difference_and_the_mean_after_learning_starts(tmp_path):
+    """Exploratory tables of a look: the difference with the arm's strongest runs left out one by one, and the mean
+    score over the epochs after learning starts (here 2 epochs of 10 steps before learning_starts = 20)."""
+    from sb3_kreg.studies.analysis import carried_by
+
+    # two strong runs carry the difference: without both, the arm is the reference
+    arm = [[0.9, 0.9] + [0.8] * 6, [0.9, 0.9] + [0.7] * 6] + [[0.9, 0.9] + [0.1] * 6] * 3
+    root = tmp_path / "sweep"
+    fake_sweep(
+        root,
+        {"reference": [[0.0, 0.0] + [0.1] * 6] * 5, "good": arm, "same": _runs(0.1)},
+        learning_starts=20,
+        analysis=_analysis(stages=[5]),
+    )
+    analysis = registered_analysis(load_results(root))
+    assert analysis is not None and analysis.stage == 5
+    rows = {(row.arm, row.metric): row for row in analysis.carried}
+    good = rows["good", "mean_score"]
+    # per-run mean scores: (1.8 + 6·0.8) / 8 = 0.825, 0.75, 0.3 × 3, against 0.075
+    assert good.diff == pytest.approx((0.825 + 0.75 + 0.9) / 5 - 0.075)
+    assert good.without[:2] == (pytest.approx((0.75 + 0.9) / 4 - 0.075), pytest.approx(0.3 - 0.075))
+    assert good.carried_by is None  # the three runs at 0.3 stay above 0.075: no number of runs left out takes it to 0
+    assert rows["good", "asymptotic"].carried_by == 2
+    after = {row.arm: row for row in analysis.after_start}
+    assert after["good"].skipped == 2 and after["good"].mean == pytest.approx((0.8 + 0.7 + 0.3) / 5)
+    assert after["good"].welch.diff == pytest.approx((0.8 + 0.7 + 0.3) / 5 - 0.1)
+    assert carried_by(np.array([0.1, 0.2]), np.array([0.1, 0.2])) == ((), None)  # no difference
+    # Δ < 0: its lowest runs are left out first
+    assert carried_by(np.array([0.0, 0.3, 0.4]), np.array([0.3])) == ((pytest.approx(0.05), pytest.approx(0.1)), 1)
+    assert main(["report", str(root)]) == 0
+    text = (root / "report.md").read_text()
+    assert "How many runs carry each difference (exploratory)" in text
+    # the last quarter: 0.8, 0.7 and 0.1 × 3 against 0.1
+    assert "| good | asymptotic | +0.260 | +0.150 | +0.000 | +0.000 | 2 of 5 runs |" in text
+    assert "| good | mean score | +0.420 | +0.338 | +0.225 | +0.225 | — (Δ stays with any number left out) |" in text
+    assert "Mean score after learning starts (exploratory): over epochs 3–8, leaving out the first 2" in text

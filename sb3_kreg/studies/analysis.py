@@ -24,6 +24,9 @@ The procedure:
 - **By stage** (exploratory, not adjusted). A look that pools registered stages also gives each stage's
   differences and a permutation test that splits the runs only within stages
   (:func:`~sb3_kreg.studies.statistics.stratified_permutation_test`): stages may run on different machines.
+- **Beside the tests** (exploratory, not adjusted): how many of an arm's runs carry each difference
+  (:class:`CarriedBy`), and the mean score over the epochs after learning starts (:class:`AfterStart`), which
+  leaves out the epochs that score the untrained policy (or, for a run started from its prior, the prior).
 """
 
 from __future__ import annotations
@@ -52,6 +55,8 @@ __all__ = [
     "METRIC_LABELS",
     "REGISTERED_EXACT_SPLITS",
     "REGISTERED_SPLITS",
+    "AfterStart",
+    "CarriedBy",
     "Comparison",
     "EndpointTest",
     "RegisteredAnalysis",
@@ -182,6 +187,73 @@ class StageComparison:
 
 
 @dataclass(frozen=True)
+class CarriedBy:
+    """How many of an arm's runs carry its difference on one endpoint (exploratory): the difference again with the
+    arm's runs that push it most in its direction left out one by one (its highest values for a positive Δ, its
+    lowest for a negative one).
+
+    :param arm: the compared arm.
+    :param against: the arm it is compared with.
+    :param metric: the endpoint.
+    :param diff: the difference of the means, arm − against.
+    :param without: the difference with the arm's 1, 2, ... such runs left out (up to all but one).
+    :param carried_by: the fewest such runs whose leaving out takes the difference to 0 or past it (``None``: no
+        number of them does, or there is no difference).
+    """
+
+    arm: str
+    against: str
+    metric: str
+    diff: float
+    without: tuple[float, ...]
+    carried_by: int | None
+
+
+@dataclass(frozen=True)
+class AfterStart:
+    """The mean score over the epochs after learning starts, of a compared arm and what it is compared with
+    (exploratory): it leaves out the epochs before ``learning_starts``, which score the untrained policy, or the
+    prior itself for a run that starts from it.
+
+    :param arm: the compared arm.
+    :param against: the arm it is compared with.
+    :param skipped: the epochs left out at the start.
+    :param mean: the arm's mean over its runs, with ``mean_ci`` its 95 % t interval.
+    :param against_mean: the mean of ``against``, with ``against_ci`` its 95 % t interval.
+    :param welch: Welch's interval and test of the difference (``arm − against``).
+    """
+
+    arm: str
+    against: str
+    skipped: int
+    mean: float
+    mean_ci: tuple[float, float]
+    against_mean: float
+    against_ci: tuple[float, float]
+    welch: WelchResult
+
+
+def carried_by(ours: np.ndarray, theirs: np.ndarray) -> tuple[tuple[float, ...], int | None]:
+    """The difference of the means with the runs of ``ours`` that push it most in its direction left out one by
+    one, and the fewest whose leaving out takes it to 0 or past it (see :class:`CarriedBy`).
+
+    >>> carried_by(np.array([0.9, 0.2, 0.1]), np.array([0.1, 0.2]))
+    ((0.0, -0.05), 1)
+
+    :param ours: the arm's values, one per run.
+    :param theirs: the values it is compared with.
+    :return: ``(without, carried_by)``.
+    """
+    diff = round(float(ours.mean() - theirs.mean()), 12)  # 0 but for floating-point error counts as 0
+    if diff == 0:
+        return (), None
+    pushing = np.sort(ours)[::-1] if diff > 0 else np.sort(ours)
+    without = tuple(round(float(pushing[k:].mean() - theirs.mean()), 12) for k in range(1, ours.size))
+    crossed = [k for k, value in enumerate(without, start=1) if value * diff <= 0]
+    return without, (crossed[0] if crossed else None)
+
+
+@dataclass(frozen=True)
 class RegisteredAnalysis:
     """A sweep's pre-registered analysis at one look (or before the first).
 
@@ -204,6 +276,10 @@ class RegisteredAnalysis:
     :param notes: the analysis's registered notes.
     :param by_stage: when the look pools registered stages, each comparison's endpoints stage by stage
         (:class:`StageComparison`, exploratory); empty otherwise.
+    :param carried: per comparison and endpoint (not retention), how many of the arm's runs carry its difference
+        (:class:`CarriedBy`, exploratory).
+    :param after_start: per comparison on a score endpoint, when the runs have epochs before learning starts, the
+        mean score after them (:class:`AfterStart`, exploratory); empty otherwise.
     """
 
     registered: str
@@ -221,6 +297,8 @@ class RegisteredAnalysis:
     problem: str | None
     notes: str
     by_stage: tuple[StageComparison, ...] = ()
+    carried: tuple[CarriedBy, ...] = ()
+    after_start: tuple[AfterStart, ...] = ()
 
     @property
     def level(self) -> float:
@@ -440,6 +518,40 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
             if against == reference and metric in comparison.endpoints and key in paper:
                 needed.append(runs(comparison, metric, float(paper[key]), "paper"))
     by_stage = _by_stage(comparisons, values, seeds, stages)
+    carried = []
+    for comparison in comparisons:
+        for metric in comparison.endpoints:
+            if metric in ("retention", "time_to_threshold"):
+                continue
+            ours, theirs = values[comparison.arm, metric], values[comparison.against, metric]
+            without, count = carried_by(ours, theirs)
+            carried.append(
+                CarriedBy(
+                    comparison.arm, comparison.against, metric, float(ours.mean() - theirs.mean()), without, count
+                )
+            )
+    skipped = min(results.initial_skip, n_epochs - 1)
+    after_start = []
+    if skipped > 0:
+        for comparison in comparisons:
+            if set(comparison.endpoints) <= {"retention"}:
+                continue
+            ours, theirs = (
+                np.array([c.mean[skipped:n_epochs].mean() for c in curves[name]], dtype=np.float64)
+                for name in (comparison.arm, comparison.against)
+            )
+            after_start.append(
+                AfterStart(
+                    arm=comparison.arm,
+                    against=comparison.against,
+                    skipped=skipped,
+                    mean=float(ours.mean()),
+                    mean_ci=t_ci(ours),
+                    against_mean=float(theirs.mean()),
+                    against_ci=t_ci(theirs),
+                    welch=welch_test(ours, theirs),
+                )
+            )
     return replace(
         before_look,
         stage=stage,
@@ -448,6 +560,8 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
         tests=tuple(tests),
         needed=tuple(needed),
         by_stage=by_stage,
+        carried=tuple(carried),
+        after_start=tuple(after_start),
     )
 
 
@@ -531,6 +645,58 @@ def _design(analysis: RegisteredAnalysis, name: Any) -> str:
         + "; ".join(f"{name(c.arm)} against {name(c.against)}: {order(c.endpoints)}" for c in analysis.comparisons)
         + "."
     )
+
+
+def _beside_the_tests(analysis: RegisteredAnalysis, name: Any, row_name: Any) -> list[str]:
+    """The exploratory tables beside the registered tests: how many runs carry each difference, and the mean score
+    after learning starts."""
+    label_of = {test.arm: test.label for test in analysis.tests}
+    lines: list[str] = []
+    if analysis.carried:
+        most = max((len(row.without) for row in analysis.carried), default=0)
+        shown = min(3, most)
+        lines += [
+            "",
+            "How many runs carry each difference (exploratory): Δ again with the arm's runs that push it most in its "
+            "direction left out (its highest values for a positive Δ, its lowest for a negative one), and the "
+            "fewest of them whose leaving out takes Δ to 0 or past it.",
+            "",
+            "| comparison | endpoint | Δ | "
+            + " | ".join(f"without {k}" for k in range(1, shown + 1))
+            + " | carried by |",
+            "| --- | --- | --- | " + "--- | " * shown + "--- |",
+        ]
+        for row in analysis.carried:
+            cells = [f"{value:+.3f}" for value in row.without[:shown]] + [""] * (shown - len(row.without[:shown]))
+            if row.carried_by is not None:
+                carried = f"{row.carried_by} of {len(row.without) + 1} runs"
+            else:
+                carried = "— (no difference)" if row.diff == 0 else "— (Δ stays with any number left out)"
+            lines.append(
+                f"| {row_name(label_of.get(row.arm, name(row.arm)), row.against)} | {METRIC_LABELS[row.metric]} | "
+                f"{row.diff:+.3f} | " + " | ".join(cells) + f" | {carried} |"
+            )
+    if analysis.after_start:
+        skipped = analysis.after_start[0].skipped
+        lines += [
+            "",
+            f"Mean score after learning starts (exploratory): over epochs {skipped + 1}–{analysis.n_epochs}, leaving "
+            f"out the first {skipped}, the most epochs before learning starts of any run (they score the untrained "
+            "policy, or the prior itself for runs started from it), so that every arm is compared on the same "
+            "epochs. Means [95 % t] and Δ [95 % Welch], Welch p; not adjusted.",
+            "",
+            "| comparison | arm | compared with | Δ [95 % Welch] | Welch p |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for after in analysis.after_start:
+            low, high = after.welch.ci
+            lines.append(
+                f"| {row_name(label_of.get(after.arm, name(after.arm)), after.against)} | "
+                f"{after.mean:.3f} [{after.mean_ci[0]:.3f}, {after.mean_ci[1]:.3f}] | "
+                f"{after.against_mean:.3f} [{after.against_ci[0]:.3f}, {after.against_ci[1]:.3f}] | "
+                f"{after.welch.diff:+.3f} [{low:+.3f}, {high:+.3f}] | {_p(after.welch.p_value)} |"
+            )
+    return lines
 
 
 def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | None = None) -> list[str]:
@@ -636,6 +802,7 @@ def registered_markdown(analysis: RegisteredAnalysis, labels: dict[str, str] | N
                     f"{METRIC_LABELS[by_stage.metric]} | " + " | ".join(cells) + f" | {_p(by_stage.p_value)} |"
                 )
 
+        lines += _beside_the_tests(analysis, name, row_name)
         first_level = analysis.level / len(analysis.comparisons)
         lines += [
             "",
