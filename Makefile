@@ -79,15 +79,17 @@ experiment = $(or $(EXPERIMENT_$@),$@)
 # On a machine without the run folders, the finished runs of the committed results are restored first, so that
 # only the others are trained; not for the studies with a robustness step (NO_RESTORE), which scores every
 # run's model, and a restored run has none. TIME_LIMIT=2h50m: the sweep is done by then (sweep --time-limit);
-# a sweep that left runs for later (exit status 4) is collected too: rerun the target to go on.
+# a sweep that left work for later (exit status 4) is collected too, and make then exits with its status 4
+# (Error 4): rerun the target to go on.
 # SEEDS="10 11 12": those seeds in place of the preset's (a later stage of a staged study, e.g. fig2-strong).
 NO_RESTORE := fig2 fig4
 $(STUDIES): setup
 	$(if $(filter $@,$(NO_RESTORE)),,if ls results/$(experiment)-cpu/*/seed-*/done > /dev/null 2>&1; then \
 		$(BIN)/sb3-kreg restore results/$(experiment)-cpu runs/$(experiment)-cpu; fi)
-	$(BIN)/sb3-kreg sweep $(experiment) --jobs 2 $(SWEEP_OPTS_$@) $(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) \
-		$(if $(SEEDS),--seeds $(SEEDS)) || [ $$? -eq 4 ]
-	$(BIN)/sb3-kreg collect runs/$(experiment)-cpu results/$(experiment)-cpu
+	status=0; $(BIN)/sb3-kreg sweep $(experiment) --jobs 2 $(SWEEP_OPTS_$@) \
+		$(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) $(if $(SEEDS),--seeds $(SEEDS)) || status=$$?; \
+	if [ $$status -ne 0 ] && [ $$status -ne 4 ]; then exit $$status; fi; \
+	$(BIN)/sb3-kreg collect runs/$(experiment)-cpu results/$(experiment)-cpu && exit $$status
 
 # Fig. 4 for every finished run of Fig. 2's reference and λ = 0.1 arms (not one picked policy per arm), averaged
 # per arm (runs/fig4-all/robustness.{csv,png,md}), then its CSV into results/fig4-cpu.

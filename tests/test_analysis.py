@@ -495,3 +495,23 @@ def test_beside_the_tests_how_many_runs_carry_a_difference_and_the_mean_after_le
     assert "| good | asymptotic | +0.260 | +0.150 | +0.000 | +0.000 | 2 of 5 runs |" in text
     assert "| good | mean score | +0.420 | +0.338 | +0.225 | +0.225 | — (Δ stays with any number left out) |" in text
     assert "Mean score after learning starts (exploratory): over epochs 3–8, leaving out the first 2" in text
+
+
+def test_the_carried_table_of_arms_equal_but_for_rounding(tmp_path):
+    """Arms whose means differ only by floating-point error have no difference, and every row of the table has
+    one cell per column."""
+    from sb3_kreg.studies.analysis import carried_by
+
+    root = tmp_path / "sweep"
+    fake_sweep(
+        root,
+        {"reference": [[0.2] * 8, [0.2] * 8], "good": [[0.5] * 8, [0.6] * 8], "same": [[0.1] * 8, [0.3] * 8]},
+        analysis=_analysis(stages=[2]),
+    )
+    assert main(["report", str(root)]) == 0
+    text = (root / "report.md").read_text()
+    table = text.split("How many runs carry each difference")[1].split("\n\n")[1].splitlines()
+    assert {line.count("|") for line in table} == {6}  # comparison, endpoint, Δ, without 1, carried by
+    assert "| good | mean score | +0.350 | +0.300 | — (Δ stays with any number left out) |" in table
+    assert "| same | mean score | +0.000 |  | — (no difference) |" in table
+    assert carried_by(np.array([0.1, 0.2, 0.3]), np.array([0.2])) == ((), None)  # 2.8e-17 apart: the same

@@ -246,10 +246,10 @@ def test_init_from_prior_with_actions_needs_the_actor_s_architecture():
     with pytest.raises(ValueError, match="init_from_prior=True with kreg_space='actions'.*same architecture"):
         _model(KRegTD3, prior=other, kreg_space="actions", init_from_prior=True)
     # a controller or a function has no weights to start from: said so, not "prior not found"
-    for prior, named in [("bipedal-heuristic", "the controller 'bipedal-heuristic'"), (np.tanh, "a function")]:
+    for prior, named in [("bipedal-heuristic", "the controller 'bipedal-heuristic'"), (np.tanh, "a callable")]:
         with pytest.raises(ValueError, match=f"same architecture: got {named}.*which has no weights"):
             _model(KRegTD3, prior=prior, kreg_space="actions", init_from_prior=True)
-    with pytest.raises(ValueError, match=r"same architecture: .*nowhere\.zip"):  # a missing file: one ValueError
+    with pytest.raises(FileNotFoundError, match=r"nowhere\.zip"):  # a missing file is said to be missing
         _model(KRegTD3, prior="nowhere.zip", kreg_space="actions", init_from_prior=True)
 
 
@@ -393,7 +393,14 @@ def test_the_conservative_penalty_is_logged_and_round_trips(tmp_path):
     model.train(gradient_steps=5, batch_size=16)
     assert len(seen) == 5 and len(set(seen)) > 1
     assert model.logger.name_to_value["train/conservative_loss"] == pytest.approx(np.mean(seen), rel=1e-6)
+    # what a train() call that an error ended left behind is not in the next call's mean, nor in a saved zip
+    model.__dict__["_conservative_losses"] = [1e9]
+    seen.clear()
+    model.train(gradient_steps=2, batch_size=16)
+    assert model.logger.name_to_value["train/conservative_loss"] == pytest.approx(np.mean(seen), rel=1e-6)
     del model._conservative_penalty
+    model.__dict__["_conservative_losses"] = [1e9]
+    assert "_conservative_losses" in model._excluded_save_params()
     path = tmp_path / "model.zip"
     model.save(path)
     assert KRegDDPG.load(path).conservative_coef == 2.0

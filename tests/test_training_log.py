@@ -62,3 +62,24 @@ def test_training_log_drops_the_points_a_resumed_run_replaced(tmp_path):
         170: 5.0,
         200: 4.0,
     }  # without epoch_steps every point is kept
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("epoch,timesteps,epoch\n1,10,1\n", r"its header names \['epoch'\] more than once"),
+        ("epoch,timesteps\n1,10,5\n", r"line 2 has 3 cells, expected 2"),
+        ("epoch,timesteps\n1,ten\n", r"line 2, timesteps: expected a number or nothing, got 'ten'"),
+        ("step,timesteps\n1,10\n", r"its header is \['step', 'timesteps'\], expected a training log's"),
+        ("", r"its header is \[\], expected a training log's"),
+    ],
+)
+def test_a_bad_training_log_is_one_error_naming_where(text, message):
+    with pytest.raises(ValueError, match=message):
+        read_training_log(text, "training.csv")
+
+
+def test_blank_lines_are_skipped():
+    columns = read_training_log("epoch,timesteps,q_estimate\n1,10,\n\n2,20,3.5\n\n", "training.csv")
+    np.testing.assert_array_equal(columns["epoch"], [1, 2])
+    np.testing.assert_array_equal(columns["q_estimate"], [np.nan, 3.5])

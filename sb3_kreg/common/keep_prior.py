@@ -257,7 +257,10 @@ class KeepPriorMixin(OffPolicyAlgorithm):
         return update <= self.critic_warmup_steps
 
     def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
-        """SB3's learning-rate update, with the actor's optimizer at ``actor_learning_rate`` when that is set."""
+        """SB3's learning-rate update, with the actor's optimizer at ``actor_learning_rate`` when that is set. Every
+        ``train()`` starts with it, so it also forgets the conservative penalties of a ``train()`` call that an
+        error ended before they were logged."""
+        self.__dict__.pop("_conservative_losses", None)
         schedule = getattr(self, "actor_lr_schedule", None)
         if schedule is None:
             super()._update_learning_rate(optimizers)
@@ -333,4 +336,4 @@ class KeepPriorMixin(OffPolicyAlgorithm):
 
     def _keep_prior_excluded_save_params(self) -> list[str]:
         # Rebuilt in _setup_model: the actor's schedule from actor_learning_rate, the prior copy from θᴷ.
-        return ["actor_lr_schedule", "_prior_policy"]
+        return ["actor_lr_schedule", "_prior_policy", "_conservative_losses"]

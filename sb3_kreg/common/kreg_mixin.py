@@ -200,11 +200,11 @@ class KRegMixin(KeepPriorMixin):
         )
         named = controller_name(source)
         if named is not None or (callable(source) and not isinstance(source, nn.Module)):
-            what = f"the controller {named!r}" if named is not None else f"a function ({type(source).__name__})"
+            what = f"the controller {named!r}" if named is not None else f"a callable ({type(source).__name__})"
             raise ValueError(f"{needs}: got {what}, which has no weights (set init_from_prior=False)")
         try:
             theta_k = check_prior_fits(load_prior(source), self.actor, self.observation_space, self.action_space)
-        except (ValueError, TypeError, FileNotFoundError) as error:
+        except (ValueError, TypeError) as error:  # a missing file stays FileNotFoundError, naming the file
             raise ValueError(f"{needs}: {error}") from None
         self._copy_into_actor(theta_k)
 

@@ -149,8 +149,13 @@ def read_training_log(text: str, source: str) -> dict[str, np.ndarray]:
         header = rows[0] if rows else []
         raise ValueError(f"{source}: its header is {header!r}, expected a training log's (epoch, timesteps, ...)")
     header, body = rows[0], rows[1:]
+    repeated = sorted({name for name in header if header.count(name) > 1})
+    if repeated:
+        raise ValueError(f"{source}: its header names {repeated} more than once: expected a training log")
     columns: dict[str, list[float]] = {name: [] for name in header}
     for line, row in enumerate(body, start=2):
+        if not row:  # a blank line (the csv module reads one as no cells)
+            continue
         if len(row) != len(header):
             raise ValueError(f"{source}: line {line} has {len(row)} cells, expected {len(header)} ({header})")
         for name, cell in zip(header, row, strict=True):

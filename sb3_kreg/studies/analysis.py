@@ -525,11 +525,8 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
                 continue
             ours, theirs = values[comparison.arm, metric], values[comparison.against, metric]
             without, count = carried_by(ours, theirs)
-            carried.append(
-                CarriedBy(
-                    comparison.arm, comparison.against, metric, float(ours.mean() - theirs.mean()), without, count
-                )
-            )
+            diff = round(float(ours.mean() - theirs.mean()), 12)  # as carried_by takes it: 0 but for rounding is 0
+            carried.append(CarriedBy(comparison.arm, comparison.against, metric, diff, without, count))
     skipped = min(results.initial_skip, n_epochs - 1)
     after_start = []
     if skipped > 0:
@@ -653,37 +650,39 @@ def _beside_the_tests(analysis: RegisteredAnalysis, name: Any, row_name: Any) ->
     label_of = {test.arm: test.label for test in analysis.tests}
     lines: list[str] = []
     if analysis.carried:
-        most = max((len(row.without) for row in analysis.carried), default=0)
-        shown = min(3, most)
+        shown = min(3, max(len(row.without) for row in analysis.carried))
+        header = ["comparison", "endpoint", "Δ", *(f"without {k}" for k in range(1, shown + 1)), "carried by"]
         lines += [
             "",
             "How many runs carry each difference (exploratory): Δ again with the arm's runs that push it most in its "
             "direction left out (its highest values for a positive Δ, its lowest for a negative one), and the "
-            "fewest of them whose leaving out takes Δ to 0 or past it.",
+            "fewest of them whose leaving out takes Δ to 0 or past it. Leaving runs out of one arm moves its mean "
+            "toward the other's by construction, so a small number says that Δ is small beside the runs' spread, "
+            "not that the other runs show no difference.",
             "",
-            "| comparison | endpoint | Δ | "
-            + " | ".join(f"without {k}" for k in range(1, shown + 1))
-            + " | carried by |",
-            "| --- | --- | --- | " + "--- | " * shown + "--- |",
+            "| " + " | ".join(header) + " |",
+            "| " + " | ".join("---" for _ in header) + " |",
         ]
         for row in analysis.carried:
-            cells = [f"{value:+.3f}" for value in row.without[:shown]] + [""] * (shown - len(row.without[:shown]))
+            cells = [f"{value:+.3f}" for value in row.without[:shown]]
+            cells += [""] * (shown - len(cells))
             if row.carried_by is not None:
                 carried = f"{row.carried_by} of {len(row.without) + 1} runs"
             else:
                 carried = "— (no difference)" if row.diff == 0 else "— (Δ stays with any number left out)"
-            lines.append(
-                f"| {row_name(label_of.get(row.arm, name(row.arm)), row.against)} | {METRIC_LABELS[row.metric]} | "
-                f"{row.diff:+.3f} | " + " | ".join(cells) + f" | {carried} |"
-            )
+            label = row_name(label_of.get(row.arm, name(row.arm)), row.against)
+            row_cells = [label, METRIC_LABELS[row.metric], f"{row.diff:+.3f}", *cells, carried]
+            lines.append("| " + " | ".join(row_cells) + " |")
     if analysis.after_start:
         skipped = analysis.after_start[0].skipped
         lines += [
             "",
             f"Mean score after learning starts (exploratory): over epochs {skipped + 1}–{analysis.n_epochs}, leaving "
-            f"out the first {skipped}, the most epochs before learning starts of any run (they score the untrained "
-            "policy, or the prior itself for runs started from it), so that every arm is compared on the same "
-            "epochs. Means [95 % t] and Δ [95 % Welch], Welch p; not adjusted.",
+            f"out the first {skipped}, the most epochs before `learning_starts` of any run, for every arm alike so "
+            "that all are compared on the same epochs (before `learning_starts` a run scores its untrained policy, "
+            "or the prior itself when it starts from it; an arm that learns from its first step loses learning "
+            "epochs here, and one whose actor waits longer, e.g. for a critic warm-up, keeps epochs that score its "
+            "prior). Means [95 % t] and Δ [95 % Welch], Welch p; not adjusted.",
             "",
             "| comparison | arm | compared with | Δ [95 % Welch] | Welch p |",
             "| --- | --- | --- | --- | --- |",

@@ -252,7 +252,7 @@ def _check_json_record(path: Path, content: bytes, what: str) -> None:
 def _check_training_log(path: Path, content: bytes) -> None:
     """Refuse a ``training.csv`` that is not the CSV :mod:`sb3_kreg.runs.training_log` writes."""
     try:
-        read_training_log(content.decode("utf-8"), str(path))
+        read_training_log(content.decode("utf-8-sig"), str(path))
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not UTF-8 text: expected a training log") from None
     except ValueError as error:

@@ -131,7 +131,7 @@ def _read_value_estimates(run_dir: Path) -> np.ndarray | None:
     if not path.is_file():
         return None
     try:
-        columns = read_training_log(path.read_text(encoding="utf-8"), repr(str(path)))
+        columns = read_training_log(path.read_text(encoding="utf-8-sig"), repr(str(path)))
     except UnicodeDecodeError:
         raise ConfigError(f"{str(path)!r}: not UTF-8 text: expected a training log") from None
     except ValueError as error:
