@@ -89,6 +89,10 @@ def test_bad_hyperparams_files(tmp_path, capsys):
         (["--env", PENDULUM, "--hyperparams", str(unknown)], "unknown key 'tau_'; did you mean 'tau'?"),
         (["--env", "sb3_kreg/PendulumMas-v0"], "unknown env id 'sb3_kreg/PendulumMas-v0'; did you mean"),
         (["--env", PENDULUM, "--hyperparams", str(tmp_path / "nope.yml")], "does not exist"),
+        (
+            ["--env", PENDULUM, "--hyperparams", str(tmp_path)],
+            f"hyperparameter file {str(tmp_path)!r} is not a regular",
+        ),
         (["--env", "CartPole-v1"], "no entry for env id 'CartPole-v1'"),
     ]
     for args, message in cases:

@@ -185,7 +185,8 @@ def resolve_hyperparams_path(algo: str, path: str | os.PathLike | None = None) -
     if path is not None:
         candidate = Path(path).expanduser()
         if not candidate.is_file():
-            raise ConfigError(f"hyperparameter file {str(path)!r} does not exist")
+            what = "is not a regular file" if candidate.exists() else "does not exist"
+            raise ConfigError(f"hyperparameter file {str(path)!r} {what}")
         return candidate.resolve()
     algo_class(algo)
     return HYPERPARAMS_DIR / f"{algo}.yml"
