@@ -112,11 +112,15 @@ POPULATIONS := $(wildcard results/fig2-population-cpu results/fig2-population-fl
 SCREENS := $(wildcard results/keep-prior-screen-cpu results/keep-prior-critic-screen-cpu)
 # The confirmatory study (its registered analysis in the report), once it has runs.
 CONFIRMED := $(wildcard results/keep-prior-cpu/*/seed-*/done)
+# A staged study's figures and reports are of the seeds of the look the docs describe (LOOK_<folder>), so that
+# runs of the next stage committed as they finish change nothing there before that look.
+LOOK_fig2-strong-cpu := --seeds 0 1 2 3 4 5 6 7 8 9
 results: setup
-	set -e; for root in $(REPORTED); do \
-		$(BIN)/sb3-kreg plot $$root --finished; $(BIN)/sb3-kreg report $$root --finished; \
-		$(BIN)/sb3-kreg report $$root --finished --threshold 0.5 --output $$root/report-threshold-0.5.md; \
-	done
+	set -e; $(foreach root,$(REPORTED),\
+		$(BIN)/sb3-kreg plot $(root) --finished $(LOOK_$(notdir $(root))); \
+		$(BIN)/sb3-kreg report $(root) --finished $(LOOK_$(notdir $(root))); \
+		$(BIN)/sb3-kreg report $(root) --finished $(LOOK_$(notdir $(root))) --threshold 0.5 \
+			--output $(root)/report-threshold-0.5.md;)
 	set -e; for root in $(SCREENS); do $(BIN)/sb3-kreg plot $$root --finished; $(BIN)/sb3-kreg report $$root --finished; done
 	$(if $(CONFIRMED),$(BIN)/sb3-kreg plot results/keep-prior-cpu --finished && $(BIN)/sb3-kreg report results/keep-prior-cpu --finished)
 	if [ -d results/fig4-cpu ]; then $(BIN)/sb3-kreg plot results/fig4-cpu && $(BIN)/sb3-kreg report results/fig4-cpu; fi

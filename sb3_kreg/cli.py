@@ -197,6 +197,13 @@ def _build_parser() -> argparse.ArgumentParser:
     for command in (plot, report):
         command.add_argument("--threshold", type=float, help="time-to-threshold threshold (default: the sweep's)")
         command.add_argument("--finished", action="store_true", help="only finished runs (default: all, cut)")
+        command.add_argument(
+            "--seeds",
+            type=int,
+            nargs="+",
+            metavar="SEED",
+            help="only the runs of these seeds (default: all), e.g. one look of a staged study",
+        )
     clone = commands.add_parser(
         "clone-prior",
         help="behaviour-clone a controller into an actor, written as a prior file (<name>.pth/.json)",
@@ -368,13 +375,13 @@ def _train_population(args: argparse.Namespace) -> int:
 def _plot(args: argparse.Namespace) -> int:
     from sb3_kreg.studies.figures import plot_command
 
-    return plot_command(args.root, args.output, args.format, args.threshold, args.finished)
+    return plot_command(args.root, args.output, args.format, args.threshold, args.finished, args.seeds)
 
 
 def _report(args: argparse.Namespace) -> int:
     from sb3_kreg.studies.report import report_command
 
-    return report_command(args.root, args.output, args.threshold, args.finished)
+    return report_command(args.root, args.output, args.threshold, args.finished, args.seeds)
 
 
 def _restore(args: argparse.Namespace) -> int:

@@ -315,3 +315,35 @@ def test_a_sweep_without_its_reference_arm_or_labels_is_reported(tmp_path):
     (root / "sweep.yml").write_text(yaml.safe_dump(record))
     assert main(["report", str(root)]) == 0
     assert "| kreg | 2 (2) |" in (root / "report.md").read_text()  # an empty label: the arm's folder name
+
+
+def test_report_and_plot_of_some_seeds_only_leave_the_others_out_and_say_so(tmp_path, capsys):
+    root = tmp_path / "sweep"
+    low = [[0.1 + 0.01 * i] * 4 for i in range(4)]
+    high = [[0.5 + 0.01 * i] * 4 for i in range(3)] + [[0.9] * 4]  # seed 3 far above the others
+    analysis = {"registered": "2026-12-16", "primary": "mean_score", "comparisons": ["kreg"], "stages": [3, 4]}
+    fake_sweep(root, {"reference": low, "kreg": high}, analysis=analysis, seeds=[0, 1, 2, 3])
+    assert main(["report", str(root), "--finished", "--seeds", "0", "1", "2", "--output", str(tmp_path / "a.md")]) == 0
+    first = (tmp_path / "a.md").read_text()
+    assert first.startswith("# fake, seeds 0–2\n")
+    assert "| kreg | 3 (3) | 4 |" in first and "seed-3" not in first
+    assert "Look at **3 runs per arm**" in first and "the next registered look is at 4." in first
+    # +0.400: the mean score of seeds 0-2 (0.51 against 0.11); seed 3 would make it +0.475
+    assert "| +0.400 |" in first.split("## Pre-registered analysis")[1]
+    assert main(["report", str(root), "--finished"]) == 0
+    every = (root / "report.md").read_text()
+    assert every.startswith("# fake\n") and "| kreg | 4 (4) | 4 |" in every and "Look at **4 runs per arm**" in every
+    # A selection without one of a look's seeds gives no look: a later seed never stands in for it.
+    assert main(["report", str(root), "--seeds", "0", "1", "3", "--output", str(tmp_path / "b.md")]) == 0
+    assert "Look at" not in (tmp_path / "b.md").read_text()
+    assert main(["plot", str(root), "--finished", "--seeds", "0", "2", "--output", str(tmp_path / "figures")]) == 0
+    assert (tmp_path / "figures" / "scores.png").stat().st_size > 0
+    capsys.readouterr()
+    for seeds, message in (
+        (["7"], "holds no scored run of seeds 7"),
+        (["-1"], "--seeds: expected one or more seeds (integers >= 0), got [-1]"),
+    ):
+        assert main(["report", str(root), "--seeds", *seeds]) == 2
+        assert message in capsys.readouterr().err
+    assert main(["report", str(root / "kreg" / "seed-0"), "--seeds", "0"]) == 2
+    assert "--seeds selects the runs of a sweep folder" in capsys.readouterr().err

@@ -12,6 +12,7 @@ display needed).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -275,6 +276,7 @@ def plot_command(
     fmt: str = "png",
     threshold: float | None = None,
     finished_only: bool = False,
+    seeds: Sequence[int] | None = None,
 ) -> int:
     """``sb3-kreg plot``: draw a sweep folder's figures (scores; value estimates, retention with every arm's mean
     score on one panel, and robustness, where the sweep has them) and print their paths.
@@ -284,12 +286,13 @@ def plot_command(
     :param fmt: the image format (``png``, ``pdf``, ``svg``).
     :param threshold: the time-to-threshold threshold (default: the sweep's).
     :param finished_only: only finished runs.
+    :param seeds: only the runs of these seeds (``None``: every run), e.g. one look of a staged study.
     :return: the exit status, 0.
     """
     from sb3_kreg.runs.run_folder import FIGURES
     from sb3_kreg.studies.results import load_sweep_results
 
-    results = load_sweep_results(root, finished_only, threshold)
+    results = load_sweep_results(root, finished_only, threshold, seeds)
     folder = Path(output) if output else results.root / FIGURES
     written = [plot_scores(results, folder / f"scores.{fmt}")] if results.arms else []
     if any(arm.value_estimates for arm in results.arms):

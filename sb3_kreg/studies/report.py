@@ -574,7 +574,11 @@ def compare_arms_markdown(results: SweepResults, arm: str, other: str) -> str:
 
 
 def report_command(
-    root: str | Path, output: str | Path | None = None, threshold: float | None = None, finished_only: bool = False
+    root: str | Path,
+    output: str | Path | None = None,
+    threshold: float | None = None,
+    finished_only: bool = False,
+    seeds: Sequence[int] | None = None,
 ) -> int:
     """``sb3-kreg report``: write a sweep folder's Markdown report (:func:`report_markdown`, with the figures
     in ``<root>/figures``) and print it.
@@ -583,13 +587,14 @@ def report_command(
     :param output: the Markdown file (default ``<root>/report.md``).
     :param threshold: the time-to-threshold threshold (default: the sweep's).
     :param finished_only: only finished runs.
+    :param seeds: only the runs of these seeds (``None``: every run), e.g. one look of a staged study.
     :return: the exit status, 0.
     """
     from sb3_kreg.common.atomic import atomic_write_text
     from sb3_kreg.runs.run_folder import FIGURES, REPORT
     from sb3_kreg.studies.results import load_sweep_results
 
-    results = load_sweep_results(root, finished_only, threshold)
+    results = load_sweep_results(root, finished_only, threshold, seeds)
     figures = sorted((results.root / FIGURES).glob("*.png")) if (results.root / FIGURES).is_dir() else []
     text = report_markdown(results, figures)
     path = Path(output) if output else results.root / REPORT

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,7 @@ __all__ = [
     "load_sweep_results",
     "read_robustness_csv",
     "robustness_arm",
+    "seeds_text",
 ]
 
 
@@ -213,22 +215,50 @@ def _add_run(arm: ArmResults, run_dir: Path, finished_only: bool) -> None:
         arm.finished.append(run_dir.name)
 
 
-def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
+def seeds_text(seeds: Sequence[int]) -> str:
+    """Seeds as a reader names them: ``0–9`` for a run of consecutive seeds, else ``0, 2, 5``.
+
+    >>> seeds_text([3, 1, 2]), seeds_text([0, 2, 5]), seeds_text([4])
+    ('1–3', '0, 2, 5', '4')
+    """
+    ordered = sorted(set(seeds))
+    if len(ordered) > 2 and ordered == list(range(ordered[0], ordered[-1] + 1)):
+        return f"{ordered[0]}–{ordered[-1]}"
+    return ", ".join(str(seed) for seed in ordered)
+
+
+def _check_seeds(seeds: Sequence[int] | None) -> tuple[int, ...] | None:
+    """``seeds`` as a sorted tuple without repeats (``None``: every seed); one error for anything but seeds ≥ 0."""
+    if seeds is None:
+        return None
+    bad = [seed for seed in seeds if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0]
+    if bad or not len(seeds):
+        raise ConfigError(f"--seeds: expected one or more seeds (integers >= 0), got {list(seeds)!r}")
+    return tuple(sorted({int(seed) for seed in seeds}))
+
+
+def load_results(root: str | Path, finished_only: bool = False, seeds: Sequence[int] | None = None) -> SweepResults:
     """Read a sweep folder (with its ``sweep.yml``), a folder of ``<arm>/seed-<k>`` runs, or one run folder.
 
     :param root: the folder.
     :param finished_only: leave out runs that are not finished (by default they count, cut to the epochs
         every run of their arm has).
-    :raises FileNotFoundError: when it holds no runs.
+    :param seeds: read only the runs of these seeds (``None``: every run), e.g. a staged study's runs of one
+        look; the title says so. A registered analysis still looks only at the seeds it registered, so a
+        selection without one of them gives no look.
+    :raises FileNotFoundError: when it holds no runs (of ``seeds``).
     :raises ConfigError: naming the file and what is wrong, for a damaged ``sweep.yml``, run ``config.yml``,
         ``scores.csv`` or ``training.csv``.
     """
     root = Path(root)
+    selected = _check_seeds(seeds)
     if not root.is_dir():
         raise FileNotFoundError(f"{str(root)!r} is not a folder")
     record: dict[str, Any] = read_sweep_record(root) or {}
     arms: list[ArmResults] = []
     if (root / SCORES).is_file():  # a single run folder
+        if selected is not None:
+            raise ConfigError(f"--seeds selects the runs of a sweep folder; {str(root)!r} is one run folder")
         arm = ArmResults(root.name, f"{root.parent.name}/{root.name}")
         _add_run(arm, root, finished_only)
         arms.append(arm)
@@ -240,12 +270,18 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
             entry = (record.get("arms") or {}).get(name) or {}
             arm = ArmResults(name, str(entry.get("label", name)), paper=dict(entry.get("paper") or {}))
             for run_dir in seed_folders(root / name):
-                _add_run(arm, run_dir, finished_only)
+                if selected is None or int(run_dir.name.removeprefix("seed-")) in selected:
+                    _add_run(arm, run_dir, finished_only)
             arms.append(arm)
     robustness = root / ROBUSTNESS_CSV
     if robustness.is_file():
         read_robustness_csv(robustness)  # checked here, so that nothing is drawn or written from a damaged one
     if not any(arm.runs for arm in arms) and not robustness.is_file():  # a robustness.csv alone is a result too
+        if selected is not None:
+            raise FileNotFoundError(
+                f"{str(root)!r} holds no {'finished ' if finished_only else ''}scored run of seeds "
+                f"{seeds_text(selected)}"
+            )
         if finished_only:
             raise FileNotFoundError(
                 f"{str(root)!r} holds no finished run yet (leave out --finished to see partial runs)"
@@ -258,6 +294,8 @@ def load_results(root: str | Path, finished_only: bool = False) -> SweepResults:
     title = str(record.get("experiment", arms[0].label if len(arms) == 1 else root.name))
     if record.get("preset"):
         title += f" ({record['preset']} preset)"
+    if selected is not None:
+        title += f", seeds {seeds_text(selected)}"
     return SweepResults(
         root=root,
         title=title,
@@ -333,18 +371,24 @@ def robustness_arm(label: str) -> str:
     return re.sub(r" \(seed-\d+\)$", "", label)
 
 
-def load_sweep_results(root: str | Path, finished_only: bool = False, threshold: float | None = None) -> SweepResults:
+def load_sweep_results(
+    root: str | Path,
+    finished_only: bool = False,
+    threshold: float | None = None,
+    seeds: Sequence[int] | None = None,
+) -> SweepResults:
     """A sweep folder's results for ``plot`` and ``report``: :func:`load_results` with another threshold.
 
     :param root: the sweep folder (or a run folder).
     :param finished_only: only finished runs.
     :param threshold: the time-to-threshold threshold, in [0, 1] (default: the sweep's).
-    :raises ConfigError: for a missing folder or a threshold outside [0, 1].
+    :param seeds: only the runs of these seeds (``None``: every run).
+    :raises ConfigError: for a missing folder, a threshold outside [0, 1] or bad seeds.
     """
     import dataclasses
 
     try:
-        results = load_results(root, finished_only=finished_only)
+        results = load_results(root, finished_only=finished_only, seeds=seeds)
     except FileNotFoundError as error:
         raise ConfigError(str(error)) from None
     if threshold is not None:
