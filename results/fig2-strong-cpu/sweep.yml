@@ -1,5 +1,5 @@
 experiment: fig2-strong
-experiment_file: /work/main/sb3_kreg/experiments/fig2-strong.yml
+experiment_file: /work/study-fig2-strong-2/sb3_kreg/experiments/fig2-strong.yml
 description: Fig. 2's transfer (half-mass walker, λ = 0.1) with a strong original-mass
   prior, pre-registered endpoints and staged seeds, to decide whether the knowledge
   regularizer learns faster than from scratch.
@@ -36,6 +36,16 @@ seeds:
 - 7
 - 8
 - 9
+- 10
+- 11
+- 12
+- 13
+- 14
+- 15
+- 16
+- 17
+- 18
+- 19
 epoch_steps: 5000
 robustness: null
 analysis:
