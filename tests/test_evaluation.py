@@ -253,3 +253,34 @@ def test_torch_threads_sets_and_restores_the_count():
     for bad in (0, -1, 1.5, True, "2"):
         with pytest.raises(ValueError, match=rf"torch thread count must be an int >= 1, got {bad!r}"):
             torch_threads(bad).__enter__()  # type: ignore[arg-type]
+
+
+def test_the_initial_evaluation_leaves_training_as_it_was(tmp_path):
+    """Epoch 0 scores the policy on its own env: the run trains exactly as without it (so the runs of a study
+    from before epoch 0 existed and those after pool as draws of the same kind)."""
+    import torch
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    from sb3_kreg import KRegDDPG
+
+    def train(initial_eval: bool):
+        folder = tmp_path / str(initial_eval)
+        model = KRegDDPG(
+            "MlpPolicy",
+            "sb3_kreg/PendulumMass-v0",
+            learning_starts=50,
+            buffer_size=1_000,
+            policy_kwargs={"net_arch": [16]},
+            action_noise=NormalActionNoise(np.zeros(1), np.full(1, 0.1)),
+            seed=0,
+            device="cpu",
+        )
+        model.learn(300, callback=_callback(folder, epoch_steps=100, initial_eval=initial_eval))
+        rows = {int(r["epoch"]): float(r["score_mean"]) for r in _rows(folder / "run" / "scores.csv")}
+        return rows, torch.nn.utils.parameters_to_vector(model.actor.parameters()).detach()
+
+    with_epoch_0, actor_with = train(True)
+    without, actor_without = train(False)
+    assert sorted(with_epoch_0) == [0, 1, 2, 3] and sorted(without) == [1, 2, 3]
+    assert {epoch: with_epoch_0[epoch] for epoch in without} == without
+    assert torch.equal(actor_with, actor_without)
