@@ -485,9 +485,13 @@ def test_beside_the_tests_how_many_runs_carry_a_difference_and_the_mean_after_le
     after = {row.arm: row for row in analysis.after_start}
     assert after["good"].skipped == 2 and after["good"].mean == pytest.approx((0.8 + 0.7 + 0.3) / 5)
     assert after["good"].welch.diff == pytest.approx((0.8 + 0.7 + 0.3) / 5 - 0.1)
-    assert carried_by(np.array([0.1, 0.2]), np.array([0.1, 0.2])) == ((), None)  # no difference
+    assert carried_by(np.array([0.1, 0.2]), np.array([0.1, 0.2])) == (0.0, (), None)  # no difference
     # Δ < 0: its lowest runs are left out first
-    assert carried_by(np.array([0.0, 0.3, 0.4]), np.array([0.3])) == ((pytest.approx(0.05), pytest.approx(0.1)), 1)
+    assert carried_by(np.array([0.0, 0.3, 0.4]), np.array([0.3])) == (
+        pytest.approx(-0.066666666667),
+        (pytest.approx(0.05), pytest.approx(0.1)),
+        1,
+    )
     assert main(["report", str(root)]) == 0
     text = (root / "report.md").read_text()
     assert "How many runs carry each difference (exploratory)" in text
@@ -514,4 +518,4 @@ def test_the_carried_table_of_arms_equal_but_for_rounding(tmp_path):
     assert {line.count("|") for line in table} == {6}  # comparison, endpoint, Δ, without 1, carried by
     assert "| good | mean score | +0.350 | +0.300 | — (Δ stays with any number left out) |" in table
     assert "| same | mean score | +0.000 |  | — (no difference) |" in table
-    assert carried_by(np.array([0.1, 0.2, 0.3]), np.array([0.2])) == ((), None)  # 2.8e-17 apart: the same
+    assert carried_by(np.array([0.1, 0.2, 0.3]), np.array([0.2])) == (0.0, (), None)  # 2.8e-17 apart: the same

@@ -233,24 +233,25 @@ class AfterStart:
     welch: WelchResult
 
 
-def carried_by(ours: np.ndarray, theirs: np.ndarray) -> tuple[tuple[float, ...], int | None]:
-    """The difference of the means with the runs of ``ours`` that push it most in its direction left out one by
-    one, and the fewest whose leaving out takes it to 0 or past it (see :class:`CarriedBy`).
+def carried_by(ours: np.ndarray, theirs: np.ndarray) -> tuple[float, tuple[float, ...], int | None]:
+    """The difference of the means, the same with the runs of ``ours`` that push it most in its direction left
+    out one by one, and the fewest whose leaving out takes it to 0 or past it (see :class:`CarriedBy`).
 
     >>> carried_by(np.array([0.9, 0.2, 0.1]), np.array([0.1, 0.2]))
-    ((0.0, -0.05), 1)
+    (0.25, (0.0, -0.05), 1)
 
     :param ours: the arm's values, one per run.
     :param theirs: the values it is compared with.
-    :return: ``(without, carried_by)``.
+    :return: ``(diff, without, carried_by)``; ``diff`` is rounded to 12 decimals, so that a difference of 0 but
+        for floating-point error is 0 (then nothing carries it: ``(0.0, (), None)``).
     """
     diff = round(float(ours.mean() - theirs.mean()), 12)  # 0 but for floating-point error counts as 0
     if diff == 0:
-        return (), None
+        return 0.0, (), None
     pushing = np.sort(ours)[::-1] if diff > 0 else np.sort(ours)
     without = tuple(round(float(pushing[k:].mean() - theirs.mean()), 12) for k in range(1, ours.size))
     crossed = [k for k, value in enumerate(without, start=1) if value * diff <= 0]
-    return without, (crossed[0] if crossed else None)
+    return diff, without, (crossed[0] if crossed else None)
 
 
 @dataclass(frozen=True)
@@ -524,8 +525,7 @@ def registered_analysis(results: SweepResults) -> RegisteredAnalysis | None:
             if metric in ("retention", "time_to_threshold"):
                 continue
             ours, theirs = values[comparison.arm, metric], values[comparison.against, metric]
-            without, count = carried_by(ours, theirs)
-            diff = round(float(ours.mean() - theirs.mean()), 12)  # as carried_by takes it: 0 but for rounding is 0
+            diff, without, count = carried_by(ours, theirs)
             carried.append(CarriedBy(comparison.arm, comparison.against, metric, diff, without, count))
     skipped = min(results.initial_skip, n_epochs - 1)
     after_start = []
