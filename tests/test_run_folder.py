@@ -20,7 +20,7 @@ from sb3_kreg.common.atomic import atomic_write, atomic_write_folder, atomic_wri
 from sb3_kreg.runs import checkpoints as checkpoint_module
 from sb3_kreg.runs.checkpoints import latest_checkpoint, write_checkpoint
 from sb3_kreg.runs.models import load_model
-from sb3_kreg.runs.run_folder import BEST, BEST_MODEL, BEST_PENDING, BEST_PENDING_MODEL
+from sb3_kreg.runs.run_folder import BEST, BEST_MODEL, BEST_PENDING, BEST_PENDING_MODEL, run_seed, seed_folders
 from sb3_kreg.runs.run_lock import RunBusyError, RunLock
 from sb3_kreg.runs.scores import ScoresError, promote_best, read_scores, truncate_scores
 
@@ -329,3 +329,12 @@ def test_latest_checkpoint_looks_again_when_the_newest_is_replaced_while_read(tm
     assert checkpoint_module.latest_checkpoint(tmp_path).epoch == 3
     assert calls == ["epoch-000002", "epoch-000003"]
     monkeypatch.setattr(checkpoint_module, "_read_checkpoint", read)
+
+
+def test_run_seed_reads_the_names_seed_folders_lists_and_refuses_others(tmp_path):
+    for name in ("seed-0", "seed-12", "seed-03", "seed-old", "seed-"):
+        (tmp_path / name).mkdir()
+    assert [run_seed(p.name) for p in seed_folders(tmp_path)] == [0, 12]
+    for name in ("seed-03", "seed-old", "seed-", "run"):
+        with pytest.raises(ValueError, match=f"'{name}' is not a sweep run folder's name"):
+            run_seed(name)

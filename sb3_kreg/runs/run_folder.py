@@ -81,6 +81,7 @@ __all__ = [
     "is_run_folder",
     "mark_finished",
     "read_sweep_record",
+    "run_seed",
     "seed_folders",
     "write_run_marker",
 ]
@@ -145,6 +146,18 @@ _SPEC_REQUIRED = ("algo", "env", "seed", "hyperparams", "sb3_kreg_version")
 
 
 _SEED_FOLDER = re.compile(r"seed-(0|[1-9][0-9]*)")  # as a sweep names its runs: no leading zeros
+
+
+def run_seed(name: str) -> int:
+    """The seed of a sweep run folder's name, ``seed-<k>`` (as :func:`seed_folders` lists them).
+
+    :param name: the folder's name.
+    :raises ValueError: for a name a sweep does not give its runs.
+    """
+    match = _SEED_FOLDER.fullmatch(name)
+    if match is None:
+        raise ValueError(f"{name!r} is not a sweep run folder's name (seed-<k>)")
+    return int(match[1])
 
 
 def seed_folders(arm_dir: Path) -> list[Path]:

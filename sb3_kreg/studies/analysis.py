@@ -38,7 +38,7 @@ import numpy as np
 import yaml
 
 from sb3_kreg.config.experiment import check_analysis, comparison_plan
-from sb3_kreg.runs.run_folder import EXPERIMENT_COPY, SWEEP_FILE
+from sb3_kreg.runs.run_folder import EXPERIMENT_COPY, SWEEP_FILE, run_seed
 from sb3_kreg.studies.metrics import TransferMetrics, transfer_metrics
 from sb3_kreg.studies.results import ArmResults, SweepResults
 from sb3_kreg.studies.statistics import (
@@ -318,14 +318,9 @@ class RegisteredAnalysis:
         return min(later) if later else None
 
 
-def _seed(run: str) -> int:
-    """The seed of a run folder's name (``seed-<k>``)."""
-    return int(run.rsplit("-", 1)[-1])
-
-
 def _finished_seeds(arm: ArmResults | None) -> set[int]:
     """The seeds of an arm's finished runs that have scores."""
-    return set() if arm is None else {_seed(run) for run in arm.finished if run in arm.runs}
+    return set() if arm is None else {run_seed(run) for run in arm.finished if run in arm.runs}
 
 
 def _preset_seeds(results: SweepResults) -> int | None:

@@ -21,7 +21,15 @@ import numpy as np
 
 from sb3_kreg.config import ConfigError
 from sb3_kreg.config.values import as_mapping, load_yaml
-from sb3_kreg.runs.run_folder import CONFIG, ROBUSTNESS_CSV, SCORES, SWEEP_FILE, read_sweep_record, seed_folders
+from sb3_kreg.runs.run_folder import (
+    CONFIG,
+    ROBUSTNESS_CSV,
+    SCORES,
+    SWEEP_FILE,
+    read_sweep_record,
+    run_seed,
+    seed_folders,
+)
 from sb3_kreg.runs.run_state import inspect_run
 from sb3_kreg.runs.scores import ScoresError, read_scores
 from sb3_kreg.runs.training_log import TRAINING_LOG, read_training_log
@@ -270,7 +278,7 @@ def load_results(root: str | Path, finished_only: bool = False, seeds: Sequence[
             entry = (record.get("arms") or {}).get(name) or {}
             arm = ArmResults(name, str(entry.get("label", name)), paper=dict(entry.get("paper") or {}))
             for run_dir in seed_folders(root / name):
-                if selected is None or int(run_dir.name.removeprefix("seed-")) in selected:
+                if selected is None or run_seed(run_dir.name) in selected:
                     _add_run(arm, run_dir, finished_only)
             arms.append(arm)
     robustness = root / ROBUSTNESS_CSV
