@@ -253,15 +253,17 @@ def test_sigkill_then_resume_with_a_new_member(tmp_path):
 
     sigkill_when(_population_argv(run_dirs[:2]), tmp_path / "log.txt", ready)
     assert not any((run_dir / "done").exists() for run_dir in run_dirs)
+    killed_at = [checkpoint.epoch for run_dir in run_dirs[:2] if (checkpoint := latest_checkpoint(run_dir))]
     result = subprocess.run(_population_argv(run_dirs), capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
-    for run_dir in run_dirs:
+    for run_dir, resumed_after in zip(run_dirs, [[killed_at[0]], [killed_at[1]], []], strict=True):
         rows = score_rows(run_dir)
         assert [int(row["epoch"]) for row in rows] == list(range(1, 13))
         assert [int(row["timesteps"]) for row in rows] == list(range(200, 2401, 200))
         done = json.loads((run_dir / "done").read_text())
         assert done["num_timesteps"] == 2400 and done["replay_buffer_size"] == 2400
         assert done["population"] == 3  # its training time is the population's
+        assert done["resumed_after"] == resumed_after  # the new member was not resumed
 
 
 def test_non_finite_member_stops_alone(tmp_path, monkeypatch):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import json
 import os
 import zipfile
 from pathlib import Path
@@ -125,6 +126,12 @@ def test_intact_checkpoint_resumes(run_copy):
         (lambda cp: (cp / "state.json").write_text("{garbled"), "its state.json is unreadable"),
         (lambda cp: (cp / "state.json").write_text("[1, 2]"), "its state.json is unreadable"),
         (lambda cp: (cp / "state.json").unlink(), "it has no state.json"),
+        (
+            lambda cp: (cp / "state.json").write_text(
+                json.dumps(json.loads((cp / "state.json").read_text()) | {"resumed_after": "1"})
+            ),
+            "resumed_after is '1', not a list of epochs",
+        ),
         (lambda cp: (cp / "model.zip").write_bytes(b""), "model.zip is missing or empty"),
         (
             lambda cp: (cp / "model.zip").write_bytes((cp / "model.zip").read_bytes()[:300]),
@@ -135,7 +142,15 @@ def test_intact_checkpoint_resumes(run_copy):
             "replay buffer replay_buffer.pkl is damaged",
         ),
     ],
-    ids=["garbled-state", "state-not-an-object", "missing-state", "empty-model", "truncated-model", "truncated-buffer"],
+    ids=[
+        "garbled-state",
+        "state-not-an-object",
+        "missing-state",
+        "bad-resumes",
+        "empty-model",
+        "truncated-model",
+        "truncated-buffer",
+    ],
 )
 def test_damaged_checkpoint_is_reported_and_nothing_changes(run_copy, capsys, damage, expected):
     damage(_checkpoint_dir(run_copy))

@@ -347,3 +347,36 @@ def test_report_and_plot_of_some_seeds_only_leave_the_others_out_and_say_so(tmp_
         assert message in capsys.readouterr().err
     assert main(["report", str(root / "kreg" / "seed-0"), "--seeds", "0"]) == 2
     assert "--seeds selects the runs of a sweep folder" in capsys.readouterr().err
+
+
+def test_report_marks_the_resumed_runs_and_says_how_many(tmp_path):
+    import json
+
+    root = tmp_path / "sweep"
+    fake_sweep(root, {"reference": [[0.1, 0.2], [0.2, 0.3]], "kreg": [[0.3, 0.4], [0.5, 0.6], [0.4, 0.5]]})
+    records = {
+        ("reference", 0): {"wall_time_s": 50.0, "train_time_s": 49.0, "resumed_after": []},
+        ("kreg", 0): {"wall_time_s": 20.0, "train_time_s": 60.0, "resumed_after": [1]},
+        ("kreg", 1): {"wall_time_s": 20.0, "train_time_s": 90.0},  # recorded before the epochs were: its times
+        ("kreg", 2): {"wall_time_s": 20.0, "train_time_s": 90.0, "resumed_after": [1, 3]},
+    }
+    for (arm, seed), record in records.items():
+        (root / arm / f"seed-{seed}" / "done").write_text(json.dumps(record))
+    assert main(["report", str(root)]) == 0
+    per_run = (root / "report.md").read_text().split("## Per run")[1]
+    rows = {tuple(cell.strip() for cell in line.split("|")[1:3]) for line in per_run.splitlines() if "| seed-" in line}
+    assert rows == {
+        ("reference", "seed-0"),
+        ("reference", "seed-1"),  # an empty done: not known, not marked
+        ("kreg", "seed-0 (resumed after epoch 1)"),
+        ("kreg", "seed-1 (resumed)"),
+        ("kreg", "seed-2 (resumed after epochs 1, 3)"),
+    }
+    assert "Resumed from a checkpoint: 3 of 5 finished runs (marked)." in per_run
+    (root / "kreg" / "seed-1" / "done").unlink()  # still training: partial, and not counted
+    assert main(["report", str(root)]) == 0
+    per_run = (root / "report.md").read_text().split("## Per run")[1]
+    assert "| kreg | seed-1 (partial) |" in per_run and "Resumed from a checkpoint: 2 of 4 finished runs" in per_run
+    for seed in (0, 2):
+        (root / "kreg" / f"seed-{seed}" / "done").write_text(json.dumps({"resumed_after": []}))
+    assert main(["report", str(root)]) == 0 and "Resumed" not in (root / "report.md").read_text()

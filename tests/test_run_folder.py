@@ -20,7 +20,15 @@ from sb3_kreg.common.atomic import atomic_write, atomic_write_folder, atomic_wri
 from sb3_kreg.runs import checkpoints as checkpoint_module
 from sb3_kreg.runs.checkpoints import latest_checkpoint, write_checkpoint
 from sb3_kreg.runs.models import load_model
-from sb3_kreg.runs.run_folder import BEST, BEST_MODEL, BEST_PENDING, BEST_PENDING_MODEL, run_seed, seed_folders
+from sb3_kreg.runs.run_folder import (
+    BEST,
+    BEST_MODEL,
+    BEST_PENDING,
+    BEST_PENDING_MODEL,
+    run_resumes,
+    run_seed,
+    seed_folders,
+)
 from sb3_kreg.runs.run_lock import RunBusyError, RunLock
 from sb3_kreg.runs.scores import ScoresError, promote_best, read_scores, truncate_scores
 
@@ -338,3 +346,28 @@ def test_run_seed_reads_the_names_seed_folders_lists_and_refuses_others(tmp_path
     for name in ("seed-03", "seed-old", "seed-", "run"):
         with pytest.raises(ValueError, match=f"'{name}' is not a sweep run folder's name"):
             run_seed(name)
+
+
+@pytest.mark.parametrize(
+    ("done", "expected"),
+    [
+        ({"resumed_after": []}, ()),
+        ({"resumed_after": [3, 7], "wall_time_s": 10.0, "train_time_s": 50.0}, (3, 7)),
+        ({"resumed_after": None, "wall_time_s": 10.0, "train_time_s": 50.0}, (None,)),  # from an older checkpoint
+        ({"wall_time_s": 100.0, "train_time_s": 99.5}, ()),  # older record: one process trained it
+        ({"wall_time_s": 100.0, "train_time_s": 250.0}, (None,)),  # older record: earlier processes trained it
+        ({"wall_time_s": 100.0, "train_time_s": None}, None),
+        ({"wall_time_s": "100", "train_time_s": 250.0}, None),
+        ({"resumed_after": [True], "wall_time_s": 1.0, "train_time_s": 9.0}, None),  # garbled: not known
+        ([1, 2], None),
+    ],
+)
+def test_run_resumes_reads_the_done_record_and_tells_older_resumed_runs_by_their_times(tmp_path, done, expected):
+    (tmp_path / "done").write_text(json.dumps(done))
+    assert run_resumes(tmp_path) == expected
+
+
+def test_run_resumes_of_an_unfinished_or_garbled_run_is_unknown(tmp_path):
+    assert run_resumes(tmp_path) is None
+    (tmp_path / "done").write_text("{not json")
+    assert run_resumes(tmp_path) is None

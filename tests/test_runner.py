@@ -22,6 +22,7 @@ from _tiny import (
 from sb3_kreg.cli import main
 from sb3_kreg.runs.checkpoints import latest_checkpoint
 from sb3_kreg.runs.models import load_model
+from sb3_kreg.runs.run_folder import run_resumes
 
 
 def test_train_writes_the_run_folder(trained):
@@ -40,6 +41,7 @@ def test_train_writes_the_run_folder(trained):
     done = json.loads((trained / "done").read_text())
     assert done["epochs"] == 3 and done["num_timesteps"] == 600 and done["replay_buffer_size"] == 600
     assert 0 < done["train_time_s"] <= done["wall_time_s"] + 0.1  # one process: its own time
+    assert done["resumed_after"] == [] and run_resumes(trained) == ()
     assert checkpoint.train_time_s == pytest.approx(done["train_time_s"], abs=0.2)
 
 
@@ -127,29 +129,38 @@ def test_non_finite_stops_and_keeps_the_checkpoint(tmp_path, capsys, monkeypatch
     assert [row["epoch"] for row in all_score_rows(run_dir)] == ["0", "1", "2", "3"]
 
 
-def test_interrupted_run_resumes(tmp_path, capsys, monkeypatch):
+def test_interrupted_run_resumes_and_records_after_which_epochs(tmp_path, capsys, monkeypatch):
     from sb3_kreg import KRegDDPG
 
     original = KRegDDPG.train
 
-    def interrupted(self, gradient_steps, batch_size=100):
-        if self.num_timesteps == 250:
-            raise KeyboardInterrupt
-        return original(self, gradient_steps, batch_size)
+    def interrupted_at(step):
+        def train(self, gradient_steps, batch_size=100):
+            if self.num_timesteps == step:
+                raise KeyboardInterrupt
+            return original(self, gradient_steps, batch_size)
 
-    monkeypatch.setattr(KRegDDPG, "train", interrupted)
+        return train
+
+    monkeypatch.setattr(KRegDDPG, "train", interrupted_at(250))
     run_dir = tmp_path / "run"
     assert train_tiny(tmp_path, run_dir, "--quiet") == 130
     assert "Resume with: sb3-kreg train --run_dir" in capsys.readouterr().err
-    monkeypatch.setattr(KRegDDPG, "train", original)
+    first = latest_checkpoint(run_dir)
+    assert first is not None and first.epoch == 1 and first.resumed_after == ()
+    monkeypatch.setattr(KRegDDPG, "train", interrupted_at(450))  # resumed, then interrupted again
+    assert main(["train", "--run_dir", str(run_dir), "--quiet"]) == 130
     resumed_from = latest_checkpoint(run_dir)
-    assert resumed_from is not None and resumed_from.train_time_s is not None and resumed_from.train_time_s > 0
+    assert resumed_from is not None and resumed_from.epoch == 2 and resumed_from.resumed_after == (1,)
+    assert resumed_from.train_time_s is not None and resumed_from.train_time_s > 0
+    monkeypatch.setattr(KRegDDPG, "train", original)
     assert main(["train", "--run_dir", str(run_dir)]) == 0
-    assert "resuming after epoch 1 (step 200, replay buffer 200 transitions)" in capsys.readouterr().out
+    assert "resuming after epoch 2 (step 400, replay buffer 400 transitions)" in capsys.readouterr().out
     assert [row["timesteps"] for row in all_score_rows(run_dir)] == ["0", "200", "400", "600"]
-    # wall_time_s: the resuming process only; train_time_s: both processes (up to the checkpoint resumed)
+    # wall_time_s: the resuming process only; train_time_s: all processes (up to the checkpoint resumed)
     done = json.loads((run_dir / "done").read_text())
     assert done["train_time_s"] == pytest.approx(done["wall_time_s"] + resumed_from.train_time_s, abs=0.15)
+    assert done["resumed_after"] == [1, 2] and run_resumes(run_dir) == (1, 2)
 
 
 def test_sigkill_mid_run_resumes_without_duplicate_or_missing_epochs(tmp_path):

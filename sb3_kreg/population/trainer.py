@@ -129,8 +129,9 @@ def _setup_learn(member: _Member, echo: Callable[[str], None] | None) -> None:
     """What ``learn()`` does before its loop, with :func:`~sb3_kreg.runs.runner.train_run`'s callbacks."""
     prepared, model = member.prepared, member.model
     n_timesteps = prepared.spec.hyperparams["n_timesteps"]
-    earlier = 0.0 if member.checkpoint is None else member.checkpoint.train_time_s
-    member.epoch_end = EpochEnd(prepared.score_callback, prepared.run_dir, n_timesteps, member.name, echo, earlier)
+    member.epoch_end = EpochEnd(
+        prepared.score_callback, prepared.run_dir, n_timesteps, member.name, echo, member.checkpoint
+    )
     member.total, member.callback = model._setup_learn(
         n_timesteps - model.num_timesteps,
         [prepared.score_callback, member.epoch_end],

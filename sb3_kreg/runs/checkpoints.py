@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from sb3_kreg.common.atomic import atomic_write_folder, remove_folder, write_synced
 from sb3_kreg.config import ConfigError
-from sb3_kreg.runs.run_folder import CHECKPOINTS
+from sb3_kreg.runs.run_folder import CHECKPOINTS, as_epochs
 
 if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
@@ -56,6 +56,8 @@ class Checkpoint:
     :param train_time_s: seconds spent training up to it, summed over the processes that trained the run
         (resumes included; the lost work after a kill's last checkpoint is not counted). ``None`` for a
         checkpoint from before this was recorded.
+    :param resumed_after: the epochs after which the run was resumed before it, in order (empty: it was not;
+        ``None``: not known, for a checkpoint from before this was recorded).
     """
 
     path: Path
@@ -63,6 +65,7 @@ class Checkpoint:
     num_timesteps: int
     replay_buffer_size: int
     train_time_s: float | None = None
+    resumed_after: tuple[int, ...] | None = ()
 
     @property
     def model(self) -> Path:
@@ -90,13 +93,17 @@ def _read_checkpoint(path: Path) -> Checkpoint:
         state = json.loads(state_file.read_text())
         if not isinstance(state, dict):
             raise TypeError(f"a JSON {type(state).__name__}, not an object")
-        train_time = state.get("train_time_s")
+        train_time, resumed = state.get("train_time_s"), state.get("resumed_after")
+        resumed_after = None if resumed is None else as_epochs(resumed)
+        if resumed is not None and resumed_after is None:
+            raise TypeError(f"resumed_after is {resumed!r}, not a list of epochs")
         checkpoint = Checkpoint(
             path,
             int(state["epoch"]),
             int(state["num_timesteps"]),
             int(state["replay_buffer_size"]),
             None if train_time is None else float(train_time),
+            resumed_after,
         )
     except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as error:
         raise ValueError(f"its {_CHECKPOINT_STATE} is unreadable ({type(error).__name__}: {error})") from None
@@ -162,13 +169,20 @@ def buffer_transitions(buffer: Any) -> int:
     return 0 if buffer is None else int(buffer.size()) * int(getattr(buffer, "n_envs", 1))
 
 
-def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int, train_time_s: float | None = None) -> Checkpoint:
+def write_checkpoint(
+    model: BaseAlgorithm,
+    run_dir: Path,
+    epoch: int,
+    train_time_s: float | None = None,
+    resumed_after: tuple[int, ...] | None = (),
+) -> Checkpoint:
     """Write a checkpoint atomically (see the module docstring) and delete the older ones.
 
     :param model: the model, whose replay buffer is saved too.
     :param run_dir: the run folder.
     :param epoch: the last epoch scored.
     :param train_time_s: seconds of training so far, all processes together (``None``: unknown).
+    :param resumed_after: the epochs after which the run was resumed so far (``None``: not known).
     :return: the new checkpoint.
     """
     folder = run_dir / CHECKPOINTS
@@ -184,6 +198,8 @@ def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int, train_time
     }
     if train_time_s is not None:
         state["train_time_s"] = round(train_time_s, 1)
+    if resumed_after is not None:
+        state["resumed_after"] = list(resumed_after)
 
     def fill(tmp: Path) -> None:
         write_synced(tmp / _CHECKPOINT_MODEL, model.save)
@@ -196,7 +212,7 @@ def write_checkpoint(model: BaseAlgorithm, run_dir: Path, epoch: int, train_time
     for old in folder.glob("epoch-*"):
         if old.name < final.name:
             remove_folder(old)
-    return Checkpoint(final, epoch, int(model.num_timesteps), size, train_time_s)
+    return Checkpoint(final, epoch, int(model.num_timesteps), size, train_time_s, resumed_after)
 
 
 def clean_checkpoints(run_dir: Path, keep: Checkpoint | None) -> None:

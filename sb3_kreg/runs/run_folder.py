@@ -22,8 +22,8 @@ Run folder (``<run_dir>/``), written by :mod:`sb3_kreg.runs.runner`:
   ``score_mean``, ties: the higher ``score_min``), as SB3's ``EvalCallback`` keeps one; ``best.json`` says which
   epoch. It is saved the moment it is scored, as ``.best_model.pending.zip`` and ``.best.pending.json``, and
   becomes ``best_model.zip`` once that epoch's checkpoint exists (:func:`~sb3_kreg.runs.scores.promote_best`).
-- ``done`` (:data:`DONE`): written last (JSON: epochs, timesteps, final score, wall time); a folder with it is
-  finished (:func:`is_finished`).
+- ``done`` (:data:`DONE`): written last (JSON: epochs, timesteps, final score, times, the epochs after which
+  the run was resumed); a folder with it is finished (:func:`is_finished`, :func:`run_resumes`).
 - ``.lock`` (:data:`LOCK`): held by the process training the run (:class:`~sb3_kreg.runs.run_lock.RunLock`); a second
   process refuses to start.
 - ``train.log`` (:data:`TRAIN_LOG`): the run's console output, when a sweep runs it.
@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import re
 import shutil
 from pathlib import Path
@@ -75,12 +76,14 @@ __all__ = [
     "TENSORBOARD",
     "TRAINING_LOG",
     "TRAIN_LOG",
+    "as_epochs",
     "check_run_folder",
     "clear_results",
     "is_finished",
     "is_run_folder",
     "mark_finished",
     "read_sweep_record",
+    "run_resumes",
     "run_seed",
     "seed_folders",
     "write_run_marker",
@@ -318,6 +321,49 @@ def mark_finished(run_dir: Path, record: dict[str, Any]) -> None:
     :param record: its content (epochs, timesteps, final score, times).
     """
     atomic_write_text(run_dir / DONE, json.dumps(record, indent=1) + "\n")
+
+
+def as_epochs(value: Any) -> tuple[int, ...] | None:
+    """``value`` as epochs when it is a list of integers >= 0 (as ``done`` and a checkpoint record resumes),
+    else ``None``.
+
+    :param value: a value read from JSON.
+    """
+    if isinstance(value, list) and all(isinstance(e, int) and not isinstance(e, bool) and e >= 0 for e in value):
+        return tuple(value)
+    return None
+
+
+def run_resumes(run_dir: Path) -> tuple[int | None, ...] | None:
+    """The epochs after which a finished run was resumed from a checkpoint, in order: empty for a run that one
+    process trained from start to end, ``(None,)`` for a resumed run whose ``done`` record does not say after
+    which epochs, ``None`` when the record does not tell whether it was resumed.
+
+    A record from before the epochs were recorded still tells that the run was resumed when the training time
+    of all its processes exceeds the finishing process's wall time (one process never trains longer than it
+    runs).
+
+    :param run_dir: the run folder (unfinished, or with a ``done`` that is not a JSON object: ``None``).
+    """
+    try:
+        record = json.loads((run_dir / DONE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict):
+        return None
+    if "resumed_after" in record:  # null: resumed from a checkpoint written before the epochs were recorded
+        return (None,) if record["resumed_after"] is None else as_epochs(record["resumed_after"])
+    wall, train = _seconds(record.get("wall_time_s")), _seconds(record.get("train_time_s"))
+    if wall is None or train is None:
+        return None
+    return (None,) if train > wall + 1.0 else ()
+
+
+def _seconds(value: Any) -> float | None:
+    """A time in seconds read from JSON, ``None`` for anything but a finite number."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+        return float(value)
+    return None
 
 
 def read_sweep_record(folder: Path) -> dict[str, Any] | None:

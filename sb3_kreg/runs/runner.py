@@ -112,8 +112,8 @@ class EpochEnd(BaseCallback):
     :param n_timesteps: the run's budget, for the progress line.
     :param name: prefix of the progress line.
     :param echo: where progress lines go (``print``; ``None``: nowhere).
-    :param train_time_s: seconds of training before this process (from the checkpoint it resumes; 0 for a
-        fresh run, ``None`` if unknown).
+    :param resumed_from: the checkpoint this process resumes the run from (``None``: a fresh run), which tells
+        the training time of the earlier processes and the epochs after which they stopped.
     """
 
     def __init__(
@@ -123,7 +123,7 @@ class EpochEnd(BaseCallback):
         n_timesteps: int,
         name: str,
         echo: Callable[[str], None] | None,
-        train_time_s: float | None = 0.0,
+        resumed_from: Checkpoint | None = None,
     ):
         super().__init__()
         self.score_callback = score_callback
@@ -135,7 +135,12 @@ class EpochEnd(BaseCallback):
         self.best_checked_epoch = -1
         self.last_checkpoint: Checkpoint | None = None
         self._start_time = time.perf_counter()
-        self._earlier_train_time = train_time_s
+        self._earlier_train_time = 0.0 if resumed_from is None else resumed_from.train_time_s
+        #: the epochs after which the run was resumed, this process's start included (``None``: not known)
+        self.resumed_after: tuple[int, ...] | None = ()
+        if resumed_from is not None:
+            earlier = resumed_from.resumed_after
+            self.resumed_after = None if earlier is None else (*earlier, resumed_from.epoch)
         self._speed: SpeedEstimate | None = None
         self._bar = EpochBar(score_callback.epoch_steps, name, enabled=None if echo is not None else False)
 
@@ -164,7 +169,9 @@ class EpochEnd(BaseCallback):
         epoch = self.score_callback.epoch
         if epoch != self.checkpointed_epoch:
             self.checkpointed_epoch = epoch
-            self.last_checkpoint = write_checkpoint(self.model, self.run_dir, epoch, self.train_time_s())
+            self.last_checkpoint = write_checkpoint(
+                self.model, self.run_dir, epoch, self.train_time_s(), self.resumed_after
+            )
             promote_best(self.run_dir, epoch)
             self._progress(epoch)
 
@@ -390,8 +397,7 @@ def _epochs(run_dir: Path) -> int:
 def _learn(prepared: PreparedRun, checkpoint: Checkpoint | None, name: str, echo: Any) -> RunResult:
     spec, run_dir, model = prepared.spec, prepared.run_dir, prepared.model
     n_timesteps = spec.hyperparams["n_timesteps"]
-    earlier = 0.0 if checkpoint is None else checkpoint.train_time_s
-    epoch_end = EpochEnd(prepared.score_callback, run_dir, n_timesteps, name, echo, earlier)
+    epoch_end = EpochEnd(prepared.score_callback, run_dir, n_timesteps, name, echo, checkpoint)
     start = time.perf_counter()
     remaining = n_timesteps - model.num_timesteps
     try:
@@ -462,6 +468,7 @@ def finish_run(
         "score_mean": last_row.get("score_mean"),
         "wall_time_s": round(time.perf_counter() - start, 1),  # this process only
         "train_time_s": None if (train_time := epoch_end.train_time_s()) is None else round(train_time, 1),
+        "resumed_after": None if epoch_end.resumed_after is None else list(epoch_end.resumed_after),
         "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         **({"population": population} if population is not None else {}),
     }

@@ -488,17 +488,45 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
             best = int(np.argmax(curves.mean))
             run_ttt = m.per_run_time_to_threshold[index]
             lines.append(
-                f"| {arm.label} | {run}{'' if run in arm.finished else ' (partial)'} | {m.n_epochs} | "
+                f"| {arm.label} | {run}{_run_mark(arm, run)} | {m.n_epochs} | "
                 f"{_time(run_ttt)} | {m.per_run_initial[index]:.3f} | "
                 f"{m.per_run_mean_score[index]:.3f} | "
                 f"{m.per_run_asymptotic[index]:.3f} | "
                 f"{m.per_run_min_asymptotic[index]:.3f} | {best + 1} ({curves.mean[best]:.3f}) |"
                 + (f" {_value_cell(arm.value_estimates.get(run), m.n_epochs)} |" if with_values else "")
             )
+    lines += _resumed_lines(results)
     if results.robustness_csv is not None:
         reference_label = ref_arm.label if ref_arm is not None else "reference"
         lines += ["", *robustness_markdown(results.robustness_csv, reference_label)]
     return "\n".join(lines + _figure_lines(results, figures)) + "\n"
+
+
+def _run_mark(arm: ArmResults, run: str) -> str:
+    """What the per-run table says after a run's name: partial, or resumed (after which epochs)."""
+    if run not in arm.finished:
+        return " (partial)"
+    resumes = arm.resumed.get(run)
+    if not resumes:
+        return ""
+    known = [str(epoch) for epoch in resumes if epoch is not None]
+    if not known:
+        return " (resumed)"
+    return f" (resumed after epoch{'s' if len(known) > 1 else ''} {', '.join(known)})"
+
+
+def _resumed_lines(results: SweepResults) -> list[str]:
+    """The sentence under the per-run table on the finished runs resumed from a checkpoint (none: nothing)."""
+    finished = sum(len(arm.finished) for arm in results.arms if arm.runs)
+    resumed = sum(len(arm.resumed) for arm in results.arms if arm.runs)
+    if not resumed:
+        return []
+    return [
+        "",
+        f"Resumed from a checkpoint: {resumed} of {finished} finished runs (marked). A resumed run is valid, but "
+        "another draw than the same run uninterrupted (the episode in progress and the random draws after the "
+        "checkpoint differ).",
+    ]
 
 
 def _figure_lines(results: SweepResults, figures: Sequence[Path]) -> list[str]:
