@@ -253,7 +253,7 @@ def test_sigkill_then_resume_with_a_new_member(tmp_path):
 
     sigkill_when(_population_argv(run_dirs[:2]), tmp_path / "log.txt", ready)
     assert not any((run_dir / "done").exists() for run_dir in run_dirs)
-    killed_at = [checkpoint.epoch for run_dir in run_dirs[:2] if (checkpoint := latest_checkpoint(run_dir))]
+    killed_at = [checkpoint.epoch for checkpoint in map(latest_checkpoint, run_dirs[:2]) if checkpoint is not None]
     result = subprocess.run(_population_argv(run_dirs), capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
     for run_dir, resumed_after in zip(run_dirs, [[killed_at[0]], [killed_at[1]], []], strict=True):

@@ -359,6 +359,7 @@ def test_report_marks_the_resumed_runs_and_says_how_many(tmp_path):
         ("kreg", 0): {"wall_time_s": 20.0, "train_time_s": 60.0, "resumed_after": [1]},
         ("kreg", 1): {"wall_time_s": 20.0, "train_time_s": 90.0},  # recorded before the epochs were: its times
         ("kreg", 2): {"wall_time_s": 20.0, "train_time_s": 90.0, "resumed_after": [1, 3]},
+        ("reference", 1): {"wall_time_s": 20.0},  # before training times were recorded: not known
     }
     for (arm, seed), record in records.items():
         (root / arm / f"seed-{seed}" / "done").write_text(json.dumps(record))
@@ -367,16 +368,17 @@ def test_report_marks_the_resumed_runs_and_says_how_many(tmp_path):
     rows = {tuple(cell.strip() for cell in line.split("|")[1:3]) for line in per_run.splitlines() if "| seed-" in line}
     assert rows == {
         ("reference", "seed-0"),
-        ("reference", "seed-1"),  # an empty done: not known, not marked
+        ("reference", "seed-1"),  # not known: not marked
         ("kreg", "seed-0 (resumed after epoch 1)"),
         ("kreg", "seed-1 (resumed)"),
         ("kreg", "seed-2 (resumed after epochs 1, 3)"),
     }
-    assert "Resumed from a checkpoint: 3 of 5 finished runs (marked)." in per_run
+    assert "Resumed from a checkpoint: 3 of 5 finished runs (marked); not known for 1, whose records" in per_run
     (root / "kreg" / "seed-1" / "done").unlink()  # still training: partial, and not counted
     assert main(["report", str(root)]) == 0
     per_run = (root / "report.md").read_text().split("## Per run")[1]
-    assert "| kreg | seed-1 (partial) |" in per_run and "Resumed from a checkpoint: 2 of 4 finished runs" in per_run
+    assert "| kreg | seed-1 (partial) |" in per_run
+    assert "Resumed from a checkpoint: 2 of 4 finished runs (marked); not known for 1," in per_run
     for seed in (0, 2):
         (root / "kreg" / f"seed-{seed}" / "done").write_text(json.dumps({"resumed_after": []}))
     assert main(["report", str(root)]) == 0 and "Resumed" not in (root / "report.md").read_text()

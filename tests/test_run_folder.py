@@ -25,7 +25,7 @@ from sb3_kreg.runs.run_folder import (
     BEST_MODEL,
     BEST_PENDING,
     BEST_PENDING_MODEL,
-    run_resumes,
+    read_resumed_after,
     run_seed,
     seed_folders,
 )
@@ -356,18 +356,24 @@ def test_run_seed_reads_the_names_seed_folders_lists_and_refuses_others(tmp_path
         ({"resumed_after": None, "wall_time_s": 10.0, "train_time_s": 50.0}, (None,)),  # from an older checkpoint
         ({"wall_time_s": 100.0, "train_time_s": 99.5}, ()),  # older record: one process trained it
         ({"wall_time_s": 100.0, "train_time_s": 250.0}, (None,)),  # older record: earlier processes trained it
-        ({"wall_time_s": 100.0, "train_time_s": None}, None),
+        ({"wall_time_s": 100.0, "train_time_s": None}, (None,)),  # resumed from a checkpoint without times
+        ({"wall_time_s": 100.0}, None),  # from before training times were recorded: not known
         ({"wall_time_s": "100", "train_time_s": 250.0}, None),
+        ({"wall_time_s": 10**400, "train_time_s": 250.0}, None),  # too large for a float
+        ({"wall_time_s": -5.0, "train_time_s": 250.0}, None),
         ({"resumed_after": [True], "wall_time_s": 1.0, "train_time_s": 9.0}, None),  # garbled: not known
+        ({"resumed_after": [5, 3]}, None),
+        ({"resumed_after": [0]}, None),  # no checkpoint precedes epoch 1
+        ({"resumed_after": "3"}, None),
         ([1, 2], None),
     ],
 )
-def test_run_resumes_reads_the_done_record_and_tells_older_resumed_runs_by_their_times(tmp_path, done, expected):
+def test_read_resumed_after_reads_the_done_record_and_tells_older_resumed_runs_by_their_times(tmp_path, done, expected):
     (tmp_path / "done").write_text(json.dumps(done))
-    assert run_resumes(tmp_path) == expected
+    assert read_resumed_after(tmp_path) == expected
 
 
-def test_run_resumes_of_an_unfinished_or_garbled_run_is_unknown(tmp_path):
-    assert run_resumes(tmp_path) is None
+def test_read_resumed_after_of_an_unfinished_or_garbled_run_is_unknown(tmp_path):
+    assert read_resumed_after(tmp_path) is None
     (tmp_path / "done").write_text("{not json")
-    assert run_resumes(tmp_path) is None
+    assert read_resumed_after(tmp_path) is None

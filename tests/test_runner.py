@@ -22,7 +22,7 @@ from _tiny import (
 from sb3_kreg.cli import main
 from sb3_kreg.runs.checkpoints import latest_checkpoint
 from sb3_kreg.runs.models import load_model
-from sb3_kreg.runs.run_folder import run_resumes
+from sb3_kreg.runs.run_folder import read_resumed_after
 
 
 def test_train_writes_the_run_folder(trained):
@@ -41,7 +41,7 @@ def test_train_writes_the_run_folder(trained):
     done = json.loads((trained / "done").read_text())
     assert done["epochs"] == 3 and done["num_timesteps"] == 600 and done["replay_buffer_size"] == 600
     assert 0 < done["train_time_s"] <= done["wall_time_s"] + 0.1  # one process: its own time
-    assert done["resumed_after"] == [] and run_resumes(trained) == ()
+    assert done["resumed_after"] == [] and read_resumed_after(trained) == ()
     assert checkpoint.train_time_s == pytest.approx(done["train_time_s"], abs=0.2)
 
 
@@ -129,7 +129,7 @@ def test_non_finite_stops_and_keeps_the_checkpoint(tmp_path, capsys, monkeypatch
     assert [row["epoch"] for row in all_score_rows(run_dir)] == ["0", "1", "2", "3"]
 
 
-def test_interrupted_run_resumes_and_records_after_which_epochs(tmp_path, capsys, monkeypatch):
+def test_interrupted_read_resumed_after_and_records_after_which_epochs(tmp_path, capsys, monkeypatch):
     from sb3_kreg import KRegDDPG
 
     original = KRegDDPG.train
@@ -160,10 +160,10 @@ def test_interrupted_run_resumes_and_records_after_which_epochs(tmp_path, capsys
     # wall_time_s: the resuming process only; train_time_s: all processes (up to the checkpoint resumed)
     done = json.loads((run_dir / "done").read_text())
     assert done["train_time_s"] == pytest.approx(done["wall_time_s"] + resumed_from.train_time_s, abs=0.15)
-    assert done["resumed_after"] == [1, 2] and run_resumes(run_dir) == (1, 2)
+    assert done["resumed_after"] == [1, 2] and read_resumed_after(run_dir) == (1, 2)
 
 
-def test_sigkill_mid_run_resumes_without_duplicate_or_missing_epochs(tmp_path):
+def test_sigkill_mid_read_resumed_after_without_duplicate_or_missing_epochs(tmp_path):
     run_dir = tmp_path / "run"
     hyperparams = write_tiny_hyperparams(tmp_path, n_timesteps=3000)
     argv = ["train", "--env", PENDULUM, "--hyperparams", str(hyperparams), "--run_dir", str(run_dir)]

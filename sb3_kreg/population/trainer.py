@@ -138,8 +138,8 @@ def _setup_learn(member: _Member, echo: Callable[[str], None] | None) -> None:
         reset_num_timesteps=member.checkpoint is None,
         tb_log_name=prepared.spec.algo,
     )
+    member.start = time.perf_counter()  # before the training clock starts: no process trains longer than it runs
     member.callback.on_training_start(locals(), globals())
-    member.start = time.perf_counter()
 
 
 def _train(members: list[_Member], say: Callable[[str], None], compiled: bool = False) -> None:

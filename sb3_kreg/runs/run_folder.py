@@ -23,7 +23,8 @@ Run folder (``<run_dir>/``), written by :mod:`sb3_kreg.runs.runner`:
   epoch. It is saved the moment it is scored, as ``.best_model.pending.zip`` and ``.best.pending.json``, and
   becomes ``best_model.zip`` once that epoch's checkpoint exists (:func:`~sb3_kreg.runs.scores.promote_best`).
 - ``done`` (:data:`DONE`): written last (JSON: epochs, timesteps, final score, times, the epochs after which
-  the run was resumed); a folder with it is finished (:func:`is_finished`, :func:`run_resumes`).
+  the run was resumed); a folder with it is finished (:func:`is_finished`, :func:`read_done`,
+  :func:`read_resumed_after`).
 - ``.lock`` (:data:`LOCK`): held by the process training the run (:class:`~sb3_kreg.runs.run_lock.RunLock`); a second
   process refuses to start.
 - ``train.log`` (:data:`TRAIN_LOG`): the run's console output, when a sweep runs it.
@@ -45,6 +46,7 @@ rewritten is replaced atomically (:func:`~sb3_kreg.common.atomic.atomic_write`).
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import re
@@ -82,8 +84,10 @@ __all__ = [
     "is_finished",
     "is_run_folder",
     "mark_finished",
+    "read_done",
+    "read_resumed_after",
     "read_sweep_record",
-    "run_resumes",
+    "record_seconds",
     "run_seed",
     "seed_folders",
     "write_run_marker",
@@ -323,47 +327,73 @@ def mark_finished(run_dir: Path, record: dict[str, Any]) -> None:
     atomic_write_text(run_dir / DONE, json.dumps(record, indent=1) + "\n")
 
 
-def as_epochs(value: Any) -> tuple[int, ...] | None:
-    """``value`` as epochs when it is a list of integers >= 0 (as ``done`` and a checkpoint record resumes),
-    else ``None``.
+def read_done(run_dir: Path) -> dict[str, Any] | None:
+    """A finished run's ``done`` record (:func:`mark_finished`), ``None`` when the run is not finished or the
+    record is not a JSON object (a ``done`` written before the record was JSON, or garbled).
 
-    :param value: a value read from JSON.
-    """
-    if isinstance(value, list) and all(isinstance(e, int) and not isinstance(e, bool) and e >= 0 for e in value):
-        return tuple(value)
-    return None
-
-
-def run_resumes(run_dir: Path) -> tuple[int | None, ...] | None:
-    """The epochs after which a finished run was resumed from a checkpoint, in order: empty for a run that one
-    process trained from start to end, ``(None,)`` for a resumed run whose ``done`` record does not say after
-    which epochs, ``None`` when the record does not tell whether it was resumed.
-
-    A record from before the epochs were recorded still tells that the run was resumed when the training time
-    of all its processes exceeds the finishing process's wall time (one process never trains longer than it
-    runs).
-
-    :param run_dir: the run folder (unfinished, or with a ``done`` that is not a JSON object: ``None``).
+    :param run_dir: the run folder.
     """
     try:
         record = json.loads((run_dir / DONE).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    if not isinstance(record, dict):
+    return record if isinstance(record, dict) else None
+
+
+def record_seconds(record: dict[str, Any], key: str) -> float | None:
+    """A time in seconds of a JSON record (``done``, a checkpoint's state), ``None`` unless it is a finite
+    number >= 0.
+
+    :param record: the record.
+    :param key: the time's key, e.g. ``train_time_s``.
+    """
+    value = record.get(key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        seconds = float(value)
+    except OverflowError:  # an integer too large for a float
+        return None
+    return seconds if math.isfinite(seconds) and seconds >= 0 else None
+
+
+def as_epochs(value: Any) -> tuple[int, ...] | None:
+    """``value`` as the epochs after which a run was resumed when it is a list of increasing integers >= 1 (a
+    run checkpoints only after an epoch), else ``None``.
+
+    :param value: a value read from JSON.
+    :return: the epochs, or ``None``.
+    """
+    if not isinstance(value, list) or not all(isinstance(e, int) and not isinstance(e, bool) for e in value):
+        return None
+    if any(e < 1 for e in value) or any(a >= b for a, b in itertools.pairwise(value)):
+        return None
+    return tuple(value)
+
+
+def read_resumed_after(run_dir: Path) -> tuple[int | None, ...] | None:
+    """The epochs after which a finished run was resumed from a checkpoint, in order: empty for a run that one
+    process trained from start to end; ``None`` in place of epochs its ``done`` record does not name (``(None,)``:
+    resumed, after epochs not recorded); ``None`` when the record does not tell whether it was resumed.
+
+    A record from before the epochs were recorded still tells that the run was resumed when the training time
+    of all its processes exceeds the finishing process's wall time (one process never trains longer than it
+    runs), or when that training time is unknown (only a resume from a checkpoint older than the record of
+    training times makes it so).
+
+    :param run_dir: the run folder (unfinished, or with an unreadable ``done``: ``None``).
+    """
+    record = read_done(run_dir)
+    if record is None:
         return None
     if "resumed_after" in record:  # null: resumed from a checkpoint written before the epochs were recorded
         return (None,) if record["resumed_after"] is None else as_epochs(record["resumed_after"])
-    wall, train = _seconds(record.get("wall_time_s")), _seconds(record.get("train_time_s"))
+    if "train_time_s" in record and record["train_time_s"] is None:
+        return (None,)
+    wall, train = record_seconds(record, "wall_time_s"), record_seconds(record, "train_time_s")
     if wall is None or train is None:
         return None
     return (None,) if train > wall + 1.0 else ()
-
-
-def _seconds(value: Any) -> float | None:
-    """A time in seconds read from JSON, ``None`` for anything but a finite number."""
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
-        return float(value)
-    return None
 
 
 def read_sweep_record(folder: Path) -> dict[str, Any] | None:

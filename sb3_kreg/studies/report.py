@@ -506,26 +506,25 @@ def _run_mark(arm: ArmResults, run: str) -> str:
     """What the per-run table says after a run's name: partial, or resumed (after which epochs)."""
     if run not in arm.finished:
         return " (partial)"
-    resumes = arm.resumed.get(run)
-    if not resumes:
+    resumed_after = arm.resumed_after.get(run)
+    if not resumed_after:
         return ""
-    known = [str(epoch) for epoch in resumes if epoch is not None]
-    if not known:
-        return " (resumed)"
-    return f" (resumed after epoch{'s' if len(known) > 1 else ''} {', '.join(known)})"
+    epochs = [str(epoch) for epoch in resumed_after if epoch is not None]
+    return f" (resumed after epoch{'s' if len(epochs) > 1 else ''} {', '.join(epochs)})" if epochs else " (resumed)"
 
 
 def _resumed_lines(results: SweepResults) -> list[str]:
     """The sentence under the per-run table on the finished runs resumed from a checkpoint (none: nothing)."""
-    finished = sum(len(arm.finished) for arm in results.arms if arm.runs)
-    resumed = sum(len(arm.resumed) for arm in results.arms if arm.runs)
+    records = [epochs for arm in results.arms if arm.runs for epochs in arm.resumed_after.values()]
+    resumed, unknown = sum(bool(epochs) for epochs in records), sum(epochs is None for epochs in records)
     if not resumed:
         return []
     return [
         "",
-        f"Resumed from a checkpoint: {resumed} of {finished} finished runs (marked). A resumed run is valid, but "
-        "another draw than the same run uninterrupted (the episode in progress and the random draws after the "
-        "checkpoint differ).",
+        f"Resumed from a checkpoint: {resumed} of {len(records)} finished runs (marked)"
+        + (f"; not known for {unknown}, whose records do not tell" if unknown else "")
+        + ". A resumed run is valid, but another draw than the same run uninterrupted (the episode in progress and "
+        "the random draws after the checkpoint differ).",
     ]
 
 

@@ -26,8 +26,8 @@ from sb3_kreg.runs.run_folder import (
     ROBUSTNESS_CSV,
     SCORES,
     SWEEP_FILE,
+    read_resumed_after,
     read_sweep_record,
-    run_resumes,
     run_seed,
     seed_folders,
 )
@@ -67,8 +67,9 @@ class ArmResults:
         of the run's ``config.yml``), for the runs that have one.
     :param retention: by run, how much of its prior it kept (:mod:`sb3_kreg.studies.retention`), for the runs that start
         from a prior and recorded its score as epoch 0.
-    :param resumed: by run, the epochs after which a finished run was resumed from a checkpoint
-        (:func:`~sb3_kreg.runs.run_folder.run_resumes`; ``None`` for an epoch not recorded), for the resumed runs.
+    :param resumed_after: by finished run, the epochs after which it was resumed from a checkpoint
+        (:func:`~sb3_kreg.runs.run_folder.read_resumed_after`: empty for a run one process trained, ``None`` where
+        its record does not tell).
     """
 
     name: str
@@ -79,7 +80,7 @@ class ArmResults:
     value_estimates: dict[str, np.ndarray] = field(default_factory=dict)
     pre_learning_epochs: dict[str, int] = field(default_factory=dict)
     retention: dict[str, Retention] = field(default_factory=dict)
-    resumed: dict[str, tuple[int | None, ...]] = field(default_factory=dict)
+    resumed_after: dict[str, tuple[int | None, ...] | None] = field(default_factory=dict)
 
     @property
     def n_epochs(self) -> int:
@@ -225,8 +226,7 @@ def _add_run(arm: ArmResults, run_dir: Path, finished_only: bool) -> None:
             arm.retention[run_dir.name] = retention
     if finished:
         arm.finished.append(run_dir.name)
-        if resumes := run_resumes(run_dir):
-            arm.resumed[run_dir.name] = resumes
+        arm.resumed_after[run_dir.name] = read_resumed_after(run_dir)
 
 
 def seeds_text(seeds: Sequence[int]) -> str:

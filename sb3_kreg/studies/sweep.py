@@ -20,8 +20,6 @@ runs), ``ray`` (:mod:`sb3_kreg.studies.sweep_ray`: a Ray task per run, on this m
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import statistics
 import time
@@ -40,12 +38,13 @@ from sb3_kreg.runs.exit_codes import EXIT_BUSY, EXIT_FAILED, EXIT_INCOMPLETE
 from sb3_kreg.runs.preparation import prepare_run
 from sb3_kreg.runs.run_folder import (
     CONFIG,
-    DONE,
     EXPERIMENT_COPY,
     SWEEP_FILE,
     TRAIN_LOG,
     is_finished,
+    read_done,
     read_sweep_record,
+    record_seconds,
     write_run_marker,
 )
 from sb3_kreg.runs.run_lock import RunBusyError, RunLock
@@ -155,9 +154,8 @@ class RunState:
 
 def _finished_hours(run_dir: Path) -> float | None:
     """A finished run's ``train_time_s`` in hours (``None``: unreadable, not recorded, or a population's)."""
-    try:
-        record = json.loads((run_dir / DONE).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    record = read_done(run_dir)
+    if record is None:
         return None
     try:
         with open(run_dir / TRAIN_LOG, encoding="utf-8", errors="replace") as log:
@@ -169,12 +167,10 @@ def _finished_hours(run_dir: Path) -> float | None:
     # A population member records the population's time. Members finished before ``population`` was recorded are
     # told by their log's first line, which names the population; restored without their log, they would count
     # the population's time, which only makes the estimates cautious.
-    if not isinstance(record, dict) or "population" in record or first_line.startswith("[population] "):
+    if "population" in record or first_line.startswith("[population] "):
         return None
-    seconds = record.get("train_time_s")
-    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not math.isfinite(seconds) or seconds < 0:
-        return None
-    return float(seconds) / 3600
+    seconds = record_seconds(record, "train_time_s")
+    return None if seconds is None else seconds / 3600
 
 
 def remaining_hours(runs: Sequence[SweepRun], states: Sequence[RunState]) -> tuple[list[float], float, float] | None:
