@@ -232,6 +232,11 @@ def _build_parser() -> argparse.ArgumentParser:
     collect = commands.add_parser("collect", help=text)
     collect.add_argument("runs_dir", metavar="RUNS_DIR", help="the sweep folder (e.g. runs/fig2-cpu)")
     collect.add_argument("results_dir", metavar="RESULTS_DIR", help="the results folder (e.g. results/fig2-cpu)")
+    collect.add_argument(
+        "--finished",
+        action="store_true",
+        help="only the finished runs' files (of the others only config.yml), to commit a study's runs as they finish",
+    )
     text = "put a results folder's finished runs back into a sweep folder, so that the sweep trains only the rest"
     restore = commands.add_parser("restore", help=text)
     restore.add_argument("results_dir", metavar="RESULTS_DIR", help="the results folder (e.g. results/fig2-cpu)")
@@ -418,8 +423,9 @@ def _names(paths: Sequence[Path], shown: int = 6) -> str:
 def _collect(args: argparse.Namespace) -> int:
     from sb3_kreg.studies.collect import collect_results
 
-    n_runs = collect_results(Path(args.runs_dir), Path(args.results_dir))
-    print(f"collected {n_runs} run folder{'' if n_runs == 1 else 's'} into {args.results_dir}")
+    n_runs = collect_results(Path(args.runs_dir), Path(args.results_dir), finished_only=args.finished)
+    finished = "finished " if args.finished else ""
+    print(f"collected {n_runs} {finished}run folder{'' if n_runs == 1 else 's'} into {args.results_dir}")
     return EXIT_OK
 
 

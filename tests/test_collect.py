@@ -73,6 +73,25 @@ def test_collecting_twice_gives_the_same_results(tmp_path, trained):
     assert _snapshot(results) == first
 
 
+def test_collect_finished_copies_only_the_finished_runs_and_the_others_configs(tmp_path, trained, capsys):
+    """While a study trains, --finished commits its finished runs: of a run still training only the config
+    that the sweep planned is copied (no partial scores, best or training log), and it is not counted."""
+    from sb3_kreg.cli import main
+
+    root, run = _sweep(tmp_path, trained)
+    training = root / "reference" / "seed-1"
+    shutil.copytree(run, training)
+    (training / "done").unlink()
+    results = tmp_path / "results" / "tiny-cpu"
+    assert main(["collect", str(root), str(results), "--finished"]) == 0
+    assert "collected 1 finished run folder into" in capsys.readouterr().out
+    collected = sorted(_snapshot(results))
+    assert [name for name in collected if name.startswith("reference/seed-1/")] == ["reference/seed-1/config.yml"]
+    assert {"reference/seed-0/scores.csv", "reference/seed-0/training.csv", "sweep.yml"} <= set(collected)
+    assert collect_results(root, results, echo=None) == 2  # without it: every run, partial ones too
+    assert (results / "reference" / "seed-1" / "scores.csv").is_file()
+
+
 def test_a_run_folder_and_a_run_without_events(tmp_path, trained, capsys):
     """One run folder collects into the results folder itself; a run with no TensorBoard events yet gets no
     training.csv but its other files, and still counts."""

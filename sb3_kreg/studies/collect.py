@@ -47,6 +47,7 @@ from sb3_kreg.runs.run_folder import (
     SCORES,
     SWEEP_FILE,
     TRAINING_LOG,
+    is_finished,
     read_sweep_record,
     write_run_marker,
 )
@@ -59,6 +60,8 @@ __all__ = ["COLLECTED_FILES", "RestoreSummary", "collect_results", "restore_resu
 
 #: The files copied as they are, wherever they are below the runs folder.
 COLLECTED_FILES = (CONFIG, SCORES, BEST, DONE, SWEEP_FILE, EXPERIMENT_COPY, ROBUSTNESS_CSV)
+#: Those of them that a run folder holds.
+_RUN_FILES = (CONFIG, SCORES, BEST, DONE)
 
 
 @dataclass(frozen=True)
@@ -120,13 +123,20 @@ def _epoch_steps(config: Path) -> int:
     return value
 
 
-def _plan(runs_dir: Path, results_dir: Path, echo: Callable[[str], object] | None) -> tuple[list[_Write], int]:
-    """Read and check every input: the files to write, and the number of run folders they come from."""
+def _plan(
+    runs_dir: Path, results_dir: Path, echo: Callable[[str], object] | None, finished_only: bool = False
+) -> tuple[list[_Write], int]:
+    """Read and check every input: the files to write, and the number of run folders they come from (with
+    ``finished_only``, an unfinished run's folder gives only its ``config.yml`` and is not counted)."""
     writes: list[_Write] = []
     run_dirs: set[Path] = set()
     for path in sorted(runs_dir.rglob("*")):
         relative = path.relative_to(runs_dir)
         if path.name not in COLLECTED_FILES or not path.is_file() or _skipped(relative):
+            continue
+        if finished_only and path.name in _RUN_FILES and not is_finished(path.parent):
+            if path.name == CONFIG:  # a sweep plans every run's config: the record of what it will train
+                writes.append(_Write(results_dir / relative, path.read_bytes(), path))
             continue
         if path.name == SCORES:
             read_scores(path)  # a corrupt scores.csv is refused before anything is written
@@ -156,7 +166,12 @@ def _write_bytes(content: bytes, file: BinaryIO) -> None:
     file.write(content)
 
 
-def collect_results(runs_dir: Path, results_dir: Path, echo: Callable[[str], object] | None = print) -> int:
+def collect_results(
+    runs_dir: Path,
+    results_dir: Path,
+    echo: Callable[[str], object] | None = print,
+    finished_only: bool = False,
+) -> int:
     """Copy the small result files of a sweep (or run, or robustness) folder into a results folder.
 
     See the module docstring for the files. Rerunning it is safe: unchanged files are left alone, changed ones
@@ -166,13 +181,17 @@ def collect_results(runs_dir: Path, results_dir: Path, echo: Callable[[str], obj
     :param results_dir: the folder to copy into (e.g. ``results/fig2-cpu``); made if missing.
     :param echo: where the note on a run without TensorBoard events (no ``training.csv`` yet) goes; ``None``:
         nowhere.
-    :return: the number of run folders collected (a folder with a ``config.yml`` or ``scores.csv``).
+    :param finished_only: copy only the finished runs' files, and of the others only their ``config.yml``, so
+        that a study's runs can be committed as they finish while others train (what an earlier collect copied
+        of a run still training stays).
+    :return: the number of run folders collected (a folder with a ``config.yml`` or ``scores.csv``; with
+        ``finished_only``, a finished one).
     :raises ConfigError: when ``runs_dir`` is missing or holds no result file, when ``results_dir`` is inside it
         or holds runs, or when an input is corrupt (nothing is written then).
     """
     runs_dir, results_dir = Path(runs_dir), Path(results_dir)
     _check_folders(runs_dir, results_dir)
-    writes, n_runs = _plan(runs_dir, results_dir, echo)
+    writes, n_runs = _plan(runs_dir, results_dir, echo, finished_only)
     if not writes:
         raise ConfigError(
             f"runs folder {str(runs_dir)!r} holds no result file ({', '.join(COLLECTED_FILES)}): expected a sweep "
