@@ -57,7 +57,7 @@ check-latest:
 
 # The studies at the CPU budget (resumable: rerun to continue), then their small result files into results/
 # for committing: `make STUDY` runs `sb3-kreg sweep` of the experiment, with its options below, then
-# `sb3-kreg collect runs/<experiment>-cpu results/<experiment>-cpu`. fig2-td3 (not in the paper): fig2's
+# `sb3-kreg collect runs/<experiment>-cpu results/<experiment>-cpu --finished`. fig2-td3 (not in the paper): fig2's
 # reference and λ = 0.1 arms with KRegTD3; fig2-strong: fig2's transfer with the strong original-mass prior and
 # a pre-registered analysis; priors-from-anywhere: the heuristic walker as prior knowledge, three ways
 # (docs/priors.md); keep-prior-screen, keep-prior-critic-screen: the remedies for forgetting the prior, keep-prior:
@@ -79,8 +79,8 @@ experiment = $(or $(EXPERIMENT_$@),$@)
 # On a machine without the run folders, the finished runs of the committed results are restored first, so that
 # only the others are trained; not for the studies with a robustness step (NO_RESTORE), which scores every
 # run's model, and a restored run has none. TIME_LIMIT=2h50m: the sweep is done by then (sweep --time-limit);
-# a sweep that left work for later (exit status 4) is collected too, and make then exits with its status 4
-# (Error 4): rerun the target to go on.
+# a sweep that left work for later (exit status 4) is collected too (its finished runs: collect --finished), and
+# make then exits with its status 4 (Error 4): rerun the target to go on.
 # SEEDS="10 11 12": those seeds in place of the preset's (a later stage of a staged study, e.g. fig2-strong).
 NO_RESTORE := fig2 fig4
 $(STUDIES): setup
@@ -89,7 +89,7 @@ $(STUDIES): setup
 	status=0; $(BIN)/sb3-kreg sweep $(experiment) --jobs 2 $(SWEEP_OPTS_$@) \
 		$(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) $(if $(SEEDS),--seeds $(SEEDS)) || status=$$?; \
 	if [ $$status -ne 0 ] && [ $$status -ne 4 ]; then exit $$status; fi; \
-	$(BIN)/sb3-kreg collect runs/$(experiment)-cpu results/$(experiment)-cpu && exit $$status
+	$(BIN)/sb3-kreg collect runs/$(experiment)-cpu results/$(experiment)-cpu --finished && exit $$status
 
 # Fig. 4 for every finished run of Fig. 2's reference and λ = 0.1 arms (not one picked policy per arm), averaged
 # per arm (runs/fig4-all/robustness.{csv,png,md}), then its CSV into results/fig4-cpu.
