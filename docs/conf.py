@@ -25,8 +25,9 @@ autodoc_typehints = "description"
 autodoc_inherit_docstrings = False
 napoleon_google_docstring = False
 napoleon_numpy_docstring = False
-# SB3's and torch's own docstrings and types are not ours to fix.
-suppress_warnings = ["ref.python", "myst.xref_missing"]
+# SB3's and torch's own docstrings and types are not ours to fix; a link to a missing page or heading is a
+# warning, so the -W build fails on it.
+suppress_warnings = ["ref.python"]
 nitpicky = False
 
 html_theme = "sphinx_rtd_theme"
