@@ -81,13 +81,14 @@ experiment = $(or $(EXPERIMENT_$@),$@)
 # run's model, and a restored run has none. TIME_LIMIT=2h50m: the sweep is done by then (sweep --time-limit);
 # a sweep that left work for later (exit status 4) is collected too (its finished runs: collect --finished), and
 # make then exits with its status 4 (Error 4): rerun the target to go on.
+# USE_ALL_TIME=1 with TIME_LIMIT: start runs expected to end after the limit too (sweep --use-all-time).
 # SEEDS="10 11 12": those seeds in place of the preset's (a later stage of a staged study, e.g. fig2-strong).
 NO_RESTORE := fig2 fig4
 $(STUDIES): setup
 	$(if $(filter $@,$(NO_RESTORE)),,if ls results/$(experiment)-cpu/*/seed-*/done > /dev/null 2>&1; then \
 		$(BIN)/sb3-kreg restore results/$(experiment)-cpu runs/$(experiment)-cpu; fi)
 	status=0; $(BIN)/sb3-kreg sweep $(experiment) --jobs 2 $(SWEEP_OPTS_$@) \
-		$(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) $(if $(SEEDS),--seeds $(SEEDS)) || status=$$?; \
+		$(if $(TIME_LIMIT),--time-limit $(TIME_LIMIT)) $(if $(USE_ALL_TIME),--use-all-time) $(if $(SEEDS),--seeds $(SEEDS)) || status=$$?; \
 	if [ $$status -ne 0 ] && [ $$status -ne 4 ]; then exit $$status; fi; \
 	$(BIN)/sb3-kreg collect runs/$(experiment)-cpu results/$(experiment)-cpu --finished && exit $$status
 

@@ -177,6 +177,11 @@ def _build_parser() -> argparse.ArgumentParser:
         "times of finished runs), stop those still going at it as Ctrl-C does; rerun to go on"
     )
     sweep.add_argument("--time-limit", metavar="DURATION", help=text)
+    text = (
+        "with --time-limit: start runs whenever time is left, also those expected to end after it (they stop at "
+        "it with their last checkpoint and resume on the next sweep)"
+    )
+    sweep.add_argument("--use-all-time", action="store_true", help=text)
 
     text = "train planned run folders (same env and shapes) as one population"
     population = commands.add_parser("train-population", help=text)
@@ -366,6 +371,7 @@ def _sweep(args: argparse.Namespace) -> int:
         compiled=args.compile,
         list_only=args.list,
         time_limit=args.time_limit,
+        use_all_time=args.use_all_time,
         **_pick(args, "preset", "jobs", "backend", "population_size", "address", "arms", "seeds", "gym_packages"),
     )
 

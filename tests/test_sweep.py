@@ -395,6 +395,27 @@ def test_a_time_limit_starts_no_run_that_would_not_end_before_it(tmp_path, capsy
     assert "not with Ray's" in capsys.readouterr().err
 
 
+def test_use_all_time_starts_runs_a_time_limit_would_not(tmp_path, capsys):
+    """With ``--use-all-time`` the runs expected to end after the limit start anyway (and, being short, finish);
+    without a limit the option is one clear error."""
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path), seeds=3)
+    root = tmp_path / "sweep"
+    sweep = ["sweep", str(experiment), "--root", str(root), "--arms", "reference"]
+    assert main([*sweep, "--seeds", "0"]) == 0
+    done = root / "reference" / "seed-0" / "done"
+    done.write_text(json.dumps({**json.loads(done.read_text()), "train_time_s": 3600.0}))  # 1 h a run
+    capsys.readouterr()
+    assert main([*sweep, "--time-limit", "20m"]) == EXIT_INCOMPLETE  # expected to end after it: not started
+    assert "2 run(s) not started" in capsys.readouterr().out
+    assert not is_finished(root / "reference" / "seed-1")
+    assert main([*sweep, "--time-limit", "20m", "--use-all-time"]) == 0
+    out = capsys.readouterr().out
+    assert "not started" not in out and "all 3 runs done" in out
+    assert is_finished(root / "reference" / "seed-1") and is_finished(root / "reference" / "seed-2")
+    assert main([*sweep, "--use-all-time"]) == 2
+    assert "--use-all-time needs --time-limit" in capsys.readouterr().err
+
+
 def test_a_time_limit_stops_the_runs_still_going_at_it(tmp_path, capsys):
     """A run that is still training at the limit is stopped as Ctrl-C stops it: not finished, not failed, its
     lock released, and the sweep ends soon after the limit."""

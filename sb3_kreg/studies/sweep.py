@@ -403,6 +403,7 @@ def run_sweep(
     population_size: int = DEFAULT_POPULATION_SIZE,
     compiled: bool = False,
     time_limit_s: float | None = None,
+    use_all_time: bool = False,
 ) -> int:
     """Validate, write the sweep folder, train every unfinished run, then score robustness if asked.
 
@@ -421,6 +422,8 @@ def run_sweep(
     :param time_limit_s: be done within this many seconds (local and population backends): start no run
         expected to end after it (:func:`expected_seconds`), and stop the runs still going at it, as Ctrl-C does
         (each keeps its last checkpoint); the robustness step starts only before it. ``None``: no limit.
+    :param use_all_time: with ``time_limit_s``, start runs whenever time is left, also those expected to end
+        after the limit (stopped at it, they resume on the next sweep).
     :return: 0 when every run finished (and the robustness step, if any, is done); 4
         (:data:`~sb3_kreg.runs.exit_codes.EXIT_INCOMPLETE`) when nothing failed but work is left for a later
         sweep: runs another process trains (a second sweep of the same folder shares the runs with the first: it
@@ -440,6 +443,8 @@ def run_sweep(
             raise ConfigError(f"--time-limit: expected a duration > 0, got {time_limit_s!r} seconds")
         if backend == "ray":
             raise ConfigError("--time-limit works with the local and population backends, not with Ray's")
+    elif use_all_time:
+        raise ConfigError("--use-all-time needs --time-limit (the time to use)")
     start = time.monotonic()
     preset_name = experiment.preset(preset).name
     runs = plan_sweep(experiment, preset_name, root, arms, seeds)
@@ -452,7 +457,9 @@ def run_sweep(
     limit = None
     if time_limit_s is not None:
         timed = [*runs, *_finished_elsewhere(experiment, preset_name, root, runs)]
-        limit = TimeLimit(start + time_limit_s, lambda: expected_seconds(timed, [run.inspect() for run in timed]))
+        limit = TimeLimit(
+            start + time_limit_s, lambda: expected_seconds(timed, [run.inspect() for run in timed]), use_all_time
+        )
     if backend == "ray":
         outcomes = run_ray(todo, jobs, address, echo)
     else:
@@ -502,6 +509,7 @@ def sweep_command(
     list_only: bool = False,
     gym_packages: Sequence[str] = (),
     time_limit: str | None = None,
+    use_all_time: bool = False,
 ) -> int:
     """``sb3-kreg sweep``: run an experiment file's runs (:func:`run_sweep`), or list them and their state.
 
@@ -520,6 +528,7 @@ def sweep_command(
     :param gym_packages: packages that register the experiment's envs.
     :param time_limit: be done within this duration (``2h50m``, ``170m``, ``90s``, ``3600``:
         :func:`~sb3_kreg.studies.sweep_local.parse_duration`); see :func:`run_sweep`.
+    :param use_all_time: with ``time_limit``, also start runs expected to end after it; see :func:`run_sweep`.
     :return: the exit status (:mod:`sb3_kreg.runs.exit_codes`).
     """
     import collections
@@ -571,4 +580,5 @@ def sweep_command(
         population_size=population_size or DEFAULT_POPULATION_SIZE,
         compiled=compiled,
         time_limit_s=time_limit_s,
+        use_all_time=use_all_time,
     )

@@ -91,24 +91,30 @@ class Outcome:
 
 @dataclass(frozen=True)
 class TimeLimit:
-    """When a sweep must be done: no run is started that is expected to end after ``deadline``, and the runs
-    still going at it are stopped as Ctrl-C stops them (each keeps its last checkpoint, and resumes from it).
+    """When a sweep must be done: no run is started that is expected to end after ``deadline`` (unless
+    ``use_all_time``), and the runs still going at it are stopped as Ctrl-C stops them (each keeps its last
+    checkpoint, and resumes from it).
 
     :param deadline: the end, in :func:`time.monotonic` seconds.
     :param expected_s: each run's expected training time in seconds, by run name (missing: not known, and the
         run is started whenever there is time left), made anew before each start (the runs this sweep finishes
         tell the times of the others).
+    :param use_all_time: start runs expected to end after the deadline too, whenever time is left (they are
+        stopped at it and resume on the next sweep), so that no core idles while the limit has time to give.
     """
 
     deadline: float
     expected_s: Callable[[], dict[str, float]]
+    use_all_time: bool = False
 
     def allows(self, run: PlannedRun) -> bool:
-        """Whether the run is expected to end before the deadline.
+        """Whether the run may start: it is expected to end before the deadline (with ``use_all_time``: the
+        deadline has not passed).
 
         :param run: the run.
         """
-        return time.monotonic() + self.expected_s().get(run.name, 0.0) < self.deadline
+        expected = 0.0 if self.use_all_time else self.expected_s().get(run.name, 0.0)
+        return time.monotonic() + expected < self.deadline
 
 
 def parse_duration(text: str) -> float:
