@@ -183,6 +183,31 @@ def test_second_sweep_skips_the_run_another_process_trains(tmp_path, capsys):
     assert is_finished(busy) and (root / "robustness.csv").is_file()
 
 
+def test_a_second_sweep_does_not_validate_the_run_another_process_trains(tmp_path, capsys):
+    """Planning validates one unfinished run per arm before anything is written, but never one that another
+    process trains: that process may be replacing its checkpoint (here the newest one has no replay buffer,
+    as a reader sees it while the older one is removed), and the sweep would fail on it instead of skipping it."""
+    experiment = write_tiny_experiment(tmp_path, write_pendulum_prior(tmp_path))
+    root = tmp_path / "sweep"
+    assert main(["sweep", str(experiment), "--root", str(root), "--arms", "reference"]) == 0
+    busy = root / "reference" / "seed-0"
+    (busy / "done").unlink()  # a finished run's checkpoint has no replay buffer: mid-replacement as seen
+    checkpoint = latest_checkpoint(busy)
+    assert checkpoint is not None and not checkpoint.replay_buffer.exists()
+    capsys.readouterr()
+    lock = RunLock(busy)  # as the process training it would
+    lock.acquire()
+    try:
+        sweep = ["sweep", str(experiment), "--root", str(root), "--seeds", "0", "1", "--arms", "reference"]
+        assert main(sweep) == EXIT_INCOMPLETE
+    finally:
+        lock.release()
+    captured = capsys.readouterr()
+    assert "has no replay buffer" not in captured.out + captured.err
+    assert "[sweep] skipped reference/seed-0: another process is training it" in captured.out
+    assert is_finished(root / "reference" / "seed-1") and not is_finished(busy)
+
+
 def test_sweep_bad_inputs_write_nothing(tmp_path, capsys, monkeypatch):
     root = tmp_path / "sweep"
     missing = write_tiny_experiment(tmp_path, tmp_path / "no-such-prior.zip")

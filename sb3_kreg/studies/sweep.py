@@ -277,8 +277,8 @@ def plan_sweep(
     """Expand an experiment into its runs and validate every one of them; nothing is written.
 
     Each run's config is checked, the folder of a started run must hold the same config, and one model
-    per arm is built (with its envs, prior and score, from its first unfinished run's checkpoint if it has
-    one) to catch what only the constructor checks.
+    per arm is built (with its envs, prior and score, from the checkpoint of its first unfinished run that no
+    other process trains, if it has one) to catch what only the constructor checks.
 
     :param experiment: the experiment.
     :param preset: the preset's name (``None``: the experiment's default).
@@ -307,7 +307,8 @@ def plan_sweep(
             # A folder of the user's own is never planned over (--list shows it as damaged).
             runs.append((run, inspect_run(run.run_dir, spec, replace_plan=True, strict=build)))
     for arm in arm_names if build else ():
-        pending = [(run, state) for run, state in runs if run.arm == arm and not state.finished]
+        # Never a run another process trains: it skips that one, whose checkpoint may be mid-replacement.
+        pending = [(run, state) for run, state in runs if run.arm == arm and not state.finished and not state.busy]
         if pending:
             run, state = pending[0]
             prepare_run(run.spec, run.run_dir, replace_plan=True, state=state).env.close()
