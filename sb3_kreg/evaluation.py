@@ -64,6 +64,7 @@ __all__ = [
     "one_torch_thread",
     "robustness_curve",
     "torch_threads",
+    "training_machine",
 ]
 
 
@@ -122,6 +123,27 @@ def evaluation_machine() -> dict[str, str]:
         "cpu_flags": hashlib.sha256(flags.encode()).hexdigest()[:12] if flags else "unknown",
         "torch": th.__version__,
         "box2d": _version("box2d"),  # the walker's physics
+    }
+
+
+def training_machine() -> dict[str, str]:
+    """What a run's training depends on beyond its config and seed: :func:`evaluation_machine`'s CPU, torch and
+    Box2D, and the Python, NumPy, Gymnasium, SB3 and sb3-kreg releases.
+
+    A run's checkpoints and its ``done`` record list one per process that trained it (``machines``), so that runs
+    of a study made on other machines or with other releases can be told apart.
+    """
+    import platform
+
+    from sb3_kreg import __version__
+
+    return {
+        **evaluation_machine(),
+        "python": platform.python_version(),
+        "numpy": _version("numpy"),
+        "gymnasium": _version("gymnasium"),
+        "stable_baselines3": _version("stable_baselines3"),
+        "sb3_kreg": __version__,
     }
 
 

@@ -132,6 +132,12 @@ def test_intact_checkpoint_resumes(run_copy):
             ),
             "resumed_after is '1', not a list of epochs",
         ),
+        (
+            lambda cp: (cp / "state.json").write_text(
+                json.dumps(json.loads((cp / "state.json").read_text()) | {"machines": [{"cpu": 3}]})
+            ),
+            "machines is [{'cpu': 3}], not a list of machine records",
+        ),
         (lambda cp: (cp / "model.zip").write_bytes(b""), "model.zip is missing or empty"),
         (
             lambda cp: (cp / "model.zip").write_bytes((cp / "model.zip").read_bytes()[:300]),
@@ -147,6 +153,7 @@ def test_intact_checkpoint_resumes(run_copy):
         "state-not-an-object",
         "missing-state",
         "bad-resumes",
+        "bad-machines",
         "empty-model",
         "truncated-model",
         "truncated-buffer",

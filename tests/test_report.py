@@ -382,3 +382,31 @@ def test_report_marks_the_resumed_runs_and_says_how_many(tmp_path):
     for seed in (0, 2):
         (root / "kreg" / f"seed-{seed}" / "done").write_text(json.dumps({"resumed_after": []}))
     assert main(["report", str(root)]) == 0 and "Resumed" not in (root / "report.md").read_text()
+
+
+def test_report_says_which_machines_and_releases_the_runs_trained_with(tmp_path):
+    import json
+
+    root = tmp_path / "sweep"
+    fake_sweep(root, {"reference": [[0.1, 0.2], [0.2, 0.3]], "kreg": [[0.3, 0.4], [0.5, 0.6]]})
+    a = {"cpu": "EPYC", "torch": "2.13.0", "numpy": "2.4.6"}
+    b = {"cpu": "Xeon", "torch": "2.13.0", "numpy": "2.3.5"}
+
+    def report(machines_by_run):
+        for (arm, seed), machines in machines_by_run.items():
+            record = {"resumed_after": []} if machines is None else {"resumed_after": [], "machines": machines}
+            (root / arm / f"seed-{seed}" / "done").write_text(json.dumps(record))
+        assert main(["report", str(root)]) == 0
+        return (root / "report.md").read_text().split("## Per run")[1]
+
+    runs = [("reference", 0), ("reference", 1), ("kreg", 0), ("kreg", 1)]
+    assert "Trained on" not in report(dict.fromkeys(runs))  # none recorded: nothing said
+    per_run = report({key: [a] for key in runs})
+    assert "Trained on one machine and set of releases (CPU EPYC, torch 2.13.0, NumPy 2.4.6)." in per_run
+    per_run = report({**{key: [a] for key in runs}, ("kreg", 1): [a, b], ("reference", 1): None})
+    assert (
+        "Trained on 2 machines or sets of releases (CPU EPYC, NumPy 2.4.6: 3 runs; CPU Xeon, NumPy 2.3.5: 1 run)"
+        in per_run
+    )
+    assert "not draws of the same kind" in per_run
+    assert "; not recorded for 1 of 4 finished runs (or some of their processes)." in per_run

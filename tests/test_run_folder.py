@@ -25,6 +25,7 @@ from sb3_kreg.runs.run_folder import (
     BEST_MODEL,
     BEST_PENDING,
     BEST_PENDING_MODEL,
+    read_machines,
     read_resumed_after,
     run_seed,
     seed_folders,
@@ -371,6 +372,24 @@ def test_run_seed_reads_the_names_seed_folders_lists_and_refuses_others(tmp_path
 def test_read_resumed_after_reads_the_done_record_and_tells_older_resumed_runs_by_their_times(tmp_path, done, expected):
     (tmp_path / "done").write_text(json.dumps(done))
     assert read_resumed_after(tmp_path) == expected
+
+
+@pytest.mark.parametrize(
+    ("done", "expected"),
+    [
+        ({"machines": [{"cpu": "A", "torch": "2.13.0"}, None]}, ({"cpu": "A", "torch": "2.13.0"}, None)),
+        ({"machines": [None]}, (None,)),
+        ({"wall_time_s": 1.0}, None),  # finished before machines were recorded
+        ({"machines": []}, None),  # a run is trained by at least one process
+        ({"machines": [{"cpu": 1}]}, None),
+        ({"machines": [["cpu", "A"]]}, None),
+        ({"machines": {"cpu": "A"}}, None),
+        ([1, 2], None),
+    ],
+)
+def test_read_machines_reads_the_done_record_and_drops_garbled_ones(tmp_path, done, expected):
+    (tmp_path / "done").write_text(json.dumps(done))
+    assert read_machines(tmp_path) == expected
 
 
 def test_read_resumed_after_of_an_unfinished_or_garbled_run_is_unknown(tmp_path):

@@ -20,9 +20,11 @@ from _tiny import (
 )
 
 from sb3_kreg.cli import main
+from sb3_kreg.evaluation import training_machine
+from sb3_kreg.runs import runner
 from sb3_kreg.runs.checkpoints import latest_checkpoint
 from sb3_kreg.runs.models import load_model
-from sb3_kreg.runs.run_folder import read_resumed_after
+from sb3_kreg.runs.run_folder import read_machines, read_resumed_after
 
 
 def test_train_writes_the_run_folder(trained):
@@ -148,11 +150,18 @@ def test_interrupted_read_resumed_after_and_records_after_which_epochs(tmp_path,
     assert "Resume with: sb3-kreg train --run_dir" in capsys.readouterr().err
     first = latest_checkpoint(run_dir)
     assert first is not None and first.epoch == 1 and first.resumed_after == ()
+    here = training_machine()
+    assert first.machines == (here,)
+    assert {"cpu", "torch", "box2d", "numpy", "gymnasium", "stable_baselines3", "sb3_kreg"} <= set(here)
+    # each later process records its own machine after the earlier ones'
+    monkeypatch.setattr(runner, "training_machine", lambda: {"cpu": "second"})
     monkeypatch.setattr(KRegDDPG, "train", interrupted_at(450))  # resumed, then interrupted again
     assert main(["train", "--run_dir", str(run_dir), "--quiet"]) == 130
     resumed_from = latest_checkpoint(run_dir)
     assert resumed_from is not None and resumed_from.epoch == 2 and resumed_from.resumed_after == (1,)
     assert resumed_from.train_time_s is not None and resumed_from.train_time_s > 0
+    assert resumed_from.machines == (here, {"cpu": "second"})
+    monkeypatch.setattr(runner, "training_machine", lambda: {"cpu": "third"})
     monkeypatch.setattr(KRegDDPG, "train", original)
     assert main(["train", "--run_dir", str(run_dir)]) == 0
     assert "resuming after epoch 2 (step 400, replay buffer 400 transitions)" in capsys.readouterr().out
@@ -161,6 +170,34 @@ def test_interrupted_read_resumed_after_and_records_after_which_epochs(tmp_path,
     done = json.loads((run_dir / "done").read_text())
     assert done["train_time_s"] == pytest.approx(done["wall_time_s"] + resumed_from.train_time_s, abs=0.15)
     assert done["resumed_after"] == [1, 2] and read_resumed_after(run_dir) == (1, 2)
+    assert done["machines"] == [here, {"cpu": "second"}, {"cpu": "third"}]
+
+
+def test_a_run_resumed_from_a_checkpoint_without_machines_records_the_earlier_process_as_unknown(tmp_path, monkeypatch):
+    from sb3_kreg import KRegDDPG
+
+    original = KRegDDPG.train
+
+    def train(self, gradient_steps, batch_size=100):
+        if self.num_timesteps == 250:
+            raise KeyboardInterrupt
+        return original(self, gradient_steps, batch_size)
+
+    monkeypatch.setattr(KRegDDPG, "train", train)
+    run_dir = tmp_path / "run"
+    assert train_tiny(tmp_path, run_dir, "--quiet") == 130
+    checkpoint = latest_checkpoint(run_dir)
+    assert checkpoint is not None and checkpoint.machines == (training_machine(),)
+    # as a checkpoint written before machines were recorded
+    state = json.loads((checkpoint.path / "state.json").read_text())
+    del state["machines"]
+    (checkpoint.path / "state.json").write_text(json.dumps(state))
+    checkpoint = latest_checkpoint(run_dir)
+    assert checkpoint is not None and checkpoint.machines is None
+    monkeypatch.setattr(KRegDDPG, "train", original)
+    assert main(["train", "--run_dir", str(run_dir), "--quiet"]) == 0
+    assert json.loads((run_dir / "done").read_text())["machines"] == [None, training_machine()]
+    assert read_machines(run_dir) == (None, training_machine())
 
 
 def test_sigkill_mid_read_resumed_after_without_duplicate_or_missing_epochs(tmp_path):

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from sb3_kreg.common.atomic import atomic_write_folder, remove_folder, write_synced
 from sb3_kreg.config import ConfigError
-from sb3_kreg.runs.run_folder import CHECKPOINTS, as_epochs
+from sb3_kreg.runs.run_folder import CHECKPOINTS, as_epochs, as_machines
 
 if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
@@ -58,6 +58,9 @@ class Checkpoint:
         checkpoint from before this was recorded.
     :param resumed_after: the epochs after which the run was resumed before it, in order (empty: it was not;
         ``None``: not known, for a checkpoint from before this was recorded).
+    :param machines: the machine and releases of each process that trained the run up to it, in order
+        (:func:`~sb3_kreg.evaluation.training_machine`; ``None`` for one not recorded); ``None``: none recorded,
+        for a checkpoint from before they were.
     """
 
     path: Path
@@ -66,6 +69,7 @@ class Checkpoint:
     replay_buffer_size: int
     train_time_s: float | None = None
     resumed_after: tuple[int, ...] | None = ()
+    machines: tuple[dict[str, str] | None, ...] | None = None
 
     @property
     def model(self) -> Path:
@@ -97,6 +101,10 @@ def _read_checkpoint(path: Path) -> Checkpoint:
         resumed_after = None if resumed is None else as_epochs(resumed)
         if resumed is not None and resumed_after is None:
             raise TypeError(f"resumed_after is {resumed!r}, not a list of epochs")
+        recorded = state.get("machines")
+        machines = None if recorded is None else as_machines(recorded)
+        if recorded is not None and machines is None:
+            raise TypeError(f"machines is {recorded!r}, not a list of machine records")
         checkpoint = Checkpoint(
             path,
             int(state["epoch"]),
@@ -104,6 +112,7 @@ def _read_checkpoint(path: Path) -> Checkpoint:
             int(state["replay_buffer_size"]),
             None if train_time is None else float(train_time),
             resumed_after,
+            machines,
         )
     except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as error:
         raise ValueError(f"its {_CHECKPOINT_STATE} is unreadable ({type(error).__name__}: {error})") from None
@@ -175,6 +184,7 @@ def write_checkpoint(
     epoch: int,
     train_time_s: float | None = None,
     resumed_after: tuple[int, ...] | None = (),
+    machines: tuple[dict[str, str] | None, ...] | None = None,
 ) -> Checkpoint:
     """Write a checkpoint atomically (see the module docstring) and delete the older ones.
 
@@ -183,6 +193,7 @@ def write_checkpoint(
     :param epoch: the last epoch scored.
     :param train_time_s: seconds of training so far, all processes together (``None``: unknown).
     :param resumed_after: the epochs after which the run was resumed so far (``None``: not known).
+    :param machines: the machines of the processes that trained it so far (``None``: not recorded).
     :return: the new checkpoint.
     """
     folder = run_dir / CHECKPOINTS
@@ -200,6 +211,8 @@ def write_checkpoint(
         state["train_time_s"] = round(train_time_s, 1)
     if resumed_after is not None:
         state["resumed_after"] = list(resumed_after)
+    if machines is not None:
+        state["machines"] = list(machines)
 
     def fill(tmp: Path) -> None:
         write_synced(tmp / _CHECKPOINT_MODEL, model.save)
@@ -212,7 +225,7 @@ def write_checkpoint(
     for old in folder.glob("epoch-*"):
         if old.name < final.name:
             remove_folder(old)
-    return Checkpoint(final, epoch, int(model.num_timesteps), size, train_time_s, resumed_after)
+    return Checkpoint(final, epoch, int(model.num_timesteps), size, train_time_s, resumed_after, machines)
 
 
 def clean_checkpoints(run_dir: Path, keep: Checkpoint | None) -> None:

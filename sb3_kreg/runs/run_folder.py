@@ -23,8 +23,8 @@ Run folder (``<run_dir>/``), written by :mod:`sb3_kreg.runs.runner`:
   epoch. It is saved the moment it is scored, as ``.best_model.pending.zip`` and ``.best.pending.json``, and
   becomes ``best_model.zip`` once that epoch's checkpoint exists (:func:`~sb3_kreg.runs.scores.promote_best`).
 - ``done`` (:data:`DONE`): written last (JSON: epochs, timesteps, final score, times, the epochs after which
-  the run was resumed); a folder with it is finished (:func:`is_finished`, :func:`read_done`,
-  :func:`read_resumed_after`).
+  the run was resumed, the machine and releases of each process that trained it); a folder with it is finished
+  (:func:`is_finished`, :func:`read_done`, :func:`read_resumed_after`, :func:`read_machines`).
 - ``.lock`` (:data:`LOCK`): held by the process training the run (:class:`~sb3_kreg.runs.run_lock.RunLock`); a second
   process refuses to start.
 - ``train.log`` (:data:`TRAIN_LOG`): the run's console output, when a sweep runs it.
@@ -79,12 +79,14 @@ __all__ = [
     "TRAINING_LOG",
     "TRAIN_LOG",
     "as_epochs",
+    "as_machines",
     "check_run_folder",
     "clear_results",
     "is_finished",
     "is_run_folder",
     "mark_finished",
     "read_done",
+    "read_machines",
     "read_resumed_after",
     "read_sweep_record",
     "record_seconds",
@@ -371,6 +373,26 @@ def as_epochs(value: Any) -> tuple[int, ...] | None:
     return tuple(value)
 
 
+def as_machines(value: Any) -> tuple[dict[str, str] | None, ...] | None:
+    """``value`` as the machines of the processes that trained a run when it is a non-empty list of mappings of
+    strings to strings, or ``null`` for a process whose machine was not recorded; else ``None``.
+
+    :param value: a value read from JSON.
+    :return: the machines (:func:`~sb3_kreg.evaluation.training_machine`), or ``None``.
+    """
+    if not isinstance(value, list) or not value:
+        return None
+    machines: list[dict[str, str] | None] = []
+    for entry in value:
+        if entry is None:
+            machines.append(None)
+        elif isinstance(entry, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in entry.items()):
+            machines.append(dict(entry))
+        else:
+            return None
+    return tuple(machines)
+
+
 def read_resumed_after(run_dir: Path) -> tuple[int | None, ...] | None:
     """The epochs after which a finished run was resumed from a checkpoint, in order: empty for a run that one
     process trained from start to end; ``None`` in place of epochs its ``done`` record does not name (``(None,)``:
@@ -394,6 +416,16 @@ def read_resumed_after(run_dir: Path) -> tuple[int | None, ...] | None:
     if wall is None or train is None:
         return None
     return (None,) if train > wall + 1.0 else ()
+
+
+def read_machines(run_dir: Path) -> tuple[dict[str, str] | None, ...] | None:
+    """The machine and releases of each process that trained a finished run, in order (``None`` for one not
+    recorded); ``None`` when its ``done`` record has none (a run finished before they were recorded).
+
+    :param run_dir: the run folder (unfinished, or with an unreadable ``done``: ``None``).
+    """
+    record = read_done(run_dir)
+    return None if record is None else as_machines(record.get("machines"))
 
 
 def read_sweep_record(folder: Path) -> dict[str, Any] | None:

@@ -37,6 +37,7 @@ from sb3_kreg.callbacks import ScoreCallback
 from sb3_kreg.common.atomic import atomic_write, atomic_write_text
 from sb3_kreg.common.errors import NonFiniteError
 from sb3_kreg.config import ConfigError, RunSpec
+from sb3_kreg.evaluation import training_machine
 from sb3_kreg.runs.checkpoints import (
     Checkpoint,
     DamagedCheckpointError,
@@ -141,6 +142,12 @@ class EpochEnd(BaseCallback):
         if resumed_from is not None:
             earlier = resumed_from.resumed_after
             self.resumed_after = None if earlier is None else (*earlier, resumed_from.epoch)
+        #: the machine and releases of each process that trained the run, this one last
+        self.machines: tuple[dict[str, str] | None, ...] = (training_machine(),)
+        if resumed_from is not None:
+            # a checkpoint from before machines were recorded: one unknown per process that trained up to it
+            unknown = (None,) * (1 + len(resumed_from.resumed_after or ()))
+            self.machines = (*(resumed_from.machines or unknown), *self.machines)
         self._speed: SpeedEstimate | None = None
         self._bar = EpochBar(score_callback.epoch_steps, name, enabled=None if echo is not None else False)
 
@@ -170,7 +177,7 @@ class EpochEnd(BaseCallback):
         if epoch != self.checkpointed_epoch:
             self.checkpointed_epoch = epoch
             self.last_checkpoint = write_checkpoint(
-                self.model, self.run_dir, epoch, self.train_time_s(), self.resumed_after
+                self.model, self.run_dir, epoch, self.train_time_s(), self.resumed_after, self.machines
             )
             promote_best(self.run_dir, epoch)
             self._progress(epoch)
@@ -469,6 +476,7 @@ def finish_run(
         "wall_time_s": round(time.perf_counter() - start, 1),  # this process only
         "train_time_s": None if (train_time := epoch_end.train_time_s()) is None else round(train_time, 1),
         "resumed_after": None if epoch_end.resumed_after is None else list(epoch_end.resumed_after),
+        "machines": list(epoch_end.machines),
         "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         **({"population": population} if population is not None else {}),
     }

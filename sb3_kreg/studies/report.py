@@ -496,6 +496,7 @@ def report_markdown(results: SweepResults, figures: Sequence[Path] = ()) -> str:
                 + (f" {_value_cell(arm.value_estimates.get(run), m.n_epochs)} |" if with_values else "")
             )
     lines += _resumed_lines(results)
+    lines += _machine_lines(results)
     if results.robustness_csv is not None:
         reference_label = ref_arm.label if ref_arm is not None else "reference"
         lines += ["", *robustness_markdown(results.robustness_csv, reference_label)]
@@ -526,6 +527,56 @@ def _resumed_lines(results: SweepResults) -> list[str]:
         + ". A resumed run is valid, but another draw than the same run uninterrupted (the episode in progress and "
         "the random draws after the checkpoint differ).",
     ]
+
+
+# how the report names the fields of a machine record (sb3_kreg.evaluation.training_machine), in this order
+_MACHINE_FIELDS = {
+    "cpu": "CPU",
+    "cpu_flags": "CPU flags",
+    "arch": "arch",
+    "python": "Python",
+    "torch": "torch",
+    "numpy": "NumPy",
+    "gymnasium": "Gymnasium",
+    "box2d": "Box2D",
+    "stable_baselines3": "SB3",
+    "sb3_kreg": "sb3-kreg",
+}
+
+
+def _machine_lines(results: SweepResults) -> list[str]:
+    """The sentence under the per-run table on the machines and releases the finished runs trained with (no run
+    that recorded them: nothing). Runs of one study made with several are not draws of the same kind."""
+    records = [machines for arm in results.arms if arm.runs for machines in arm.machines.values()]
+    if not any(machines for machines in records):
+        return []
+    counts: dict[tuple[tuple[str, str], ...], int] = {}
+    unrecorded = 0
+    for machines in records:
+        if machines is None or None in machines:
+            unrecorded += 1
+        for machine in {tuple(sorted(m.items())) for m in machines or () if m is not None}:
+            counts[machine] = counts.get(machine, 0) + 1
+    keys = [key for key in _MACHINE_FIELDS if any(key in dict(m) for m in counts)]
+    keys += sorted({key for m in counts for key, _ in m} - set(keys))
+    if len(counts) > 1:  # name only what differs
+        keys = [key for key in keys if len({dict(m).get(key) for m in counts}) > 1]
+
+    def described(machine: tuple[tuple[str, str], ...]) -> str:
+        fields = dict(machine)
+        return ", ".join(f"{_MACHINE_FIELDS.get(key, key)} {fields.get(key, 'not recorded')}" for key in keys)
+
+    if len(counts) == 1:
+        text = f"Trained on one machine and set of releases ({described(next(iter(counts)))})"
+    else:
+        sets = "; ".join(f"{described(m)}: {n} run{'s' if n > 1 else ''}" for m, n in counts.items())
+        text = (
+            f"Trained on {len(counts)} machines or sets of releases ({sets}). Runs made with different ones are "
+            "not draws of the same kind (a walker's episodes are chaotic, and kernels round differently)"
+        )
+    if unrecorded:
+        text += f"; not recorded for {unrecorded} of {len(records)} finished runs (or some of their processes)"
+    return ["", text + "."]
 
 
 def _figure_lines(results: SweepResults, figures: Sequence[Path]) -> list[str]:

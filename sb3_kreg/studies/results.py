@@ -26,6 +26,7 @@ from sb3_kreg.runs.run_folder import (
     ROBUSTNESS_CSV,
     SCORES,
     SWEEP_FILE,
+    read_machines,
     read_resumed_after,
     read_sweep_record,
     run_seed,
@@ -70,6 +71,8 @@ class ArmResults:
     :param resumed_after: by finished run, the epochs after which it was resumed from a checkpoint
         (:func:`~sb3_kreg.runs.run_folder.read_resumed_after`: empty for a run one process trained, ``None`` where
         its record does not tell).
+    :param machines: by finished run, the machine and releases of each process that trained it
+        (:func:`~sb3_kreg.runs.run_folder.read_machines`; ``None`` where its record has none).
     """
 
     name: str
@@ -81,6 +84,7 @@ class ArmResults:
     pre_learning_epochs: dict[str, int] = field(default_factory=dict)
     retention: dict[str, Retention] = field(default_factory=dict)
     resumed_after: dict[str, tuple[int | None, ...] | None] = field(default_factory=dict)
+    machines: dict[str, tuple[dict[str, str] | None, ...] | None] = field(default_factory=dict)
 
     @property
     def n_epochs(self) -> int:
@@ -227,6 +231,7 @@ def _add_run(arm: ArmResults, run_dir: Path, finished_only: bool) -> None:
     if finished:
         arm.finished.append(run_dir.name)
         arm.resumed_after[run_dir.name] = read_resumed_after(run_dir)
+        arm.machines[run_dir.name] = read_machines(run_dir)
 
 
 def seeds_text(seeds: Sequence[int]) -> str:
