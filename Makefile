@@ -115,7 +115,7 @@ SCREENS := $(wildcard results/keep-prior-screen-cpu results/keep-prior-critic-sc
 CONFIRMED := $(wildcard results/keep-prior-cpu/*/seed-*/done)
 # A staged study's figures and reports are of the seeds of the look the docs describe (LOOK_<folder>), so that
 # runs of the next stage committed as they finish change nothing there before that look.
-LOOK_fig2-strong-cpu := --seeds 0 1 2 3 4 5 6 7 8 9
+LOOK_fig2-strong-cpu := --seeds 0 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19
 results: setup
 	set -e; $(foreach root,$(REPORTED),\
 		$(BIN)/sb3-kreg plot $(root) --finished $(LOOK_$(notdir $(root))); \
