@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -172,3 +173,19 @@ def fake_sweep(
                 if initial is not None:
                     hyperparams.update(prior="walker-original-mass", init_from_prior=True)
                 (run / "config.yml").write_text(yaml.safe_dump({"hyperparams": hyperparams}))
+
+
+def ctrl_c_at(step: int) -> Callable[..., Any]:
+    """A ``KRegDDPG.train`` that raises ``KeyboardInterrupt``, as Ctrl-C does, when the model is at ``step`` steps
+    (before that step's gradient update), and otherwise trains as SB3's: monkeypatch it onto ``KRegDDPG``."""
+    from sb3_kreg import KRegDDPG
+
+    original = getattr(KRegDDPG.train, "unpatched", KRegDDPG.train)  # a second patch wraps SB3's, not the first
+
+    def train(self: Any, gradient_steps: int, batch_size: int = 100) -> None:
+        if self.num_timesteps == step:
+            raise KeyboardInterrupt
+        original(self, gradient_steps, batch_size)
+
+    train.unpatched = original  # type: ignore[attr-defined]
+    return train

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch as th
 import yaml
-from _tiny import PENDULUM, TINY, score_rows, write_tiny_hyperparams
+from _tiny import PENDULUM, TINY, ctrl_c_at, score_rows, write_tiny_hyperparams
 from stable_baselines3 import DDPG, SAC, TD3, HerReplayBuffer
 from stable_baselines3.common.envs import BitFlippingEnv
 from stable_baselines3.common.save_util import load_from_pkl
@@ -224,13 +224,7 @@ def test_train_interrupt_resume_then_use_the_run_as_a_prior(tmp_path, capsys, mo
     hyperparams = str(_write_hyperparams(tmp_path))
     source, target = tmp_path / "source", tmp_path / "target"
     original = KRegDDPG.train
-
-    def interrupted(self, gradient_steps, batch_size=100):
-        if self.num_timesteps == 150:
-            raise KeyboardInterrupt
-        return original(self, gradient_steps, batch_size)
-
-    monkeypatch.setattr(KRegDDPG, "train", interrupted)
+    monkeypatch.setattr(KRegDDPG, "train", ctrl_c_at(150))
     argv = ["train", "--env", ENV_ID, "--hyperparams", hyperparams, "--prior", "null", "--run_dir", str(source)]
     argv += ["--set", "epoch_steps=102", "n_timesteps=306"]  # the checkpoint after step 102 cuts an episode
     assert main([*argv, "--quiet"]) == 130

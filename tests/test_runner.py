@@ -12,6 +12,7 @@ import yaml
 from _tiny import (
     PENDULUM,
     all_score_rows,
+    ctrl_c_at,
     score_rows,
     sigkill_when,
     train_tiny,
@@ -135,16 +136,7 @@ def test_interrupted_read_resumed_after_and_records_after_which_epochs(tmp_path,
     from sb3_kreg import KRegDDPG
 
     original = KRegDDPG.train
-
-    def interrupted_at(step):
-        def train(self, gradient_steps, batch_size=100):
-            if self.num_timesteps == step:
-                raise KeyboardInterrupt
-            return original(self, gradient_steps, batch_size)
-
-        return train
-
-    monkeypatch.setattr(KRegDDPG, "train", interrupted_at(250))
+    monkeypatch.setattr(KRegDDPG, "train", ctrl_c_at(250))
     run_dir = tmp_path / "run"
     assert train_tiny(tmp_path, run_dir, "--quiet") == 130
     assert "Resume with: sb3-kreg train --run_dir" in capsys.readouterr().err
@@ -155,7 +147,7 @@ def test_interrupted_read_resumed_after_and_records_after_which_epochs(tmp_path,
     assert {"cpu", "torch", "box2d", "numpy", "gymnasium", "stable_baselines3", "sb3_kreg"} <= set(here)
     # each later process records its own machine after the earlier ones'
     monkeypatch.setattr(runner, "training_machine", lambda: {"cpu": "second"})
-    monkeypatch.setattr(KRegDDPG, "train", interrupted_at(450))  # resumed, then interrupted again
+    monkeypatch.setattr(KRegDDPG, "train", ctrl_c_at(450))  # resumed, then interrupted again
     assert main(["train", "--run_dir", str(run_dir), "--quiet"]) == 130
     resumed_from = latest_checkpoint(run_dir)
     assert resumed_from is not None and resumed_from.epoch == 2 and resumed_from.resumed_after == (1,)
@@ -177,13 +169,7 @@ def test_a_run_resumed_from_a_checkpoint_without_machines_records_the_earlier_pr
     from sb3_kreg import KRegDDPG
 
     original = KRegDDPG.train
-
-    def train(self, gradient_steps, batch_size=100):
-        if self.num_timesteps == 250:
-            raise KeyboardInterrupt
-        return original(self, gradient_steps, batch_size)
-
-    monkeypatch.setattr(KRegDDPG, "train", train)
+    monkeypatch.setattr(KRegDDPG, "train", ctrl_c_at(250))
     run_dir = tmp_path / "run"
     assert train_tiny(tmp_path, run_dir, "--quiet") == 130
     checkpoint = latest_checkpoint(run_dir)
