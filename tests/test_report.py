@@ -410,3 +410,8 @@ def test_report_says_which_machines_and_releases_the_runs_trained_with(tmp_path)
     )
     assert "not draws of the same kind" in per_run
     assert "; not recorded for 1 of 4 finished runs (or some of their processes)." in per_run
+    # a hand-edited record cannot break the report's layout: one short line whatever it holds
+    per_run = report({key: [{"cpu": "EPYC\n\n# not a heading " + "x" * 500}] for key in runs})
+    (line,) = [line for line in per_run.splitlines() if line.startswith("Trained on")]
+    assert "CPU EPYC # not a heading x" in line and line.endswith("…).") and len(line) < 200
+    assert not any(line.startswith("# not a heading") for line in per_run.splitlines())

@@ -564,7 +564,9 @@ def _machine_lines(results: SweepResults) -> list[str]:
 
     def described(machine: tuple[tuple[str, str], ...]) -> str:
         fields = dict(machine)
-        return ", ".join(f"{_MACHINE_FIELDS.get(key, key)} {fields.get(key, 'not recorded')}" for key in keys)
+        return ", ".join(
+            f"{_shown(_MACHINE_FIELDS.get(key, key))} {_shown(fields.get(key, 'not recorded'))}" for key in keys
+        )
 
     if len(counts) == 1:
         text = f"Trained on one machine and set of releases ({described(next(iter(counts)))})"
@@ -577,6 +579,12 @@ def _machine_lines(results: SweepResults) -> list[str]:
     if unrecorded:
         text += f"; not recorded for {unrecorded} of {len(records)} finished runs (or some of their processes)"
     return ["", text + "."]
+
+
+def _shown(text: str, limit: int = 80) -> str:
+    """A recorded string as one short line of the report: whitespace (newlines too) collapsed, cut at ``limit``."""
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def _figure_lines(results: SweepResults, figures: Sequence[Path]) -> list[str]:
