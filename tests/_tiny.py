@@ -10,7 +10,10 @@ from typing import Any
 import torch as th
 import yaml
 
+from sb3_kreg import KRegDDPG
+
 PENDULUM = "sb3_kreg/PendulumMass-v0"
+_KREG_DDPG_TRAIN = KRegDDPG.train  # taken at import, before any test patches it
 
 TINY: dict[str, Any] = {
     "n_timesteps": 600,
@@ -178,14 +181,10 @@ def fake_sweep(
 def ctrl_c_at(step: int) -> Callable[..., Any]:
     """A ``KRegDDPG.train`` that raises ``KeyboardInterrupt``, as Ctrl-C does, when the model is at ``step`` steps
     (before that step's gradient update), and otherwise trains as SB3's: monkeypatch it onto ``KRegDDPG``."""
-    from sb3_kreg import KRegDDPG
-
-    original = getattr(KRegDDPG.train, "unpatched", KRegDDPG.train)  # a second patch wraps SB3's, not the first
 
     def train(self: Any, gradient_steps: int, batch_size: int = 100) -> None:
         if self.num_timesteps == step:
             raise KeyboardInterrupt
-        original(self, gradient_steps, batch_size)
+        _KREG_DDPG_TRAIN(self, gradient_steps, batch_size)
 
-    train.unpatched = original  # type: ignore[attr-defined]
     return train

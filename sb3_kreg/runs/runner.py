@@ -139,14 +139,13 @@ class EpochEnd(BaseCallback):
         self._earlier_train_time = 0.0 if resumed_from is None else resumed_from.train_time_s
         #: the epochs after which the run was resumed, this process's start included (``None``: not known)
         self.resumed_after: tuple[int, ...] | None = ()
-        if resumed_from is not None:
-            earlier = resumed_from.resumed_after
-            self.resumed_after = None if earlier is None else (*earlier, resumed_from.epoch)
         #: the machine and releases of each process that trained the run, this one last
         self.machines: tuple[dict[str, str] | None, ...] = (training_machine(),)
         if resumed_from is not None:
+            earlier = resumed_from.resumed_after
+            self.resumed_after = None if earlier is None else (*earlier, resumed_from.epoch)
             # a checkpoint from before machines were recorded: one unknown per process that trained up to it
-            unknown = (None,) * (1 + len(resumed_from.resumed_after or ()))
+            unknown = (None,) * (1 + len(earlier or ()))
             self.machines = (*(resumed_from.machines or unknown), *self.machines)
         self._speed: SpeedEstimate | None = None
         self._bar = EpochBar(score_callback.epoch_steps, name, enabled=None if echo is not None else False)
